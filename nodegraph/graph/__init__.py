@@ -1,0 +1,4 @@
+"""The engine: port types, node declarations, graphs, files and evaluation.
+
+It knows nothing of motion or pixels.
+"""
