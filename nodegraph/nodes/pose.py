@@ -72,7 +72,7 @@ def tree_transforms(skeleton: Skeleton, tree: Tree, values: np.ndarray,
         p = j.pivot
         # x -> A_p (p + R (x - p)) + b_p
         A = A_p @ R
-        b = A_p @ (p - R @ p) + b_p
+        b = np.einsum("fij,fj->fi", A_p, p - R @ p) + b_p
         out[feat] = (A, b)
     return out
 
@@ -90,3 +90,457 @@ def forward_kinematics(skeleton: Skeleton, values: np.ndarray,
             ref = skeleton.features[feat].reference
             out[feat] = np.einsum("fij,vj->fvi", A, ref) + b[:, None, :]
     return out
+
+
+# ============================================================================ pose fit
+#
+# Everything below fits the pose vector of eq. 7.25 to tracked polygons (FitPose) and
+# turns poses back into polygons (PoseToTracks).  The fit works, per tree and per
+# frame, on an internal vector ``q = [tx, ty, theta, s, theta_1 .. theta_n]`` with the
+# root's translation in Cartesian form: the polar form of eq. 7.25 is singular at
+# r = 0 (phi undefined, d/dphi = 0), which would stall any optimiser on a subject at
+# rest; (phi, r) are read off t only when the Poses are assembled (PAPER_NOTES 11).
+
+FIT_METHODS = ("least_squares", "nelder_mead")
+
+#: weight of the prior that pulls each parameter towards the previous frame, in pixels
+#: of vertex motion per unit of (pixel-scaled) parameter.  It only decides directions
+#: the data leave free (a hidden feature's angle, a root seen only through one child);
+#: elsewhere it shifts the solution by ~PRIOR_WEIGHT**2 x (frame-to-frame motion), ~1e-12 px.
+PRIOR_WEIGHT = 1e-6
+
+
+def similarity_fit(src: np.ndarray, dst: np.ndarray, mask: np.ndarray | None = None):
+    """Least-squares similarity transforms (LCATs) mapping ``src`` onto ``dst``.
+
+    ``src`` is ``(V, 2)`` or ``(F, V, 2)``, ``dst`` is ``(F, V, 2)``; ``mask``
+    ``(F, V)`` marks the vertex pairs to use (default: where both are finite).  Points
+    are treated as complex numbers, so the map ``z -> a z + d`` (``a = s e^{i theta}``)
+    minimising ``sum |a src + d - dst|^2`` is closed-form.  Returns ``(s, theta, d)``
+    of shapes ``(F,)``, ``(F,)``, ``(F, 2)``; NaN where fewer than two vertices are
+    usable.  This is the thesis's per-feature LCAT from frame 1 (initial pose, 7.3).
+    """
+    dst = np.asarray(dst, dtype=np.float64)
+    src = np.broadcast_to(np.asarray(src, dtype=np.float64), dst.shape)
+    ok = np.isfinite(src).all(-1) & np.isfinite(dst).all(-1)
+    if mask is not None:
+        ok &= np.asarray(mask, bool)
+    w = ok.astype(np.float64)
+    zs = np.where(ok, src[..., 0] + 1j * src[..., 1], 0)
+    zd = np.where(ok, dst[..., 0] + 1j * dst[..., 1], 0)
+    n = w.sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ms = zs.sum(-1) / n
+        md = zd.sum(-1) / n
+        cs = np.where(ok, zs - ms[:, None], 0)
+        cd = np.where(ok, zd - md[:, None], 0)
+        a = (cd * np.conj(cs)).sum(-1) / (np.abs(cs) ** 2).sum(-1)
+        d = md - a * ms
+    bad = n < 2
+    a = np.where(bad, np.nan, a)
+    d = np.where(bad, np.nan, d)
+    return np.abs(a), np.angle(a), np.stack([d.real, d.imag], -1)
+
+
+def apply_similarity(s, theta, d, points: np.ndarray) -> np.ndarray:
+    """Apply ``x -> s R(theta) x + d`` (one transform, or one per frame) to points."""
+    return np.einsum("...ij,...vj->...vi", np.asarray(s)[..., None, None] * _rot(theta),
+                     points) + np.asarray(d)[..., None, :]
+
+
+def wrap_near(angle, reference):
+    """``angle`` plus the multiple of 2 pi that brings it nearest ``reference``."""
+    return angle - 2 * np.pi * np.round((angle - reference) / (2 * np.pi))
+
+
+class TreeModel:
+    """The articulated model of one tree, set up for fast residuals and Jacobians.
+
+    World position of a vertex ``x`` of feature ``i`` (PAPER_NOTES 12, unrolled)::
+
+        y = W_i + s R(Theta_i) (x - P_i),    Theta_i = theta_0 + sum of theta_j on the
+                                             path from the root to i,
+        W_i = W_parent + s R(Theta_parent) (P_i - P_parent),   W_root = c + t,
+
+    with ``P_i`` the parent-child pivot (frame 1) and ``P_root = c`` the root's
+    reference centroid.  Hence ``dy/dtheta_j = Jrot (y - W_j)`` for every ``j`` on the
+    vertex's path (rotating about ``W_j`` moves everything below it), ``dy/dt = I`` and
+    ``dy/ds = (y - W_root) / s``: the analytic Jacobian of the least-squares fit.
+    """
+
+    def __init__(self, skeleton: Skeleton, tree: Tree):
+        self.tree = tree
+        self.order = skeleton.preorder(tree)
+        n = len(self.order)
+        index = {f: i for i, f in enumerate(self.order)}
+        joints = {j.child: j for j in tree.joints}
+        self.parent = np.zeros(n, dtype=np.int64)
+        self.pivot = np.zeros((n, 2))
+        self.centroid = reference_centroid(skeleton.features[tree.root].reference)
+        self.pivot[0] = self.centroid
+        for f in self.order[1:]:
+            self.parent[index[f]] = index[joints[f].parent]
+            self.pivot[index[f]] = joints[f].pivot
+        # ancestor-or-self matrix: anc[i, j] = 1 when j is on the path root -> i
+        self.anc = np.zeros((n, n))
+        for i in range(n):
+            k = i
+            self.anc[i, k] = 1
+            while k != 0:
+                k = self.parent[k]
+                self.anc[i, k] = 1
+        refs = [np.asarray(skeleton.features[f].reference, dtype=np.float64)
+                for f in self.order]
+        self.n_vertices = [len(r) for r in refs]
+        self.reference = np.concatenate(refs, axis=0)               # (V, 2)
+        self.feature_of_vertex = np.repeat(np.arange(n), self.n_vertices)
+        self.offsets = np.concatenate([[0], np.cumsum(self.n_vertices)])
+        # edge vectors P_i - P_parent, rotated by Theta_parent to chain the pivots
+        self.edge = self.pivot - self.pivot[self.parent]
+        self.edge[0] = 0.0
+        self.local = self.reference - self.pivot[self.feature_of_vertex]
+        self.n_params = 4 + n - 1
+        # size of the tree (rms vertex radius about the root centroid), to put angles
+        # and scale on a pixel scale for the prior and the Nelder-Mead simplex
+        self.size = float(np.sqrt(np.mean(np.sum((self.reference - self.centroid) ** 2, -1))))
+        self.size = max(self.size, 1.0)
+        self.param_scale = np.array([1.0, 1.0, self.size, self.size] + [self.size] * (n - 1))
+
+    # -- evaluation ---------------------------------------------------------------
+    def angles(self, q: np.ndarray) -> np.ndarray:
+        """Relative angles per feature: the root's theta, then each theta_i."""
+        return np.concatenate([[q[2]], q[4:]])
+
+    def world(self, q: np.ndarray):
+        """World vertex positions ``(V, 2)``, absolute angles and world pivots."""
+        t, s = q[0:2], q[3]
+        Theta = self.anc @ self.angles(q)                        # (n,) absolute angles
+        c, sn = np.cos(Theta), np.sin(Theta)
+        ep = self.edge
+        cp, sp = c[self.parent], sn[self.parent]
+        u = np.stack([cp * ep[:, 0] - sp * ep[:, 1], sp * ep[:, 0] + cp * ep[:, 1]], -1)
+        W = self.centroid + t + s * (self.anc @ u)               # (n, 2) world pivots
+        f = self.feature_of_vertex
+        lx, ly = self.local[:, 0], self.local[:, 1]
+        cf, sf = c[f], sn[f]
+        y = W[f] + s * np.stack([cf * lx - sf * ly, sf * lx + cf * ly], -1)
+        return y, Theta, W
+
+    def jacobian(self, q: np.ndarray, y: np.ndarray, W: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Jacobian ``(2 * len(rows), n_params)`` of the vertex positions ``y[rows]``."""
+        f = self.feature_of_vertex[rows]
+        yr = y[rows]
+        m = len(rows)
+        J = np.zeros((m, 2, self.n_params))
+        J[:, 0, 0] = 1.0
+        J[:, 1, 1] = 1.0
+        d0 = yr - W[0]
+        J[:, 0, 3] = d0[:, 0] / q[3]
+        J[:, 1, 3] = d0[:, 1] / q[3]
+        # rotation about W_j: Jrot (y - W_j) = (-(y - W_j)_y, (y - W_j)_x), on the path
+        diff = yr[:, None, :] - W[None, :, :]                    # (m, n, 2)
+        on_path = self.anc[f]                                    # (m, n)
+        rot_cols = np.stack([-diff[..., 1], diff[..., 0]], 1) * on_path[:, None, :]
+        J[:, :, 2] = rot_cols[:, :, 0]
+        J[:, :, 4:] = rot_cols[:, :, 1:]
+        return J.reshape(2 * m, self.n_params)
+
+    def gather(self, tracks_polys: dict[str, np.ndarray], frame_index: int) -> np.ndarray:
+        """Observed vertices of the tree at one frame, ``(V, 2)``, NaN where missing."""
+        return np.concatenate([tracks_polys[f][frame_index] for f in self.order], axis=0)
+
+    def to_pose(self, q: np.ndarray) -> np.ndarray:
+        """Internal vector -> eq. 7.25 ``[phi, r, theta, s, theta_1..]`` (phi from t)."""
+        return np.concatenate([[np.arctan2(q[1], q[0]), np.hypot(q[0], q[1]), q[2], q[3]],
+                               q[4:]])
+
+    def from_pose(self, v: np.ndarray) -> np.ndarray:
+        """eq. 7.25 pose vector -> internal vector (t in Cartesian form)."""
+        return np.concatenate([[v[1] * np.cos(v[0]), v[1] * np.sin(v[0]), v[2], v[3]], v[4:]])
+
+
+def _initial_estimates(model: TreeModel, polys: dict[str, np.ndarray]):
+    """Per-frame LCATs of every feature of the tree from its reference (7.3).
+
+    Returns ``(s, alpha, d)`` arrays of shape ``(F, n)``, ``(F, n)``, ``(F, n, 2)``:
+    the scale, absolute angle and offset of ``x -> s R(alpha) x + d`` mapping each
+    reference onto its polygon in each frame, NaN where the feature has < 2 vertices.
+    """
+    out_s, out_a, out_d = [], [], []
+    for i, f in enumerate(model.order):
+        ref = model.reference[model.offsets[i]:model.offsets[i + 1]]
+        s, a, d = similarity_fit(ref, polys[f])
+        out_s.append(s)
+        out_a.append(a)
+        out_d.append(d)
+    return np.stack(out_s, 1), np.stack(out_a, 1), np.stack(out_d, 1)
+
+
+def _lcat_start(model: TreeModel, prev_q: np.ndarray | None, s, alpha, d) -> np.ndarray | None:
+    """The thesis's initial pose from one frame's LCATs: the root's LCAT, and each
+    child's angle relative to its parent; hidden features borrow the previous frame's
+    relative angle.  Angles are wrapped to the branch nearest the previous frame."""
+    n = len(model.order)
+    if prev_q is None and not np.isfinite(alpha[0]):
+        return None
+    prev = prev_q if prev_q is not None else np.concatenate([[0, 0, 0, 1], np.zeros(n - 1)])
+    q = prev.copy()
+    Theta = np.empty(n)
+    if np.isfinite(alpha[0]):
+        Theta[0] = wrap_near(alpha[0], prev[2])
+        sc = s[0]
+        # x' = sR x + d  ==  sR (x - c) + c + t   =>   t = d + sR c - c
+        c = model.centroid
+        R = _rot(Theta[0])
+        q[0:2] = d[0] + sc * (R @ c) - c
+        q[2] = Theta[0]
+        q[3] = sc
+    else:
+        Theta[0] = prev[2]
+    for i in range(1, n):
+        p = model.parent[i]
+        prev_rel = prev[3 + i]
+        if np.isfinite(alpha[i]):
+            rel = wrap_near(alpha[i] - Theta[p], prev_rel)
+        else:
+            rel = prev_rel
+        q[3 + i] = rel
+        Theta[i] = Theta[p] + rel
+    return q
+
+
+def _observed_params(model: TreeModel, visible_vertex: np.ndarray) -> np.ndarray:
+    """Which parameters the visible vertices constrain: the root's four if anything
+    is seen; a feature's angle if it or one of its descendants is seen."""
+    n = len(model.order)
+    seen_feature = np.zeros(n, bool)
+    np.logical_or.at(seen_feature, model.feature_of_vertex[visible_vertex], True)
+    # feature j is constrained if some seen feature i has j on its path
+    constrained = (model.anc[seen_feature].sum(0) > 0) if seen_feature.any() else np.zeros(n, bool)
+    obs = np.zeros(model.n_params, bool)
+    obs[0:4] = seen_feature.any()
+    obs[4:] = constrained[1:]
+    return obs
+
+
+def _fit_frame_least_squares(model: TreeModel, obs: np.ndarray, rows: np.ndarray,
+                             q0: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """scipy.optimize.least_squares (Levenberg-Marquardt, analytic Jacobian) on the
+    vertex residuals of the visible vertices plus the weak prior (PAPER_NOTES 13)."""
+    from scipy.optimize import least_squares
+    target = obs[rows].ravel()
+    w = PRIOR_WEIGHT * model.param_scale
+
+    def residuals(q):
+        y, _, _ = model.world(q)
+        return np.concatenate([(y[rows].ravel() - target), w * (q - prior)])
+
+    def jac(q):
+        y, _, W = model.world(q)
+        return np.vstack([model.jacobian(q, y, W, rows), np.diag(w)])
+
+    res = least_squares(residuals, q0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12,
+                        gtol=1e-12, max_nfev=200)
+    return res.x
+
+
+def _fit_frame_nelder_mead(model: TreeModel, obs: np.ndarray, rows: np.ndarray,
+                           q0: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """The thesis's fit: Nelder-Mead (scipy.optimize.minimize) on the sum of squared
+    vertex distances, from the initial estimate.  It searches in pixel-scaled
+    coordinates (angles and scale times the tree's size) so the simplex is round."""
+    from scipy.optimize import minimize
+    target = obs[rows]
+    w = PRIOR_WEIGHT * model.param_scale
+    scale = model.param_scale
+
+    def cost(z):
+        q = q0 + z / scale
+        y, _, _ = model.world(q)
+        return float(np.sum((y[rows] - target) ** 2) + np.sum((w * (q - prior)) ** 2))
+
+    dim = model.n_params
+    simplex = np.vstack([np.zeros(dim), np.eye(dim)])        # 1 px steps
+    res = minimize(cost, np.zeros(dim), method="Nelder-Mead",
+                   options=dict(initial_simplex=simplex, xatol=1e-7, fatol=1e-12,
+                                maxiter=400 * dim, maxfev=400 * dim, adaptive=True))
+    return q0 + res.x / scale
+
+
+def _fill_unobserved(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Linear interpolation over time of each column where it was not observed;
+    the nearest observed value before the first / after the last observation."""
+    out = values.copy()
+    idx = np.arange(len(values))
+    for k in range(values.shape[1]):
+        ok = known[:, k]
+        if ok.all() or not ok.any():
+            continue
+        out[~ok, k] = np.interp(idx[~ok], idx[ok], values[ok, k])
+    return out
+
+
+def _polar_translation(q_all: np.ndarray, r_eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """phi and r per frame from the Cartesian translations (PAPER_NOTES 11).
+
+    phi is unwrapped over time; while r < ``r_eps`` (phi meaningless) it keeps the
+    previous frame's value, and leading such frames take the first defined phi (0 if
+    the root never moves)."""
+    tx, ty = q_all[:, 0], q_all[:, 1]
+    r = np.hypot(tx, ty)
+    phi = np.arctan2(ty, tx)
+    defined = r >= r_eps
+    if not defined.any():
+        return np.zeros_like(r), r
+    first = int(np.argmax(defined))
+    out = np.empty_like(phi)
+    last = phi[first]
+    for i in range(len(phi)):
+        if defined[i]:
+            last = wrap_near(phi[i], last)
+        out[i] = last
+    return out, r
+
+
+def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str = "least_squares",
+                   progress=None) -> np.ndarray:
+    """Pose vectors (eq. 7.25) of one tree in every frame, ``(F, n_params)``.
+
+    Per frame: the initial estimate from the LCATs (7.3) or the previous frame's pose,
+    whichever fits better, then ``least_squares`` (Levenberg-Marquardt with the
+    analytic Jacobian of :class:`TreeModel`, warm-started) or ``nelder_mead`` (the
+    thesis).  Only visible vertices give residuals.  Parameters no visible vertex
+    constrains (a hidden branch; the whole tree in a frame where nothing of it is
+    seen) are interpolated linearly over time from the frames that do see them, and
+    carried from the nearest such frame at the ends of the sequence.  All angles are
+    unwrapped over time; phi follows PAPER_NOTES 11.
+    """
+    if method not in FIT_METHODS:
+        raise ValueError(f"unknown fit method {method!r}; one of {', '.join(FIT_METHODS)}")
+    fit = _fit_frame_least_squares if method == "least_squares" else _fit_frame_nelder_mead
+    n_frames = next(iter(polys.values())).shape[0]
+    s_all, a_all, d_all = _initial_estimates(model, polys)
+    Q = np.full((n_frames, model.n_params), np.nan)
+    known = np.zeros((n_frames, model.n_params), bool)
+    prev_q = None
+    frames = range(n_frames) if progress is None else progress(range(n_frames))
+    for t in frames:
+        obs = model.gather(polys, t)
+        visible = np.isfinite(obs).all(-1)
+        rows = np.flatnonzero(visible)
+        if len(rows) == 0:
+            continue
+        known[t] = _observed_params(model, rows)
+        start = _lcat_start(model, prev_q, s_all[t], a_all[t], d_all[t])
+        candidates = [q for q in (start, prev_q) if q is not None]
+        # start from whichever of the LCAT estimate and the previous pose fits better
+        costs = [np.sum((model.world(q)[0][rows] - obs[rows]) ** 2) for q in candidates]
+        q0 = candidates[int(np.argmin(costs))]
+        prior = prev_q if prev_q is not None else q0
+        q = fit(model, obs, rows, q0, prior)
+        # keep relative angles on the branch nearest the previous frame
+        if prev_q is not None:
+            q[2] = wrap_near(q[2], prev_q[2])
+            q[4:] = wrap_near(q[4:], prev_q[4:])
+        Q[t] = q
+        prev_q = q
+    if not known.any():
+        return Q
+    Q = _fill_unobserved(np.where(known, Q, np.nan), known)
+    r_eps = 1e-6 * model.size
+    phi, r = _polar_translation(Q, r_eps)
+    out = np.column_stack([phi, r, np.unwrap(Q[:, 2]), Q[:, 3],
+                           np.unwrap(Q[:, 4:], axis=0) if Q.shape[1] > 4 else Q[:, 4:]])
+    return out
+
+
+def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progress=None):
+    """Fit the pose vectors of every tree of ``skeleton`` to ``tracks`` (7.3, eq. 7.25).
+
+    Returns :class:`~nodegraph.graph.types.Poses` with labels from :func:`pose_labels`,
+    ``frames = tracks.frames`` and ``layers`` the tracks' per-frame layers of the
+    skeleton's features.  Raises ``InputDataError`` if a skeleton feature is missing
+    from the tracks or a tree is never visible.
+    """
+    from ..errors import InputDataError
+    from ..graph.types import Poses
+    missing = [f for f in skeleton.features if f not in tracks.polygons]
+    if missing:
+        raise InputDataError(f"the tracks lack skeleton features {', '.join(missing)}")
+    for f in skeleton.features:
+        nv = len(skeleton.features[f].reference)
+        if tracks.polygons[f].shape[1] != nv:
+            raise InputDataError(
+                f"feature {f!r} has {tracks.polygons[f].shape[1]} vertices in the tracks "
+                f"but {nv} in the skeleton's reference")
+    blocks = []
+    for tree in skeleton.trees:
+        model = TreeModel(skeleton, tree)
+        vals = fit_tree_poses(model, tracks.polygons, method=method, progress=progress)
+        if not np.isfinite(vals).all():
+            raise InputDataError(f"tree rooted at {tree.root!r} is never visible in the tracks")
+        blocks.append(vals)
+    values = np.concatenate(blocks, axis=1) if blocks else np.zeros((tracks.n_frames, 0))
+    layers = {f: np.asarray(tracks.layers[f]) for f in skeleton.features}
+    return Poses(values=values, labels=tuple(pose_labels(skeleton)), skeleton=skeleton,
+                 frames=tracks.frames, layers=layers)
+
+
+def poses_to_tracks(poses, skeleton: Skeleton | None = None):
+    """Polygons of every feature at each pose by forward kinematics (PAPER_NOTES 12).
+
+    The exact inverse of :func:`fit_poses` on noise-free data, so edited poses become
+    edited polygons.  Every feature is produced in every frame (poses carry no
+    visibility); layers come from ``poses.layers`` where it has the feature, else the
+    skeleton's layer; ``frames = poses.frames``; image size from the skeleton.
+    """
+    from ..graph.types import Tracks
+    skeleton = poses.skeleton if skeleton is None else skeleton
+    polys = forward_kinematics(skeleton, poses.values, poses.labels)
+    n = len(poses.frames)
+    layers = {}
+    for f in polys:
+        lay = None if poses.layers is None else poses.layers.get(f)
+        if lay is None or len(lay) != n:
+            lay = np.full(n, skeleton.features[f].layer)
+        layers[f] = lay
+    ordered = {f: polys[f] for f in skeleton.features if f in polys}
+    return Tracks(frames=poses.frames, image_size=skeleton.image_size, polygons=ordered,
+                  layers=layers)
+
+
+# ============================================================================ nodes
+
+from ..graph.node import Input, Node, Output, Param  # noqa: E402
+from ..graph.types import Poses, Tracks  # noqa: E402
+
+
+class FitPose(Node):
+    """Fit the pose vector of eq. 7.25 to the tracked polygons of every frame (7.3).
+
+    Initial estimate from the per-feature LCATs, then a least-squares fit of the
+    articulated skeleton to the visible vertices (PAPER_NOTES 11-13).
+    """
+
+    version = 1
+    inputs = (Input("tracks", Tracks, "tracked polygons of the subject's parts"),
+              Input("skeleton", Skeleton, "articulated structure from RecoverStructure"))
+    outputs = (Output("poses", Poses, "one pose vector per frame, labelled per component"),)
+    params = (Param("method", "str", "least_squares",
+                    "optimiser: least_squares (Levenberg-Marquardt, warm-started) or "
+                    "nelder_mead (the thesis's)", choices=FIT_METHODS),)
+
+    def compute(self, ctx, tracks, skeleton):
+        return {"poses": fit_poses(tracks, skeleton, method=ctx.params["method"])}
+
+
+class PoseToTracks(Node):
+    """Re-synthesise the polygons from pose vectors by forward kinematics (7.3)."""
+
+    version = 1
+    inputs = (Input("poses", Poses, "pose vectors and the skeleton they belong to"),)
+    outputs = (Output("tracks", Tracks, "the polygons of every feature at each pose"),)
+    params = ()
+
+    def compute(self, ctx, poses):
+        return {"tracks": poses_to_tracks(poses)}
