@@ -1,0 +1,538 @@
+"""Lazy pull evaluation, hashing, caching and frame tasks.
+
+- Every node has a hash: its type, version, params (file params of source nodes by
+  their path relative to the graph folder, size and modification time) and the hashes
+  of the outputs feeding it.  An output's hash is its node's hash and the port name.
+  Equal hash, equal result.
+- Nodes whose outputs are all sequence-level values (Tracks, Pivots, Skeleton, Poses,
+  TimeMap, Image) are cached in memory and in an on-disk cache folder keyed by hash,
+  so a second run, a re-run after a downstream param change and every farm task
+  share them.  A node with a ``Frames`` output is cheap by contract (its frames are
+  lazy), so it is simply called again; its frames are computed per frame on request.
+- Sinks are run after their inputs; a :class:`~.node.FrameSink` writes one task per
+  frame, in this process, in a local process pool (``jobs``) or on a Dask cluster
+  (``scheduler``), all sharing the disk cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import pickle
+import re
+import sys
+import tempfile
+import threading
+import time
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from glob import glob
+from typing import Any, Iterable
+
+from ..errors import NodegraphError
+from .framelist import parse_frame_list
+from .node import FrameSink, Node
+from .types import Frames, hash_values
+
+log = logging.getLogger("nodegraph")
+
+
+# ------------------------------------------------------------------------ disk cache
+
+
+class DiskCache:
+    """Pickled node results in ``root/ab/abcdef....pkl``, each checksummed.
+
+    A write goes to a temporary file in the same folder and is renamed into place,
+    so two processes computing the same node at once both succeed and one wins
+    cleanly, and a killed process never leaves a partial entry.  An entry whose
+    checksum fails is reported, removed and recomputed, never trusted.
+    """
+
+    MAGIC = b"NGCACHE1"
+
+    def __init__(self, root: str):
+        self.root = os.path.abspath(root)
+
+    def path(self, key: str) -> str:
+        return os.path.join(self.root, key[:2], key + ".pkl")
+
+    def get(self, key: str, label: str = "") -> Any | None:
+        path = self.path(key)
+        try:
+            with open(path, "rb") as f:
+                blob = f.read()
+        except FileNotFoundError:
+            return None
+        except OSError as e:
+            warnings.warn(f"cache entry {path}: cannot read ({e.strerror}); recomputing")
+            return None
+        head, digest, payload = blob[:8], blob[8:40], blob[40:]
+        if head != self.MAGIC or hashlib.sha256(payload).digest() != digest:
+            warnings.warn(f"cache entry {path}{' for ' + label if label else ''} is "
+                          "corrupt (checksum mismatch); recomputing it")
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
+            return None
+        try:
+            return pickle.loads(payload)
+        except Exception:  # an entry from an incompatible code version
+            warnings.warn(f"cache entry {path} cannot be loaded; recomputing it")
+            return None
+
+    def put(self, key: str, value: Any) -> None:
+        path = self.path(key)
+        folder = os.path.dirname(path)
+        payload = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+        tmp = None
+        try:
+            os.makedirs(folder, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+            with os.fdopen(fd, "wb") as f:
+                f.write(self.MAGIC + hashlib.sha256(payload).digest() + payload)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+            tmp = None
+        except OSError as e:
+            raise NodegraphError(
+                f"cache folder {self.root}: cannot write ({e.strerror or e}); free some "
+                "space or choose another folder with --cache DIR") from None
+        finally:
+            if tmp and os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+# ------------------------------------------------------------------------- progress
+
+
+class Progress:
+    """A progress bar on a terminal (tqdm), plain progress lines otherwise."""
+
+    def __init__(self, total: int | None, desc: str, enabled: bool | None = None,
+                 stream=None):
+        self.stream = stream or sys.stderr
+        self.total, self.desc, self.n = total, desc, 0
+        if enabled is None:
+            enabled = True
+        self.enabled = enabled
+        self._bar = None
+        self._last = 0.0
+        if enabled and hasattr(self.stream, "isatty") and self.stream.isatty():
+            from tqdm import tqdm
+            self._bar = tqdm(total=total, desc=desc, unit="frame", file=self.stream,
+                             leave=True, dynamic_ncols=True)
+
+    def update(self, k: int = 1, note: str = "") -> None:
+        self.n += k
+        if self._bar is not None:
+            self._bar.update(k)
+            return
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self._last >= 2.0 or (self.total and self.n >= self.total):
+            self._last = now
+            of = f"/{self.total}" if self.total else ""
+            pct = f" ({100 * self.n // self.total}%)" if self.total else ""
+            print(f"{self.desc}: {self.n}{of}{pct}{' ' + note if note else ''}",
+                  file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+# -------------------------------------------------------------------------- stats
+
+
+@dataclass
+class NodeStats:
+    computed: int = 0
+    memory_hits: int = 0
+    disk_hits: int = 0
+    seconds: float = 0.0
+    frames: int = 0
+
+
+@dataclass
+class RunStats:
+    """What a run did: per node counts and times, frames written and skipped."""
+
+    nodes: dict[str, NodeStats] = field(default_factory=lambda: defaultdict(NodeStats))
+    written: list[tuple[str, int]] = field(default_factory=list)
+    skipped: list[tuple[str, int]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def computed(self, node_id: str) -> int:
+        return self.nodes[node_id].computed if node_id in self.nodes else 0
+
+    def merge(self, other: "RunStats") -> None:
+        for k, s in other.nodes.items():
+            t = self.nodes[k]
+            t.computed += s.computed
+            t.memory_hits += s.memory_hits
+            t.disk_hits += s.disk_hits
+            t.seconds += s.seconds
+            t.frames += s.frames
+        self.written += other.written
+        self.skipped += other.skipped
+
+    def table(self) -> str:
+        rows = [("node", "computed", "cached", "frames", "seconds")]
+        for k in sorted(self.nodes, key=lambda k: -self.nodes[k].seconds):
+            s = self.nodes[k]
+            rows.append((k, str(s.computed), str(s.memory_hits + s.disk_hits),
+                         str(s.frames), f"{s.seconds:.3f}"))
+        widths = [max(len(r[i]) for r in rows) for i in range(5)]
+        lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                           for i, (c, w) in enumerate(zip(r, widths))) for r in rows]
+        lines.append(f"frames written {len(self.written)}, skipped {len(self.skipped)}, "
+                     f"wall {self.seconds:.2f} s")
+        return "\n".join(lines)
+
+
+class _Timer:
+    """Exclusive time per node, across nested lazy frame computations."""
+
+    def __init__(self, stats: RunStats):
+        self.stats = stats
+        self.local = threading.local()
+
+    def wrap(self, node_id: str, fn):
+        def timed(n):
+            stack = getattr(self.local, "stack", None)
+            if stack is None:
+                stack = self.local.stack = []
+            t0 = time.perf_counter()
+            stack.append(0.0)
+            try:
+                return fn(n)
+            finally:
+                child = stack.pop()
+                spent = time.perf_counter() - t0
+                st = self.stats.nodes[node_id]
+                st.seconds += spent - child
+                st.frames += 1
+                if stack:
+                    stack[-1] += spent
+        return timed
+
+
+# ------------------------------------------------------------------------ context
+
+
+class Context:
+    """What a node's ``compute`` may use besides its inputs (see docs/DEVELOPING.md)."""
+
+    def __init__(self, evaluator: "Evaluator", node_id: str, cls: type[Node],
+                 params: dict, node_hash: str):
+        self._ev = evaluator
+        self.node_id = node_id
+        self.node_type = cls.type_name
+        self.params = params
+        self.node_hash = node_hash
+        self.force = evaluator.force
+        self.graph_path = evaluator.graph.path
+        graph_name = os.path.basename(evaluator.graph.path) if evaluator.graph.path else ""
+        self.metadata = {"nodegraph:graph": graph_name, "nodegraph:node": node_id}
+
+    def error(self, msg: str) -> NodegraphError:
+        return NodegraphError(f"node '{self.node_id}' ({self.node_type}): {msg}")
+
+    def warn(self, msg: str) -> None:
+        text = f"node '{self.node_id}' ({self.node_type}): {msg}"
+        log.warning(text)
+        warnings.warn(text, UserWarning, stacklevel=2)
+
+    def progress(self, iterable: Iterable, total: int | None = None,
+                 desc: str | None = None):
+        if total is None and hasattr(iterable, "__len__"):
+            total = len(iterable)
+        bar = Progress(total, desc or self.node_id, enabled=self._ev.progress_enabled
+                       and (total or 0) > 1)
+        try:
+            for item in iterable:
+                yield item
+                bar.update()
+        finally:
+            bar.close()
+
+    def select_frames(self, frames: Iterable[int]) -> list[int]:
+        frames = [int(f) for f in frames]
+        sel = self._ev.frame_selection
+        if sel is None:
+            return frames
+        have = set(frames)
+        return [f for f in sel if f in have]
+
+
+# ---------------------------------------------------------------------- evaluator
+
+_PATTERN = re.compile(r"#+|@+|%0?\d*d")
+
+
+def _file_signature(base_dir: str, value: str) -> list:
+    """Path (relative to the graph folder), size and mtime of the file(s) a path names.
+
+    A sequence pattern (``####``, ``%04d``) covers every file it matches.
+    """
+    full = os.path.normpath(os.path.join(base_dir, os.path.expanduser(value)))
+    if os.path.isfile(full):
+        files = [full]
+    else:
+        files = sorted(glob(_PATTERN.sub("*", glob_escape(full)))) if _PATTERN.search(full) else []
+    sig = []
+    for f in files:
+        try:
+            st = os.stat(f)
+        except OSError:
+            continue
+        sig.append((os.path.relpath(f, base_dir), st.st_size, int(st.st_mtime)))
+    return [os.path.relpath(full, base_dir), sig]
+
+
+def glob_escape(path: str) -> str:
+    return re.sub(r"([\[\]*?])", r"[\1]", path)
+
+
+def _cacheable(cls: type[Node]) -> bool:
+    return bool(cls.outputs) and not any(o.type is Frames for o in cls.outputs)
+
+
+class Evaluator:
+    """Pulls values through a graph, with an in-memory memo and a disk cache."""
+
+    def __init__(self, graph, cache_dir: str | None = None, force: bool = False,
+                 frames: str | None = None, memo: dict | None = None,
+                 progress: bool | None = True):
+        self.graph = graph
+        self.cache = DiskCache(cache_dir) if cache_dir else None
+        self.force = force
+        self.frame_selection = parse_frame_list(frames) if frames else None
+        self.memo = memo if memo is not None else {}
+        self.progress_enabled = progress
+        self.stats = RunStats()
+        self.timer = _Timer(self.stats)
+        self._hashes: dict[str, str] = {}
+        self._fresh: set[str] = set()   # hashes computed by this evaluator (for force)
+
+    # -- hashing ------------------------------------------------------------------
+    def resolved_params(self, node_id: str) -> dict:
+        cls = self.graph.node_type(node_id)
+        params = self.graph.resolved_params(node_id)
+        for p in cls.params:
+            v = params.get(p.name)
+            if p.kind == "path" and isinstance(v, str) and v:
+                params[p.name] = os.path.normpath(
+                    os.path.join(self.graph.base_dir, os.path.expanduser(v)))
+        return params
+
+    def node_hash(self, node_id: str) -> str:
+        h = self._hashes.get(node_id)
+        if h is not None:
+            return h
+        cls = self.graph.node_type(node_id)
+        params = self.graph.resolved_params(node_id)
+        signature = {}
+        for p in cls.params:
+            v = params.get(p.name)
+            if p.kind == "path" and isinstance(v, str) and v and not cls.is_sink():
+                # inputs are identified by their content's stand-ins; outputs by name
+                signature[p.name] = _file_signature(self.graph.base_dir, v)
+            elif p.kind == "path" and isinstance(v, str) and v:
+                signature[p.name] = os.path.relpath(
+                    os.path.join(self.graph.base_dir, v), self.graph.base_dir)
+            else:
+                signature[p.name] = v
+        inputs = {port: self.output_hash(src, sport)
+                  for port, (src, sport) in self.graph.input_edges(node_id).items()}
+        h = hash_values("node", cls.type_name, cls.version, signature, inputs)
+        self._hashes[node_id] = h
+        return h
+
+    def output_hash(self, node_id: str, port: str) -> str:
+        return hash_values(self.node_hash(node_id), port)
+
+    # -- values -------------------------------------------------------------------
+    def value(self, node_id: str, port: str):
+        return self.outputs(node_id)[port]
+
+    def inputs_of(self, node_id: str) -> dict:
+        cls = self.graph.node_type(node_id)
+        edges = self.graph.input_edges(node_id)
+        out = {}
+        for inp in cls.inputs:
+            if inp.name in edges:
+                src, sport = edges[inp.name]
+                out[inp.name] = self.value(src, sport)
+            else:
+                out[inp.name] = None
+        return out
+
+    def context(self, node_id: str) -> Context:
+        cls = self.graph.node_type(node_id)
+        return Context(self, node_id, cls, self.resolved_params(node_id),
+                       self.node_hash(node_id))
+
+    def outputs(self, node_id: str) -> dict:
+        h = self.node_hash(node_id)
+        st = self.stats.nodes[node_id]
+        if h in self.memo and (not self.force or h in self._fresh):
+            st.memory_hits += 1
+            return self.memo[h]
+        cls = self.graph.node_type(node_id)
+        if self.cache is not None and _cacheable(cls) and not self.force:
+            cached = self.cache.get(h, label=f"node '{node_id}'")
+            if cached is not None:
+                st.disk_hits += 1
+                self.memo[h] = cached
+                return cached
+        inputs = self.inputs_of(node_id)
+        ctx = self.context(node_id)
+        t0 = time.perf_counter()
+        try:
+            result = cls().compute(ctx, **inputs)
+        except NodegraphError:
+            raise
+        except MemoryError:
+            raise NodegraphError(f"node '{node_id}' ({cls.type_name}): out of memory") from None
+        st.seconds += time.perf_counter() - t0
+        st.computed += 1
+        result = self._check_result(node_id, cls, result)
+        self.memo[h] = result
+        self._fresh.add(h)
+        if self.cache is not None and _cacheable(cls):
+            self.cache.put(h, result)
+        return result
+
+    def _check_result(self, node_id: str, cls: type[Node], result) -> dict:
+        if not isinstance(result, dict):
+            raise TypeError(f"{cls.type_name}.compute must return a dict of outputs")
+        for out in cls.outputs:
+            if out.name not in result:
+                raise TypeError(f"{cls.type_name}.compute did not return output {out.name!r}")
+            value = result[out.name]
+            if not isinstance(value, out.type):
+                raise TypeError(f"{cls.type_name}.compute returned {type(value).__name__} "
+                                f"for output {out.name!r}, declared {out.type_name}")
+            if isinstance(value, Frames):
+                value.identity = self.output_hash(node_id, out.name)
+                value._compute = self.timer.wrap(node_id, value._compute)
+        return result
+
+    # -- sinks --------------------------------------------------------------------
+    def run_sink(self, node_id: str) -> None:
+        cls = self.graph.node_type(node_id)
+        inputs = self.inputs_of(node_id)
+        ctx = self.context(node_id)
+        node = cls()
+        t0 = time.perf_counter()
+        if isinstance(node, FrameSink):
+            frames = ctx.select_frames(node.frames_to_write(ctx, **inputs))
+            bar = Progress(len(frames), node_id, enabled=self.progress_enabled)
+            try:
+                for n in frames:
+                    self._write_frame(node, ctx, node_id, n, inputs)
+                    bar.update()
+            finally:
+                bar.close()
+        else:
+            node.compute(ctx, **inputs)
+            self.stats.nodes[node_id].computed += 1
+        self.stats.nodes[node_id].seconds += time.perf_counter() - t0
+
+    def frame_tasks(self, node_id: str) -> list[int]:
+        cls = self.graph.node_type(node_id)
+        inputs = self.inputs_of(node_id)
+        ctx = self.context(node_id)
+        return ctx.select_frames(cls().frames_to_write(ctx, **inputs))
+
+    def _write_frame(self, node, ctx, node_id, n, inputs) -> str:
+        t0 = time.perf_counter()
+        status = node.write_frame(ctx, n, **inputs)
+        st = self.stats.nodes[node_id]
+        st.frames += 1
+        (self.stats.skipped if status == "skipped" else self.stats.written).append((node_id, n))
+        return status
+
+    def write_frames(self, node_id: str, frames: list[int]) -> list[tuple[int, str]]:
+        cls = self.graph.node_type(node_id)
+        inputs = self.inputs_of(node_id)
+        ctx = self.context(node_id)
+        node = cls()
+        out = []
+        for n in frames:
+            try:
+                out.append((n, self._write_frame(node, ctx, node_id, n, inputs)))
+            except NodegraphError as e:
+                msg = str(e)
+                if f"frame {n}" not in msg:
+                    msg = f"{msg} (while writing frame {n} of node '{node_id}')"
+                raise NodegraphError(msg) from None
+        return out
+
+
+# ------------------------------------------------------------------------ running
+
+
+def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = None,
+              force: bool = False, jobs: int | None = 1, scheduler: str | None = None,
+              progress: bool | None = True) -> RunStats:
+    """Run every sink of ``graph`` (or the named nodes) and return the run's stats.
+
+    The sequence-level analysis runs once, here; the frames of frame sinks are then
+    written in this process (``jobs=1``), by ``jobs`` local worker processes, or by a
+    Dask cluster (``scheduler="tcp://host:8786"`` or ``"local:N"``), sharing the disk
+    cache.  ``jobs=None`` or ``0`` means the machine's core count.
+    """
+    from . import parallel
+    t_start = time.perf_counter()
+    for note in graph.validate():
+        warnings.warn(note)
+    frames = frames or graph.attrs.get("frames")
+    targets = list(outputs) if outputs else graph.sinks()
+    if not targets:
+        raise NodegraphError("the graph has no sinks to run; name a node with --output")
+    for t in targets:
+        graph._known(t)
+    cache_dir = graph.effective_cache_dir()
+    tmp_cache = None
+    if jobs is None or jobs == 0:
+        jobs = os.cpu_count() or 1
+    distributed_run = scheduler is not None or jobs > 1
+    if distributed_run and cache_dir is None:
+        tmp_cache = tempfile.TemporaryDirectory(prefix="nodegraph-cache-")
+        cache_dir = tmp_cache.name
+    ev = Evaluator(graph, cache_dir=cache_dir, force=force, frames=frames,
+                   memo=graph._memo, progress=progress)
+    frame_work: list[tuple[str, list[int]]] = []
+    try:
+        order = [n for n in graph_topological(graph) if n in set(targets)]
+        for node_id in order:
+            cls = graph.node_type(node_id)
+            if not cls.is_sink():
+                ev.outputs(node_id)
+            elif issubclass(cls, FrameSink) and distributed_run:
+                frame_work.append((node_id, ev.frame_tasks(node_id)))
+            else:
+                ev.run_sink(node_id)
+        if frame_work:
+            parallel.write_frames_distributed(graph, ev, frame_work, cache_dir=cache_dir,
+                                              force=force, jobs=jobs, scheduler=scheduler,
+                                              progress=progress)
+    finally:
+        if tmp_cache is not None:
+            tmp_cache.cleanup()
+    ev.stats.seconds = time.perf_counter() - t_start
+    graph.last_stats = ev.stats
+    return ev.stats
+
+
+def graph_topological(graph) -> list[str]:
+    import networkx as nx
+    return list(nx.lexicographical_topological_sort(graph.nx))

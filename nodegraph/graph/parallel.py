@@ -1,0 +1,210 @@
+"""Frame tasks across processes and machines.
+
+After the sequence-level analysis has run once (and sits in the disk cache), the frames
+of each frame sink are independent tasks.  A task carries the graph as its JSON dict,
+the graph file's folder, the cache folder and a chunk of frame numbers; the worker
+rebuilds the graph, pulls the sink's inputs (sequence-level ones come from the disk
+cache, never recomputed) and writes its frames.  Workers keep the rebuilt graph between
+tasks, so a chunk after the first costs only its frames.
+
+Backends: a local process pool (``jobs=N``), or Dask distributed
+(``scheduler="tcp://host:8786"`` for an existing cluster, whose workers must see the
+same paths and cache folder, e.g. on shared storage; ``"local:N"`` starts a
+LocalCluster of N single-threaded worker processes).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
+import warnings
+
+from ..errors import NodegraphError
+from .evaluate import Progress
+
+#: environment variables that size the thread pools of the libraries under us
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "OPENCV_NUM_THREADS",
+               "NODEGRAPH_THREADS")
+
+
+def threads_per_worker(jobs: int) -> int:
+    """Library threads per worker so that jobs x threads matches the cores."""
+    return max(1, (os.cpu_count() or 1) // max(1, jobs))
+
+
+def thread_env(n: int) -> dict[str, str]:
+    return {k: str(n) for k in THREAD_VARS}
+
+
+def configure_threads(n: int | None = None) -> None:
+    """Size OpenImageIO's, OpenEXR's and OpenCV's pools in this process.
+
+    BLAS reads its environment variables at import, so those are set before a worker
+    starts (see :func:`thread_env`); these libraries can be set at any time.
+    """
+    if n is None:
+        n = int(os.environ.get("NODEGRAPH_THREADS", "0") or 0)
+        if n <= 0:
+            return
+    try:
+        import OpenImageIO as oiio
+        oiio.attribute("threads", int(n))
+        oiio.attribute("exr_threads", int(n))
+    except Exception:  # pragma: no cover - optional library missing
+        pass
+    try:
+        import OpenEXR
+        if hasattr(OpenEXR, "set_global_thread_count"):
+            OpenEXR.set_global_thread_count(int(n))
+    except Exception:  # pragma: no cover
+        pass
+    try:
+        import cv2
+        cv2.setNumThreads(int(n))
+    except Exception:  # pragma: no cover
+        pass
+
+
+_WORKER_GRAPHS: dict = {}
+
+
+def render_frames_task(graph_data: dict, graph_path: str | None, cache_dir: str,
+                       force: bool, sink_id: str, frames: list[int]):
+    """Write ``frames`` of ``sink_id``; runs in a worker.  Returns (statuses, stats)."""
+    from ..graph.graph import Graph
+    from .evaluate import Evaluator
+    from .types import hash_values
+    configure_threads()
+    key = (hash_values(graph_data), graph_path, cache_dir, force)
+    state = _WORKER_GRAPHS.get(key)
+    if state is None:
+        _WORKER_GRAPHS.clear()  # one graph at a time per worker keeps memory bounded
+        from .. import nodes  # noqa: F401
+        g = Graph.from_dict(graph_data, path=graph_path, cache_dir=cache_dir)
+        state = _WORKER_GRAPHS[key] = (g, {})
+    g, memo = state
+    # force has already recomputed the analysis in the parent: re-use its cache here
+    ev = Evaluator(g, cache_dir=cache_dir, force=False, memo=memo, progress=False)
+    ev.force = force  # sinks still re-write their frames
+    statuses = ev.write_frames(sink_id, frames)
+    return statuses, ev.stats
+
+
+def _chunks(frames: list[int], workers: int) -> list[list[int]]:
+    """Chunks small enough to balance load, big enough to amortise the graph load."""
+    if not frames:
+        return []
+    size = max(1, min(8, len(frames) // (workers * 4) or 1))
+    return [frames[i:i + size] for i in range(0, len(frames), size)]
+
+
+def write_frames_distributed(graph, ev, frame_work, cache_dir: str, force: bool,
+                             jobs: int, scheduler: str | None, progress) -> None:
+    total = sum(len(f) for _, f in frame_work)
+    if total == 0:
+        return
+    data = graph.to_dict()
+    bar = Progress(total, "frames", enabled=progress)
+    try:
+        if scheduler:
+            _run_dask(data, graph.path, cache_dir, force, frame_work, scheduler, bar, ev)
+        else:
+            _run_pool(data, graph.path, cache_dir, force, frame_work, jobs, bar, ev)
+    finally:
+        bar.close()
+
+
+def _collect(ev, bar, result) -> None:
+    statuses, stats = result
+    ev.stats.merge(stats)
+    bar.update(len(statuses))
+
+
+def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev) -> None:
+    env = thread_env(threads_per_worker(jobs))
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)   # spawned workers inherit it before importing numpy
+    try:
+        ctx = mp.get_context("spawn")
+        with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            futures = {}
+            for sink_id, frames in frame_work:
+                for chunk in _chunks(frames, jobs):
+                    fut = pool.submit(render_frames_task, data, path, cache_dir, force,
+                                      sink_id, chunk)
+                    futures[fut] = (sink_id, chunk)
+            try:
+                for fut in cf.as_completed(futures):
+                    sink_id, chunk = futures[fut]
+                    try:
+                        _collect(ev, bar, fut.result())
+                    except cf.process.BrokenProcessPool:
+                        raise NodegraphError(
+                            f"a worker process died while writing frames "
+                            f"{chunk[0]}-{chunk[-1]} of node '{sink_id}'") from None
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev) -> None:
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:  # pragma: no cover - it is a dependency
+        raise NodegraphError("--scheduler needs dask[distributed] installed") from None
+    cluster = None
+    if scheduler.startswith("local"):
+        _, _, n = scheduler.partition(":")
+        try:
+            n_workers = int(n) if n else (os.cpu_count() or 1)
+        except ValueError:
+            raise NodegraphError(f"--scheduler {scheduler}: write local:N") from None
+        env = thread_env(threads_per_worker(n_workers))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1,
+                                   processes=True, dashboard_address=None, env=env)
+        address = cluster
+    else:
+        address = scheduler
+    try:
+        try:
+            client = Client(address, timeout="20s")
+        except (OSError, TimeoutError) as e:
+            raise NodegraphError(f"--scheduler {scheduler}: cannot reach the Dask "
+                                 f"scheduler ({e})") from None
+        try:
+            workers = max(1, len(client.scheduler_info().get("workers", {})))
+            futures = {}
+            for sink_id, frames in frame_work:
+                for chunk in _chunks(frames, workers):
+                    fut = client.submit(render_frames_task, data, path, cache_dir, force,
+                                        sink_id, chunk, pure=False, retries=2)
+                    futures[fut] = (sink_id, chunk)
+            for fut in as_completed(list(futures)):
+                sink_id, chunk = futures[fut]
+                try:
+                    _collect(ev, bar, fut.result())
+                except NodegraphError:
+                    raise
+                except Exception as e:
+                    if isinstance(e, NodegraphError):
+                        raise
+                    kind = type(e).__name__
+                    raise NodegraphError(
+                        f"frames {chunk[0]}-{chunk[-1]} of node '{sink_id}' failed on "
+                        f"the cluster ({kind}: {e})") from None
+        finally:
+            client.close()
+    finally:
+        if cluster is not None:
+            cluster.close()

@@ -1,0 +1,197 @@
+"""Graph files: networkx node-link JSON, a JSON Schema, and format migrations.
+
+A graph file is ``networkx.node_link_data(G, edges="edges")`` of a MultiDiGraph whose
+nodes carry ``type``, ``version`` and ``params`` and whose edges carry ``source_port``
+and ``target_port``::
+
+    {"directed": true, "multigraph": true,
+     "graph": {"nodegraph": 1, "frames": "1001-1100"},
+     "nodes": [{"id": "plate", "type": "ReadImages", "version": 1,
+                "params": {"path": "plates/walk.####.exr", ...}}, ...],
+     "edges": [{"source": "plate", "target": "retexture", "key": "frames>plate",
+                "source_port": "frames", "target_port": "plate"}, ...]}
+
+Loading checks, in order: that the file is JSON, that it fits :data:`GRAPH_SCHEMA`,
+that its format number is not newer than the code (older files are migrated by the
+ordered list :data:`MIGRATIONS` of pure ``dict -> dict`` functions), and then the
+registry's rules (see :meth:`nodegraph.graph.graph.Graph.validate`).  Every error
+names the file and the node id / field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any, Callable
+
+from ..errors import GraphFileError
+
+#: the graph file format this code writes
+FORMAT_VERSION = 1
+
+
+def migrate_0_to_1(data: dict) -> dict:
+    """Format 0 (pre-release) kept params at the node's top level; move them."""
+    out = dict(data)
+    nodes = []
+    for n in data.get("nodes", []):
+        n = dict(n)
+        if "params" not in n:
+            n["params"] = {k: v for k, v in n.items() if k not in ("id", "type", "version")}
+            for k in list(n["params"]):
+                del n[k]
+        nodes.append(n)
+    out["nodes"] = nodes
+    out["graph"] = dict(data.get("graph", {}), nodegraph=1)
+    return out
+
+
+#: MIGRATIONS[n] turns format n into format n + 1
+MIGRATIONS: list[Callable[[dict], dict]] = [migrate_0_to_1]
+assert len(MIGRATIONS) == FORMAT_VERSION
+
+_ID = {"type": "string", "minLength": 1, "pattern": r"^[A-Za-z0-9_.:\-]+$"}
+
+GRAPH_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "nodegraph graph file",
+    "type": "object",
+    "required": ["nodes", "edges"],
+    "properties": {
+        "directed": {"const": True},
+        "multigraph": {"const": True},
+        "graph": {
+            "type": "object",
+            "properties": {
+                "nodegraph": {"type": "integer", "minimum": 0},
+                "frames": {"type": "string"},
+                "name": {"type": "string"},
+                "description": {"type": "string"},
+            },
+        },
+        "nodes": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["id", "type"],
+                "properties": {
+                    "id": _ID,
+                    "type": {"type": "string", "minLength": 1},
+                    "version": {"type": "integer", "minimum": 0},
+                    "params": {"type": "object"},
+                },
+                "additionalProperties": False,
+            },
+        },
+        "edges": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["source", "target", "source_port", "target_port"],
+                "properties": {
+                    "source": _ID,
+                    "target": _ID,
+                    "key": {},
+                    "source_port": {"type": "string", "minLength": 1},
+                    "target_port": {"type": "string", "minLength": 1},
+                },
+                "additionalProperties": False,
+            },
+        },
+    },
+}
+
+
+def _where(path_parts, data) -> str:
+    """Human form of a JSON path, naming the node id where there is one."""
+    parts = list(path_parts)
+    if len(parts) >= 2 and parts[0] in ("nodes", "edges") and isinstance(parts[1], int):
+        items = data.get(parts[0], [])
+        item = items[parts[1]] if parts[1] < len(items) else {}
+        if parts[0] == "nodes" and isinstance(item, dict) and "id" in item:
+            label = f"node '{item['id']}'"
+        elif parts[0] == "edges" and isinstance(item, dict):
+            label = f"edge {item.get('source', '?')} -> {item.get('target', '?')}"
+        else:
+            label = f"{parts[0]}[{parts[1]}]"
+        rest = ".".join(str(p) for p in parts[2:])
+        return label + (f" field '{rest}'" if rest else "")
+    return "/".join(str(p) for p in parts) or "top level"
+
+
+def check_schema(data: Any, source: str) -> None:
+    import jsonschema
+    if not isinstance(data, dict):
+        raise GraphFileError(f"{source}: a graph file must hold a JSON object, "
+                             f"not {type(data).__name__}")
+    validator = jsonschema.Draft202012Validator(GRAPH_SCHEMA)
+    errors = sorted(validator.iter_errors(data), key=lambda e: list(e.path))
+    if errors:
+        e = errors[0]
+        more = f" (and {len(errors) - 1} more problems)" if len(errors) > 1 else ""
+        raise GraphFileError(f"{source}: {_where(e.path, data)}: {e.message}{more}")
+
+
+def upgrade(data: dict, source: str) -> dict:
+    """Bring a graph dict to :data:`FORMAT_VERSION`, or refuse a newer one by name."""
+    version = data.get("graph", {}).get("nodegraph", 0 if "graph" not in data else FORMAT_VERSION)
+    if not isinstance(version, int):
+        raise GraphFileError(f"{source}: graph.nodegraph must be an integer format number")
+    if version > FORMAT_VERSION:
+        raise GraphFileError(
+            f"{source}: graph file format {version} is newer than this nodegraph "
+            f"understands (format {FORMAT_VERSION}); upgrade nodegraph to read it")
+    while version < FORMAT_VERSION:
+        data = MIGRATIONS[version](data)
+        version += 1
+    return data
+
+
+def read_graph_file(path: str) -> dict:
+    """The upgraded, schema-checked dict of a graph file (not yet registry-checked)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except FileNotFoundError:
+        raise GraphFileError(f"{path}: no such graph file") from None
+    except IsADirectoryError:
+        raise GraphFileError(f"{path}: is a folder, not a graph file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise GraphFileError(f"{path}: cannot read graph file: {e}") from None
+    return parse_graph_text(text, path)
+
+
+def parse_graph_text(text: str, source: str) -> dict:
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise GraphFileError(f"{source}: not valid JSON: {e.msg} at line {e.lineno} "
+                             f"column {e.colno}") from None
+    if isinstance(data, dict) and "graph" in data and isinstance(data["graph"], dict):
+        pass
+    check_schema(data, source)
+    data = upgrade(data, source)
+    check_schema(data, source)
+    return data
+
+
+def dumps_graph(data: dict) -> str:
+    """Stable text form: sorted keys, two-space indent, trailing newline."""
+    return json.dumps(data, indent=2, sort_keys=True, ensure_ascii=False) + "\n"
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise GraphFileError(f"{path}: cannot write: {e.strerror or e}") from None

@@ -1,0 +1,96 @@
+"""Tiny node types for engine tests: they count their calls."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+
+import numpy as np
+
+from nodegraph.graph.node import FrameSink, Input, Node, Output, Param
+from nodegraph.graph.types import Frames, Image, TimeMap
+
+CALLS: Counter = Counter()
+FRAME_CALLS: list[int] = []
+
+
+class TestRamp(Node):
+    """A TimeMap ramp (test node)."""
+    inputs = ()
+    outputs = (Output("timemap", TimeMap, "the ramp"),)
+    params = (Param("length", "int", 10, "number of frames", min=1, max=10000),
+              Param("first", "int", 1, "first frame"))
+
+    def compute(self, ctx, **_):
+        CALLS["TestRamp"] += 1
+        f = np.arange(ctx.params["first"], ctx.params["first"] + ctx.params["length"])
+        return {"timemap": TimeMap(f, f.astype(float))}
+
+
+class TestScale(Node):
+    """Scale a TimeMap's times (test node)."""
+    inputs = (Input("timemap", TimeMap, "input"),)
+    outputs = (Output("timemap", TimeMap, "scaled"),)
+    params = (Param("factor", "float", 2.0, "scale factor", min=-100, max=100),
+              Param("mode", "str", "mul", "how", choices=("mul", "add")))
+
+    def compute(self, ctx, timemap):
+        CALLS["TestScale"] += 1
+        k = ctx.params["factor"]
+        t = timemap.times * k if ctx.params["mode"] == "mul" else timemap.times + k
+        return {"timemap": TimeMap(timemap.frames, t)}
+
+
+class TestWriteJSON(Node):
+    """Write a TimeMap's times as JSON (test sink)."""
+    inputs = (Input("timemap", TimeMap, "input"),)
+    outputs = ()
+    params = (Param("path", "path", "out.json", "output file"),)
+
+    def compute(self, ctx, timemap):
+        CALLS["TestWriteJSON"] += 1
+        os.makedirs(os.path.dirname(ctx.params["path"]), exist_ok=True)
+        with open(ctx.params["path"], "w") as f:
+            json.dump(timemap.times.tolist(), f)
+        return {}
+
+
+class TestFrameSource(Node):
+    """Frames whose pixels are the frame number (test node)."""
+    inputs = (Input("timemap", TimeMap, "which frames", optional=True),)
+    outputs = (Output("frames", Frames, "the frames"),)
+    params = (Param("length", "int", 100, "frames", min=1),)
+
+    def compute(self, ctx, timemap=None):
+        CALLS["TestFrameSource"] += 1
+        frames = (timemap.frames if timemap is not None
+                  else np.arange(1, ctx.params["length"] + 1))
+
+        def frame(n):
+            FRAME_CALLS.append(n)
+            return Image({"R": np.full((4, 6), n, np.float32)})
+
+        return {"frames": Frames(frames, [("R", "float")], (0, 0, 6, 4), frame)}
+
+
+class TestWriteFrames(FrameSink):
+    """Write each frame's mean as a text file (test frame sink)."""
+    inputs = (Input("frames", Frames, "input"),)
+    outputs = ()
+    params = (Param("path", "path", "frames/f.####.txt", "output pattern"),)
+
+    def frames_to_write(self, ctx, frames):
+        return list(frames.frame_numbers)
+
+    def write_frame(self, ctx, n, frames):
+        path = ctx.params["path"].replace("####", f"{n:04d}")
+        h = frames.frame_hash(n)
+        if os.path.exists(path) and not ctx.force:
+            with open(path) as f:
+                if f.read().split()[1] == h:
+                    return "skipped"
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            f.write(f"{float(frames.frame(n).pixels['R'].mean())} {h}\n")
+        return "written"
