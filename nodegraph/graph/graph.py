@@ -27,9 +27,26 @@ from . import serialize
 from .node import REGISTRY, Node
 
 
+_PLUGINS_LOADED: set[str] = set()
+
+
 def registry() -> dict[str, type[Node]]:
-    """Every registered node type by name (importing all node families first)."""
+    """Every registered node type by name.
+
+    Imports every node family first, and the modules named in the environment
+    variable ``NODEGRAPH_PLUGINS`` (comma-separated), so that a studio's own node types
+    are known to farm workers too.
+    """
+    import importlib
     from .. import nodes  # noqa: F401
+    for mod in filter(None, os.environ.get("NODEGRAPH_PLUGINS", "").split(",")):
+        mod = mod.strip()
+        if mod and mod not in _PLUGINS_LOADED:
+            try:
+                importlib.import_module(mod)
+            except ImportError as e:
+                raise ValidationError(f"NODEGRAPH_PLUGINS: cannot import {mod!r}: {e}") from None
+            _PLUGINS_LOADED.add(mod)
     return dict(REGISTRY)
 
 

@@ -1,0 +1,97 @@
+"""Generic checks over every registered node type of the package.
+
+Each builds at its defaults, is documented (docstring, every port and param), and its
+hash is valid: perturbing any param changes its hash, and nothing upstream.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+import nodegraph as ng
+from nodegraph.graph.evaluate import Evaluator
+from nodegraph.graph.node import PARAM_KINDS
+
+REGISTRY = {k: v for k, v in ng.registry().items() if v.__module__.startswith("nodegraph.")}
+TYPES = sorted(REGISTRY)
+
+
+def test_the_catalogue_holds_the_contract_nodes():
+    expected = {"ReadImages", "ReadTracks", "ReadSkeleton", "ReadPivots", "ReadPoses",
+                "SyntheticScene", "EstimatePivots", "RecoverStructure", "FitPose",
+                "PoseToTracks", "Anticipate", "Exaggerate", "OverridePose", "TimeMap",
+                "Retime", "BackgroundPlate", "Retexture", "FuturistComposite",
+                "OverlayTracks", "WriteImages", "WriteImage", "WriteTracks",
+                "WriteSkeleton", "WritePoses", "WritePivots", "PlotPoses",
+                "PlotPoseSpace", "PlotPivots", "CartoonFilter"}
+    missing = expected - set(REGISTRY)
+    assert not missing, f"node types not registered: {sorted(missing)}"
+
+
+def _required_params(cls):
+    out = {}
+    for p in cls.params:
+        if p.required:
+            out[p.name] = {"path": "x.dat", "str": "x", "frames": "1-2", "int": 1,
+                           "float": 1.0, "bool": True, "json": []}[p.kind]
+    return out
+
+
+@pytest.mark.parametrize("type_name", TYPES)
+def test_node_builds_at_defaults_and_is_documented(type_name):
+    cls = REGISTRY[type_name]
+    assert cls.doc(), f"{type_name} has no docstring"
+    for decl in (*cls.inputs, *cls.outputs, *cls.params):
+        assert decl.doc and decl.doc.strip(), f"{type_name}.{decl.name} has no doc"
+    for p in cls.params:
+        assert p.kind in PARAM_KINDS
+        if not p.required:
+            p.check(p.default, type_name)   # defaults pass their own checks
+    g = ng.Graph()
+    g.add(type_name, id="n", **_required_params(cls))
+    assert set(g.resolved_params("n")) == {p.name for p in cls.params}
+
+
+def _perturbed(p):
+    v = p.default
+    if p.choices:
+        others = [c for c in p.choices if c != v]
+        return others[0] if others else None
+    if p.kind == "bool":
+        return not v
+    if p.kind == "int":
+        base = v if v is not None else (p.min if p.min is not None else 1)
+        cand = base + 1
+        if p.max is not None and cand > p.max:
+            cand = base - 1
+        return int(cand)
+    if p.kind == "float":
+        base = v if v is not None else (p.min if p.min is not None else 0.5)
+        cand = base + 0.25 if p.max is None or base + 0.25 <= p.max else base - 0.25
+        if p.min is not None and cand < p.min:
+            cand = (p.min + (p.max if p.max is not None else p.min + 1)) / 2
+        return float(cand)
+    if p.kind in ("str", "path"):
+        return (v or "x") + "_other" if p.validate is None else None
+    if p.kind == "frames":
+        return "1-3"
+    return None
+
+
+@pytest.mark.parametrize("type_name", TYPES)
+def test_every_param_changes_the_hash(type_name):
+    cls = REGISTRY[type_name]
+    g = ng.Graph()
+    n = g.add(type_name, id="n", **_required_params(cls))
+    base = Evaluator(g).node_hash(n)
+    for p in cls.params:
+        new = _perturbed(p)
+        if new is None or new == p.default:
+            continue
+        try:
+            p.check(new, "test")
+        except Exception:
+            continue
+        g2 = ng.Graph()
+        g2.add(type_name, id="n", **{**_required_params(cls), p.name: new})
+        assert Evaluator(g2).node_hash("n") != base, f"{type_name}.{p.name} is not hashed"
