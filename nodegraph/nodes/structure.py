@@ -1,0 +1,363 @@
+"""Articulated structure from pivots (thesis 7.3; PAPER_NOTES items 8-10 and 13).
+
+From the pivots of ordered feature pairs (EstimatePivots, 7.2) and their quality terms
+(eq. 7.22-7.24), :func:`recover_structure` keeps the pairs that look like true
+articulations, merges "A about B" with "B about A" into one joint, resolves cycles,
+splits the result into subjects (connected components), picks each subject's root
+and builds each feature's reference polygon.  The result is a
+:class:`~nodegraph.graph.types.Skeleton`, everything FitPose and PoseToTracks need.
+
+Coordinates are world pixels at "frame 1", the first frame of the tracks (a feature
+first seen later: its first visible frame, brought to frame 1 through its parent).
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Callable, Iterable
+
+import networkx as nx
+import numpy as np
+
+from ..errors import CycleError, InputDataError, ParamError
+from ..graph.types import FeatureRef, Joint, Pivots, Skeleton, Tracks, Tree
+from .pose import apply_similarity, similarity_fit
+
+ON_CYCLE = ("spanning_tree", "error")
+
+#: the thesis's decay of eq. 7.24, per pixel of summed error terms (r1 + r2 + Phi).
+#: The terms are pixel distances, so k depends on the plate's resolution: 0.1 suits
+#: the thesis's PAL-sized footage; scale it by (576 / plate height) for other sizes.
+DEFAULT_K = 0.1
+
+#: pairs whose quality Q passes this are joints.  Q = exp(-k sum) > 0.5 means the
+#: summed error terms are below ln 2 / k = 6.9 px at k = 0.1: generous against a few
+#: pixels of tracking noise, while a pair that does not share a static pivot leaves a
+#: residual of the order of its relative motion (tens of pixels).
+DEFAULT_MIN_QUALITY = 0.5
+
+
+# ----------------------------------------------------------------------------- quality
+
+def pair_quality(pair, k: float | None = DEFAULT_K) -> float:
+    """Q of one ordered pair, eq. 7.24: ``exp(-k (r1 + r2 + Phi))``.
+
+    With ``k=None``, or when a term is not finite, the pair's own ``quality`` (as
+    EstimatePivots computed it) is used.
+    """
+    terms = (pair.r1, pair.r2, pair.outside)
+    if k is None or not all(np.isfinite(terms)):
+        return float(pair.quality)
+    return float(np.exp(-k * (pair.r1 + pair.r2 + pair.outside)))
+
+
+def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = DEFAULT_K,
+                     min_quality: float = DEFAULT_MIN_QUALITY) -> nx.Graph:
+    """The undirected graph of kept pairs (PAPER_NOTES 9-10).
+
+    An unordered pair {A, B} is kept when every direction that was estimated ("A about
+    B", "B about A") is reliable and has Q >= ``min_quality``: the thesis's four
+    properties hold for both directions of a real joint.  Each edge carries
+    ``quality`` (the geometric mean of the two Qs, i.e. eq. 7.24 with r1 averaged over
+    the two directions), ``pivot`` (the midpoint of the two estimates, frame-1 world
+    coordinates) and ``estimates`` {about-feature: pivot of the other about it}.
+    """
+    features = list(features)
+    known = set(features)
+    by_pair: dict[frozenset, dict[str, object]] = {}
+    for p in pivots.pairs:
+        if p.feature not in known or p.about not in known or p.feature == p.about:
+            continue
+        by_pair.setdefault(frozenset((p.feature, p.about)), {})[p.about] = p
+    g = nx.Graph()
+    g.add_nodes_from(features)
+    order = {f: i for i, f in enumerate(features)}
+    for key in sorted(by_pair, key=lambda s: sorted(order[f] for f in s)):
+        directions = by_pair[key]
+        qs = []
+        ok = True
+        for about, p in directions.items():
+            q = pair_quality(p, k)
+            finite = np.isfinite(np.asarray(p.pivot)).all()
+            if not (p.reliable and finite and q >= min_quality):
+                ok = False
+            qs.append(q)
+        if not ok:
+            continue
+        a, b = sorted(key, key=order.get)
+        est = {about: np.asarray(p.pivot, dtype=np.float64) for about, p in directions.items()}
+        pivot = np.mean(list(est.values()), axis=0)
+        g.add_edge(a, b, quality=float(np.exp(np.mean(np.log(np.maximum(qs, 1e-300))))),
+                   pivot=pivot, estimates=est)
+    return g
+
+
+def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
+                 warn: Callable[[str], None] | None = None) -> nx.Graph:
+    """Make the joint graph a forest (PAPER_NOTES 10).
+
+    ``on_cycle="error"`` is the thesis's behaviour: a :class:`CycleError` naming the
+    features of each cycle.  ``"spanning_tree"`` (default) keeps the maximum-quality
+    spanning forest and warns, naming the joints it dropped.
+    """
+    if on_cycle not in ON_CYCLE:
+        raise ParamError(f"on_cycle must be one of {', '.join(ON_CYCLE)}, got {on_cycle!r}")
+    cycles = nx.cycle_basis(g)
+    if not cycles:
+        return g
+    if on_cycle == "error":
+        text = "; ".join(" - ".join(c) for c in cycles)
+        raise CycleError(f"the articulated structure has a cycle, so time and pose cues "
+                         f"cannot be applied to it (features in the cycle: {text}); "
+                         f"use on_cycle='spanning_tree' to drop the weakest joints")
+    forest = nx.maximum_spanning_tree(g, weight="quality", algorithm="kruskal")
+    forest.add_nodes_from(g.nodes)
+    dropped = [(a, b, g.edges[a, b]["quality"]) for a, b in g.edges
+               if not forest.has_edge(a, b)]
+    dropped.sort(key=lambda e: -e[2])
+    msg = ("the articulated structure has cycles; kept the maximum-quality spanning tree "
+           "and dropped the joints " +
+           ", ".join(f"{a}-{b} (Q={q:.3f})" for a, b, q in dropped))
+    (warn or (lambda m: warnings.warn(m, stacklevel=3)))(msg)
+    return forest
+
+
+# ----------------------------------------------------------------------------- roots
+
+def mean_displacement(polygons: np.ndarray) -> float:
+    """Mean distance of a feature's vertices from where they were in its first
+    visible frame, over all frames and vertices where visible (root tie-break)."""
+    vis = np.isfinite(polygons).all(-1).any(-1)
+    if not vis.any():
+        return float("inf")
+    first = polygons[int(np.argmax(vis))]
+    d = np.linalg.norm(polygons - first[None], axis=-1)
+    return float(np.nanmean(d)) if np.isfinite(d).any() else 0.0
+
+
+def choose_root(component: nx.Graph, displacement: dict[str, float]) -> str:
+    """Root of one subject (PAPER_NOTES 10): the feature minimising the longest hop
+    count to a leaf (networkx center), ties to the one that moves least, then name."""
+    centre = nx.center(component) if component.number_of_nodes() > 1 else list(component)
+    return min(centre, key=lambda f: (displacement[f], f))
+
+
+def _root_overrides(root) -> list[str]:
+    if root is None or root == "" or root == []:
+        return []
+    if isinstance(root, str):
+        return [root]
+    if isinstance(root, (list, tuple)) and all(isinstance(r, str) for r in root):
+        return list(root)
+    raise ParamError(f"root must be a feature name or a list of names, got {root!r}")
+
+
+# ----------------------------------------------------------------------------- references
+
+def procrustes_mean(polygons: np.ndarray, anchor: int | None = None,
+                    iterations: int = 20, tol: float = 1e-10) -> np.ndarray:
+    """Generalised Procrustes mean of a feature's polygons over all frames, placed at
+    its pose in frame ``anchor`` (default: the first visible frame) (PAPER_NOTES 13).
+
+    ``polygons`` is ``(F, V, 2)`` with NaN where hidden.  Each frame is aligned to the
+    current mean by a similarity transform (the LCAT model of a rigid feature, using
+    the vertices it shows), mapped back, and averaged per vertex; the mean is then
+    re-placed at the anchor frame's pose by a similarity fit to that polygon, which
+    also fixes the gauge so the iteration converges.  Averaging over frames removes the
+    anchor frame's own vertex noise from the shape; only the 4 placement parameters
+    carry it, estimated from all its vertices.
+    """
+    polys = np.asarray(polygons, dtype=np.float64)
+    finite = np.isfinite(polys).all(-1)
+    usable = finite.sum(-1) >= 2
+    if not usable.any():
+        raise InputDataError("a feature is never visible with at least two vertices")
+    if anchor is None:
+        anchor = int(np.argmax(usable))
+    # initial mean: the most complete frame (first among equals), moved onto the anchor
+    start = int(np.argmax(finite.sum(-1)))
+    mean = polys[start].copy()
+    if not np.isfinite(mean).all():
+        mean = np.where(np.isfinite(mean), mean, np.nanmean(polys, axis=0))
+    frames = np.flatnonzero(usable)
+    obs = polys[frames]
+    for _ in range(iterations):
+        s, th, d = similarity_fit(mean, obs)
+        # x = s R y + d  =>  y = R^-1 (x - d) / s
+        back = apply_similarity(1.0 / s, -th, np.zeros_like(d), obs - d[:, None, :])
+        new = np.nanmean(back, axis=0)
+        s1, th1, d1 = similarity_fit(new, polys[anchor][None])
+        new = apply_similarity(s1[0], th1[0], d1[0], new)
+        change = np.nanmax(np.abs(new - mean))
+        mean = new
+        if change < tol:
+            break
+    return mean
+
+
+def _first_visible(polygons: np.ndarray) -> int | None:
+    usable = np.isfinite(polygons).all(-1).sum(-1) >= 2
+    return int(np.argmax(usable)) if usable.any() else None
+
+
+def reference_polygons(tracks: Tracks, trees: list[tuple[str, list[tuple[str, str]]]]
+                       ) -> dict[str, np.ndarray]:
+    """Frame-1 reference polygon of every feature of the given trees (PAPER_NOTES 12-13).
+
+    ``trees`` lists ``(root, [(parent, child), ...])`` with edges in pre-order.  A
+    feature visible in frame 1 gets its Procrustes mean placed at its frame-1 pose.
+    One first seen later is placed at its pose in the first frame it shares with its
+    parent, then brought to frame-1 coordinates through the inverse of the parent's
+    LCAT (reference -> that frame); a root first seen later stays at its first frame.
+    """
+    refs: dict[str, np.ndarray] = {}
+    for root, edges in trees:
+        polys = tracks.polygons[root]
+        refs[root] = procrustes_mean(polys, anchor=_first_visible(polys))
+        for parent, child in edges:
+            cp = tracks.polygons[child]
+            first = _first_visible(cp)
+            if first == 0:
+                refs[child] = procrustes_mean(cp, anchor=0)
+                continue
+            pp = tracks.polygons[parent]
+            both = ((np.isfinite(cp).all(-1).sum(-1) >= 2) &
+                    (np.isfinite(pp).all(-1).sum(-1) >= 2))
+            if not both.any():
+                refs[child] = procrustes_mean(cp, anchor=first)
+                continue
+            k = int(np.argmax(both))
+            placed = procrustes_mean(cp, anchor=k)
+            s, th, d = similarity_fit(refs[parent], pp[k][None])
+            refs[child] = apply_similarity(1.0 / s[0], -th[0], np.zeros(2),
+                                           placed - d[0])
+    return refs
+
+
+# ----------------------------------------------------------------------------- structure
+
+def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_K,
+                      min_quality: float = DEFAULT_MIN_QUALITY,
+                      on_cycle: str = "spanning_tree", root=None,
+                      warn: Callable[[str], None] | None = None) -> Skeleton:
+    """The articulated structure of the tracked subjects (7.3, PAPER_NOTES 8-13).
+
+    1. Keep the ordered pairs with quality Q (eq. 7.24, recomputed from r1, r2, Phi
+       with decay ``k``) of at least ``min_quality``; merge "A about B" and "B about A"
+       into one joint at the midpoint of the two estimates (:func:`candidate_joints`).
+    2. Cycles: the thesis's error (``on_cycle="error"``) or the maximum-quality
+       spanning forest with a warning naming the dropped joints (:func:`break_cycles`).
+    3. Each connected component is a subject; its root is the networkx center, ties to
+       the feature that moves least, then by name (:func:`choose_root`); ``root`` (a
+       feature name or a list, one per subject at most) overrides.  A feature that
+       joins nothing is a rigid subject of its own.
+    4. References: the Procrustes mean of each feature's polygons, placed at its
+       frame-1 pose (:func:`reference_polygons`); layer: the median of its layers.
+
+    ``warn`` receives warning messages (default: :func:`warnings.warn`).
+    """
+    features = [f for f in tracks.features if _first_visible(tracks.polygons[f]) is not None]
+    hidden = [f for f in tracks.features if f not in features]
+    if hidden:
+        (warn or (lambda m: warnings.warn(m, stacklevel=2)))(
+            f"features never visible with two vertices are left out: {', '.join(hidden)}")
+    if not features:
+        raise InputDataError("no feature of the tracks is ever visible")
+    g = candidate_joints(pivots, features, k=k, min_quality=min_quality)
+    g = break_cycles(g, on_cycle=on_cycle, warn=warn)
+    overrides = _root_overrides(root)
+    for r in overrides:
+        if r not in g:
+            raise ParamError(f"root {r!r} is not a visible feature of the tracks "
+                             f"(features: {', '.join(features)})")
+    displacement = {f: mean_displacement(tracks.polygons[f]) for f in features}
+    order = {f: i for i, f in enumerate(features)}
+    trees_spec = []
+    for comp in sorted(nx.connected_components(g), key=lambda c: min(order[f] for f in c)):
+        sub = g.subgraph(comp)
+        chosen = [r for r in overrides if r in comp]
+        if len(chosen) > 1:
+            raise ParamError(f"root names {', '.join(chosen)} are in one subject; give at "
+                             "most one root per subject")
+        r = chosen[0] if chosen else choose_root(sub, displacement)
+        # pre-order edges from the root, children visited by name (PAPER_NOTES 11)
+        edges = []
+        stack = [r]
+        seen = {r}
+        while stack:
+            f = stack.pop()
+            kids = sorted(n for n in sub.neighbors(f) if n not in seen)
+            seen.update(kids)
+            edges.extend((f, c) for c in kids)
+            stack.extend(reversed(kids))
+        trees_spec.append((r, edges))
+    refs = reference_polygons(tracks, trees_spec)
+    trees = []
+    for r, edges in trees_spec:
+        joints = []
+        for parent, child in edges:
+            e = g.edges[parent, child]
+            est = e["estimates"]
+            joints.append(Joint(parent=parent, child=child, pivot=e["pivot"],
+                                pivot_parent=est.get(parent, e["pivot"]),
+                                pivot_child=est.get(child, e["pivot"]),
+                                quality=e["quality"]))
+        trees.append(Tree(root=r, joints=tuple(joints)))
+    feats = {}
+    for f in features:
+        vis = np.isfinite(tracks.polygons[f]).all(-1).any(-1)
+        layer = float(np.median(np.asarray(tracks.layers[f])[vis]))
+        feats[f] = FeatureRef(reference=refs[f], layer=layer)
+    return Skeleton(trees=tuple(trees), features=feats, frame1=int(tracks.frames[0]),
+                    image_size=tracks.image_size)
+
+
+# ============================================================================ node
+
+from ..graph.node import Input, Node, Output, Param  # noqa: E402
+
+
+def _check_root(value) -> None:
+    try:
+        _root_overrides(value)
+    except ParamError as e:
+        raise ValueError(str(e)) from None
+
+
+class RecoverStructure(Node):
+    """Recover the articulated doll from pivots and their quality (7.3).
+
+    Keeps the pairs whose quality passes ``min_quality``, merges the two directions of
+    each pair into a joint, resolves cycles, and roots each subject.
+    """
+
+    version = 1
+    inputs = (Input("tracks", Tracks, "tracked polygons of the subject's parts"),
+              Input("pivots", Pivots, "pivot and quality terms per ordered pair"))
+    outputs = (Output("skeleton", Skeleton, "joints, roots and reference polygons"),)
+    params = (
+        Param("k", "float", DEFAULT_K,
+              "decay of Q = exp(-k (r1 + r2 + Phi)) per pixel (eq. 7.24); resolution-"
+              "dependent", min=0.0),
+        Param("min_quality", "float", DEFAULT_MIN_QUALITY,
+              "keep pairs whose quality Q is at least this", min=0.0, max=1.0),
+        Param("on_cycle", "str", "spanning_tree",
+              "cycles: keep the maximum-quality spanning tree (warns) or error "
+              "(the thesis)", choices=ON_CYCLE),
+        Param("root", "json", None,
+              "root feature override: a name, or a list with one per subject",
+              nullable=True, validate=_check_root),
+    )
+
+    def compute(self, ctx, tracks, pivots):
+        p = ctx.params
+        try:
+            skeleton = recover_structure(tracks, pivots, k=p["k"],
+                                         min_quality=p["min_quality"],
+                                         on_cycle=p["on_cycle"], root=p["root"],
+                                         warn=ctx.warn)
+        except CycleError as e:
+            raise CycleError(f"{ctx.node_id} (RecoverStructure): {e}") from None
+        except (ParamError, InputDataError) as e:
+            raise type(e)(f"{ctx.node_id} (RecoverStructure): {e}") from None
+        return {"skeleton": skeleton}

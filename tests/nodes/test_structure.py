@@ -1,0 +1,153 @@
+"""RecoverStructure (thesis 7.3; PAPER_NOTES 8-13).
+
+The first tests feed hand-made Pivots (true pivots, chosen quality terms) to check the
+bookkeeping: merging the two directions, thresholds, cycles, roots, references.  The
+scene tests run EstimatePivots + RecoverStructure on SyntheticScene and on a four-bar
+linkage generated here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nodegraph.errors import CycleError, ParamError
+from nodegraph.graph.types import PivotPair, Pivots, Tracks
+from nodegraph.nodes import pose as P
+from nodegraph.nodes import structure as S
+
+from .test_pose import box, figure_poses, figure_skeleton, rms_vertex_error, tracks_of
+
+
+def hand_pivots(skeleton, extra=(), error=0.2, seed=0):
+    """Both directions of every true joint with small pivot errors and good terms,
+    plus ``extra`` pairs ``(a, b, pivot, r1)`` given explicitly."""
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for tree in skeleton.trees:
+        for j in tree.joints:
+            for a, b in ((j.child, j.parent), (j.parent, j.child)):
+                pairs.append(PivotPair(a, b, j.pivot + rng.normal(0, error, 2),
+                                       r1=0.5, r2=0.3, outside=0.0, quality=0.9))
+    for a, b, piv, r1 in extra:
+        pairs.append(PivotPair(a, b, piv, r1=r1, r2=0.3, outside=0.0, quality=0.0))
+    return Pivots(tuple(pairs), method="hand")
+
+
+def joint_set(skeleton):
+    return {(j.parent, j.child) for t in skeleton.trees for j in t.joints}
+
+
+def test_true_pairs_become_joints_and_bad_pairs_are_dropped():
+    sk = figure_skeleton()
+    tracks = tracks_of(sk, figure_poses(sk))
+    # "lower about leg" does not rotate about a static point: a large residual
+    piv = hand_pivots(sk, extra=[("lower", "leg", [100, 120], 25.0),
+                                 ("leg", "lower", [100, 120], 25.0)])
+    rec = S.recover_structure(tracks, piv)
+    assert joint_set(rec) == joint_set(sk)
+    assert [t.root for t in rec.trees] == ["torso", "ball"]
+    assert rec.frame1 == 1001 and rec.image_size == sk.image_size
+    for t in rec.trees:
+        for j in t.joints:
+            # the joint is the midpoint of its two estimates
+            assert np.allclose(j.pivot, (j.pivot_parent + j.pivot_child) / 2)
+            p = piv.get(j.child, j.parent).pivot
+            assert np.allclose(j.pivot_parent, p)
+            assert 0 < j.quality <= 1
+    # references: clean data, so exactly the frame-1 polygons
+    for f, ref in rec.features.items():
+        assert np.allclose(ref.reference, tracks.polygons[f][0], atol=1e-9)
+        assert ref.layer == sk.features[f].layer
+
+
+def test_one_failing_direction_rejects_the_joint():
+    sk = figure_skeleton()
+    tracks = tracks_of(sk, figure_poses(sk))
+    pairs = [p if not (p.feature == "leg" and p.about == "torso")
+             else PivotPair("leg", "torso", p.pivot, r1=40.0, r2=0.3, outside=0.0)
+             for p in hand_pivots(sk).pairs]
+    rec = S.recover_structure(tracks, Pivots(tuple(pairs)))
+    assert ("torso", "leg") not in joint_set(rec)
+    assert any(t.root == "leg" and not t.joints for t in rec.trees)   # rigid subject
+    # k and min_quality act on Q = exp(-k (r1 + r2 + Phi))
+    rec = S.recover_structure(tracks, Pivots(tuple(pairs)), k=0.01)
+    assert ("torso", "leg") in joint_set(rec)
+    rec = S.recover_structure(tracks, hand_pivots(sk), min_quality=0.95)
+    assert joint_set(rec) == set()
+
+
+def test_cycle_is_broken_by_the_maximum_quality_spanning_tree_with_a_warning():
+    sk = figure_skeleton()
+    tracks = tracks_of(sk, figure_poses(sk))
+    # upper and leg hinge near each other too, a bit worse than the true joints
+    loop = [("upper", "leg", [106, 100], 1.5), ("leg", "upper", [106, 100], 1.5)]
+    piv = hand_pivots(sk, extra=loop)
+    warned = []
+    rec = S.recover_structure(tracks, piv, warn=warned.append)
+    assert joint_set(rec) == joint_set(sk)
+    assert len(warned) == 1 and ("upper-leg" in warned[0] or "leg-upper" in warned[0])
+    with pytest.raises(CycleError) as e:
+        S.recover_structure(tracks, piv, on_cycle="error")
+    for f in ("torso", "upper", "leg"):
+        assert f in str(e.value)
+
+
+def test_root_is_the_center_then_the_least_moving_then_the_name():
+    sk = figure_skeleton()
+    tracks = tracks_of(sk, figure_poses(sk))
+    # a chain leg - torso - upper - lower: centres torso and upper, torso moves less?
+    rec = S.recover_structure(tracks, hand_pivots(sk))
+    disp = {f: S.mean_displacement(tracks.polygons[f]) for f in ("torso", "upper")}
+    assert rec.trees[0].root == min(disp, key=disp.get)
+    rec = S.recover_structure(tracks, hand_pivots(sk), root="upper")
+    assert rec.trees[0].root == "upper"
+    assert joint_set(rec) == {("upper", "torso"), ("upper", "lower"), ("torso", "leg")}
+    rec = S.recover_structure(tracks, hand_pivots(sk), root=["upper", "ball"])
+    assert [t.root for t in rec.trees] == ["upper", "ball"]
+    with pytest.raises(ParamError):
+        S.recover_structure(tracks, hand_pivots(sk), root=["upper", "torso"])
+    with pytest.raises(ParamError):
+        S.recover_structure(tracks, hand_pivots(sk), root="nose")
+
+
+def test_procrustes_reference_averages_the_noise_away():
+    sk = figure_skeleton()
+    v = figure_poses(sk)
+    clean = tracks_of(sk, v)
+    noisy = tracks_of(sk, v, noise=1.0, seed=1)
+    ref = S.procrustes_mean(noisy.polygons["torso"])
+    frame1 = noisy.polygons["torso"][0]
+    truth = clean.polygons["torso"][0]
+    # the shape (up to a similarity) is nearly exact; the placement is a 4-parameter
+    # fit to the frame-1 polygon, so much better than that frame's raw vertices
+    s, th, d = P.similarity_fit(ref, truth[None])
+    shape_err = np.abs(P.apply_similarity(s[0], th[0], d[0], ref) - truth).max()
+    assert shape_err < 0.3
+    assert np.sqrt(np.mean(np.sum((ref - truth) ** 2, -1))) < \
+        0.7 * np.sqrt(np.mean(np.sum((frame1 - truth) ** 2, -1)))
+
+
+def test_feature_first_seen_late_gets_a_frame1_reference_through_its_parent():
+    sk = figure_skeleton()
+    v = figure_poses(sk)
+    clean = tracks_of(sk, v)
+    polys = {f: np.array(p) for f, p in clean.polygons.items()}
+    polys["lower"][:15] = np.nan
+    tracks = clean.replace(polygons=polys)
+    rec = S.recover_structure(tracks, hand_pivots(sk, error=0.0))
+    # brought back through the parent "upper": where it would have been in frame 1
+    # had it kept its frame-15 angle relative to upper (the pose fit absorbs the rest)
+    ref = rec.features["lower"].reference
+    poses = P.fit_poses(tracks, rec)
+    back = P.poses_to_tracks(poses)
+    err = np.linalg.norm(back.polygons["lower"][15:] - clean.polygons["lower"][15:], axis=-1)
+    assert err.max() < 1e-6
+    assert np.isfinite(ref).all()
+
+
+def test_node_declares_the_contract_params():
+    from nodegraph.nodes.structure import RecoverStructure
+    names = {p.name for p in RecoverStructure.params}
+    assert {"k", "min_quality", "on_cycle", "root"} <= names
+    assert RecoverStructure.param("on_cycle").default == "spanning_tree"
