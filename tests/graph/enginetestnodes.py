@@ -91,6 +91,8 @@ class TestWriteFrames(FrameSink):
                 if f.read().split()[1] == h:
                     return "skipped"
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(path, "w") as f:
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
             f.write(f"{float(frames.frame(n).pixels['R'].mean())} {h}\n")
+        os.replace(tmp, path)
         return "written"

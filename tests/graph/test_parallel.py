@@ -57,3 +57,22 @@ def test_dask_local_cluster_matches_single_process(tmp_path, plugin_env):
     stats = ng.run(dask_run, scheduler="local:2", progress=False)
     assert read_all(tmp_path / "serial") == read_all(tmp_path / "dask")
     assert len(stats.written) == 24 and stats.nodes["ramp"].computed == 1
+
+
+def test_two_processes_on_one_cache_both_finish_with_identical_outputs(tmp_path, plugin_env):
+    import subprocess
+    import sys
+    path = build(tmp_path, "race")
+    cmd = [sys.executable, "-m", "nodegraph.cli", "run", path, "--quiet"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    frames = read_all(tmp_path / "race")
+    assert len(frames) == 24
+    assert all(len(v.split()) == 2 for v in frames.values())   # complete files only
+    cache = tmp_path / "race" / ".nodegraph-cache"
+    assert not [p for p in cache.rglob("*") if p.name.startswith(".tmp")]
+    # a third run finds everything done and valid
+    stats = ng.run(path, progress=False)
+    assert len(stats.skipped) == 24 and stats.nodes["ramp"].computed == 0
