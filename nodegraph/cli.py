@@ -128,8 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recompute everything and re-write outputs that are up to date")
     r.add_argument("--output", action="append", metavar="NODE",
                    help="run only this node (and what it needs); repeatable")
-    r.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="local worker processes for frames (0: one per core; default 1)")
+    r.add_argument("--jobs", type=int, default=0, metavar="N",
+                   help="local worker processes for frames (default 0: one per core)")
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="Dask scheduler for frames: tcp://HOST:PORT, or local:N")
     r.add_argument("--stats", action="store_true", help="print time spent per node")

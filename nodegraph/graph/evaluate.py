@@ -504,6 +504,8 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
     tmp_cache = None
     if jobs is None or jobs == 0:
         jobs = os.cpu_count() or 1
+    if jobs < 0:
+        raise NodegraphError(f"--jobs {jobs}: give a number of processes, or 0 for one per core")
     distributed_run = scheduler is not None or jobs > 1
     if distributed_run and cache_dir is None:
         tmp_cache = tempfile.TemporaryDirectory(prefix="nodegraph-cache-")

@@ -105,6 +105,12 @@ def write_frames_distributed(graph, ev, frame_work, cache_dir: str, force: bool,
     total = sum(len(f) for _, f in frame_work)
     if total == 0:
         return
+    if total == 1 and not scheduler:
+        # one frame: starting workers would cost more than it saves
+        for sink_id, frames in frame_work:
+            if frames:
+                ev.write_frames(sink_id, frames)
+        return
     data = graph.to_dict()
     bar = Progress(total, "frames", enabled=progress)
     try:
