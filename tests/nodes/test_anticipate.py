@@ -1,0 +1,280 @@
+"""Anticipation (7.4.1, PAPER_NOTES 14-17) and the cartoon animation filter, on analytic
+signals first, then on poses."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nodegraph.errors import NodegraphError, ParamError
+from nodegraph.graph.types import FeatureRef, Joint, Poses, Skeleton, Tree
+from nodegraph.nodes.anticipate import (
+    CATMULL_ROM_MATRIX, CATMULL_ROM_MATRIX_PRINTED, HERMITE_MATRIX, Anticipate,
+    CartoonFilter, anticipate_poses, anticipate_signal, anticipation_curve, blend,
+    blend_derivative, cartoon_filter_signal, literal_recoil_points, resolve_components)
+from nodegraph.nodes.pose import pose_labels
+
+
+# ----------------------------------------------------------------------------- signals
+
+def pendulum(n=200, period=50.0, amplitude=0.6):
+    """A swinging beater: turning points at multiples of period/2 (case 1)."""
+    t = np.arange(n, dtype=np.float64)
+    return amplitude * np.cos(2 * np.pi * t / period)
+
+
+def projectile(n=120, speed=2.0, ignition=40, thrust=0.5, burn=8.0):
+    """Already moving at ``speed``; a thrust that ignites sharply at ``ignition`` and
+    burns out exponentially (case 2: no change of direction).  Exact integrals."""
+    t = np.arange(n, dtype=np.float64)
+    u = np.clip(t - ignition, 0, None)
+    # x'' = thrust * exp(-u / burn) for u >= 0; integrate twice from rest at u = 0
+    extra = thrust * burn * (u - burn * (1 - np.exp(-u / burn)))
+    return speed * t + extra
+
+
+class Ctx:
+    """The little of the evaluator's ctx a node's compute needs."""
+
+    def __init__(self, cls, **params):
+        self.params = {p.name: p.default for p in cls.params}
+        self.params.update(params)
+        self.node_id = "n"
+
+    def error(self, msg):
+        return NodegraphError(f"n ({self.node_id}): {msg}")
+
+
+# ----------------------------------------------------------------------------- blending
+
+def test_blending_matrices_are_partitions_of_unity():
+    c = np.linspace(0, 1, 101)
+    powers = np.stack([c ** 3, c ** 2, c, np.ones_like(c)])
+    np.testing.assert_allclose((CATMULL_ROM_MATRIX @ powers).sum(axis=0), 1.0, atol=1e-14)
+    # Hermite: the two position weights sum to 1, the two tangent weights to 0 at ends
+    herm = HERMITE_MATRIX @ powers
+    np.testing.assert_allclose(herm[0] + herm[1], 1.0, atol=1e-14)
+    # the printed eq. 7.27 matrix is not: its c^3 column sums to 0.5
+    assert CATMULL_ROM_MATRIX_PRINTED[:, 0].sum() == pytest.approx(0.5)
+    P = np.array([[0.0, 1.0], [1.0, 3.0], [2.0, -1.0], [3.0, 2.0]])
+    np.testing.assert_allclose(blend(P, CATMULL_ROM_MATRIX, [0.0, 1.0]), P[[1, 2]])
+    printed_end = blend(P, CATMULL_ROM_MATRIX_PRINTED, [1.0])[0]
+    np.testing.assert_allclose(printed_end, P[2] + 0.5 * P[3])
+    # Catmull-Rom tangents: half the neighbour difference
+    np.testing.assert_allclose(blend_derivative(P, CATMULL_ROM_MATRIX, [0.0, 1.0]),
+                               [0.5 * (P[2] - P[0]), 0.5 * (P[3] - P[1])])
+    # Hermite reproduces its end points and end tangents
+    G = np.array([[0.0], [1.0], [2.0], [-3.0]])
+    np.testing.assert_allclose(blend(G, HERMITE_MATRIX, [0, 1])[:, 0], [0, 1])
+    np.testing.assert_allclose(blend_derivative(G, HERMITE_MATRIX, [0, 1])[:, 0], [2, -3])
+
+
+def test_literal_spline_interpolates_landmarks_and_runs_back_in_time_at_thesis_params():
+    # the thesis's Figure 7-7 parameters: rho = 0, s = 0.8, r = 0.9 (PAPER_NOTES 17)
+    tau, omega = 10.0, 20.0
+    L = np.array([[tau, 1.0], [tau, 1.0], [tau + 0.8 * omega, 1.5],
+                  [tau + 0.9 * omega, 1.0], [tau + omega, 0.2]])
+    pts = literal_recoil_points(L, samples=1001)
+    first, second = pts[:1001], pts[1001:]
+    np.testing.assert_allclose(first[0], L[1], atol=1e-12)
+    np.testing.assert_allclose(first[-1], L[2], atol=1e-12)
+    np.testing.assert_allclose(second[0], L[2], atol=1e-12)
+    np.testing.assert_allclose(second[-1], L[3], atol=1e-12)
+    c = np.linspace(0, 1, 1001)
+    backwards = c[1:][np.diff(second[:, 0]) < 0]
+    assert backwards.min() == pytest.approx(0.58, abs=0.01)
+    assert backwards.max() == pytest.approx(0.87, abs=0.01)
+    # sampled onto frames it is still a function of time through the landmarks
+    frames = np.arange(tau, tau + omega + 1)
+    lit = anticipation_curve(L, -0.1, frames, "literal")
+    mono = anticipation_curve(L, -0.1, frames, "monotone")
+    assert np.isfinite(lit).all()
+    for t, v in L[[0, 2, 4]]:
+        i = int(t - tau)
+        assert lit[i] == pytest.approx(v, abs=1e-3) and mono[i] == pytest.approx(v)
+    # and both are the same curve after L4 (pi3, eq. 7.28)
+    after = frames > L[3, 0]
+    np.testing.assert_allclose(lit[after], mono[after])
+
+
+# ----------------------------------------------------------------------------- case 1
+
+def test_pendulum_case_one_turning_points_pause_recoil_and_c1_join():
+    p = pendulum()
+    opts = dict(pause=0.2, skew=0.6, catch_up=0.8, emphasis=8.0)
+    out, rec = anticipate_signal(p, **opts)
+    edited = [w for w in rec["windows"] if "skipped" not in w]
+    # turning points at 25, 50, ..., 175 (those at 0 and 200 are cut off by the ends)
+    taus = [w["tau"] for w in edited]
+    assert taus == [25, 50, 75, 100, 125, 150, 175]
+    assert [w["tau"] for w in rec["windows"] if "skipped" in w] == [0, 190]
+    assert all(w["case"] == 1 for w in edited)
+    changed = np.zeros(len(p), bool)
+    for w in edited:
+        tau, omega = w["tau"], w["omega"]
+        end = tau + omega
+        changed[tau + 1:end] = True
+        L = np.array(w["landmarks"])
+        assert out[tau] == p[tau] and out[end] == p[end]           # L1, L5 from raw
+        # the pause holds p(tau)
+        pause_frames = np.arange(tau, tau + 0.2 * omega + 1e-9).astype(int)
+        assert len(pause_frames) >= 2
+        np.testing.assert_array_equal(out[pause_frames], p[tau])
+        # the recoil goes against the acceleration with size emphasis * |p''(tau)|
+        direction = -np.sign(w["accel"])
+        deviation = direction * (out[tau:end + 1] - p[tau])
+        E = opts["emphasis"] * abs(w["accel"])
+        assert E == pytest.approx(8.0 * 0.6 * (2 * np.pi / 50) ** 2, rel=0.02)
+        assert deviation.max() == pytest.approx(E, rel=0.05)
+        assert np.argmax(deviation) + tau == pytest.approx(L[2, 0], abs=1)
+        assert w["recoil"] == pytest.approx(direction * E)
+        # C1 where it rejoins: the curve's value and slope at L5 are the original's
+        h = 1e-6
+        t5 = L[4, 0]
+        ends = anticipation_curve(L, w["slope_L5"], np.array([t5 - h, t5]))
+        assert ends[1] == pytest.approx(p[end], abs=1e-12)
+        slope = (ends[1] - ends[0]) / h
+        true_slope = -0.6 * 2 * np.pi / 50 * np.sin(2 * np.pi * end / 50)
+        assert slope == pytest.approx(w["slope_L5"], rel=1e-4)
+        assert slope == pytest.approx(true_slope, rel=0.01)
+    # outside the working intervals: unchanged bit for bit
+    np.testing.assert_array_equal(out[~changed], p[~changed])
+    assert np.any(out[changed] != p[changed])
+
+
+def test_window_running_off_the_end_is_left_alone():
+    p = pendulum(n=196)       # the turning point at 200 lies beyond the data
+    out, rec = anticipate_signal(p)
+    first, last = rec["windows"][0], rec["windows"][-1]
+    assert first["first"] == 0 and "end of the data" in first["skipped"]
+    assert last["last"] == 195 and "end of the data" in last["skipped"]
+    np.testing.assert_array_equal(out[:20], p[:20])
+    np.testing.assert_array_equal(out[185:], p[185:])
+
+
+# ----------------------------------------------------------------------------- case 2
+
+def test_projectile_case_two_lags_at_the_ignition():
+    x = projectile()
+    out, rec = anticipate_signal(x, pause=0.0, skew=0.5, catch_up=0.8, emphasis=10.0)
+    (w,) = rec["windows"]
+    assert w["case"] == 2
+    assert abs(w["tau"] - 40) <= 1
+    assert w["accel"] > 0                 # thrust forwards ...
+    assert w["recoil"] < 0                # ... so the lag goes backwards
+    tau, end = w["tau"], w["tau"] + w["omega"]
+    assert (out[tau + 1:end] < x[tau + 1:end]).all()
+    np.testing.assert_array_equal(out[:tau + 1], x[:tau + 1])
+    np.testing.assert_array_equal(out[end:], x[end:])
+
+
+def test_default_threshold_is_relative_to_each_components_scale():
+    base = pendulum() + 0.2 * projectile(n=200) / 100.0
+    records = [anticipate_signal(scale * base)[1] for scale in (1e-3, 1.0, 500.0)]
+    spans = [[(w["first"], w["last"], w["tau"], w["case"]) for w in r["windows"]]
+             for r in records]
+    assert spans[0] == spans[1] == spans[2]
+    assert len(spans[0]) >= 7
+    # an absolute threshold in units per frame^2 is scale dependent, as it should be
+    _, rec = anticipate_signal(pendulum(), accel_threshold=1.0, threshold_mode="absolute")
+    assert rec["windows"] == []
+
+
+def test_noisy_signal_finds_the_same_turning_points():
+    rng = np.random.default_rng(3)
+    p = pendulum() + rng.normal(0, 0.002, 200)
+    _, rec = anticipate_signal(p, smoothing=9)
+    taus = [w["tau"] for w in rec["windows"] if "skipped" not in w]
+    assert len(taus) == 7
+    np.testing.assert_allclose(taus, np.arange(25, 200, 25), atol=2)
+
+
+def test_nan_gap_splits_the_signal():
+    p = pendulum()
+    p[37:39] = np.nan          # between the windows of the turning points at 25 and 50
+    out, rec = anticipate_signal(p)
+    assert np.isnan(out[37:39]).all()
+    assert np.isfinite(out[:37]).all() and np.isfinite(out[39:]).all()
+    taus = [w["tau"] for w in rec["windows"] if "skipped" not in w]
+    assert taus[:3] == [25, 50, 75]
+    # a gap inside a window cuts it: both halves are left alone
+    q = pendulum()
+    q[48:51] = np.nan
+    out, rec = anticipate_signal(q)
+    assert 50 not in [w["tau"] for w in rec["windows"] if "skipped" not in w]
+    np.testing.assert_array_equal(out[38:62], q[38:62])
+
+
+def test_constant_signal_is_untouched():
+    out, rec = anticipate_signal(np.full(50, 0.3))
+    assert rec["windows"] == [] and (out == 0.3).all()
+
+
+@pytest.mark.parametrize("pause,skew,catch_up", [(0.5, 0.4, 0.9), (0.1, 0.9, 0.8),
+                                                 (-0.1, 0.5, 0.8), (0.1, 0.5, 1.2)])
+def test_fractions_must_be_ordered(pause, skew, catch_up):
+    with pytest.raises(ParamError, match="pause.*skew.*catch_up"):
+        anticipate_signal(pendulum(), pause=pause, skew=skew, catch_up=catch_up)
+
+
+# ----------------------------------------------------------------------------- cartoon filter
+
+def test_cartoon_filter_anticipates_and_follows_through_a_step():
+    x = np.r_[np.zeros(40), np.ones(40)]
+    y = cartoon_filter_signal(x, amount=1.0, sigma=4.0)
+    assert y[:40].min() < -0.2 and y[40:].max() > 1.2       # about 0.24 of the step
+    assert y[:40].min() == pytest.approx(-0.242, abs=0.01)
+    assert np.argmin(y) < 40 < np.argmax(y)
+    np.testing.assert_allclose(y[:10], 0, atol=1e-9)           # far from the change
+    # constant speed, ends included (odd reflection), is left alone; amount 0 too
+    ramp = 0.3 * np.arange(50.0) - 2
+    np.testing.assert_allclose(cartoon_filter_signal(ramp, 1.0, 4.0), ramp, atol=1e-12)
+    np.testing.assert_array_equal(cartoon_filter_signal(x, 0.0, 4.0), x)
+
+
+# ----------------------------------------------------------------------------- poses
+
+def chain_skeleton():
+    """torso -> arm; torso -> thigh -> shin -> foot (square references)."""
+    sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    feats = {n: FeatureRef(sq + off) for n, off in
+             [("torso", (100, 100)), ("arm", (100, 80)), ("thigh", (100, 120)),
+              ("shin", (100, 140)), ("foot", (100, 160))]}
+    joints = (Joint("torso", "arm", [105, 100]), Joint("torso", "thigh", [105, 120]),
+              Joint("thigh", "shin", [105, 140]), Joint("shin", "foot", [105, 160]))
+    return Skeleton((Tree("torso", joints),), feats, frame1=1001, image_size=(320, 240))
+
+
+def test_anticipate_poses_defaults_annotations_and_node():
+    skel = chain_skeleton()
+    labels = pose_labels(skel)
+    n = 150
+    vals = np.zeros((n, len(labels)))
+    vals[:, labels.index("torso.r")] = 300 * pendulum(n)       # pixels: left alone
+    vals[:, labels.index("torso.s")] = 1.0
+    vals[:, labels.index("arm.theta")] = pendulum(n)
+    poses = Poses(vals, labels, skel, frames=np.arange(1001, 1001 + n))
+    assert resolve_components(poses, None) == [
+        "torso.theta", "arm.theta", "foot.theta", "shin.theta", "thigh.theta"] or \
+        set(resolve_components(poses, None)) == {l for l in labels if l.endswith(".theta")}
+    assert resolve_components(poses, ["torso"]) == ["torso.theta", "torso.s"]
+    out = anticipate_poses(poses, None, pause=0.1, skew=0.6, catch_up=0.8, emphasis=8.0)
+    np.testing.assert_array_equal(out.column("torso.r"), poses.column("torso.r"))
+    assert not np.array_equal(out.column("arm.theta"), poses.column("arm.theta"))
+    notes = out.annotations["anticipation"]
+    json.dumps(notes)
+    taus = [w["tau"] for w in notes["arm.theta"]["windows"] if "skipped" not in w]
+    assert taus[:3] == [1026, 1051, 1076]                      # plate frame numbers
+    assert notes["torso.theta"]["windows"] == []
+    # the node: declarations and compute, errors name the params
+    res = Anticipate().compute(Ctx(Anticipate, components=["arm"]), poses=poses)
+    np.testing.assert_array_equal(res["poses"].values, anticipate_poses(
+        poses, ["arm"], **{k: v for k, v in Ctx(Anticipate).params.items()
+                           if k != "components"}).values)
+    with pytest.raises(NodegraphError, match="skew"):
+        Anticipate().compute(Ctx(Anticipate, skew=0.95), poses=poses)
+    with pytest.raises(NodegraphError, match="unknown pose component or feature 'leg'"):
+        Anticipate().compute(Ctx(Anticipate, components=["leg"]), poses=poses)
+    res = CartoonFilter().compute(Ctx(CartoonFilter), poses=poses)["poses"]
+    np.testing.assert_array_equal(res.column("torso.r"), poses.column("torso.r"))
+    assert not np.array_equal(res.column("arm.theta"), poses.column("arm.theta"))
