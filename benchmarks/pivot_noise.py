@@ -1,0 +1,170 @@
+"""Pivot accuracy under vertex noise: the thesis's Figure 7-2 experiment (7.2.5).
+
+A limb (6 vertices, about 110 x 25 px) swings within 70 degrees (a smooth oscillation,
+one period over the 100 frames) about a pivot 10 px from its end, on a body (5 vertices, about
+140 x 90 px) that stays still; 100 frames, interval 25, every start (75 intervals).
+Zero-mean Gaussian noise of std sigma is added to every vertex of both features, 50
+trials per sigma in 0, 0.25, ..., 4 px.
+
+Per method and sigma it prints the mean, median and RMS error (px), the bias (mean of
+estimate - truth) with its 95% confidence interval, and the mean time per pair.  Then
+the breakdown sigma of each method: the smallest sigma at which the trial pivots differ
+significantly from the truth (Hotelling's one-sample T-squared at 95%, the 2-D form of
+the thesis's t-test), and the smallest at which the mean error passes 1 px.  Last the
+floor: the error of an oracle that knows everything except B's frame-1 pose, which it
+can only see through B's own noisy frame-1 vertices (the best similarity fit of B's true
+shape to them); no method can do better on average.
+
+    python benchmarks/pivot_noise.py            # the full run (a few minutes)
+    python benchmarks/pivot_noise.py --quick    # 10 trials, 5 sigmas
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+from scipy import stats
+
+from nodegraph.nodes.pivots import METHODS, estimate_pivot
+
+#: the limb in its own coordinates (x along it), pivot 10 px from its left end
+LIMB = np.array([[0, -10], [50, -12.5], [110, -8], [110, 8], [50, 12.5], [0, 10]], float)
+LIMB_PIVOT = np.array([10.0, 0.0])
+#: the body, a pentagon about 140 x 90 px, in world pixels
+BODY = np.array([[200, 150], [340, 150], [340, 210], [270, 240], [200, 210]], float)
+#: the joint in world pixels (inside the body, near its right edge)
+PIVOT = np.array([325.0, 185.0])
+
+
+def limb_scene(sigma: float, rng: np.random.Generator, frames: int = 100,
+               amplitude_deg: float = 35.0, period: float = 100.0,
+               base_deg: float = 60.0):
+    """One noisy trial: ``(limb (frames, 6, 2), body (frames, 5, 2), truth pivot (2,))``.
+
+    The limb's angle is base + amplitude * sin(2 pi t / period): within 2 x amplitude
+    (70 degrees).  The body is still, so the truth in its frame-1 coordinates is the
+    world pivot.
+    """
+    t = np.arange(frames)
+    ang = np.radians(base_deg + amplitude_deg * np.sin(2 * np.pi * t / period))
+    c, s = np.cos(ang), np.sin(ang)
+    local = LIMB - LIMB_PIVOT
+    x = c[:, None] * local[None, :, 0] - s[:, None] * local[None, :, 1]
+    y = s[:, None] * local[None, :, 0] + c[:, None] * local[None, :, 1]
+    limb = np.stack([x, y], axis=-1) + PIVOT
+    body = np.broadcast_to(BODY, (frames, *BODY.shape)).copy()
+    limb = limb + rng.normal(0, sigma, limb.shape)
+    body = body + rng.normal(0, sigma, body.shape)
+    return limb, body, PIVOT.copy()
+
+
+def floor_error(sigma: float, rng: np.random.Generator) -> float:
+    """Error of an oracle that only lacks B's frame-1 pose (seen through its noisy
+    vertices): the truth mapped by the similarity fitting B's true shape to them."""
+    noisy = BODY + rng.normal(0, sigma, BODY.shape)
+    z = BODY[:, 0] + 1j * BODY[:, 1]
+    w = noisy[:, 0] + 1j * noisy[:, 1]
+    zc, wc = z - z.mean(), w - w.mean()
+    alpha = np.vdot(zc, wc) / np.vdot(zc, zc)
+    p = complex(*PIVOT)
+    q = alpha * (p - z.mean()) + w.mean()
+    return abs(q - p)
+
+
+def hotelling_p_value(errors: np.ndarray) -> float:
+    """One-sample Hotelling T-squared test of mean(errors) == 0 for (n, 2) errors."""
+    n = len(errors)
+    if n < 3:
+        return float("nan")
+    mean = errors.mean(axis=0)
+    cov = np.cov(errors, rowvar=False)
+    if not np.all(np.isfinite(cov)) or np.linalg.det(cov) <= 1e-300 * (1 + np.abs(cov).max()):
+        # zero spread: any nonzero bias is "significant", none is not
+        return 0.0 if np.linalg.norm(mean) > 1e-9 else 1.0
+    t2 = n * mean @ np.linalg.solve(cov, mean)
+    f = t2 * (n - 2) / (2 * (n - 1))
+    return float(stats.f.sf(f, 2, n - 2))
+
+
+def run(sigmas, trials: int, methods=METHODS, seed: int = 7, interval: int = 25,
+        out=sys.stdout):
+    """Run the experiment; return {method: {sigma: dict of figures}}."""
+    results = {m: {} for m in methods}
+    floors = {}
+    for sigma in sigmas:
+        rng = np.random.default_rng([seed, int(round(sigma * 1000))])
+        scenes = [limb_scene(sigma, rng) for _ in range(trials)]
+        floors[sigma] = float(np.mean([floor_error(sigma, rng) for _ in range(2000)]))
+        for m in methods:
+            errs, secs, unreliable = [], [], 0
+            for limb, body, truth in scenes:
+                t0 = time.process_time()
+                est = estimate_pivot(limb, body, m, interval=interval)
+                secs.append(time.process_time() - t0)
+                errs.append(est.pivot - truth)
+                unreliable += not est.reliable
+            errs = np.array(errs)
+            dist = np.linalg.norm(errs, axis=1)
+            bias = errs.mean(axis=0)
+            half = (stats.t.ppf(0.975, trials - 1) * errs.std(axis=0, ddof=1)
+                    / math.sqrt(trials)) if trials > 1 else np.full(2, np.nan)
+            results[m][sigma] = dict(
+                mean=float(dist.mean()), median=float(np.median(dist)),
+                rms=float(np.sqrt(np.mean(dist ** 2))), bias=bias, ci=half,
+                p=hotelling_p_value(errs), seconds=float(np.mean(secs)),
+                unreliable=unreliable)
+    return results, floors
+
+
+def breakdown(per_sigma: dict) -> tuple[float | None, float | None]:
+    """(smallest sigma with Hotelling p < 0.05, smallest with mean error > 1 px)."""
+    sig = next((s for s in sorted(per_sigma) if s > 0 and per_sigma[s]["p"] < 0.05), None)
+    err = next((s for s in sorted(per_sigma) if per_sigma[s]["mean"] > 1.0), None)
+    return sig, err
+
+
+def report(results, floors, out=sys.stdout):
+    w = out.write
+    w(f"{'method':20s} {'sigma':>5s} {'mean':>8s} {'median':>8s} {'rms':>8s} "
+      f"{'bias x ± 95%':>16s} {'bias y ± 95%':>16s} {'T2 p':>7s} {'ms/pair':>8s}\n")
+    for m, per in results.items():
+        for s, r in per.items():
+            bx = f"{r['bias'][0]:+.3f}±{r['ci'][0]:.3f}"
+            by = f"{r['bias'][1]:+.3f}±{r['ci'][1]:.3f}"
+            flag = f"  ({r['unreliable']} unreliable)" if r["unreliable"] else ""
+            w(f"{m:20s} {s:5.2f} {r['mean']:8.3f} {r['median']:8.3f} {r['rms']:8.3f} "
+              f"{bx:>16s} {by:>16s} {r['p']:7.3f} {1000 * r['seconds']:8.2f}{flag}\n")
+        w("\n")
+    w("floor (oracle lacking only B's frame-1 pose), mean error px:\n")
+    w("  " + "  ".join(f"σ={s:g}: {f:.3f}" for s, f in floors.items()) + "\n\n")
+    w(f"{'method':20s} {'breakdown σ (T², 95%)':>22s} {'breakdown σ (mean err > 1px)':>30s}\n")
+    for m, per in results.items():
+        sig, err = breakdown(per)
+        fmt = lambda v: "none" if v is None else f"{v:g}"
+        w(f"{m:20s} {fmt(sig):>22s} {fmt(err):>30s}\n")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="10 trials, sigmas 0, 0.5, 1, 2, 4")
+    ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--methods", nargs="*", default=list(METHODS))
+    ap.add_argument("--seed", type=int, default=7)
+    args = ap.parse_args(argv)
+    if args.quick:
+        sigmas, trials = [0.0, 0.5, 1.0, 2.0, 4.0], 10
+    else:
+        sigmas, trials = [0.25 * i for i in range(17)], 50
+    trials = args.trials or trials
+    t0 = time.process_time()
+    results, floors = run(sigmas, trials, args.methods, seed=args.seed)
+    report(results, floors)
+    print(f"\n{trials} trials per sigma; CPU {time.process_time() - t0:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1196 @@
+"""Inter-feature pivot points (thesis 7.2) and their quality terms (7.3, eq. 7.22-7.24).
+
+For an ordered pair of tracked features (A, B) we estimate the *static pivot of A about
+B*: the point, fixed in B's frame, about which A rotates.  It is returned in **B's
+frame-1 coordinates**: world pixels at B's reference frame, which is the first frame of
+the Tracks, or B's first usable frame when B is not visible there (PAPER_NOTES item 13;
+the pivot lives in B's frame, so only B's visibility decides, and a Skeleton built from
+it agrees with B's frame-1 reference polygon).
+
+Everything starts from A's motion in B's frame, eq. 7.1::
+
+    A'_t = B_1 (B_t)^+ A_t        (homogeneous coordinates, general affine)
+
+i.e. every frame of A is mapped by the affine that best takes B_t onto B_1
+(:func:`feature_frame_transforms` with ``mapping="affine"``, PAPER_NOTES item 2).  The
+methods then find the fixed point of the motion of A':
+
+``affine_svd``
+    algorithm 1, eq. 7.2-7.11: per interval [t, t+Δ] the similarity A'_t -> A'_{t+Δ}
+    is the null vector of a 2n x 5 system (SVD, stacked over intervals), its fixed
+    point p = (I - R)^-1 m (PAPER_NOTES item 3).
+``motion_field``
+    algorithm 2, eq. 7.12-7.21: the fixed point of the general affine M between the
+    two samples, in barycentric coordinates of the largest-area vertex triangle
+    (PAPER_NOTES item 4); θ for its weight comes from algorithm 1.
+``circle_hough``
+    algorithm 3: circles through each vertex's three samples (t, t+⌊Δ/2⌋, t+Δ) vote
+    in a bounded (x, y, r) accumulator; the peak is refined by weighted mean-shift over
+    the votes (PAPER_NOTES items 5, 7).
+``bisector_hough``
+    algorithm 4: both perpendicular bisectors of each vertex's chords are rasterised
+    into a bounded 2-D accumulator; the peak is refined by a (Gaussian-weighted)
+    least-squares intersection of the bisectors near it (PAPER_NOTES items 6, 7).
+``joint_least_squares`` (ours, the default)
+    one static pivot fitted jointly to *all* frames: B's frames are mapped by a
+    similarity onto B's Procrustes-mean shape placed at B's frame-1 pose (a denoised
+    reference instead of B's single noisy frame-1 sample, and 4 instead of 6
+    parameters per frame), then A' is fitted by the rigid model
+    ``A'_t,i = p + R(θ_t) w_i`` (pivot p, A's shape w about the pivot, one angle per
+    frame) by alternating closed-form steps.  It is the maximum-likelihood fit of a
+    rigid rotation about a static pivot for A' and needs no interval or weighting.
+
+Per-interval results ("estimates", "weights", "angles") are kept for every method that
+has intervals; the interval methods combine them by the weighted mean Σωp/Σω (eq. 7.10
+as corrected in PAPER_NOTES item 7), with ω from :func:`rotation_weights` (eq. 7.11 /
+PAPER_NOTES item 1).
+
+Degenerate input (see :func:`estimate_pivot`): a feature with fewer than 3 vertices, or
+collinear in every frame it is seen, raises :class:`~nodegraph.errors.InputDataError`
+naming the feature, since no affine frame can be fitted to it (PAPER_NOTES item 2).
+Everything else gives a result flagged ``reliable=False`` with a ``note`` saying why:
+no rotation (pure translation or scale), too few co-visible frames for one interval, a
+feature never visible.  Frames where either feature is missing (any NaN vertex) or
+collinear are skipped; intervals with θ ≈ 0 get weight 0 and are dropped, never divided
+by.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..graph.node import Input, Node, Output, Param
+from ..graph.types import PivotPair, Pivots, Tracks
+
+#: every method :func:`estimate_pivot` accepts (the first is EstimatePivots' default)
+METHODS = ("joint_least_squares", "affine_svd", "motion_field", "circle_hough",
+           "bisector_hough")
+#: interval confidence weights (eq. 7.11, PAPER_NOTES item 1)
+WEIGHTINGS = ("half_angle", "literal", "inverse_variance", "uniform")
+#: how B's motion is removed from A's (eq. 7.1)
+MAPPINGS = ("affine", "similarity")
+#: the mapping each method uses (the thesis's methods use eq. 7.1 as printed)
+METHOD_MAPPING = {"affine_svd": "affine", "motion_field": "affine",
+                  "circle_hough": "affine", "bisector_hough": "affine",
+                  "joint_least_squares": "similarity"}
+DEFAULT_METHOD = "joint_least_squares"
+
+#: an interval whose rotation |θ| is below this (radians) has no usable fixed point
+ANGLE_EPS = 1e-7
+#: relative singular-value ratio below which a polygon counts as collinear
+COLLINEAR_TOL = 1e-8
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _as_complex(xy: np.ndarray) -> np.ndarray:
+    """(..., 2) real points -> (...) complex x + iy (2-D geometry is complex algebra)."""
+    return xy[..., 0] + 1j * xy[..., 1]
+
+
+def _as_real(z: np.ndarray) -> np.ndarray:
+    return np.stack([z.real, z.imag], axis=-1)
+
+
+def _apply_affine(points: np.ndarray, matrices: np.ndarray) -> np.ndarray:
+    """Apply (F, 2, 3) affines x' = L x + t to (F, n, 2) points."""
+    return np.einsum("fij,fnj->fni", matrices[:, :, :2], points) + matrices[:, None, :, 2]
+
+
+def _invert_affine(matrices: np.ndarray) -> np.ndarray:
+    """Inverse of (F, 2, 3) affines (NaN stays NaN)."""
+    out = np.full_like(matrices, np.nan)
+    ok = np.isfinite(matrices).all(axis=(1, 2))
+    if ok.any():
+        L = matrices[ok, :, :2]
+        det = L[:, 0, 0] * L[:, 1, 1] - L[:, 0, 1] * L[:, 1, 0]
+        inv = np.stack([np.stack([L[:, 1, 1], -L[:, 0, 1]], -1),
+                        np.stack([-L[:, 1, 0], L[:, 0, 0]], -1)], -2) / det[:, None, None]
+        out[ok, :, :2] = inv
+        out[ok, :, 2] = -np.einsum("fij,fj->fi", inv, matrices[ok, :, 2])
+    return out
+
+
+def check_feature(polygons: np.ndarray, name: str = "feature") -> np.ndarray:
+    """Frames in which a feature is usable: every vertex finite and not collinear.
+
+    ``polygons`` is ``(frames, vertices, 2)``.  Returns a ``(frames,)`` bool mask.
+    Raises :class:`InputDataError` naming the feature when it has fewer than 3 vertices
+    or its vertices are collinear in every frame where it is seen: eq. 7.1 fits a
+    general affine to the feature, which needs 3 non-collinear vertices (PAPER_NOTES
+    item 2).  A feature never visible gives an all-False mask (not an error: the pairs
+    it is in are reported unreliable).
+    """
+    polygons = np.asarray(polygons, dtype=np.float64)
+    if polygons.ndim != 3 or polygons.shape[2] != 2:
+        raise InputDataError(f"feature {name!r}: polygons must be (frames, vertices, 2), "
+                             f"got shape {polygons.shape}")
+    if polygons.shape[1] < 3:
+        raise InputDataError(f"feature {name!r} has {polygons.shape[1]} vertices; pivot "
+                             "estimation needs at least 3 non-collinear vertices "
+                             "(eq. 7.1)")
+    finite = np.isfinite(polygons).all(axis=(1, 2))
+    usable = finite.copy()
+    if finite.any():
+        centred = polygons[finite] - polygons[finite].mean(axis=1, keepdims=True)
+        sv = np.linalg.svd(centred, compute_uv=False)           # (frames, 2)
+        usable[finite] = sv[:, 1] > COLLINEAR_TOL * np.maximum(sv[:, 0], 1e-300)
+        if not usable.any():
+            raise InputDataError(f"feature {name!r}: its vertices are collinear in every "
+                                 "frame where it is visible; pivot estimation needs 3 "
+                                 "non-collinear vertices (eq. 7.1)")
+    return usable
+
+
+# ----------------------------------------------------------------------------- eq. 7.1
+
+
+@dataclass(frozen=True, eq=False)
+class FrameTransforms:
+    """The transforms that take a feature's frames back to its frame-1 pose (eq. 7.1).
+
+    ``matrices[t]`` is the ``(2, 3)`` affine ``x -> L x + t`` from world coordinates at
+    frame ``t`` to B's frame-1 coordinates (NaN where B is unusable); ``valid`` marks
+    the usable frames; ``reference_index`` is B's frame 1 (the first usable frame);
+    ``reference`` the polygon the frames were fitted to (B's frame-1 vertices for
+    ``"affine"``, the Procrustes mean placed at B's frame-1 pose for ``"similarity"``).
+    """
+
+    matrices: np.ndarray
+    valid: np.ndarray
+    reference_index: int
+    reference: np.ndarray
+    mapping: str
+
+    def inverse(self) -> np.ndarray:
+        """(F, 2, 3) affines from B's frame-1 coordinates to world at each frame."""
+        return _invert_affine(self.matrices)
+
+
+def procrustes_mean(polygons: np.ndarray, reference_index: int = 0, iterations: int = 50,
+                    tol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised Procrustes (similarity) mean of ``(frames, n, 2)`` complete polygons.
+
+    Returns ``(mean, alphas)``: the mean shape as an ``(n, 2)`` polygon placed at the
+    best similarity fit to frame ``reference_index`` (so it is that frame's polygon with
+    the noise of the other frames averaged away, PAPER_NOTES item 13), and per frame the
+    complex similarity factor ``alpha`` (scale * e^{iθ}) that maps the frame's centred
+    vertices onto the mean's centred vertices.
+    """
+    z = _as_complex(polygons)
+    centroids = z.mean(axis=1, keepdims=True)
+    zc = z - centroids
+    energy = np.sum(np.abs(zc) ** 2, axis=1)
+    target = zc[reference_index]
+    mean = target.copy()
+    for _ in range(iterations):
+        alphas = np.sum(np.conj(zc) * mean, axis=1) / energy
+        new = (alphas[:, None] * zc).mean(axis=0)
+        # fix the gauge (scale and rotation) to the reference frame's sample
+        new = new * (np.vdot(new, target) / np.vdot(new, new))
+        done = np.max(np.abs(new - mean)) <= tol * (np.sqrt(energy.mean()) + 1e-300)
+        mean = new
+        if done:
+            break
+    alphas = np.sum(np.conj(zc) * mean, axis=1) / energy
+    return _as_real(mean + centroids[reference_index, 0]), alphas
+
+
+def feature_frame_transforms(b: np.ndarray, mapping: str = "affine", name: str = "B",
+                             usable: np.ndarray | None = None) -> FrameTransforms:
+    """Per-frame transforms that subtract B's motion: world at t -> B's frame 1.
+
+    ``mapping="affine"`` is eq. 7.1 as printed, ``B_1 (B_t)^+`` with homogeneous
+    coordinates: the least-squares general affine taking B_t's vertices onto B_1's
+    (computed in centred form, which is the same solution, better conditioned).
+    ``mapping="similarity"`` takes B_t onto B's Procrustes mean placed at B's frame-1
+    pose by a least-squares similarity: 4 parameters per frame instead of 6, and a
+    reference that carries the noise of all frames averaged instead of frame 1's.
+    Raises :class:`InputDataError` as :func:`check_feature` does.
+    """
+    if mapping not in MAPPINGS:
+        raise ValueError(f"mapping must be one of {MAPPINGS}, got {mapping!r}")
+    b = np.asarray(b, dtype=np.float64)
+    valid = check_feature(b, name) if usable is None else np.asarray(usable, bool)
+    n_frames = b.shape[0]
+    matrices = np.full((n_frames, 2, 3), np.nan)
+    if not valid.any():
+        return FrameTransforms(matrices, valid, 0, np.full(b.shape[1:], np.nan), mapping)
+    ref_index = int(np.flatnonzero(valid)[0])
+    frames = b[valid]
+    if mapping == "affine":
+        reference = b[ref_index]
+        c_ref = reference.mean(axis=0)
+        c_t = frames.mean(axis=1)
+        X = frames - c_t[:, None, :]                       # (V, n, 2)
+        Lt = np.linalg.pinv(X) @ (reference - c_ref)       # (V, 2, 2) = L^T
+        L = np.swapaxes(Lt, 1, 2)
+        t = c_ref - np.einsum("fij,fj->fi", L, c_t)
+    else:
+        reference, alphas = procrustes_mean(frames, reference_index=0)
+        c_ref = reference.mean(axis=0)
+        c_t = frames.mean(axis=1)
+        L = np.stack([np.stack([alphas.real, -alphas.imag], -1),
+                      np.stack([alphas.imag, alphas.real], -1)], -2)
+        t = c_ref - np.einsum("fij,fj->fi", L, c_t)
+    matrices[valid, :, :2] = L
+    matrices[valid, :, 2] = t
+    return FrameTransforms(matrices, valid, ref_index, reference, mapping)
+
+
+def relative_motion(a: np.ndarray, transforms: FrameTransforms,
+                    usable_a: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A'_t: feature A mapped into B's frame-1 coordinates (eq. 7.1).
+
+    Returns ``(a_prime, valid)``: ``(F, n, 2)`` (NaN where unusable) and the frames
+    where both features are usable.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    ok_a = np.isfinite(a).all(axis=(1, 2)) if usable_a is None else usable_a
+    valid = ok_a & transforms.valid
+    a_prime = np.full_like(a, np.nan)
+    if valid.any():
+        a_prime[valid] = _apply_affine(a[valid], transforms.matrices[valid])
+    return a_prime, valid
+
+
+# ----------------------------------------------------------------------------- weights
+
+
+def rotation_weights(theta: np.ndarray, weighting: str = "half_angle") -> np.ndarray:
+    """Confidence weight ω(θ) of an interval's pivot estimate (eq. 7.11).
+
+    ``half_angle`` |sin(θ/2)| (default: zero for no rotation, one at θ = π, as the text
+    says; PAPER_NOTES item 1), ``literal`` |sin 2θ| (as printed), ``inverse_variance``
+    1 - cos θ (the estimate's variance goes as 1/|I - R|^2 = 1/(2 - 2cos θ)),
+    ``uniform`` 1.  Intervals with |θ| < ANGLE_EPS get 0 whatever the weighting.
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    if weighting == "half_angle":
+        w = np.abs(np.sin(theta / 2))
+    elif weighting == "literal":
+        w = np.abs(np.sin(2 * theta))
+    elif weighting == "inverse_variance":
+        w = 1 - np.cos(theta)
+    elif weighting == "uniform":
+        w = np.ones_like(theta)
+    else:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+    return np.where(np.isfinite(theta) & (np.abs(theta) >= ANGLE_EPS), w, 0.0)
+
+
+def weighted_mean_pivot(estimates: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
+    """Σ ω p / Σ ω over intervals (eq. 7.10 as corrected in PAPER_NOTES item 7).
+
+    The printed (1/N) Σ ω p shrinks the pivot towards the origin.  None if Σ ω = 0.
+    """
+    w = np.where(np.isfinite(estimates).all(axis=1), weights, 0.0)
+    total = w.sum()
+    if not total > 0:
+        return None
+    return (w[:, None] * np.nan_to_num(estimates)).sum(axis=0) / total
+
+
+# ----------------------------------------------------------------------------- intervals
+
+
+def interval_samples(valid: np.ndarray, interval: int, stride: int = 1,
+                     samples: int = 2) -> np.ndarray:
+    """Frame indices of the intervals [t, t+Δ] (and t+⌊Δ/2⌋ for three-sample methods).
+
+    One interval per start t = 0, stride, 2*stride, ... whose samples are all usable
+    (PAPER_NOTES item 7: every start gives frames - Δ intervals).  Returns
+    ``(K, samples)`` int indices, columns in time order.
+    """
+    valid = np.asarray(valid, bool)
+    interval = int(interval)
+    if interval < 1:
+        raise ValueError("interval must be at least 1 frame")
+    starts = np.arange(0, len(valid) - interval, max(int(stride), 1))
+    if samples == 2:
+        idx = np.stack([starts, starts + interval], axis=1)
+    else:
+        idx = np.stack([starts, starts + interval // 2, starts + interval], axis=1)
+    if idx.size == 0:
+        return idx.reshape(0, samples)
+    return idx[valid[idx].all(axis=1)]
+
+
+# ------------------------------------------------------------------- algorithm 1 (7.2-7.9)
+
+
+def affine_svd_intervals(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Algorithm 1 on stacked intervals: pivot and angle of the similarity x -> y.
+
+    ``x``, ``y`` are ``(K, n, 2)`` samples of A' at t and t+Δ.  For each interval the
+    2n x 5 system of eq. 7.5 is solved by SVD (all intervals in one stacked call); its
+    null vector, scaled so the last entry is 1, gives (cos θ, sin θ, m1, m2), θ by
+    atan2, and the pivot from eq. 7.7, p = (I - R)^-1 m (a 2x2 solve, PAPER_NOTES item
+    3; R keeps the fitted entries, so p is the exact fixed point of the fitted map).
+    Returns ``(pivots (K, 2), theta (K,))``; pivots are NaN where θ ≈ 0 (undefined).
+    """
+    K, n = x.shape[:2]
+    D = np.zeros((K, 2 * n, 5))
+    D[:, 0::2, 0] = x[..., 0]
+    D[:, 0::2, 1] = -x[..., 1]
+    D[:, 0::2, 2] = 1
+    D[:, 0::2, 4] = -y[..., 0]
+    D[:, 1::2, 0] = x[..., 1]
+    D[:, 1::2, 1] = x[..., 0]
+    D[:, 1::2, 3] = 1
+    D[:, 1::2, 4] = -y[..., 1]
+    v = np.linalg.svd(D)[2][:, -1, :]                        # (K, 5) null vectors
+    scale = v[:, 4]
+    ok = np.abs(scale) > 1e-12 * np.linalg.norm(v, axis=1)
+    v = v / np.where(ok, scale, 1.0)[:, None]
+    c, s, m = v[:, 0], v[:, 1], v[:, 2:4]
+    theta = np.where(ok, np.arctan2(s, c), np.nan)
+    det = (1 - c) ** 2 + s ** 2
+    ok &= (np.abs(theta) >= ANGLE_EPS) & (det > 0)
+    safe = np.where(ok, det, 1.0)
+    # (I - R)^-1 = [[1-c, -s], [s, 1-c]] / det  with  I - R = [[1-c, s], [-s, 1-c]]
+    px = ((1 - c) * m[:, 0] - s * m[:, 1]) / safe
+    py = (s * m[:, 0] + (1 - c) * m[:, 1]) / safe
+    pivots = np.where(ok[:, None], np.stack([px, py], axis=1), np.nan)
+    return pivots, theta
+
+
+# ----------------------------------------------------------------- algorithm 2 (7.12-7.21)
+
+
+def largest_triangle(polygon: np.ndarray) -> tuple[int, int, int]:
+    """Indices of the three vertices spanning the largest triangle (PAPER_NOTES item 4)."""
+    combos = np.array(list(itertools.combinations(range(len(polygon)), 3)))
+    p = polygon[combos]                                       # (C, 3, 2)
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    return tuple(int(i) for i in combos[np.argmax(area)])
+
+
+def motion_field_intervals(x: np.ndarray, y: np.ndarray, valid: np.ndarray | None = None
+                           ) -> np.ndarray:
+    """Algorithm 2 on stacked intervals: the fixed point of the affine x -> y.
+
+    M = A'_{t+Δ} (A'_t)^+ (eq. 7.12, least squares; computed in centred form, the same
+    solution).  With X the three vertices of largest triangle area (PAPER_NOTES item 4)
+    the pivot p = X α solves V α = 0, V = (M - I) X (eq. 7.21), with the barycentric
+    constraint Σα = 1 added as a third row: a 3x3 solve per interval, batched.
+    ``valid`` marks intervals to solve (others, e.g. θ ≈ 0, give NaN).
+    Returns ``(K, 2)`` pivots.
+    """
+    K = x.shape[0]
+    valid = np.ones(K, bool) if valid is None else np.asarray(valid, bool).copy()
+    cx, cy = x.mean(axis=1), y.mean(axis=1)
+    Lt = np.linalg.pinv(x - cx[:, None]) @ (y - cy[:, None])  # (K, 2, 2) = L^T
+    L = np.swapaxes(Lt, 1, 2)
+    tr = cy - np.einsum("kij,kj->ki", L, cx)
+    # the triangle of largest area in each interval's first sample
+    combos = np.array(list(itertools.combinations(range(x.shape[1]), 3)))
+    tri = x[:, combos]                                        # (K, C, 3, 2)
+    e1, e2 = tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]
+    area = np.abs(e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])
+    X = tri[np.arange(K), np.argmax(area, axis=1)]            # (K, 3, 2) rows = vertices
+    moved = np.einsum("kij,kvj->kvi", L, X) + tr[:, None, :]  # M X
+    V = np.swapaxes(moved - X, 1, 2)                          # (K, 2, 3) = (M - I) X
+    system = np.concatenate([V, np.ones((K, 1, 3))], axis=1)  # + barycentric row
+    rhs = np.array([0.0, 0.0, 1.0])
+    det = np.linalg.det(system)
+    scale = np.abs(V).max(axis=(1, 2)) ** 2 + 1e-300
+    valid &= np.abs(det) > 1e-12 * scale
+    system[~valid] = np.eye(3)
+    alpha = np.linalg.solve(system, np.broadcast_to(rhs, (K, 3))[..., None])[..., 0]
+    pivots = np.einsum("kv,kvi->ki", alpha, X)
+    pivots[~valid] = np.nan
+    return pivots
+
+
+# ------------------------------------------------------------------ algorithms 3 and 4
+
+
+def chord_bisectors(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray):
+    """Perpendicular bisectors of each vertex's chords H2 = p1 - p0, H1 = p2 - p1.
+
+    Inputs ``(K, n, 2)``.  Returns ``(normals (K, n, 2, 2), offsets (K, n, 2),
+    theta (K, n))``: bisector j of a vertex is the line {p : normal_j . p = offset_j}
+    (unit normal along the chord); θ is the signed angle between the two bisectors
+    (= between the chords), the rotation the algorithms 3/4 weight by (eq. 7.11).
+    Degenerate chords (a vertex that does not move) give NaN.
+    """
+    h2, h1 = p1 - p0, p2 - p1
+    chords = np.stack([h2, h1], axis=2)                       # (K, n, 2, 2)
+    mids = np.stack([(p0 + p1) / 2, (p1 + p2) / 2], axis=2)
+    length = np.linalg.norm(chords, axis=-1)
+    scale = np.maximum(np.linalg.norm(p1, axis=-1), 1.0)[..., None]
+    ok = length > 1e-12 * scale
+    normals = np.where(ok[..., None], chords / np.where(ok, length, 1.0)[..., None], np.nan)
+    offsets = np.sum(normals * mids, axis=-1)
+    cross = h2[..., 0] * h1[..., 1] - h2[..., 1] * h1[..., 0]
+    dot = np.sum(h2 * h1, axis=-1)
+    theta = np.where(ok.all(axis=-1), np.arctan2(cross, dot), np.nan)
+    return normals, offsets, theta
+
+
+def circle_centres(normals: np.ndarray, offsets: np.ndarray):
+    """Intersection of each vertex's two bisectors: its circle's centre (algorithm 3).
+
+    Returns ``(K, n, 2)`` centres, NaN where the bisectors are (nearly) parallel.
+    """
+    n1, n2 = normals[..., 0, :], normals[..., 1, :]
+    det = n1[..., 0] * n2[..., 1] - n1[..., 1] * n2[..., 0]
+    ok = np.abs(det) > math.sin(ANGLE_EPS)
+    safe = np.where(ok, det, 1.0)
+    cx = (offsets[..., 0] * n2[..., 1] - offsets[..., 1] * n1[..., 1]) / safe
+    cy = (n1[..., 0] * offsets[..., 1] - n2[..., 0] * offsets[..., 0]) / safe
+    return np.where(ok[..., None], np.stack([cx, cy], axis=-1), np.nan)
+
+
+def accumulator_bounds(*polygons: np.ndarray, margin: float = 0.5):
+    """A square box around the features, grown by ``margin`` x its size (PAPER_NOTES 5).
+
+    A dense accumulator over the whole frame is too large; the pivot of two features
+    that touch lies near them.  Returns ``(lo (2,), size)``.
+    """
+    pts = np.concatenate([np.asarray(p).reshape(-1, 2) for p in polygons])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    size = max(float((hi - lo).max()), 1.0) * (1 + 2 * margin)
+    centre = (lo + hi) / 2
+    return centre - size / 2, size
+
+
+def circle_hough_pivot(centres: np.ndarray, radii: np.ndarray, weights: np.ndarray,
+                       lo: np.ndarray, size: float, bins: int = 64,
+                       vote_sigma_bins: float = 1.0, bandwidth_bins: float = 2.0,
+                       iterations: int = 100):
+    """Algorithm 3's accumulator: weighted Gaussian votes in (x, y, r), peak, mean-shift.
+
+    ``centres`` ``(N, 2)``, ``radii`` ``(N,)``, ``weights`` ``(N,)`` (ω(θ) of each
+    vote).  The votes are binned (numpy histogramdd with weights) and smoothed by a
+    Gaussian filter, which is exactly "a Gaussian per vote" on the grid (PAPER_NOTES
+    item 5); the peak is then refined by weighted mean-shift with a Gaussian kernel
+    over the votes themselves (PAPER_NOTES item 7), so clean votes give the exact
+    centre.  Returns the ``(x, y)`` of the mode, or None if no vote lands in the box.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    bin_size = size / bins
+    r_bins = bins * 3 // 2                                    # r up to 1.5 x box size
+    votes = np.column_stack([centres, radii])
+    inside = (np.isfinite(votes).all(axis=1) & (weights > 0)
+              & (votes[:, 0] >= lo[0]) & (votes[:, 0] < lo[0] + size)
+              & (votes[:, 1] >= lo[1]) & (votes[:, 1] < lo[1] + size)
+              & (votes[:, 2] < r_bins * bin_size))
+    if not inside.any():
+        return None
+    votes, w = votes[inside], weights[inside]
+    hist, edges = np.histogramdd(
+        votes, bins=(bins, bins, r_bins), weights=w,
+        range=((lo[0], lo[0] + size), (lo[1], lo[1] + size), (0, r_bins * bin_size)))
+    hist = gaussian_filter(hist, vote_sigma_bins, mode="constant")
+    peak = np.unravel_index(np.argmax(hist), hist.shape)
+    mode = np.array([(edges[d][peak[d]] + edges[d][peak[d] + 1]) / 2 for d in range(3)])
+    h2 = (bandwidth_bins * bin_size) ** 2
+    for _ in range(iterations):
+        k = w * np.exp(-np.sum((votes - mode) ** 2, axis=1) / (2 * h2))
+        if not k.sum() > 0:
+            break
+        new = (k[:, None] * votes).sum(axis=0) / k.sum()
+        shift = np.linalg.norm(new - mode)
+        mode = new
+        if shift < 1e-12 * size:
+            break
+    return mode[:2]
+
+
+def _lines_intersection(normals, offsets, weights):
+    """Weighted least-squares point nearest to lines n . p = c; None if ill-posed."""
+    A = np.einsum("l,li,lj->ij", weights, normals, normals)
+    rhs = np.einsum("l,li,l->i", weights, normals, offsets)
+    ev = np.linalg.eigvalsh(A)
+    if not ev[0] > 1e-9 * max(ev[1], 1e-300):
+        return None
+    return np.linalg.solve(A, rhs)
+
+
+def bisector_hough_pivot(normals: np.ndarray, offsets: np.ndarray, weights: np.ndarray,
+                         lo: np.ndarray, size: float, bins: int = 128,
+                         sigma_bins: float = 1.0, bandwidth_bins: float = 2.0,
+                         iterations: int = 100):
+    """Algorithm 4's accumulator: rasterised bisectors in 2-D, smoothed peak, refined.
+
+    ``normals`` ``(L, 2)`` unit normals and ``offsets`` ``(L,)`` of the lines
+    n . p = c, ``weights`` ``(L,)``.  Each line is sampled densely (half a bin apart)
+    across the box and its samples binned with weight ω x step (weight per unit
+    length), then the grid is smoothed by a Gaussian and the peak taken (PAPER_NOTES
+    item 6).  The peak is refined by the least-squares intersection of the bisectors,
+    each weighted by ω x a Gaussian of its distance to the current estimate, iterated
+    (PAPER_NOTES item 7), so clean data gives the exact pivot.  Returns ``(2,)`` or
+    None if nothing reaches the box.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    ok = np.isfinite(normals).all(axis=1) & np.isfinite(offsets) & (weights > 0)
+    if ok.sum() < 2:
+        return None
+    normals, offsets, weights = normals[ok], offsets[ok], weights[ok]
+    bin_size = size / bins
+    centre = lo + size / 2
+    half = size / math.sqrt(2)
+    step = bin_size / 2
+    s = np.arange(-half, half + step, step)
+    foot = centre + normals * (offsets - normals @ centre)[:, None]   # nearest to centre
+    direction = np.column_stack([-normals[:, 1], normals[:, 0]])
+    pts = foot[:, None, :] + s[None, :, None] * direction[:, None, :]  # (L, S, 2)
+    w = np.broadcast_to((weights * step)[:, None], pts.shape[:2])
+    hist, ex, ey = np.histogram2d(pts[..., 0].ravel(), pts[..., 1].ravel(), bins=bins,
+                                  range=((lo[0], lo[0] + size), (lo[1], lo[1] + size)),
+                                  weights=w.ravel())
+    if not hist.any():
+        return None
+    hist = gaussian_filter(hist, sigma_bins, mode="constant")
+    i, j = np.unravel_index(np.argmax(hist), hist.shape)
+    p = np.array([(ex[i] + ex[i + 1]) / 2, (ey[j] + ey[j + 1]) / 2])
+    h2 = (bandwidth_bins * bin_size) ** 2
+    for _ in range(iterations):
+        dist = normals @ p - offsets
+        k = weights * np.exp(-dist ** 2 / (2 * h2))
+        new = _lines_intersection(normals, offsets, k)
+        if new is None:
+            break
+        shift = np.linalg.norm(new - p)
+        p = new
+        if shift < 1e-12 * size:
+            break
+    return p
+
+
+# ------------------------------------------------------------- joint least squares (ours)
+
+
+def fit_rotation_about_static_pivot(a_prime: np.ndarray, iterations: int = 500,
+                                    tol: float = 1e-10):
+    """Fit ``A'_t,i = p + R(θ_t) w_i`` to all frames at once: the rigid-rotation model.
+
+    ``a_prime`` is ``(V, n, 2)``, complete frames only.  Unknowns: the static pivot p,
+    A's shape w about it and one rotation per frame; the fit minimises the summed
+    squared vertex residuals (the maximum-likelihood fit under isotropic Gaussian
+    vertex noise) by alternating two exact steps, in complex arithmetic:
+
+    * given the rotations u_t = e^{iθ_t}, p and w are linear; eliminating w gives
+      ``p = (mean_t c_t - ū mean_t(conj(u_t) c_t)) / (1 - |ū|^2)``, c_t the centroid
+      of A'_t and ū the mean of u_t (the centroid's circle fit with known angles);
+    * given p and w, each u_t is the phase of Σ_i conj(w_i) (A'_t,i - p) (2-D
+      Procrustes about the fixed pivot).
+
+    The rotations start from a rigid Procrustes alignment of the frames.
+    Returns ``(pivot (2,), theta (V,), spread)``: θ_t unwrapped and relative to the
+    first frame, and spread = 1 - |ū|^2 (0 for no rotation: then p is undefined and
+    returned as None).
+    """
+    z = _as_complex(a_prime)                                 # (V, n)
+    n = z.shape[1]
+    cent = z.mean(axis=1)
+    zc = z - cent[:, None]
+    scale = np.sqrt(np.mean(np.abs(zc) ** 2)) + 1e-300
+    # initial rotations: rigid Procrustes (rotation only) onto an iterated mean shape
+    shape = zc[0]
+    for _ in range(5):
+        u = np.sum(np.conj(shape) * zc, axis=1)
+        u = u / np.maximum(np.abs(u), 1e-300)
+        shape = (np.conj(u)[:, None] * zc).mean(axis=0)
+    p = None
+    spread = 0.0
+    for _ in range(iterations):
+        ubar = u.mean()
+        spread = float(1 - abs(ubar) ** 2)
+        if spread < 1e-14:
+            return None, np.unwrap(np.angle(u / u[0])), spread
+        p_new = (cent.mean() - ubar * np.mean(np.conj(u) * cent)) / spread
+        w = (np.conj(u)[:, None] * (z - p_new)).mean(axis=0)  # A's shape about p
+        u = np.sum(np.conj(w) * (z - p_new), axis=1)
+        u = u / np.maximum(np.abs(u), 1e-300)
+        done = p is not None and abs(p_new - p) < tol * scale
+        p = p_new
+        if done:
+            break
+    ubar = u.mean()
+    spread = float(1 - abs(ubar) ** 2)
+    if spread < 1e-14:
+        return None, np.unwrap(np.angle(u / u[0])), spread
+    p = (cent.mean() - ubar * np.mean(np.conj(u) * cent)) / spread
+    return np.array([p.real, p.imag]), np.unwrap(np.angle(u / u[0])), spread
+
+
+def windowed_static_pivots(a_prime: np.ndarray, valid: np.ndarray, theta: np.ndarray,
+                           interval: int, stride: int = 1):
+    """Per-interval pivots of the joint model, for display (Figure 7-4's scatter).
+
+    Uses the joint fit's rotations θ_t (one per valid frame, ``theta``) and, for each
+    window [t, t+Δ], the closed-form pivot given the rotations (see
+    :func:`fit_rotation_about_static_pivot`), from running sums.  Returns
+    ``(starts, estimates (K, 2), weights (K,), spans (K,))``: the weight is the
+    window's circular spread 1 - |ū|^2 (the pivot's information is proportional to
+    it) and the span its rotation range max θ - min θ.
+    """
+    F = len(valid)
+    u = np.zeros(F, complex)
+    c = np.zeros(F, complex)
+    th = np.full(F, np.nan)
+    u[valid] = np.exp(1j * theta)
+    c[valid] = _as_complex(a_prime[valid]).mean(axis=1)
+    th[valid] = theta
+
+    def window_sum(x):
+        cs = np.concatenate([[0], np.cumsum(x)])
+        return cs[starts + interval + 1] - cs[starts]
+
+    starts = np.arange(0, F - interval, max(int(stride), 1))
+    if len(starts) == 0:
+        return starts, np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+    count = window_sum(valid.astype(float))
+    safe = np.maximum(count, 1)
+    ubar = window_sum(u) / safe
+    cbar = window_sum(c) / safe
+    abar = window_sum(np.conj(u) * c) / safe
+    spread = 1 - np.abs(ubar) ** 2
+    keep = (count >= 3) & (spread > 1e-12)
+    p = (cbar - ubar * abar) / np.where(keep, spread, 1.0)
+    windows = starts[:, None] + np.arange(interval + 1)[None, :]
+    spans = np.nanmax(th[windows], axis=1) - np.nanmin(th[windows], axis=1) if keep.any() \
+        else np.zeros(len(starts))
+    return (starts[keep], _as_real(p[keep]), spread[keep], np.asarray(spans)[keep])
+
+
+# ----------------------------------------------------------------------------- the API
+
+
+@dataclass(frozen=True, eq=False)
+class PivotEstimate:
+    """The result of :func:`estimate_pivot`.
+
+    ``pivot`` is A's static pivot about B in B's frame-1 coordinates; ``estimates``
+    ``(K, 2)``, ``weights`` and ``angles`` (radians; interval rotation, or for
+    ``joint_least_squares`` the window's rotation span) are the per-interval results
+    (finite ones only) and ``starts`` their first frames (indices into the Tracks).
+    ``reference_index`` is B's frame 1.  ``reliable`` is False, with ``note`` saying
+    why, when the pivot is not determined by the data (then ``pivot`` is only a
+    placeholder near the features).  ``a_prime``/``valid``: A in B's frame-1
+    coordinates and the frames used.
+    """
+
+    pivot: np.ndarray
+    method: str
+    estimates: np.ndarray
+    weights: np.ndarray
+    angles: np.ndarray
+    starts: np.ndarray
+    reliable: bool
+    note: str
+    reference_index: int
+    rotation_span: float
+    a_prime: np.ndarray = field(repr=False, default=None)
+    valid: np.ndarray = field(repr=False, default=None)
+    transforms: FrameTransforms | None = field(repr=False, default=None)
+
+
+def _placeholder_pivot(a_ref: np.ndarray | None, b_ref: np.ndarray) -> np.ndarray:
+    """A finite stand-in pivot for unreliable results: the centre of the overlap.
+
+    The centroid of A' ∩ B at frame 1 if they intersect, else the midpoint of their
+    vertex centroids (B's alone if A' is unknown).
+    """
+    import shapely
+
+    b_ok = np.isfinite(b_ref).all()
+    if a_ref is None or not np.isfinite(a_ref).all():
+        return np.nanmean(b_ref, axis=0) if b_ok else np.zeros(2)
+    if not b_ok:
+        return a_ref.mean(axis=0)
+    pa, pb = shapely.make_valid(shapely.Polygon(a_ref)), shapely.make_valid(shapely.Polygon(b_ref))
+    inter = pa.intersection(pb)
+    if not inter.is_empty and inter.area > 0:
+        c = inter.centroid
+        return np.array([c.x, c.y])
+    return (a_ref.mean(axis=0) + b_ref.mean(axis=0)) / 2
+
+
+def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
+                   interval: int = 25, stride: int = 1, weighting: str = "half_angle",
+                   min_rotation: float = 0.05, feature: str = "A", about: str = "B",
+                   b_transforms: FrameTransforms | None = None,
+                   usable_a: np.ndarray | None = None) -> PivotEstimate:
+    """The static pivot of feature A about feature B, in B's frame-1 coordinates (7.2).
+
+    ``a``, ``b``: ``(frames, vertices, 2)`` polygons of A and B on the same frames (NaN
+    where not visible).  ``method`` is one of :data:`METHODS` (module docstring);
+    ``interval`` Δ, ``stride`` the step between interval starts, ``weighting`` one of
+    :data:`WEIGHTINGS` (eq. 7.11, PAPER_NOTES item 1; ignored by
+    ``joint_least_squares``, which fits every frame and is unweighted).
+    ``b_transforms`` may pass B's precomputed :func:`feature_frame_transforms` (of the
+    method's mapping, :data:`METHOD_MAPPING`), ``usable_a`` A's :func:`check_feature`
+    mask; ``feature``/``about`` name A and B in messages.
+
+    Degenerate input:
+
+    * fewer than 3 vertices, or collinear in every visible frame (either feature):
+      :class:`InputDataError` naming the feature;
+    * frames where either feature is missing (a NaN vertex) or collinear: skipped;
+    * no usable interval (fewer co-visible frames than Δ + 1, a feature never seen):
+      ``reliable=False``, note says so (for ``joint_least_squares``: fewer than 3
+      co-visible frames);
+    * no rotation (pure translation or scale: every |θ| < ANGLE_EPS) or less than
+      ``min_rotation`` radians of it (largest interval |θ|, or for
+      ``joint_least_squares`` the range of θ_t): ``reliable=False``; the pivot is then
+      the frame-1 overlap's centre, a placeholder.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape[0] != b.shape[0]:
+        raise InputDataError(f"features {feature!r} and {about!r} have {a.shape[0]} and "
+                             f"{b.shape[0]} frames; they must share the Tracks' frames")
+    usable_a = check_feature(a, feature) if usable_a is None else usable_a
+    mapping = METHOD_MAPPING[method]
+    if b_transforms is None or b_transforms.mapping != mapping:
+        b_transforms = feature_frame_transforms(b, mapping, name=about)
+    a_prime, valid = relative_motion(a, b_transforms, usable_a)
+    ref = b_transforms.reference_index
+    b_ref = b_transforms.reference
+    a_ref = a_prime[ref] if valid[ref] else (a_prime[np.flatnonzero(valid)[0]]
+                                             if valid.any() else None)
+    empty = np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+
+    def result(pivot, estimates, weights, angles, starts, reliable, note, span):
+        if pivot is None:
+            pivot = _placeholder_pivot(a_ref, b_ref)
+            reliable = False
+        return PivotEstimate(np.asarray(pivot, float), method, estimates, weights,
+                             angles, starts, reliable, note, ref, float(span), a_prime,
+                             valid, b_transforms)
+
+    n_valid = int(valid.sum())
+    # Work in coordinates centred near the features: the SVD systems of algorithm 1
+    # mix unit columns with pixel coordinates, so a far origin costs accuracy.
+    origin = a_ref.mean(axis=0) if a_ref is not None else np.zeros(2)
+    ap = a_prime - origin
+
+    if method == "joint_least_squares":
+        if n_valid < 3:
+            return result(None, *empty, False,
+                          f"{feature!r} and {about!r} are both usable in only {n_valid} "
+                          "frames; at least 3 are needed", 0.0)
+        pivot, theta, spread = fit_rotation_about_static_pivot(ap[valid])
+        span = float(theta.max() - theta.min()) if len(theta) else 0.0
+        starts, est, w, spans = windowed_static_pivots(ap, valid, theta, interval, stride)
+        est = est + origin
+        if pivot is None:
+            return result(None, est, w, spans, starts, False,
+                          f"{feature!r} does not rotate relative to {about!r} (pure "
+                          "translation or scale): the pivot is undefined", span)
+        reliable = span >= min_rotation
+        note = "" if reliable else (
+            f"{feature!r} rotates only {math.degrees(span):.2f} degrees relative to "
+            f"{about!r} (below min_rotation): the pivot is poorly determined")
+        return result(pivot + origin, est, w, spans, starts, reliable, note, span)
+
+    samples = 2 if method in ("affine_svd", "motion_field") else 3
+    idx = interval_samples(valid, interval, stride, samples)
+    if len(idx) == 0:
+        return result(None, *empty, False,
+                      f"{feature!r} and {about!r} are both usable in {n_valid} frames: "
+                      f"no interval of {interval} frames fits (need interval + 1 "
+                      "co-visible frame pairs)", 0.0)
+    starts = idx[:, 0]
+    x, y = ap[idx[:, 0]], ap[idx[:, -1]]
+    pivots_alg1, theta = affine_svd_intervals(x, y)
+    span = float(np.nanmax(np.abs(theta))) if np.isfinite(theta).any() else 0.0
+    no_rotation_note = (f"{feature!r} does not rotate relative to {about!r} (pure "
+                        "translation or scale): the pivot is undefined")
+
+    if method in ("affine_svd", "motion_field"):
+        if method == "affine_svd":
+            est = pivots_alg1
+        else:
+            est = motion_field_intervals(x, y, valid=np.abs(np.nan_to_num(theta)) >= ANGLE_EPS)
+        w = rotation_weights(theta, weighting)
+        keep = np.isfinite(est).all(axis=1) & (w > 0)
+        pivot = weighted_mean_pivot(est[keep], w[keep])
+        est, w, ang, starts = est[keep] + origin, w[keep], theta[keep], starts[keep]
+        if pivot is None:
+            return result(None, est, w, ang, starts, False, no_rotation_note, span)
+        pivot = pivot + origin
+    else:
+        p0, p1, p2 = ap[idx[:, 0]], ap[idx[:, 1]], ap[idx[:, 2]]
+        normals, offsets, vtheta = chord_bisectors(p0, p1, p2)
+        vw = rotation_weights(vtheta, weighting)              # (K, n)
+        lo, size = accumulator_bounds(ap[valid][:1], b_ref - origin)
+        centres = circle_centres(normals, offsets)
+        ok = np.isfinite(centres).all(axis=-1) & (vw > 0)
+        if method == "circle_hough":
+            radii = np.linalg.norm(p1 - centres, axis=-1)     # the true radius
+            pivot = circle_hough_pivot(centres[ok], radii[ok], vw[ok], lo, size)
+            # per interval: the vote-weighted mean of the vertices' circle centres
+            wk = np.where(ok, vw, 0.0)
+            tot = wk.sum(axis=1)
+            est = np.einsum("kn,kni->ki", wk, np.nan_to_num(centres)) / np.where(
+                tot > 0, tot, 1.0)[:, None]
+        else:
+            lw = np.repeat(vw[..., None], 2, axis=-1)
+            pivot = bisector_hough_pivot(normals.reshape(-1, 2), offsets.reshape(-1),
+                                         lw.reshape(-1), lo, size)
+            est = np.full((len(idx), 2), np.nan)
+            for_solve = np.isfinite(normals).all(axis=-1) & (lw > 0)
+            for k in np.flatnonzero(for_solve.any(axis=(1, 2))):
+                m = for_solve[k]
+                q = _lines_intersection(normals[k][m], offsets[k][m], lw[k][m])
+                if q is not None:
+                    est[k] = q
+            tot = np.where(ok, vw, 0.0).sum(axis=1)
+        per_w = tot / np.maximum(ok.sum(axis=1), 1)
+        n_ok = ok.sum(axis=1)
+        per_theta = np.where(ok, np.nan_to_num(vtheta), 0.0).sum(axis=1) / np.maximum(n_ok, 1)
+        keep = np.isfinite(est).all(axis=1) & (per_w > 0)
+        est, w, ang, starts = est[keep] + origin, per_w[keep], per_theta[keep], starts[keep]
+        if pivot is None:
+            return result(None, est, w, ang, starts, False,
+                          no_rotation_note if not ok.any() else
+                          "no vote fell near the features", span)
+        pivot = pivot + origin
+    reliable = span >= min_rotation
+    note = "" if reliable else (
+        f"{feature!r} rotates at most {math.degrees(span):.2f} degrees per interval "
+        f"relative to {about!r} (below min_rotation): the pivot is poorly determined")
+    return result(pivot, est, w, ang, starts, reliable, note, span)
+
+
+# ----------------------------------------------------------------------------- quality
+
+
+@dataclass(frozen=True)
+class QualityTerms:
+    """The terms of eq. 7.22-7.24 (PAPER_NOTES item 9), all in pixels except Q."""
+
+    r1: float
+    r2: float
+    outside: float
+    quality: float
+    #: (frames, 2) the joint's world position per frame, ½(p_A(t) + p_B(t)); NaN unused
+    world_pivot: np.ndarray = field(repr=False, default=None)
+
+
+def polygon_geometries(polygons: np.ndarray, usable: np.ndarray | None = None):
+    """shapely polygons per frame (None where unusable), made valid if self-crossing."""
+    import shapely
+
+    polygons = np.asarray(polygons, dtype=np.float64)
+    usable = np.isfinite(polygons).all(axis=(1, 2)) if usable is None else usable
+    out = np.full(len(polygons), None, dtype=object)
+    if usable.any():
+        geoms = shapely.polygons(polygons[usable])
+        bad = ~shapely.is_valid(geoms)
+        if bad.any():
+            geoms[bad] = shapely.make_valid(geoms[bad])
+        out[usable] = geoms
+    return out
+
+
+def pair_intersections(geoms_a: np.ndarray, geoms_b: np.ndarray) -> np.ndarray:
+    """Per-frame intersection A_t ∩ B_t (None where either is missing)."""
+    import shapely
+
+    both = np.array([ga is not None and gb is not None for ga, gb in zip(geoms_a, geoms_b)],
+                    dtype=bool)
+    out = np.full(len(geoms_a), None, dtype=object)
+    if both.any():
+        out[both] = shapely.intersection(geoms_a[both], geoms_b[both])
+    return out
+
+
+def overlap_fraction(intersections: np.ndarray) -> tuple[float, int]:
+    """Fraction of co-visible frames in which two polygons intersect (PAPER_NOTES 8).
+
+    ``intersections`` from :func:`pair_intersections`.  Returns ``(fraction,
+    co-visible frames)``; the fraction is 0 when they are never seen together.
+    """
+    import shapely
+
+    both = np.array([g is not None for g in intersections], dtype=bool)
+    n = int(both.sum())
+    if n == 0:
+        return 0.0, 0
+    hit = ~shapely.is_empty(intersections[both].astype(object))
+    return float(hit.sum()) / n, n
+
+
+def rotation_residual(a_prime: np.ndarray, valid: np.ndarray, pivot: np.ndarray) -> float:
+    """r1 (eq. 7.22): mean residual of a best-fit rotation about the static pivot.
+
+    For each pair of consecutive usable frames, the rotation about ``pivot`` that best
+    takes A'_t onto A'_{t-1} is fitted (closed form), and the mean vertex distance left
+    over is taken; r1 is its mean over frame pairs (pixels).  NaN if no consecutive
+    pair is usable.
+    """
+    z = _as_complex(a_prime) - complex(pivot[0], pivot[1])
+    pairs = np.flatnonzero(valid[1:] & valid[:-1]) + 1
+    if len(pairs) == 0:
+        return float("nan")
+    cur, prev = z[pairs], z[pairs - 1]
+    u = np.sum(np.conj(cur) * prev, axis=1)
+    u = np.where(np.abs(u) > 0, u / np.maximum(np.abs(u), 1e-300), 1.0)
+    return float(np.mean(np.abs(prev - u[:, None] * cur)))
+
+
+def pivot_quality_terms(a: np.ndarray, b: np.ndarray, pivot_ab: np.ndarray,
+                        pivot_ba: np.ndarray | None, k: float = 0.1,
+                        mapping: str = "affine",
+                        a_transforms: FrameTransforms | None = None,
+                        b_transforms: FrameTransforms | None = None,
+                        intersections: np.ndarray | None = None,
+                        geoms_a: np.ndarray | None = None,
+                        geoms_b: np.ndarray | None = None,
+                        names: tuple[str, str] = ("A", "B")) -> QualityTerms:
+    """Quality of A's pivot about B: r1, r2, Φ and Q (eq. 7.22-7.24, PAPER_NOTES 9).
+
+    * r1: :func:`rotation_residual` of A' (A in B's frame by ``mapping``, eq. 7.1)
+      about ``pivot_ab`` between consecutive frames;
+    * r2: the mean distance between the world positions of "A about B",
+      p_A(t) = F_B(t) pivot_ab, and of "B about A", p_B(t) = F_A(t) pivot_ba (eq. 7.23);
+      with ``pivot_ba`` None, r2 is NaN, p_B = p_A and r2 is left out of Q;
+    * Φ (``outside``): the mean distance from the midpoint ½(p_A + p_B) to A_t ∩ B_t
+      (0 inside); in frames where they do not intersect, the distance to the nearer
+      polygon plus the gap between them;
+    * Q = exp(-k (r1 + r2 + Φ)) (eq. 7.24).  The terms are pixel distances, so k (0.1
+      per pixel in the thesis, at PAL resolution) depends on resolution: double the
+      resolution, halve k.
+
+    The terms average over the frames where both features are usable.  The optional
+    arguments pass precomputed per-feature transforms and shapely geometries (see
+    :func:`estimate_all_pivots`).
+    """
+    import shapely
+
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if b_transforms is None or b_transforms.mapping != mapping:
+        b_transforms = feature_frame_transforms(b, mapping, name=names[1])
+    if a_transforms is None or a_transforms.mapping != mapping:
+        a_transforms = feature_frame_transforms(a, mapping, name=names[0])
+    pivot_ab = np.asarray(pivot_ab, dtype=np.float64)
+    a_prime, valid = relative_motion(a, b_transforms, a_transforms.valid)
+    F = len(a)
+    world = np.full((F, 2), np.nan)
+    if not valid.any():
+        return QualityTerms(float("nan"), float("nan"), float("nan"), 0.0, world)
+    r1 = rotation_residual(a_prime, valid, pivot_ab)
+
+    inv_b = b_transforms.inverse()[valid]
+    p_a = np.einsum("fij,j->fi", inv_b[:, :, :2], pivot_ab) + inv_b[:, :, 2]
+    if pivot_ba is not None:
+        inv_a = a_transforms.inverse()[valid]
+        p_b = np.einsum("fij,j->fi", inv_a[:, :, :2], np.asarray(pivot_ba, float)) \
+            + inv_a[:, :, 2]
+        r2 = float(np.mean(np.linalg.norm(p_a - p_b, axis=1)))
+    else:
+        p_b, r2 = p_a, float("nan")
+    mid = (p_a + p_b) / 2
+    world[valid] = mid
+
+    if geoms_a is None:
+        geoms_a = polygon_geometries(a, a_transforms.valid)
+    if geoms_b is None:
+        geoms_b = polygon_geometries(b, b_transforms.valid)
+    if intersections is None:
+        intersections = pair_intersections(geoms_a, geoms_b)
+    inter = intersections[valid]
+    points = shapely.points(mid)
+    empty = shapely.is_empty(inter)
+    dist = np.zeros(len(mid))
+    if (~empty).any():
+        dist[~empty] = shapely.distance(points[~empty], inter[~empty])
+    if empty.any():
+        ga, gb = geoms_a[valid][empty], geoms_b[valid][empty]
+        dist[empty] = (np.minimum(shapely.distance(points[empty], ga),
+                                  shapely.distance(points[empty], gb))
+                       + shapely.distance(ga, gb))
+    outside = float(np.mean(dist))
+    total = r1 + (0.0 if math.isnan(r2) else r2) + outside
+    quality = float(math.exp(-k * total)) if math.isfinite(total) else 0.0
+    return QualityTerms(r1, r2, outside, quality, world)
+
+
+# ----------------------------------------------------------------------------- all pairs
+
+
+def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: int = 25,
+                        stride: int = 1, weighting: str = "half_angle",
+                        min_overlap: float = 0.5, k: float = 0.1,
+                        min_rotation: float = 0.05, features=None,
+                        warn=None) -> Pivots:
+    """Pivot and quality terms for every ordered pair that overlaps enough (7.2-7.3).
+
+    A pair is tested when its polygons intersect in at least ``min_overlap`` of the
+    frames where both are visible (PAPER_NOTES item 8; 0 tests every pair seen
+    together).  For each ordered pair (A about B) the pivot comes from
+    :func:`estimate_pivot` and r1, r2, Φ, Q from :func:`pivot_quality_terms` (using
+    the reverse pair's pivot for r2).  An unreliable pivot (no rotation, too few
+    frames) gets quality 0 and its note, whatever its terms: the thesis classifies
+    rigidly joined features as not articulated.  ``features`` optionally restricts the
+    features considered; ``warn(msg)`` receives a message per unreliable pair.
+    Raises :class:`InputDataError` naming the feature for a feature with fewer than 3
+    vertices or collinear in every frame.
+    """
+    names = list(tracks.features if features is None else features)
+    unknown = [n for n in names if n not in tracks.polygons]
+    if unknown:
+        raise InputDataError(f"unknown feature(s) {', '.join(map(repr, unknown))}")
+    mapping = METHOD_MAPPING[method]
+    polys = {n: tracks.polygons[n] for n in names}
+    usable = {n: check_feature(polys[n], n) for n in names}
+    transforms = {n: feature_frame_transforms(polys[n], mapping, n, usable[n]) for n in names}
+    geoms = {n: polygon_geometries(polys[n], usable[n]) for n in names}
+
+    tested = {}
+    for fa, fb in itertools.combinations(names, 2):
+        inter = pair_intersections(geoms[fa], geoms[fb])
+        frac, together = overlap_fraction(inter)
+        if together >= 2 and frac >= min_overlap:
+            tested[(fa, fb)] = tested[(fb, fa)] = inter
+
+    estimates = {}
+    for fa, fb in itertools.permutations(names, 2):
+        if (fa, fb) in tested:
+            estimates[(fa, fb)] = estimate_pivot(
+                polys[fa], polys[fb], method, interval, stride, weighting, min_rotation,
+                feature=fa, about=fb, b_transforms=transforms[fb], usable_a=usable[fa])
+
+    pairs = []
+    for (fa, fb), est in estimates.items():
+        rev = estimates.get((fb, fa))
+        terms = pivot_quality_terms(
+            polys[fa], polys[fb], est.pivot, None if rev is None else rev.pivot, k=k,
+            mapping=mapping, a_transforms=transforms[fa], b_transforms=transforms[fb],
+            intersections=tested[(fa, fb)], geoms_a=geoms[fa], geoms_b=geoms[fb])
+        quality = terms.quality if est.reliable else 0.0
+        if not est.reliable and warn is not None:
+            warn(f"pivot of {fa!r} about {fb!r}: {est.note}")
+        pairs.append(PivotPair(feature=fa, about=fb, pivot=est.pivot, r1=terms.r1,
+                               r2=terms.r2, outside=terms.outside, quality=quality,
+                               estimates=est.estimates, weights=est.weights,
+                               angles=est.angles, reliable=est.reliable, note=est.note))
+    return Pivots(pairs=tuple(pairs), method=method, frames=tracks.frames)
+
+
+# ----------------------------------------------------------------------------- nodes
+
+
+class EstimatePivots(Node):
+    """Estimate the static pivot of every overlapping ordered feature pair (7.2-7.3).
+
+    For each ordered pair (A about B) whose polygons intersect in at least
+    ``min_overlap`` of their co-visible frames, the pivot of A in B's frame-1
+    coordinates, its per-interval estimates, and the quality terms r1, r2, Φ
+    (``outside``) and Q = exp(-k (r1 + r2 + Φ)).  ``k`` is per pixel: it depends on the
+    plate's resolution (0.1 suits PAL-sized plates; halve it at double resolution).
+    Pairs without rotation are marked unreliable with quality 0.
+    """
+
+    version = 1
+    inputs = (Input("tracks", Tracks, "tracked polygons of the subject's parts"),)
+    outputs = (Output("pivots", Pivots, "pivot and quality terms per ordered pair"),)
+    params = (
+        Param("method", "str", DEFAULT_METHOD, "pivot algorithm (joint_least_squares is "
+              "ours; the others are the thesis's algorithms 1-4)", choices=METHODS),
+        Param("interval", "int", 25, "frames between the samples of an interval (Δ)",
+              min=1),
+        Param("stride", "int", 1, "frames between interval starts", min=1),
+        Param("weighting", "str", "half_angle", "interval confidence weight ω(θ), "
+              "eq. 7.11 (literal = |sin 2θ| as printed)", choices=WEIGHTINGS),
+        Param("min_overlap", "float", 0.5, "fraction of co-visible frames in which a "
+              "pair's polygons must intersect for it to be tested", min=0.0, max=1.0),
+        Param("k", "float", 0.1, "quality decay per pixel of r1 + r2 + Φ (eq. 7.24; "
+              "resolution dependent)", min=0.0),
+        Param("min_rotation", "float", 0.05, "radians of relative rotation below which "
+              "a pivot is flagged unreliable", min=0.0),
+    )
+
+    def compute(self, ctx, tracks):
+        try:
+            pivots = estimate_all_pivots(tracks, warn=ctx.warn, **ctx.params)
+        except InputDataError as e:
+            raise ctx.error(str(e)) from None
+        return {"pivots": pivots}
+
+
+def plot_pivot_pair(pair: PivotPair, tracks: Tracks, path: str) -> None:
+    """Figure 7-4: a pair's per-interval pivots, their weighted mean, the pivot, and
+    both polygons at frame 1 (A mapped into B's frame-1 coordinates by eq. 7.1)."""
+    from .plots import new_figure, save_figure
+
+    a = tracks.polygons[pair.feature]
+    b = tracks.polygons[pair.about]
+    tr = feature_frame_transforms(b, "affine", pair.about)
+    a_prime, valid = relative_motion(a, tr)
+    fig, ax = new_figure(figsize=(6, 6))
+    ref = tr.reference_index
+    if np.isfinite(tr.reference).all():
+        ax.fill(*tr.reference.T, alpha=0.25, color="tab:blue", label=f"{pair.about} (B)")
+    a_ref = a_prime[ref] if valid[ref] else (a_prime[np.flatnonzero(valid)[0]]
+                                             if valid.any() else None)
+    if a_ref is not None:
+        ax.fill(*a_ref.T, alpha=0.25, color="tab:orange", label=f"{pair.feature} (A)")
+    if len(pair.estimates):
+        w = pair.weights / max(pair.weights.max(), 1e-300)
+        ax.scatter(*pair.estimates.T, s=4 + 30 * w, c="k", alpha=0.5,
+                   label="per-interval estimates")
+        mean = weighted_mean_pivot(pair.estimates, pair.weights)
+        if mean is not None:
+            ax.plot(*mean, "s", ms=9, mfc="none", mec="tab:green", label="weighted mean")
+    ax.plot(*pair.pivot, "*", ms=14, color="tab:red", label="pivot")
+    ax.set_aspect("equal")
+    ax.invert_yaxis()                                        # image coordinates, y down
+    ax.set_title(f"pivot of {pair.feature} about {pair.about}: Q = {pair.quality:.3f}"
+                 + ("" if pair.reliable else " (unreliable)"))
+    ax.legend(loc="best", fontsize=8)
+    save_figure(fig, path)
+
+
+class PlotPivots(Node):
+    """Plot one pair's pivot estimates over its polygons at frame 1 (Figure 7-4)."""
+
+    version = 1
+    inputs = (Input("pivots", Pivots, "pivot estimates"),
+              Input("tracks", Tracks, "the tracks the pivots were estimated from"))
+    outputs = ()
+    params = (
+        Param("path", "path", None, "output image (.png or .svg)", required=True),
+        Param("feature", "str", None, "feature A of the pair (default: the best pair)",
+              nullable=True),
+        Param("about", "str", None, "feature B of the pair (default: the best pair)",
+              nullable=True),
+    )
+
+    def compute(self, ctx, pivots, tracks):
+        p = ctx.params
+        if p.get("feature") and p.get("about"):
+            pair = pivots.get(p["feature"], p["about"])
+            if pair is None:
+                raise ctx.error(f"no pivot estimated for {p['feature']!r} about "
+                                f"{p['about']!r}")
+        else:
+            if not pivots.pairs:
+                raise ctx.error("no pivot pairs to plot")
+            pair = max(pivots.pairs, key=lambda q: q.quality)
+        for name in (pair.feature, pair.about):
+            if name not in tracks.polygons:
+                raise ctx.error(f"feature {name!r} is not in the tracks")
+        plot_pivot_pair(pair, tracks, p["path"])
+        return {}
