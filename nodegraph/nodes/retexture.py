@@ -5,7 +5,14 @@ Plain functions first, then the nodes ``BackgroundPlate`` and ``Retexture``.
 
 from __future__ import annotations
 
+from threading import Lock
+
+import cv2
 import numpy as np
+
+from ..graph.node import Input, Node, Output, Param
+from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks
+from .raster import BBox, coverage_in_box, over, polygon_bbox
 
 TRANSFORM_KINDS = ("similarity", "affine")
 
@@ -74,3 +81,628 @@ def fit_reference_transforms(reference, polygons, kind: str = "similarity"):
 def apply_transform(A, b, points):
     """``points @ A.T + b`` for one transform (``A`` ``(2, 2)``, ``b`` ``(2,)``)."""
     return np.asarray(points, dtype=np.float64) @ np.asarray(A).T + np.asarray(b)
+
+
+def source_transforms(skeleton, tracks, kind: str = "similarity"):
+    """Every skeleton feature's original transform at every tracks row.
+
+    ``{feature: (A (T, 2, 2), b (T, 2), ok (T,))}``: the least-squares map of the
+    feature's reference polygon onto its tracked polygon (:func:`fit_reference_transforms`).
+    Features of the skeleton that the tracks lack get ``ok`` all False.
+    """
+    out = {}
+    T = tracks.n_frames
+    for name, ref in skeleton.features.items():
+        if name in tracks.polygons:
+            out[name] = fit_reference_transforms(ref.reference, tracks.polygons[name], kind)
+        else:
+            out[name] = (np.full((T, 2, 2), np.nan), np.full((T, 2), np.nan),
+                         np.zeros(T, bool))
+    return out
+
+
+def edited_transforms(poses) -> dict:
+    """Each feature's transform frame-1 -> edited pose, per pose row (forward kinematics,
+    PAPER_NOTES 12): ``{feature: (A (N, 2, 2), b (N, 2))}``."""
+    from .pose import tree_transforms
+    out = {}
+    for tree in poses.skeleton.trees:
+        out.update(tree_transforms(poses.skeleton, tree, poses.values, poses.labels))
+    return out
+
+
+# ----------------------------------------------------------------------------- eq. 7.32
+
+
+def pose_distances(reference, A_src, b_src, A_edit, b_edit) -> np.ndarray:
+    """d_t of eq. 7.32: mean vertex distance between the original feature at every
+    source row t (``reference`` through ``A_src[t], b_src[t]``) and the edited feature
+    (``reference`` through ``A_edit, b_edit``).  ``(T,)``; NaN where the source is unknown."""
+    ref = np.asarray(reference, dtype=np.float64)
+    orig = np.einsum("tij,vj->tvi", A_src, ref) + b_src[:, None]
+    edit = ref @ np.asarray(A_edit).T + np.asarray(b_edit)
+    return np.linalg.norm(orig - edit[None], axis=2).mean(axis=1)
+
+
+def choose_source_frame(distances, source_frames, time, alpha: float = 1.0,
+                        beta: float = 0.1) -> int:
+    """Eq. 7.32: the row t minimising ``alpha d_t + beta |t - i|`` (PAPER_NOTES 22).
+
+    ``distances`` ``(T,)`` (NaN rows, where the feature was not seen, are never chosen),
+    ``source_frames`` the rows' frame numbers, ``time`` the pose's source time i (a
+    float once re-timed).  Large ``beta`` keeps texture near in time (lighting changes
+    quickly); large ``alpha`` near in pose.  Ties go to the earlier row.  Returns -1 when
+    no row is usable.
+    """
+    d = np.asarray(distances, dtype=np.float64)
+    cost = alpha * d + beta * np.abs(np.asarray(source_frames, dtype=np.float64) - time)
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    k = int(np.argmin(cost))
+    return k if np.isfinite(cost[k]) else -1
+
+
+def search_order(start: int, n_rows: int, hole_search: int) -> list[int]:
+    """Rows to take texture from, in the thesis's order: t, t-1, t+1, t-2, t+2, ...
+    up to ``hole_search`` frames away (PAPER_NOTES 23), clipped to ``[0, n_rows)``."""
+    order = [start]
+    for k in range(1, int(hole_search) + 1):
+        order += [r for r in (start - k, start + k) if 0 <= r < n_rows]
+    return order
+
+
+# ----------------------------------------------------------------------------- masks
+
+
+def _disk(radius: int):
+    r = int(radius)
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def dilate_mask(mask: np.ndarray, radius: int) -> np.ndarray:
+    """A boolean mask grown by ``radius`` pixels (a disc), as uint8 0/1."""
+    m = np.asarray(mask, dtype=np.uint8)
+    return cv2.dilate(m, _disk(radius)) if radius > 0 else m
+
+
+def polygons_mask(polygons, box: BBox, dilate: int = 0) -> np.ndarray:
+    """Union of ``polygons`` (any pixel with coverage > 0) over ``box``, dilated: uint8."""
+    m = np.zeros(box.shape, np.uint8)
+    for p in polygons:
+        p = np.asarray(p, dtype=np.float64)
+        if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
+            continue
+        pb = polygon_bbox(p, (box.y1, box.x1), pad=0)
+        if pb is None:
+            continue
+        pb = BBox(max(pb.x0, box.x0), max(pb.y0, box.y0), pb.x1, pb.y1)
+        if pb.empty:
+            continue
+        cov = coverage_in_box(p, pb)
+        sub = m[pb.y0 - box.y0:pb.y1 - box.y0, pb.x0 - box.x0:pb.x1 - box.x0]
+        sub |= (cov > 1e-4).astype(np.uint8)
+    return dilate_mask(m, dilate)
+
+
+# ----------------------------------------------------------------------------- background
+
+
+def colour_channels(channel_names) -> list[str]:
+    """The colour channels of an image: R, G, B (those present), else Y."""
+    names = [c for c in ("R", "G", "B") if c in channel_names]
+    if not names and "Y" in channel_names:
+        names = ["Y"]
+    if not names:
+        raise ValueError(f"no colour channels (R, G, B or Y) among {list(channel_names)}")
+    return names
+
+
+def masked_temporal_median(stack: np.ndarray, clear: np.ndarray, rows: int = 64):
+    """Per-pixel median of ``stack`` ``(S, H, W, C)`` over the samples where ``clear``
+    ``(S, H, W)`` is True (PAPER_NOTES 24).
+
+    Returns ``(median (H, W, C) float32, seen (H, W) bool)``; pixels never clear are 0
+    and ``seen`` False.  Works in bands of ``rows`` rows so the float32 temporaries stay
+    small; unclear samples sort to the end (+inf), so the median of the ``n`` clear
+    ones is the mean of sorted entries ``(n-1)//2`` and ``n//2``.
+    """
+    S, H, W, C = stack.shape
+    med = np.zeros((H, W, C), np.float32)
+    count = clear.sum(axis=0)
+    for y0 in range(0, H, rows):
+        y1 = min(H, y0 + rows)
+        x = stack[:, y0:y1].astype(np.float32)
+        x[~clear[:, y0:y1]] = np.inf
+        x.sort(axis=0)
+        n = count[y0:y1][None, ..., None]
+        lo = np.take_along_axis(x, np.maximum((n - 1) // 2, 0).repeat(C, -1), 0)[0]
+        hi = np.take_along_axis(x, np.maximum(n // 2, 0).clip(max=S - 1).repeat(C, -1), 0)[0]
+        band = 0.5 * (lo + hi)
+        band[~np.isfinite(band)] = 0.0
+        med[y0:y1] = band
+    return med, count > 0
+
+
+def inpaint_holes(image: np.ndarray, holes: np.ndarray, radius: int = 5) -> np.ndarray:
+    """Fill ``holes`` (H, W) of ``image`` (H, W, C) float32 by cv2.inpaint.
+
+    Only the holes' bounding box (plus a margin) is processed, per channel (cv2 inpaints
+    float images one channel at a time).  Navier-Stokes, not Telea: in opencv 5.1 Telea
+    on a float32 image returns values far outside the input's range (measured -1.08 to
+    1.67 inside a hole in a 0.30-0.31 image), NS stays within it.  Returns a new array.
+    """
+    out = np.array(image, dtype=np.float32, copy=True)
+    if not holes.any():
+        return out
+    ys, xs = np.nonzero(holes)
+    m = 2 * int(radius) + 2
+    H, W = holes.shape
+    y0, y1 = max(0, ys.min() - m), min(H, ys.max() + 1 + m)
+    x0, x1 = max(0, xs.min() - m), min(W, xs.max() + 1 + m)
+    mask = holes[y0:y1, x0:x1].astype(np.uint8)
+    if mask.all():
+        # nothing to inpaint from: a plate that is all subject; grey keeps it visible
+        out[y0:y1, x0:x1] = 0.18
+        return out
+    for c in range(out.shape[2]):
+        band = np.ascontiguousarray(out[y0:y1, x0:x1, c])
+        out[y0:y1, x0:x1, c] = cv2.inpaint(band, mask, float(radius), cv2.INPAINT_NS)
+    return out
+
+
+def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
+                     inpaint_radius: int = 5):
+    """A clean plate: the per-pixel temporal median over frames where no feature covers
+    the pixel, inpainted where no frame is clear (PAPER_NOTES 24).
+
+    ``plate`` is a :class:`Frames`, ``tracks`` its :class:`Tracks`; ``samples`` frames
+    evenly spaced over the frames both share are used (for speed), each feature's
+    polygon dilated by ``dilate`` pixels (tracks are a little off, and edges are
+    anti-aliased blends).  Returns ``(rgb (H, W, C) float32, channel names,
+    never_clear (H, W) bool)``.
+    """
+    names = colour_channels(plate.channel_names)
+    shared = [f for f in plate.frame_numbers if f in set(int(v) for v in tracks.frames)]
+    if not shared:
+        raise ValueError("the plate and the tracks share no frame")
+    pick = np.unique(np.round(np.linspace(0, len(shared) - 1,
+                                          min(int(samples), len(shared)))).astype(int))
+    W, H = plate.width, plate.height
+    full = BBox(0, 0, W, H)
+    stack = np.empty((len(pick), H, W, len(names)), np.float16)
+    clear = np.empty((len(pick), H, W), bool)
+    for s, k in enumerate(pick):
+        n = shared[k]
+        img = plate.frame(n)
+        for c, name in enumerate(names):
+            stack[s, ..., c] = img.pixels[name]
+        row = tracks.index_of(n)
+        clear[s] = polygons_mask([p[row] for p in tracks.polygons.values()], full,
+                                 dilate) == 0
+    med, seen = masked_temporal_median(stack, clear)
+    return inpaint_holes(med, ~seen, inpaint_radius), names, ~seen
+
+
+# ----------------------------------------------------------------------------- texture
+
+
+def texel_map(A_edit, b_edit, A_src, b_src):
+    """The map from edited (output) coordinates to source coordinates, ``x_s = M x + m``.
+
+    A feature carries its own texture: a point of the edited feature came from frame-1
+    point ``A_edit^-1 (x - b_edit)``, which the source frame shows at ``A_src`` of it
+    (edited transform composed with the inverse of the source transform, issue 7).
+    """
+    M = np.asarray(A_src) @ np.linalg.inv(np.asarray(A_edit))
+    return M, np.asarray(b_src) - M @ np.asarray(b_edit)
+
+
+def cv2_inverse_map(M, m, out_origin, src_origin) -> np.ndarray:
+    """The 2x3 matrix for ``cv2.warpAffine(..., WARP_INVERSE_MAP)`` between two crops.
+
+    ``out_origin``/``src_origin`` are the crops' top-left pixel ``(x0, y0)``.  cv2
+    puts pixel centres at integers, nodegraph at +0.5 (types.py), hence the offsets.
+    """
+    o = np.asarray(out_origin, dtype=np.float64) + 0.5
+    s = np.asarray(src_origin, dtype=np.float64) + 0.5
+    return np.hstack([M, (M @ o + m - s)[:, None]])
+
+
+def extend_texture(colour: np.ndarray, have: np.ndarray, iterations: int = 4):
+    """Grow ``colour`` (h, w, C) from the texels in ``have`` into their neighbours.
+
+    Normalised convolution with a 3x3 box, one ring per iteration: it gives the
+    anti-aliased edge texels, which no source frame shows unmixed with what lay behind,
+    the colour of the feature just inside them, so an edge composited with its coverage
+    blends feature and background as the plate did.  Returns ``(colour, have)``.
+    """
+    h, w, C = colour.shape
+    c = np.where(have[..., None], colour, 0.0).astype(np.float32)
+    wgt = have.astype(np.float32)
+    for _ in range(int(iterations)):
+        if wgt.all():
+            break
+        cb = cv2.boxFilter(c, -1, (3, 3), normalize=False,
+                           borderType=cv2.BORDER_CONSTANT).reshape(h, w, C)
+        wb = cv2.boxFilter(wgt, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        grow = (wb > 0) & (wgt == 0)
+        if not grow.any():
+            break
+        c[grow] = cb[grow] / wb[grow][:, None]
+        wgt[grow] = 1.0
+    return c, wgt > 0
+
+
+def feather_weight(region: np.ndarray, feather: float) -> np.ndarray:
+    """Blend weight of a rebuilt region: 1 on ``region`` (uint8), easing to 0 over
+    ``feather`` pixels outside it (smoothstep of the distance), float32."""
+    if feather <= 0:
+        return region.astype(np.float32)
+    dist = cv2.distanceTransform((region == 0).astype(np.uint8), cv2.DIST_L2, 3)
+    x = np.clip(1.0 - dist / float(feather), 0.0, 1.0)
+    return (x * x * (3.0 - 2.0 * x)).astype(np.float32)
+
+
+def _intersect(a: BBox, b: BBox) -> BBox:
+    return BBox(max(a.x0, b.x0), max(a.y0, b.y0), min(a.x1, b.x1), min(a.y1, b.y1))
+
+
+def _sub(box: BBox, inner: BBox):
+    """Slices of ``inner`` within an array covering ``box``."""
+    return (slice(inner.y0 - box.y0, inner.y1 - box.y0),
+            slice(inner.x0 - box.x0, inner.x1 - box.x0))
+
+
+def _union_box(boxes) -> BBox | None:
+    boxes = [b for b in boxes if b is not None]
+    if not boxes:
+        return None
+    return BBox(min(b.x0 for b in boxes), min(b.y0 for b in boxes),
+                max(b.x1 for b in boxes), max(b.y1 for b in boxes))
+
+
+REBUILD_MODES = ("changed", "subject")
+
+
+class Retexturer:
+    """Re-synthesis of a plate with edited poses (thesis 7.5; PAPER_NOTES 22-23).
+
+    Holds the sequence-level analysis (every feature's source transform at every tracks
+    row, its edited transform at every pose row, the layers), computed once; then
+    :meth:`render` builds one output frame, reading only the source frames it needs.
+
+    Per output frame and feature: the edited polygon by forward kinematics; the source
+    row t by eq. 7.32 (:func:`choose_source_frame`, ``i`` the pose's source time); its
+    texture warped from t through :func:`texel_map` on the feature's bounding box only
+    (cv2.warpAffine); texels occluded there by a nearer feature (or outside the image)
+    taken from t-1, t+1, t-2, ... up to ``hole_search`` rows, then the mean colour;
+    edge texels grown from inside (:func:`extend_texture`).  Features are composited
+    back to front by layer with their exact anti-aliased coverage over the background,
+    inside the region covered by the subject before or after the edit (dilated, then
+    feathered); elsewhere the plate is kept as it is, grain and all.
+    """
+
+    def __init__(self, plate, tracks, poses, background=None, alpha: float = 1.0,
+                 beta: float = 0.1, hole_search: int = 8, dilate: int = 2,
+                 feather: float = 2.0, occlusion_dilate: int = 1,
+                 rebuild: str = "changed", change_tolerance: float = 0.25,
+                 transform: str = "similarity", background_samples: int = 15):
+        if rebuild not in REBUILD_MODES:
+            raise ValueError(f"unknown rebuild mode {rebuild!r}")
+        self.plate, self.tracks, self.poses = plate, tracks, poses
+        self.alpha, self.beta = float(alpha), float(beta)
+        self.hole_search, self.dilate, self.feather = int(hole_search), int(dilate), float(feather)
+        self.occlusion_dilate = int(occlusion_dilate)
+        self.rebuild, self.change_tolerance = rebuild, float(change_tolerance)
+        self.background_samples = int(background_samples)
+        self.names = colour_channels(plate.channel_names)
+        self.shape = (plate.height, plate.width)
+        sk = poses.skeleton
+        self.features = [f for f in sk.features]
+        self.refs = {f: np.asarray(sk.features[f].reference, np.float64) for f in self.features}
+        self.src = source_transforms(sk, tracks, transform)
+        self.src_polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
+                          for f, (A, b, _) in self.src.items()}
+        self.edit = edited_transforms(poses)
+        self.source_frames = np.asarray(tracks.frames, np.int64)
+        self.plate_frames = np.asarray(sorted(plate.frame_numbers), np.int64)
+        self._track_rows = {int(n): r for r, n in enumerate(self.source_frames)}
+        # rows whose frame the plate holds: texture can only come from those
+        in_plate = np.isin(self.source_frames, self.plate_frames)
+        self.usable = {f: ok & in_plate for f, (_, _, ok) in self.src.items()}
+        self._background = None
+        if background is not None:
+            missing = [c for c in self.names if c not in background.pixels]
+            if missing:
+                raise ValueError(f"background lacks colour channels {missing}")
+            if background.shape != self.shape:
+                raise ValueError(f"background is {background.shape[::-1]}, the plate "
+                                 f"{self.shape[::-1]} (w x h)")
+            self._background = background.stack(self.names)
+        self._lock = Lock()
+
+    # -- sequence-level pieces ----------------------------------------------------
+    @property
+    def background(self) -> np.ndarray:
+        """The clean plate (H, W, C) float32: given, or built once from the plate."""
+        with self._lock:
+            if self._background is None:
+                self._background = background_plate(self.plate, self.tracks,
+                                                    self.background_samples,
+                                                    self.dilate)[0]
+        return self._background
+
+    def edited_polygon(self, f: str, k: int) -> np.ndarray:
+        A, b = self.edit[f]
+        return self.refs[f] @ A[k].T + b[k]
+
+    def edited_layer(self, f: str, k: int) -> float:
+        lay = self.poses.layers
+        if lay is not None and f in lay:
+            return float(lay[f][k])
+        return float(self.poses.skeleton.features[f].layer)
+
+    def source_row(self, f: str, k: int) -> int:
+        """Eq. 7.32 for feature ``f`` at pose row ``k``: the tracks row to start from."""
+        A_s, b_s, _ = self.src[f]
+        A_e, b_e = self.edit[f]
+        d = pose_distances(self.refs[f], A_s, b_s, A_e[k], b_e[k])
+        d = np.where(self.usable[f], d, np.nan)
+        return choose_source_frame(d, self.source_frames, float(self.poses.times[k]),
+                                   self.alpha, self.beta)
+
+    def base_frame(self, k: int) -> int:
+        """The plate frame an output frame is built on: its own number if the plate has
+        it, else the plate frame nearest the pose's source time."""
+        n = int(self.poses.frames[k])
+        if n in self.plate:
+            return n
+        i = float(self.poses.times[k])
+        return int(self.plate_frames[np.argmin(np.abs(self.plate_frames - i))])
+
+    # -- one feature's texture ----------------------------------------------------
+    def _source_crop(self, f: str, row: int, sbox: BBox, image) -> np.ndarray:
+        """Colour and "good texel" mask of feature ``f`` at tracks row ``row`` over
+        ``sbox``: (h, w, C + 1) float32.  Good = well inside the feature's own polygon
+        and not covered by a nearer feature in that frame (PAPER_NOTES 23)."""
+        crop = np.empty((*sbox.shape, len(self.names) + 1), np.float32)
+        ys, xs = sbox.slices
+        for c, name in enumerate(self.names):
+            crop[..., c] = image.pixels[name][ys, xs]
+        own = coverage_in_box(self.src_polys[f][row], sbox) >= 0.999
+        my_layer = self.tracks.layers[f][row] if f in self.tracks.layers else 0.0
+        nearer = [p[row] for g, p in self.tracks.polygons.items()
+                  if g != f and self.tracks.layers[g][row] > my_layer]
+        if nearer:
+            occluded = polygons_mask(nearer, sbox, self.occlusion_dilate) > 0
+            own &= ~occluded
+        crop[..., -1] = own
+        return crop
+
+    def feature_texture(self, f: str, k: int, box: BBox, cov: np.ndarray, read):
+        """Texture (h, w, C) float32 of feature ``f`` at pose row ``k`` over ``box``.
+
+        ``cov`` is the edited polygon's coverage there; ``read(frame)`` returns a
+        source :class:`Image` (cached per output frame).  Returns ``(texture,
+        info)`` with the rows used and the fraction of interior texels left to the
+        mean colour.
+        """
+        C = len(self.names)
+        need = cov > 0
+        interior = cv2.erode((cov >= 0.999).astype(np.uint8), _disk(1)) > 0
+        colour = np.zeros((*box.shape, C), np.float32)
+        have = np.zeros(box.shape, bool)
+        start = self.source_row(f, k)
+        info = {"start": None if start < 0 else int(self.source_frames[start]), "rows": [],
+                "mean_filled": 0.0}
+        if start < 0:
+            return None, info
+        A_e, b_e = self.edit[f][0][k], self.edit[f][1][k]
+        A_s, b_s, _ = self.src[f]
+        H, W = self.shape
+        corners = np.array([[box.x0, box.y0], [box.x1, box.y0], [box.x1, box.y1],
+                            [box.x0, box.y1]], np.float64)
+        for row in search_order(start, len(self.source_frames), self.hole_search):
+            if not self.usable[f][row]:
+                continue
+            M, m = texel_map(A_e, b_e, A_s[row], b_s[row])
+            sc = corners @ M.T + m
+            lo = np.floor(sc.min(axis=0)).astype(int) - 2
+            hi = np.ceil(sc.max(axis=0)).astype(int) + 2
+            sbox = BBox(max(lo[0], 0), max(lo[1], 0), min(hi[0], W), min(hi[1], H))
+            if sbox.empty:
+                continue                      # the feature mapped wholly off the image
+            image = read(int(self.source_frames[row]))
+            crop = self._source_crop(f, row, sbox, image)
+            warped = cv2.warpAffine(crop, cv2_inverse_map(M, m, box[:2], sbox[:2]),
+                                    (box.shape[1], box.shape[0]),
+                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            warped = warped.reshape(*box.shape, C + 1)
+            new = (warped[..., -1] >= 0.999) & need & ~have
+            if new.any():
+                colour[new] = warped[..., :C][new]
+                have |= new
+                info["rows"].append(int(self.source_frames[row]))
+            if not (interior & ~have).any():
+                break
+        left = interior & ~have
+        if left.any():
+            # holes no nearby frame shows: the mean colour of the recovered texture
+            mean = colour[have].mean(axis=0) if have.any() else \
+                self.background[box.slices][need].mean(axis=0)
+            colour[left] = mean
+            have |= left
+            info["mean_filled"] = float(left.sum()) / max(1, int(interior.sum()))
+        colour, have = extend_texture(colour, have)
+        rest = need & ~have
+        if rest.any():
+            colour[rest] = colour[have].mean(axis=0) if have.any() else 0.0
+        return colour, info
+
+    # -- one output frame ---------------------------------------------------------
+    def render(self, k: int, return_info: bool = False):
+        """Output frame for pose row ``k``: an :class:`Image` with the plate's colour
+        channels, ``A`` (1) and ``subject.matte`` (the edited subject's coverage)."""
+        H, W = self.shape
+        full = BBox(0, 0, W, H)
+        base_n = self.base_frame(k)
+        base = self.plate.frame(base_n)
+        cache: dict[int, object] = {base_n: base}
+
+        def read(n):
+            if n not in cache:
+                cache[n] = self.plate.frame(n)
+            return cache[n]
+
+        base_row = self._track_rows.get(base_n)
+        after, before, cover = {}, {}, {}
+        for f in self.features:
+            p = self.edited_polygon(f, k)
+            box = polygon_bbox(p, self.shape, pad=1)
+            if box is not None:
+                after[f] = p
+                cover[f] = (box, coverage_in_box(p, box))
+            if base_row is not None and f in self.tracks.polygons:
+                q = self.tracks.polygons[f][base_row]
+                if np.isfinite(q).all():
+                    before[f] = q
+        changed = []
+        for f in self.features:
+            if self.rebuild == "subject" or (f in after) != (f in before):
+                changed.append(f)
+            elif f in after and np.linalg.norm(after[f] - before[f], axis=1).mean() \
+                    > self.change_tolerance:
+                changed.append(f)
+        matte = np.zeros((H, W), np.float32)
+        for f, (box, cov) in cover.items():
+            sub = matte[box.slices]
+            sub += cov * (1.0 - sub)
+        pixels = {name: np.array(base.pixels[name], copy=True) for name in self.names}
+        info = {"base": base_n, "changed": changed, "features": {}}
+        polys = [after[f] for f in changed if f in after] + \
+                [before[f] for f in changed if f in before]
+        margin = self.dilate + int(np.ceil(self.feather)) + 2
+        region_box = _union_box([polygon_bbox(p, self.shape, pad=margin) for p in polys])
+        if region_box is not None:
+            region = polygons_mask(polys, region_box, self.dilate)
+            weight = feather_weight(region, self.feather)
+            canvas = np.array(self.background[region_box.slices], dtype=np.float32)
+            order = sorted((f for f in cover if not _intersect(cover[f][0], region_box).empty),
+                           key=lambda f: (self.edited_layer(f, k), self.features.index(f)))
+            for f in order:
+                box, cov = cover[f]
+                tex, finfo = self.feature_texture(f, k, box, cov, read)
+                info["features"][f] = finfo
+                if tex is None:
+                    continue
+                inter = _intersect(box, region_box)
+                dst = canvas[_sub(region_box, inter)]
+                over(dst, tex[_sub(box, inter)], cov[_sub(box, inter)], out=dst)
+            for c, name in enumerate(self.names):
+                plate_px = pixels[name][region_box.slices]
+                blend = plate_px.astype(np.float32)
+                blend += weight * (canvas[..., c] - blend)
+                plate_px[...] = blend.astype(plate_px.dtype)
+        dtype = pixels[self.names[0]].dtype
+        pixels["A"] = np.ones((H, W), dtype)
+        pixels["subject.matte"] = matte.astype(dtype)
+        img = Image(pixels, base.metadata)
+        return (img, info) if return_info else img
+
+    def channels(self):
+        """Output channel declarations: the plate's colour channels' types, A, matte."""
+        types = dict(self.plate.channels)
+        t = types[self.names[0]]
+        return [(n, types[n]) for n in self.names] + [("A", t), ("subject.matte", t)]
+
+
+# ----------------------------------------------------------------------------- nodes
+
+class BackgroundPlate(Node):
+    """A clean plate: the plate with the subject removed (PAPER_NOTES 24).
+
+    The per-pixel temporal median over frames where no (dilated) feature polygon covers
+    the pixel, over ``samples`` evenly spaced frames; cv2.inpaint fills pixels no frame
+    shows clear.  A ``clean_plate`` given as input is passed through instead.
+    """
+
+    version = 1
+    inputs = (Input("plate", Frames, "the source plate"),
+              Input("tracks", Tracks, "the subject's tracked polygons (masked out)"),
+              Input("clean_plate", Image, "a clean plate to use instead", optional=True))
+    outputs = (Output("image", Image, "the background, the plate's colour channels"),)
+    params = (Param("samples", "int", 15, "frames sampled, evenly spaced", min=1),
+              Param("dilate", "int", 3, "pixels the polygons are grown by before masking",
+                    min=0, max=64),
+              Param("inpaint_radius", "int", 5, "cv2.inpaint radius for never-clear pixels",
+                    min=1, max=64))
+
+    def compute(self, ctx, plate, tracks, clean_plate=None):
+        if clean_plate is not None:
+            return {"image": clean_plate}
+        p = ctx.params
+        try:
+            rgb, names, holes = background_plate(plate, tracks, p["samples"], p["dilate"],
+                                                 p["inpaint_radius"])
+        except ValueError as e:
+            raise ctx.error(str(e)) from None
+        if holes.any():
+            ctx.warn(f"{int(holes.sum())} pixels are covered in every sampled frame; "
+                     "they are inpainted")
+        types = dict(plate.channels)
+        pixels = {n: rgb[..., c].astype(PIXEL_TYPES[types[n]]) for c, n in enumerate(names)}
+        return {"image": Image(pixels, plate.metadata)}
+
+
+class Retexture(Node):
+    """Re-render the plate with edited poses (thesis 7.5, eq. 7.32; PAPER_NOTES 22-23).
+
+    Each feature is re-textured from the source frame nearest in pose and time (eq.
+    7.32: argmin alpha d_t + beta |t - i|, i the pose's source time, so re-timed poses
+    need no timemap), warped through its own transform; texels hidden by a nearer
+    feature come from the neighbouring frames (t-1, t+1, ...), then the mean colour.
+    Features are composited back to front by layer, anti-aliased.  Only the region the
+    subject covers before or after the edit is rebuilt (over the background); the rest
+    of the plate, grain included, is kept.  Output: the plate's colour channels, A = 1
+    and ``subject.matte`` (the edited subject's coverage).
+    """
+
+    version = 1
+    inputs = (Input("plate", Frames, "the source plate"),
+              Input("tracks", Tracks, "the tracked polygons the poses came from"),
+              Input("poses", Poses, "edited poses (their times are the source times)"),
+              Input("background", Image, "clean plate (default: BackgroundPlate of the "
+                    "plate)", optional=True))
+    outputs = (Output("frames", Frames, "the re-synthesised frames, one per pose row"),)
+    params = (
+        Param("alpha", "float", 1.0, "eq. 7.32 weight of pose distance (per pixel)", min=0.0),
+        Param("beta", "float", 0.1, "eq. 7.32 weight of time distance (per frame)", min=0.0),
+        Param("hole_search", "int", 8, "frames searched either side for occluded texels",
+              min=0, max=1000),
+        Param("dilate", "int", 2, "pixels the rebuilt region grows beyond the subject",
+              min=0, max=64),
+        Param("feather", "float", 2.0, "pixels over which the rebuilt region blends "
+              "into the plate", min=0.0, max=64.0),
+        Param("occlusion_dilate", "int", 1, "pixels a nearer feature's mask grows by "
+              "(its anti-aliased edge is not clean texture)", min=0, max=16),
+        Param("rebuild", "str", "changed", "rebuild only features whose polygon changed "
+              "(and what they overlap), or the whole subject", choices=REBUILD_MODES),
+        Param("change_tolerance", "float", 0.25, "mean vertex shift (pixels) under which "
+              "a feature counts as unchanged", min=0.0),
+        Param("transform", "str", "similarity", "fit of each feature's source transform "
+              "(reference -> tracked polygon)", choices=TRANSFORM_KINDS),
+        Param("background_samples", "int", 15, "frames sampled for the background when "
+              "none is connected", min=1),
+    )
+
+    def compute(self, ctx, plate, tracks, poses, background=None):
+        if plate.pixel_aspect != 1.0:
+            raise ctx.error(f"pixel aspect {plate.pixel_aspect} is not supported "
+                            "(square pixels only)")
+        try:
+            r = Retexturer(plate, tracks, poses, background, **ctx.params)
+        except ValueError as e:
+            raise ctx.error(str(e)) from None
+        rows = {int(n): k for k, n in enumerate(poses.frames)}
+        return {"frames": plate.derive(lambda n: r.render(rows[int(n)]),
+                                       frame_numbers=poses.frames, channels=r.channels())}

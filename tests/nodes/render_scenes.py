@@ -1,0 +1,104 @@
+"""A constructed scene for the render-path tests: textured rigid features over a
+textured background, rendered exactly (the same anti-aliased coverage the renderer
+uses), so any pose has an analytic ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nodegraph.graph.types import FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks, Tree
+from nodegraph.nodes.pose import tree_transforms
+from nodegraph.nodes.raster import coverage_in_box, polygon_bbox
+
+
+def background(h, w):
+    y, x = np.mgrid[0:h, 0:w] + 0.5
+    return np.stack([0.2 + 0.1 * np.sin(x / 7.0), 0.25 + 0.1 * np.cos(y / 5.0),
+                     0.3 + 0.05 * np.sin((x + y) / 9.0)], -1).astype(np.float32)
+
+
+def texture(points, seed):
+    """Colour of a feature at frame-1 points (..., 2): a smooth pattern per feature."""
+    x, y = points[..., 0], points[..., 1]
+    a = 0.5 + 0.1 * seed
+    return np.stack([a + 0.25 * np.sin(x / 3.0 + seed), 0.6 + 0.2 * np.cos(y / 4.0 - seed),
+                     0.4 + 0.2 * np.sin((x - y) / 5.0)], -1).astype(np.float32)
+
+
+def render(h, w, transforms, refs, layers, seeds, bg=None):
+    """One frame: ``transforms`` {f: (A, b)}, features painted in ``layers`` order."""
+    img = background(h, w) if bg is None else bg.copy()
+    for f in sorted(transforms, key=lambda f: layers[f]):
+        A, b = transforms[f]
+        poly = refs[f] @ A.T + b
+        box = polygon_bbox(poly, (h, w), pad=1)
+        if box is None:
+            continue
+        cov = coverage_in_box(poly, box)[..., None]
+        ys, xs = np.mgrid[box.y0:box.y1, box.x0:box.x1] + 0.5
+        pts = np.stack([xs, ys], -1)
+        ref_pts = (pts - b) @ np.linalg.inv(A).T
+        sub = img[box.slices]
+        sub += cov * (texture(ref_pts, seeds[f]) - sub)
+    return img
+
+
+class Scene:
+    """Features on a tree, poses per frame, the plate, tracks and skeleton."""
+
+    def __init__(self, h, w, skeleton, labels, values, first=1001, seeds=None):
+        self.h, self.w = h, w
+        self.skeleton, self.labels = skeleton, tuple(labels)
+        self.values = np.asarray(values, float)
+        self.frames = first + np.arange(len(self.values))
+        self.refs = {f: np.asarray(r.reference) for f, r in skeleton.features.items()}
+        self.layers = {f: r.layer for f, r in skeleton.features.items()}
+        self.seeds = seeds or {f: i for i, f in enumerate(self.refs)}
+        self.poses = Poses(self.values, self.labels, skeleton, self.frames)
+        tf = self.transforms(self.values)
+        polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
+                 for f, (A, b) in tf.items()}
+        self.tracks = Tracks(self.frames, (w, h), polys, self.layers)
+        self._images = {int(n): self.render_row(tf, k) for k, n in enumerate(self.frames)}
+        self.plate = Frames(self.frames, [(c, "float") for c in "RGBA"], (0, 0, w, h),
+                            self._frame)
+
+    def transforms(self, values):
+        out = {}
+        for tree in self.skeleton.trees:
+            out.update(tree_transforms(self.skeleton, tree, np.atleast_2d(values), self.labels))
+        return out
+
+    def render_row(self, tf, k, bg=None):
+        return render(self.h, self.w, {f: (A[k], b[k]) for f, (A, b) in tf.items()},
+                      self.refs, self.layers, self.seeds, bg)
+
+    def truth(self, values):
+        """RGB (N, h, w, 3) of the scene at ``values`` (N, dims)."""
+        tf = self.transforms(values)
+        return np.stack([self.render_row(tf, k) for k in range(len(np.atleast_2d(values)))])
+
+    def _frame(self, n):
+        rgb = self._images[int(n)]
+        return Image({"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2],
+                      "A": np.ones(rgb.shape[:2], np.float32)})
+
+
+def rect(x, y, w, h):
+    return np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]], float)
+
+
+def one_box_scene(n=12, h=64, w=96):
+    """One rigid box sliding right 3 px a frame."""
+    sk = Skeleton([Tree("box")], {"box": FeatureRef(rect(10, 20, 16, 14), 1.0)}, 1001, (w, h))
+    vals = np.stack([np.zeros(n), 3.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
+    return Scene(h, w, sk, ("box.phi", "box.r", "box.theta", "box.s"), vals)
+
+
+def psnr(a, b, mask=None):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    d = (a - b) ** 2
+    if mask is not None:
+        d = d[np.broadcast_to(mask[..., None] if d.ndim == mask.ndim + 1 else mask, d.shape)]
+    mse = d.mean()
+    return float("inf") if mse == 0 else float(10 * np.log10(1.0 / mse))

@@ -1,0 +1,201 @@
+"""Retexture and BackgroundPlate on constructed scenes with exact ground truth.
+
+The scenes (tests/nodes/_scene.py) paint textured rigid features over a textured
+background with the renderer's own exact coverage, so any pose has an analytic truth.
+"""
+
+import numpy as np
+import pytest
+
+from nodegraph.graph.types import FeatureRef, Frames, Image, Skeleton, Tree
+from nodegraph.nodes.retexture import (Retexturer, background_plate, choose_source_frame,
+                                       fit_reference_transforms, masked_temporal_median,
+                                       search_order)
+
+from .render_scenes import Scene, background, one_box_scene, psnr, rect
+
+
+# ----------------------------------------------------------------------------- eq. 7.32
+
+def test_eq_7_32_trades_pose_distance_against_time():
+    d = np.array([3.0, 4.0, 5.0, 6.0, 0.0])
+    frames = np.arange(1001, 1006)
+    assert choose_source_frame(d, frames, 1001, alpha=1, beta=0.1) == 4   # near in pose
+    assert choose_source_frame(d, frames, 1001, alpha=1, beta=1.0) == 0   # near in time
+    assert choose_source_frame(d, frames, 1003.4, alpha=0, beta=1) == 2   # time only
+    d[4] = np.nan                                                          # unseen there
+    assert choose_source_frame(d, frames, 1005, alpha=1, beta=0.1) == 0
+    assert choose_source_frame(np.full(3, np.nan), frames[:3], 1001) == -1
+
+
+def test_search_order_alternates_around_the_start():
+    assert search_order(5, 10, 3) == [5, 4, 6, 3, 7, 2, 8]
+    assert search_order(0, 10, 2) == [0, 1, 2]
+    assert search_order(4, 10, 0) == [4]
+
+
+@pytest.mark.parametrize("alpha, beta, expect", [(1.0, 0.1, 1009), (0.01, 1.0, 1001),
+                                                 (1.0, 4.0, 1001)])
+def test_retexture_picks_the_eq_7_32_frame(alpha, beta, expect):
+    s = one_box_scene()                   # the box moves 3 px a frame
+    vals = s.values.copy()
+    vals[0] = s.values[8]                 # output frame 1001 shows the pose of 1009
+    r = Retexturer(s.plate, s.tracks, s.poses.replace(values=vals), alpha=alpha, beta=beta)
+    # cost(t) = alpha |3 t - 24| + beta |t|, t rows from 0
+    assert r.source_row("box", 0) == expect - 1001
+    img, info = r.render(0, return_info=True)
+    assert info["features"]["box"]["start"] == expect
+
+
+# ----------------------------------------------------------------------------- identity
+
+def test_unedited_poses_reproduce_the_plate():
+    s = one_box_scene()
+    for rebuild in ("subject", "changed"):
+        r = Retexturer(s.plate, s.tracks, s.poses, rebuild=rebuild)
+        worst = min(psnr(r.render(k).stack("RGB"), s.plate.frame(n).stack("RGB"))
+                    for k, n in enumerate(s.frames))
+        assert worst >= 40.0, (rebuild, worst)
+    img = r.render(3)
+    assert img.channels == ["R", "G", "B", "A", "subject.matte"]
+    np.testing.assert_array_equal(img.pixels["A"], 1.0)
+    cov = img.pixels["subject.matte"]
+    assert cov.max() == 1.0 and cov.sum() == pytest.approx(16 * 14, rel=1e-4)
+
+
+# ----------------------------------------------------------------------------- occlusion
+
+def _two_layer_scene(n=15, h=72, w=110):
+    """A static panel (layer 1, y 14-30) with a tile (layer 2, y 20-34) sliding across
+    it 5 px a frame, overhanging its lower edge."""
+    sk = Skeleton([Tree("panel"), Tree("tile")],
+                  {"panel": FeatureRef(rect(20, 14, 70, 16), 1.0),
+                   "tile": FeatureRef(rect(10, 20, 14, 14), 2.0)}, 1001, (w, h))
+    labels = ("panel.phi", "panel.r", "panel.theta", "panel.s",
+              "tile.phi", "tile.r", "tile.theta", "tile.s")
+    z = np.zeros(n)
+    vals = np.stack([z, z, z, z + 1, z, 5.0 * np.arange(n), z, z + 1], 1)
+    return Scene(h, w, sk, labels, vals)
+
+
+def test_a_moved_feature_carries_its_texture_and_leaves_background():
+    s = _two_layer_scene()
+    k = 7                                    # the tile sits on the panel at x ~ 45-59
+    vals = s.values.copy()
+    vals[k, 4], vals[k, 5] = np.pi / 2, 30.0  # the tile to x 10-24, y 50-64: off the panel
+    r = Retexturer(s.plate, s.tracks, s.poses.replace(values=vals))
+    img, info = r.render(k, return_info=True)
+    out = img.stack("RGB")
+    truth = s.truth(vals[k:k + 1])[0]
+    matte = img.pixels["subject.matte"]
+    tile_now = (matte > 0.999) & (np.arange(s.h)[:, None] > 48)
+    # the tile's own texture, where it now is: statistics and pixels agree with truth
+    assert psnr(out, truth, tile_now) > 35
+    np.testing.assert_allclose(out[tile_now].mean(0), truth[tile_now].mean(0), atol=0.01)
+    np.testing.assert_allclose(out[tile_now].std(0), truth[tile_now].std(0), atol=0.01)
+    # a warped patch: eq. 7.32 takes the texture from 1001, where the tile was nearest
+    # (x 10-24, y 20-34); the edit shifted it by (0, 30)
+    assert info["features"]["tile"]["start"] == 1001
+    src = s.plate.frame(1001).stack("RGB")
+    np.testing.assert_allclose(out[52:62, 12:22], src[22:32, 12:22], atol=1e-5)
+    # where it was: the panel's texture (recovered from other frames), no ghost of it
+    was = np.zeros((s.h, s.w), bool)
+    was[21:29, 46:58] = True
+    assert psnr(out, truth, was) > 35
+    assert info["features"]["panel"]["mean_filled"] == 0.0
+    assert len(info["features"]["panel"]["rows"]) > 1      # holes from neighbouring frames
+    # where it overhung the panel (y 30-34) the background shows, not a ghost
+    bg = background(s.h, s.w)
+    # (rows 31-32 lie within the dilated panel mask in every frame: inpainted)
+    np.testing.assert_allclose(out[33, 46:58], bg[33, 46:58], atol=2e-3)
+    np.testing.assert_allclose(out[31:34, 46:58], bg[31:34, 46:58], atol=0.01)
+    plate = s.plate.frame(1008).stack("RGB")
+    assert np.abs(plate[31:34, 46:58] - bg[31:34, 46:58]).max() > 0.1
+
+
+def test_holes_use_neighbouring_frames_before_the_mean_colour():
+    s = _two_layer_scene()
+    k = 7
+    vals = s.values.copy()
+    vals[k, 4], vals[k, 5] = np.pi / 2, 30.0
+    truth = s.truth(vals[k:k + 1])[0]
+    was = np.zeros((s.h, s.w), bool)
+    was[21:29, 46:58] = True
+    scores = {}
+    for hs in (0, 8):
+        r = Retexturer(s.plate, s.tracks, s.poses.replace(values=vals), hole_search=hs)
+        img, info = r.render(k, return_info=True)
+        scores[hs] = (psnr(img.stack("RGB"), truth, was), info["features"]["panel"])
+    assert scores[0][1]["mean_filled"] > 0.05              # nothing nearby: mean colour
+    assert scores[0][1]["rows"] == [1008]
+    assert scores[8][1]["mean_filled"] == 0.0
+    assert scores[8][0] > scores[0][0] + 10
+
+
+def test_only_the_changed_region_is_rebuilt():
+    s = _two_layer_scene()
+    grain = np.random.default_rng(1).normal(0, 0.01, (s.h, s.w, 3)).astype(np.float32)
+
+    def grainy(n):
+        img = s.plate.frame(n)
+        return Image({c: img.pixels[c] + grain[..., i] for i, c in enumerate("RGB")} |
+                     {"A": img.pixels["A"]})
+    plate = s.plate.derive(grainy)
+    vals = s.values.copy()
+    vals[3, 5] += 12.0                        # nudge the tile on one frame only
+    r = Retexturer(plate, s.tracks, s.poses.replace(values=vals))
+    for k in (2, 3):
+        img, info = r.render(k, return_info=True)
+        diff = np.abs(img.stack("RGB") - plate.frame(s.frames[k]).stack("RGB")).max(-1)
+        if k == 2:
+            assert info["changed"] == [] and diff.max() == 0.0
+        else:
+            assert info["changed"] == ["tile"]
+            assert diff[:, :8].max() == 0.0 and diff[:, 60:].max() == 0.0  # grain kept
+            assert diff[20:34, 26:38].max() > 0.05                          # tile moved
+
+
+# ----------------------------------------------------------------------------- background
+
+def test_masked_temporal_median():
+    stack = np.array([1, 5, 3, 100, 2], np.float16)[:, None, None, None] * np.ones((5, 2, 2, 1))
+    clear = np.ones((5, 2, 2), bool)
+    clear[3] = False                          # the outlier is covered by the subject
+    clear[:, 1, 1] = False                    # never clear
+    clear[2:, 0, 1] = False                   # two clear samples: mean of both
+    med, seen = masked_temporal_median(stack.astype(np.float16), clear)
+    assert med[0, 0, 0] == 2.5 and med[1, 0, 0] == 2.5 and med[0, 1, 0] == 3.0
+    assert not seen[1, 1] and seen.sum() == 3
+
+
+def test_background_plate_recovers_the_scene_background():
+    s = _two_layer_scene()
+    rgb, names, holes = background_plate(s.plate, s.tracks, samples=15, dilate=2)
+    assert names == ["R", "G", "B"]
+    bg = background(s.h, s.w)
+    # the static panel is never clear: inpainted, flagged; everything else exact
+    assert holes[25, 50] and not holes[5, 5]
+    np.testing.assert_allclose(rgb[~holes], bg[~holes], atol=1e-3)   # half-float plate
+    assert np.isfinite(rgb).all()
+
+
+def test_nodes_wire_the_functions():
+    from nodegraph.nodes.retexture import BackgroundPlate, Retexture
+    s = one_box_scene()
+
+    class Ctx:
+        params = BackgroundPlate.defaults()
+
+        def warn(self, msg):
+            pass
+
+        def error(self, msg):
+            return ValueError(msg)
+    bg = BackgroundPlate().compute(Ctx(), plate=s.plate, tracks=s.tracks)["image"]
+    assert bg.channels == ["R", "G", "B"] and bg.pixels["R"].dtype == np.float32
+    Ctx.params = Retexture.defaults()
+    frames = Retexture().compute(Ctx(), plate=s.plate, tracks=s.tracks, poses=s.poses,
+                                 background=bg)["frames"]
+    assert frames.frame_numbers == tuple(s.frames)
+    assert [c for c, _ in frames.channels] == ["R", "G", "B", "A", "subject.matte"]
+    assert psnr(frames.frame(1004).stack("RGB"), s.plate.frame(1004).stack("RGB")) > 40
