@@ -69,7 +69,7 @@ from ..graph.types import PivotPair, Pivots, Tracks
 
 #: every method :func:`estimate_pivot` accepts (the first is EstimatePivots' default)
 METHODS = ("joint_least_squares", "affine_svd", "motion_field", "circle_hough",
-           "bisector_hough")
+           "bisector_hough", "maximum_likelihood")
 #: interval confidence weights (eq. 7.11, PAPER_NOTES item 1)
 WEIGHTINGS = ("half_angle", "literal", "inverse_variance", "uniform")
 #: how B's motion is removed from A's (eq. 7.1)
@@ -77,7 +77,8 @@ MAPPINGS = ("affine", "similarity")
 #: the mapping each method uses (the thesis's methods use eq. 7.1 as printed)
 METHOD_MAPPING = {"affine_svd": "affine", "motion_field": "affine",
                   "circle_hough": "affine", "bisector_hough": "affine",
-                  "joint_least_squares": "similarity"}
+                  "joint_least_squares": "similarity",
+                  "maximum_likelihood": "similarity"}
 DEFAULT_METHOD = "joint_least_squares"
 
 #: an interval whose rotation |θ| is below this (radians) has no usable fixed point
@@ -667,6 +668,174 @@ def windowed_static_pivots(a_prime: np.ndarray, valid: np.ndarray, theta: np.nda
     return (starts[keep], _as_real(p[keep]), spread[keep], np.asarray(spans)[keep])
 
 
+# ------------------------------------------------------- maximum likelihood (ours, slow)
+
+
+def _cmul_block(c: np.ndarray) -> np.ndarray:
+    """(..., 2, 2) real matrices of multiplication by complex ``c``."""
+    return np.stack([np.stack([c.real, -c.imag], -1), np.stack([c.imag, c.real], -1)], -2)
+
+
+class RigidPairModel:
+    """The full likelihood of a pair under "A rotates about a static pivot on B".
+
+    Observations: B's and A's vertices in the frames ``frames`` (indices).  Unknowns:
+    B's shape ``s`` at its frame-1 pose (n_B points), B's similarity pose per frame
+    (world = alpha_t x + tau_t, complex; alpha = 1, tau = 0 at B's frame 1, which fixes
+    the gauge so that the pivot comes out in B's frame-1 coordinates), the pivot ``p``,
+    A's shape ``w`` about the pivot, and A's angle per frame (0 at the first frame).
+    Residuals (pixels)::
+
+        B_t,i - (alpha_t s_i + tau_t)
+        A_t,i - (alpha_t (p + e^{i theta_t} w_i) + tau_t)
+
+    :meth:`jacobian` is analytic and sparse (each frame's residuals touch that frame's
+    five pose/angle parameters plus the shared shapes and pivot).
+    """
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, frames: np.ndarray, ref: int):
+        self.frames = np.asarray(frames)
+        self.ref_pos = int(np.flatnonzero(self.frames == ref)[0])
+        self.za = _as_complex(a[self.frames])                 # (T, nA)
+        self.zb = _as_complex(b[self.frames])                 # (T, nB)
+        self.T, self.na = self.za.shape
+        self.nb = self.zb.shape[1]
+        self.free_pose = np.delete(np.arange(self.T), self.ref_pos)
+        self.free_theta = np.arange(1, self.T)
+
+    # parameter vector: [s (2nB), alpha (2(T-1)), tau (2(T-1)), p (2), w (2nA), theta (T-1)]
+    def _offsets(self):
+        nb, na, T = self.nb, self.na, self.T
+        o_s = 0
+        o_al = o_s + 2 * nb
+        o_tau = o_al + 2 * (T - 1)
+        o_p = o_tau + 2 * (T - 1)
+        o_w = o_p + 2
+        o_th = o_w + 2 * na
+        return o_s, o_al, o_tau, o_p, o_w, o_th, o_th + (T - 1)
+
+    def pack(self, s, alpha, tau, p, w, theta) -> np.ndarray:
+        return np.concatenate([
+            _as_real(s).ravel(), _as_real(alpha[self.free_pose]).ravel(),
+            _as_real(tau[self.free_pose]).ravel(), _as_real(np.atleast_1d(p)).ravel(),
+            _as_real(w).ravel(), theta[self.free_theta]])
+
+    def unpack(self, x: np.ndarray):
+        o_s, o_al, o_tau, o_p, o_w, o_th, end = self._offsets()
+        c = lambda v: v[0::2] + 1j * v[1::2]
+        s = c(x[o_s:o_al])
+        alpha = np.ones(self.T, complex)
+        tau = np.zeros(self.T, complex)
+        alpha[self.free_pose] = c(x[o_al:o_tau])
+        tau[self.free_pose] = c(x[o_tau:o_p])
+        p = complex(x[o_p], x[o_p + 1])
+        w = c(x[o_w:o_th])
+        theta = np.zeros(self.T)
+        theta[self.free_theta] = x[o_th:end]
+        return s, alpha, tau, p, w, theta
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        s, alpha, tau, p, w, theta = self.unpack(x)
+        rb = self.zb - (alpha[:, None] * s[None, :] + tau[:, None])
+        shape_a = p + np.exp(1j * theta)[:, None] * w[None, :]
+        ra = self.za - (alpha[:, None] * shape_a + tau[:, None])
+        return np.concatenate([_as_real(rb).ravel(), _as_real(ra).ravel()])
+
+    def jacobian(self, x: np.ndarray):
+        from scipy import sparse
+
+        s, alpha, tau, p, w, theta = self.unpack(x)
+        o_s, o_al, o_tau, o_p, o_w, o_th, n_par = self._offsets()
+        T, na, nb = self.T, self.na, self.nb
+        pose_col = np.full(T, -1)
+        pose_col[self.free_pose] = np.arange(T - 1)
+        theta_col = np.full(T, -1)
+        theta_col[self.free_theta] = np.arange(T - 1)
+        rows, cols, vals = [], [], []
+
+        def put(row0, col0, blocks):
+            """Scatter (..., 2, 2) blocks at residual pair row0 and parameter pair col0."""
+            r = row0[..., None, None] + np.arange(2)[:, None]
+            c = col0[..., None, None] + np.arange(2)[None, :]
+            r, c, blocks = np.broadcast_arrays(r, c, blocks)
+            keep = np.broadcast_to((col0 >= 0)[..., None, None], r.shape)
+            rows.append(r[keep]); cols.append(c[keep]); vals.append(blocks[keep])
+
+        t_idx = np.arange(T)[:, None]
+        # B residuals: rows 2 (t nb + i)
+        rb0 = 2 * (t_idx * nb + np.arange(nb)[None, :])
+        put(rb0, o_s + 2 * np.broadcast_to(np.arange(nb), (T, nb)),
+            -_cmul_block(np.broadcast_to(alpha[:, None], (T, nb))))
+        col_al = np.where(pose_col >= 0, o_al + 2 * pose_col, -1)[:, None]
+        col_tau = np.where(pose_col >= 0, o_tau + 2 * pose_col, -1)[:, None]
+        put(rb0, np.broadcast_to(col_al, (T, nb)), -_cmul_block(np.broadcast_to(s, (T, nb))))
+        put(rb0, np.broadcast_to(col_tau, (T, nb)), -np.broadcast_to(np.eye(2), (T, nb, 2, 2)))
+        # A residuals
+        base = 2 * T * nb
+        ra0 = base + 2 * (t_idx * na + np.arange(na)[None, :])
+        rot = np.exp(1j * theta)[:, None]
+        shape_a = p + rot * w[None, :]
+        put(ra0, np.broadcast_to(col_al, (T, na)), -_cmul_block(shape_a))
+        put(ra0, np.broadcast_to(col_tau, (T, na)), -np.broadcast_to(np.eye(2), (T, na, 2, 2)))
+        put(ra0, np.full((T, na), o_p), -_cmul_block(np.broadcast_to(alpha[:, None], (T, na))))
+        put(ra0, o_w + 2 * np.broadcast_to(np.arange(na), (T, na)),
+            -_cmul_block(alpha[:, None] * rot * np.ones((1, na))))
+        d_theta = -(alpha[:, None] * 1j * rot * w[None, :])  # (T, na) complex
+        tc = np.where(theta_col >= 0, o_th + theta_col, -1)[:, None]
+        tc = np.broadcast_to(tc, (T, na))
+        keep = tc >= 0
+        for comp, part in ((0, d_theta.real), (1, d_theta.imag)):
+            rows.append((ra0 + comp)[keep]); cols.append(tc[keep]); vals.append(part[keep])
+        n_res = 2 * T * (nb + na)
+        return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                          np.concatenate(cols))),
+                                 shape=(n_res, n_par))
+
+
+def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, ref: int,
+                             initial_pivot: np.ndarray, b_transforms: FrameTransforms,
+                             max_nfev: int = 50):
+    """Refine a pivot by the full maximum-likelihood fit of :class:`RigidPairModel`.
+
+    Starts from ``initial_pivot`` (the joint least-squares fit) and B's similarity
+    transforms, and minimises every vertex residual of both features over B's shape,
+    B's pose per frame, A's shape and angle per frame and the pivot
+    (scipy.optimize.least_squares, trust region, analytic sparse Jacobian).  Unlike
+    the other methods, A's vertices at frame 1 also inform B's frame-1 pose through
+    the pivot, so it can beat the σ/sqrt(n_B) floor of methods that take B's frame-1
+    pose from B alone.  Uses the frames where both features are usable, plus B's
+    reference frame.  Returns ``(pivot (2,), theta (T,), frames)``.
+    """
+    from scipy.optimize import least_squares
+
+    frames = np.flatnonzero(valid | (np.arange(len(valid)) == ref))
+    frames = frames[np.isfinite(a[frames]).all(axis=(1, 2))]  # A needed in every frame
+    if ref not in frames:
+        # A is missing at B's frame 1: keep B's frame 1 with A's nearest frame's data
+        # out of the fit; fall back to the initial pivot.
+        return np.asarray(initial_pivot, float), None, frames
+    model = RigidPairModel(a, b, frames, ref)
+    inv = b_transforms.inverse()[frames]                      # frame-1 -> world at t
+    alpha = inv[:, 1, 0] * 1j + inv[:, 0, 0]
+    tau = inv[:, 0, 2] + 1j * inv[:, 1, 2]
+    s = _as_complex(b_transforms.reference)
+    p = complex(*initial_pivot)
+    a_prime = (_as_complex(a[frames]) - tau[:, None]) / alpha[:, None]
+    u = np.sum(np.conj(a_prime[0] - p) * (a_prime - p), axis=1)
+    u = u / np.maximum(np.abs(u), 1e-300)
+    w = (np.conj(u)[:, None] * (a_prime - p)).mean(axis=0)
+    u = np.sum(np.conj(w) * (a_prime - p), axis=1)
+    theta = np.unwrap(np.angle(u))
+    theta = theta - theta[0]
+    w = w * np.exp(1j * np.angle(u[0]))
+    x0 = model.pack(s, alpha, tau, p, w, theta)
+    sol = least_squares(model.residuals, x0, jac=model.jacobian, method="trf",
+                        tr_solver="lsmr", x_scale="jac", max_nfev=max_nfev,
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    s, alpha, tau, p, w, theta = model.unpack(sol.x)
+    return np.array([p.real, p.imag]), theta, frames
+
+
 # ----------------------------------------------------------------------------- the API
 
 
@@ -783,7 +952,7 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
     origin = a_ref.mean(axis=0) if a_ref is not None else np.zeros(2)
     ap = a_prime - origin
 
-    if method == "joint_least_squares":
+    if method in ("joint_least_squares", "maximum_likelihood"):
         if n_valid < 3:
             return result(None, *empty, False,
                           f"{feature!r} and {about!r} are both usable in only {n_valid} "
@@ -796,11 +965,14 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
             return result(None, est, w, spans, starts, False,
                           f"{feature!r} does not rotate relative to {about!r} (pure "
                           "translation or scale): the pivot is undefined", span)
+        pivot = pivot + origin
+        if method == "maximum_likelihood":
+            pivot = maximum_likelihood_pivot(a, b, valid, ref, pivot, b_transforms)[0]
         reliable = span >= min_rotation
         note = "" if reliable else (
             f"{feature!r} rotates only {math.degrees(span):.2f} degrees relative to "
             f"{about!r} (below min_rotation): the pivot is poorly determined")
-        return result(pivot + origin, est, w, spans, starts, reliable, note, span)
+        return result(pivot, est, w, spans, starts, reliable, note, span)
 
     samples = 2 if method in ("affine_svd", "motion_field") else 3
     idx = interval_samples(valid, interval, stride, samples)
