@@ -1,0 +1,168 @@
+"""Sink nodes: EXR sequences (with resume), stills, and the project's data files.
+
+Every file is written atomically (temporary file in the same folder, then rename), so
+an interrupted run never leaves a half-written output.  ``WriteImages`` stamps each
+frame with ``nodegraph:graph``, ``nodegraph:node`` and ``nodegraph:hash``; a frame whose
+file already carries the hash it would be written with is skipped (resume), unless the
+run is forced.
+"""
+
+from __future__ import annotations
+
+import os
+
+from ..graph.node import FrameSink, Input, Node, Param
+from ..graph.types import Frames, Image, Pivots, Poses, Skeleton, Tracks, hash_values
+from ..io import datafiles
+from ..io.exr import (COMPRESSIONS, frame_path, has_frame_token, read_output_hash,
+                      write_exr, write_image, write_preview)
+
+
+def output_frame_hash(frames: Frames, frame: int, node_hash: str) -> str:
+    """The hash stamped into output frame ``frame``: the input frame's hash and the
+    writing node's (its params, so a change of compression or path rewrites)."""
+    return hash_values(frames.frame_hash(frame), node_hash)
+
+
+def write_sequence_frame(frames: Frames, frame: int, pattern: str, compression: str,
+                         node_hash: str, stamp: dict, force: bool = False,
+                         preview: str | None = None) -> str:
+    """Write frame ``frame`` of ``frames`` to ``pattern``; ``"written"`` or ``"skipped"``.
+
+    Skipped when the existing file carries the same hash (and its preview exists) and
+    ``force`` is false.  The header carries the sequence's metadata, then the frame's
+    own (its timecode), then ``stamp`` (``nodegraph:graph``/``nodegraph:node``).
+    """
+    path = frame_path(pattern, frame)
+    ppath = frame_path(preview, frame) if preview else None
+    h = output_frame_hash(frames, frame, node_hash)
+    if not force and read_output_hash(path) == h and (ppath is None or os.path.exists(ppath)):
+        return "skipped"
+    img = frames.frame(frame)
+    meta = {**frames.metadata, **img.metadata, **stamp}
+    write_exr(path, img, display_window=frames.display_window, compression=compression,
+              metadata=meta, hash=h, channel_types=dict(frames.channels), frame=frame)
+    if ppath:
+        write_preview(ppath, img, frame=frame)
+    return "written"
+
+
+class WriteImages(FrameSink):
+    """Write an image sequence as OpenEXR files, one atomic write per frame.
+
+    Each channel keeps its pixel type (half, float, uint); the data window is the
+    display window; the plate's metadata is carried (frames per second, pixel aspect,
+    timecode, other attributes) and each frame is stamped with the graph, node and
+    frame hash.  Frames whose file already carries that hash are skipped (resume)
+    unless ``--force``.  Optionally writes an sRGB PNG/JPEG preview per frame.
+    """
+
+    version = 1
+    category = "sink"
+    inputs = (Input("frames", Frames, "the image sequence to write"),)
+    params = (
+        Param("path", "path", None, "output pattern: name.####.exr or name.%04d.exr",
+              required=True),
+        Param("compression", "str", "zip", "EXR compression", choices=COMPRESSIONS),
+        Param("preview", "path", None, "optional preview pattern (name.####.png or "
+              ".jpg), 8-bit sRGB"),
+    )
+
+    def _patterns(self, ctx):
+        pattern = ctx.params["path"]
+        if not has_frame_token(pattern):
+            raise ctx.error(f"param 'path' {pattern!r} has no frame number token "
+                            "(write e.g. out.####.exr)")
+        preview = ctx.params.get("preview")
+        if preview and not has_frame_token(preview):
+            raise ctx.error(f"param 'preview' {preview!r} has no frame number token "
+                            "(write e.g. preview.####.png)")
+        return pattern, preview
+
+    def frames_to_write(self, ctx, frames):
+        self._patterns(ctx)
+        return list(frames.frame_numbers)
+
+    def write_frame(self, ctx, frame, frames):
+        pattern, preview = self._patterns(ctx)
+        return write_sequence_frame(frames, frame, pattern, ctx.params["compression"],
+                                    ctx.node_hash, dict(ctx.metadata), force=ctx.force,
+                                    preview=preview)
+
+
+class WriteImage(Node):
+    """Write one still: OpenEXR (channel types kept, metadata stamped) or an 8-bit sRGB
+    PNG/JPEG preview, by the path's extension (.exr, .png, .jpg, .jpeg)."""
+
+    version = 1
+    category = "sink"
+    inputs = (Input("image", Image, "the still to write"),)
+    params = (
+        Param("path", "path", None, "output file: .exr, .png, .jpg or .jpeg",
+              required=True),
+        Param("compression", "str", "zip", "EXR compression (ignored for PNG/JPEG)",
+              choices=COMPRESSIONS),
+    )
+
+    def compute(self, ctx, image):
+        path = ctx.params["path"]
+        if path.lower().endswith(".exr"):
+            write_image(path, image, compression=ctx.params["compression"],
+                        metadata={**image.metadata, **ctx.metadata}, hash=ctx.node_hash)
+        else:
+            write_image(path, image)
+        return {}
+
+
+class WriteTracks(Node):
+    """Write tracked polygons to a ``*.tracks.json`` file."""
+
+    version = 1
+    category = "sink"
+    inputs = (Input("tracks", Tracks, "tracked polygons to write"),)
+    params = (Param("path", "path", None, "output file (*.tracks.json)", required=True),)
+
+    def compute(self, ctx, tracks):
+        datafiles.write_tracks(ctx.params["path"], tracks)
+        return {}
+
+
+class WriteSkeleton(Node):
+    """Write an articulated structure to a ``*.skeleton.json`` file."""
+
+    version = 1
+    category = "sink"
+    inputs = (Input("skeleton", Skeleton, "the structure to write"),)
+    params = (Param("path", "path", None, "output file (*.skeleton.json)", required=True),)
+
+    def compute(self, ctx, skeleton):
+        datafiles.write_skeleton(ctx.params["path"], skeleton)
+        return {}
+
+
+class WritePivots(Node):
+    """Write pivot estimates to a ``*.pivots.json`` file (PlotPivots can read it back
+    through ReadPivots: the per-interval estimates, weights and angles are kept)."""
+
+    version = 1
+    category = "sink"
+    inputs = (Input("pivots", Pivots, "pivot estimates to write"),)
+    params = (Param("path", "path", None, "output file (*.pivots.json)", required=True),)
+
+    def compute(self, ctx, pivots):
+        datafiles.write_pivots(ctx.params["path"], pivots)
+        return {}
+
+
+class WritePoses(Node):
+    """Write pose vectors to a ``*.poses.csv`` file (``frame``, ``source_time`` when
+    re-timed, then the pose labels); write the skeleton too to read it back."""
+
+    version = 1
+    category = "sink"
+    inputs = (Input("poses", Poses, "pose vectors to write"),)
+    params = (Param("path", "path", None, "output file (*.poses.csv)", required=True),)
+
+    def compute(self, ctx, poses):
+        datafiles.write_poses(ctx.params["path"], poses)
+        return {}

@@ -1,0 +1,201 @@
+"""Source nodes: EXR image sequences and the project's data files, read from disk.
+
+The reading itself lives in :mod:`nodegraph.io.exr` and :mod:`nodegraph.io.datafiles`;
+here are the lazy sequence reader and the thin node classes.
+"""
+
+from __future__ import annotations
+
+import bisect
+import os
+
+import numpy as np
+
+from ..errors import ImageIOError
+from ..graph.node import Node, Output, Param
+from ..graph.types import (PIXEL_TYPES, Frames, Image, Pivots, Poses, Skeleton, Tracks,
+                           pixel_type_of)
+from ..io import datafiles
+from ..io.exr import (find_frames, frame_path, has_frame_token, read_exr,
+                      read_exr_header)
+
+MISSING_MODES = ("error", "black", "hold")
+
+
+class SequenceReader:
+    """``compute_frame`` of a :class:`Frames` read from an EXR sequence.
+
+    A plain class (not a closure) so the Frames pickles to worker processes.  Frame
+    ``n`` reads ``frame_path(pattern, n)`` only.  Every frame must have the channels
+    (names and pixel types) and display window of the sequence, which come from its
+    first existing frame.  A missing frame is an error, black (zeros, the sequence's
+    metadata) or the nearest earlier existing frame held (the nearest later one before
+    the first), by ``missing``.
+    """
+
+    def __init__(self, pattern: str, channels, display_window, metadata: dict,
+                 missing: str = "error", existing=()):
+        self.pattern = pattern
+        self.channels = tuple(channels)
+        self.display_window = tuple(display_window)
+        self.metadata = dict(metadata)
+        self.missing = missing
+        self.existing = tuple(sorted(existing))
+
+    def _black(self) -> Image:
+        w, h = self.display_window[2], self.display_window[3]
+        pixels = {}
+        for name, t in self.channels:
+            a = np.zeros((h, w), PIXEL_TYPES[t])
+            a.setflags(write=False)
+            pixels[name] = a
+        return Image(pixels, self.metadata)
+
+    def _held_frame(self, n: int) -> int | None:
+        if not self.existing:
+            return None
+        i = bisect.bisect_right(self.existing, n)
+        return self.existing[i - 1] if i > 0 else self.existing[0]
+
+    def read(self, n: int) -> Image:
+        """Frame ``n`` as stored, checked against the sequence's channels and window."""
+        path = frame_path(self.pattern, n)
+        names = [c for c, _ in self.channels]
+        img = read_exr(path, n, channels=names)
+        for name, t in self.channels:
+            got = img.pixels[name].dtype
+            if pixel_type_of(got) != t:
+                raise ImageIOError(f"{path} (frame {n}): channel {name!r} is "
+                                   f"{pixel_type_of(got)}, but {t} in the sequence's "
+                                   "first frame")
+        dw = img.metadata.get("displayWindow")
+        if dw is not None and tuple(dw) != self.display_window:
+            raise ImageIOError(f"{path} (frame {n}): display window {list(dw)} differs "
+                               f"from the sequence's {list(self.display_window)}")
+        return img
+
+    def __call__(self, n: int) -> Image:
+        n = int(n)
+        path = frame_path(self.pattern, n)
+        if os.path.exists(path) or self.missing == "error":
+            return self.read(n)
+        if self.missing == "black":
+            return self._black()
+        held = self._held_frame(n)
+        if held is None or not os.path.exists(frame_path(self.pattern, held)):
+            raise ImageIOError(f"{path} (frame {n}): missing frame, and no frame of "
+                               f"{self.pattern} to hold")
+        return self.read(held)
+
+
+def read_sequence(pattern: str, first: int | None = None, last: int | None = None,
+                  missing: str = "error") -> Frames:
+    """A lazy :class:`Frames` of the EXR sequence ``pattern``.
+
+    Frames ``first..last`` (inclusive); each bound defaults to the first/last frame on
+    disk.  Only the header of the first existing frame is read now (channels, display
+    window, metadata); each frame's pixels are read when asked for.
+    """
+    if missing not in MISSING_MODES:
+        raise ValueError(f"missing must be one of {MISSING_MODES}, got {missing!r}")
+    if not has_frame_token(pattern):
+        raise ImageIOError(f"{pattern}: the path has no frame number token (write e.g. "
+                           "name.####.exr or name.%04d.exr)")
+    on_disk = find_frames(pattern)
+    if (first is None or last is None) and not on_disk:
+        raise ImageIOError(f"{pattern}: no frames found on disk")
+    lo = on_disk[0] if first is None else int(first)
+    hi = on_disk[-1] if last is None else int(last)
+    if hi < lo:
+        raise ImageIOError(f"{pattern}: last frame {hi} is before first frame {lo}")
+    frames = list(range(lo, hi + 1))
+    existing = [f for f in on_disk if lo <= f <= hi]
+    if not existing:
+        raise ImageIOError(f"{pattern}: no frame of {lo}-{hi} exists on disk "
+                           f"(missing frame {lo})")
+    # a missing frame is not refused here: a farm task rendering other frames must
+    # not fail because of it; it raises (naming path and frame) when it is read
+    header = read_exr_header(frame_path(pattern, existing[0]), existing[0])
+    reader = SequenceReader(pattern, header.channels, header.display_window,
+                            header.metadata, missing, existing)
+    return Frames(frames, header.channels, header.display_window, reader,
+                  metadata=header.metadata)
+
+
+class ReadImages(Node):
+    """Read an OpenEXR image sequence, lazily: each frame is read when asked for.
+
+    Channels keep their names and pixel types (half, float, uint); pixels come in the
+    display window (data outside cropped, missing data 0).  The channel list, display
+    window and metadata (frames per second, pixel aspect, timecode, other attributes)
+    come from the first existing frame.
+    """
+
+    version = 1
+    category = "source"
+    outputs = (Output("frames", Frames, "the image sequence, one lazy frame per number"),)
+    params = (
+        Param("path", "path", None, "sequence pattern: name.####.exr or name.%04d.exr",
+              required=True),
+        Param("first", "int", None, "first frame (default: the first frame on disk)"),
+        Param("last", "int", None, "last frame (default: the last frame on disk)"),
+        Param("missing", "str", "error", "a missing frame: error, black, or hold the "
+              "previous frame", choices=MISSING_MODES),
+    )
+
+    def compute(self, ctx):
+        p = ctx.params
+        return {"frames": read_sequence(p["path"], p.get("first"), p.get("last"),
+                                        p.get("missing", "error"))}
+
+
+class ReadTracks(Node):
+    """Read tracked polygons from a ``*.tracks.json`` file."""
+
+    version = 1
+    category = "source"
+    outputs = (Output("tracks", Tracks, "tracked polygons per feature and frame"),)
+    params = (Param("path", "path", None, "tracks file (*.tracks.json)", required=True),)
+
+    def compute(self, ctx):
+        return {"tracks": datafiles.read_tracks(ctx.params["path"])}
+
+
+class ReadSkeleton(Node):
+    """Read an articulated structure from a ``*.skeleton.json`` file."""
+
+    version = 1
+    category = "source"
+    outputs = (Output("skeleton", Skeleton, "the forest of joints and feature references"),)
+    params = (Param("path", "path", None, "skeleton file (*.skeleton.json)", required=True),)
+
+    def compute(self, ctx):
+        return {"skeleton": datafiles.read_skeleton(ctx.params["path"])}
+
+
+class ReadPivots(Node):
+    """Read pivot estimates from a ``*.pivots.json`` file."""
+
+    version = 1
+    category = "source"
+    outputs = (Output("pivots", Pivots, "pivot and quality terms per ordered pair"),)
+    params = (Param("path", "path", None, "pivots file (*.pivots.json)", required=True),)
+
+    def compute(self, ctx):
+        return {"pivots": datafiles.read_pivots(ctx.params["path"])}
+
+
+class ReadPoses(Node):
+    """Read pose vectors from a ``*.poses.csv`` file and the skeleton they belong to."""
+
+    version = 1
+    category = "source"
+    outputs = (Output("poses", Poses, "pose vector per frame, labelled by the skeleton"),)
+    params = (
+        Param("path", "path", None, "poses file (*.poses.csv)", required=True),
+        Param("skeleton", "path", None, "skeleton file (*.skeleton.json) the poses "
+              "belong to", required=True),
+    )
+
+    def compute(self, ctx):
+        return {"poses": datafiles.read_poses(ctx.params["path"], ctx.params["skeleton"])}
