@@ -186,8 +186,17 @@ class OverlayTracks(Node):
             raise ctx.error(f"pixel aspect {frames.pixel_aspect} is not supported "
                             "(square pixels only)")
 
-        def compute_frame(n):
-            return overlay_frame(frames.frame(n), tracks, n, skeleton, p["colour"],
-                                 p["thickness"], p["labels"])
+        return {"frames": frames.derive(OverlayFrame(frames, tracks, skeleton, p["colour"],
+                                                     p["thickness"], p["labels"]))}
 
-        return {"frames": frames.derive(compute_frame)}
+
+class OverlayFrame:
+    """``compute_frame`` of OverlayTracks (a plain class so the Frames pickles)."""
+
+    def __init__(self, frames, tracks, skeleton, colour, thickness, labels):
+        self.frames, self.tracks, self.skeleton = frames, tracks, skeleton
+        self.colour, self.thickness, self.labels = colour, thickness, labels
+
+    def __call__(self, n: int) -> Image:
+        return overlay_frame(self.frames.frame(n), self.tracks, n, self.skeleton,
+                             self.colour, self.thickness, self.labels)

@@ -420,6 +420,15 @@ class Retexturer:
             self._background = background.stack(self.names)
         self._lock = Lock()
 
+    def __getstate__(self):            # picklable, for frame tasks in worker processes
+        state = self.__dict__.copy()
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = Lock()
+
     # -- sequence-level pieces ----------------------------------------------------
     @property
     def background(self) -> np.ndarray:
@@ -591,13 +600,15 @@ class Retexturer:
                            key=lambda f: (self.edited_layer(f, k), self.features.index(f)))
             for f in order:
                 box, cov = cover[f]
-                tex, finfo = self.feature_texture(f, k, box, cov, read)
+                # texture only the part of the feature inside the rebuilt region
+                inter = _intersect(box, region_box)
+                cov = cov[_sub(box, inter)]
+                tex, finfo = self.feature_texture(f, k, inter, cov, read)
                 info["features"][f] = finfo
                 if tex is None:
                     continue
-                inter = _intersect(box, region_box)
                 dst = canvas[_sub(region_box, inter)]
-                over(dst, tex[_sub(box, inter)], cov[_sub(box, inter)], out=dst)
+                over(dst, tex, cov, out=dst)
             for c, name in enumerate(self.names):
                 plate_px = pixels[name][region_box.slices]
                 blend = plate_px.astype(np.float32)
@@ -665,6 +676,9 @@ class Retexture(Node):
     subject covers before or after the edit is rebuilt (over the background); the rest
     of the plate, grain included, is kept.  Output: the plate's colour channels, A = 1
     and ``subject.matte`` (the edited subject's coverage).
+
+    Connect a BackgroundPlate node's image as ``background``: it is then computed once
+    and cached; without it each process builds its own from the plate on first use.
     """
 
     version = 1
@@ -703,6 +717,17 @@ class Retexture(Node):
             r = Retexturer(plate, tracks, poses, background, **ctx.params)
         except ValueError as e:
             raise ctx.error(str(e)) from None
-        rows = {int(n): k for k, n in enumerate(poses.frames)}
-        return {"frames": plate.derive(lambda n: r.render(rows[int(n)]),
-                                       frame_numbers=poses.frames, channels=r.channels())}
+        return {"frames": plate.derive(RenderFrame(r), frame_numbers=poses.frames,
+                                       channels=r.channels())}
+
+
+class RenderFrame:
+    """``compute_frame`` of Retexture's output: frame number -> :meth:`Retexturer.render`
+    of its pose row (a plain class, not a closure, so the Frames pickles)."""
+
+    def __init__(self, retexturer: Retexturer):
+        self.retexturer = retexturer
+        self.rows = {int(n): k for k, n in enumerate(retexturer.poses.frames)}
+
+    def __call__(self, n: int) -> Image:
+        return self.retexturer.render(self.rows[int(n)])
