@@ -75,6 +75,32 @@ def floor_error(sigma: float, rng: np.random.Generator) -> float:
     return abs(q - p)
 
 
+def cramer_rao_mean_error(sigma: float, frames: int = 100, samples: int = 200000) -> float:
+    """Mean pivot error of an efficient unbiased estimator (the Cramér-Rao bound).
+
+    The Fisher information of the full pair model (:class:`RigidPairModel`: B's shape
+    and similarity pose per frame, A's shape and angle per frame, the pivot) at the
+    truth is J^T J / sigma^2; the pivot's block of its inverse is the smallest
+    covariance any unbiased estimator can have.  Returns E|error| under that
+    covariance (Monte Carlo over ``samples`` draws), which is proportional to sigma.
+    """
+    from nodegraph.nodes.pivots import RigidPairModel, _as_complex
+
+    limb, body, truth = limb_scene(0.0, np.random.default_rng(0), frames)
+    model = RigidPairModel(limb, body, np.arange(frames), 0)
+    t = np.arange(frames)
+    ang = np.radians(60.0 + 35.0 * np.sin(2 * np.pi * t / 100.0))
+    w = np.exp(1j * ang[0]) * _as_complex(LIMB - LIMB_PIVOT)
+    x = model.pack(_as_complex(BODY), np.ones(frames, complex), np.zeros(frames, complex),
+                   complex(*truth), w, ang - ang[0])
+    J = model.jacobian(x).toarray()
+    cov = np.linalg.inv(J.T @ J)
+    o = model._offsets()[3]
+    cov_p = cov[o:o + 2, o:o + 2]
+    draws = np.random.default_rng(1).multivariate_normal(np.zeros(2), cov_p, samples)
+    return float(sigma * np.linalg.norm(draws, axis=1).mean())
+
+
 def hotelling_p_value(errors: np.ndarray) -> float:
     """One-sample Hotelling T-squared test of mean(errors) == 0 for (n, 2) errors."""
     n = len(errors)

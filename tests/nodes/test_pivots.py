@@ -1,0 +1,436 @@
+"""Pivot estimation (thesis 7.2) and its quality terms (7.3, eq. 7.22-7.24).
+
+The synthetic data is built here: a limb A hinged at a known pivot on a body B, A's
+angle oscillating, and B itself moving by a similarity (rotation, scale, translation)
+so the pivot must be found in B's frame-1 coordinates, not in world coordinates.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+
+import numpy as np
+import pytest
+
+from nodegraph.errors import InputDataError, NodegraphError
+from nodegraph.graph.types import Tracks
+from nodegraph.nodes import pivots as P
+
+BODY = np.array([[60, 50], [200, 50], [200, 110], [130, 140], [60, 110]], float)
+LIMB = np.array([[0, -10], [50, -12.5], [110, -8], [110, 8], [50, 12.5], [0, 10]], float)
+PIVOT = np.array([185.0, 85.0])              # in B's frame-1 coordinates (inside B)
+
+
+def _rotate(points, angle, about):
+    c, s = np.cos(angle), np.sin(angle)
+    d = points - about
+    return np.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], -1) + about
+
+
+def body_motion(frames, moving=True):
+    """B's world similarity per frame (identity at frame 1): (scale, angle, shift)."""
+    t = np.arange(frames)
+    if not moving:
+        return np.ones(frames), np.zeros(frames), np.zeros((frames, 2))
+    scale = 1 + 0.1 * np.sin(2 * np.pi * t / 70)
+    angle = 0.4 * t / frames
+    shift = np.stack([1.5 * t, 20 * np.sin(2 * np.pi * t / 50)], -1)
+    return scale, angle, shift
+
+
+def to_world(points, scale, angle, shift, about=np.array([130.0, 95.0])):
+    """Apply B's per-frame similarity to (frames, n, 2) frame-1 points."""
+    rotated = _rotate(points, angle[:, None], about)
+    return (rotated - about) * scale[:, None, None] + about + shift[:, None, :]
+
+
+def hinged_pair(frames=80, moving=True, amplitude=0.6, period=45.0, pivot=PIVOT):
+    """(a, b): A swings about ``pivot`` on B; B moves by a similarity."""
+    t = np.arange(frames)
+    theta = 0.9 + amplitude * np.sin(2 * np.pi * t / period)
+    limb = LIMB - [10, 0] + pivot                        # pivot 10 px from the limb's end
+    a_prime = _rotate(np.broadcast_to(limb, (frames, 6, 2)), theta[:, None], pivot)
+    b1 = np.broadcast_to(BODY, (frames, 5, 2))
+    scale, angle, shift = body_motion(frames, moving)
+    return to_world(a_prime, scale, angle, shift), to_world(b1, scale, angle, shift)
+
+
+def load_benchmark():
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks", "pivot_noise.py")
+    spec = importlib.util.spec_from_file_location("pivot_noise", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# ----------------------------------------------------------------------------- exactness
+
+
+@pytest.mark.parametrize("method", P.METHODS)
+def test_every_method_recovers_the_pivot_exactly_without_noise(method):
+    a, b = hinged_pair()
+    est = P.estimate_pivot(a, b, method, interval=25)
+    assert est.reliable, est.note
+    assert np.linalg.norm(est.pivot - PIVOT) < 1e-6
+    assert est.reference_index == 0
+    if method not in ("joint_least_squares", "maximum_likelihood"):
+        # every interval start (PAPER_NOTES item 7), each exact too
+        assert len(est.estimates) == 80 - 25
+        assert np.abs(est.estimates - PIVOT).max() < 1e-6
+
+
+@pytest.mark.parametrize("method", ["affine_svd", "motion_field", "joint_least_squares"])
+def test_the_pivot_is_in_bs_frame1_coordinates_not_world(method):
+    # B moves a lot: the world position of the joint at the last frame is far away
+    a, b = hinged_pair()
+    scale, angle, shift = body_motion(80)
+    world_last = to_world(PIVOT[None, None], scale[-1:], angle[-1:], shift[-1:])[0, 0]
+    assert np.linalg.norm(world_last - PIVOT) > 50
+    est = P.estimate_pivot(a, b, method)
+    assert np.linalg.norm(est.pivot - PIVOT) < 1e-6
+
+
+def test_frame1_is_bs_first_usable_frame_when_b_is_missing_at_the_start():
+    a, b = hinged_pair()
+    b = b.copy()
+    b[:4] = np.nan
+    scale, angle, shift = body_motion(80)
+    truth = to_world(PIVOT[None, None], scale[4:5], angle[4:5], shift[4:5])[0, 0]
+    for method in ("affine_svd", "joint_least_squares"):
+        est = P.estimate_pivot(a, b, method)
+        assert est.reference_index == 4
+        assert np.linalg.norm(est.pivot - truth) < 1e-6
+
+
+@pytest.mark.parametrize("method", P.METHODS)
+def test_frames_where_a_feature_is_missing_are_skipped(method):
+    a, b = hinged_pair()
+    a, b = a.copy(), b.copy()
+    a[10:14] = np.nan
+    b[30:33] = np.nan
+    a[50, 2] = np.nan                                     # one lost vertex drops the frame
+    est = P.estimate_pivot(a, b, method)
+    assert est.reliable
+    assert np.linalg.norm(est.pivot - PIVOT) < 1e-6
+    assert not est.valid[[10, 11, 12, 13, 30, 31, 32, 50]].any()
+
+
+def test_accumulator_methods_are_exact_only_because_of_the_refinement():
+    # the raw peak is on a grid of bins; the refinement makes it exact (PAPER_NOTES 7)
+    a, b = hinged_pair()
+    est = P.estimate_pivot(a, b, "bisector_hough")
+    lo, size = P.accumulator_bounds(est.a_prime[:1], est.transforms.reference)
+    assert size / 128 > 1e-3                              # bins are far coarser than 1e-6
+    assert np.linalg.norm(est.pivot - PIVOT) < 1e-6
+
+
+# ----------------------------------------------------------------------------- weights
+
+
+def test_rotation_weights():
+    th = np.array([0.0, np.pi / 2, np.pi, 1e-9, np.nan])
+    np.testing.assert_allclose(P.rotation_weights(th, "half_angle"),
+                               [0, math.sin(np.pi / 4), 1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(P.rotation_weights(th, "literal"), [0, 0, 0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(P.rotation_weights(th, "inverse_variance"), [0, 1, 2, 0, 0],
+                               atol=1e-12)
+    np.testing.assert_allclose(P.rotation_weights(th, "uniform"), [0, 1, 1, 0, 0])
+    with pytest.raises(ValueError):
+        P.rotation_weights(th, "nope")
+
+
+def test_weighted_mean_is_normalised_not_shrunk():
+    # eq. 7.10 as printed, (1/N) Σ ω p, would give 0.5 * (100, 100) here
+    est = np.array([[100.0, 100.0], [100.0, 100.0]])
+    np.testing.assert_allclose(P.weighted_mean_pivot(est, np.array([0.5, 0.5])), [100, 100])
+    assert P.weighted_mean_pivot(est, np.zeros(2)) is None
+
+
+@pytest.mark.parametrize("weighting", P.WEIGHTINGS)
+def test_every_weighting_is_exact_on_clean_data(weighting):
+    a, b = hinged_pair()
+    est = P.estimate_pivot(a, b, "motion_field", weighting=weighting)
+    assert np.linalg.norm(est.pivot - PIVOT) < 1e-6
+
+
+def test_interval_samples_every_start_and_stride():
+    valid = np.ones(100, bool)
+    assert len(P.interval_samples(valid, 25)) == 75       # the thesis's "74" is 75
+    assert len(P.interval_samples(valid, 25, stride=5)) == 15
+    three = P.interval_samples(valid, 25, samples=3)
+    np.testing.assert_array_equal(three[0], [0, 12, 25])
+    valid[30] = False
+    idx = P.interval_samples(valid, 25)
+    assert not np.isin(idx, 30).any()
+
+
+# ----------------------------------------------------------------------------- degenerate
+
+
+@pytest.mark.parametrize("method", P.METHODS)
+@pytest.mark.parametrize("motion", ["translation", "scale", "still"])
+def test_no_rotation_is_flagged_unreliable_not_crashed(method, motion):
+    frames = 60
+    t = np.arange(frames)[:, None, None]
+    a = np.broadcast_to(LIMB + [150, 60], (frames, 6, 2)).copy()
+    b = np.broadcast_to(BODY, (frames, 5, 2)).copy()
+    if motion == "translation":
+        a = a + t * np.array([1.0, 0.5])
+    elif motion == "scale":
+        c = a[0].mean(axis=0)
+        a = (a - c) * (1 + 0.01 * t) + c
+    est = P.estimate_pivot(a, b, method)
+    assert not est.reliable
+    assert est.note
+    assert np.isfinite(est.pivot).all()
+    assert np.isfinite(est.estimates).all()
+
+
+def test_tiny_rotation_below_min_rotation_is_unreliable():
+    a, b = hinged_pair(amplitude=0.01)
+    est = P.estimate_pivot(a, b, "joint_least_squares", min_rotation=0.05)
+    assert not est.reliable and "min_rotation" in est.note
+    assert np.linalg.norm(est.pivot - PIVOT) < 1e-5      # still exact without noise
+
+
+def test_fewer_than_three_vertices_is_an_error_naming_the_feature():
+    a, b = hinged_pair()
+    with pytest.raises(InputDataError, match="'stick'"):
+        P.estimate_pivot(a[:, :2], b, "affine_svd", feature="stick", about="body")
+    with pytest.raises(InputDataError, match="'body'"):
+        P.estimate_pivot(a, b[:, :2], "joint_least_squares", feature="stick", about="body")
+
+
+def test_collinear_vertices_are_an_error_naming_the_feature():
+    a, b = hinged_pair()
+    line = np.zeros((80, 4, 2))
+    line[..., 0] = np.arange(4) * 10.0
+    with pytest.raises(InputDataError, match="'rod'.*collinear"):
+        P.estimate_pivot(a, line, "motion_field", feature="limb", about="rod")
+    # collinear in a few frames only: those frames are skipped
+    b = b.copy()
+    b[5, :, 1] = 50.0
+    est = P.estimate_pivot(a, b, "motion_field")
+    assert not est.valid[5] and np.linalg.norm(est.pivot - PIVOT) < 1e-6
+
+
+@pytest.mark.parametrize("method", P.METHODS)
+def test_fewer_frames_than_the_interval(method):
+    a, b = hinged_pair(frames=12)
+    est = P.estimate_pivot(a, b, method, interval=25)
+    if method in ("joint_least_squares", "maximum_likelihood"):
+        # needs no interval: all 12 frames are fitted jointly
+        assert est.reliable and np.linalg.norm(est.pivot - PIVOT) < 1e-6
+    else:
+        assert not est.reliable and "interval" in est.note
+        assert np.isfinite(est.pivot).all()
+
+
+def test_a_feature_never_visible_is_unreliable():
+    a, b = hinged_pair()
+    a = np.full_like(a, np.nan)
+    est = P.estimate_pivot(a, b, "joint_least_squares")
+    assert not est.reliable and np.isfinite(est.pivot).all()
+
+
+def test_unknown_method_is_a_value_error():
+    a, b = hinged_pair()
+    with pytest.raises(ValueError):
+        P.estimate_pivot(a, b, "nope")
+
+
+# ----------------------------------------------------------------------------- quality
+
+
+def test_quality_terms_of_a_true_joint_are_near_zero():
+    a, b = hinged_pair()
+    ab = P.estimate_pivot(a, b, "joint_least_squares")
+    ba = P.estimate_pivot(b, a, "joint_least_squares")
+    terms = P.pivot_quality_terms(a, b, ab.pivot, ba.pivot, k=0.1, mapping="similarity")
+    assert terms.r1 < 1e-6 and terms.r2 < 1e-6 and terms.outside == 0
+    assert terms.quality == pytest.approx(1.0, abs=1e-6)
+    # the world pivot follows B
+    scale, angle, shift = body_motion(80)
+    world = to_world(PIVOT[None, None], scale, angle, shift)[:, 0]
+    np.testing.assert_allclose(terms.world_pivot, world, atol=1e-6)
+
+
+def test_quality_terms_penalise_a_wrong_pivot_and_a_pivot_outside():
+    a, b = hinged_pair()
+    ba = P.estimate_pivot(b, a, "affine_svd")
+    wrong = PIVOT + [0, 60]                              # outside both polygons
+    terms = P.pivot_quality_terms(a, b, wrong, ba.pivot)
+    assert terms.r2 > 30 and terms.outside > 1 and terms.r1 > 0.1
+    assert terms.quality < 0.01
+    # without the reverse pivot r2 is left out and the joint is "A about B" alone
+    good = P.pivot_quality_terms(a, b, PIVOT, None)
+    assert math.isnan(good.r2) and good.quality == pytest.approx(1.0, abs=1e-6)
+    far = P.pivot_quality_terms(a, b, wrong, None)
+    assert far.outside > 20                               # 60 px below the overlap
+
+
+def test_quality_of_sliding_features_is_low():
+    # A slides along B while turning: not a static pivot
+    frames = 80
+    t = np.arange(frames)
+    a, b = hinged_pair(moving=False)
+    a = a + np.stack([0.8 * t, 0 * t], -1)[:, None, :]
+    ab = P.estimate_pivot(a, b, "joint_least_squares")
+    ba = P.estimate_pivot(b, a, "joint_least_squares")
+    terms = P.pivot_quality_terms(a, b, ab.pivot, ba.pivot, mapping="similarity")
+    assert terms.r1 > 0.5 and terms.quality < 0.5
+
+
+def test_overlap_fraction():
+    sq = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    a = np.broadcast_to(sq, (4, 4, 2)).copy()
+    b = a + np.array([5.0, 0])
+    b[2:] += 100                                          # apart in the last two frames
+    b[3] = np.nan
+    inter = P.pair_intersections(P.polygon_geometries(a), P.polygon_geometries(b))
+    assert P.overlap_fraction(inter) == (pytest.approx(2 / 3), 3)
+
+
+# ----------------------------------------------------------------------------- all pairs
+
+
+def chain_tracks(frames=80):
+    """body <- limb, plus a far-away ball that never touches them."""
+    a, b = hinged_pair(frames)
+    ball = np.array([[600, 600], [620, 600], [620, 620], [600, 620]], float)
+    ball = np.broadcast_to(ball, (frames, 4, 2)) + np.arange(frames)[:, None, None]
+    return Tracks(frames=np.arange(1001, 1001 + frames), image_size=(800, 700),
+                  polygons={"body": b, "limb": a, "ball": ball},
+                  layers={"body": 1, "limb": 2, "ball": 0})
+
+
+def test_estimate_all_pivots_tests_overlapping_ordered_pairs():
+    tracks = chain_tracks()
+    warned = []
+    piv = P.estimate_all_pivots(tracks, min_overlap=0.5, warn=warned.append)
+    assert {(p.feature, p.about) for p in piv.pairs} == {("limb", "body"), ("body", "limb")}
+    assert piv.method == "joint_least_squares"
+    np.testing.assert_array_equal(piv.frames, tracks.frames)
+    pair = piv.get("limb", "body")
+    assert np.linalg.norm(pair.pivot - PIVOT) < 1e-6
+    assert pair.quality == pytest.approx(1.0, abs=1e-6) and pair.reliable
+    assert pair.r1 < 1e-6 and pair.r2 < 1e-6 and pair.outside == 0
+    assert len(pair.estimates) == len(pair.weights) == len(pair.angles) > 0
+    assert not warned
+    # min_overlap 0 tests every pair seen together; the ball is far from the body
+    piv0 = P.estimate_all_pivots(tracks, method="affine_svd", min_overlap=0.0)
+    assert len(piv0.pairs) == 6
+    assert np.linalg.norm(piv0.get("limb", "body").pivot - PIVOT) < 1e-6
+    assert piv0.get("ball", "body").outside > 100
+    assert piv0.get("ball", "body").quality < 1e-4
+
+
+def test_rigidly_joined_features_are_unreliable_with_quality_zero():
+    # two parts glued together: r1, r2, Φ are all ~0, yet there is no joint (7.3)
+    a, b = hinged_pair(amplitude=0.0)
+    tracks = Tracks(frames=np.arange(80), image_size=(400, 300),
+                    polygons={"body": b, "limb": a}, layers={})
+    warned = []
+    piv = P.estimate_all_pivots(tracks, warn=warned.append)
+    pair = piv.get("limb", "body")
+    assert not pair.reliable and pair.quality == 0.0 and "rotate" in pair.note
+    assert pair.r1 < 1e-6 and pair.outside == 0
+    assert len(warned) == 2 and "'limb'" in warned[0]
+
+
+def test_estimate_all_pivots_names_a_degenerate_feature():
+    tracks = chain_tracks()
+    polys = dict(tracks.polygons)
+    polys["ball"] = polys["ball"][:, :2]
+    bad = tracks.replace(polygons=polys)
+    with pytest.raises(InputDataError, match="'ball'"):
+        P.estimate_all_pivots(bad)
+
+
+def test_estimate_pivots_node_in_a_graph(tmp_path):
+    import nodegraph as ng
+
+    cls = ng.registry()["EstimatePivots"]
+    assert cls.param("method").default == "joint_least_squares"
+    assert set(cls.param("method").choices) == set(P.METHODS)
+    tracks = chain_tracks()
+
+    class Ctx:
+        params = {**cls.defaults(), "method": "motion_field"}
+        node_id = "piv"
+        warn = staticmethod(lambda msg: None)
+
+        @staticmethod
+        def error(msg):
+            return NodegraphError(f"node 'piv' (EstimatePivots): {msg}")
+
+    out = cls().compute(Ctx, tracks=tracks)["pivots"]
+    assert out.method == "motion_field"
+    assert np.linalg.norm(out.get("limb", "body").pivot - PIVOT) < 1e-6
+
+    plot = ng.registry()["PlotPivots"]
+
+    class PlotCtx(Ctx):
+        params = {"path": str(tmp_path / "pivots.png"), "feature": "limb", "about": "body"}
+
+    plot().compute(PlotCtx, pivots=out, tracks=tracks)
+    assert (tmp_path / "pivots.png").stat().st_size > 1000
+    PlotCtx.params = {"path": str(tmp_path / "p.svg"), "feature": "limb", "about": "ball"}
+    with pytest.raises(NodegraphError, match="ball"):
+        plot().compute(PlotCtx, pivots=out, tracks=tracks)
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+def test_benchmark_setup_joint_least_squares_beats_motion_field_under_noise():
+    bench = load_benchmark()
+    errors = {m: [] for m in ("joint_least_squares", "motion_field")}
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        a, b, truth = bench.limb_scene(1.0, rng)
+        for m in errors:
+            errors[m].append(np.linalg.norm(P.estimate_pivot(a, b, m).pivot - truth))
+    mean = {m: float(np.mean(e)) for m, e in errors.items()}
+    assert mean["joint_least_squares"] < mean["motion_field"]
+    assert mean["joint_least_squares"] < 1.3            # the Cramér-Rao bound is 0.5 px
+
+
+@pytest.mark.slow
+def test_benchmark_maximum_likelihood_reaches_the_cramer_rao_bound():
+    bench = load_benchmark()
+    bound = bench.cramer_rao_mean_error(1.0)
+    rng = np.random.default_rng(5)
+    err = []
+    for _ in range(20):
+        a, b, truth = bench.limb_scene(1.0, rng)
+        err.append(np.linalg.norm(P.estimate_pivot(a, b, "maximum_likelihood").pivot - truth))
+    assert np.mean(err) < 1.3 * bound
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def _synthetic_scene(scene, length):
+    import nodegraph as ng
+
+    if "SyntheticScene" not in ng.registry():
+        pytest.skip("SyntheticScene is not written yet")
+    g = ng.Graph()
+    s = g.add("SyntheticScene", scene=scene, length=length)
+    return g.evaluate(s, "tracks"), g.evaluate(s, "truth_skeleton")
+
+
+@pytest.mark.parametrize("scene", ["metronome", "contraption"])
+def test_synthetic_scene_pivots_match_the_truth_skeleton(scene):
+    tracks, truth = _synthetic_scene(scene, 150)
+    piv = P.estimate_all_pivots(tracks)
+    for tree in truth.trees:
+        for j in tree.joints:
+            for feature, about in ((j.child, j.parent), (j.parent, j.child)):
+                pair = piv.get(feature, about)
+                assert pair is not None, f"{feature} about {about} not tested"
+                assert np.linalg.norm(pair.pivot - j.pivot) < 0.5, (feature, about)
+                assert pair.quality > 0.5
