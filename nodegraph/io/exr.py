@@ -564,7 +564,10 @@ def read_exr(path: str, frame: int | None = None,
             for k in range(end - begin):
                 name = names[begin + k]
                 if name in wanted:
-                    ch = _crop_or_pad(arr[:, :, k], dw, header.display_window)
+                    # contiguous per channel: cv2 and .view() need it, and it
+                    # frees the interleaved buffer of the channel run
+                    ch = np.ascontiguousarray(
+                        _crop_or_pad(arr[:, :, k], dw, header.display_window))
                     ch.setflags(write=False)
                     pixels[name] = ch
         return Image({n: pixels[n] for n in wanted}, header.metadata)
