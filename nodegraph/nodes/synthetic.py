@@ -1,0 +1,1308 @@
+"""Synthetic scenes with exact ground truth: plates, tracks, skeleton and poses.
+
+Four articulated subjects, rendered over a static textured background:
+
+``metronome``    a body and a beater pivoting at its base; the beater swings with turning
+                 points (the thesis's anticipation case 1, 7.4.1) and occasional sudden
+                 bursts of speed (case 2).  Root: ``body`` (static).
+``contraption``  a translating base carrying a chain of four slabs (the thesis's
+                 CONTRAPTION rig, 7.2.5): base -> white -> red -> yellow -> pink,
+                 smooth random operator-like motion.  Root: ``red`` (the chain's centre,
+                 as the thesis reports and as RecoverStructure picks, PAPER_NOTES 10).
+``walker``       a side-on walking figure of 12 parts with a real gait cycle (planted
+                 feet, heel strike and toe-off roll, arm swing, head nod).  Root:
+                 ``torso``.  It walks to the right, so its right side faces the camera:
+                 ``_r`` limbs are near (drawn in front), ``_l`` limbs far (behind).
+``random_tree``  a seeded random planar tree of ``parts`` features ``part00`` ...;
+                 every joint sweeps more than 30 degrees and every pivot lies inside
+                 both polygons of its joint.  Root: ``part00``.
+
+How a scene is made: a *design* (rest polygons, joints and design pose values in the
+pose conventions of :mod:`nodegraph.nodes.pose`, about its own rest shapes and design
+root) is run through :func:`~nodegraph.nodes.pose.tree_transforms` to get every part's
+rigid transform per frame; the whole motion is fitted into the image by one similarity
+(scale and shift); then the truth is re-expressed in the project's conventions: frame 1
+is the first frame, reference polygons are the frame-1 polygons, pivots are frame-1
+pixels, all relative angles are 0 and the root's ``[phi, r, theta, s]`` is
+``[0, 0, 0, 1]`` at frame 1 (PAPER_NOTES 11-13).  Tracks are then exactly
+``forward_kinematics(truth_skeleton, truth_values, labels)`` plus optional vertex noise.
+
+Each part carries a procedural texture (stripes, soft checker, rings, band-limited noise
+or plaid of its own hue) defined in its frame-1 reference coordinates, so the texture
+moves rigidly with the part: :func:`texture_rgb` evaluates it at any reference point,
+which is what the tests compare rendered pixels against.  Rendering pre-samples each
+texture once on a tile over the part's reference bounding box and warps the tile per
+frame with ``cv2.warpAffine`` (bilinear), masked by exact anti-aliased coverage from
+:mod:`nodegraph.nodes.raster`; parts are composited back to front by layer.  Frames
+are rendered lazily, one at a time, on request.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+from threading import Lock
+from typing import Callable, Mapping
+
+import cv2
+import numpy as np
+
+from ..graph.node import Input, Node, Output, Param
+from ..graph.types import (FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks, Tree,
+                           hash_values)
+from .pose import forward_kinematics, pose_labels, reference_centroid, tree_transforms
+from .raster import coverage_in_box, over, polygon_bbox
+
+SCENES = ("metronome", "contraption", "walker", "random_tree")
+
+#: frames per second stamped in the plate's metadata (the thesis's PAL footage: 25 fps,
+#: "100 frames (4 seconds)", 7.2.5); the gait and the metronome tempo assume it.
+FPS = 25.0
+
+#: margin kept free around the whole motion when it is fitted into the image, as a
+#: fraction of the image's width and height
+VIEW_MARGIN = 0.06
+
+# ============================================================================ smooth curves
+
+
+def smootherstep(x):
+    """Perlin's quintic ramp 6x^5 - 15x^4 + 10x^3 on [0, 1], clamped outside.
+
+    Value 0 -> 1 with zero first and second derivatives at both ends, so pieces joined
+    with it keep the motion C2 (the "smooth (C2-ish)" requirement of issue 3).
+    """
+    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    return x * x * x * (x * (6.0 * x - 15.0) + 10.0)
+
+
+def lift_bump(s):
+    """A C2 bump on [0, 1]: 64 s^3 (1-s)^3, peak 1 at s = 1/2, zero outside."""
+    s = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
+    return 64.0 * (s * (1.0 - s)) ** 3
+
+
+@dataclass(frozen=True)
+class SmoothSignal:
+    """A smooth random signal: a sum of sinusoids ``sum a_k sin(2 pi f_k t + p_k)``.
+
+    Frequencies are in cycles per frame.  Analytic, so it can be sampled at any time
+    and is C-infinity; random parameters come from a seeded generator.
+    """
+
+    amplitudes: np.ndarray
+    frequencies: np.ndarray
+    phases: np.ndarray
+
+    @staticmethod
+    def random(rng: np.random.Generator, terms: int, cycles: tuple[float, float],
+               amplitude: float, period_frames: float = 100.0) -> "SmoothSignal":
+        """``terms`` sinusoids of ``cycles`` per ``period_frames`` with amplitudes
+        falling with frequency (1/f, like hand motion), summing to ``amplitude``."""
+        f = rng.uniform(cycles[0], cycles[1], terms) / period_frames
+        a = 1.0 / np.maximum(f * period_frames, 0.25)
+        a = amplitude * a / a.sum()
+        p = rng.uniform(0.0, 2.0 * np.pi, terms)
+        return SmoothSignal(a, f, p)
+
+    def __call__(self, t) -> np.ndarray:
+        t = np.asarray(t, dtype=np.float64)[..., None]
+        return (self.amplitudes * np.sin(2.0 * np.pi * self.frequencies * t
+                                         + self.phases)).sum(-1)
+
+
+def _rot(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _rot_many(theta: np.ndarray) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Signed angle rotating direction(s) ``a`` onto ``b`` (pose.py's R convention)."""
+    cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    dot = (a * b).sum(-1)
+    return np.arctan2(cross, dot)
+
+
+# ============================================================================ colour
+
+
+def hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
+    """HSV (all in [0, 1]) to display-referred RGB."""
+    h = (h % 1.0) * 6.0
+    i = int(h) % 6
+    f = h - int(h)
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    return np.array([(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i])
+
+
+def srgb_to_linear(c):
+    """The sRGB transfer curve, inverted: display values to linear light."""
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(x):
+    """Linear light to sRGB display values (for PNG contact sheets), clipped to [0, 1]."""
+    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+# ============================================================================ textures
+
+TEXTURE_KINDS = ("stripes", "checker", "rings", "noise", "plaid")
+
+#: sharpness of the soft checker's edges: tanh(gain * sin * sin); 2.5 keeps the pattern
+#: band-limited enough that a bilinear warp of a 1-pixel tile stays within ~1% of it
+CHECKER_GAIN = 2.5
+
+#: number of plane waves summed for the band-limited "noise" texture
+NOISE_WAVES = 6
+
+
+@dataclass(frozen=True)
+class TextureSpec:
+    """A procedural texture in a part's frame-1 reference coordinates (pixels).
+
+    The pattern value ``m`` in [0, 1] (see :func:`texture_rgb`) mixes ``color_a``
+    (m = 0) and ``color_b`` (m = 1), linear RGB.  ``period`` is in pixels, ``angle`` the
+    pattern's orientation, ``origin`` its centre (the part's reference centroid), and
+    ``waves`` ``(NOISE_WAVES, 4)`` rows ``(kx, ky, phase, amplitude)`` for ``noise``.
+    All patterns are band-limited (smooth), so a pre-sampled tile warps accurately and
+    a re-texturing algorithm sees no aliasing.
+    """
+
+    kind: str
+    color_a: np.ndarray
+    color_b: np.ndarray
+    period: float
+    angle: float
+    origin: np.ndarray
+    waves: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+
+
+def texture_value(spec: TextureSpec, points) -> np.ndarray:
+    """Pattern value in [0, 1] of ``spec`` at reference ``points`` ``(..., 2)``."""
+    p = np.asarray(points, dtype=np.float64) - spec.origin
+    ca, sa = math.cos(spec.angle), math.sin(spec.angle)
+    u = p[..., 0] * ca + p[..., 1] * sa
+    v = -p[..., 0] * sa + p[..., 1] * ca
+    w = 2.0 * np.pi / spec.period
+    if spec.kind == "stripes":
+        return 0.5 + 0.5 * np.sin(w * u)
+    if spec.kind == "checker":
+        return 0.5 + 0.5 * np.tanh(CHECKER_GAIN * np.sin(w * u) * np.sin(w * v)) \
+            / math.tanh(CHECKER_GAIN)
+    if spec.kind == "rings":
+        return 0.5 + 0.5 * np.cos(w * np.hypot(u, v))
+    if spec.kind == "plaid":
+        return 0.5 + 0.25 * (np.sin(w * u) + np.sin(0.7 * w * v))
+    if spec.kind == "noise":
+        k = spec.waves
+        acc = np.zeros(p.shape[:-1])
+        for kx, ky, ph, amp in k:
+            acc += amp * np.sin(kx * p[..., 0] + ky * p[..., 1] + ph)
+        return 0.5 + 0.5 * acc / k[:, 3].sum()
+    raise ValueError(f"unknown texture kind {spec.kind!r}")
+
+
+def texture_rgb(spec: TextureSpec, points) -> np.ndarray:
+    """Linear RGB ``(..., 3)`` of texture ``spec`` at reference ``points`` ``(..., 2)``."""
+    m = texture_value(spec, points)[..., None]
+    return spec.color_a + (spec.color_b - spec.color_a) * m
+
+
+def make_texture(rng: np.random.Generator, kind: str, hue: float, origin, period: float,
+                 shade: float = 1.0) -> TextureSpec:
+    """A texture of ``kind`` in two tones of ``hue``: a light saturated one and a darker
+    one, scaled by ``shade`` (far-side limbs are shaded so depth reads)."""
+    light = srgb_to_linear(hsv_to_rgb(hue, 0.70, 0.92)) * shade
+    dark = srgb_to_linear(hsv_to_rgb(hue + 0.03, 0.85, 0.45)) * shade
+    waves = np.zeros((0, 4))
+    if kind == "noise":
+        k = 2.0 * np.pi / period * rng.uniform(0.6, 1.4, NOISE_WAVES)
+        d = rng.uniform(0.0, np.pi, NOISE_WAVES)
+        waves = np.stack([k * np.cos(d), k * np.sin(d),
+                          rng.uniform(0.0, 2.0 * np.pi, NOISE_WAVES),
+                          rng.uniform(0.5, 1.0, NOISE_WAVES)], -1)
+    return TextureSpec(kind, light, dark, float(period), float(rng.uniform(0.0, np.pi)),
+                       np.asarray(origin, dtype=np.float64), waves)
+
+
+# ============================================================================ background
+
+
+@dataclass(frozen=True)
+class BackgroundSpec:
+    """The static backdrop: a wall (vertical gradient, soft noise, faint panels) and,
+    below ``ground_y`` pixels, a floor with boards.  Low saturation so the parts'
+    hues stand out; deterministic from ``waves`` (rows ``(kx, ky, phase, amplitude)``)."""
+
+    wall_top: np.ndarray
+    wall_bottom: np.ndarray
+    floor_near: np.ndarray
+    floor_far: np.ndarray
+    ground_y: float | None
+    panel: float
+    waves: np.ndarray
+
+
+def make_background(rng: np.random.Generator, width: int, height: int,
+                    ground_y: float | None) -> BackgroundSpec:
+    """A seeded background for an image of ``width`` x ``height`` pixels."""
+    hue = rng.uniform(0.0, 1.0)
+    scale = height / 540.0  # pattern sizes follow the resolution
+    k = 2.0 * np.pi / (rng.uniform(40.0, 140.0, 8) * scale)
+    d = rng.uniform(0.0, np.pi, 8)
+    waves = np.stack([k * np.cos(d), k * np.sin(d), rng.uniform(0, 2 * np.pi, 8),
+                      rng.uniform(0.3, 1.0, 8)], -1)
+    return BackgroundSpec(
+        wall_top=srgb_to_linear(hsv_to_rgb(hue, 0.12, 0.78)),
+        wall_bottom=srgb_to_linear(hsv_to_rgb(hue + 0.05, 0.18, 0.60)),
+        floor_near=srgb_to_linear(hsv_to_rgb(hue + 0.45, 0.20, 0.42)),
+        floor_far=srgb_to_linear(hsv_to_rgb(hue + 0.45, 0.16, 0.55)),
+        ground_y=ground_y, panel=float(rng.uniform(90.0, 160.0) * scale), waves=waves)
+
+
+def background_rgb(spec: BackgroundSpec, width: int, height: int) -> np.ndarray:
+    """Render the background: float32 ``(height, width, 3)`` linear RGB."""
+    y = (np.arange(height) + 0.5)[:, None]
+    x = (np.arange(width) + 0.5)[None, :]
+    noise = np.zeros((height, width))
+    for kx, ky, ph, amp in spec.waves:
+        noise += amp * np.sin(kx * x + ky * y + ph)
+    noise /= spec.waves[:, 3].sum()
+    ground = height if spec.ground_y is None else spec.ground_y
+    wall_t = np.clip(y / max(ground, 1.0), 0.0, 1.0)
+    wall = spec.wall_top + (spec.wall_bottom - spec.wall_top) * wall_t[..., None]
+    # faint vertical panel seams on the wall (soft, a few pixels wide)
+    seam = np.exp(-0.5 * ((np.mod(x, spec.panel) - 0.5 * spec.panel) / (0.02 * spec.panel)) ** 2)
+    wall = wall * (1.0 - 0.12 * seam[..., None]) * (1.0 + 0.08 * noise[..., None])
+    out = np.broadcast_to(wall, (height, width, 3)).copy()
+    if spec.ground_y is not None:
+        depth = np.clip((y - spec.ground_y) / max(height - spec.ground_y, 1.0), 0, 1)
+        floor = spec.floor_far + (spec.floor_near - spec.floor_far) * depth[..., None]
+        board = 0.5 + 0.5 * np.sin(2 * np.pi * (x + 0.35 * (y - spec.ground_y))
+                                   / (0.6 * spec.panel))
+        floor = floor * (1.0 + 0.10 * board[..., None] + 0.06 * noise[..., None])
+        # soft ground line: an anti-aliased ramp over one pixel
+        a = np.clip(y - spec.ground_y, 0.0, 1.0)[..., None]
+        out = out + (floor - out) * a
+    return out.astype(np.float32)
+
+
+# ============================================================================ scene design
+
+
+@dataclass(frozen=True)
+class PartDesign:
+    """One rigid part of a design: its rest polygon (design units), paint layer
+    (larger = nearer), texture kind, hue and shade."""
+
+    name: str
+    polygon: np.ndarray
+    layer: float
+    texture: str
+    hue: float
+    shade: float = 1.0
+
+
+@dataclass
+class SceneDesign:
+    """A scene before it is placed in the image.
+
+    ``joints`` are ``(parent, child, rest_pivot)``; ``root`` is the design's root;
+    ``values`` ``(frames, dims)`` are design poses in pose.py's conventions about the
+    rest shapes (labels from :func:`design_skeleton`).  ``truth_root`` is the root the
+    truth skeleton is expressed from.  ``ground_y`` (design units) puts a floor in the
+    background at the ground line.
+    """
+
+    name: str
+    parts: list[PartDesign]
+    joints: list[tuple[str, str, np.ndarray]]
+    root: str
+    values: np.ndarray
+    truth_root: str
+    ground_y: float | None = None
+
+
+def design_skeleton(design: SceneDesign) -> Skeleton:
+    """The rest-pose skeleton of a design (its own root, rest shapes as references)."""
+    feats = {p.name: FeatureRef(p.polygon, p.layer) for p in design.parts}
+    joints = tuple(Joint(a, b, np.asarray(piv, dtype=np.float64)) for a, b, piv in design.joints)
+    return Skeleton((Tree(design.root, joints),), feats)
+
+
+def _rooted_joints(joints: list[tuple[str, str, np.ndarray]], root: str):
+    """The same undirected tree re-oriented from ``root``: (parent, child, pivot)."""
+    adj: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for a, b, p in joints:
+        adj.setdefault(a, []).append((b, p))
+        adj.setdefault(b, []).append((a, p))
+    out, seen, stack = [], {root}, [root]
+    while stack:
+        f = stack.pop()
+        for g, p in sorted(adj.get(f, []), key=lambda e: e[0]):
+            if g not in seen:
+                seen.add(g)
+                out.append((f, g, p))
+                stack.append(g)
+    return out
+
+
+def _unwrap_phi(t: np.ndarray) -> np.ndarray:
+    """Polar angle of the root translations ``t`` ``(F, 2)``, unwrapped, held over the
+    frames where it is undefined (r ~ 0): PAPER_NOTES 11 ("keep the previous phi")."""
+    r = np.hypot(t[:, 0], t[:, 1])
+    defined = r > 1e-9
+    phi = np.zeros(len(t))
+    if not defined.any():
+        return phi
+    raw = np.unwrap(np.arctan2(t[defined, 1], t[defined, 0]))
+    idx = np.nonzero(defined)[0]
+    # each frame takes the last defined value before it; leading frames the first one
+    pos = np.searchsorted(idx, np.arange(len(t)), side="right") - 1
+    phi = raw[np.clip(pos, 0, len(idx) - 1)]
+    return phi
+
+
+def transforms_to_values(skeleton: Skeleton, transforms: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                         labels) -> np.ndarray:
+    """Pose values (eq. 7.25) of ``skeleton`` from each part's transform frame-1 -> frame.
+
+    ``transforms[f] = (A (F, 2, 2), b (F, 2))`` must be similarity transforms with
+    rotations consistent with the joints (a rigid articulated motion).  The root's LCAT
+    about its reference centroid gives ``[phi, r, theta, s]`` (PAPER_NOTES 11); each
+    child's relative angle is its rotation minus its parent's, unwrapped over time.
+    """
+    col = {lab: i for i, lab in enumerate(labels)}
+    n = len(next(iter(transforms.values()))[0])
+    values = np.zeros((n, len(labels)))
+    for tree in skeleton.trees:
+        angle = {f: np.unwrap(np.arctan2(A[:, 1, 0], A[:, 0, 0]))
+                 for f, (A, _) in transforms.items()}
+        A, b = transforms[tree.root]
+        c = reference_centroid(skeleton.features[tree.root].reference)
+        t = np.einsum("fij,j->fi", A, c) + b - c
+        values[:, col[f"{tree.root}.phi"]] = _unwrap_phi(t)
+        values[:, col[f"{tree.root}.r"]] = np.hypot(t[:, 0], t[:, 1])
+        values[:, col[f"{tree.root}.theta"]] = angle[tree.root]
+        values[:, col[f"{tree.root}.s"]] = np.sqrt(np.abs(np.linalg.det(A)))
+        for j in tree.joints:
+            values[:, col[f"{j.child}.theta"]] = angle[j.child] - angle[j.parent]
+    return values
+
+
+@dataclass
+class SceneModel:
+    """A placed scene with its exact truth, ready to render.
+
+    ``skeleton``/``labels``/``values`` are the truth (frame 1 = ``frames[0]``);
+    ``textures`` are in each part's frame-1 reference coordinates; ``layers`` constant
+    per part.  Tiles and the background are rendered once, on first use.
+    """
+
+    name: str
+    image_size: tuple[int, int]
+    frames: np.ndarray
+    skeleton: Skeleton
+    labels: tuple[str, ...]
+    values: np.ndarray
+    layers: dict[str, float]
+    textures: dict[str, TextureSpec]
+    background: BackgroundSpec
+    identity: str = ""
+    _cache: dict = field(default_factory=dict, repr=False)
+    _lock: Lock = field(default_factory=Lock, repr=False)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_cache"] = {}
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = Lock()
+
+    @property
+    def features(self) -> list[str]:
+        return list(self.skeleton.features)
+
+    def background_image(self) -> np.ndarray:
+        """The rendered background (cached), float32 ``(h, w, 3)``."""
+        with self._lock:
+            bg = self._cache.get("background")
+            if bg is None:
+                w, h = self.image_size
+                bg = self._cache["background"] = background_rgb(self.background, w, h)
+            return bg
+
+    def texture_tile(self, part: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(tile, origin)``: the part's texture sampled at pixel centres over its
+        reference bounding box plus a margin; tile pixel ``(r, c)`` is the reference
+        point ``origin + (c + 0.5, r + 0.5)``."""
+        with self._lock:
+            got = self._cache.get(("tile", part))
+            if got is None:
+                ref = self.skeleton.features[part].reference
+                lo = np.floor(ref.min(0)) - TILE_MARGIN
+                hi = np.ceil(ref.max(0)) + TILE_MARGIN
+                xs = lo[0] + 0.5 + np.arange(int(hi[0] - lo[0]))
+                ys = lo[1] + 0.5 + np.arange(int(hi[1] - lo[1]))
+                pts = np.stack(np.meshgrid(xs, ys), -1)
+                tile = texture_rgb(self.textures[part], pts).astype(np.float32)
+                got = self._cache[("tile", part)] = (tile, lo)
+            return got
+
+
+def _minor_extent(polygon: np.ndarray) -> float:
+    """Width of a polygon across its principal (longest) axis: the part's thickness."""
+    c = polygon - polygon.mean(0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    return float(np.ptp(c @ vt[-1]))
+
+
+#: pixels of texture kept around a part's reference box, so bilinear sampling at the
+#: polygon's edge never reaches the tile's border
+TILE_MARGIN = 3
+
+
+def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
+                 rng: np.random.Generator) -> SceneModel:
+    """Fit a design's whole motion into the image and express its exact truth.
+
+    One similarity (scale ``k``, shift ``o``) maps design units to pixels so that every
+    polygon of every frame lies inside the image less :data:`VIEW_MARGIN`.  Rotations
+    are unchanged by it, translations scale by ``k``.  Then the truth skeleton is built
+    from frame 1 (PAPER_NOTES 11-13) with root ``design.truth_root`` and the truth pose
+    values are read off the parts' transforms (:func:`transforms_to_values`).
+    """
+    dskel = design_skeleton(design)
+    dlabels = pose_labels(dskel)
+    tf = tree_transforms(dskel, dskel.trees[0], design.values, dlabels)
+    polys = {p.name: np.einsum("fij,vj->fvi", tf[p.name][0], p.polygon) + tf[p.name][1][:, None]
+             for p in design.parts}
+    allpts = np.concatenate([q.reshape(-1, 2) for q in polys.values()])
+    lo, hi = allpts.min(0), allpts.max(0)
+    avail = np.array([width, height]) * (1.0 - 2.0 * VIEW_MARGIN)
+    k = float(np.min(avail / np.maximum(hi - lo, 1e-9)))
+    o = np.array([width, height]) / 2.0 - k * (lo + hi) / 2.0
+    # x_rest' = k x_rest + o;  world' = A x_rest' + (k b + o - A o)  (A unchanged)
+    world = {f: (A, k * b + o - np.einsum("fij,j->fi", A, o)) for f, (A, b) in tf.items()}
+    ref = {p.name: world[p.name][0][0] @ (k * p.polygon + o).T + world[p.name][1][0][:, None]
+           for p in design.parts}
+    ref = {f: r.T for f, r in ref.items()}
+    # transforms frame-1 -> frame t: M_t = W_t W_0^{-1}
+    to_frame = {}
+    for f, (A, b) in world.items():
+        A0inv = np.linalg.inv(A[0])
+        M = A @ A0inv
+        to_frame[f] = (M, b - np.einsum("fij,j->fi", M, b[0]))
+    joints = []
+    for parent, child, piv in _rooted_joints(design.joints, design.truth_root):
+        A, b = world[parent]
+        joints.append(Joint(parent, child, A[0] @ (k * np.asarray(piv) + o) + b[0], quality=1.0))
+    layers = {p.name: float(p.layer) for p in design.parts}
+    feats = {p.name: FeatureRef(ref[p.name], layers[p.name]) for p in design.parts}
+    frames = np.arange(first_frame, first_frame + len(design.values), dtype=np.int64)
+    skel = Skeleton((Tree(design.truth_root, tuple(joints)),), feats, frame1=int(frames[0]),
+                    image_size=(width, height))
+    labels = tuple(pose_labels(skel))
+    values = transforms_to_values(skel, to_frame, labels)
+    # textures live in frame-1 reference pixels; their period follows the part's size
+    textures = {}
+    for i, p in enumerate(design.parts):
+        period = max(MIN_TEXTURE_PERIOD, min(0.5 * _minor_extent(ref[p.name]), height / 12.0))
+        textures[p.name] = make_texture(rng, p.texture, p.hue, reference_centroid(ref[p.name]),
+                                        period,
+                                        p.shade)
+    ground = None if design.ground_y is None else float(k * design.ground_y + o[1])
+    bg = make_background(rng, width, height, ground)
+    return SceneModel(design.name, (width, height), frames, skel, labels, values, layers,
+                      textures, bg)
+
+
+#: the finest texture period in pixels: coarser than ~4 pixels per half-cycle keeps the
+#: bilinear warp of the pre-sampled tile within ~2% of the analytic pattern
+MIN_TEXTURE_PERIOD = 9.0
+
+
+def design_values(skeleton: Skeleton, root_theta, root_t, root_s, relative: Mapping[str, np.ndarray]):
+    """Design pose values ``(F, dims)`` in pose.py's labels for a one-tree skeleton.
+
+    ``root_t`` ``(F, 2)`` is the root LCAT's translation about its rest centroid, given
+    in polar form as eq. 7.25 wants; ``relative[child]`` the child's angle relative to
+    its parent (0 = rest).
+    """
+    labels = pose_labels(skeleton)
+    root = skeleton.trees[0].root
+    root_t = np.asarray(root_t, dtype=np.float64)
+    n = len(root_t)
+    cols = {f"{root}.phi": np.arctan2(root_t[:, 1], root_t[:, 0]),
+            f"{root}.r": np.hypot(root_t[:, 0], root_t[:, 1]),
+            f"{root}.theta": np.broadcast_to(root_theta, (n,)),
+            f"{root}.s": np.broadcast_to(root_s, (n,))}
+    for child, a in relative.items():
+        cols[f"{child}.theta"] = np.broadcast_to(a, (n,))
+    return np.stack([cols[lab] for lab in labels], -1)
+
+
+def _chamfered_rect(x0: float, x1: float, y0: float, y1: float, chamfer: float,
+                    corners: tuple[int, ...]) -> np.ndarray:
+    """A rectangle ``[x0, x1] x [y0, y1]`` with the listed corners (0..3, clockwise
+    from top-left in image coordinates) cut at 45 degrees: 4 to 8 vertices."""
+    pts = []
+    box = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    for i, (x, y) in enumerate(box):
+        if i not in corners:
+            pts.append((x, y))
+            continue
+        px, py = box[i - 1]
+        nx, ny = box[(i + 1) % 4]
+        for (ax, ay) in ((px, py), (nx, ny)):
+            d = math.hypot(ax - x, ay - y)
+            pts.append((x + (ax - x) * chamfer / d, y + (ay - y) * chamfer / d))
+        # keep clockwise order: the point toward the previous corner comes first
+    return np.array(pts)
+
+
+def _limb_polygon(top, length: float, w0: float, w1: float, cap0: float, cap1: float,
+                  hand: float = 0.0) -> np.ndarray:
+    """A tapered capsule hanging down (+y) from joint ``top``: width ``w0`` at the
+    joint, ``w1`` at ``length``, rounded ends reaching ``cap0`` above and ``cap1`` below
+    (so both joints lie well inside it); ``hand`` widens the far end (a hand or fist).
+    8 vertices, 10 with a hand."""
+    x, y = float(top[0]), float(top[1])
+    h0, h1 = w0 / 2, w1 / 2
+    right = [(h0 * 0.75, -cap0 * 0.8), (h0, 0.0), (h1, length)]
+    left = [(-h1, length), (-h0, 0.0), (-h0 * 0.75, -cap0 * 0.8)]
+    bottom = [(h1 * 0.6, length + cap1)]
+    if hand > 0:
+        bottom = [(h1 + hand * 0.5, length + cap1 * 0.4), (h1 * 0.5, length + cap1),
+                  (-h1 * 0.6, length + cap1 * 0.9)]
+    pts = [(0.0, -cap0)] + right + bottom + [(-h1 * 0.6, length + cap1)] * (hand <= 0) + left
+    return np.array(pts) + (x, y)
+
+
+# ---------------------------------------------------------------------------- metronome
+
+
+@dataclass(frozen=True)
+class MetronomeMotion:
+    """Beater motion: ``angle(t) = A(t) sin(phase(t))`` (from vertical).
+
+    A full swing cycle (two ticks) of 30-42 frames is 71-100 beats per minute at 25 fps,
+    the range of a real metronome; it gives about three cycles in the thesis's 100
+    frames, each with two turning points (anticipation case 1).  Bursts are sudden
+    phase jumps (a flick): the phase gains ``burst_phase`` within ``burst_frames``,
+    several times the normal speed, giving high-acceleration windows that are not
+    turning points (case 2).
+    """
+
+    period_frames: tuple[float, float] = (30.0, 42.0)
+    amplitude_deg: tuple[float, float] = (28.0, 40.0)
+    amplitude_wobble: float = 0.15        # slow relative change of the swing's amplitude
+    burst_every_frames: float = 60.0       # on average one burst per this many frames
+    burst_phase: tuple[float, float] = (0.6 * np.pi, 1.0 * np.pi)
+    burst_frames: tuple[float, float] = (4.0, 7.0)
+
+
+def metronome_angle(t, rng: np.random.Generator, length: int,
+                    motion: MetronomeMotion = MetronomeMotion()):
+    """The beater's angle from vertical over frame offsets ``t`` and the burst times."""
+    t = np.asarray(t, dtype=np.float64)
+    period = rng.uniform(*motion.period_frames)
+    amp = np.deg2rad(rng.uniform(*motion.amplitude_deg))
+    phase0 = rng.uniform(0.0, 2.0 * np.pi)
+    wobble_phase = rng.uniform(0.0, 2.0 * np.pi)
+    n_bursts = max(1, int(round(length / motion.burst_every_frames)))
+    # burst starts spread over the middle of the sequence, one per equal slot, jittered
+    slots = np.linspace(0.15 * length, 0.85 * length, n_bursts + 1)
+    starts = np.array([rng.uniform(a, b - motion.burst_frames[1])
+                       for a, b in zip(slots[:-1], slots[1:])])
+    jumps = rng.uniform(*motion.burst_phase, n_bursts)
+    widths = rng.uniform(*motion.burst_frames, n_bursts)
+    phase = 2.0 * np.pi * t / period + phase0
+    for s0, j, w in zip(starts, jumps, widths):
+        phase = phase + j * smootherstep((t - s0) / w)
+    a = amp * (1.0 + motion.amplitude_wobble * np.sin(2 * np.pi * t / (3.1 * period)
+                                                       + wobble_phase))
+    return a * np.sin(phase), starts
+
+
+def metronome_design(length: int, rng: np.random.Generator) -> SceneDesign:
+    """A pyramid metronome (``body``, static root) and its ``beater`` pivoting near the
+    base.  Design units: the body is 0.92 tall, standing on y = 0 (y down)."""
+    body = np.array([(-0.28, 0.0), (0.28, 0.0), (0.28, -0.07), (0.09, -0.92),
+                     (-0.09, -0.92), (-0.28, -0.07)])
+    pivot = np.array([0.0, -0.14])
+    beater = np.array([(-0.02, -0.10), (0.02, -0.10), (0.015, -0.58), (0.055, -0.60),
+                       (0.055, -0.69), (0.015, -0.71), (0.012, -0.98), (-0.012, -0.98),
+                       (-0.015, -0.71), (-0.055, -0.69), (-0.055, -0.60), (-0.015, -0.58)])
+    hue = rng.uniform(0.0, 1.0)
+    parts = [PartDesign("body", body, 0.0, "plaid", hue),
+             PartDesign("beater", beater, 1.0, "stripes", hue + 0.5)]
+    design = SceneDesign("metronome", parts, [("body", "beater", pivot)], "body",
+                         np.zeros((length, 0)), "body", ground_y=0.0)
+    angle, _ = metronome_angle(np.arange(length), rng, length)
+    skel = design_skeleton(design)
+    design.values = design_values(skel, 0.0, np.zeros((length, 2)), 1.0, {"beater": angle})
+    return design
+
+
+# ---------------------------------------------------------------------------- contraption
+
+
+@dataclass(frozen=True)
+class ContraptionMotion:
+    """A hand-operated rig: a sliding base, slabs turned by hand.
+
+    Every signal is a sum of a few sinusoids with 1/f amplitudes (smooth, wandering,
+    like an operator's hand).  Frequencies are in cycles per 100 frames (4 s).
+    """
+
+    base_travel: float = 0.45                 # slide amplitude, design units (base 1.6 long)
+    base_cycles: tuple[float, float] = (0.4, 1.4)
+    first_joint_deg: float = 35.0             # the slab on the base turns less
+    joint_deg: float = 65.0
+    joint_cycles: tuple[float, float] = (0.6, 2.4)
+    rest_fold_deg: float = 35.0               # random mean bend per joint, so the rig is not straight
+    terms: int = 3
+
+
+#: the slabs of the chain from the base up: name, length, width, chamfered corners,
+#: paint layer (occlusions: yellow under white, pink on top)
+CONTRAPTION_SLABS = (("white", 0.70, 0.16, (), 1.0),
+                     ("red", 0.60, 0.14, (0, 1), 3.0),
+                     ("yellow", 0.52, 0.13, (0, 1, 2, 3), 2.0),
+                     ("pink", 0.46, 0.12, (1,), 4.0))
+
+#: how far each slab reaches past its pivots (design units): keeps every pivot well
+#: inside both slabs of its joint
+SLAB_OVERHANG = 0.07
+
+
+def contraption_design(length: int, rng: np.random.Generator,
+                       motion: ContraptionMotion = ContraptionMotion()) -> SceneDesign:
+    """The CONTRAPTION rig: base -> white -> red -> yellow -> pink (truth root ``red``)."""
+    base = _chamfered_rect(-0.8, 0.8, -0.16, 0.0, 0.05, (0, 1))
+    parts = [PartDesign("base", base, 0.0, "stripes", rng.uniform())]
+    joints = []
+    pivot = np.array([0.0, -0.09])
+    hue0 = rng.uniform()
+    parent = "base"
+    kinds = ("checker", "noise", "rings", "plaid")
+    for i, (name, ln, wd, corners, layer) in enumerate(CONTRAPTION_SLABS):
+        e = SLAB_OVERHANG
+        poly = _chamfered_rect(pivot[0] - wd / 2, pivot[0] + wd / 2, pivot[1] - ln + e,
+                               pivot[1] + e, 0.35 * wd, corners)
+        parts.append(PartDesign(name, poly, layer, kinds[i], hue0 + 0.2 * (i + 1)))
+        joints.append((parent, name, pivot.copy()))
+        parent = name
+        pivot = pivot + (0.0, -(ln - 2 * e))
+    t = np.arange(length)
+    travel = SmoothSignal.random(rng, motion.terms, motion.base_cycles, motion.base_travel)
+    rel = {}
+    for i, (name, *_rest) in enumerate(CONTRAPTION_SLABS):
+        amp = np.deg2rad(motion.first_joint_deg if i == 0 else motion.joint_deg)
+        sig = SmoothSignal.random(rng, motion.terms, motion.joint_cycles, amp)
+        fold = np.deg2rad(rng.uniform(-motion.rest_fold_deg, motion.rest_fold_deg))
+        rel[name] = fold + sig(t)
+    design = SceneDesign("contraption", parts, joints, "base", np.zeros((length, 0)), "red",
+                         ground_y=0.0)
+    tr = np.stack([travel(t), np.zeros(length)], -1)
+    design.values = design_values(design_skeleton(design), 0.0, tr, 1.0, rel)
+    return design
+
+
+# ---------------------------------------------------------------------------- walker
+
+
+@dataclass(frozen=True)
+class WalkerBody:
+    """Segment sizes as fractions of standing height (rounded from Winter's
+    anthropometric table: thigh 0.245, shank 0.246, foot 0.152, upper arm 0.186,
+    forearm 0.146 + hand 0.108, ankle 0.039 above the sole)."""
+
+    thigh: float = 0.245
+    shin: float = 0.246
+    ankle_height: float = 0.039
+    heel: float = 0.040            # ankle to back of heel, along the sole
+    toe: float = 0.112             # ankle to toe tip, along the sole
+    upper_arm: float = 0.186
+    forearm: float = 0.17          # elbow to knuckles (the hand is a fist-like end)
+    hip_to_shoulder: float = 0.29
+    hip_width: float = 0.10        # between the hip joint centres
+    shoulder_width: float = 0.20   # between the shoulder joint centres
+    # the pelvis and chest are turned this much toward the camera, so the far hip and
+    # shoulder show ahead of the near ones by width * sin(turn) (side-on they coincide)
+    turn_deg: float = 15.0
+    # the camera sits a little above hip height: far joints show slightly higher
+    far_rise: float = 0.006
+
+
+@dataclass(frozen=True)
+class WalkerGait:
+    """A normal walking gait (phases as fractions of a stride, heel strike at 0).
+
+    Stance 62% (toe-off), foot flat at 10%, heel-off at 40%: textbook values.  A stride
+    of 27-31 frames at 25 fps is 1.1-1.2 s; its length is 0.70-0.80 of the height
+    (~1.3 m for 1.75 m).  The hip-ankle distance never exceeds ``knee_reach`` of the
+    leg's length, so the knee never locks straight (the IK angle would lose smoothness
+    there) and the knee joint always rotates.
+    """
+
+    cycle_frames: tuple[float, float] = (27.0, 31.0)
+    stride: tuple[float, float] = (0.70, 0.80)
+    foot_flat: float = 0.10
+    heel_off: float = 0.40
+    toe_off: float = 0.62
+    mid_stance: float = 0.25       # the stance ankle passes under its hip here
+    heel_strike_deg: float = 16.0  # toe up at heel strike
+    toe_off_deg: float = 32.0      # toe down at toe-off
+    swing_lift: float = 0.05       # ankle lift mid swing (/height) for toe clearance
+    bob: float = 0.012             # pelvis bob amplitude (/height), high at mid stance
+    knee_reach: float = 0.985
+    lean_deg: float = 5.0          # forward lean of the torso
+    lean_wobble_deg: float = 2.0   # at step frequency
+    arm_swing_deg: tuple[float, float] = (22.0, 30.0)
+    arm_back_deg: float = 4.0      # arms hang slightly behind
+    arm_lag: float = 0.05          # the arm swing lags the opposite leg
+    elbow_deg: float = 12.0        # least elbow flexion
+    elbow_range_deg: tuple[float, float] = (25.0, 35.0)
+    nod_deg: tuple[float, float] = (8.0, 11.0)    # head nod, at step frequency
+    head_drift_deg: float = 6.0    # and a slow look up/down over ~2.7 strides
+
+
+def _foot_angle(p, g: WalkerGait):
+    """Toe-up foot angle (radians) over the stride phase ``p`` in [0, 1): heel strike
+    (toe up) -> flat -> roll onto the toe -> toe-off (toe down) -> swing back to toe up;
+    smootherstep pieces, so C2 with flat stance."""
+    hs, to = np.deg2rad(g.heel_strike_deg), np.deg2rad(g.toe_off_deg)
+    a = np.zeros_like(p)
+    m = p < g.foot_flat
+    a[m] = hs * (1.0 - smootherstep(p[m] / g.foot_flat))
+    m = (p >= g.heel_off) & (p < g.toe_off)
+    a[m] = -to * smootherstep((p[m] - g.heel_off) / (g.toe_off - g.heel_off))
+    m = p >= g.toe_off
+    a[m] = -to + (hs + to) * smootherstep((p[m] - g.toe_off) / (1.0 - g.toe_off))
+    return a
+
+
+def foot_motion(phase, heel_x0: float, stride: float, body: WalkerBody, g: WalkerGait):
+    """Ankle positions ``(F, 2)`` and foot rotations (image convention) of one foot.
+
+    ``phase`` is the foot's continuous stride phase (heel strike at integers); its heel
+    touches down at ``heel_x0 + k * stride`` on the ground y = 0 (y down).  In stance the
+    foot rolls about its heel, lies flat, then rolls about its toe, the contact point
+    planted; in swing the ankle travels to the next heel strike on a smootherstep with a
+    C2 lift bump.
+    """
+    phase = np.asarray(phase, dtype=np.float64)
+    k = np.floor(phase)
+    p = phase - k
+    a = _foot_angle(p, g)
+    rot = -a                       # toe up is an anticlockwise turn on screen: negative
+    heel = np.array([-body.heel, body.ankle_height])    # contact points from the ankle
+    toe = np.array([body.toe, body.ankle_height])
+    heel_w = np.stack([heel_x0 + k * stride, np.zeros_like(k)], -1)
+    toe_w = heel_w + (toe[0] - heel[0], 0.0)
+    R = _rot_many(rot)
+    ankle = np.where((p < g.heel_off)[:, None], heel_w - R @ heel, toe_w - R @ toe)
+    swing = p >= g.toe_off
+    if swing.any():
+        s = (p[swing] - g.toe_off) / (1.0 - g.toe_off)
+        a_off = toe_w[swing] - _rot(np.deg2rad(g.toe_off_deg)) @ toe
+        a_hs = heel_w[swing] + (stride, 0.0) - _rot(-np.deg2rad(g.heel_strike_deg)) @ heel
+        pos = a_off + (a_hs - a_off) * smootherstep(s)[:, None]
+        pos[:, 1] -= g.swing_lift * lift_bump(s)
+        ankle[swing] = pos
+    return ankle, rot
+
+
+def two_link_knee(hip: np.ndarray, ankle: np.ndarray, l1: float, l2: float) -> np.ndarray:
+    """Knee positions of a two-link leg (planar IK), the knee bending forward (+x)."""
+    d = ankle - hip
+    dist = np.linalg.norm(d, axis=-1)
+    if np.any(dist >= l1 + l2) or np.any(dist <= abs(l1 - l2)):
+        raise ValueError("walker: a foot is out of the leg's reach")
+    cos_b = (l1 ** 2 + dist ** 2 - l2 ** 2) / (2.0 * l1 * dist)
+    beta = np.arccos(np.clip(cos_b, -1.0, 1.0))
+    u = d / dist[:, None]
+    # rotating the hip->ankle direction (pointing down) by -beta swings the knee forward
+    return hip + l1 * np.einsum("fij,fj->fi", _rot_many(-beta), u)
+
+
+def walker_design(length: int, rng: np.random.Generator, body: WalkerBody = WalkerBody(),
+                  gait: WalkerGait = WalkerGait()) -> SceneDesign:
+    """A side-on walker, 12 parts, walking right; design units: standing height 1,
+    ground at y = 0 (y down).  Near side ``_r``, far side ``_l``; root ``torso``.
+
+    The pelvis moves at constant speed with a small bob; each ankle follows
+    :func:`foot_motion` and two-link IK places the knee; arms swing opposite to the
+    legs, elbows flex more on the forward swing, the head nods at step frequency.
+    """
+    b, g = body, gait
+    cycle = rng.uniform(*g.cycle_frames)
+    stride = rng.uniform(*g.stride)
+    phase0 = rng.uniform(0.0, 1.0)
+    arm = np.deg2rad(rng.uniform(*g.arm_swing_deg))
+    elbow_range = np.deg2rad(rng.uniform(*g.elbow_range_deg))
+    nod = np.deg2rad(rng.uniform(*g.nod_deg))
+    nod_phase, drift_phase, lean_phase = rng.uniform(0.0, 2.0 * np.pi, 3)
+    turn = np.deg2rad(b.turn_deg)
+    leg = b.thigh + b.shin
+
+    # rest pose: standing straight, limbs hanging, feet flat, near hip at x = 0
+    hip_r = np.array([0.0, -(leg + b.ankle_height)])
+    hip_l = hip_r + (b.hip_width * math.sin(turn), -b.far_rise)
+    sh_r = hip_r + (-0.005, -b.hip_to_shoulder)
+    sh_l = sh_r + (b.shoulder_width * math.sin(turn), -b.far_rise)
+    neck = hip_r + (0.01, -(b.hip_to_shoulder + 0.025))
+
+    def leg_rest(hip):
+        knee = hip + (0.0, b.thigh)
+        ankle = knee + (0.0, b.shin)
+        return knee, ankle
+
+    # side-on: belly, chest, shoulders, back, buttocks (chest depth ~0.14 of height)
+    torso = hip_r + np.array([(-0.06, 0.035), (0.06, 0.035), (0.075, -0.05),
+                              (0.065, -0.16), (0.08, -0.24), (0.065, -0.305),
+                              (0.02, -0.34), (-0.04, -0.325), (-0.072, -0.27),
+                              (-0.065, -0.13), (-0.082, -0.03)])
+    hc = hip_r + (0.025, -(b.hip_to_shoulder + 0.105))     # head centre
+    ang = np.deg2rad([-60, -100, -140, -180, -220, -260])
+    head = [hc + (0.064 * 1.12, 0.0), hc + (0.062 * math.cos(np.deg2rad(-25)), 0.068 * math.sin(np.deg2rad(-25)))]
+    head += [hc + (0.062 * math.cos(a), 0.068 * math.sin(a)) for a in ang]
+    head += [hc + (-0.03, 0.06), neck + (-0.022, 0.022), neck + (0.028, 0.022),
+             hc + (0.05, 0.045)]
+    # reversed so the vertex order matches the other parts' (any order works)
+    head = np.array(head)
+    foot_pts = np.array([(-0.035, -0.025), (0.025, -0.022), (0.08, 0.008), (b.toe, 0.03),
+                         (b.toe, b.ankle_height), (-b.heel, b.ankle_height),
+                         (-b.heel - 0.014, 0.018)])
+    parts = []
+    joints = []
+    hues = (rng.uniform() + np.arange(12) * 0.618034) % 1.0
+    kinds = TEXTURE_KINDS
+    # paint order back to front: far arm, far leg, torso, head, near leg, near arm
+    layer = {"forearm_l": 0, "upper_arm_l": 1, "foot_l": 2, "shin_l": 3, "thigh_l": 4,
+             "torso": 5, "head": 6, "foot_r": 7, "shin_r": 8, "thigh_r": 9,
+             "upper_arm_r": 10, "forearm_r": 11}
+    far_shade = 0.55
+
+    def add(name, poly, kind_i):
+        shade = far_shade if name.endswith("_l") else 1.0
+        parts.append(PartDesign(name, poly, float(layer[name]), kinds[kind_i % len(kinds)],
+                                float(hues[len(parts)]), shade))
+
+    add("torso", torso, 1)
+    add("head", head, 2)
+    joints.append(("torso", "head", neck))
+    for side, hip, sh in (("l", hip_l, sh_l), ("r", hip_r, sh_r)):
+        knee, ankle = leg_rest(hip)
+        elbow = sh + (0.0, b.upper_arm)
+        add(f"upper_arm_{side}", _limb_polygon(sh, b.upper_arm, 0.062, 0.048, 0.04, 0.03), 0)
+        add(f"forearm_{side}", _limb_polygon(elbow, b.forearm, 0.046, 0.034, 0.03, 0.035,
+                                              hand=0.012), 3)
+        add(f"thigh_{side}", _limb_polygon(hip, b.thigh, 0.095, 0.062, 0.05, 0.035), 4)
+        add(f"shin_{side}", _limb_polygon(knee, b.shin, 0.06, 0.038, 0.035, 0.022), 0)
+        add(f"foot_{side}", foot_pts + ankle, 3)
+        joints += [("torso", f"upper_arm_{side}", sh), (f"upper_arm_{side}", f"forearm_{side}", elbow),
+                   ("torso", f"thigh_{side}", hip), (f"thigh_{side}", f"shin_{side}", knee),
+                   (f"shin_{side}", f"foot_{side}", ankle)]
+
+    # -- motion, as functions of the near leg's stride phase P ------------------------
+    def pose_at(P):
+        P = np.asarray(P, dtype=np.float64)
+        lean = np.deg2rad(g.lean_deg + g.lean_wobble_deg
+                          * np.cos(4 * np.pi * (P - g.mid_stance) + lean_phase))
+        bob = g.bob * np.cos(4 * np.pi * (P - g.mid_stance))
+        hip_x = (P - g.mid_stance) * stride + b.heel      # near ankle under the hip at mid-stance
+        R = _rot_many(lean)
+        far_hip_off = np.einsum("fij,j->fi", R, hip_l - hip_r)
+        feet = {"r": foot_motion(P, 0.0, stride, b, g),
+                "l": foot_motion(P + 0.5, -0.5 * stride + (hip_l - hip_r)[0], stride, b, g)}
+        return lean, bob, hip_x, R, far_hip_off, feet
+
+    # the pelvis height: as high as both legs allow over a whole stride (knee_reach)
+    Pd = np.linspace(0.0, 1.0, 721)[:-1]
+    lean, bob, hip_x, R, far_off, feet = pose_at(Pd)
+    reach = g.knee_reach * leg
+    h0 = np.inf
+    for side, off in (("r", np.zeros_like(far_off)), ("l", far_off)):
+        ank = feet[side][0]
+        dx = ank[:, 0] - (hip_x + off[:, 0])
+        # hip y (up is -y) = -(h0 + bob) + off_y;  need |hip - ankle| <= reach
+        h_allow = -ank[:, 1] + np.sqrt(reach ** 2 - dx ** 2) - bob + off[:, 1]
+        h0 = min(h0, float(h_allow.min()))
+
+    t = np.arange(length, dtype=np.float64)
+    P = phase0 + t / cycle
+    lean, bob, hip_x, R, far_off, feet = pose_at(P)
+    hip_near = np.stack([hip_x, -(h0 + bob)], -1)
+    hip_far = hip_near + far_off
+    down = np.array([0.0, 1.0])
+    absolute = {"torso": lean}
+    for side, hip in (("r", hip_near), ("l", hip_far)):
+        ankle, foot_rot = feet[side]
+        knee = two_link_knee(hip, ankle, b.thigh, b.shin)
+        absolute[f"thigh_{side}"] = _angle_between(down, knee - hip)
+        absolute[f"shin_{side}"] = _angle_between(down, ankle - knee)
+        absolute[f"foot_{side}"] = foot_rot
+    for side, opp in (("r", 0.5), ("l", 0.0)):
+        # the arm swings forward with the opposite leg; forward swing turns the hanging
+        # arm anticlockwise on screen (negative angle)
+        arm_phase = 2 * np.pi * (P + opp - g.arm_lag)
+        swing = -np.deg2rad(g.arm_back_deg) + arm * np.cos(arm_phase)
+        flex = np.deg2rad(g.elbow_deg) + elbow_range * (0.5 + 0.5 * np.cos(arm_phase - 0.3))
+        absolute[f"upper_arm_{side}"] = lean - swing
+        absolute[f"forearm_{side}"] = lean - swing - flex
+    absolute["head"] = lean + nod * np.sin(4 * np.pi * P + nod_phase) \
+        + np.deg2rad(g.head_drift_deg) * np.sin(2 * np.pi * P / 2.7 + drift_phase)
+
+    parent = {c: p for p, c, _ in joints}
+    rel = {c: absolute[c] - absolute[p] for c, p in parent.items()}
+    design = SceneDesign("walker", parts, joints, "torso", np.zeros((length, 0)), "torso",
+                         ground_y=0.0)
+    skel = design_skeleton(design)
+    c = reference_centroid(torso)
+    # the torso turns by `lean` about the near hip, which moves to hip_near:
+    # x -> R (x - hip_r) + hip_near  ==  R (x - c) + c + t  with  t = R (c - hip_r) + hip_near - c
+    t_root = np.einsum("fij,j->fi", R, c - hip_r) + hip_near - c
+    design.values = design_values(skel, lean, t_root, 1.0, rel)
+    return design
+
+
+# ---------------------------------------------------------------------------- random tree
+
+
+@dataclass(frozen=True)
+class RandomTreeShape:
+    """Geometry of a random tree (design units; the root is about 0.6 across)."""
+
+    root_radius: float = 0.3
+    child_length: tuple[float, float] = (0.45, 0.8)
+    child_width: tuple[float, float] = (0.12, 0.22)
+    vertices: tuple[int, int] = (4, 12)       # inclusive
+    max_children: int = 3
+    pivot_depth: float = 0.7      # pivot sits this far from the parent's centre to its edge
+    back: float = 0.15            # fraction of a child's length behind its pivot
+    pivot_margin: float = 0.25    # pivot at least this fraction of the child's half-width inside both
+    spread_deg: float = 55.0      # a child's direction: its parent's, give or take this
+
+
+@dataclass(frozen=True)
+class RandomTreeMotion:
+    """Smooth random motion; every joint sweeps at least ``min_range_deg``."""
+
+    joint_deg: tuple[float, float] = (30.0, 55.0)
+    min_range_deg: float = 35.0
+    cycles: tuple[float, float] = (0.5, 2.0)      # per 100 frames
+    root_turn_deg: float = 20.0
+    root_travel: float = 0.25
+    root_scale: float = 0.08      # the root's LCAT scale wanders by this much (eq. 7.25's s)
+    terms: int = 3
+
+
+def _random_limb(rng, pivot, direction, shape: RandomTreeShape) -> np.ndarray:
+    """A random star-shaped polygon elongated along ``direction`` from ``pivot``."""
+    from shapely.geometry import Point, Polygon
+    for _ in range(200):
+        n = int(rng.integers(shape.vertices[0], shape.vertices[1] + 1))
+        ln = rng.uniform(*shape.child_length)
+        wd = rng.uniform(*shape.child_width)
+        u = np.array([math.cos(direction), math.sin(direction)])
+        v = np.array([-u[1], u[0]])
+        centre = pivot + u * (ln / 2 - shape.back * ln)
+        ang = (np.arange(n) + rng.uniform(-0.3, 0.3, n)) * 2 * np.pi / n + rng.uniform(0, 2 * np.pi)
+        rad = rng.uniform(0.88, 1.0, n)
+        pts = centre + (rad * np.cos(ang) * ln / 2)[:, None] * u + (rad * np.sin(ang) * wd / 2)[:, None] * v
+        poly = Polygon(pts)
+        if poly.is_valid and poly.contains(Point(pivot)) and \
+                poly.exterior.distance(Point(pivot)) > shape.pivot_margin * wd / 2:
+            return pts
+    raise RuntimeError("random_tree: could not place a limb")  # pragma: no cover
+
+
+def random_tree_design(length: int, rng: np.random.Generator, parts: int = 6,
+                       shape: RandomTreeShape = RandomTreeShape(),
+                       motion: RandomTreeMotion = RandomTreeMotion()) -> SceneDesign:
+    """A random planar articulated tree of ``parts`` features ``part00`` (root) ...
+
+    Each child hangs from a pivot inside its parent (``pivot_depth`` of the way to the
+    parent's edge) and its polygon contains the pivot with a margin, so every pivot lies
+    in both polygons (the thesis's quality term Phi, eq. 7.24, assumes so).
+    """
+    from shapely.geometry import LineString, Point, Polygon
+    n = int(parts)
+    k = int(rng.integers(6, 11))
+    ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+    rad = shape.root_radius * rng.uniform(0.75, 1.0, k)
+    aspect = rng.uniform(0.6, 1.0)
+    root = np.stack([rad * np.cos(ang), aspect * rad * np.sin(ang)], -1)
+    polys = [root]
+    heading = [0.0]
+    depth = [0]
+    children = [0]
+    joints = []
+    for i in range(1, n):
+        for _ in range(200):
+            ok = [j for j in range(i) if children[j] < shape.max_children]
+            w = np.array([1.0 / (1 + depth[j]) ** 2 for j in ok])
+            par = int(rng.choice(ok, p=w / w.sum()))
+            ppoly = Polygon(polys[par])
+            c = np.asarray(ppoly.centroid.coords[0])
+            if par == 0:
+                d = rng.uniform(0, 2 * np.pi)
+            else:
+                d = heading[par] + np.deg2rad(rng.uniform(-shape.spread_deg, shape.spread_deg))
+            ray = LineString([c, c + 10.0 * np.array([math.cos(d), math.sin(d)])])
+            hit = ray.intersection(ppoly.exterior)
+            if hit.is_empty:
+                continue
+            dist = min(Point(c).distance(g) for g in getattr(hit, "geoms", [hit]))
+            pivot = c + shape.pivot_depth * dist * np.array([math.cos(d), math.sin(d)])
+            if ppoly.exterior.distance(Point(pivot)) < 0.02:
+                continue
+            break
+        polys.append(_random_limb(rng, pivot, d, shape))
+        heading.append(d)
+        depth.append(depth[par] + 1)
+        children[par] += 1
+        children.append(0)
+        joints.append((f"part{par:02d}", f"part{i:02d}", pivot))
+    names = [f"part{i:02d}" for i in range(n)]
+    layers = rng.permutation(n).astype(float)
+    hues = (rng.uniform() + np.arange(n) * 0.618034) % 1.0
+    pd = [PartDesign(nm, p, layers[i], TEXTURE_KINDS[i % len(TEXTURE_KINDS)], hues[i])
+          for i, (nm, p) in enumerate(zip(names, polys))]
+    t = np.arange(length, dtype=np.float64)
+    rel = {}
+    min_range = np.deg2rad(motion.min_range_deg)
+    for _, child, _ in joints:
+        sig = SmoothSignal.random(rng, motion.terms, motion.cycles,
+                                  np.deg2rad(rng.uniform(*motion.joint_deg)))(t)
+        span = np.ptp(sig)
+        if span < min_range:  # stretch a signal that happens to sweep too little
+            sig = sig.mean() + (sig - sig.mean()) * min_range / max(span, 1e-6)
+        rel[child] = sig
+    tx = SmoothSignal.random(rng, motion.terms, motion.cycles, motion.root_travel)(t)
+    ty = SmoothSignal.random(rng, motion.terms, motion.cycles, motion.root_travel)(t)
+    turn = SmoothSignal.random(rng, motion.terms, motion.cycles,
+                               np.deg2rad(motion.root_turn_deg))(t)
+    scale = 1.0 + SmoothSignal.random(rng, motion.terms, motion.cycles, motion.root_scale)(t)
+    design = SceneDesign("random_tree", pd, joints, "part00", np.zeros((length, 0)), "part00")
+    design.values = design_values(design_skeleton(design), turn, np.stack([tx, ty], -1),
+                                  scale, rel)
+    return design
+
+
+# ============================================================================ scenes
+
+
+def build_scene(scene: str = "metronome", length: int = 100, first_frame: int = 1001,
+                width: int = 960, height: int = 540, seed: int = 0,
+                parts: int = 6) -> SceneModel:
+    """Design, place and texture a scene: everything but the pixels (cheap).
+
+    Deterministic from ``seed``: one generator per (seed, scene) drives the motion, the
+    shapes, the colours and the background.  ``parts`` is used by ``random_tree`` only.
+    """
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; one of {', '.join(SCENES)}")
+    if length < 2:
+        raise ValueError("a scene needs at least 2 frames")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), SCENES.index(scene)]))
+    if scene == "metronome":
+        design = metronome_design(length, rng)
+    elif scene == "contraption":
+        design = contraption_design(length, rng)
+    elif scene == "walker":
+        design = walker_design(length, rng)
+    else:
+        design = random_tree_design(length, rng, parts)
+    model = place_design(design, int(width), int(height), int(first_frame), rng)
+    model.identity = hash_values("SceneModel", scene, length, first_frame, width, height,
+                                 seed, parts if scene == "random_tree" else 0)
+    return model
+
+
+def scene_poses(model: SceneModel) -> Poses:
+    """The truth poses of a scene (eq. 7.25, pose.py conventions), with layers."""
+    n = len(model.frames)
+    return Poses(model.values, model.labels, model.skeleton, model.frames,
+                 layers={f: np.full(n, model.layers[f]) for f in model.features})
+
+
+def scene_tracks(model: SceneModel, values: np.ndarray | None = None, frames=None,
+                 noise: float = 0.0, seed: int = 0, layers=None) -> Tracks:
+    """Tracks of the scene at pose ``values`` (default: its truth), plus vertex noise.
+
+    Polygons are ``forward_kinematics(model.skeleton, values, labels)`` exactly, then
+    Gaussian noise of std ``noise`` pixels is added to every vertex coordinate (the
+    thesis's G(0, sigma), 7.2.5); the truth stays exact.  The noise has its own seeded
+    stream, so changing ``noise`` does not change the motion.
+    """
+    values = model.values if values is None else np.asarray(values, dtype=np.float64)
+    frames = model.frames if frames is None else np.asarray(frames)
+    polys = forward_kinematics(model.skeleton, values, model.labels)
+    if noise > 0:
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), NOISE_STREAM]))
+        polys = {f: p + rng.normal(0.0, float(noise), p.shape) for f, p in polys.items()}
+    n = len(frames)
+    if layers is None:
+        layers = {f: np.full(n, model.layers[f]) for f in model.features}
+    return Tracks(frames, model.image_size, {f: polys[f] for f in model.features}, layers)
+
+
+#: SeedSequence key of the vertex-noise stream (apart from the scene's own stream)
+NOISE_STREAM = 1000
+
+
+def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                 layers: Mapping[str, float] | None = None) -> np.ndarray:
+    """Render one frame: float32 ``(h, w, 4)`` RGBA, alpha 1 everywhere.
+
+    ``transforms[f] = (A (2, 2), b (2,))`` maps part ``f``'s frame-1 reference
+    coordinates to the frame.  Parts are painted back to front by ``layers`` (default
+    the scene's), each its texture tile warped by the part's transform (cv2.warpAffine,
+    bilinear) inside its bounding box, masked by the polygon's exact coverage.
+    """
+    w, h = model.image_size
+    out = np.empty((h, w, 4), np.float32)
+    out[..., :3] = model.background_image()
+    out[..., 3] = 1.0
+    rgb = out[..., :3]
+    layers = model.layers if layers is None else layers
+    names = model.features
+    for f in sorted(names, key=lambda f: (layers[f], names.index(f))):
+        A, b = (np.asarray(v, dtype=np.float64) for v in transforms[f])
+        if not (np.isfinite(A).all() and np.isfinite(b).all()):
+            continue
+        poly = model.skeleton.features[f].reference @ A.T + b
+        box = polygon_bbox(poly, (h, w), pad=1)
+        if box is None:
+            continue
+        cov = coverage_in_box(poly, box)
+        tile, lo = model.texture_tile(f)
+        # output pixel (u, v) of the box is the point box0 + (u, v) + 0.5 = A X + b, tile
+        # pixel (c, r) the reference point X = lo + (c, r) + 0.5: an affine map tile -> box
+        shift = A @ (lo + 0.5) + b - (np.array([box.x0, box.y0]) + 0.5)
+        M = np.hstack([A, shift[:, None]])
+        bh, bw = box.shape
+        tex = cv2.warpAffine(tile, M, (bw, bh), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        view = rgb[box.slices]
+        over(view, tex, cov, out=view)
+    return out
+
+
+def frame_transforms(model: SceneModel, values_row: np.ndarray) -> dict:
+    """Each part's transform ``(A (2, 2), b (2,))`` from frame 1 at one pose row."""
+    out = {}
+    for tree in model.skeleton.trees:
+        tf = tree_transforms(model.skeleton, tree, np.atleast_2d(values_row), model.labels)
+        out.update({f: (A[0], b[0]) for f, (A, b) in tf.items()})
+    return out
+
+
+class _RenderAtPoses:
+    """The per-frame function of a scene's lazy Frames (picklable, for frame tasks)."""
+
+    def __init__(self, model: SceneModel, frames, values, layers):
+        self.model = model
+        self.index = {int(n): i for i, n in enumerate(frames)}
+        self.values = np.asarray(values, dtype=np.float64)
+        self.layers = layers
+
+    def __call__(self, n: int) -> Image:
+        i = self.index.get(int(n))
+        if i is None:
+            raise KeyError(f"SyntheticScene: frame {n} is not in the scene")
+        lay = None if self.layers is None else {f: float(v[i]) for f, v in self.layers.items()}
+        rgba = render_frame(self.model, frame_transforms(self.model, self.values[i]), lay)
+        return Image({c: rgba[..., k] for k, c in enumerate("RGBA")},
+                     {"nodegraph:scene": self.model.name, "nodegraph:frame": int(n)})
+
+
+def scene_frames(model: SceneModel, values: np.ndarray | None = None, frames=None,
+                 layers: Mapping[str, np.ndarray] | None = None) -> Frames:
+    """The scene's plate as lazy ``Frames``: frame ``n`` is rendered when asked for,
+    alone (RGBA float32, 25 fps)."""
+    values = model.values if values is None else values
+    frames = model.frames if frames is None else frames
+    w, h = model.image_size
+    return Frames(frames, [(c, "float") for c in "RGBA"], (0, 0, w, h),
+                  _RenderAtPoses(model, frames, values, layers),
+                  metadata={"FramesPerSecond": FPS, "PixelAspectRatio": 1.0},
+                  identity=hash_values(model.identity, values, frames))
+
+
+def _similarity_to(src: np.ndarray, dst: np.ndarray):
+    """Least-squares similarity ``(A (F, 2, 2), b (F, 2))`` taking ``src`` (V, 2) onto
+    each of ``dst`` (F, V, 2) (complex-number Procrustes; NaN vertices ignored)."""
+    zs = src[:, 0] + 1j * src[:, 1]
+    A = np.full((len(dst), 2, 2), np.nan)
+    b = np.full((len(dst), 2), np.nan)
+    for i, d in enumerate(dst):
+        ok = np.isfinite(d).all(-1)
+        if ok.sum() < 2:
+            continue
+        zd = d[ok, 0] + 1j * d[ok, 1]
+        s0 = zs[ok] - zs[ok].mean()
+        a = np.vdot(s0, zd - zd.mean()) / np.vdot(s0, s0).real
+        off = zd.mean() - a * zs[ok].mean()
+        A[i] = [[a.real, -a.imag], [a.imag, a.real]]
+        b[i] = [off.real, off.imag]
+    return A, b
+
+
+def poses_on_scene(model: SceneModel, poses: Poses) -> np.ndarray:
+    """Pose values in the scene's own labels for given ``poses`` (edited or not).
+
+    With the scene's labels the values are taken as they are (exact).  Otherwise (a
+    skeleton recovered by the analysis, another root or order) each part's polygon is
+    posed with the given skeleton and a similarity fitted from the scene's reference
+    to it, and the truth values read off those transforms.
+    """
+    if tuple(poses.labels) == tuple(model.labels):
+        return np.asarray(poses.values, dtype=np.float64)
+    missing = [f for f in model.features if f not in poses.skeleton.features]
+    if missing:
+        raise ValueError(f"the poses do not describe the scene's parts {missing}")
+    polys = forward_kinematics(poses.skeleton, poses.values, poses.labels)
+    tf = {f: _similarity_to(model.skeleton.features[f].reference, polys[f])
+          for f in model.features}
+    return transforms_to_values(model.skeleton, tf, model.labels)
+
+
+def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: int = 1001,
+                    width: int = 960, height: int = 540, noise: float = 0.0, seed: int = 0,
+                    parts: int = 6, poses: Poses | None = None) -> dict:
+    """Everything SyntheticScene outputs: ``frames``, ``tracks``, ``truth_skeleton``,
+    ``truth_poses``.  With ``poses`` the subject is shown at those poses (frame numbers
+    the poses'), the ground truth that re-texturing is measured against."""
+    model = build_scene(scene, length, first_frame, width, height, seed, parts)
+    if poses is None:
+        truth = scene_poses(model)
+    else:
+        values = poses_on_scene(model, poses)
+        n = len(poses.frames)
+        layers = {f: np.full(n, model.layers[f]) for f in model.features}
+        if poses.layers is not None and all(
+                f in poses.layers and len(poses.layers[f]) == n for f in model.features):
+            layers = {f: np.asarray(poses.layers[f], dtype=np.float64) for f in model.features}
+        truth = Poses(values, model.labels, model.skeleton, poses.frames, times=poses.times,
+                      layers=layers, annotations=poses.annotations)
+    tracks = scene_tracks(model, truth.values, truth.frames, noise, seed, truth.layers)
+    frames = scene_frames(model, truth.values, truth.frames, truth.layers)
+    return {"frames": frames, "tracks": tracks, "truth_skeleton": model.skeleton,
+            "truth_poses": truth}
