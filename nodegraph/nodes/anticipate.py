@@ -7,9 +7,13 @@ frames).  It runs in two stages:
 1. **Windows** (PAPER_NOTES 14): the signal is smoothed by a Savitzky-Golay filter,
    which also gives its derivatives p', p'', p'''; a window is a maximal run of frames
    where |p''| exceeds a threshold for at least ``min_frames`` frames.  The threshold is
-   relative by default: a fraction of the component's own acceleration scale (the 95th
-   percentile of |p''| over the sequence), so the same default finds the big motion
-   changes of an angle in radians and of a translation in pixels alike.  NaN gaps split
+   relative by default: a fraction of the component's own acceleration scale (the
+   median of |p''| over the sequence), never below 4 standard deviations of the noise
+   in p'' (estimated from the smoothing residual), so the same default finds the big
+   motion changes of an angle in radians and of a translation in pixels alike, and
+   not the jitter of a part at rest.  A window holding several changes of direction
+   (a sudden burst next to a turning point) is cut halfway between them, one window
+   per turning point, so one edit cannot erase the next event.  NaN gaps split
    the signal into runs that are processed independently (nothing is invented across a
    gap).
 2. **Edit** (PAPER_NOTES 15-17), per window: tau is argmin |p'| when p' changes sign in
@@ -131,14 +135,48 @@ def smoothed_derivatives(signal: np.ndarray, window: int, polyorder: int = 3
 
 
 def acceleration_scale(acceleration: np.ndarray) -> float:
-    """A robust size of a component's acceleration: the 95th percentile of |p''|.
+    """A robust size of a component's acceleration: the median of |p''|.
 
-    A high percentile, not the maximum (one tracking glitch would set it) and not the
-    median (a subject at rest most of the time would have a median of ~0).
+    The median, not a high percentile or the maximum: a few sudden bursts (a flick of
+    a metronome's beater, a tracking glitch) would set those, and the ordinary turning
+    points of the motion would then fall below any fraction of it.  A component at
+    rest most of the time has a median near its noise; :func:`noise_acceleration`
+    keeps the threshold above that.
     """
     a = np.abs(np.asarray(acceleration, dtype=np.float64))
     a = a[np.isfinite(a)]
-    return float(np.percentile(a, 95)) if a.size else 0.0
+    return float(np.median(a)) if a.size else 0.0
+
+
+def noise_acceleration(signal: np.ndarray, window: int, polyorder: int = 3) -> float:
+    """The standard deviation white tracking noise puts into the smoothed p''.
+
+    The noise level sigma is estimated robustly from the residual of the
+    Savitzky-Golay fit (1.4826 * its median absolute value, divided by
+    sqrt(1 - c0) with c0 the filter's centre tap, since the fit absorbs part of the
+    noise); the second-derivative filter passes it with gain ||c2|| (the norm of its
+    taps).  Smooth signals leave almost no residual, so this is ~0 on clean data.
+    ``window`` 0 (no smoothing) gives 0.
+    """
+    from scipy.signal import savgol_coeffs
+
+    x = np.asarray(signal, dtype=np.float64)
+    if window == 0:
+        return 0.0
+    window = min(window, len(x) if len(x) % 2 else len(x) - 1)
+    polyorder = min(polyorder, window - 1)
+    if window <= polyorder + 1:
+        return 0.0
+    resid = x - savgol_filter(x, window, polyorder, mode="interp")
+    c0 = savgol_coeffs(window, polyorder)[window // 2]
+    sigma = 1.4826 * np.median(np.abs(resid)) / np.sqrt(max(1.0 - c0, 1e-12))
+    gain = np.linalg.norm(savgol_coeffs(window, polyorder, deriv=2))
+    return float(sigma * gain)
+
+
+#: in relative mode the threshold never drops below this many standard deviations of
+#: the noise in p'' (so a component at rest does not open windows on its noise)
+NOISE_FLOOR_SIGMAS = 4.0
 
 
 def find_windows(acceleration: np.ndarray, threshold: float, min_frames: int
@@ -154,11 +192,34 @@ def find_windows(acceleration: np.ndarray, threshold: float, min_frames: int
     return [(int(a), int(b)) for a, b in zip(starts, stops) if b - a + 1 >= min_frames]
 
 
+def split_at_turning_points(velocity: np.ndarray, first: int, last: int
+                            ) -> list[tuple[int, int]]:
+    """Split a window holding several turning points into one window per turning point.
+
+    A burst right after a turning point (a flick of the beater) keeps |p''| high
+    across both, and the thesis's maximal run would then hold two or three changes of
+    direction; its one working interval, from the first tau to the window's end,
+    would erase the others.  The window is cut halfway between consecutive sign
+    changes of p', so each part is a case-1 window of its own (a refinement of
+    PAPER_NOTES 14-15).  Returns inclusive ``(first, last)`` pairs covering the window.
+    """
+    v = velocity[first:last + 1]
+    positive = v >= 0
+    changes = np.flatnonzero(positive[1:] != positive[:-1]) + 0.5   # between samples
+    if len(changes) < 2:
+        return [(first, last)]
+    cuts = [first + int(np.floor((c0 + c1) / 2)) for c0, c1 in zip(changes[:-1], changes[1:])]
+    bounds = [first] + [c + 1 for c in cuts] + [last + 1]
+    return [(lo, hi - 1) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi - 1 >= lo]
+
+
 def choose_tau(velocity: np.ndarray, jerk: np.ndarray, first: int, last: int
                ) -> tuple[int, int]:
     """The instant tau of a window and its case (PAPER_NOTES 15).
 
-    Case 1 (p' changes sign inside the window, a turning point): tau = argmin |p'|.
+    Case 1 (p' changes sign inside the window, a turning point): tau = argmin |p'|
+    over the frames either side of a sign change (a plain argmin over the window can
+    land where a burst of speed is dying down, far from the turning point).
     Case 2 (it does not, a change of thrust): tau = argmax |p'''|, searched over all
     but the window's last frame (tau must leave a working interval); where a burst of
     thrust stops as abruptly as it started both ends of the window peak in |p'''|, and
@@ -166,8 +227,13 @@ def choose_tau(velocity: np.ndarray, jerk: np.ndarray, first: int, last: int
     the motion it announces.
     """
     v = velocity[first:last + 1]
-    if np.any(v > 0) and np.any(v < 0):
-        return first + int(np.argmin(np.abs(v))), 1
+    positive = v >= 0
+    changes = np.flatnonzero(positive[1:] != positive[:-1])
+    if changes.size:
+        # argmin |p'| over the frames either side of a sign change: the turning point
+        # itself, not a frame where a sudden burst happens to be slowing down
+        candidates = np.unique(np.concatenate([changes, changes + 1]))
+        return first + int(candidates[np.argmin(np.abs(v[candidates]))]), 1
     j = np.abs(jerk[first:max(last, first + 1)])
     near_max = np.flatnonzero(j >= 0.9 * j.max()) if j.size else [0]
     return first + int(near_max[0]), 2
@@ -309,7 +375,7 @@ def finite_runs(signal: np.ndarray) -> list[tuple[int, int]]:
                     (np.flatnonzero(edges == -1) - 1).tolist()))
 
 
-def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.25,
+def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
                       threshold_mode: str = "relative", min_frames: int = 3,
                       pause: float = 0.0, skew: float = 0.6, catch_up: float = 0.85,
                       emphasis: float = 8.0, smoothing: int = 7, spline: str = "monotone"
@@ -325,9 +391,11 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.25,
     whose working interval is under 2 frames, or one cut off by either end of the data
     (or by a NaN gap), whose true extent (so its case, tau and end) is unknown.
 
-    ``accel_threshold`` is a fraction of :func:`acceleration_scale` when
-    ``threshold_mode="relative"`` and in the signal's units per frame^2 when
-    ``"absolute"``.  ``smoothing`` is the Savitzky-Golay window (odd, or 0 for none).
+    ``accel_threshold`` is a fraction of :func:`acceleration_scale` (the median |p''|)
+    when ``threshold_mode="relative"``, floored at NOISE_FLOOR_SIGMAS times
+    :func:`noise_acceleration`, and in the signal's units per frame^2 when
+    ``"absolute"``.  On a sinusoid the default 0.5 opens a window where |p''| exceeds
+    35% of its peak: about 70 degrees of phase either side of each turning point.  ``smoothing`` is the Savitzky-Golay window (odd, or 0 for none).
     """
     check_anticipation_params(pause, skew, catch_up)
     if threshold_mode not in ("relative", "absolute"):
@@ -348,8 +416,13 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.25,
         derivs[a] = smoothed_derivatives(raw[a:b + 1], smoothing)
     scale = acceleration_scale(np.concatenate([d[2] for d in derivs.values()])
                                if derivs else np.zeros(0))
-    threshold = accel_threshold * scale if threshold_mode == "relative" else accel_threshold
-    record: dict[str, Any] = {"scale": scale, "threshold": float(threshold), "windows": []}
+    noise = max([0.0] + [noise_acceleration(raw[a:b + 1], smoothing) for a, b in runs])
+    if threshold_mode == "relative":
+        threshold = max(accel_threshold * scale, NOISE_FLOOR_SIGMAS * noise)
+    else:
+        threshold = accel_threshold
+    record: dict[str, Any] = {"scale": scale, "noise": noise, "threshold": float(threshold),
+                              "windows": []}
     size = max([1.0] + [float(np.abs(raw[a:b + 1]).max()) for a, b in runs])
     if threshold_mode == "relative" and scale <= 1e-12 * size:
         return edited, record          # a constant component: only round-off accelerates
@@ -357,12 +430,18 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.25,
     for a, b in runs:
         _, d1, d2, d3 = derivs[a]
         piece = raw[a:b + 1]
+        windows = []
         for first, last in find_windows(d2, threshold, min_frames):
+            parts = split_at_turning_points(d1, first, last)
+            windows += [(lo, hi, len(parts) > 1) for lo, hi in parts]
+        for first, last, split in windows:
             tau, case = choose_tau(d1, d3, first, last)
             omega = last - tau
             win: dict[str, Any] = {"first": a + first, "last": a + last, "case": case,
                                    "tau": a + tau, "omega": int(omega),
                                    "accel": float(d2[tau])}
+            if split:
+                win["split"] = True
             if last == len(piece) - 1 or first == 0:
                 # cut off by an end of the data (or a gap): the window's true extent,
                 # its case and where the edit should rejoin are unknown
@@ -558,9 +637,9 @@ class Anticipate(Node):
         Param("components", "json", None, "pose labels or feature names to filter "
               "(default: every angle; roots' phi and r left out)", nullable=True,
               validate=_component_list),
-        Param("accel_threshold", "float", 0.25, "|p''| above which a window opens: a "
-              "fraction of the component's 95th-percentile |p''| (relative) or units "
-              "per frame^2 (absolute)", min=0.0),
+        Param("accel_threshold", "float", 0.5, "|p''| above which a window opens: a "
+              "fraction of the component's median |p''|, floored at 4 sigma of its "
+              "noise (relative), or units per frame^2 (absolute)", min=0.0),
         Param("threshold_mode", "str", "relative", "how accel_threshold is read",
               choices=("relative", "absolute")),
         Param("min_frames", "int", 3, "shortest run of high acceleration that makes a "

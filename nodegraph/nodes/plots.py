@@ -1,11 +1,20 @@
-"""Plot sinks (PNG or SVG by the path's extension) and their shared helpers."""
+"""Plot sinks (PNG or SVG by the path's extension) and their shared helpers.
+
+``PlotPoses`` (Figure 7-7, bottom) and ``PlotPoseSpace`` (Figure 7-8) live here; other
+families' plots (PlotPivots) use :func:`new_figure` and :func:`save_figure`.
+"""
 
 from __future__ import annotations
 
 import os
 import tempfile
 
-from ..errors import NodegraphError
+import numpy as np
+
+from ..errors import InputDataError, NodegraphError, ParamError
+from ..graph.framelist import parse_frame_list
+from ..graph.node import Input, Node, Param
+from ..graph.types import Poses
 
 
 def save_figure(fig, path: str) -> None:
@@ -35,3 +44,237 @@ def new_figure(*args, **kw):
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
     return plt.subplots(*args, **kw)
+
+
+# ----------------------------------------------------------------------------- pose plots
+
+#: the most components PlotPoses draws when none are named (one panel each)
+MAX_DEFAULT_PANELS = 8
+
+
+def default_plot_components(poses: Poses) -> list[str]:
+    """What PlotPoses shows unless told: the components an edit touched (anticipation
+    windows that were edited, then held components), else every component but the
+    roots' phi and r; at most :data:`MAX_DEFAULT_PANELS`."""
+    notes = poses.annotations.get("anticipation", {})
+    chosen = [lab for lab in poses.labels if lab in notes
+              and any("skipped" not in w for w in notes[lab].get("windows", []))]
+    holds = poses.annotations.get("exaggeration", {}).get("holds", {})
+    chosen += [lab for lab in poses.labels if lab in holds and lab not in chosen]
+    if not chosen:
+        chosen = [lab for lab in poses.labels if not lab.endswith((".phi", ".r"))]
+    return chosen[:MAX_DEFAULT_PANELS]
+
+
+def _frame_spans(frames: list[int]) -> list[tuple[int, int]]:
+    """Runs of consecutive frame numbers as inclusive (first, last) pairs."""
+    spans: list[tuple[int, int]] = []
+    for f in sorted(frames):
+        if spans and f == spans[-1][1] + 1:
+            spans[-1] = (spans[-1][0], f)
+        else:
+            spans.append((f, f))
+    return spans
+
+
+def plot_poses(path: str, poses: Poses, original: Poses | None = None,
+               components=None, title: str = "") -> None:
+    """Pose components over time, original (blue) and edited (black), as Figure 7-7
+    (bottom): anticipation windows shaded (working interval darker), landmarks L1-L5
+    marked, the tangents used at L4 (green) and L5 (red) drawn; frames held by
+    Exaggerate shaded grey.  One panel per component; PNG or SVG by extension."""
+    from .anticipate import resolve_components
+
+    labels = default_plot_components(poses) if components is None else \
+        resolve_components(poses, components)
+    if not labels:
+        raise ParamError("no pose components to plot")
+    fig, axes = new_figure(len(labels), 1, figsize=(11, 2.3 * len(labels) + 0.6),
+                           sharex=True, squeeze=False)
+    antic = poses.annotations.get("anticipation", {})
+    holds = poses.annotations.get("exaggeration", {}).get("holds", {})
+    for ax, lab in zip(axes[:, 0], labels):
+        for first, last in _frame_spans(parse_frame_list(holds[lab])) if lab in holds else []:
+            ax.axvspan(first - 0.5, last + 0.5, color="0.85", lw=0,
+                       label="held" if first == _frame_spans(
+                           parse_frame_list(holds[lab]))[0][0] else None)
+        windows = antic.get(lab, {}).get("windows", [])
+        first_edited = next((k for k, w in enumerate(windows) if "landmarks" in w), None)
+        first_skipped = next((k for k, w in enumerate(windows) if "skipped" in w), None)
+        for k, w in enumerate(windows):
+            if "skipped" in w:      # cut off by an end of the data, or too short
+                ax.axvspan(w["first"], w["last"], facecolor="none", edgecolor="0.7",
+                           hatch="///", lw=0,
+                           label="window left alone" if k == first_skipped else None)
+                continue
+            ax.axvspan(w["first"], w["last"], color="#fde6c8", lw=0,
+                       label="window" if k == first_edited else None)
+            if "landmarks" in w:
+                L = np.array(w["landmarks"])
+                ax.axvspan(L[0, 0], L[4, 0], color="#f9c784", lw=0, alpha=0.6,
+                           label="working interval" if k == first_edited else None)
+        if original is not None and lab in original.labels:
+            ax.plot(original.frames, original.column(lab), color="tab:blue", lw=1.2,
+                    label="original")
+        ax.plot(poses.frames, poses.column(lab), color="k", lw=1.2,
+                label="edited" if original is not None else lab)
+        first_marked = True
+        for w in windows:
+            if "landmarks" not in w:
+                continue
+            L = np.array(w["landmarks"])
+            ax.plot(L[:, 0], L[:, 1], "o", ms=4, mfc="tab:red", mec="none",
+                    label="landmarks" if first_marked else None)
+            if first_marked:
+                for i, (t, v) in enumerate(L):
+                    ax.annotate(f"L{i + 1}", (t, v), textcoords="offset points",
+                                xytext=(3, 4), fontsize=7, color="tab:red")
+            # the Hermite segment's end tangents, drawn over a quarter of the segment
+            span = max(L[4, 0] - L[3, 0], 1.0)
+            for (t, v), slope, colour in ((L[3], w["slope_L4"], "tab:green"),
+                                          (L[4], w["slope_L5"], "tab:red")):
+                ax.annotate("", xy=(t + span, v + slope * span), xytext=(t, v),
+                            arrowprops=dict(arrowstyle="->", color=colour, lw=1.2))
+            ax.axvline(w["tau"], color="tab:red", lw=0.6, ls=":")
+            first_marked = False
+        ax.set_ylabel(lab, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7,
+                  framealpha=0.8)
+    axes[-1, 0].set_xlabel("frame")
+    if title:
+        axes[0, 0].set_title(title)
+    save_figure(fig, path)
+
+
+def pose_space_projection(poses: Poses, original: Poses | None = None, dims: int = 2
+                          ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Coordinates of ``original`` and ``poses`` along the first ``dims`` principal axes
+    of the original's detrended, standardised pose space without the roots' phi and r
+    (the eigenmodel Exaggerate uses, PAPER_NOTES 18), centred on its mean.
+
+    Returns ``(edited, original_or_None, explained)`` with ``explained`` the fraction
+    of variance of each shown axis.  Without ``original``, ``poses`` builds the model.
+    """
+    from .exaggerate import exaggeration_components, pose_eigenmodel
+
+    base = original if original is not None else poses
+    model = pose_eigenmodel(base.values, base.times, exaggeration_components(base))
+    if model.columns.size < dims:
+        raise InputDataError(f"the pose space has {model.columns.size} varying components; "
+                             f"cannot show {dims} principal axes")
+    cols = [base.labels[i] for i in model.columns]
+    missing = [c for c in cols if c not in poses.labels]
+    if missing:
+        raise InputDataError(f"edited poses lack components {', '.join(missing)}")
+    # the edited poses may order or extend columns differently: align by label
+    align = np.full((len(poses.frames), len(base.labels)), np.nan)
+    for i, lab in enumerate(base.labels):
+        if lab in poses.labels:
+            align[:, i] = poses.column(lab)
+    edited = model.project(align, poses.times, dims)
+    orig = model.project(base.values, base.times, dims) if original is not None else None
+    return edited, orig, model.explained[:dims]
+
+
+def _arrowheads(ax, xy: np.ndarray, colour: str, every: int, three_d: bool) -> None:
+    """Arrowheads along a trajectory showing the direction of time."""
+    idx = np.arange(every // 2, len(xy) - 1, every)
+    for i in idx:
+        a, b = xy[i], xy[i + 1]
+        if not (np.isfinite(a).all() and np.isfinite(b).all()):
+            continue
+        if three_d:
+            d = b - a
+            ax.quiver(*a, *d, color=colour, arrow_length_ratio=1.0, normalize=False,
+                      lw=1.0)
+        else:
+            ax.annotate("", xy=b, xytext=a,
+                        arrowprops=dict(arrowstyle="-|>", color=colour, lw=0,
+                                        mutation_scale=12))
+
+
+def plot_pose_space(path: str, poses: Poses, original: Poses | None = None,
+                    dims: int = 2, title: str = "") -> None:
+    """Figure 7-8: the pose trajectory on the first 2 or 3 principal axes, original
+    (blue) and edited (red), mean at the origin, arrowheads showing time's direction."""
+    edited, orig, explained = pose_space_projection(poses, original, dims)
+    three_d = dims == 3
+    if three_d:
+        import matplotlib
+        matplotlib.use("Agg", force=True)
+        import matplotlib.pyplot as plt
+        fig = plt.figure(figsize=(7, 6.5))
+        ax = fig.add_subplot(projection="3d")
+    else:
+        fig, ax = new_figure(figsize=(7, 6.5))
+    every = max(len(edited) // 24, 1)
+    for xy, colour, name in ((orig, "tab:blue", "original"),
+                             (edited, "tab:red", "edited" if orig is not None else "poses")):
+        if xy is None:
+            continue
+        ax.plot(*xy.T, color=colour, lw=1.0, label=name)
+        _arrowheads(ax, xy, colour, every, three_d)
+    ax.plot(*np.zeros(dims), "k+", ms=10, label="mean")
+    names = [f"PC{i + 1} ({100 * e:.0f}%)" for i, e in enumerate(explained)]
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    if three_d:
+        ax.set_zlabel(names[2])
+    else:
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "pose space (standardised, detrended; roots' phi, r left out)",
+                 fontsize=10)
+    save_figure(fig, path)
+
+
+class PlotPoses(Node):
+    """Plot pose components over time: edited (black) over original (blue), with the
+    anticipation windows, landmarks and end tangents, and held frames (Figure 7-7)."""
+
+    version = 1
+    inputs = (Input("poses", Poses, "poses to plot (edited)"),
+              Input("original", Poses, "the unedited poses, drawn underneath",
+                    optional=True))
+    outputs = ()
+    params = (
+        Param("path", "path", None, "output image (.png or .svg)", required=True),
+        Param("components", "json", None, "pose labels or feature names, one panel each "
+              "(default: the edited ones, else all but phi and r, at most 8)",
+              nullable=True),
+        Param("title", "str", "", "figure title"),
+    )
+
+    def compute(self, ctx, poses, original=None):
+        try:
+            plot_poses(ctx.params["path"], poses, original, ctx.params["components"],
+                       ctx.params["title"])
+        except NodegraphError as e:
+            raise ctx.error(str(e)) from None
+        return {}
+
+
+class PlotPoseSpace(Node):
+    """Plot the pose trajectory on its first 2 or 3 principal axes before (blue) and
+    after (red) an edit, arrowheads showing the direction of time (Figure 7-8)."""
+
+    version = 1
+    inputs = (Input("poses", Poses, "poses to plot (edited)"),
+              Input("original", Poses, "the unedited poses; their eigenmodel sets the "
+                    "axes", optional=True))
+    outputs = ()
+    params = (
+        Param("path", "path", None, "output image (.png or .svg)", required=True),
+        Param("dims", "int", 2, "principal axes shown (2 or 3)", min=2, max=3),
+        Param("title", "str", "", "figure title (default: says what the axes are)"),
+    )
+
+    def compute(self, ctx, poses, original=None):
+        try:
+            plot_pose_space(ctx.params["path"], poses, original, ctx.params["dims"],
+                            ctx.params["title"])
+        except NodegraphError as e:
+            raise ctx.error(str(e)) from None
+        return {}

@@ -107,7 +107,8 @@ def test_pendulum_case_one_turning_points_pause_recoil_and_c1_join():
     # turning points at 25, 50, ..., 175 (those at 0 and 200 are cut off by the ends)
     taus = [w["tau"] for w in edited]
     assert taus == [25, 50, 75, 100, 125, 150, 175]
-    assert [w["tau"] for w in rec["windows"] if "skipped" in w] == [0, 190]
+    skipped = [w for w in rec["windows"] if "skipped" in w]
+    assert [(w["first"], w["last"]) for w in skipped] == [(0, 9), (191, 199)]
     assert all(w["case"] == 1 for w in edited)
     changed = np.zeros(len(p), bool)
     for w in edited:
@@ -203,6 +204,34 @@ def test_nan_gap_splits_the_signal():
     out, rec = anticipate_signal(q)
     assert 50 not in [w["tau"] for w in rec["windows"] if "skipped" not in w]
     np.testing.assert_array_equal(out[38:62], q[38:62])
+
+
+def test_noise_at_rest_opens_no_window_but_a_real_move_does():
+    rng = np.random.default_rng(5)
+    still = 0.01 * rng.standard_normal(300)
+    out, rec = anticipate_signal(still)
+    assert rec["windows"] == [] and rec["noise"] > 0
+    np.testing.assert_array_equal(out, still)
+    # the same noise on a component that swings once, late: the swing's window is found
+    t = np.arange(300.0)
+    move = 2.0 * (1 - np.cos(np.pi * np.clip((t - 200) / 15, 0, 1))) / 2
+    _, rec = anticipate_signal(still + move)
+    taus = [w["tau"] for w in rec["windows"] if "skipped" not in w]
+    assert taus and all(195 <= tau <= 220 for tau in taus)
+
+
+def test_bursts_do_not_hide_the_turning_points():
+    # a swing with two sudden flicks (several times its normal speed): the median scale
+    # keeps the ordinary turning points (case 1) above threshold next to the bursts
+    t = np.arange(200.0)
+    phase = 2 * np.pi * t / 36
+    for start in (55.0, 130.0):
+        phase = phase + 0.8 * np.pi * np.clip((t - start) / 5, 0, 1) ** 2 * \
+            (3 - 2 * np.clip((t - start) / 5, 0, 1))
+    p = 0.6 * np.sin(phase)
+    _, rec = anticipate_signal(p)
+    edited = [w for w in rec["windows"] if "skipped" not in w]
+    assert sum(w["case"] == 1 for w in edited) >= 8
 
 
 def test_constant_signal_is_untouched():

@@ -1,0 +1,92 @@
+"""PlotPoses (Figure 7-7) and PlotPoseSpace (Figure 7-8) on hand-built poses."""
+
+import numpy as np
+import pytest
+
+from nodegraph.errors import NodegraphError
+from nodegraph.graph.types import FeatureRef, Joint, Poses, Skeleton, Tree
+from nodegraph.nodes.anticipate import anticipate_poses
+from nodegraph.nodes.exaggerate import exaggerate_poses
+from nodegraph.nodes.plots import (PlotPoses, PlotPoseSpace, default_plot_components,
+                                   plot_pose_space, plot_poses, pose_space_projection)
+from nodegraph.nodes.pose import pose_labels
+
+
+class Ctx:
+    def __init__(self, cls, **params):
+        self.params = {p.name: p.default for p in cls.params}
+        self.params.update(params)
+
+    def error(self, msg):
+        return NodegraphError(f"n: {msg}")
+
+
+def poses_for_plots(n=150, seed=1):
+    sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    feats = {n_: FeatureRef(sq + off) for n_, off in
+             [("body", (100, 100)), ("beater", (100, 80)), ("weight", (100, 60))]}
+    joints = (Joint("body", "beater", [105, 100]), Joint("beater", "weight", [105, 80]))
+    skel = Skeleton((Tree("body", joints),), feats, frame1=1001, image_size=(320, 240))
+    labels = pose_labels(skel)
+    t = np.arange(n, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    vals = np.zeros((n, len(labels)))
+    vals[:, labels.index("body.s")] = 1.0 + 0.01 * np.sin(2 * np.pi * t / 50)
+    vals[:, labels.index("beater.theta")] = 0.6 * np.cos(2 * np.pi * t / 50)
+    vals[:, labels.index("weight.theta")] = 0.2 * np.sin(2 * np.pi * t / 50) + \
+        0.01 * rng.standard_normal(n)
+    vals[:, labels.index("body.theta")] = 0.01 * rng.standard_normal(n)
+    return Poses(vals, labels, skel, frames=np.arange(1001, 1001 + n))
+
+
+def _is_png(path):
+    with open(path, "rb") as f:
+        return f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_poses_marks_anticipation_and_writes_png_and_svg(tmp_path):
+    poses = poses_for_plots()
+    out = anticipate_poses(poses, ["beater"], pause=0.1, skew=0.6, catch_up=0.8,
+                           emphasis=8.0)
+    assert default_plot_components(out) == ["beater.theta"]
+    assert "body.phi" not in default_plot_components(poses)
+    png = tmp_path / "antic.png"
+    plot_poses(str(png), out, poses)
+    assert _is_png(png) and png.stat().st_size > 10_000
+    svg = tmp_path / "antic.svg"
+    PlotPoses().compute(Ctx(PlotPoses, path=str(svg), components=["beater", "weight"]),
+                        poses=out, original=poses)
+    text = svg.read_text()
+    assert text.lstrip().startswith("<?xml") and "L5" in text
+    with pytest.raises(NodegraphError, match="must end in"):
+        PlotPoses().compute(Ctx(PlotPoses, path=str(tmp_path / "x.jpg")), poses=out)
+    with pytest.raises(NodegraphError, match="unknown pose component"):
+        PlotPoses().compute(Ctx(PlotPoses, path=str(png), components=["arm"]), poses=out)
+
+
+def test_plot_poses_shades_held_frames(tmp_path):
+    poses = poses_for_plots()
+    out = exaggerate_poses(poses, 2.0, holds=[{"feature": "weight", "frames": "1020-1030"}])
+    assert "weight.theta" in default_plot_components(out)
+    path = tmp_path / "held.png"
+    plot_poses(str(path), out, poses)
+    assert _is_png(path)
+
+
+def test_pose_space_projection_doubles_the_principal_coordinates(tmp_path):
+    poses = poses_for_plots()
+    out = exaggerate_poses(poses, 2.0, variance_kept=0.9)
+    modes = out.annotations["exaggeration"]["modes"]
+    edited, orig, explained = pose_space_projection(out, poses, dims=3)
+    assert edited.shape == orig.shape == (150, 3)
+    assert explained[0] > explained[1] > explained[2] > 0
+    np.testing.assert_allclose(orig.mean(axis=0), 0, atol=1e-9)      # mean at the origin
+    np.testing.assert_allclose(edited[:, :modes], 2 * orig[:, :modes], atol=1e-9)
+    np.testing.assert_allclose(edited[:, modes:], orig[:, modes:], atol=1e-9)
+    for dims in (2, 3):
+        path = tmp_path / f"space{dims}.png"
+        PlotPoseSpace().compute(Ctx(PlotPoseSpace, path=str(path), dims=dims),
+                                poses=out, original=poses)
+        assert _is_png(path)
+    plot_pose_space(str(tmp_path / "alone.svg"), poses)           # no original: own axes
+    assert (tmp_path / "alone.svg").stat().st_size > 0
