@@ -40,7 +40,9 @@ frames^2 and E comes out in the component's own units.  One way to read it: from
 an acceleration a covers a*T^2/2 in T frames, so eps = T^2/2 recoils as far as the
 signal's own acceleration at tau would carry it in T frames.  The default (8 frames^2,
 T = 4 frames) gives a recoil of a few tens of percent of a metronome's swing; the
-thesis's Figure 7-7 used eps = 150 in its own (unstated) units.
+thesis's Figure 7-7 used eps = 150 in its own (unstated) units.  At a sudden flick
+|p''| is many times its usual size, so E is capped (``max_recoil``, a project
+addition) at half of how far the original moves over the working interval.
 """
 
 from __future__ import annotations
@@ -268,13 +270,21 @@ def check_anticipation_params(pause: float, skew: float, catch_up: float) -> Non
 
 def anticipation_landmarks(tau: float, omega: float, value_at_tau: float,
                            value_at_end: float, accel_at_tau: float, pause: float,
-                           skew: float, catch_up: float, emphasis: float) -> np.ndarray:
+                           skew: float, catch_up: float, emphasis: float,
+                           max_recoil: float | None = None) -> np.ndarray:
     """The five landmarks ``(5, 2)`` rows ``(time, value)`` (PAPER_NOTES 16).
 
     The recoil at L3 goes against the acceleration at tau by E = emphasis*|p''(tau)|
     (the printed ``L3 = (s, E)`` and ``L2 = tau + omega/rho`` are corrected).
+    ``max_recoil`` (a project addition, None for the thesis's uncapped rule) caps E at
+    that fraction of how far the original moves over the working interval,
+    |p(tau + omega) - p(tau)|: at a sudden flick |p''| is many times its usual size,
+    and a recoil proportional to it would dwarf the motion it announces.
     """
-    recoil = -np.sign(accel_at_tau) * emphasis * abs(accel_at_tau)
+    size = emphasis * abs(accel_at_tau)
+    if max_recoil is not None:
+        size = min(size, max_recoil * abs(value_at_end - value_at_tau))
+    recoil = -np.sign(accel_at_tau) * size
     return np.array([[tau, value_at_tau],
                      [tau + pause * omega, value_at_tau],
                      [tau + skew * omega, value_at_tau + recoil],
@@ -378,7 +388,8 @@ def finite_runs(signal: np.ndarray) -> list[tuple[int, int]]:
 def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
                       threshold_mode: str = "relative", min_frames: int = 3,
                       pause: float = 0.0, skew: float = 0.6, catch_up: float = 0.85,
-                      emphasis: float = 8.0, smoothing: int = 7, spline: str = "monotone"
+                      emphasis: float = 8.0, max_recoil: float | None = 0.5,
+                      smoothing: int = 7, spline: str = "monotone"
                       ) -> tuple[np.ndarray, dict[str, Any]]:
     """The anticipation filter of section 7.4.1 on one 1-D signal (PAPER_NOTES 14-17).
 
@@ -394,7 +405,8 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
     ``accel_threshold`` is a fraction of :func:`acceleration_scale` (the median |p''|)
     when ``threshold_mode="relative"``, floored at NOISE_FLOOR_SIGMAS times
     :func:`noise_acceleration`, and in the signal's units per frame^2 when
-    ``"absolute"``.  On a sinusoid the default 0.5 opens a window where |p''| exceeds
+    ``"absolute"``.  ``max_recoil`` caps E (see :func:`anticipation_landmarks`;
+    None: uncapped, as printed).  On a sinusoid the default 0.5 opens a window where |p''| exceeds
     35% of its peak: about 70 degrees of phase either side of each turning point.  ``smoothing`` is the Savitzky-Golay window (odd, or 0 for none).
     """
     check_anticipation_params(pause, skew, catch_up)
@@ -452,7 +464,7 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
                 record["windows"].append(win)
                 continue
             marks = anticipation_landmarks(tau, omega, piece[tau], piece[last], d2[tau],
-                                           pause, skew, catch_up, emphasis)
+                                           pause, skew, catch_up, emphasis, max_recoil)
             v5 = end_velocity(piece, last)
             frames = np.arange(tau, last + 1, dtype=np.float64)
             curve = anticipation_curve(marks, v5, frames, spline)
@@ -652,6 +664,9 @@ class Anticipate(Node):
               "of the working interval", min=0.0, max=1.0),
         Param("emphasis", "float", 8.0, "epsilon: recoil size E = emphasis*|p''(tau)|, "
               "frames^2", min=0.0),
+        Param("max_recoil", "float", 0.5, "cap on E as a fraction of how far the "
+              "original moves over the working interval (null: uncapped, as printed)",
+              min=0.0, nullable=True),
         Param("smoothing", "int", 7, "Savitzky-Golay window for the derivatives, odd "
               "frames (0: none)", min=0, validate=_odd_or_zero),
         Param("spline", "str", "monotone", "recoil curve: monotone-in-time Catmull-Rom "

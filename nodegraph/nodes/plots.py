@@ -118,6 +118,11 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
                     label="original")
         ax.plot(poses.frames, poses.column(lab), color="k", lw=1.2,
                 label="edited" if original is not None else lab)
+        shown = [poses.column(lab)] + ([original.column(lab)] if original is not None
+                                        and lab in original.labels else [])
+        finite = np.concatenate([c[np.isfinite(c)] for c in shown])
+        value_range = float(np.ptp(finite)) if finite.size else 1.0
+        value_range = value_range if value_range > 0 else 1.0
         first_marked = True
         for w in windows:
             if "landmarks" not in w:
@@ -129,11 +134,14 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
                 for i, (t, v) in enumerate(L):
                     ax.annotate(f"L{i + 1}", (t, v), textcoords="offset points",
                                 xytext=(3, 4), fontsize=7, color="tab:red")
-            # the Hermite segment's end tangents, drawn over a quarter of the segment
+            # the Hermite segment's end tangents: over the segment's duration, but no
+            # taller than a tenth of the panel's value range
             span = max(L[4, 0] - L[3, 0], 1.0)
             for (t, v), slope, colour in ((L[3], w["slope_L4"], "tab:green"),
                                           (L[4], w["slope_L5"], "tab:red")):
-                ax.annotate("", xy=(t + span, v + slope * span), xytext=(t, v),
+                dt = span if abs(slope) * span <= 0.1 * value_range else \
+                    0.1 * value_range / abs(slope)
+                ax.annotate("", xy=(t + dt, v + slope * dt), xytext=(t, v),
                             arrowprops=dict(arrowstyle="->", color=colour, lw=1.2))
             ax.axvline(w["tau"], color="tab:red", lw=0.6, ls=":")
             first_marked = False

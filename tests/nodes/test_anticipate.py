@@ -143,6 +143,19 @@ def test_pendulum_case_one_turning_points_pause_recoil_and_c1_join():
     assert np.any(out[changed] != p[changed])
 
 
+def test_recoil_cap_at_a_fraction_of_the_move():
+    p = pendulum()
+    _, free = anticipate_signal(p, emphasis=200.0, max_recoil=None)
+    _, capped = anticipate_signal(p, emphasis=200.0, max_recoil=0.5)
+    for wf, wc in zip(free["windows"], capped["windows"]):
+        if "skipped" in wf:
+            continue
+        move = abs(wc["landmarks"][4][1] - wc["landmarks"][0][1])
+        assert abs(wf["recoil"]) == pytest.approx(200.0 * abs(wf["accel"]))
+        assert abs(wc["recoil"]) == pytest.approx(0.5 * move)
+        assert np.sign(wc["recoil"]) == np.sign(wf["recoil"])
+
+
 def test_window_running_off_the_end_is_left_alone():
     p = pendulum(n=196)       # the turning point at 200 lies beyond the data
     out, rec = anticipate_signal(p)
