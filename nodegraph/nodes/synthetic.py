@@ -112,6 +112,16 @@ class SmoothSignal:
                                          + self.phases)).sum(-1)
 
 
+def ensure_range(signal: np.ndarray, min_range: float) -> np.ndarray:
+    """Stretch ``signal`` about its mean if it sweeps less than ``min_range`` (a random
+    signal can happen to barely move over a short sequence; a joint that does not turn
+    has no findable pivot, 7.2)."""
+    span = float(np.ptp(signal))
+    if span >= min_range:
+        return signal
+    return signal.mean() + (signal - signal.mean()) * min_range / max(span, 1e-6)
+
+
 def _rot(theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s], [s, c]])
@@ -218,11 +228,12 @@ def texture_rgb(spec: TextureSpec, points) -> np.ndarray:
 
 
 def make_texture(rng: np.random.Generator, kind: str, hue: float, origin, period: float,
-                 shade: float = 1.0) -> TextureSpec:
+                 shade: float = 1.0, saturation: float = 1.0) -> TextureSpec:
     """A texture of ``kind`` in two tones of ``hue``: a light saturated one and a darker
-    one, scaled by ``shade`` (far-side limbs are shaded so depth reads)."""
-    light = srgb_to_linear(hsv_to_rgb(hue, 0.70, 0.92)) * shade
-    dark = srgb_to_linear(hsv_to_rgb(hue + 0.03, 0.85, 0.45)) * shade
+    one, scaled by ``shade`` (far-side limbs are shaded so depth reads); ``saturation``
+    scales both tones' saturation (a "white" slab)."""
+    light = srgb_to_linear(hsv_to_rgb(hue, 0.70 * saturation, 0.92)) * shade
+    dark = srgb_to_linear(hsv_to_rgb(hue + 0.03, 0.85 * saturation, 0.45)) * shade
     waves = np.zeros((0, 4))
     if kind == "noise":
         k = 2.0 * np.pi / period * rng.uniform(0.6, 1.4, NOISE_WAVES)
@@ -310,6 +321,7 @@ class PartDesign:
     texture: str
     hue: float
     shade: float = 1.0
+    saturation: float = 1.0
 
 
 @dataclass
@@ -516,13 +528,17 @@ def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
                     image_size=(width, height))
     labels = tuple(pose_labels(skel))
     values = transforms_to_values(skel, to_frame, labels)
+    # frame 1 is the identity by construction; clear the ~1e-16 round-off so that the
+    # convention (all angles 0, r = 0, s = 1; PAPER_NOTES 11) holds exactly
+    for i, lab in enumerate(labels):
+        if not lab.endswith(".phi"):
+            values[0, i] = 1.0 if lab.endswith(".s") else 0.0
     # textures live in frame-1 reference pixels; their period follows the part's size
     textures = {}
     for i, p in enumerate(design.parts):
         period = max(MIN_TEXTURE_PERIOD, min(0.5 * _minor_extent(ref[p.name]), height / 12.0))
         textures[p.name] = make_texture(rng, p.texture, p.hue, reference_centroid(ref[p.name]),
-                                        period,
-                                        p.shade)
+                                        period, p.shade, p.saturation)
     ground = None if design.ground_y is None else float(k * design.ground_y + o[1])
     bg = make_background(rng, width, height, ground)
     return SceneModel(design.name, (width, height), frames, skel, labels, values, layers,
@@ -674,15 +690,17 @@ class ContraptionMotion:
     joint_deg: float = 65.0
     joint_cycles: tuple[float, float] = (0.6, 2.4)
     rest_fold_deg: float = 35.0               # random mean bend per joint, so the rig is not straight
+    min_range_deg: float = 30.0               # every joint sweeps at least this (pivots findable)
     terms: int = 3
 
 
 #: the slabs of the chain from the base up: name, length, width, chamfered corners,
-#: paint layer (occlusions: yellow under white, pink on top)
-CONTRAPTION_SLABS = (("white", 0.70, 0.16, (), 1.0),
-                     ("red", 0.60, 0.14, (0, 1), 3.0),
-                     ("yellow", 0.52, 0.13, (0, 1, 2, 3), 2.0),
-                     ("pink", 0.46, 0.12, (1,), 4.0))
+#: paint layer (occlusions: yellow under red, pink on top), hue and saturation that
+#: match the name
+CONTRAPTION_SLABS = (("white", 0.70, 0.16, (), 1.0, 0.60, 0.12),
+                     ("red", 0.60, 0.14, (0, 1), 3.0, 0.99, 1.0),
+                     ("yellow", 0.52, 0.13, (0, 1, 2, 3), 2.0, 0.14, 1.0),
+                     ("pink", 0.46, 0.12, (1,), 4.0, 0.92, 0.45))
 
 #: how far each slab reaches past its pivots (design units): keeps every pivot well
 #: inside both slabs of its joint
@@ -693,17 +711,18 @@ def contraption_design(length: int, rng: np.random.Generator,
                        motion: ContraptionMotion = ContraptionMotion()) -> SceneDesign:
     """The CONTRAPTION rig: base -> white -> red -> yellow -> pink (truth root ``red``)."""
     base = _chamfered_rect(-0.8, 0.8, -0.16, 0.0, 0.05, (0, 1))
-    parts = [PartDesign("base", base, 0.0, "stripes", rng.uniform())]
+    # a dark blue-grey base; the slabs' hues follow their names
+    parts = [PartDesign("base", base, 0.0, "stripes", 0.6, 0.75, 0.35)]
     joints = []
     pivot = np.array([0.0, -0.09])
-    hue0 = rng.uniform()
     parent = "base"
     kinds = ("checker", "noise", "rings", "plaid")
-    for i, (name, ln, wd, corners, layer) in enumerate(CONTRAPTION_SLABS):
+    for i, (name, ln, wd, corners, layer, hue, sat) in enumerate(CONTRAPTION_SLABS):
         e = SLAB_OVERHANG
         poly = _chamfered_rect(pivot[0] - wd / 2, pivot[0] + wd / 2, pivot[1] - ln + e,
                                pivot[1] + e, 0.35 * wd, corners)
-        parts.append(PartDesign(name, poly, layer, kinds[i], hue0 + 0.2 * (i + 1)))
+        parts.append(PartDesign(name, poly, layer, kinds[i], hue + rng.uniform(-0.02, 0.02),
+                                saturation=sat))
         joints.append((parent, name, pivot.copy()))
         parent = name
         pivot = pivot + (0.0, -(ln - 2 * e))
@@ -714,7 +733,7 @@ def contraption_design(length: int, rng: np.random.Generator,
         amp = np.deg2rad(motion.first_joint_deg if i == 0 else motion.joint_deg)
         sig = SmoothSignal.random(rng, motion.terms, motion.joint_cycles, amp)
         fold = np.deg2rad(rng.uniform(-motion.rest_fold_deg, motion.rest_fold_deg))
-        rel[name] = fold + sig(t)
+        rel[name] = fold + ensure_range(sig(t), np.deg2rad(motion.min_range_deg))
     design = SceneDesign("contraption", parts, joints, "base", np.zeros((length, 0)), "red",
                          ground_y=0.0)
     tr = np.stack([travel(t), np.zeros(length)], -1)
@@ -1090,10 +1109,7 @@ def random_tree_design(length: int, rng: np.random.Generator, parts: int = 6,
     for _, child, _ in joints:
         sig = SmoothSignal.random(rng, motion.terms, motion.cycles,
                                   np.deg2rad(rng.uniform(*motion.joint_deg)))(t)
-        span = np.ptp(sig)
-        if span < min_range:  # stretch a signal that happens to sweep too little
-            sig = sig.mean() + (sig - sig.mean()) * min_range / max(span, 1e-6)
-        rel[child] = sig
+        rel[child] = ensure_range(sig, min_range)
     tx = SmoothSignal.random(rng, motion.terms, motion.cycles, motion.root_travel)(t)
     ty = SmoothSignal.random(rng, motion.terms, motion.cycles, motion.root_travel)(t)
     turn = SmoothSignal.random(rng, motion.terms, motion.cycles,
@@ -1306,3 +1322,43 @@ def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: in
     frames = scene_frames(model, truth.values, truth.frames, truth.layers)
     return {"frames": frames, "tracks": tracks, "truth_skeleton": model.skeleton,
             "truth_poses": truth}
+
+
+# ============================================================================ node
+
+
+class SyntheticScene(Node):
+    """A synthetic articulated subject with exact ground truth: plate, tracks, skeleton,
+    poses (scenes: metronome, contraption, walker, random_tree; see docs/synthetic.md).
+
+    Given ``poses`` (edited or not) it renders its own subject at those poses, with its
+    own textures over its own background, at the poses' frame numbers: the ground truth
+    that re-texturing is measured against.
+    """
+
+    version = 1
+    inputs = (Input("poses", Poses, "optional poses to show the subject at (default: its "
+                    "own motion)", optional=True),)
+    outputs = (Output("frames", Frames, "the plate: RGBA float32, rendered per frame on request"),
+               Output("tracks", Tracks, "tracked polygons of every part (FK of the truth, "
+                      "plus vertex noise)"),
+               Output("truth_skeleton", Skeleton, "the true structure (frame 1 = first frame)"),
+               Output("truth_poses", Poses, "the true pose vectors (eq. 7.25)"))
+    params = (Param("scene", "str", "metronome", "which subject", choices=SCENES),
+              Param("length", "int", 100, "number of frames", min=2, max=100000),
+              Param("first_frame", "int", 1001, "frame number of the first frame"),
+              Param("width", "int", 960, "image width in pixels", min=64, max=16384),
+              Param("height", "int", 540, "image height in pixels", min=64, max=16384),
+              Param("noise", "float", 0.0, "std of Gaussian noise added to tracked vertices, "
+                    "pixels (the truth stays exact)", min=0.0),
+              Param("seed", "int", 0, "random seed of the motion, shapes, colours and noise",
+                    min=0),
+              Param("parts", "int", 6, "number of parts (random_tree only)", min=2, max=40))
+
+    def compute(self, ctx, poses=None):
+        p = ctx.params
+        try:
+            return synthetic_scene(p["scene"], p["length"], p["first_frame"], p["width"],
+                                   p["height"], p["noise"], p["seed"], p["parts"], poses)
+        except ValueError as e:
+            raise ctx.error(str(e)) from None

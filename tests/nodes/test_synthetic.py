@@ -1,0 +1,392 @@
+"""SyntheticScene and the rasterisation helpers (issue 3)."""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Point, Polygon, box as shapely_box
+
+from nodegraph.graph.types import Poses, Skeleton, Tree
+from nodegraph.nodes import synthetic
+from nodegraph.nodes.pose import forward_kinematics, pose_labels, tree_transforms
+from nodegraph.nodes.raster import coverage_in_box, over, polygon_bbox, polygon_coverage
+from nodegraph.nodes.synthetic import (SCENES, build_scene, frame_transforms, poses_on_scene,
+                                       scene_frames, scene_tracks, synthetic_scene,
+                                       texture_rgb, transforms_to_values)
+
+ROOTS = {"metronome": "body", "contraption": "red", "walker": "torso", "random_tree": "part00"}
+LENGTH = 40          # frames per scene in these tests (renders are per frame anyway)
+
+
+@pytest.fixture(scope="module", params=SCENES)
+def scene(request):
+    return request.param, build_scene(request.param, length=LENGTH, seed=3)
+
+
+# ============================================================================ raster
+
+
+def test_square_coverage_is_exact():
+    sq = np.array([[10.3, 10.3], [20.3, 10.3], [20.3, 20.3], [10.3, 20.3]])
+    cov = polygon_coverage(sq, (40, 40))
+    assert cov.dtype == np.float32 and cov.shape == (40, 40)
+    assert cov.sum() == pytest.approx(100.0, abs=1e-4)
+    assert cov[10, 10] == pytest.approx(0.49, abs=1e-6)      # corner pixel: 0.7 x 0.7
+    assert cov[10, 11] == pytest.approx(0.7, abs=1e-6)       # edge pixel
+    assert cov[15, 15] == 1.0 and cov[5, 5] == 0.0
+    # orientation does not matter
+    np.testing.assert_allclose(polygon_coverage(sq[::-1], (40, 40)), cov, atol=1e-6)
+
+
+def test_coverage_matches_shapely_on_random_polygons_clipped_by_the_image():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        n = int(rng.integers(4, 13))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+        rad = rng.uniform(4, 14, n)
+        poly = np.c_[18 + rad * np.cos(ang), 14 + rad * np.sin(ang)]   # leaves the image
+        cov = polygon_coverage(poly, (24, 28))
+        sp = Polygon(poly)
+        ref = np.array([[sp.intersection(shapely_box(j, i, j + 1, i + 1)).area
+                         for j in range(28)] for i in range(24)])
+        np.testing.assert_allclose(cov, ref, atol=1e-5)
+
+
+def test_missing_or_degenerate_polygons_give_empty_masks():
+    poly = np.array([[1.0, 1.0], [8.0, 1.0], [np.nan, 6.0]])
+    assert polygon_coverage(poly, (10, 10)).sum() == 0
+    assert polygon_bbox(poly, (10, 10)) is None
+    assert polygon_coverage(np.zeros((2, 2)), (10, 10)).sum() == 0
+    off = np.array([[50.0, 50.0], [60.0, 50.0], [60.0, 60.0]])
+    assert polygon_coverage(off, (10, 10)).sum() == 0
+
+
+def test_hard_mask_and_box_helpers():
+    tri = np.array([[2.0, 2.0], [30.0, 4.0], [10.0, 25.0]])
+    soft = polygon_coverage(tri, (32, 32))
+    hard = polygon_coverage(tri, (32, 32), aa=False)
+    assert set(np.unique(hard)) <= {0.0, 1.0}
+    np.testing.assert_array_equal(hard, (soft >= 0.5).astype(np.float32))
+    box = polygon_bbox(tri, (32, 32), pad=1)
+    assert (box.x0, box.y0, box.x1, box.y1) == (1, 1, 31, 26)
+    np.testing.assert_allclose(coverage_in_box(tri, box), soft[box.slices], atol=1e-7)
+
+
+def test_over_composites_in_place():
+    dst = np.zeros((2, 2, 3), np.float32)
+    src = np.ones((2, 2, 3), np.float32)
+    a = np.array([[0.0, 0.25], [0.5, 1.0]], np.float32)
+    out = over(dst, src, a)
+    np.testing.assert_allclose(out[..., 0], a)
+    over(dst, src, a, out=dst)
+    np.testing.assert_allclose(dst[..., 1], a)
+
+
+# ============================================================================ scenes
+
+
+def _interior_samples(model, tracks, index, part, margin=2.5, limit=150):
+    """Pixel centres well inside ``part``'s polygon and away from every nearer part."""
+    poly = Polygon(tracks.polygons[part][index])
+    inner = poly.buffer(-margin)
+    if inner.is_empty:
+        return np.zeros((0, 2))
+    nearer = [Polygon(tracks.polygons[f][index]).buffer(margin) for f in model.features
+              if model.layers[f] > model.layers[part]]
+    x0, y0, x1, y1 = inner.bounds
+    xs = np.arange(np.floor(x0), np.ceil(x1)) + 0.5
+    ys = np.arange(np.floor(y0), np.ceil(y1)) + 0.5
+    pts = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+    ok = shapely.contains_xy(inner, pts[:, 0], pts[:, 1])
+    for q in nearer:
+        ok &= ~shapely.contains_xy(q, pts[:, 0], pts[:, 1])
+    keep = pts[ok]
+    if len(keep) > limit:
+        keep = keep[np.linspace(0, len(keep) - 1, limit).astype(int)]
+    return keep
+
+
+def _affine_from(ref, poly):
+    """Least-squares affine ref -> poly, fitted independently of the renderer."""
+    X = np.c_[ref, np.ones(len(ref))]
+    M, *_ = np.linalg.lstsq(X, poly, rcond=None)
+    return M[:2].T, M[2]
+
+
+def test_tracks_match_the_rendered_textures(scene):
+    name, model = scene
+    tracks = scene_tracks(model)
+    frames = scene_frames(model)
+    w, h = model.image_size
+    for index in (0, LENGTH // 2, LENGTH - 1):
+        rgb = frames.frame(int(model.frames[index])).rgba()
+        assert rgb.shape == (h, w, 4) and np.all(rgb[..., 3] == 1.0)
+        checked = 0
+        for part in model.features:
+            pts = _interior_samples(model, tracks, index, part)
+            if len(pts) == 0:
+                continue
+            A, b = _affine_from(model.skeleton.features[part].reference,
+                                tracks.polygons[part][index])
+            ref_pts = np.linalg.solve(A, (pts - b).T).T
+            want = texture_rgb(model.textures[part], ref_pts)
+            got = rgb[(pts[:, 1] - 0.5).astype(int), (pts[:, 0] - 0.5).astype(int), :3]
+            err = np.abs(got - want)
+            assert err.max() < 0.03, (name, part, index, err.max())
+            assert np.median(err) < 0.006, (name, part, index)
+            checked += 1
+        assert checked >= len(model.features) - 2   # all but fully hidden parts
+
+
+def test_truth_skeleton_is_a_tree_with_the_documented_root(scene):
+    name, model = scene
+    skel = model.skeleton
+    assert len(skel.trees) == 1 and skel.trees[0].root == ROOTS[name]
+    g = skel.graph()
+    assert nx.is_tree(g.to_undirected()) and set(g.nodes) == set(skel.features)
+    assert all(j.quality == 1.0 for j in skel.trees[0].joints)
+    assert skel.frame1 == model.frames[0] and skel.image_size == model.image_size
+    assert tuple(pose_labels(skel)) == model.labels
+
+
+def test_forward_kinematics_of_the_truth_gives_the_clean_tracks(scene):
+    name, model = scene
+    tracks = scene_tracks(model)
+    fk = forward_kinematics(model.skeleton, model.values, model.labels)
+    for f in model.features:
+        np.testing.assert_allclose(fk[f], tracks.polygons[f], atol=1e-9, rtol=0)
+        # frame 1 is the reference itself
+        np.testing.assert_allclose(tracks.polygons[f][0], model.skeleton.features[f].reference,
+                                   atol=1e-9, rtol=0)
+    # pose conventions at frame 1: relative angles 0, root [phi, r, theta, s] = [., 0, 0, 1]
+    first = dict(zip(model.labels, model.values[0]))
+    for lab, v in first.items():
+        if lab.endswith(".s"):
+            assert v == 1.0
+        elif not lab.endswith(".phi"):
+            assert v == 0.0, lab
+
+
+def test_the_parts_move_rigidly_and_pivots_stay_put(scene):
+    """Independent of FK: polygons are similar copies of the references, and each joint's
+    pivot maps to the same world point through the parent and through the child."""
+    name, model = scene
+    tracks = scene_tracks(model)
+    for f in model.features:
+        ref = model.skeleton.features[f].reference
+        d_ref = np.linalg.norm(ref[:, None] - ref[None], axis=-1)
+        for poly in tracks.polygons[f][:: max(1, LENGTH // 5)]:
+            d = np.linalg.norm(poly[:, None] - poly[None], axis=-1)
+            s = d.sum() / d_ref.sum()
+            np.testing.assert_allclose(d, s * d_ref, atol=1e-9)
+    for j in model.skeleton.trees[0].joints:
+        Ap, bp = _affine_from(model.skeleton.features[j.parent].reference,
+                              tracks.polygons[j.parent][LENGTH // 2])
+        Ac, bc = _affine_from(model.skeleton.features[j.child].reference,
+                              tracks.polygons[j.child][LENGTH // 2])
+        np.testing.assert_allclose(Ap @ j.pivot + bp, Ac @ j.pivot + bc, atol=1e-7)
+
+
+def test_pivots_lie_inside_both_polygons(scene):
+    name, model = scene
+    for j in model.skeleton.trees[0].joints:
+        both = Polygon(model.skeleton.features[j.parent].reference).intersection(
+            Polygon(model.skeleton.features[j.child].reference))
+        assert both.contains(Point(j.pivot)), (name, j.parent, j.child)
+
+
+def test_every_joint_rotates_enough(scene):
+    name, model = scene
+    for lab, col in zip(model.labels, model.values.T):
+        if lab.endswith(".theta") and not lab.startswith(ROOTS[name] + "."):
+            assert np.rad2deg(np.ptp(col)) > 20.0, (name, lab)
+
+
+def test_same_seed_same_output_and_different_seed_different_output(scene):
+    name, _ = scene
+    a = synthetic_scene(name, length=12, seed=5)
+    b = synthetic_scene(name, length=12, seed=5)
+    c = synthetic_scene(name, length=12, seed=6)
+    for f in a["tracks"].features:
+        np.testing.assert_array_equal(a["tracks"].polygons[f], b["tracks"].polygons[f])
+    np.testing.assert_array_equal(a["truth_poses"].values, b["truth_poses"].values)
+    np.testing.assert_array_equal(a["frames"].frame(1006).rgba(), b["frames"].frame(1006).rgba())
+    assert a["tracks"].content_hash() == b["tracks"].content_hash()
+    assert a["tracks"].content_hash() != c["tracks"].content_hash()
+    assert not np.array_equal(a["truth_poses"].values, c["truth_poses"].values)
+    assert not np.array_equal(a["frames"].frame(1006).rgba(), c["frames"].frame(1006).rgba())
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_default_scenes_stay_in_view(name):
+    for seed in (0, 1):
+        model = build_scene(name, seed=seed)            # 100 frames, 960 x 540
+        w, h = model.image_size
+        pts = np.concatenate([p.reshape(-1, 2) for p in scene_tracks(model).polygons.values()])
+        assert pts.min() >= 0 and pts[:, 0].max() <= w and pts[:, 1].max() <= h
+
+
+def test_full_hd_works():
+    model = build_scene("walker", length=10, width=1920, height=1080)
+    img = scene_frames(model).frame(1005)
+    assert img.shape == (1080, 1920)
+    pts = np.concatenate([p.reshape(-1, 2) for p in scene_tracks(model).polygons.values()])
+    assert pts[:, 0].max() > 1000       # placed for the full frame, not the default size
+
+
+def test_walker_feet_are_planted_while_on_the_ground():
+    model = build_scene("walker", length=100, seed=1)
+    tracks = scene_tracks(model)
+    ground = model.background.ground_y
+    planted = 0
+    for foot in ("foot_l", "foot_r"):
+        p = tracks.polygons[foot]
+        on = np.abs(p[..., 1] - ground) < 1e-6                 # (frames, vertices)
+        both = on[1:] & on[:-1]
+        step = np.linalg.norm(p[1:] - p[:-1], axis=-1)
+        assert np.all(step[both] < 1e-6)
+        planted += both.any(axis=1).sum()
+        assert (p[..., 1] <= ground + 1e-6).all()              # never below the floor
+    assert planted > 80                                         # ~60% stance per foot
+    # the root translates: the walker crosses most of the frame
+    assert np.ptp(tracks.polygons["torso"][:, :, 0].mean(1)) > 0.5 * model.image_size[0]
+
+
+def test_walker_far_side_is_behind_and_hips_are_apart():
+    model = build_scene("walker", length=10)
+    lay = model.layers
+    assert max(lay[f] for f in model.features if f.endswith("_l")) < lay["torso"]
+    assert min(lay[f] for f in model.features if f.endswith("_r")) > lay["torso"]
+    joints = {j.child: j.pivot for j in model.skeleton.trees[0].joints}
+    height = np.ptp(np.concatenate([r.reference[:, 1] for r in model.skeleton.features.values()]))
+    assert 0.015 * height < np.linalg.norm(joints["thigh_l"] - joints["thigh_r"]) < 0.06 * height
+    assert 0.03 * height < np.linalg.norm(joints["upper_arm_l"] - joints["upper_arm_r"]) < 0.09 * height
+    assert all(4 <= len(r.reference) <= 12 for r in model.skeleton.features.values())
+    assert len(model.features) == 12
+
+
+def test_random_tree_has_the_requested_parts_and_wide_joints():
+    for parts in (2, 5, 9):
+        model = build_scene("random_tree", length=60, seed=parts, parts=parts)
+        assert len(model.features) == parts
+        assert all(4 <= len(r.reference) <= 12 for r in model.skeleton.features.values())
+        for lab, col in zip(model.labels[4:], model.values[:, 4:].T):
+            assert np.rad2deg(np.ptp(col)) > 30.0, lab
+        s = model.values[:, model.labels.index("part00.s")]
+        assert np.ptp(s) > 0.01            # the root's scale varies too
+
+
+def test_noise_touches_the_tracks_only():
+    clean = synthetic_scene("contraption", length=30, seed=2)
+    noisy = synthetic_scene("contraption", length=30, seed=2, noise=1.5)
+    d = np.concatenate([(noisy["tracks"].polygons[f] - clean["tracks"].polygons[f]).ravel()
+                        for f in clean["tracks"].features])
+    assert 1.3 < d.std() < 1.7 and abs(d.mean()) < 0.2
+    np.testing.assert_array_equal(noisy["truth_poses"].values, clean["truth_poses"].values)
+    np.testing.assert_array_equal(noisy["frames"].frame(1010).rgba(), clean["frames"].frame(1010).rgba())
+
+
+def test_rendering_is_lazy_per_frame(monkeypatch):
+    calls = []
+    real = synthetic.render_frame
+
+    def counting(model, transforms, layers=None):
+        calls.append(1)
+        return real(model, transforms, layers)
+
+    monkeypatch.setattr(synthetic, "render_frame", counting)
+    out = synthetic_scene("walker", length=100)
+    assert calls == []                        # building the scene renders nothing
+    out["frames"].frame(1050)
+    assert len(calls) == 1                    # frame 50 alone, not 1-49
+
+
+def test_truth_poses_carry_frames_and_layers():
+    out = synthetic_scene("metronome", length=20, first_frame=1)
+    poses = out["truth_poses"]
+    np.testing.assert_array_equal(poses.frames, np.arange(1, 21))
+    assert set(poses.layers) == set(out["tracks"].features)
+    np.testing.assert_array_equal(out["tracks"].frames, poses.frames)
+    assert out["frames"].frame_numbers == tuple(range(1, 21))
+    assert out["truth_poses"].labels[4] == "beater.theta"      # the thesis's 5th element
+
+
+# ============================================================================ poses input
+
+
+def test_given_truth_poses_reproduce_the_scene():
+    base = synthetic_scene("walker", length=15, seed=4)
+    again = synthetic_scene("walker", length=15, seed=4, poses=base["truth_poses"])
+    for f in base["tracks"].features:
+        np.testing.assert_array_equal(again["tracks"].polygons[f], base["tracks"].polygons[f])
+    np.testing.assert_array_equal(again["frames"].frame(1007).rgba(), base["frames"].frame(1007).rgba())
+
+
+def test_edited_poses_are_rendered_at_their_frames_with_the_scenes_textures():
+    base = synthetic_scene("metronome", length=30, seed=1)
+    poses = base["truth_poses"]
+    values = poses.values.copy()
+    values[:, poses.labels.index("beater.theta")] += np.linspace(0, 1.2, len(values))
+    edited = poses.replace(values=values[5:15], frames=np.arange(2001, 2011), times=None,
+                           layers={k: v[5:15] for k, v in poses.layers.items()})
+    out = synthetic_scene("metronome", length=30, seed=1, poses=edited)
+    assert out["frames"].frame_numbers == tuple(range(2001, 2011))
+    np.testing.assert_array_equal(out["tracks"].frames, np.arange(2001, 2011))
+    fk = forward_kinematics(base["truth_skeleton"], values[5:15], poses.labels)
+    np.testing.assert_allclose(out["tracks"].polygons["beater"], fk["beater"], atol=1e-9)
+    model = build_scene("metronome", length=30, seed=1)
+    rgb = out["frames"].frame(2009).rgba()
+    pts = _interior_samples(model, out["tracks"], 8, "beater", margin=2.0)
+    A, b = _affine_from(model.skeleton.features["beater"].reference,
+                        out["tracks"].polygons["beater"][8])
+    want = texture_rgb(model.textures["beater"], np.linalg.solve(A, (pts - b).T).T)
+    got = rgb[(pts[:, 1] - 0.5).astype(int), (pts[:, 0] - 0.5).astype(int), :3]
+    assert np.abs(got - want).max() < 0.03
+
+
+def test_poses_of_another_skeleton_are_mapped_onto_the_scene():
+    """Poses fitted with a different root (as structure recovery might choose) describe
+    the same motion: they are re-expressed in the scene's own labels."""
+    model = build_scene("contraption", length=20, seed=2)
+    skel = model.skeleton
+    joints = tuple(synthetic.Joint(p, c, piv) for p, c, piv in synthetic._rooted_joints(
+        [(j.parent, j.child, j.pivot) for j in skel.trees[0].joints], "base"))
+    other = Skeleton((Tree("base", joints),), skel.features, skel.frame1, skel.image_size)
+    labels = pose_labels(other)
+    tf = tree_transforms(skel, skel.trees[0], model.values, model.labels)
+    vals = transforms_to_values(other, tf, labels)
+    poses = Poses(vals, labels, other, model.frames)
+    np.testing.assert_allclose(poses_on_scene(model, poses), model.values, atol=1e-8)
+
+
+def test_frame_transforms_agree_with_forward_kinematics():
+    model = build_scene("random_tree", length=10, seed=1, parts=5)
+    tf = frame_transforms(model, model.values[7])
+    fk = forward_kinematics(model.skeleton, model.values, model.labels)
+    for f, (A, b) in tf.items():
+        np.testing.assert_allclose(model.skeleton.features[f].reference @ A.T + b, fk[f][7],
+                                   atol=1e-9)
+
+
+# ============================================================================ graph
+
+
+def test_the_node_through_the_graph():
+    ng = pytest.importorskip("nodegraph")
+    g = ng.Graph()
+    s = g.add("SyntheticScene", scene="metronome", length=10, width=320, height=180)
+    tracks = g.evaluate(s, "tracks")
+    frames = g.evaluate(s, "frames")
+    skel = g.evaluate(s, "truth_skeleton")
+    poses = g.evaluate(s, "truth_poses")
+    assert tracks.features == ["body", "beater"] and skel.trees[0].root == "body"
+    assert frames.frame(1004).shape == (180, 320) and poses.values.shape == (10, 5)
+    # the poses input: an edited copy of the truth feeds back in
+    g2 = ng.Graph()
+    a = g2.add("SyntheticScene", scene="metronome", length=10, width=320, height=180)
+    b = g2.add("SyntheticScene", scene="metronome", length=10, width=320, height=180)
+    g2.connect(a, "truth_poses", b, "poses")
+    np.testing.assert_array_equal(g2.evaluate(b, "tracks").polygons["beater"],
+                                  tracks.polygons["beater"])
