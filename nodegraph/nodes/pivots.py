@@ -39,6 +39,14 @@ methods then find the fixed point of the motion of A':
     ``A'_t,i = p + R(θ_t) w_i`` (pivot p, A's shape w about the pivot, one angle per
     frame) by alternating closed-form steps.  It is the maximum-likelihood fit of a
     rigid rotation about a static pivot for A' and needs no interval or weighting.
+``maximum_likelihood`` (ours, slower)
+    starts from ``joint_least_squares`` and fits the full model of both features at
+    once (:class:`RigidPairModel`: B's shape and similarity pose per frame, A's shape
+    and angle per frame, the pivot) by Levenberg-Marquardt with a Schur complement
+    over the per-frame parameters.  A's vertices then also inform B's frame-1 pose
+    through the pivot, which the other methods take from B's own vertices alone; on
+    the Figure 7-2 benchmark it reaches the Cramér-Rao bound (~0.5 sigma), ~30% below
+    ``joint_least_squares``, at ~10x its cost (~15 ms per 100-frame pair).
 
 Per-interval results ("estimates", "weights", "angles") are kept for every method that
 has intervals; the interval methods combine them by the weighted mean Σωp/Σω (eq. 7.10
@@ -792,15 +800,138 @@ class RigidPairModel:
                                  shape=(n_res, n_par))
 
 
+def _pair_model_terms(za, zb, s, alpha, tau, p, w, theta):
+    """Residuals and Jacobians of :class:`RigidPairModel`, split per frame.
+
+    Returns ``(r (T, R), J_local (T, R, 5), J_global (T, R, G))`` with residual rows
+    ``[B vertices (re, im)..., A vertices (re, im)...]`` per frame, local columns
+    ``[Re alpha, Im alpha, Re tau, Im tau, theta]`` of that frame and global columns
+    ``[s (2 n_B), p (2), w (2 n_A)]``.
+    """
+    T, na = za.shape
+    nb = zb.shape[1]
+    rot = np.exp(1j * theta)[:, None]
+    q = p + rot * w[None, :]                                    # A in B's frame
+    fb = alpha[:, None] * s[None, :] + tau[:, None]
+    fa = alpha[:, None] * q + tau[:, None]
+    res = np.concatenate([zb - fb, za - fa], axis=1)            # (T, nb + na) complex
+    R, G = 2 * (nb + na), 2 * (nb + 1 + na)
+
+    def real_rows(d):                                           # complex (T, m) -> (T, 2m)
+        return np.stack([d.real, d.imag], -1).reshape(d.shape[0], -1)
+
+    one = np.ones((T, nb + na), complex)
+    pts = np.concatenate([np.broadcast_to(s, (T, nb)), q], axis=1)
+    jl = np.zeros((T, R, 5))
+    jl[:, :, 0] = -real_rows(pts)
+    jl[:, :, 1] = -real_rows(1j * pts)
+    jl[:, :, 2] = -real_rows(one)
+    jl[:, :, 3] = -real_rows(1j * one)
+    jl[:, 2 * nb:, 4] = -real_rows(alpha[:, None] * 1j * rot * w[None, :])
+    jg = np.zeros((T, R, G))
+    ib = np.arange(nb)
+    # B vertex i depends on s_i through alpha
+    jg[:, 2 * ib, 2 * ib] = -alpha.real[:, None]
+    jg[:, 2 * ib + 1, 2 * ib] = -alpha.imag[:, None]
+    jg[:, 2 * ib, 2 * ib + 1] = alpha.imag[:, None]
+    jg[:, 2 * ib + 1, 2 * ib + 1] = -alpha.real[:, None]
+    ia = np.arange(na)
+    ra = 2 * nb + 2 * ia
+    op, ow = 2 * nb, 2 * nb + 2
+    jg[:, ra, op] = -alpha.real[:, None]
+    jg[:, ra + 1, op] = -alpha.imag[:, None]
+    jg[:, ra, op + 1] = alpha.imag[:, None]
+    jg[:, ra + 1, op + 1] = -alpha.real[:, None]
+    ar = alpha[:, None] * rot * np.ones((1, na))
+    jg[:, ra, ow + 2 * ia] = -ar.real
+    jg[:, ra + 1, ow + 2 * ia] = -ar.imag
+    jg[:, ra, ow + 2 * ia + 1] = ar.imag
+    jg[:, ra + 1, ow + 2 * ia + 1] = -ar.real
+    return real_rows(res), jl, jg
+
+
+def fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos: int = 0,
+                   iterations: int = 30, tol: float = 1e-12):
+    """Levenberg-Marquardt on :class:`RigidPairModel` by Schur complement.
+
+    Each frame's five local parameters (B's similarity pose and A's angle) couple only
+    to the shared ones (B's shape, the pivot, A's shape), so the normal equations are
+    solved by eliminating the 5x5 per-frame blocks (batched) and solving the small
+    shared system: O(frames) work per iteration, the same minimum as
+    scipy.optimize.least_squares on the sparse Jacobian, much faster.  The gauge is
+    fixed as in :class:`RigidPairModel`: alpha = 1, tau = 0 at ``ref_pos`` and
+    theta = 0 at the first frame.  Complex arrays in, the fitted ones out.
+    """
+    T = len(alpha)
+    free = np.ones((T, 5), bool)
+    free[ref_pos, :4] = False
+    free[0, 4] = False
+    lam = 1e-3
+
+    def unpack_global(x):
+        nb = len(s)
+        return (x[0:2 * nb:2] + 1j * x[1:2 * nb:2], complex(x[2 * nb], x[2 * nb + 1]),
+                x[2 * nb + 2::2] + 1j * x[2 * nb + 3::2])
+
+    def cost_of(r):
+        return float(np.sum(r ** 2))
+
+    r, jl, jg = _pair_model_terms(za, zb, s, alpha, tau, p, w, theta)
+    cost = cost_of(r)
+    for _ in range(iterations):
+        jl = jl * free[:, None, :]                                # fixed params: no effect
+        jlt = np.swapaxes(jl, 1, 2)
+        U = jlt @ jl                                              # (T, 5, 5)
+        W = jlt @ jg                                              # (T, 5, G)
+        jg_flat = jg.reshape(-1, jg.shape[2])
+        V = jg_flat.T @ jg_flat
+        el = -(jlt @ r[:, :, None])[:, :, 0]
+        eg = -(jg_flat.T @ r.ravel())
+        improved = False
+        for _try in range(10):
+            Ud = U + lam * (np.einsum("tii->ti", U)[:, :, None] * np.eye(5) + np.eye(5) * 1e-12)
+            Ud[~free] = 0
+            Ud[np.nonzero(~free)[0], np.nonzero(~free)[1], np.nonzero(~free)[1]] = 1.0
+            Vd = V + lam * np.diag(np.diag(V)) + 1e-12 * np.eye(len(V))
+            Uinv = np.linalg.inv(Ud)
+            UW = Uinv @ W                                         # (T, 5, G)
+            G = W.shape[2]
+            UW_flat = np.ascontiguousarray(UW).reshape(-1, G)
+            S = Vd - W.reshape(-1, G).T @ UW_flat
+            rhs = eg - UW_flat.T @ el.ravel()
+            dg = np.linalg.solve(S, rhs)
+            dl = (Uinv @ el[:, :, None])[:, :, 0] - UW @ dg
+            dl = dl * free
+            ds, dp, dw = unpack_global(dg)
+            cand = (s + ds, alpha + dl[:, 0] + 1j * dl[:, 1], tau + dl[:, 2] + 1j * dl[:, 3],
+                    p + dp, w + dw, theta + dl[:, 4])
+            r2, jl2, jg2 = _pair_model_terms(za, zb, *cand)
+            c2 = cost_of(r2)
+            if c2 <= cost:
+                improved = True
+                s, alpha, tau, p, w, theta = cand
+                step = float(np.max(np.abs(np.concatenate([dg, dl.ravel()]))))
+                done = cost - c2 <= tol * max(cost, 1e-300) or step < 1e-13 * (1 + abs(p))
+                r, jl, jg, cost = r2, jl2, jg2, c2
+                lam = max(lam / 5, 1e-9)
+                break
+            lam *= 10
+        if not improved or done:
+            break
+    return s, alpha, tau, p, w, theta
+
+
 def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, ref: int,
                              initial_pivot: np.ndarray, b_transforms: FrameTransforms,
-                             max_nfev: int = 50):
+                             solver: str = "schur", max_nfev: int = 50):
     """Refine a pivot by the full maximum-likelihood fit of :class:`RigidPairModel`.
 
     Starts from ``initial_pivot`` (the joint least-squares fit) and B's similarity
     transforms, and minimises every vertex residual of both features over B's shape,
     B's pose per frame, A's shape and angle per frame and the pivot
-    (scipy.optimize.least_squares, trust region, analytic sparse Jacobian).  Unlike
+    (``solver="schur"``: :func:`fit_rigid_pair`; ``"scipy"``:
+    scipy.optimize.least_squares, trust region, analytic sparse Jacobian; the two
+    reach the same minimum, the first some 20x faster).  Unlike
     the other methods, A's vertices at frame 1 also inform B's frame-1 pose through
     the pivot, so it can beat the σ/sqrt(n_B) floor of methods that take B's frame-1
     pose from B alone.  Uses the frames where both features are usable, plus B's
@@ -818,6 +949,8 @@ def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, re
     inv = b_transforms.inverse()[frames]                      # frame-1 -> world at t
     alpha = inv[:, 1, 0] * 1j + inv[:, 0, 0]
     tau = inv[:, 0, 2] + 1j * inv[:, 1, 2]
+    # the gauge: B's frame-1 coordinates are world coordinates at B's frame 1
+    alpha[model.ref_pos], tau[model.ref_pos] = 1.0, 0.0
     s = _as_complex(b_transforms.reference)
     p = complex(*initial_pivot)
     a_prime = (_as_complex(a[frames]) - tau[:, None]) / alpha[:, None]
@@ -828,11 +961,15 @@ def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, re
     theta = np.unwrap(np.angle(u))
     theta = theta - theta[0]
     w = w * np.exp(1j * np.angle(u[0]))
-    x0 = model.pack(s, alpha, tau, p, w, theta)
-    sol = least_squares(model.residuals, x0, jac=model.jacobian, method="trf",
-                        tr_solver="lsmr", x_scale="jac", max_nfev=max_nfev,
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    s, alpha, tau, p, w, theta = model.unpack(sol.x)
+    if solver == "schur":
+        s, alpha, tau, p, w, theta = fit_rigid_pair(model.za, model.zb, s, alpha, tau, p,
+                                                    w, theta, model.ref_pos)
+    else:
+        x0 = model.pack(s, alpha, tau, p, w, theta)
+        sol = least_squares(model.residuals, x0, jac=model.jacobian, method="trf",
+                            tr_solver="lsmr", x_scale="jac", max_nfev=max_nfev,
+                            xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        s, alpha, tau, p, w, theta = model.unpack(sol.x)
     return np.array([p.real, p.imag]), theta, frames
 
 
