@@ -42,7 +42,9 @@ Writing (:func:`write_exr`)
 Previews (:func:`write_preview`)
     PNG/JPEG, 8 bit, through OpenImageIO's colour conversion from linear Rec.709
     ("linear") to the sRGB encoding ("sRGB"), never a raw clip of linear values; alpha
-    is kept for PNG.
+    is kept for PNG.  In this wheel's built-in OCIO config "linear" resolves to
+    "Linear Rec.709 (sRGB)" and "sRGB" to "sRGB Encoded Rec.709 (sRGB)"; note that
+    "scene_linear" is a role resolving to ACEScg, the wrong primaries for a plate.
 
 Errors are :class:`~nodegraph.errors.ImageIOError` naming the path and the frame.
 """

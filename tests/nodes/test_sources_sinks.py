@@ -121,6 +121,14 @@ def test_frames_are_lazy_and_keep_plate_metadata(tmp_path, monkeypatch):
     assert img.metadata["timeCode"] == "01:00:41:02"            # the frame's own
 
 
+def test_sequence_pickles_to_worker_processes(tmp_path):
+    import pickle
+    src = _write_plate(str(tmp_path))
+    frames = read_sequence(src)
+    clone = pickle.loads(pickle.dumps(frames))
+    assert np.array_equal(clone.frame(1003).pixels["id"], frames.frame(1003).pixels["id"])
+
+
 def test_first_last_and_missing_frames(tmp_path):
     src = _write_plate(str(tmp_path), frames=(1001, 1003))
     frames = read_sequence(src)
