@@ -280,31 +280,50 @@ def make_background(rng: np.random.Generator, width: int, height: int,
         ground_y=ground_y, panel=float(rng.uniform(90.0, 160.0) * scale), waves=waves)
 
 
+def _wave_noise(waves: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Sum of plane waves ``(kx, ky, phase, amplitude)`` over pixel centres, normalised
+    to [-1, 1], float32 ``(height, width)``.
+
+    The waves are 40+ pixels long, so they are evaluated on a grid four times coarser
+    and resized (bicubic): 16x fewer sines, the same smooth field to ~1e-3.
+    """
+    f = 4
+    hs, ws = -(-height // f) + 2, -(-width // f) + 2
+    y = ((np.arange(hs) - 0.5) * f + 0.5)[:, None]      # coarse sample centres, one
+    x = ((np.arange(ws) - 0.5) * f + 0.5)[None, :]      # sample beyond each edge
+    acc = np.zeros((hs, ws))
+    for kx, ky, ph, amp in waves:
+        acc += amp * np.sin(kx * x + ky * y + ph)
+    acc = (acc / waves[:, 3].sum()).astype(np.float32)
+    # map fine pixel centres onto the coarse grid: fine (j + 0.5) = coarse (j + 0.5)/f + 0.5
+    M = np.array([[1.0 / f, 0.0, (0.5 / f + 0.5) - 0.5], [0.0, 1.0 / f, (0.5 / f + 0.5) - 0.5]])
+    return cv2.warpAffine(acc, M, (width, height), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
 def background_rgb(spec: BackgroundSpec, width: int, height: int) -> np.ndarray:
     """Render the background: float32 ``(height, width, 3)`` linear RGB."""
-    y = (np.arange(height) + 0.5)[:, None]
-    x = (np.arange(width) + 0.5)[None, :]
-    noise = np.zeros((height, width))
-    for kx, ky, ph, amp in spec.waves:
-        noise += amp * np.sin(kx * x + ky * y + ph)
-    noise /= spec.waves[:, 3].sum()
+    y = (np.arange(height, dtype=np.float32) + 0.5)[:, None]
+    x = (np.arange(width, dtype=np.float32) + 0.5)[None, :]
+    noise = _wave_noise(spec.waves, width, height)[..., None]
     ground = height if spec.ground_y is None else spec.ground_y
-    wall_t = np.clip(y / max(ground, 1.0), 0.0, 1.0)
-    wall = spec.wall_top + (spec.wall_bottom - spec.wall_top) * wall_t[..., None]
-    # faint vertical panel seams on the wall (soft, a few pixels wide)
+    wall_t = np.clip(y / max(ground, 1.0), 0.0, 1.0)[..., None]             # (h, 1, 1)
+    wall = (spec.wall_top + (spec.wall_bottom - spec.wall_top) * wall_t).astype(np.float32)
+    # faint vertical panel seams on the wall (soft, a few pixels wide): depends on x only
     seam = np.exp(-0.5 * ((np.mod(x, spec.panel) - 0.5 * spec.panel) / (0.02 * spec.panel)) ** 2)
-    wall = wall * (1.0 - 0.12 * seam[..., None]) * (1.0 + 0.08 * noise[..., None])
-    out = np.broadcast_to(wall, (height, width, 3)).copy()
+    out = wall * (1.0 - 0.12 * seam[..., None]).astype(np.float32) * (1.0 + 0.08 * noise)
     if spec.ground_y is not None:
-        depth = np.clip((y - spec.ground_y) / max(height - spec.ground_y, 1.0), 0, 1)
-        floor = spec.floor_far + (spec.floor_near - spec.floor_far) * depth[..., None]
-        board = 0.5 + 0.5 * np.sin(2 * np.pi * (x + 0.35 * (y - spec.ground_y))
-                                   / (0.6 * spec.panel))
-        floor = floor * (1.0 + 0.10 * board[..., None] + 0.06 * noise[..., None])
+        g = spec.ground_y
+        rows = slice(max(int(np.floor(g)), 0), height)
+        yf = y[rows]
+        depth = np.clip((yf - g) / max(height - g, 1.0), 0, 1)[..., None]
+        floor = (spec.floor_far + (spec.floor_near - spec.floor_far) * depth).astype(np.float32)
+        board = 0.5 + 0.5 * np.sin(2 * np.pi * (x + 0.35 * (yf - g)) / (0.6 * spec.panel))
+        floor = floor * (1.0 + 0.10 * board[..., None] + 0.06 * noise[rows])
         # soft ground line: an anti-aliased ramp over one pixel
-        a = np.clip(y - spec.ground_y, 0.0, 1.0)[..., None]
-        out = out + (floor - out) * a
-    return out.astype(np.float32)
+        a = np.clip(yf - g, 0.0, 1.0)[..., None]
+        out[rows] = out[rows] + (floor - out[rows]) * a
+    return np.ascontiguousarray(out, dtype=np.float32)
 
 
 # ============================================================================ scene design
@@ -448,18 +467,22 @@ class SceneModel:
         return list(self.skeleton.features)
 
     def background_image(self) -> np.ndarray:
-        """The rendered background (cached), float32 ``(h, w, 3)``."""
+        """The rendered background (cached), float32 ``(h, w, 4)`` RGBA, alpha 1."""
         with self._lock:
             bg = self._cache.get("background")
             if bg is None:
                 w, h = self.image_size
-                bg = self._cache["background"] = background_rgb(self.background, w, h)
+                bg = np.ones((h, w, 4), np.float32)
+                bg[..., :3] = background_rgb(self.background, w, h)
+                bg.setflags(write=False)
+                self._cache["background"] = bg
             return bg
 
     def texture_tile(self, part: str) -> tuple[np.ndarray, np.ndarray]:
         """``(tile, origin)``: the part's texture sampled at pixel centres over its
-        reference bounding box plus a margin; tile pixel ``(r, c)`` is the reference
-        point ``origin + (c + 0.5, r + 0.5)``."""
+        reference bounding box plus a margin, RGBA float32 with alpha 1 (so frames are
+        composited as contiguous RGBA); tile pixel ``(r, c)`` is the reference point
+        ``origin + (c + 0.5, r + 0.5)``."""
         with self._lock:
             got = self._cache.get(("tile", part))
             if got is None:
@@ -469,7 +492,8 @@ class SceneModel:
                 xs = lo[0] + 0.5 + np.arange(int(hi[0] - lo[0]))
                 ys = lo[1] + 0.5 + np.arange(int(hi[1] - lo[1]))
                 pts = np.stack(np.meshgrid(xs, ys), -1)
-                tile = texture_rgb(self.textures[part], pts).astype(np.float32)
+                tile = np.ones(pts.shape[:2] + (4,), np.float32)
+                tile[..., :3] = texture_rgb(self.textures[part], pts)
                 got = self._cache[("tile", part)] = (tile, lo)
             return got
 
@@ -1193,10 +1217,7 @@ def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, n
     bilinear) inside its bounding box, masked by the polygon's exact coverage.
     """
     w, h = model.image_size
-    out = np.empty((h, w, 4), np.float32)
-    out[..., :3] = model.background_image()
-    out[..., 3] = 1.0
-    rgb = out[..., :3]
+    out = model.background_image().copy()
     layers = model.layers if layers is None else layers
     names = model.features
     for f in sorted(names, key=lambda f: (layers[f], names.index(f))):
@@ -1216,7 +1237,8 @@ def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, n
         bh, bw = box.shape
         tex = cv2.warpAffine(tile, M, (bw, bh), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_REPLICATE)
-        view = rgb[box.slices]
+        # all four channels: alpha stays 1 (1 + a (1 - 1)) and the view is contiguous
+        view = out[box.slices]
         over(view, tex, cov, out=view)
     return out
 
@@ -1258,7 +1280,7 @@ def scene_frames(model: SceneModel, values: np.ndarray | None = None, frames=Non
     w, h = model.image_size
     return Frames(frames, [(c, "float") for c in "RGBA"], (0, 0, w, h),
                   _RenderAtPoses(model, frames, values, layers),
-                  metadata={"FramesPerSecond": FPS, "PixelAspectRatio": 1.0},
+                  metadata={"framesPerSecond": [int(FPS), 1], "PixelAspectRatio": 1.0},
                   identity=hash_values(model.identity, values, frames))
 
 
