@@ -91,8 +91,11 @@ class WriteImages(FrameSink):
 
 
 class WriteImage(Node):
-    """Write one still: OpenEXR (channel types kept, metadata stamped) or an 8-bit sRGB
-    PNG/JPEG preview, by the path's extension (.exr, .png, .jpg, .jpeg)."""
+    """Write one still as OpenEXR, PNG or JPEG, by the path's extension.
+
+    EXR keeps each channel's pixel type and the metadata, stamped with graph, node and
+    hash; PNG/JPEG are 8-bit previews through the sRGB view transform.
+    """
 
     version = 1
     category = "sink"
@@ -141,8 +144,11 @@ class WriteSkeleton(Node):
 
 
 class WritePivots(Node):
-    """Write pivot estimates to a ``*.pivots.json`` file (PlotPivots can read it back
-    through ReadPivots: the per-interval estimates, weights and angles are kept)."""
+    """Write pivot estimates to a ``*.pivots.json`` file.
+
+    The per-interval estimates, weights and angles are kept, so PlotPivots can be fed
+    from the file through ReadPivots.
+    """
 
     version = 1
     category = "sink"
@@ -155,8 +161,11 @@ class WritePivots(Node):
 
 
 class WritePoses(Node):
-    """Write pose vectors to a ``*.poses.csv`` file (``frame``, ``source_time`` when
-    re-timed, then the pose labels); write the skeleton too to read it back."""
+    """Write pose vectors to a ``*.poses.csv`` file.
+
+    Columns: ``frame``, ``source_time`` when re-timed, then the pose labels.  Reading
+    it back needs the skeleton file too (WriteSkeleton).
+    """
 
     version = 1
     category = "sink"
