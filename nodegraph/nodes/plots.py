@@ -185,8 +185,10 @@ def pose_space_projection(poses: Poses, original: Poses | None = None, dims: int
     return edited, orig, model.explained[:dims]
 
 
-def _arrowheads(ax, xy: np.ndarray, colour: str, every: int, three_d: bool) -> None:
-    """Arrowheads along a trajectory showing the direction of time."""
+def _arrowheads(ax, xy: np.ndarray, colour: str, every: int, three_d: bool,
+                size: float = 1.0) -> None:
+    """Arrowheads along a trajectory showing the direction of time (``size``: the 3-D
+    arrows' length in data units; 2-D heads are sized in points)."""
     idx = np.arange(every // 2, len(xy) - 1, every)
     for i in idx:
         a, b = xy[i], xy[i + 1]
@@ -194,8 +196,10 @@ def _arrowheads(ax, xy: np.ndarray, colour: str, every: int, three_d: bool) -> N
             continue
         if three_d:
             d = b - a
-            ax.quiver(*a, *d, color=colour, arrow_length_ratio=1.0, normalize=False,
-                      lw=1.0)
+            norm = np.linalg.norm(d)
+            if norm > 0:
+                ax.quiver(*a, *(d / norm * size), color=colour, arrow_length_ratio=0.6,
+                          lw=1.2)
         else:
             ax.annotate("", xy=b, xytext=a,
                         arrowprops=dict(arrowstyle="-|>", color=colour, lw=0,
@@ -217,12 +221,15 @@ def plot_pose_space(path: str, poses: Poses, original: Poses | None = None,
     else:
         fig, ax = new_figure(figsize=(7, 6.5))
     every = max(len(edited) // 24, 1)
+    shown = np.concatenate([xy for xy in (edited, orig) if xy is not None])
+    shown = shown[np.isfinite(shown).all(axis=1)]
+    arrow = 0.06 * float(np.ptp(shown, axis=0).max()) if len(shown) else 1.0
     for xy, colour, name in ((orig, "tab:blue", "original"),
                              (edited, "tab:red", "edited" if orig is not None else "poses")):
         if xy is None:
             continue
         ax.plot(*xy.T, color=colour, lw=1.0, label=name)
-        _arrowheads(ax, xy, colour, every, three_d)
+        _arrowheads(ax, xy, colour, every, three_d, size=arrow)
     ax.plot(*np.zeros(dims), "k+", ms=10, label="mean")
     names = [f"PC{i + 1} ({100 * e:.0f}%)" for i, e in enumerate(explained)]
     ax.set_xlabel(names[0])
