@@ -22,7 +22,8 @@ Metadata (:func:`metadata_from_spec`)
     The header's attributes as JSON-able Python values, under OpenImageIO's names
     (``PixelAspectRatio``, ``compression``, ``ImageDescription``, ...), except:
     ``framesPerSecond`` is ``[numerator, denominator]`` (exact), ``timeCode`` is the
-    SMPTE string ``"HH:MM:SS:FF"`` (``;`` before the frames when drop-frame), and
+    SMPTE string ``"HH:MM:SS:FF"`` (``;`` before the frames when drop-frame; the
+    timecode's other flags and user data are not carried), and
     ``displayWindow`` is ``[x, y, width, height]``.  Vectors, boxes and matrices are
     flat lists of numbers.  Attributes describing the file layout rather than the
     picture (``oiio:*``, ``openexr:*``, tiling, mip, thumbnail) and ones that cannot
@@ -72,6 +73,9 @@ except ImportError:  # pragma: no cover - a broken install
 #: EXR compression names accepted by :func:`write_exr`
 COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dwaa",
                 "dwab")
+
+#: largest window (pixels) a reader will allocate: 16k x 16k
+MAX_PIXELS = 16384 * 16384
 
 #: the numpy dtype of each EXR pixel type name, and back
 _NUMPY_OF = {"half": np.float16, "float": np.float32, "uint": np.uint32}
@@ -486,6 +490,12 @@ def _header_of(inp, path: str, frame: int | None) -> ExrHeader:
             raise _err(path, frame, "corrupt channel name")
         names.append(s)
     types = _spec_channel_types(spec, path, frame)
+    for label, (ww, hh) in (("data", (spec.width, spec.height)),
+                            ("display", (spec.full_width, spec.full_height))):
+        # a fuzzed header can claim any size; refuse before allocating it
+        if ww <= 0 or hh <= 0 or ww * hh > MAX_PIXELS:
+            raise _err(path, frame, f"implausible {label} window {ww}x{hh} (corrupt "
+                                    "header?)")
     try:
         miplevels = int(spec.get_int_attribute("oiio:miplevels", 1))
     except Exception:
