@@ -77,10 +77,19 @@ def smootherstep(x):
     return x * x * x * (x * (6.0 * x - 15.0) + 10.0)
 
 
-def lift_bump(s):
-    """A C2 bump on [0, 1]: 64 s^3 (1-s)^3, peak 1 at s = 1/2, zero outside."""
+def lift_bump(s, peak: float = 0.5):
+    """A C2 bump on [0, 1] peaking (value 1) at ``peak``, zero outside.
+
+    ``s^p (1-s)^q`` with p, q >= 3 (zero value, slope and curvature at both ends) and
+    ``p / (p + q) = peak``; for ``peak = 0.5`` it is 64 s^3 (1-s)^3.
+    """
     s = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
-    return 64.0 * (s * (1.0 - s)) ** 3
+    if peak <= 0.5:
+        p, q = 3.0, 3.0 * (1.0 - peak) / peak
+    else:
+        p, q = 3.0 * peak / (1.0 - peak), 3.0
+    top = peak ** p * (1.0 - peak) ** q
+    return s ** p * (1.0 - s) ** q / top
 
 
 @dataclass(frozen=True)
@@ -809,8 +818,9 @@ class WalkerGait:
     toe_off: float = 0.62
     mid_stance: float = 0.25       # the stance ankle passes under its hip here
     heel_strike_deg: float = 16.0  # toe up at heel strike
-    toe_off_deg: float = 32.0      # toe down at toe-off
-    swing_lift: float = 0.05       # ankle lift mid swing (/height) for toe clearance
+    toe_off_deg: float = 50.0      # toe down at toe-off (the heel is well up by then)
+    swing_lift: float = 0.035      # ankle lift in swing (/height) for toe clearance
+    lift_peak: float = 0.35        # the lift peaks early in swing (knee flexion peaks there)
     bob: float = 0.012             # pelvis bob amplitude (/height), high at mid stance
     knee_reach: float = 0.985
     lean_deg: float = 5.0          # forward lean of the torso
@@ -865,7 +875,7 @@ def foot_motion(phase, heel_x0: float, stride: float, body: WalkerBody, g: Walke
         a_off = toe_w[swing] - _rot(np.deg2rad(g.toe_off_deg)) @ toe
         a_hs = heel_w[swing] + (stride, 0.0) - _rot(-np.deg2rad(g.heel_strike_deg)) @ heel
         pos = a_off + (a_hs - a_off) * smootherstep(s)[:, None]
-        pos[:, 1] -= g.swing_lift * lift_bump(s)
+        pos[:, 1] -= g.swing_lift * lift_bump(s, g.lift_peak)
         ankle[swing] = pos
     return ankle, rot
 
