@@ -320,3 +320,37 @@ def test_anticipate_poses_defaults_annotations_and_node():
     res = CartoonFilter().compute(Ctx(CartoonFilter), poses=poses)["poses"]
     np.testing.assert_array_equal(res.column("torso.r"), poses.column("torso.r"))
     assert not np.array_equal(res.column("arm.theta"), poses.column("arm.theta"))
+
+
+# ----------------------------------------------------------------------------- synthetic truth
+
+GRAPHS = __import__("pathlib").Path(__file__).resolve().parents[2] / "graphs"
+
+
+def test_metronome_truth_and_example_graph(tmp_path):
+    import nodegraph as ng
+
+    g = ng.load(str(GRAPHS / "metronome_anticipate_poses.json"), cache_dir=str(tmp_path))
+    truth = g.evaluate("scene", "truth_poses")
+    out = g.evaluate("anticipate", "poses")
+    beater, edited = truth.column("beater.theta"), out.column("beater.theta")
+    windows = out.annotations["anticipation"]["beater.theta"]["windows"]
+    done = [w for w in windows if "skipped" not in w]
+    assert len(done) >= 5
+    changed = np.zeros(len(beater), bool)
+    for w in done:
+        i = w["tau"] - int(truth.frames[0])
+        assert w["case"] == 1
+        # tau is a turning point of the truth: its velocity changes sign next to it
+        v = np.diff(beater)
+        assert np.sign(v[i - 1]) != np.sign(v[i]) or np.sign(v[i - 2]) != np.sign(v[i - 1])
+        # the recoil goes past the turning point, against the acceleration
+        assert np.sign(w["recoil"]) == -np.sign(w["accel"])
+        end = i + w["omega"]
+        changed[i + 1:end] = True
+        seg = edited[i:end + 1] - beater[i]
+        assert (np.sign(w["recoil"]) * seg).max() == pytest.approx(abs(w["recoil"]), rel=0.25)
+    np.testing.assert_array_equal(edited[~changed], beater[~changed])
+    # only the beater was asked for: the body is exactly the truth
+    for lab in ("body.phi", "body.r", "body.theta", "body.s"):
+        np.testing.assert_array_equal(out.column(lab), truth.column(lab))

@@ -221,3 +221,44 @@ def test_override_values_keys_modes_and_errors():
     with pytest.raises(NodegraphError, match="outside"):
         OverridePose().compute(Ctx(OverridePose, component="arm", frames="900", values=0.0),
                                poses=poses)
+
+
+# ----------------------------------------------------------------------------- synthetic walker
+
+GRAPHS = __import__("pathlib").Path(__file__).resolve().parents[2] / "graphs"
+
+
+def planted_frames(poses, feature, speed=0.5):
+    """Frames where the foot neither arrives nor leaves by ``speed`` px or more (from
+    the truth: this is how the walker graph's hold ranges were made)."""
+    poly = forward_kinematics(poses.skeleton, poses.values, poses.labels)[feature]
+    step = np.linalg.norm(np.diff(poly, axis=0), axis=2).max(axis=1)
+    still = (np.r_[0.0, step] < speed) & (np.r_[step, 0.0] < speed)
+    return poses.frames[still]
+
+
+def test_walker_graph_holds_planted_feet_which_do_not_move(tmp_path):
+    import nodegraph as ng
+    from nodegraph.graph.framelist import format_frame_list, parse_frame_list
+
+    g = ng.load(str(GRAPHS / "walker_exaggerate_poses.json"), cache_dir=str(tmp_path))
+    truth = g.evaluate("scene", "truth_poses")
+    holds = g.params("exaggerate")["holds"]
+    assert g.params("exaggerate")["factor"] == 2.0
+    for foot in ("foot_l", "foot_r"):
+        written = sorted(f for h in holds if h["feature"] == foot
+                         for f in parse_frame_list(h["frames"]))
+        derived = [r for r in format_frame_list(planted_frames(truth, foot)).split(",")
+                   if "-" in r]                     # runs of 2+ frames
+        assert format_frame_list(written) == ",".join(derived)
+    out = g.evaluate("exaggerate", "poses")
+    before = forward_kinematics(truth.skeleton, truth.values, truth.labels)
+    after = forward_kinematics(out.skeleton, out.values, out.labels)
+    for h in holds:
+        rows = np.array(parse_frame_list(h["frames"])) - int(truth.frames[0])
+        assert np.abs(after[h["feature"]][rows] - before[h["feature"]][rows]).max() == 0.0
+    # a caricature: the unheld arms swing twice as wide, the feet lift higher in swing
+    for arm in ("upper_arm_l.theta", "upper_arm_r.theta"):
+        assert np.ptp(out.column(arm)) == pytest.approx(2 * np.ptp(truth.column(arm)), rel=0.15)
+    lift = lambda P: -P["foot_l"][..., 1].min()      # y down: the highest point of the foot
+    assert lift(after) > lift(before) + 5.0
