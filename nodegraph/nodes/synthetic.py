@@ -15,7 +15,10 @@ Four articulated subjects, rendered over a static textured background:
                  ``_r`` limbs are near (drawn in front), ``_l`` limbs far (behind).
 ``random_tree``  a seeded random planar tree of ``parts`` features ``part00`` ...;
                  every joint sweeps more than 30 degrees and every pivot lies inside
-                 both polygons of its joint.  Root: ``part00``.
+                 both polygons of its joint.  Root: the tree's centre by the rule of
+                 PAPER_NOTES 10 (fewest hops to the farthest leaf, ties to the part that
+                 moves least, then name), so a recovered skeleton can match it; the
+                 motion is generated from ``part00``.
 
 How a scene is made: a *design* (rest polygons, joints and design pose values in the
 pose conventions of :mod:`nodegraph.nodes.pose`, about its own rest shapes and design
@@ -519,6 +522,25 @@ def _minor_extent(polygon: np.ndarray) -> float:
 TILE_MARGIN = 3
 
 
+#: ``SceneDesign.truth_root`` value asking for the tree's centre as the truth root
+CENTRE_ROOT = "<centre>"
+
+
+def centre_root(joints, polygons: Mapping[str, np.ndarray]) -> str:
+    """The root rule of PAPER_NOTES 10: the feature minimising the longest hop count to
+    a leaf (the tree's centre); ties to the one whose vertices move least from frame 1
+    on average, then by name.  (Displacements are scale-free, so design units do.)"""
+    import networkx as nx
+    g = nx.Graph([(a, b) for a, b, _ in joints])
+    centre = nx.center(g) if g.number_of_nodes() > 1 else list(polygons)[:1]
+
+    def moved(f):
+        p = polygons[f]
+        return float(np.linalg.norm(p - p[0], axis=-1).mean())
+
+    return min(centre, key=lambda f: (moved(f), f))
+
+
 def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
                  rng: np.random.Generator) -> SceneModel:
     """Fit a design's whole motion into the image and express its exact truth.
@@ -550,14 +572,17 @@ def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
         A0inv = np.linalg.inv(A[0])
         M = A @ A0inv
         to_frame[f] = (M, b - np.einsum("fij,j->fi", M, b[0]))
+    truth_root = design.truth_root
+    if truth_root == CENTRE_ROOT:
+        truth_root = centre_root(design.joints, {f: polys[f] for f in polys})
     joints = []
-    for parent, child, piv in _rooted_joints(design.joints, design.truth_root):
+    for parent, child, piv in _rooted_joints(design.joints, truth_root):
         A, b = world[parent]
         joints.append(Joint(parent, child, A[0] @ (k * np.asarray(piv) + o) + b[0], quality=1.0))
     layers = {p.name: float(p.layer) for p in design.parts}
     feats = {p.name: FeatureRef(ref[p.name], layers[p.name]) for p in design.parts}
     frames = np.arange(first_frame, first_frame + len(design.values), dtype=np.int64)
-    skel = Skeleton((Tree(design.truth_root, tuple(joints)),), feats, frame1=int(frames[0]),
+    skel = Skeleton((Tree(truth_root, tuple(joints)),), feats, frame1=int(frames[0]),
                     image_size=(width, height))
     labels = tuple(pose_labels(skel))
     values = transforms_to_values(skel, to_frame, labels)
@@ -1149,7 +1174,7 @@ def random_tree_design(length: int, rng: np.random.Generator, parts: int = 6,
     turn = SmoothSignal.random(rng, motion.terms, motion.cycles,
                                np.deg2rad(motion.root_turn_deg))(t)
     scale = 1.0 + SmoothSignal.random(rng, motion.terms, motion.cycles, motion.root_scale)(t)
-    design = SceneDesign("random_tree", pd, joints, "part00", np.zeros((length, 0)), "part00")
+    design = SceneDesign("random_tree", pd, joints, "part00", np.zeros((length, 0)), CENTRE_ROOT)
     design.values = design_values(design_skeleton(design), turn, np.stack([tx, ty], -1),
                                   scale, rel)
     return design

@@ -16,7 +16,15 @@ from nodegraph.nodes.synthetic import (SCENES, build_scene, frame_transforms, po
                                        scene_frames, scene_tracks, synthetic_scene,
                                        texture_rgb, transforms_to_values)
 
-ROOTS = {"metronome": "body", "contraption": "red", "walker": "torso", "random_tree": "part00"}
+ROOTS = {"metronome": "body", "contraption": "red", "walker": "torso"}
+
+
+def _expected_root(model):
+    """The root rule of PAPER_NOTES 10, computed here from the tracks."""
+    g = model.skeleton.graph().to_undirected()
+    tracks = scene_tracks(model)
+    moved = {f: np.linalg.norm(p - p[0], axis=-1).mean() for f, p in tracks.polygons.items()}
+    return min(nx.center(g), key=lambda f: (moved[f], f))
 LENGTH = 40          # frames per scene in these tests (renders are per frame anyway)
 
 
@@ -143,7 +151,9 @@ def test_tracks_match_the_rendered_textures(scene):
 def test_truth_skeleton_is_a_tree_with_the_documented_root(scene):
     name, model = scene
     skel = model.skeleton
-    assert len(skel.trees) == 1 and skel.trees[0].root == ROOTS[name]
+    root = skel.trees[0].root
+    assert len(skel.trees) == 1 and root == ROOTS.get(name, _expected_root(model))
+    assert root == _expected_root(model)       # every scene's root obeys the rule
     g = skel.graph()
     assert nx.is_tree(g.to_undirected()) and set(g.nodes) == set(skel.features)
     assert all(j.quality == 1.0 for j in skel.trees[0].joints)
@@ -200,7 +210,7 @@ def test_pivots_lie_inside_both_polygons(scene):
 def test_every_joint_rotates_enough(scene):
     name, model = scene
     for lab, col in zip(model.labels, model.values.T):
-        if lab.endswith(".theta") and not lab.startswith(ROOTS[name] + "."):
+        if lab.endswith(".theta") and not lab.startswith(model.skeleton.trees[0].root + "."):
             assert np.rad2deg(np.ptp(col)) > 20.0, (name, lab)
 
 
@@ -274,7 +284,7 @@ def test_random_tree_has_the_requested_parts_and_wide_joints():
         assert all(4 <= len(r.reference) <= 12 for r in model.skeleton.features.values())
         for lab, col in zip(model.labels[4:], model.values[:, 4:].T):
             assert np.rad2deg(np.ptp(col)) > 30.0, lab
-        s = model.values[:, model.labels.index("part00.s")]
+        s = model.values[:, 3]                  # the root's scale
         assert np.ptp(s) > 0.01            # the root's scale varies too
 
 
