@@ -400,3 +400,12 @@ def test_the_node_through_the_graph():
     g2.connect(a, "truth_poses", b, "poses")
     np.testing.assert_array_equal(g2.evaluate(b, "tracks").polygons["beater"],
                                   tracks.polygons["beater"])
+
+
+def test_frames_pickle_for_frame_tasks():
+    """Farm workers receive the lazy Frames pickled: the per-frame function must travel."""
+    import pickle
+    frames = synthetic_scene("contraption", length=8, width=320, height=180)["frames"]
+    a = frames.frame(1003).rgba()
+    clone = pickle.loads(pickle.dumps(frames))
+    np.testing.assert_array_equal(clone.frame(1003).rgba(), a)
