@@ -42,11 +42,10 @@ are rendered lazily, one at a time, on request.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 from threading import Lock
-from typing import Callable, Mapping
+from typing import Mapping
 
 import cv2
 import numpy as np
@@ -956,12 +955,14 @@ def walker_design(length: int, rng: np.random.Generator, body: WalkerBody = Walk
                               (0.02, -0.34), (-0.04, -0.325), (-0.072, -0.27),
                               (-0.065, -0.13), (-0.082, -0.03)])
     hc = hip_r + (0.025, -(b.hip_to_shoulder + 0.105))     # head centre
-    ang = np.deg2rad([-60, -100, -140, -180, -220, -260])
-    head = [hc + (0.064 * 1.12, 0.0), hc + (0.062 * math.cos(np.deg2rad(-25)), 0.068 * math.sin(np.deg2rad(-25)))]
-    head += [hc + (0.062 * math.cos(a), 0.068 * math.sin(a)) for a in ang]
+    rx, ry = 0.062, 0.068                                    # head half-width, half-height
+    # from the nose round the crown to the nape (angles on screen, y down), then chin and
+    # neck: the neck stub reaches below the neck pivot so the pivot is inside the head
+    arc = np.deg2rad([-25, -60, -100, -140, -180, -220, -260])
+    head = [hc + (1.12 * rx, 0.0)]                           # the nose
+    head += [hc + (rx * math.cos(a), ry * math.sin(a)) for a in arc]
     head += [hc + (-0.03, 0.06), neck + (-0.022, 0.022), neck + (0.028, 0.022),
              hc + (0.05, 0.045)]
-    # reversed so the vertex order matches the other parts' (any order works)
     head = np.array(head)
     foot_pts = np.array([(-0.035, -0.025), (0.025, -0.022), (0.08, 0.008), (b.toe, 0.03),
                          (b.toe, b.ankle_height), (-b.heel, b.ankle_height),
