@@ -27,7 +27,8 @@ rigid transform per frame; the whole motion is fitted into the image by one simi
 (scale and shift); then the truth is re-expressed in the project's conventions: frame 1
 is the first frame, reference polygons are the frame-1 polygons, pivots are frame-1
 pixels, all relative angles are 0 and the root's ``[phi, r, theta, s]`` is
-``[0, 0, 0, 1]`` at frame 1 (PAPER_NOTES 11-13).  Tracks are then exactly
+``[phi, 0, 0, 1]`` at frame 1 (PAPER_NOTES 11-13; phi is undefined while r = 0: it
+takes the first defined value, as FitPose does, or 0 for a root that never moves).  Tracks are then exactly
 ``forward_kinematics(truth_skeleton, truth_values, labels)`` plus optional vertex noise.
 
 Each part carries a procedural texture (stripes, soft checker, rings, band-limited noise
