@@ -405,9 +405,10 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
     ``accel_threshold`` is a fraction of :func:`acceleration_scale` (the median |p''|)
     when ``threshold_mode="relative"``, floored at NOISE_FLOOR_SIGMAS times
     :func:`noise_acceleration`, and in the signal's units per frame^2 when
-    ``"absolute"``.  ``max_recoil`` caps E (see :func:`anticipation_landmarks`;
-    None: uncapped, as printed).  On a sinusoid the default 0.5 opens a window where |p''| exceeds
-    35% of its peak: about 70 degrees of phase either side of each turning point.  ``smoothing`` is the Savitzky-Golay window (odd, or 0 for none).
+    ``"absolute"``.  On a sinusoid the default 0.5 opens a window where |p''| exceeds
+    35% of its peak: about 70 degrees of phase either side of each turning point.
+    ``max_recoil`` caps E (see :func:`anticipation_landmarks`; None: uncapped, as
+    printed).  ``smoothing`` is the Savitzky-Golay window (odd, or 0 for none).
     """
     check_anticipation_params(pause, skew, catch_up)
     if threshold_mode not in ("relative", "absolute"):
@@ -457,7 +458,7 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
             if last == len(piece) - 1 or first == 0:
                 # cut off by an end of the data (or a gap): the window's true extent,
                 # its case and where the edit should rejoin are unknown
-                win["skipped"] = "window runs into the end of the data"
+                win["skipped"] = "window cut off by the end of the data or a NaN gap"
             elif omega < 2:
                 win["skipped"] = "working interval shorter than 2 frames"
             if "skipped" in win:
