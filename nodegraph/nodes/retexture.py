@@ -5,6 +5,7 @@ Plain functions first, then the nodes ``BackgroundPlate`` and ``Retexture``.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from threading import Lock
 
 import cv2
@@ -165,22 +166,28 @@ def dilate_mask(mask: np.ndarray, radius: int) -> np.ndarray:
 
 
 def polygons_mask(polygons, box: BBox, dilate: int = 0) -> np.ndarray:
-    """Union of ``polygons`` (any pixel with coverage > 0) over ``box``, dilated: uint8."""
+    """Union of ``polygons`` over ``box``, grown by ``dilate`` pixels: uint8 0/1.
+
+    Drawn with cv2.fillPoly at 1/16 pixel (about 100x faster than exact coverage, which
+    masks do not need), then grown by at least one pixel: scan conversion misses pixels
+    whose centre lies outside a polygon that still covers part of them (measured on
+    random polygons: 5% of the touched pixels, with up to 0.44 coverage).
+    """
     m = np.zeros(box.shape, np.uint8)
+    pts = []
     for p in polygons:
         p = np.asarray(p, dtype=np.float64)
         if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
             continue
-        pb = polygon_bbox(p, (box.y1, box.x1), pad=0)
-        if pb is None:
+        if (p[:, 0].max() < box.x0 or p[:, 0].min() > box.x1 or p[:, 1].max() < box.y0
+                or p[:, 1].min() > box.y1):
             continue
-        pb = BBox(max(pb.x0, box.x0), max(pb.y0, box.y0), pb.x1, pb.y1)
-        if pb.empty:
-            continue
-        cov = coverage_in_box(p, pb)
-        sub = m[pb.y0 - box.y0:pb.y1 - box.y0, pb.x0 - box.x0:pb.x1 - box.x0]
-        sub |= (cov > 1e-4).astype(np.uint8)
-    return dilate_mask(m, dilate)
+        pts.append(np.round((p - (box.x0 + 0.5, box.y0 + 0.5)) * 16).astype(np.int32))
+    for q in pts:
+        # one call per polygon: given several, fillPoly fills by the even-odd rule and
+        # leaves where two polygons overlap empty
+        cv2.fillPoly(m, [q], 1, cv2.LINE_8, shift=4)
+    return dilate_mask(m, max(int(dilate), 1))
 
 
 # ----------------------------------------------------------------------------- background
@@ -373,9 +380,11 @@ class Retexturer:
     Per output frame and feature: the edited polygon by forward kinematics; the source
     row t by eq. 7.32 (:func:`choose_source_frame`, ``i`` the pose's source time); its
     texture warped from t through :func:`texel_map` on the feature's bounding box only
-    (cv2.warpAffine); texels occluded there by a nearer feature (or outside the image)
-    taken from t-1, t+1, t-2, ... up to ``hole_search`` rows, then the mean colour;
-    edge texels grown from inside (:func:`extend_texture`).  Features are composited
+    (cv2.warpAffine), edge pixels over the background unpremultiplied against the clean
+    plate; texels occluded there by a nearer feature (or outside the image) taken from
+    t-1, t+1, t-2, ... up to ``hole_search`` rows; slivers still missing grown from
+    their neighbours (:func:`extend_texture`, ``hole_extend`` px), then the mean colour
+    of the recovered texture.  Features are composited
     back to front by layer with their exact anti-aliased coverage over the background,
     inside the region covered by the subject before or after the edit (dilated, then
     feathered); elsewhere the plate is kept as it is, grain and all.
@@ -385,13 +394,15 @@ class Retexturer:
                  beta: float = 0.1, hole_search: int = 8, dilate: int = 2,
                  feather: float = 2.0, occlusion_dilate: int = 1,
                  rebuild: str = "changed", change_tolerance: float = 0.25,
-                 transform: str = "similarity", background_samples: int = 15):
+                 transform: str = "similarity", background_samples: int = 15,
+                 hole_extend: int = 3, edge_coverage: float = 0.2, source_cache: int = 8):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         self.plate, self.tracks, self.poses = plate, tracks, poses
         self.alpha, self.beta = float(alpha), float(beta)
         self.hole_search, self.dilate, self.feather = int(hole_search), int(dilate), float(feather)
         self.occlusion_dilate = int(occlusion_dilate)
+        self.hole_extend, self.edge_coverage = int(hole_extend), float(edge_coverage)
         self.rebuild, self.change_tolerance = rebuild, float(change_tolerance)
         self.background_samples = int(background_samples)
         self.names = colour_channels(plate.channel_names)
@@ -418,16 +429,37 @@ class Retexturer:
                 raise ValueError(f"background is {background.shape[::-1]}, the plate "
                                  f"{self.shape[::-1]} (w x h)")
             self._background = background.stack(self.names)
+        self.source_cache = max(1, int(source_cache))
+        self._sources: OrderedDict = OrderedDict()
+        self._geometry: OrderedDict = OrderedDict()
         self._lock = Lock()
 
     def __getstate__(self):            # picklable, for frame tasks in worker processes
         state = self.__dict__.copy()
         del state["_lock"]
+        state["_sources"] = OrderedDict()
+        state["_geometry"] = OrderedDict()
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._lock = Lock()
+
+    def _read(self, n: int):
+        """Source frame ``n`` through a small LRU of its own (``source_cache`` frames):
+        neighbouring output frames take texture from overlapping source frames."""
+        n = int(n)
+        with self._lock:
+            img = self._sources.get(n)
+            if img is not None:
+                self._sources.move_to_end(n)
+                return img
+        img = self.plate.frame(n)
+        with self._lock:
+            self._sources[n] = img
+            while len(self._sources) > self.source_cache:
+                self._sources.popitem(last=False)
+        return img
 
     # -- sequence-level pieces ----------------------------------------------------
     @property
@@ -469,83 +501,119 @@ class Retexturer:
         return int(self.plate_frames[np.argmin(np.abs(self.plate_frames - i))])
 
     # -- one feature's texture ----------------------------------------------------
-    def _source_crop(self, f: str, row: int, sbox: BBox, image) -> np.ndarray:
-        """Colour and "good texel" mask of feature ``f`` at tracks row ``row`` over
-        ``sbox``: (h, w, C + 1) float32.  Good = well inside the feature's own polygon
-        and not covered by a nearer feature in that frame (PAPER_NOTES 23)."""
-        crop = np.empty((*sbox.shape, len(self.names) + 1), np.float32)
+    def source_geometry(self, f: str, row: int):
+        """Where feature ``f``'s texture can be read at tracks row ``row`` (PAPER_NOTES 23).
+
+        Returns ``(sbox, coverage, good, edge)`` over ``sbox`` (the fitted source
+        polygon's box): its own exact coverage; ``good`` texels, not covered by a nearer
+        feature in that frame (mask grown by ``occlusion_dilate``) and either wholly
+        inside the polygon or on its anti-aliased edge with only the background behind
+        (coverage at least ``edge_coverage``); ``edge`` the latter.  Depends on the
+        tracks only, so it is cached: many output frames read the same rows.
+        """
+        key = (f, int(row))
+        with self._lock:
+            got = self._geometry.get(key)
+            if got is not None:
+                self._geometry.move_to_end(key)
+                return got
+        poly = self.src_polys[f][row]
+        sbox = polygon_bbox(poly, self.shape, pad=2)
+        if sbox is None:
+            got = (None, None, None, None)
+        else:
+            a = coverage_in_box(poly, sbox)
+            layers = self.tracks.layers
+            my_layer = layers[f][row] if f in layers else 0.0
+            others = [(g, p[row]) for g, p in self.tracks.polygons.items() if g != f]
+            nearer = [p for g, p in others if layers[g][row] > my_layer]
+            farther = [p for g, p in others if layers[g][row] <= my_layer]
+            clear = np.ones(sbox.shape, bool)
+            if nearer:
+                clear = polygons_mask(nearer, sbox, self.occlusion_dilate) == 0
+            edge = clear & (a >= self.edge_coverage) & (a < 0.999)
+            if farther and edge.any():
+                edge &= polygons_mask(farther, sbox) == 0
+            good = (clear & (a >= 0.999)) | edge
+            got = (sbox, a, good.astype(np.float32), edge)
+        with self._lock:
+            self._geometry[key] = got
+            while len(self._geometry) > 64 * max(1, len(self.features)):
+                self._geometry.popitem(last=False)
+        return got
+
+    def source_colour(self, image, sbox: BBox, coverage, edge) -> np.ndarray:
+        """The plate's colour over ``sbox`` (h, w, C) float32, unpremultiplied on the
+        ``edge`` pixels: there the plate is ``a F + (1 - a) B`` (own coverage ``a``,
+        clean plate ``B``), so ``F = (P - (1 - a) B) / a``, and an edge re-composited
+        with its new coverage blends like the plate did."""
         ys, xs = sbox.slices
-        for c, name in enumerate(self.names):
-            crop[..., c] = image.pixels[name][ys, xs]
-        own = coverage_in_box(self.src_polys[f][row], sbox) >= 0.999
-        my_layer = self.tracks.layers[f][row] if f in self.tracks.layers else 0.0
-        nearer = [p[row] for g, p in self.tracks.polygons.items()
-                  if g != f and self.tracks.layers[g][row] > my_layer]
-        if nearer:
-            occluded = polygons_mask(nearer, sbox, self.occlusion_dilate) > 0
-            own &= ~occluded
-        crop[..., -1] = own
+        crop = np.stack([np.asarray(image.pixels[c][ys, xs], np.float32) for c in self.names],
+                        -1)
+        if edge.any():
+            bg = self.background[ys, xs][edge]
+            w = coverage[edge][:, None]
+            crop[edge] = (crop[edge] - (1.0 - w) * bg) / w
         return crop
 
-    def feature_texture(self, f: str, k: int, box: BBox, cov: np.ndarray, read):
+    def feature_texture(self, f: str, k: int, box: BBox, cov: np.ndarray, read,
+                        hidden: np.ndarray | None = None):
         """Texture (h, w, C) float32 of feature ``f`` at pose row ``k`` over ``box``.
 
         ``cov`` is the edited polygon's coverage there; ``read(frame)`` returns a
-        source :class:`Image` (cached per output frame).  Returns ``(texture,
-        info)`` with the rows used and the fraction of interior texels left to the
-        mean colour.
+        source :class:`Image`; ``hidden`` marks texels a nearer edited feature covers
+        wholly, which need no texture, so holes there never start a search of further
+        frames.  Returns ``(texture, info)`` with the rows used and the fraction of
+        visible interior texels left to the mean colour.
         """
         C = len(self.names)
         need = cov > 0
-        interior = cv2.erode((cov >= 0.999).astype(np.uint8), _disk(1)) > 0
+        if hidden is not None:
+            need &= ~hidden
+        interior = (cv2.erode((cov >= 0.999).astype(np.uint8), _disk(1)) > 0) & need
         colour = np.zeros((*box.shape, C), np.float32)
         have = np.zeros(box.shape, bool)
         start = self.source_row(f, k)
         info = {"start": None if start < 0 else int(self.source_frames[start]), "rows": [],
                 "mean_filled": 0.0}
-        if start < 0:
+        if start < 0 or not need.any():
             return None, info
         A_e, b_e = self.edit[f][0][k], self.edit[f][1][k]
         A_s, b_s, _ = self.src[f]
         H, W = self.shape
         corners = np.array([[box.x0, box.y0], [box.x1, box.y0], [box.x1, box.y1],
                             [box.x0, box.y1]], np.float64)
+        warp = dict(dsize=(box.shape[1], box.shape[0]),
+                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         for row in search_order(start, len(self.source_frames), self.hole_search):
             if not self.usable[f][row]:
                 continue
+            sbox, a, good, edge = self.source_geometry(f, row)
+            if sbox is None:
+                continue                      # the feature lies wholly off the image
             M, m = texel_map(A_e, b_e, A_s[row], b_s[row])
-            sc = corners @ M.T + m
-            lo = np.floor(sc.min(axis=0)).astype(int) - 2
-            hi = np.ceil(sc.max(axis=0)).astype(int) + 2
-            sbox = BBox(max(lo[0], 0), max(lo[1], 0), min(hi[0], W), min(hi[1], H))
-            if sbox.empty:
-                continue                      # the feature mapped wholly off the image
-            image = read(int(self.source_frames[row]))
-            crop = self._source_crop(f, row, sbox, image)
-            warped = cv2.warpAffine(crop, cv2_inverse_map(M, m, box[:2], sbox[:2]),
-                                    (box.shape[1], box.shape[0]),
-                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            warped = warped.reshape(*box.shape, C + 1)
-            new = (warped[..., -1] >= 0.999) & need & ~have
+            cvM = cv2_inverse_map(M, m, box[:2], sbox[:2])
+            # geometry first: a frame is read only if it shows texels still missing
+            new = (cv2.warpAffine(good, cvM, **warp) >= 0.999) & need & ~have
             if new.any():
-                colour[new] = warped[..., :C][new]
+                src = self.source_colour(read(int(self.source_frames[row])), sbox, a, edge)
+                warped = cv2.warpAffine(src, cvM, **warp).reshape(*box.shape, C)
+                colour[new] = warped[new]
                 have |= new
                 info["rows"].append(int(self.source_frames[row]))
             if not (interior & ~have).any():
                 break
-        left = interior & ~have
+        recovered = colour[have].mean(axis=0) if have.any() else \
+            self.background[box.slices][need].mean(axis=0)
+        # slivers no frame shows unmixed (edges against a nearer or farther feature,
+        # the seam around a joint) take their neighbours' colour, up to hole_extend px
+        colour, have = extend_texture(colour, have, self.hole_extend)
+        left = need & ~have
         if left.any():
             # holes no nearby frame shows: the mean colour of the recovered texture
-            mean = colour[have].mean(axis=0) if have.any() else \
-                self.background[box.slices][need].mean(axis=0)
-            colour[left] = mean
-            have |= left
-            info["mean_filled"] = float(left.sum()) / max(1, int(interior.sum()))
-        colour, have = extend_texture(colour, have)
-        rest = need & ~have
-        if rest.any():
-            colour[rest] = colour[have].mean(axis=0) if have.any() else 0.0
+            colour[left] = recovered
+            info["mean_filled"] = float((left & interior).sum()) / max(1, int(interior.sum()))
         return colour, info
 
     # -- one output frame ---------------------------------------------------------
@@ -553,15 +621,15 @@ class Retexturer:
         """Output frame for pose row ``k``: an :class:`Image` with the plate's colour
         channels, ``A`` (1) and ``subject.matte`` (the edited subject's coverage)."""
         H, W = self.shape
-        full = BBox(0, 0, W, H)
-        base_n = self.base_frame(k)
-        base = self.plate.frame(base_n)
-        cache: dict[int, object] = {base_n: base}
+        used: dict[int, Image] = {}
 
-        def read(n):
-            if n not in cache:
-                cache[n] = self.plate.frame(n)
-            return cache[n]
+        def read(n):                         # every frame this output uses, then the LRU
+            if n not in used:
+                used[n] = self._read(n)
+            return used[n]
+
+        base_n = self.base_frame(k)
+        base = read(base_n)
 
         base_row = self._track_rows.get(base_n)
         after, before, cover = {}, {}, {}
@@ -598,12 +666,17 @@ class Retexturer:
             canvas = np.array(self.background[region_box.slices], dtype=np.float32)
             order = sorted((f for f in cover if not _intersect(cover[f][0], region_box).empty),
                            key=lambda f: (self.edited_layer(f, k), self.features.index(f)))
-            for f in order:
+            for i, f in enumerate(order):
                 box, cov = cover[f]
                 # texture only the part of the feature inside the rebuilt region
                 inter = _intersect(box, region_box)
                 cov = cov[_sub(box, inter)]
-                tex, finfo = self.feature_texture(f, k, inter, cov, read)
+                hidden = np.zeros(inter.shape, bool)
+                for g in order[i + 1:]:          # painted later: nearer the camera
+                    gi = _intersect(cover[g][0], inter)
+                    if not gi.empty:
+                        hidden[_sub(inter, gi)] |= cover[g][1][_sub(cover[g][0], gi)] >= 0.9999
+                tex, finfo = self.feature_texture(f, k, inter, cov, read, hidden)
                 info["features"][f] = finfo
                 if tex is None:
                     continue
@@ -707,6 +780,12 @@ class Retexture(Node):
               "(reference -> tracked polygon)", choices=TRANSFORM_KINDS),
         Param("background_samples", "int", 15, "frames sampled for the background when "
               "none is connected", min=1),
+        Param("hole_extend", "int", 3, "pixels recovered texture grows into holes before "
+              "the mean colour fills the rest", min=0, max=64),
+        Param("source_cache", "int", 8, "source frames kept in memory between output "
+              "frames", min=1, max=256),
+        Param("edge_coverage", "float", 0.2, "least own coverage at which an edge pixel "
+              "over the background is unpremultiplied into texture", min=0.01, max=1.0),
     )
 
     def compute(self, ctx, plate, tracks, poses, background=None):
