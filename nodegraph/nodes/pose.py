@@ -245,6 +245,41 @@ class TreeModel:
         J[:, :, 4:] = rot_cols[:, :, 1:]
         return J.reshape(2 * m, self.n_params)
 
+    def world_batch(self, Q: np.ndarray):
+        """:meth:`world` for many poses at once: ``Q`` is ``(T, n_params)``; returns
+        ``y (T, V, 2)``, ``Theta (T, n)`` and ``W (T, n, 2)``."""
+        t, s = Q[:, 0:2], Q[:, 3]
+        Theta = np.concatenate([Q[:, 2:3], Q[:, 4:]], 1) @ self.anc.T
+        c, sn = np.cos(Theta), np.sin(Theta)
+        ep = self.edge
+        cp, sp = c[:, self.parent], sn[:, self.parent]
+        u = np.stack([cp * ep[:, 0] - sp * ep[:, 1], sp * ep[:, 0] + cp * ep[:, 1]], -1)
+        W = self.centroid + t[:, None, :] + s[:, None, None] * np.einsum("ij,tjk->tik", self.anc, u)
+        f = self.feature_of_vertex
+        lx, ly = self.local[:, 0], self.local[:, 1]
+        cf, sf = c[:, f], sn[:, f]
+        y = W[:, f] + s[:, None, None] * np.stack([cf * lx - sf * ly, sf * lx + cf * ly], -1)
+        return y, Theta, W
+
+    def jacobian_batch(self, Q: np.ndarray, y: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """:meth:`jacobian` of every vertex for many poses: ``(T, 2V, n_params)``."""
+        T, V = y.shape[0], y.shape[1]
+        J = np.zeros((T, V, 2, self.n_params))
+        J[:, :, 0, 0] = 1.0
+        J[:, :, 1, 1] = 1.0
+        d0 = (y - W[:, :1]) / Q[:, 3][:, None, None]
+        J[:, :, :, 3] = d0
+        diff = y[:, :, None, :] - W[:, None, :, :]                  # (T, V, n, 2)
+        on_path = self.anc[self.feature_of_vertex]                   # (V, n)
+        rot = np.stack([-diff[..., 1], diff[..., 0]], 2) * on_path[None, :, None, :]
+        J[:, :, :, 2] = rot[:, :, :, 0]
+        J[:, :, :, 4:] = rot[:, :, :, 1:]
+        return J.reshape(T, 2 * V, self.n_params)
+
+    def gather_all(self, tracks_polys: dict[str, np.ndarray]) -> np.ndarray:
+        """Observed vertices of the tree in every frame, ``(F, V, 2)``."""
+        return np.concatenate([tracks_polys[f] for f in self.order], axis=1)
+
     def gather(self, tracks_polys: dict[str, np.ndarray], frame_index: int) -> np.ndarray:
         """Observed vertices of the tree at one frame, ``(V, 2)``, NaN where missing."""
         return np.concatenate([tracks_polys[f][frame_index] for f in self.order], axis=0)
@@ -402,18 +437,13 @@ def _polar_translation(q_all: np.ndarray, r_eps: float) -> tuple[np.ndarray, np.
     return out, r
 
 
-def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str = "least_squares",
-                   progress=None) -> np.ndarray:
-    """Pose vectors (eq. 7.25) of one tree in every frame, ``(F, n_params)``.
+def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = "least_squares",
+                  progress=None):
+    """The per-frame fit loop of :func:`fit_tree_poses`.
 
-    Per frame: the initial estimate from the LCATs (7.3) or the previous frame's pose,
-    whichever fits better, then ``least_squares`` (Levenberg-Marquardt with the
-    analytic Jacobian of :class:`TreeModel`, warm-started) or ``nelder_mead`` (the
-    thesis).  Only visible vertices give residuals.  Parameters no visible vertex
-    constrains (a hidden branch; the whole tree in a frame where nothing of it is
-    seen) are interpolated linearly over time from the frames that do see them, and
-    carried from the nearest such frame at the ends of the sequence.  All angles are
-    unwrapped over time; phi follows PAPER_NOTES 11.
+    Returns ``(Q, known, ssr, count)``: internal vectors ``(F, n_params)`` (NaN where
+    nothing of the tree is seen), which parameters the visible vertices constrain,
+    and the summed squared vertex residual and number of visible vertices.
     """
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; one of {', '.join(FIT_METHODS)}")
@@ -422,6 +452,7 @@ def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str =
     s_all, a_all, d_all = _initial_estimates(model, polys)
     Q = np.full((n_frames, model.n_params), np.nan)
     known = np.zeros((n_frames, model.n_params), bool)
+    ssr, count = 0.0, 0
     prev_q = None
     frames = range(n_frames) if progress is None else progress(range(n_frames))
     for t in frames:
@@ -442,8 +473,155 @@ def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str =
         if prev_q is not None:
             q[2] = wrap_near(q[2], prev_q[2])
             q[4:] = wrap_near(q[4:], prev_q[4:])
+        ssr += float(np.sum((model.world(q)[0][rows] - obs[rows]) ** 2))
+        count += len(rows)
         Q[t] = q
         prev_q = q
+    return Q, known, ssr, count
+
+
+def fit_residual(model: TreeModel, polys: dict[str, np.ndarray]) -> tuple[float, int]:
+    """Summed squared vertex residual of the least-squares fit of ``model`` to
+    ``polys`` (all frames given), and the number of visible vertices: the likelihood
+    of an articulated structure under isotropic Gaussian vertex noise, up to constants
+    (RecoverStructure uses it to choose among spanning trees of a cycle)."""
+    _, _, ssr, count = _fit_sequence(model, polys)
+    return ssr, count
+
+
+def _lcat_sequence(model: TreeModel, polys: dict[str, np.ndarray]) -> np.ndarray:
+    """The LCAT initial estimate (7.3) of every frame, each wrapped near the previous
+    frame's; NaN rows where nothing of the tree is seen."""
+    s_all, a_all, d_all = _initial_estimates(model, polys)
+    n_frames = len(s_all)
+    Q = np.full((n_frames, model.n_params), np.nan)
+    prev = None
+    for t in range(n_frames):
+        if not np.isfinite(a_all[t]).any():
+            continue
+        q = _lcat_start(model, prev, s_all[t], a_all[t], d_all[t])
+        if q is None:
+            continue
+        Q[t] = prev = q
+    return Q
+
+
+def _gauss_newton_frames(model: TreeModel, obs: np.ndarray, Q: np.ndarray,
+                         iterations: int = 4):
+    """Batched Gauss-Newton refinement of every frame's pose at once (vectorised over
+    frames, analytic Jacobian, Levenberg damping), from ``Q`` (a good start: the
+    previous solution).  ``obs`` is ``(T, V, 2)`` with NaN where hidden.  Returns the
+    new ``Q`` and the summed squared residual."""
+    vis = np.isfinite(obs).all(-1)                                   # (T, V)
+    w = np.repeat(vis, 2, axis=1).astype(np.float64)                 # (T, 2V)
+    target = np.where(vis[..., None], obs, 0.0).reshape(len(obs), -1)
+    Q = Q.copy()
+    ok = np.isfinite(Q).all(1) & vis.any(1)
+    Qo, wo, to = Q[ok], w[ok], target[ok]
+    D = model.n_params
+    ridge = (PRIOR_WEIGHT * model.param_scale) ** 2
+    for _ in range(iterations):
+        y, _, W = model.world_batch(Qo)
+        r = (y.reshape(len(Qo), -1) - to) * wo
+        J = model.jacobian_batch(Qo, y, W) * wo[..., None]
+        Jt = J.swapaxes(1, 2)
+        JtJ = Jt @ J + np.diag(ridge)[None]
+        g = (Jt @ r[..., None])[..., 0]
+        damp = 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None, None] * np.eye(D)[None]
+        Qo = Qo - np.linalg.solve(JtJ + damp, g[..., None])[..., 0]
+    y, _, _ = model.world_batch(Qo)
+    r = (y.reshape(len(Qo), -1) - to) * wo
+    Q[ok] = Qo
+    return Q, float(np.sum(r ** 2))
+
+
+def _solve_geometry(model: TreeModel, obs: np.ndarray, Q: np.ndarray):
+    """Pivots and reference vertices that best fit the tracks given the poses ``Q``.
+
+    With every pose fixed, a vertex's world position is linear in the frame-1
+    geometry (PAPER_NOTES 12 unrolled): ``y = A_f x + b_0 + sum_j (A_parent(j) - A_j)
+    P_j`` over the joints j on the path to feature f, with ``A_i = s R(Theta_i)`` and
+    ``b_0 = c + t - A_0 c``.  One linear least-squares solve over all frames gives
+    every reference vertex ``x`` and pivot ``P``; a tiny ridge keeps a joint that
+    never rotates (pivot undefined) where it was.  ``obs`` is ``(T, V, 2)``.
+    """
+    n, V = len(model.order), len(model.reference)
+    ok = np.isfinite(Q).all(1)
+    Q, obs = Q[ok], obs[ok]
+    vis = np.isfinite(obs).all(-1).astype(np.float64)                # (T, V)
+    Theta = np.concatenate([Q[:, 2:3], Q[:, 4:]], 1) @ model.anc.T
+    A = Q[:, 3][:, None, None, None] * _rot(Theta)                   # (T, n, 2, 2)
+    c = model.centroid
+    b0 = c + Q[:, 0:2] - np.einsum("tij,j->ti", A[:, 0], c)          # (T, 2)
+    C = A[:, model.parent[1:]] - A[:, 1:]                            # (T, n-1, 2, 2)
+    f = model.feature_of_vertex
+    on = model.anc[:, 1:]                                            # (n, n-1) joints on path
+    r = np.where(vis[..., None] > 0, obs - b0[:, None, :], 0.0)      # (T, V, 2)
+    # normal equations, with the reference vertices x eliminated (Schur complement):
+    #   a_v x_v + B_v P = g_v,   sum_v B_v^T x_v + N P = h
+    a_v = vis.T @ (Q[:, 3] ** 2)                                     # (V,)  sum s^2
+    H = np.einsum("tiba,tjbc,ij->tijac", A, C, on, optimize=True)                   # A_i^T C_j on the path
+    B = np.einsum("tv,tvjac->vajc", vis, H[:, f]).reshape(V, 2, 2 * (n - 1))
+    m = np.stack([vis[:, f == i].sum(1) for i in range(n)], 1)       # (T, n) visible count
+    N = np.einsum("ti,ij,ik,tjba,tkbc->jakc", m, on, on, C, C, optimize=True).reshape(2 * (n - 1), 2 * (n - 1))
+    g = np.einsum("tvba,tvb->va", A[:, f], r)                        # (V, 2)
+    h = np.einsum("vj,tjba,tvb->ja", on[f], C, r).ravel()
+    seen = a_v > 0
+    inv_a = np.where(seen, 1.0 / np.where(seen, a_v, 1.0), 0.0)
+    S = N - np.einsum("vaj,vak->jk", B, B * inv_a[:, None, None])
+    rhs = h - np.einsum("vaj,va->j", B, g * inv_a[:, None])
+    current = model.pivot[1:].ravel()
+    ridge = 1e-9 * max(np.trace(S) / max(len(S), 1), 1e-12)
+    P = np.linalg.solve(S + ridge * np.eye(len(S)), rhs + ridge * current)
+    x = (g - np.einsum("vaj,j->va", B, P)) * inv_a[:, None]
+    x[~seen] = model.reference[~seen]
+    return x, P.reshape(n - 1, 2)
+
+
+def refined_fit_residual(model: TreeModel, polys: dict[str, np.ndarray],
+                         iterations: int = 4) -> float:
+    """Summed squared vertex residual of an articulated structure once its geometry
+    is refined too: alternate the pose fit of every frame (batched Gauss-Newton) and
+    the linear solve of the pivots and reference shapes (:func:`_solve_geometry`), a
+    small bundle adjustment.
+
+    RecoverStructure compares candidate trees with it: with the pivots as estimated
+    pair by pair, a true joint's pivot error (about a pixel at a pixel of noise) costs
+    as much residual as a wrong but nearly static joint's model error; refined, each
+    tree is scored at its own best geometry, so the comparison is a likelihood ratio
+    between structures.
+    """
+    import copy
+    obs = model.gather_all(polys)
+    Q, ssr = _gauss_newton_frames(model, obs, _lcat_sequence(model, polys), iterations=6)
+    m = model
+    for _ in range(iterations):
+        ref, piv = _solve_geometry(m, obs, Q)
+        m = copy.copy(m)
+        m.reference = ref
+        m.pivot = m.pivot.copy()
+        m.pivot[1:] = piv
+        m.edge = m.pivot - m.pivot[m.parent]
+        m.edge[0] = 0.0
+        m.local = m.reference - m.pivot[m.feature_of_vertex]
+        Q, ssr = _gauss_newton_frames(m, obs, Q, iterations=2)
+    return ssr
+
+
+def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str = "least_squares",
+                   progress=None) -> np.ndarray:
+    """Pose vectors (eq. 7.25) of one tree in every frame, ``(F, n_params)``.
+
+    Per frame: the initial estimate from the LCATs (7.3) or the previous frame's pose,
+    whichever fits better, then ``least_squares`` (Levenberg-Marquardt with the
+    analytic Jacobian of :class:`TreeModel`, warm-started) or ``nelder_mead`` (the
+    thesis).  Only visible vertices give residuals.  Parameters no visible vertex
+    constrains (a hidden branch; the whole tree in a frame where nothing of it is
+    seen) are interpolated linearly over time from the frames that do see them, and
+    carried from the nearest such frame at the ends of the sequence.  All angles are
+    unwrapped over time; phi follows PAPER_NOTES 11.
+    """
+    Q, known, _, _ = _fit_sequence(model, polys, method, progress)
     if not known.any():
         return Q
     Q = _fill_unobserved(np.where(known, Q, np.nan), known)

@@ -23,7 +23,7 @@ from ..errors import CycleError, InputDataError, ParamError
 from ..graph.types import FeatureRef, Joint, Pivots, Skeleton, Tracks, Tree
 from .pose import apply_similarity, similarity_fit
 
-ON_CYCLE = ("spanning_tree", "error")
+ON_CYCLE = ("spanning_tree", "max_quality", "error")
 
 #: the thesis's decay of eq. 7.24, per pixel of summed error terms (r1 + r2 + Phi).
 #: The terms are pixel distances, so k depends on the plate's resolution: 0.1 suits
@@ -92,13 +92,66 @@ def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = 
     return g
 
 
+def _cycle_error(cycles) -> CycleError:
+    text = "; ".join(" - ".join(c) for c in cycles)
+    return CycleError(f"the articulated structure has a cycle, so time and pose cues "
+                      f"cannot be applied to it (features in the cycle: {text}); "
+                      f"use on_cycle='spanning_tree' to drop the weakest joints")
+
+
+def _default_warn(msg: str) -> None:
+    warnings.warn(msg, stacklevel=3)
+
+
+def tree_fit_residual(tracks: Tracks, means: dict, root: str, edges: list[tuple[str, str]],
+                      g: nx.Graph, frames: np.ndarray) -> float:
+    """Summed squared vertex residual of the articulated fit of one candidate tree
+    (``root``, pre-order ``edges``, joints from ``g``) to the tracks at ``frames``."""
+    from .pose import TreeModel, refined_fit_residual
+    refs, to_frame1 = place_references(tracks, means, [(root, edges)])
+    skeleton = Skeleton(trees=(Tree(root, tuple(_joint(g, p, c, to_frame1) for p, c in edges)),),
+                        features={f: FeatureRef(refs[f]) for f in refs})
+    model = TreeModel(skeleton, skeleton.trees[0])
+    polys = {f: tracks.polygons[f][frames] for f in refs}
+    return refined_fit_residual(model, polys)
+
+
+def _preorder_edges(tree: nx.Graph, root: str) -> list[tuple[str, str]]:
+    """(parent, child) edges of ``tree`` from ``root`` in pre-order, children by name."""
+    edges, stack, seen = [], [root], {root}
+    while stack:
+        f = stack.pop()
+        kids = sorted(n for n in tree.neighbors(f) if n not in seen)
+        seen.update(kids)
+        edges.extend((f, c) for c in kids)
+        stack.extend(reversed(kids))
+    return edges
+
+
 def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
-                 warn: Callable[[str], None] | None = None) -> nx.Graph:
+                 warn: Callable[[str], None] | None = None, tracks: Tracks | None = None,
+                 means: dict | None = None, max_candidates: int = 64,
+                 max_frames: int = 200) -> nx.Graph:
     """Make the joint graph a forest (PAPER_NOTES 10).
 
     ``on_cycle="error"`` is the thesis's behaviour: a :class:`CycleError` naming the
-    features of each cycle.  ``"spanning_tree"`` (default) keeps the maximum-quality
-    spanning forest and warns, naming the joints it dropped.
+    features of each cycle.  Otherwise the forest is a spanning tree of each cyclic
+    block (biconnected component) of the graph, and a warning names the dropped joints:
+
+    * ``"max_quality"``: the maximum-quality spanning tree (Kruskal on Q), as
+      PAPER_NOTES 10 prints it.
+    * ``"spanning_tree"`` (default): among the block's spanning trees of highest
+      quality (up to ``max_candidates``, in order of the product of their Qs), the one
+      whose articulated fit to the tracks leaves the least squared vertex residual
+      (over up to ``max_frames`` frames spread over the sequence); ties go to quality.
+      Every spanning tree of a block has the same number of pose parameters, so this
+      is the maximum-likelihood structure.  It matters because Q is a per-pair
+      heuristic of consecutive-frame residuals: siblings hinged a few pixels apart
+      (both hips or both shoulders of a side-on walker) move relative to each other
+      almost about a static pivot, and at a pixel of tracking noise their Q is as good
+      as a true joint's.  The whole-structure fit tells them apart because a wrong
+      tree leaves a systematic residual on the same vertices, which noise cannot hide
+      over many frames.  Without tracks it falls back to ``"max_quality"``.
     """
     if on_cycle not in ON_CYCLE:
         raise ParamError(f"on_cycle must be one of {', '.join(ON_CYCLE)}, got {on_cycle!r}")
@@ -106,19 +159,52 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
     if not cycles:
         return g
     if on_cycle == "error":
-        text = "; ".join(" - ".join(c) for c in cycles)
-        raise CycleError(f"the articulated structure has a cycle, so time and pose cues "
-                         f"cannot be applied to it (features in the cycle: {text}); "
-                         f"use on_cycle='spanning_tree' to drop the weakest joints")
-    forest = nx.maximum_spanning_tree(g, weight="quality", algorithm="kruskal")
+        raise _cycle_error(cycles)
+    forest = nx.Graph()
     forest.add_nodes_from(g.nodes)
-    dropped = [(a, b, g.edges[a, b]["quality"]) for a, b in g.edges
-               if not forest.has_edge(a, b)]
-    dropped.sort(key=lambda e: -e[2])
-    msg = ("the articulated structure has cycles; kept the maximum-quality spanning tree "
-           "and dropped the joints " +
-           ", ".join(f"{a}-{b} (Q={q:.3f})" for a, b, q in dropped))
-    (warn or (lambda m: warnings.warn(m, stacklevel=3)))(msg)
+    blocks = [b for b in nx.biconnected_components(g) if len(b) > 2]
+    in_block = set()
+    notes = []
+    order = {f: i for i, f in enumerate(g.nodes)}
+    for block in sorted(blocks, key=lambda b: min(order[f] for f in b)):
+        sub = nx.Graph()
+        sub.add_nodes_from(sorted(block, key=order.get))
+        for a, b in g.subgraph(block).edges:
+            sub.add_edge(a, b, weight=float(np.log(max(g.edges[a, b]["quality"], 1e-300))))
+        in_block.update(frozenset(e) for e in sub.edges)
+        best = None
+        if on_cycle == "max_quality" or tracks is None:
+            best = nx.maximum_spanning_tree(sub, weight="weight", algorithm="kruskal")
+        else:
+            n_frames = tracks.n_frames
+            frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
+                               .astype(int))
+            root = next(iter(sub.nodes))
+            scored = []
+            for i, tree in enumerate(nx.SpanningTreeIterator(sub, weight="weight",
+                                                             minimum=False)):
+                if i >= max_candidates:
+                    break
+                ssr = tree_fit_residual(tracks, means, root, _preorder_edges(tree, root),
+                                        g, frames)
+                scored.append((ssr, i, tree))
+            ssr_min = min(sc[0] for sc in scored)
+            # equal within rounding (kinematically equivalent trees): quality decides
+            best = min(scored, key=lambda sc: (sc[0] > ssr_min * (1 + 1e-9) + 1e-12, sc[1]))[2]
+        forest.add_edges_from(best.edges)
+        dropped = sorted(((a, b, g.edges[a, b]["quality"]) for a, b in sub.edges
+                          if not best.has_edge(a, b)), key=lambda e: -e[2])
+        notes.append(", ".join(f"{a}-{b} (Q={q:.3f})" for a, b, q in dropped))
+    for a, b in g.edges:            # bridges: every joint outside a cyclic block stays
+        if frozenset((a, b)) not in in_block:
+            forest.add_edge(a, b)
+    for a, b in forest.edges:
+        forest.edges[a, b].update(g.edges[a, b])
+    how = ("the maximum-quality spanning tree" if on_cycle == "max_quality" or tracks is None
+           else "the spanning tree that best fits the tracks")
+    (warn or _default_warn)(
+        f"the articulated structure has cycles; kept {how} and dropped the joints "
+        + ", ".join(notes))
     return forest
 
 
@@ -200,38 +286,95 @@ def _first_visible(polygons: np.ndarray) -> int | None:
     return int(np.argmax(usable)) if usable.any() else None
 
 
-def reference_polygons(tracks: Tracks, trees: list[tuple[str, list[tuple[str, str]]]]
-                       ) -> dict[str, np.ndarray]:
-    """Frame-1 reference polygon of every feature of the given trees (PAPER_NOTES 12-13).
+def feature_means(tracks: Tracks, features: Iterable[str]) -> dict[str, np.ndarray]:
+    """Each feature's Procrustes mean placed at its first visible frame's pose: its
+    reference in its own "frame-1" coordinates, where EstimatePivots expresses the
+    pivots about it."""
+    return {f: procrustes_mean(tracks.polygons[f]) for f in features}
 
-    ``trees`` lists ``(root, [(parent, child), ...])`` with edges in pre-order.  A
-    feature visible in frame 1 gets its Procrustes mean placed at its frame-1 pose.
-    One first seen later is placed at its pose in the first frame it shares with its
-    parent, then brought to frame-1 coordinates through the inverse of the parent's
-    LCAT (reference -> that frame); a root first seen later stays at its first frame.
+
+_IDENTITY = (1.0, 0.0, np.zeros(2))
+
+
+def _compose(outer, inner):
+    """Similarity ``outer o inner`` of two ``(s, theta, d)`` maps."""
+    s1, t1, d1 = outer
+    s2, t2, d2 = inner
+    return s1 * s2, t1 + t2, apply_similarity(s1, t1, d1, np.asarray(d2)[None])[0]
+
+
+def _inverse(sim):
+    s, t, d = sim
+    return 1.0 / s, -t, -apply_similarity(1.0 / s, -t, np.zeros(2), np.asarray(d)[None])[0]
+
+
+def place_references(tracks: Tracks, means: dict[str, np.ndarray],
+                     trees: list[tuple[str, list[tuple[str, str]]]]):
+    """Frame-1 reference polygons of the trees' features (PAPER_NOTES 12-13).
+
+    ``trees`` lists ``(root, [(parent, child), ...])`` with edges in pre-order; ``means``
+    are the :func:`feature_means`.  A feature visible in frame 1 keeps its mean (placed
+    at its frame-1 pose).  One first seen later (its own "frame 1" is its first
+    visible frame) is brought to frame-1 coordinates through its parent: its mean is
+    moved to its pose in the first frame k it shares with its parent, then mapped by
+    the inverse of the parent's LCAT (reference -> frame k).  A root first seen later
+    stays at its first frame.  Returns ``(references, to_frame1)``, the latter the
+    similarity ``(s, theta, d)`` from each feature's own frame-1 coordinates to the
+    skeleton's (identity for features seen in frame 1), which maps the pivots too.
     """
     refs: dict[str, np.ndarray] = {}
+    to_frame1: dict[str, tuple] = {}
     for root, edges in trees:
-        polys = tracks.polygons[root]
-        refs[root] = procrustes_mean(polys, anchor=_first_visible(polys))
+        refs[root] = means[root]
+        to_frame1[root] = _IDENTITY
         for parent, child in edges:
             cp = tracks.polygons[child]
-            first = _first_visible(cp)
-            if first == 0:
-                refs[child] = procrustes_mean(cp, anchor=0)
-                continue
+            own = _first_visible(cp)
             pp = tracks.polygons[parent]
             both = ((np.isfinite(cp).all(-1).sum(-1) >= 2) &
                     (np.isfinite(pp).all(-1).sum(-1) >= 2))
-            if not both.any():
-                refs[child] = procrustes_mean(cp, anchor=first)
+            if own == 0 or not both.any():
+                refs[child] = means[child]
+                to_frame1[child] = _IDENTITY
                 continue
             k = int(np.argmax(both))
-            placed = procrustes_mean(cp, anchor=k)
-            s, th, d = similarity_fit(refs[parent], pp[k][None])
-            refs[child] = apply_similarity(1.0 / s[0], -th[0], np.zeros(2),
-                                           placed - d[0])
-    return refs
+            # child's own frame-1 coordinates -> world at frame k (its own LCAT) ...
+            own_to_k = tuple(v[0] for v in similarity_fit(means[child], cp[k][None]))
+            # ... -> skeleton frame 1 (the inverse of the parent's LCAT at frame k)
+            parent_lcat = tuple(v[0] for v in similarity_fit(refs[parent], pp[k][None]))
+            sim = _compose(_inverse(parent_lcat), own_to_k)
+            to_frame1[child] = sim
+            refs[child] = apply_similarity(*sim, means[child])
+    return refs, to_frame1
+
+
+def reference_polygons(tracks: Tracks, trees: list[tuple[str, list[tuple[str, str]]]]
+                       ) -> dict[str, np.ndarray]:
+    """Frame-1 reference polygon of every feature of the given trees (PAPER_NOTES 13):
+    :func:`feature_means` placed by :func:`place_references`."""
+    names = [r for r, _ in trees] + [c for _, e in trees for _, c in e]
+    return place_references(tracks, feature_means(tracks, names), trees)[0]
+
+
+def _joint(g: nx.Graph, parent: str, child: str, to_frame1: dict) -> Joint:
+    """The joint of edge parent-child of the candidate graph: each estimate mapped
+    from its own feature's frame-1 coordinates to the skeleton's, and their midpoint."""
+    e = g.edges[parent, child]
+    est = e["estimates"]
+
+    def mapped(about):
+        p = est.get(about)
+        if p is None:
+            return None
+        return apply_similarity(*to_frame1.get(about, _IDENTITY), np.asarray(p)[None])[0]
+
+    pp, pc = mapped(parent), mapped(child)
+    if pp is None:
+        pp = pc
+    if pc is None:
+        pc = pp
+    return Joint(parent=parent, child=child, pivot=(pp + pc) / 2, pivot_parent=pp,
+                 pivot_child=pc, quality=e["quality"])
 
 
 # ----------------------------------------------------------------------------- structure
@@ -264,7 +407,8 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
     if not features:
         raise InputDataError("no feature of the tracks is ever visible")
     g = candidate_joints(pivots, features, k=k, min_quality=min_quality)
-    g = break_cycles(g, on_cycle=on_cycle, warn=warn)
+    means = feature_means(tracks, features)
+    g = break_cycles(g, on_cycle=on_cycle, warn=warn, tracks=tracks, means=means)
     overrides = _root_overrides(root)
     for r in overrides:
         if r not in g:
@@ -280,29 +424,10 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
             raise ParamError(f"root names {', '.join(chosen)} are in one subject; give at "
                              "most one root per subject")
         r = chosen[0] if chosen else choose_root(sub, displacement)
-        # pre-order edges from the root, children visited by name (PAPER_NOTES 11)
-        edges = []
-        stack = [r]
-        seen = {r}
-        while stack:
-            f = stack.pop()
-            kids = sorted(n for n in sub.neighbors(f) if n not in seen)
-            seen.update(kids)
-            edges.extend((f, c) for c in kids)
-            stack.extend(reversed(kids))
-        trees_spec.append((r, edges))
-    refs = reference_polygons(tracks, trees_spec)
-    trees = []
-    for r, edges in trees_spec:
-        joints = []
-        for parent, child in edges:
-            e = g.edges[parent, child]
-            est = e["estimates"]
-            joints.append(Joint(parent=parent, child=child, pivot=e["pivot"],
-                                pivot_parent=est.get(parent, e["pivot"]),
-                                pivot_child=est.get(child, e["pivot"]),
-                                quality=e["quality"]))
-        trees.append(Tree(root=r, joints=tuple(joints)))
+        trees_spec.append((r, _preorder_edges(sub, r)))    # children by name (item 11)
+    refs, to_frame1 = place_references(tracks, means, trees_spec)
+    trees = [Tree(root=r, joints=tuple(_joint(g, p, c, to_frame1) for p, c in edges))
+             for r, edges in trees_spec]
     feats = {}
     for f in features:
         vis = np.isfinite(tracks.polygons[f]).all(-1).any(-1)
@@ -342,8 +467,8 @@ class RecoverStructure(Node):
         Param("min_quality", "float", DEFAULT_MIN_QUALITY,
               "keep pairs whose quality Q is at least this", min=0.0, max=1.0),
         Param("on_cycle", "str", "spanning_tree",
-              "cycles: keep the maximum-quality spanning tree (warns) or error "
-              "(the thesis)", choices=ON_CYCLE),
+              "cycles: keep the spanning tree that best fits the tracks (warns), the "
+              "maximum-quality one (warns), or error (the thesis)", choices=ON_CYCLE),
         Param("root", "json", None,
               "root feature override: a name, or a list with one per subject",
               nullable=True, validate=_check_root),

@@ -135,7 +135,18 @@ def test_feature_first_seen_late_gets_a_frame1_reference_through_its_parent():
     polys = {f: np.array(p) for f, p in clean.polygons.items()}
     polys["lower"][:15] = np.nan
     tracks = clean.replace(polygons=polys)
-    rec = S.recover_structure(tracks, hand_pivots(sk, error=0.0))
+    # EstimatePivots gives "upper about lower" in lower's own frame-1 coordinates:
+    # world pixels at frame 15, its first visible frame
+    A, b = P.tree_transforms(sk, sk.trees[0], v, P.pose_labels(sk))["upper"]
+    pairs = []
+    for p in hand_pivots(sk, error=0.0).pairs:
+        if p.about == "lower":
+            p = PivotPair(p.feature, p.about, A[15] @ p.pivot + b[15], r1=p.r1, r2=p.r2,
+                          outside=p.outside)
+        pairs.append(p)
+    rec = S.recover_structure(tracks, Pivots(tuple(pairs)))
+    j = rec.joint_of("lower")
+    assert np.allclose(j.pivot_child, j.pivot_parent) and np.allclose(j.pivot, [100, 164])
     # brought back through the parent "upper": where it would have been in frame 1
     # had it kept its frame-15 angle relative to upper (the pose fit absorbs the rest)
     ref = rec.features["lower"].reference
@@ -151,3 +162,53 @@ def test_node_declares_the_contract_params():
     names = {p.name for p in RecoverStructure.params}
     assert {"k", "min_quality", "on_cycle", "root"} <= names
     assert RecoverStructure.param("on_cycle").default == "spanning_tree"
+
+
+# ----------------------------------------------------------------------------- scenes
+
+def link_polygon(p, q, width, margin, n_long=3):
+    """A bar from p to q (extended by ``margin`` beyond both) as a polygon in world
+    coordinates: corners plus ``n_long - 1`` points along each long side."""
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    u = (q - p) / np.linalg.norm(q - p)
+    n = np.array([-u[1], u[0]])
+    a, b = p - margin * u, q + margin * u
+    side = [a + (b - a) * k / n_long for k in range(n_long + 1)]
+    top = [x + n * width / 2 for x in side]
+    bottom = [x - n * width / 2 for x in side[::-1]]
+    return np.array(top + bottom)
+
+
+def four_bar_tracks(n_frames=120, noise=0.0, seed=0):
+    """A crank-rocker four-bar linkage: ground (static), crank, coupler, rocker, hinged
+    in a closed loop ground-crank-coupler-rocker-ground."""
+    o2, o4 = np.array([150.0, 200.0]), np.array([250.0, 200.0])
+    a, b, c = 30.0, 90.0, 70.0
+    th = np.linspace(0, 2 * np.pi, n_frames, endpoint=False) + 0.3
+    polys = {k: [] for k in ("ground", "crank", "coupler", "rocker")}
+    for t in th:
+        A = o2 + a * np.array([np.cos(t), np.sin(t)])
+        d = np.linalg.norm(o4 - A)
+        # B: the intersection of the circles (A, b) and (o4, c) above the line A-o4
+        x = (d ** 2 + b ** 2 - c ** 2) / (2 * d)
+        h = np.sqrt(b ** 2 - x ** 2)
+        u = (o4 - A) / d
+        B = A + x * u + h * np.array([u[1], -u[0]])
+        polys["ground"].append(link_polygon(o2, o4, 16, 10))
+        polys["crank"].append(link_polygon(o2, A, 10, 8))
+        polys["coupler"].append(link_polygon(A, B, 10, 8))
+        polys["rocker"].append(link_polygon(o4, B, 10, 8))
+    rng = np.random.default_rng(seed)
+    out = {k: np.array(v) + (rng.normal(0, noise, np.shape(v)) if noise else 0)
+           for k, v in polys.items()}
+    layers = {"ground": 0, "crank": 1, "coupler": 2, "rocker": 3}
+    return Tracks(1001 + np.arange(n_frames), (400, 300), out, layers)
+
+
+def _have(node_type):
+    import nodegraph as ng
+    return node_type in ng.registry()
+
+
+needs_pivots = pytest.mark.skipif(not _have("EstimatePivots"),
+                                  reason="EstimatePivots is not written yet")
