@@ -575,7 +575,8 @@ def _windows_in_frames(record: dict, frames: np.ndarray) -> dict:
     idx = np.arange(len(frames), dtype=np.float64)
     fr = np.asarray(frames, dtype=np.float64)
     to_frame = lambda i: float(np.interp(i, idx, fr))  # noqa: E731
-    out = {"scale": record["scale"], "threshold": record["threshold"], "windows": []}
+    out = {"scale": record["scale"], "noise": record["noise"],
+           "threshold": record["threshold"], "windows": []}
     for w in record["windows"]:
         w = dict(w)
         for key in ("first", "last", "tau"):

@@ -308,6 +308,7 @@ def test_anticipate_poses_defaults_annotations_and_node():
     taus = [w["tau"] for w in notes["arm.theta"]["windows"] if "skipped" not in w]
     assert taus[:3] == [1026, 1051, 1076]                      # plate frame numbers
     assert notes["torso.theta"]["windows"] == []
+    assert set(notes["arm.theta"]) >= {"scale", "noise", "threshold", "windows", "options"}
     # the node: declarations and compute, errors name the params
     res = Anticipate().compute(Ctx(Anticipate, components=["arm"]), poses=poses)
     np.testing.assert_array_equal(res["poses"].values, anticipate_poses(
