@@ -302,7 +302,7 @@ def metadata_from_spec(spec) -> dict[str, Any]:
     return meta
 
 
-def _is_f32_list(vals) -> bool:
+def _all_numbers(vals) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
 
 
@@ -345,7 +345,7 @@ def _oiio_attributes(metadata: Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
             vals = list(value)
             if all(isinstance(v, str) for v in vals):
                 out.append((name, oiio.TypeDesc(f"string[{len(vals)}]"), tuple(vals)))
-            elif _is_f32_list(vals):
+            elif _all_numbers(vals):
                 ints = all(isinstance(v, int) for v in vals)
                 n = len(vals)
                 if name == "chromaticities" and n == 8:
@@ -758,11 +758,6 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
     atomic_write(path, _write, error=ImageIOError, what=frame_label(frame), fsync=fsync)
 
 
-def preview_rgba(image: Image) -> np.ndarray:
-    """Float32 ``(h, w, 4)`` RGBA of an image for previews (see ``Image.rgba``)."""
-    return image.rgba()
-
-
 def write_preview(path: str, image: Image, frame: int | None = None,
                   fsync: bool = True) -> None:
     """Write an 8-bit PNG or JPEG preview of ``image`` through the sRGB view.
@@ -776,7 +771,7 @@ def write_preview(path: str, image: Image, frame: int | None = None,
     fmt = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}.get(ext)
     if fmt is None:
         raise _err(path, frame, "previews are .png, .jpg or .jpeg")
-    rgba = preview_rgba(image)
+    rgba = image.rgba()   # float32; a Y-only image is grey, missing alpha is 1
     h, w = rgba.shape[:2]
     has_alpha = "A" in image.pixels and fmt == "png"
     nch = 4 if has_alpha else 3
