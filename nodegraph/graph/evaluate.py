@@ -236,7 +236,7 @@ class Context:
         self.node_type = cls.type_name
         self.params = params
         self.node_hash = node_hash
-        self.force = evaluator.force
+        self.force = evaluator.rewrite
         self.graph_path = evaluator.graph.path
         graph_name = os.path.basename(evaluator.graph.path) if evaluator.graph.path else ""
         self.metadata = {"nodegraph:graph": graph_name, "nodegraph:node": node_id}
@@ -309,15 +309,19 @@ class Evaluator:
 
     def __init__(self, graph, cache_dir: str | None = None, force: bool = False,
                  frames: str | None = None, memo: dict | None = None,
-                 progress: bool | None = True):
+                 progress: bool | None = True, rewrite: bool | None = None):
         self.graph = graph
         self.cache = DiskCache(cache_dir) if cache_dir else None
-        self.force = force
+        self.force = force                       # recompute, ignoring caches
+        self.rewrite = force if rewrite is None else rewrite   # sinks re-write outputs
         self.frame_selection = parse_frame_list(frames) if frames else None
         self.memo = memo if memo is not None else {}
         self.progress_enabled = progress
         self.stats = RunStats()
-        self.timer = _Timer(self.stats)
+        # memoised Frames keep the timer they were wrapped with: share one per memo and
+        # point it at whichever evaluator is pulling frames now
+        self.timer = self.memo.setdefault("__timer__", _Timer(self.stats))
+        self.timer.stats = self.stats
         self._hashes: dict[str, str] = {}
         self._fresh: set[str] = set()   # hashes computed by this evaluator (for force)
 

@@ -85,9 +85,10 @@ def render_frames_task(graph_data: dict, graph_path: str | None, cache_dir: str,
         g = Graph.from_dict(graph_data, path=graph_path, cache_dir=cache_dir)
         state = _WORKER_GRAPHS[key] = (g, {})
     g, memo = state
-    # force has already recomputed the analysis in the parent: re-use its cache here
-    ev = Evaluator(g, cache_dir=cache_dir, force=False, memo=memo, progress=False)
-    ev.force = force  # sinks still re-write their frames
+    # force has already recomputed the analysis in the parent: re-use its cache here,
+    # but still re-write the frames
+    ev = Evaluator(g, cache_dir=cache_dir, force=False, memo=memo, progress=False,
+                   rewrite=force)
     statuses = ev.write_frames(sink_id, frames)
     return statuses, ev.stats
 
@@ -129,9 +130,17 @@ def _collect(ev, bar, result) -> None:
 
 
 def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev) -> None:
+    import sys
     env = thread_env(threads_per_worker(jobs))
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)   # spawned workers inherit it before importing numpy
+    # A spawned worker re-runs the parent's main script by path; a main that is not a
+    # file (python - < script, an embedded interpreter) would crash every worker.
+    main = sys.modules.get("__main__")
+    main_file = getattr(main, "__file__", None)
+    hide_main = main_file is not None and not os.path.isfile(main_file)
+    if hide_main:
+        del main.__file__
     try:
         ctx = mp.get_context("spawn")
         with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
@@ -155,6 +164,8 @@ def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev) -> None:
                     f.cancel()
                 raise
     finally:
+        if hide_main:
+            main.__file__ = main_file
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
