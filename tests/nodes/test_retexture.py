@@ -199,3 +199,90 @@ def test_nodes_wire_the_functions():
     assert frames.frame_numbers == tuple(s.frames)
     assert [c for c, _ in frames.channels] == ["R", "G", "B", "A", "subject.matte"]
     assert psnr(frames.frame(1004).stack("RGB"), s.plate.frame(1004).stack("RGB")) > 40
+
+
+# ----------------------------------------------------------------------------- SyntheticScene
+
+# Measured (320x180; the figures the report quotes):
+#   identity, walker, rebuild="subject": 45.5-47.3 dB over the whole frame; "changed": exact
+#   walker exaggerated x1.5 (truth poses): 31.4-34.5 dB inside the edited subject
+#   contraption, pink spun 0 -> 2 pi over 20 frames: 38.8-43.1 dB inside the subject
+
+from nodegraph.nodes.synthetic import synthetic_scene  # noqa: E402
+
+W, H = 320, 180
+
+
+def _retextured(scene, length, edit, rows, **kw):
+    """Re-texture ``scene`` with ``edit(poses)`` and return per-row (output, truth)."""
+    sc = synthetic_scene(scene, length=length, width=W, height=H)
+    edited = edit(sc["truth_poses"])
+    truth = synthetic_scene(scene, length=length, width=W, height=H, poses=edited)["frames"]
+    r = Retexturer(sc["frames"], sc["tracks"], edited, **kw)
+    return [(r.render(k), truth.frame(edited.frames[k])) for k in rows]
+
+
+def _inside(img):
+    return img.pixels["subject.matte"] > 0
+
+
+def test_identity_on_the_walker_reproduces_the_plate():
+    for rebuild, floor in (("subject", 44.0), ("changed", 60.0)):
+        for out, plate in _retextured("walker", 16, lambda p: p, [2, 11], rebuild=rebuild):
+            value = psnr(out.stack("RGB"), plate.stack("RGB"))
+            print(f"identity walker rebuild={rebuild}: {value:.1f} dB")
+            assert value >= max(40.0, floor)
+
+
+def test_walker_exaggerated_matches_the_scene_rendered_at_those_poses():
+    from nodegraph.nodes.exaggerate import exaggerate_poses
+    for out, truth in _retextured("walker", 24, lambda p: exaggerate_poses(p, 1.5),
+                                  [4, 13, 20]):
+        value = psnr(out.stack("RGB"), truth.stack("RGB"), _inside(out))
+        print(f"walker x1.5 inside the subject: {value:.1f} dB")
+        assert value >= 30.0
+
+
+def test_contraption_spun_matches_the_scene_rendered_at_those_poses():
+    from nodegraph.nodes.exaggerate import override_pose
+
+    def spin(p):                               # Figure 7-12 right, over 20 frames here
+        return override_pose(p, "pink", keys=[[1001, 0.0], [1020, 2 * np.pi]])
+    for out, truth in _retextured("contraption", 24, spin, [3, 8, 14]):
+        value = psnr(out.stack("RGB"), truth.stack("RGB"), _inside(out))
+        print(f"contraption spun inside the subject: {value:.1f} dB")
+        assert value >= 30.0
+
+
+@pytest.mark.slow
+def test_full_pipeline_walker_exaggerated_through_the_graph():
+    """SyntheticScene -> EstimatePivots -> RecoverStructure -> FitPose -> Exaggerate ->
+    Retexture, against SyntheticScene at the edited poses (the analysis's own skeleton)."""
+    import nodegraph as ng
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", scene="walker", length=40, width=W, height=H)
+    piv = g.add("EstimatePivots")
+    g.connect(scene, "tracks", piv, "tracks")
+    st = g.add("RecoverStructure")
+    g.connect(scene, "tracks", st, "tracks")
+    g.connect(piv, "pivots", st, "pivots")
+    fit = g.add("FitPose")
+    g.connect(scene, "tracks", fit, "tracks")
+    g.connect(st, "skeleton", fit, "skeleton")
+    ex = g.add("Exaggerate", factor=1.5)
+    g.connect(fit, "poses", ex, "poses")
+    bg = g.add("BackgroundPlate")
+    g.connect(scene, "frames", bg, "plate")
+    g.connect(scene, "tracks", bg, "tracks")
+    rt = g.add("Retexture")
+    for src, port, dst in ((scene, "frames", "plate"), (scene, "tracks", "tracks"),
+                           (ex, "poses", "poses"), (bg, "image", "background")):
+        g.connect(src, port, rt, dst)
+    truth = g.add("SyntheticScene", scene="walker", length=40, width=W, height=H)
+    g.connect(ex, "poses", truth, "poses")
+    out = g.evaluate(rt, "frames")
+    ref = g.evaluate(truth, "frames")
+    values = [psnr(out.frame(n).stack("RGB"), ref.frame(n).stack("RGB"), _inside(out.frame(n)))
+              for n in (1005, 1020, 1035)]
+    print("full pipeline walker x1.5 inside the subject:", np.round(values, 1))
+    assert min(values) >= 30.0
