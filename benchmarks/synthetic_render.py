@@ -20,7 +20,7 @@ import time
 import numpy as np
 import OpenImageIO as oiio
 
-from nodegraph.nodes.synthetic import build_scene, scene_frames
+from nodegraph.nodes.synthetic import build_scene, frame_transforms, render_frame, scene_frames
 
 
 def write_exr_half_zip(path: str, rgba: np.ndarray) -> None:
@@ -51,24 +51,37 @@ def main(argv=None):
     t0 = time.perf_counter()
     first = frames.frame(frames.frame_numbers[0]).rgba()    # background + texture tiles
     setup = time.perf_counter() - t0
-    render, write = [], []
+    render, convert, write = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "frame.exr")
         for n in frames.frame_numbers[1:args.repeats + 1]:
             t0 = time.perf_counter()
-            rgba = frames.frame(n).rgba()
+            image = frames.frame(n)
             t1 = time.perf_counter()
-            write_exr_half_zip(path, rgba)
+            rgba = image.rgba()             # the interleaved array a writer needs
             t2 = time.perf_counter()
+            write_exr_half_zip(path, rgba)
+            t3 = time.perf_counter()
             render.append(t1 - t0)
-            write.append(t2 - t1)
+            convert.append(t2 - t1)
+            write.append(t3 - t2)
         size = os.path.getsize(path)
+    # the alternative: evaluate the procedural texture at every inverse-mapped pixel
+    exact = []
+    for n in frames.frame_numbers[1:6]:
+        tf = frame_transforms(model, model.values[frames.frame_numbers.index(n)])
+        t0 = time.perf_counter()
+        render_frame(model, tf, exact=True)
+        exact.append(time.perf_counter() - t0)
     r, w = statistics.median(render), statistics.median(write)
     print(f"{args.scene} {args.width}x{args.height}, {len(render)} frames, "
           f"{oiio.get_int_attribute('threads')} OIIO threads")
     print(f"first frame (background and texture tiles too): {setup * 1e3:7.1f} ms")
-    print(f"render (median, incl. Image.rgba()):              {r * 1e3:7.1f} ms")
+    print(f"render (median):                                  {r * 1e3:7.1f} ms")
+    print(f"Image.rgba() for the writer (median):             "
+          f"{statistics.median(convert) * 1e3:7.1f} ms")
     print(f"EXR write half/zip (median, {size / 1e6:.1f} MB):         {w * 1e3:7.1f} ms")
+    print(f"render with exact texture evaluation (median):   {statistics.median(exact) * 1e3:7.1f} ms")
     print(f"render / write:                                   {r / w:7.2f}")
     if args.sequence:
         model = build_scene(args.scene, length=args.sequence, width=args.width,

@@ -1245,13 +1245,17 @@ NOISE_STREAM = 1000
 
 
 def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, np.ndarray]],
-                 layers: Mapping[str, float] | None = None) -> np.ndarray:
+                 layers: Mapping[str, float] | None = None, exact: bool = False) -> np.ndarray:
     """Render one frame: float32 ``(h, w, 4)`` RGBA, alpha 1 everywhere.
 
     ``transforms[f] = (A (2, 2), b (2,))`` maps part ``f``'s frame-1 reference
     coordinates to the frame.  Parts are painted back to front by ``layers`` (default
     the scene's), each its texture tile warped by the part's transform (cv2.warpAffine,
     bilinear) inside its bounding box, masked by the polygon's exact coverage.
+
+    ``exact`` instead maps every pixel centre of the box back through the inverse
+    transform and evaluates the procedural texture there (vectorised numpy): the
+    reference the tile warp is measured against (within ~1%), several times slower.
     """
     w, h = model.image_size
     out = model.background_image().copy()
@@ -1266,12 +1270,22 @@ def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, n
         if box is None:
             continue
         cov = coverage_in_box(poly, box)
+        bh, bw = box.shape
+        if exact:
+            xs = box.x0 + 0.5 + np.arange(bw)
+            ys = box.y0 + 0.5 + np.arange(bh)
+            pix = np.stack(np.meshgrid(xs, ys), -1)
+            ref = (pix - b) @ np.linalg.inv(A).T
+            tex = np.ones((bh, bw, 4), np.float32)
+            tex[..., :3] = texture_rgb(model.textures[f], ref)
+            view = out[box.slices]
+            over(view, tex, cov, out=view)
+            continue
         tile, lo = model.texture_tile(f)
         # output pixel (u, v) of the box is the point box0 + (u, v) + 0.5 = A X + b, tile
         # pixel (c, r) the reference point X = lo + (c, r) + 0.5: an affine map tile -> box
         shift = A @ (lo + 0.5) + b - (np.array([box.x0, box.y0]) + 0.5)
         M = np.hstack([A, shift[:, None]])
-        bh, bw = box.shape
         tex = cv2.warpAffine(tile, M, (bw, bh), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_REPLICATE)
         # all four channels: alpha stays 1 (1 + a (1 - 1)) and the view is contiguous

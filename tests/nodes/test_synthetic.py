@@ -409,3 +409,12 @@ def test_frames_pickle_for_frame_tasks():
     a = frames.frame(1003).rgba()
     clone = pickle.loads(pickle.dumps(frames))
     np.testing.assert_array_equal(clone.frame(1003).rgba(), a)
+
+
+def test_tile_warp_matches_exact_texture_evaluation():
+    model = build_scene("walker", length=10, seed=2)
+    tf = frame_transforms(model, model.values[6])
+    fast = synthetic.render_frame(model, tf)
+    exact = synthetic.render_frame(model, tf, exact=True)
+    d = np.abs(fast - exact)
+    assert d.max() < 0.03 and d.mean() < 1e-3
