@@ -262,6 +262,29 @@ class Context:
         finally:
             bar.close()
 
+    def cached(self, name: str, compute):
+        """``compute()``'s value, computed once per node hash and ``name`` and kept in
+        the memo and the disk cache like a node result.
+
+        For sequence-level work inside a node whose output is lazy ``Frames`` (a default
+        clean plate, per-frame transforms): farm workers then share it instead of each
+        computing it again.
+        """
+        ev = self._ev
+        key = hash_values(self.node_hash, "cached", name)
+        if key in ev.memo and (not ev.force or key in ev._fresh):
+            return ev.memo[key]
+        value = None
+        if ev.cache is not None and not ev.force:
+            value = ev.cache.get(key, label=f"node '{self.node_id}' {name}")
+        if value is None:
+            value = compute()
+            ev._fresh.add(key)
+            if ev.cache is not None:
+                ev.cache.put(key, value)
+        ev.memo[key] = value
+        return value
+
     def select_frames(self, frames: Iterable[int]) -> list[int]:
         frames = [int(f) for f in frames]
         sel = self._ev.frame_selection

@@ -319,3 +319,17 @@ def test_show_and_nodes_commands(tmp_path, capsys):
     assert cli.main(["nodes", "TestScale"]) == 0
     out = capsys.readouterr().out
     assert "factor (float" in out and "scale factor" in out
+
+
+def test_ctx_cached_is_shared_through_the_disk_cache(tmp_path):
+    from nodegraph.graph.evaluate import Evaluator
+    g, path = chain(tmp_path)
+    calls = []
+    for _ in range(2):                      # two evaluators, as two processes would be
+        ev = Evaluator(ng.load(path), cache_dir=str(tmp_path / "c"))
+        ctx = ev.context("scale")
+        assert ctx.cached("table", lambda: calls.append(1) or [1, 2, 3]) == [1, 2, 3]
+    assert calls == [1]
+    ev = Evaluator(ng.load(path), cache_dir=str(tmp_path / "c"), force=True)
+    ev.context("scale").cached("table", lambda: calls.append(1) or [1, 2, 3])
+    assert calls == [1, 1]
