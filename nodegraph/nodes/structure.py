@@ -24,6 +24,7 @@ from ..graph.types import FeatureRef, Joint, Pivots, Skeleton, Tracks, Tree
 from .pose import apply_similarity, similarity_fit
 
 ON_CYCLE = ("spanning_tree", "max_quality", "error")
+PLACEMENTS = ("fit", "frame1")
 
 #: the thesis's decay of eq. 7.24, per pixel of summed error terms (r1 + r2 + Phi).
 #: The terms are pixel distances, so k depends on the plate's resolution: 0.1 suits
@@ -356,6 +357,66 @@ def reference_polygons(tracks: Tracks, trees: list[tuple[str, list[tuple[str, st
     return place_references(tracks, feature_means(tracks, names), trees)[0]
 
 
+def refine_reference_placement(tracks: Tracks, skeleton: Skeleton, iterations: int = 3,
+                               max_frames: int = 400) -> Skeleton:
+    """Place each reference polygon at its frame-1 pose as the articulated fit over all
+    frames sees it, rather than by fitting it to the one noisy frame-1 sample
+    (PAPER_NOTES 13).
+
+    Each reference keeps its shape (the Procrustes mean); only its placement, a
+    similarity ``x -> a x + d`` (4 parameters per feature), is re-estimated.  With the
+    poses fixed, every vertex is linear in those 4 numbers, so one small linear
+    least-squares solve per feature over all frames places it; poses (batched
+    Gauss-Newton from the LCATs) and placements alternate ``iterations`` times.  The
+    joints' pivots are not touched: they stay the midpoints of their two estimates.
+    Fitting a placement to one frame's vertices leaves it with that frame's noise
+    (about sigma / sqrt(vertices) per parameter), which every re-synthesised frame
+    then carries; fitted over the whole sequence it is nearly exact.
+    """
+    from .pose import TreeModel, _gauss_newton_frames, _lcat_sequence
+    n_frames = tracks.n_frames
+    frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
+                       .astype(int))
+    refs = {f: np.asarray(r.reference, dtype=np.float64) for f, r in skeleton.features.items()}
+    for tree in skeleton.trees:
+        if not tree.joints:
+            continue               # a rigid subject: its placement is pure gauge
+        order = skeleton.preorder(tree)
+        polys = {f: tracks.polygons[f][frames] for f in order}
+        for _ in range(iterations):
+            sk = Skeleton(trees=(tree,), features={f: FeatureRef(refs[f]) for f in order})
+            model = TreeModel(sk, sk.trees[0])
+            obs = model.gather_all(polys)
+            Q, _ = _gauss_newton_frames(model, obs, _lcat_sequence(model, polys), iterations=6)
+            ok = np.isfinite(Q).all(1)
+            y, Theta, W = model.world_batch(Q[ok])
+            s = Q[ok, 3]
+            c, sn = np.cos(Theta), np.sin(Theta)
+            for i, f in enumerate(order):
+                sl = slice(model.offsets[i], model.offsets[i + 1])
+                o = obs[ok][:, sl]                                  # (T, v, 2)
+                vis = np.isfinite(o).all(-1)
+                if vis.sum() < 2:
+                    continue
+                # world = W_i + A_i (x - P_i),  A_i = s R(Theta_i),  x = a m + d
+                A = s[:, None, None] * np.stack([np.stack([c[:, i], -sn[:, i]], -1),
+                                                 np.stack([sn[:, i], c[:, i]], -1)], -2)
+                m = refs[f]
+                Jm = np.stack([-m[:, 1], m[:, 0]], -1)
+                cols = [np.einsum("tab,vb->tva", A, m), np.einsum("tab,vb->tva", A, Jm),
+                        np.broadcast_to(A[:, None, :, 0], o.shape),
+                        np.broadcast_to(A[:, None, :, 1], o.shape)]
+                D = np.stack(cols, -1)[vis]                         # (k, 2, 4)
+                rhs = (o - W[:, i][:, None] + np.einsum("tab,b->ta", A, model.pivot[i])[:, None])[vis]
+                sol, *_ = np.linalg.lstsq(D.reshape(-1, 4), rhs.reshape(-1), rcond=None)
+                alpha, beta, dx, dy = sol
+                refs[f] = np.stack([alpha * m[:, 0] - beta * m[:, 1] + dx,
+                                    beta * m[:, 0] + alpha * m[:, 1] + dy], -1)
+    feats = {f: FeatureRef(refs[f], r.layer) for f, r in skeleton.features.items()}
+    return Skeleton(trees=skeleton.trees, features=feats, frame1=skeleton.frame1,
+                    image_size=skeleton.image_size)
+
+
 def _joint(g: nx.Graph, parent: str, child: str, to_frame1: dict) -> Joint:
     """The joint of edge parent-child of the candidate graph: each estimate mapped
     from its own feature's frame-1 coordinates to the skeleton's, and their midpoint."""
@@ -382,7 +443,8 @@ def _joint(g: nx.Graph, parent: str, child: str, to_frame1: dict) -> Joint:
 def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_K,
                       min_quality: float = DEFAULT_MIN_QUALITY,
                       on_cycle: str = "spanning_tree", root=None,
-                      warn: Callable[[str], None] | None = None) -> Skeleton:
+                      warn: Callable[[str], None] | None = None,
+                      placement: str = "fit") -> Skeleton:
     """The articulated structure of the tracked subjects (7.3, PAPER_NOTES 8-13).
 
     1. Keep the ordered pairs with quality Q (eq. 7.24, recomputed from r1, r2, Phi
@@ -395,7 +457,10 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
        feature name or a list, one per subject at most) overrides.  A feature that
        joins nothing is a rigid subject of its own.
     4. References: the Procrustes mean of each feature's polygons, placed at its
-       frame-1 pose (:func:`reference_polygons`); layer: the median of its layers.
+       frame-1 pose (:func:`reference_polygons`); with ``placement="fit"`` (default)
+       that pose is then re-estimated from all frames through the articulated fit
+       (:func:`refine_reference_placement`), ``"frame1"`` keeps the similarity fit to
+       the frame-1 polygon.  Layer: the median of the feature's layers.
 
     ``warn`` receives warning messages (default: :func:`warnings.warn`).
     """
@@ -433,8 +498,11 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
         vis = np.isfinite(tracks.polygons[f]).all(-1).any(-1)
         layer = float(np.median(np.asarray(tracks.layers[f])[vis]))
         feats[f] = FeatureRef(reference=refs[f], layer=layer)
-    return Skeleton(trees=tuple(trees), features=feats, frame1=int(tracks.frames[0]),
-                    image_size=tracks.image_size)
+    skeleton = Skeleton(trees=tuple(trees), features=feats, frame1=int(tracks.frames[0]),
+                        image_size=tracks.image_size)
+    if placement == "fit":
+        skeleton = refine_reference_placement(tracks, skeleton)
+    return skeleton
 
 
 # ============================================================================ node
@@ -472,6 +540,9 @@ class RecoverStructure(Node):
         Param("root", "json", None,
               "root feature override: a name, or a list with one per subject",
               nullable=True, validate=_check_root),
+        Param("placement", "str", "fit",
+              "reference pose at frame 1: fitted over all frames through the skeleton, "
+              "or fitted to the frame-1 polygon alone", choices=PLACEMENTS),
     )
 
     def compute(self, ctx, tracks, pivots):
@@ -480,7 +551,7 @@ class RecoverStructure(Node):
             skeleton = recover_structure(tracks, pivots, k=p["k"],
                                          min_quality=p["min_quality"],
                                          on_cycle=p["on_cycle"], root=p["root"],
-                                         warn=ctx.warn)
+                                         warn=ctx.warn, placement=p["placement"])
         except CycleError as e:
             raise CycleError(f"{ctx.node_id} (RecoverStructure): {e}") from None
         except (ParamError, InputDataError) as e:

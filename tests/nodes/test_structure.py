@@ -55,10 +55,16 @@ def test_true_pairs_become_joints_and_bad_pairs_are_dropped():
             p = piv.get(j.child, j.parent).pivot
             assert np.allclose(j.pivot_parent, p)
             assert 0 < j.quality <= 1
-    # references: clean data, so exactly the frame-1 polygons
-    for f, ref in rec.features.items():
+    # references: clean data, so the frame-1 polygons: exactly when placed on frame 1;
+    # placed by the fit over all frames they absorb the pivots' 0.2 px errors a little
+    framed = S.recover_structure(tracks, piv, placement="frame1")
+    for f, ref in framed.features.items():
         assert np.allclose(ref.reference, tracks.polygons[f][0], atol=1e-9)
         assert ref.layer == sk.features[f].layer
+        assert np.abs(rec.features[f].reference - tracks.polygons[f][0]).max() < 0.5
+    exact = S.recover_structure(tracks, hand_pivots(sk, error=0.0))
+    for f, ref in exact.features.items():
+        assert np.allclose(ref.reference, tracks.polygons[f][0], atol=1e-6)
 
 
 def test_one_failing_direction_rejects_the_joint():
