@@ -7,9 +7,13 @@ Patterns
     full, negative frames as ``-001``), :func:`find_frames` lists the frames on disk.
 
 Reading (:func:`read_exr`)
-    With OpenImageIO's ``ImageInput``.  Each channel keeps the file's own pixel type
-    (half -> float16, float -> float32, uint -> uint32): runs of channels of equal type
-    are read separately with that type, so uint ids stay exact and half stays half.  The
+    OpenImageIO's ``ImageInput`` opens and checks every file (format, header, windows,
+    errors); the pixels are then decoded by the OpenEXR bindings, which are twice as
+    fast and decode all channel types at once (measurements in
+    :func:`_decode_with_openexr`), falling back to OpenImageIO reading each run of
+    equal-type channels with that type.  Each channel keeps the file's own pixel type
+    (half -> float16, float -> float32, uint -> uint32), so uint ids stay exact and
+    half stays half.  The
     result is an :class:`~nodegraph.graph.types.Image` in the *display window*: data
     outside it is cropped, display pixels without data are 0.  Channels keep their
     names and come in the order OpenImageIO presents them (R, G, B, A first, then the
@@ -437,6 +441,7 @@ class ExrHeader:
     metadata: dict[str, Any]
     tiled: bool = False
     miplevels: int = 1
+    subimages: int = 1
 
 
 def _oiio_error(obj=None) -> str:
@@ -498,14 +503,15 @@ def _header_of(inp, path: str, frame: int | None) -> ExrHeader:
                                     "header?)")
     try:
         miplevels = int(spec.get_int_attribute("oiio:miplevels", 1))
+        subimages = int(spec.get_int_attribute("oiio:subimages", 1))
     except Exception:
-        miplevels = 1
+        miplevels, subimages = 1, 1
     return ExrHeader(
         channels=tuple(zip(names, types)),
         display_window=(spec.full_x, spec.full_y, spec.full_width, spec.full_height),
         data_window=(spec.x, spec.y, spec.width, spec.height),
         metadata=metadata_from_spec(spec),
-        tiled=spec.tile_width > 0, miplevels=miplevels)
+        tiled=spec.tile_width > 0, miplevels=miplevels, subimages=subimages)
 
 
 def read_exr_header(path: str, frame: int | None = None) -> ExrHeader:
@@ -542,6 +548,68 @@ def _crop_or_pad(arr: np.ndarray, data: tuple, display: tuple) -> np.ndarray:
     return out
 
 
+def _decode_with_openexr(path: str, header: ExrHeader, wanted) -> dict | None:
+    """The wanted channels as native arrays of the data window, decoded by the
+    OpenEXR bindings; None when they cannot (the caller then reads with OpenImageIO,
+    whose error messages are the clearer ones).
+
+    Why not OpenImageIO for the pixels: on a 1920x1080 RGBA half zip frame the
+    bindings decode in 31 ms of CPU against OpenImageIO's 68 ms (76 vs 173 ms wall on
+    a loaded 2-core machine), and they return every channel in its own type in one
+    decode, where OpenImageIO must decode the file once per run of equal-type
+    channels (RGBA half + Z float + id uint: 96 ms against 563 ms).  OpenImageIO still
+    opens and checks every file first (format, header, windows), so fuzzed headers
+    never reach the bindings; on damaged pixel data they drop the part or raise, and
+    we fall back.  Multi-part files go to OpenImageIO (the bindings decode all parts).
+    """
+    if header.subimages != 1:
+        return None
+    import OpenEXR
+    dh, dw = header.data_window[3], header.data_window[2]
+    try:
+        parts = OpenEXR.File(path, separate_channels=True).parts
+        if len(parts) != 1:
+            return None
+        chans = parts[0].channels
+        out = {}
+        for name, t in header.channels:
+            if name not in wanted:
+                continue
+            a = chans[name].pixels
+            if a.dtype != np.dtype(_NUMPY_OF[t]) or a.shape != (dh, dw):
+                return None
+            out[name] = a
+        return out
+    except Exception:  # the bindings raise assorted types on damaged data
+        return None
+
+
+def _decode_with_oiio(inp, path: str, frame: int | None, header: ExrHeader,
+                      wanted) -> dict:
+    """The wanted channels as native arrays of the data window, read with OIIO one
+    run of equal-type channels at a time (``UNKNOWN`` would give the spec's single
+    format, turning uint ids into normalised floats)."""
+    names = [n for n, _ in header.channels]
+    types = [t for _, t in header.channels]
+    dw = header.data_window
+    out: dict[str, np.ndarray] = {}
+    for begin, end, t in _channel_runs(types):
+        if not any(n in wanted for n in names[begin:end]):
+            continue
+        arr = inp.read_image(0, 0, begin, end, t)
+        if arr is None or inp.has_error:
+            raise _err(path, frame, f"cannot read pixels (truncated or corrupt "
+                                    f"file?): {_oiio_error(inp)}")
+        arr = np.asarray(arr)
+        if arr.dtype != np.dtype(_NUMPY_OF[t]):
+            arr = arr.astype(_NUMPY_OF[t])
+        arr = arr.reshape(dw[3], dw[2], end - begin)
+        for k in range(end - begin):
+            if names[begin + k] in wanted:
+                out[names[begin + k]] = arr[:, :, k]
+    return out
+
+
 def read_exr(path: str, frame: int | None = None,
              channels: Sequence[str] | None = None) -> Image:
     """Read an EXR file into an :class:`Image` in its display window (module doc).
@@ -554,35 +622,22 @@ def read_exr(path: str, frame: int | None = None,
     try:
         header = _header_of(inp, path, frame)
         names = [n for n, _ in header.channels]
-        types = [t for _, t in header.channels]
         wanted = names if channels is None else list(channels)
         for c in wanted:
             if c not in names:
                 raise _err(path, frame, f"has no channel {c!r} (it has "
                                         f"{', '.join(names)})")
-        dw = header.data_window
-        pixels: dict[str, np.ndarray] = {}
-        for begin, end, t in _channel_runs(types):
-            if not any(n in wanted for n in names[begin:end]):
-                continue
-            arr = inp.read_image(0, 0, begin, end, t)
-            if arr is None or inp.has_error:
-                raise _err(path, frame, f"cannot read pixels (truncated or corrupt "
-                                        f"file?): {_oiio_error(inp)}")
-            arr = np.asarray(arr)
-            if arr.dtype != np.dtype(_NUMPY_OF[t]):
-                arr = arr.astype(_NUMPY_OF[t])
-            arr = arr.reshape(dw[3], dw[2], end - begin)
-            for k in range(end - begin):
-                name = names[begin + k]
-                if name in wanted:
-                    # contiguous per channel: cv2 and .view() need it, and it
-                    # frees the interleaved buffer of the channel run
-                    ch = np.ascontiguousarray(
-                        _crop_or_pad(arr[:, :, k], dw, header.display_window))
-                    ch.setflags(write=False)
-                    pixels[name] = ch
-        return Image({n: pixels[n] for n in wanted}, header.metadata)
+        data = _decode_with_openexr(path, header, set(wanted))
+        if data is None:
+            data = _decode_with_oiio(inp, path, frame, header, set(wanted))
+        pixels = {}
+        for name in wanted:
+            # contiguous per channel: cv2 and .view() need it
+            ch = np.ascontiguousarray(
+                _crop_or_pad(data[name], header.data_window, header.display_window))
+            ch.setflags(write=False)
+            pixels[name] = ch
+        return Image(pixels, header.metadata)
     finally:
         inp.close()
 

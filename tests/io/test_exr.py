@@ -23,6 +23,15 @@ needs_samples = pytest.mark.skipif(
                              "beside the repository as ../shared)")
 
 
+@pytest.fixture(params=["openexr-decode", "oiio-decode"])
+def decoder(request, monkeypatch):
+    """Run a test with the OpenEXR-bindings decoder and again with the OpenImageIO
+    fallback alone."""
+    if request.param == "oiio-decode":
+        monkeypatch.setattr(exr, "_decode_with_openexr", lambda *a, **k: None)
+    return request.param
+
+
 def _rng():
     return np.random.default_rng(7)
 
@@ -83,7 +92,7 @@ def test_timecode_round_trip():
 # ------------------------------------------------------------------------ round trips
 
 @pytest.mark.parametrize("with_uint", [False, True], ids=["oiio-writer", "openexr-writer"])
-def test_write_read_round_trip_keeps_types_windows_and_header(tmp_path, with_uint):
+def test_write_read_round_trip_keeps_types_windows_and_header(tmp_path, with_uint, decoder):
     px = _multichannel(with_uint=with_uint)
     path = str(tmp_path / "f.exr")
     exr.write_exr(path, Image(px, META), display_window=(-3, 5, 8, 6),
@@ -139,7 +148,7 @@ def _write_with_windows(path, data, display, channels):
     OpenEXR.File(header, channels).write(path)
 
 
-def test_data_window_inside_display_window_is_padded_with_zero(tmp_path):
+def test_data_window_inside_display_window_is_padded_with_zero(tmp_path, decoder):
     path = str(tmp_path / "dw.exr")
     R = np.arange(12, dtype=np.float16).reshape(3, 4) + 1
     ids = np.arange(12, dtype=np.uint32).reshape(3, 4) + 4_000_000_000
@@ -153,12 +162,23 @@ def test_data_window_inside_display_window_is_padded_with_zero(tmp_path):
     assert not img.pixels["R"][outside].any() and not img.pixels["id"][outside].any()
 
 
-def test_data_outside_display_window_is_cropped(tmp_path):
+def test_data_outside_display_window_is_cropped(tmp_path, decoder):
     path = str(tmp_path / "crop.exr")
     Z = np.arange(40, dtype=np.float32).reshape(5, 8)
     _write_with_windows(path, (-2, -1, 8, 5), (0, 0, 4, 3), {"Z": Z})
     img = exr.read_exr(path)
     assert np.array_equal(img.pixels["Z"], Z[1:4, 2:6])
+
+
+def test_the_fast_decoder_is_the_one_used(tmp_path, monkeypatch):
+    path = str(tmp_path / "f.exr")
+    px = _multichannel()
+    exr.write_exr(path, Image(px))
+
+    def no_fallback(*a, **k):
+        raise AssertionError("fell back to the OpenImageIO decoder")
+    monkeypatch.setattr(exr, "_decode_with_oiio", no_fallback)
+    assert np.array_equal(exr.read_exr(path).pixels["id"], px["id"])
 
 
 # ------------------------------------------------------------------------ bad input
@@ -179,7 +199,7 @@ def test_png_renamed_exr_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("with_uint", [False, True])
-def test_truncated_file_is_refused(tmp_path, with_uint):
+def test_truncated_file_is_refused(tmp_path, with_uint, decoder):
     path = tmp_path / "t.0003.exr"
     exr.write_exr(str(path), Image(_multichannel(64, 64, with_uint)), compression="none")
     data = path.read_bytes()
@@ -198,7 +218,7 @@ def test_garbage_file_is_refused(tmp_path):
 
 @needs_samples
 @pytest.mark.parametrize("path", SAMPLE_FILES, ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_sample_files_are_read_or_refused_clearly(path):
+def test_sample_files_are_read_or_refused_clearly(path, decoder):
     if path.parent.name == "Damaged":
         with pytest.raises(ImageIOError) as e:
             exr.read_exr(str(path), 42)
@@ -215,11 +235,13 @@ def test_sample_files_are_read_or_refused_clearly(path):
 
 
 @needs_samples
-def test_sample_display_windows_match_oiio_crop():
-    # t07: display window larger than the data window on every side (padded);
-    # t03: display window inside the data window (cropped)
-    for name in ("t07.exr", "t03.exr", "t13.exr", "t09.exr"):
-        path = str(SAMPLES / "DisplayWindow" / name)
+def test_samples_match_openimageio_in_the_display_window(decoder):
+    # OIIO's ImageBuf over the full (display) ROI pads with 0 and crops, as we must:
+    # DisplayWindow/t07 pads every side, t03 crops, t09-t12 share no pixel at all
+    for sample in SAMPLE_FILES:
+        if sample.parent.name == "Damaged":
+            continue
+        path, name = str(sample), sample.name
         img = exr.read_exr(path)
         buf = oiio.ImageBuf(path)
         spec = buf.spec()
@@ -231,7 +253,7 @@ def test_sample_display_windows_match_oiio_crop():
 
 
 @needs_samples
-def test_sample_tiled_mipmapped_and_luminance_files_read_top_level():
+def test_sample_tiled_mipmapped_and_luminance_files_read_top_level(decoder):
     mip = exr.read_exr(str(SAMPLES / "MultiResolution" / "ColorCodedLevels.exr"))
     assert mip.shape == (512, 512) and mip.channels == ["R", "G", "B", "A"]
     lum = exr.read_exr(str(SAMPLES / "LuminanceChroma" / "Garden.exr"))
