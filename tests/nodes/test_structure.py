@@ -8,6 +8,8 @@ linkage generated here.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -218,3 +220,85 @@ def _have(node_type):
 
 needs_pivots = pytest.mark.skipif(not _have("EstimatePivots"),
                                   reason="EstimatePivots is not written yet")
+
+
+def structure_graph(scene=None, tracks_path=None, **scene_params):
+    """SyntheticScene (or ReadTracks) -> EstimatePivots -> RecoverStructure, defaults."""
+    import nodegraph as ng
+    g = ng.Graph()
+    if tracks_path is None:
+        g.add("SyntheticScene", id="scene", scene=scene, **scene_params)
+    else:
+        g.add("ReadTracks", id="scene", path=str(tracks_path))
+    g.add("EstimatePivots", id="pivots")
+    g.add("RecoverStructure", id="structure")
+    g.connect("scene", "tracks", "pivots", "tracks")
+    g.connect("scene", "tracks", "structure", "tracks")
+    g.connect("pivots", "pivots", "structure", "pivots")
+    return g
+
+
+def compare_to_truth(skeleton, truth):
+    """(missing joints, extra joints, roots, worst pivot error in px)."""
+    got = {frozenset((j.parent, j.child)): j for t in skeleton.trees for j in t.joints}
+    want = {frozenset((j.parent, j.child)): j for t in truth.trees for j in t.joints}
+    worst = max((float(np.linalg.norm(got[k].pivot - want[k].pivot))
+                 for k in got.keys() & want.keys()), default=0.0)
+    roots = [t.root for t in skeleton.trees], [t.root for t in truth.trees]
+    return want.keys() - got.keys(), got.keys() - want.keys(), roots, worst
+
+
+@needs_pivots
+@pytest.mark.parametrize("noise", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("scene", ["metronome", "contraption", "walker"])
+def test_scene_structure_is_recovered_exactly(scene, noise):
+    g = structure_graph(scene, noise=noise)
+    truth = g.evaluate("scene", "truth_skeleton")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        skeleton = g.evaluate("structure", "skeleton")
+    missing, extra, (roots, true_roots), worst = compare_to_truth(skeleton, truth)
+    assert not missing and not extra, (missing, extra)
+    assert roots == true_roots
+    # the walker's both hips and both shoulders hinge a few pixels apart: cycles whose
+    # dropped joints are named in a warning; the pivots are within 2 px at 1 px noise
+    assert worst < (1e-6 if noise == 0 else 2.0), worst
+    print(f"{scene} noise {noise}: worst pivot error {worst:.3f} px")
+
+
+@needs_pivots
+@pytest.mark.slow
+def test_random_trees_are_recovered_in_at_least_95_percent_of_seeds():
+    failures = []
+    for seed in range(50):
+        parts = 3 + seed % 7                       # 3 to 9 parts
+        g = structure_graph("random_tree", noise=0.5, seed=seed, parts=parts)
+        truth = g.evaluate("scene", "truth_skeleton")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            skeleton = g.evaluate("structure", "skeleton")
+        missing, extra, (roots, true_roots), _ = compare_to_truth(skeleton, truth)
+        if missing or extra or roots != true_roots:
+            failures.append((seed, parts, missing, extra, roots, true_roots))
+    assert len(failures) <= 2, failures
+
+
+@needs_pivots
+def test_closed_loop_gives_a_tree_and_a_warning_or_the_thesis_error(tmp_path):
+    from nodegraph.io.datafiles import write_tracks
+    path = tmp_path / "four_bar.tracks.json"
+    write_tracks(str(path), four_bar_tracks(noise=0.3))
+    g = structure_graph(tracks_path=path)
+    with pytest.warns(UserWarning, match="dropped the joints"):
+        skeleton = g.evaluate("structure", "skeleton")
+    assert len(skeleton.trees) == 1
+    joints = {frozenset((j.parent, j.child)) for j in skeleton.trees[0].joints}
+    loop = {frozenset(p) for p in (("ground", "crank"), ("crank", "coupler"),
+                                   ("coupler", "rocker"), ("rocker", "ground"))}
+    assert len(joints) == 3 and joints < loop            # a spanning tree of the loop
+    g.set("structure", on_cycle="error")
+    with pytest.raises(CycleError) as e:
+        g.evaluate("structure", "skeleton")
+    for f in ("ground", "crank", "coupler", "rocker"):
+        assert f in str(e.value)
+    assert "structure" in str(e.value)                   # names the node
