@@ -174,3 +174,72 @@ def test_nodes_through_the_graph_api():
     # full graph tests need a tracks source; the scene tests in test_structure.py
     # run FitPose and PoseToTracks through ng.Graph
     assert "FitPose" in ng.registry() and "PoseToTracks" in ng.registry()
+
+
+# ----------------------------------------------------------------------------- walker
+
+def _have(node_type):
+    import nodegraph as ng
+    return node_type in ng.registry()
+
+
+needs_scene = pytest.mark.skipif(not (_have("SyntheticScene") and _have("EstimatePivots")),
+                                 reason="SyntheticScene / EstimatePivots not written yet")
+
+
+def walker_graph(noise):
+    """SyntheticScene walker -> EstimatePivots -> RecoverStructure -> FitPose ->
+    PoseToTracks, and the truth poses -> PoseToTracks, all at defaults."""
+    import nodegraph as ng
+    g = ng.Graph()
+    g.add("SyntheticScene", id="scene", scene="walker", noise=noise)
+    g.add("SyntheticScene", id="clean", scene="walker", noise=0.0)
+    g.add("EstimatePivots", id="pivots")
+    g.add("RecoverStructure", id="structure")
+    g.add("FitPose", id="fit")
+    g.add("PoseToTracks", id="fitted")
+    g.add("PoseToTracks", id="truth")
+    g.connect("scene", "tracks", "pivots", "tracks")
+    g.connect("scene", "tracks", "structure", "tracks")
+    g.connect("pivots", "pivots", "structure", "pivots")
+    g.connect("scene", "tracks", "fit", "tracks")
+    g.connect("structure", "skeleton", "fit", "skeleton")
+    g.connect("fit", "poses", "fitted", "poses")
+    g.connect("clean", "truth_poses", "truth", "poses")
+    return g
+
+
+@needs_scene
+def test_walker_round_trips_on_clean_tracks():
+    import warnings
+    g = walker_graph(0.0)
+    clean = g.evaluate("clean", "tracks")
+    # truth poses -> PoseToTracks: the clean tracks
+    assert max_vertex_error(g.evaluate("truth", "tracks"), clean) < 1e-6
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)       # the walker's cycle warning
+        poses = g.evaluate("fit", "poses")
+    fitted = g.evaluate("fitted", "tracks")
+    # clean tracks -> FitPose -> PoseToTracks: the clean tracks again
+    assert max_vertex_error(fitted, clean) < 0.01
+    assert list(poses.frames) == list(clean.frames)
+    assert list(fitted.frames) == list(clean.frames)
+    assert fitted.image_size == clean.image_size
+    for f in clean.features:
+        assert np.array_equal(poses.layers[f], clean.layers[f])
+        assert np.array_equal(fitted.layers[f], clean.layers[f])
+
+
+@needs_scene
+@pytest.mark.parametrize("noise", [0.5, 1.0])
+def test_walker_fit_is_much_closer_to_the_truth_than_the_noisy_input(noise):
+    import warnings
+    g = walker_graph(noise)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        fitted = g.evaluate("fitted", "tracks")
+    clean = g.evaluate("clean", "tracks")
+    noisy = g.evaluate("scene", "tracks")
+    ratio = rms_vertex_error(fitted, clean) / rms_vertex_error(noisy, clean)
+    print(f"walker noise {noise}: fitted/input RMS vertex error {ratio:.3f}")
+    assert ratio <= 0.6
