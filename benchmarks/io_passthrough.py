@@ -1,11 +1,13 @@
 """Engine overhead of an EXR pass-through: ReadImages -> WriteImages against a bare
 OpenImageIO read + write loop over the same 1920x1080 RGBA half zip frames.
 
-Runs are interleaved (engine, bare, bare+atomic, engine, ...) so machine noise hits all
+Runs are interleaved (engine, bare, bare+atomic, same-libs, engine, ...) so machine noise hits all
 alike; the medians of seconds per frame and their ratio are printed.  "bare+atomic" is
 the bare loop plus what every nodegraph write does on top (temporary file, fsync,
 rename, folder fsync), to show how much of the difference is the safety of the write.
-Goal: engine / bare under 1.10.
+"same-libs" decodes with the OpenEXR bindings as the engine does (they take half
+OpenImageIO's CPU to decode, which is why the engine can beat "bare"), so engine /
+same-libs is the engine's own overhead.  Goal: engine / bare under 1.10.
 
     python benchmarks/io_passthrough.py [--frames 8] [--repeats 5]
 """
@@ -86,6 +88,27 @@ def bare_loop(src: str, dst: str, frames, atomic: bool = False) -> tuple[float, 
     return _per_frame(t0, len(frames))
 
 
+def same_libraries_loop(src: str, dst: str, frames) -> tuple[float, float]:
+    """What the engine does per frame, minus the engine: decode with the OpenEXR
+    bindings, write with ImageOutput (zip).  The engine's own overhead is the ratio
+    to this loop."""
+    import OpenEXR
+    t0 = _clock()
+    for f in frames:
+        inp = oiio.ImageInput.open(exr.frame_path(src, f))   # the header check
+        spec = inp.spec()
+        inp.close()
+        chans = OpenEXR.File(exr.frame_path(src, f), separate_channels=True).parts[0].channels
+        pixels = np.stack([chans[c].pixels for c in spec.channelnames], axis=-1)
+        out_spec = oiio.ImageSpec(spec)
+        out_spec.attribute("compression", "zip")
+        out = oiio.ImageOutput.create("openexr")
+        out.open(exr.frame_path(dst, f), out_spec)
+        out.write_image(pixels)
+        out.close()
+    return _per_frame(t0, len(frames))
+
+
 def engine_run(src: str, dst: str, n_frames: int) -> tuple[float, float]:
     """The whole graph run (validation, hashing, header read, per-frame writes)."""
     t0 = _clock()
@@ -109,17 +132,20 @@ def main(argv=None) -> None:
         os.makedirs(os.path.join(tmp, "engine"))
         os.makedirs(os.path.join(tmp, "bare"))
         os.makedirs(os.path.join(tmp, "atomic"))
+        os.makedirs(os.path.join(tmp, "same"))
+        same_dst = os.path.join(tmp, "same", "out.####.exr")
         eng_dst = os.path.join(tmp, "engine", "out.####.exr")
         bare_dst = os.path.join(tmp, "bare", "out.####.exr")
         atom_dst = os.path.join(tmp, "atomic", "out.####.exr")
         # one warm-up of each (imports, page cache)
         engine_run(src, eng_dst, len(frames))
         bare_loop(src, bare_dst, frames)
-        times = {"engine": [], "bare": [], "bare+atomic": []}
+        times = {"engine": [], "bare": [], "bare+atomic": [], "same-libs": []}
         for _ in range(args.repeats):
             times["engine"].append(engine_run(src, eng_dst, len(frames)))
             times["bare"].append(bare_loop(src, bare_dst, frames))
             times["bare+atomic"].append(bare_loop(src, atom_dst, frames, atomic=True))
+            times["same-libs"].append(same_libraries_loop(src, same_dst, frames))
         size = os.path.getsize(exr.frame_path(eng_dst, frames[0])) / 1e6
     print(f"{W}x{H} RGBA half zip, {len(frames)} frames x {args.repeats} interleaved "
           f"runs, {size:.1f} MB per frame, {os.cpu_count()} cores, load average "
@@ -135,6 +161,8 @@ def main(argv=None) -> None:
         print(f"  {clock:4s} engine / bare        = {ratio:.3f}  (goal < 1.10: "
               f"{'met' if ratio < 1.10 else 'NOT met'})")
         print(f"  {clock:4s} engine / bare+atomic = {med['engine'] / med['bare+atomic']:.3f}")
+        print(f"  {clock:4s} engine / same-libs   = {med['engine'] / med['same-libs']:.3f}  "
+              "(the engine's own overhead)")
 
 
 if __name__ == "__main__":
