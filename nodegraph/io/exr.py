@@ -40,8 +40,11 @@ Writing (:func:`write_exr`)
     is exact for half values); files with a uint channel are written with the OpenEXR
     bindings, because OpenImageIO's Python ``write_image`` takes one buffer type and
     converts integers as normalised values, which would destroy ids.  Measured on a
-    1920x1080 RGBA half zip frame: OpenImageIO 167 ms, OpenEXR bindings 212 ms, hence
-    the split.  Scalar double attributes are written as float (neither binding writes
+    1920x1080 RGBA half zip frame, 2 cores: wall time OpenImageIO 167 ms, bindings
+    212 ms on a quiet machine (OpenImageIO compresses on its thread pool, the bindings
+    on one thread); CPU time OpenImageIO 204 ms, bindings 157 ms on a loaded one.  So
+    OpenImageIO is the faster choice for one process, the bindings would be for one
+    process per core; we keep OpenImageIO where it is exact.  Scalar double attributes are written as float (neither binding writes
     scalar doubles), and OpenImageIO adds a ``DateTime`` attribute when absent.
 
 Previews (:func:`write_preview`)
