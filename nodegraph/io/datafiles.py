@@ -61,8 +61,8 @@ def _num_or_nan(v: Any) -> float:
     return float(v)
 
 
-def _json_float(v: float) -> float | int | None:
-    """A float for JSON: null for NaN, an int for integral values (reads back equal)."""
+def _json_float(v: float) -> float | None:
+    """A float for JSON: null for NaN; infinities are refused (JSON has none)."""
     f = float(v)
     if math.isnan(f):
         return None
@@ -84,9 +84,39 @@ def _points_json(arr) -> list:
     return [_point_json(p) for p in np.asarray(arr, dtype=np.float64).reshape(-1, 2)]
 
 
+def _list_depth(v: Any) -> int:
+    """Nesting depth of lists of scalars (a dict counts as unboundedly deep)."""
+    if isinstance(v, dict):
+        return 99
+    if isinstance(v, list):
+        return 1 + max((_list_depth(e) for e in v), default=0)
+    return 0
+
+
+def _dump(v: Any, level: int) -> str:
+    pad = " " * level
+    if isinstance(v, dict):
+        if not v:
+            return "{}"
+        items = [f'{pad} {json.dumps(str(k), ensure_ascii=False)}: {_dump(x, level + 1)}'
+                 for k, x in v.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(v, list) and _list_depth(v) > 2:
+        if not v:
+            return "[]"
+        return ("[\n" + ",\n".join(f"{pad} {_dump(x, level + 1)}" for x in v) + "\n"
+                + pad + "]")
+    # a list of numbers or of points: one line (a polygon per line, not a number per line)
+    return json.dumps(v, allow_nan=False, ensure_ascii=False)
+
+
 def _dumps(doc: dict) -> str:
-    # repr-exact floats; NaN must already be None (allow_nan=False catches slips)
-    return json.dumps(doc, indent=1, allow_nan=False, ensure_ascii=False) + "\n"
+    """JSON text with stable key order, one polygon / point list per line.
+
+    Floats are written by ``float.__repr__`` (shortest round-trip form: float64 reads
+    back bit-exact); NaN must already be None (``allow_nan=False`` catches slips).
+    """
+    return _dump(doc, 0) + "\n"
 
 
 def _load_json(path: str, what: str) -> dict:
