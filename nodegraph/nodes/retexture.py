@@ -391,11 +391,11 @@ class Retexturer:
     """
 
     def __init__(self, plate, tracks, poses, background=None, alpha: float = 1.0,
-                 beta: float = 0.1, hole_search: int = 8, dilate: int = 2,
+                 beta: float = 0.1, hole_search: int = 16, dilate: int = 2,
                  feather: float = 2.0, occlusion_dilate: int = 1,
                  rebuild: str = "changed", change_tolerance: float = 0.25,
                  transform: str = "similarity", background_samples: int = 15,
-                 hole_extend: int = 3, edge_coverage: float = 0.2, source_cache: int = 8):
+                 hole_extend: int = 1, edge_coverage: float = 0.2, source_cache: int = 8):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         self.plate, self.tracks, self.poses = plate, tracks, poses
@@ -586,6 +586,16 @@ class Retexturer:
         warp = dict(dsize=(box.shape[1], box.shape[0]),
                     flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        reach = _disk(1) if self.hole_extend > 0 else None
+
+        def deep_holes():
+            # visible interior texels still missing, more than a pixel from recovered
+            # texture: only these are worth reading another frame for (the one-pixel
+            # seams along occluders and joints are many frames' worth of a few texels)
+            near = have if reach is None else cv2.dilate(have.view(np.uint8), reach) > 0
+            return interior & ~near
+
+        deep = interior
         for row in search_order(start, len(self.source_frames), self.hole_search):
             if not self.usable[f][row]:
                 continue
@@ -594,15 +604,17 @@ class Retexturer:
                 continue                      # the feature lies wholly off the image
             M, m = texel_map(A_e, b_e, A_s[row], b_s[row])
             cvM = cv2_inverse_map(M, m, box[:2], sbox[:2])
-            # geometry first: a frame is read only if it shows texels still missing
+            # geometry first: a frame is read only if it shows texels of a deep hole
             new = (cv2.warpAffine(good, cvM, **warp) >= 0.999) & need & ~have
-            if new.any():
-                src = self.source_colour(read(int(self.source_frames[row])), sbox, a, edge)
-                warped = cv2.warpAffine(src, cvM, **warp).reshape(*box.shape, C)
-                colour[new] = warped[new]
-                have |= new
-                info["rows"].append(int(self.source_frames[row]))
-            if not (interior & ~have).any():
+            if row != start and not (new & deep).any():
+                continue
+            src = self.source_colour(read(int(self.source_frames[row])), sbox, a, edge)
+            warped = cv2.warpAffine(src, cvM, **warp).reshape(*box.shape, C)
+            colour[new] = warped[new]
+            have |= new
+            info["rows"].append(int(self.source_frames[row]))
+            deep = deep_holes()
+            if not deep.any():
                 break
         recovered = colour[have].mean(axis=0) if have.any() else \
             self.background[box.slices][need].mean(axis=0)
@@ -764,7 +776,7 @@ class Retexture(Node):
     params = (
         Param("alpha", "float", 1.0, "eq. 7.32 weight of pose distance (per pixel)", min=0.0),
         Param("beta", "float", 0.1, "eq. 7.32 weight of time distance (per frame)", min=0.0),
-        Param("hole_search", "int", 8, "frames searched either side for occluded texels",
+        Param("hole_search", "int", 16, "frames searched either side for occluded texels",
               min=0, max=1000),
         Param("dilate", "int", 2, "pixels the rebuilt region grows beyond the subject",
               min=0, max=64),
@@ -780,7 +792,7 @@ class Retexture(Node):
               "(reference -> tracked polygon)", choices=TRANSFORM_KINDS),
         Param("background_samples", "int", 15, "frames sampled for the background when "
               "none is connected", min=1),
-        Param("hole_extend", "int", 3, "pixels recovered texture grows into holes before "
+        Param("hole_extend", "int", 1, "pixels recovered texture grows into holes before "
               "the mean colour fills the rest", min=0, max=64),
         Param("source_cache", "int", 8, "source frames kept in memory between output "
               "frames", min=1, max=256),

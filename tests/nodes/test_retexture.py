@@ -204,9 +204,9 @@ def test_nodes_wire_the_functions():
 # ----------------------------------------------------------------------------- SyntheticScene
 
 # Measured (320x180; the figures the report quotes):
-#   identity, walker, rebuild="subject": 45.5-47.3 dB over the whole frame; "changed": exact
-#   walker exaggerated x1.5 (truth poses): 31.4-34.5 dB inside the edited subject
-#   contraption, pink spun 0 -> 2 pi over 20 frames: 38.8-43.1 dB inside the subject
+#   identity, walker, rebuild="subject": 44.7-46.0 dB over the whole frame; "changed": exact
+#   walker exaggerated x1.5 (truth poses): 31.7-31.8 dB inside the edited subject
+#   contraption, pink spun 0 -> 2 pi over 20 frames: 39.4-41.4 dB inside the subject
 
 from nodegraph.nodes.synthetic import synthetic_scene  # noqa: E402
 

@@ -1,0 +1,151 @@
+"""Speed of re-synthesis: Retexture -> WriteImages against ReadImages -> WriteImages.
+
+The walker of SyntheticScene at 1920x1080 is written once as an RGBA half zip plate;
+the analysis (pivots, structure, pose fit, exaggeration x2, background plate) runs once
+and stays cached.  Then two graphs' sinks are run over the same frames, interleaved
+(plain, retexture, plain, retexture, ...) so machine noise hits both alike:
+
+    plain      ReadImages -> WriteImages                      (zip)
+    retexture  ReadImages -> Retexture -> WriteImages          (zip), same plate
+
+Printed: seconds per frame of each (median over the repeats, wall clock and this
+process's CPU time), their ratio (goal: retexture at most 3x plain), and what
+Retexture read: source frames per output frame.
+
+    python benchmarks/render.py [--length 48] [--frames 8] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import nodegraph as ng  # noqa: E402
+from nodegraph.graph.types import Image  # noqa: E402
+from nodegraph.io import exr  # noqa: E402
+from nodegraph.nodes.synthetic import synthetic_scene  # noqa: E402
+
+W, H = 1920, 1080
+
+
+def write_plate(folder: str, length: int) -> tuple[str, object]:
+    """The walker's plate as RGBA half zip EXRs; returns (pattern, tracks)."""
+    scene = synthetic_scene("walker", length=length, width=W, height=H)
+    pattern = os.path.join(folder, "plate", "walker.####.exr")
+    os.makedirs(os.path.dirname(pattern))
+    for n in scene["frames"].frame_numbers:
+        img = scene["frames"].frame(n)
+        exr.write_exr(exr.frame_path(pattern, n),
+                      Image({c: np.asarray(a, np.float16) for c, a in img.pixels.items()},
+                            {"framesPerSecond": [25, 1]}), compression="zip", fsync=False)
+    return pattern, scene
+
+
+def build(folder: str, plate: str, length: int) -> tuple[ng.Graph, str, str, str]:
+    """One graph holding both passes; returns (graph, plain sink, retexture sink, rt)."""
+    g = ng.Graph(cache_dir=os.path.join(folder, "cache"))
+    read = g.add("ReadImages", id="plate", path=plate)
+    sc = g.add("SyntheticScene", id="scene", scene="walker", length=length, width=W, height=H)
+    piv = g.add("EstimatePivots", id="pivots")
+    g.connect(sc, "tracks", piv, "tracks")
+    st = g.add("RecoverStructure", id="structure")
+    g.connect(sc, "tracks", st, "tracks")
+    g.connect(piv, "pivots", st, "pivots")
+    fit = g.add("FitPose", id="fit")
+    g.connect(sc, "tracks", fit, "tracks")
+    g.connect(st, "skeleton", fit, "skeleton")
+    ex = g.add("Exaggerate", id="exaggerate", factor=2.0)
+    g.connect(fit, "poses", ex, "poses")
+    bg = g.add("BackgroundPlate", id="background")
+    g.connect(read, "frames", bg, "plate")
+    g.connect(sc, "tracks", bg, "tracks")
+    rt = g.add("Retexture", id="retexture")
+    g.connect(read, "frames", rt, "plate")
+    g.connect(sc, "tracks", rt, "tracks")
+    g.connect(ex, "poses", rt, "poses")
+    g.connect(bg, "image", rt, "background")
+    plain = g.add("WriteImages", id="write_plain", compression="zip",
+                  path=os.path.join(folder, "plain", "plain.####.exr"))
+    g.connect(read, "frames", plain, "frames")
+    out = g.add("WriteImages", id="write_retexture", compression="zip",
+                path=os.path.join(folder, "retexture", "retexture.####.exr"))
+    g.connect(rt, "frames", out, "frames")
+    return g, plain, out, rt
+
+
+def timed_run(g: ng.Graph, sink: str, frames: str, n: int) -> tuple[float, float]:
+    """Seconds per frame (wall, CPU) of running ``sink`` over ``frames`` in-process.
+
+    The previous repeat's files are deleted first (a sink skips frames already written
+    with the same hash; ``force`` would recompute the analysis too), so the
+    sequence-level results stay cached and only the frames' own work is timed, as in
+    a farm task after the analysis."""
+    folder = os.path.dirname(g.params(sink)["path"])
+    if os.path.isdir(folder):
+        for name in os.listdir(folder):
+            os.unlink(os.path.join(folder, name))
+    w0, c0 = time.perf_counter(), time.process_time()
+    stats = g.run(frames=frames, outputs=[sink], jobs=1, progress=False)
+    assert len(stats.written) == n, stats.written
+    return (time.perf_counter() - w0) / n, (time.process_time() - c0) / n
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--length", type=int, default=48, help="frames in the plate")
+    ap.add_argument("--frames", type=int, default=8, help="frames timed per pass")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="nodegraph-render-bench-") as tmp:
+        t0 = time.perf_counter()
+        plate, scene = write_plate(tmp, args.length)
+        g, plain, out, rt = build(tmp, plate, args.length)
+        first = 1001 + (args.length - args.frames) // 2
+        frames = f"{first}-{first + args.frames - 1}"
+        # the analysis, once: it lands in the memory and disk caches
+        g.evaluate("exaggerate", "poses")
+        g.evaluate("background", "image")
+        setup = time.perf_counter() - t0
+        # warm-up of both passes (imports, page cache)
+        timed_run(g, plain, frames, args.frames)
+        timed_run(g, out, frames, args.frames)
+        times = {"plain": [], "retexture": []}
+        for _ in range(args.repeats):
+            times["plain"].append(timed_run(g, plain, frames, args.frames))
+            times["retexture"].append(timed_run(g, out, frames, args.frames))
+        # what a Retexture frame reads, from its own report
+        from nodegraph.nodes.retexture import Retexturer
+        frames_in = g.evaluate("plate", "frames")
+        r = Retexturer(frames_in, scene["tracks"], g.evaluate("exaggerate", "poses"),
+                       g.evaluate("background", "image"))
+        used = []
+        for k in range(first - 1001, first - 1001 + args.frames):
+            _, info = r.render(k, return_info=True)
+            used.append(len({n for f in info["features"].values() for n in f["rows"]}
+                            | {info["base"]}))
+    print(f"walker {W}x{H}, RGBA half zip plate of {args.length} frames; {args.frames} "
+          f"frames ({frames}) x {args.repeats} interleaved repeats; {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.1f}; setup and analysis {setup:.0f} s")
+    for clock, idx in (("wall", 0), ("cpu", 1)):
+        med = {k: statistics.median(t[idx] for t in v) for k, v in times.items()}
+        for k in times:
+            lo = min(t[idx] for t in times[k])
+            hi = max(t[idx] for t in times[k])
+            print(f"  {clock:4s} {k:9s} {med[k]:6.3f} s/frame (median; range {lo:.3f}-{hi:.3f})")
+        ratio = med["retexture"] / med["plain"]
+        print(f"  {clock:4s} retexture / plain = {ratio:.2f}  (goal <= 3: "
+              f"{'met' if ratio <= 3 else 'NOT met'})")
+    print(f"  source frames read per output frame: mean {np.mean(used):.1f}, "
+          f"max {max(used)}")
+
+
+if __name__ == "__main__":
+    main()
