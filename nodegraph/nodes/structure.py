@@ -129,9 +129,73 @@ def _preorder_edges(tree: nx.Graph, root: str) -> list[tuple[str, str]]:
     return edges
 
 
+def best_fitting_spanning_tree(block: nx.Graph, g: nx.Graph, tracks: Tracks, means: dict,
+                               max_candidates: int = 16, max_frames: int = 200,
+                               max_evaluations: int = 120) -> nx.Graph:
+    """The spanning tree of one cyclic block whose articulated fit leaves the least
+    squared residual (see :func:`break_cycles`).
+
+    The ``max_candidates`` trees of highest quality product are scored first (all of
+    them when the block has no more); then a local search swaps one joint at a time
+    (add a dropped joint, drop one joint of the cycle it closes) while that lowers the
+    residual, so a true tree that quality alone ranks low is still reached.  Trees
+    whose residuals agree to rounding (kinematically equivalent: a closed linkage) are
+    ranked by quality.  ``block`` edges carry ``weight = log Q``.
+    """
+    n_frames = tracks.n_frames
+    frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
+                       .astype(int))
+    root = next(iter(block.nodes))
+    weight = {frozenset(e): block.edges[e]["weight"] for e in block.edges}
+    scores: dict[frozenset, float] = {}
+
+    def score(edges: frozenset) -> float:
+        if edges not in scores:
+            tree = nx.Graph()
+            tree.add_nodes_from(block.nodes)
+            tree.add_edges_from(tuple(e) for e in edges)
+            scores[edges] = tree_fit_residual(tracks, means, root,
+                                              _preorder_edges(tree, root), g, frames)
+        return scores[edges]
+
+    def key(edges: frozenset):
+        # residual first; within rounding of the best, the higher quality product
+        return (round(score(edges), 9), -sum(weight[e] for e in edges))
+
+    for i, tree in enumerate(nx.SpanningTreeIterator(block, weight="weight", minimum=False)):
+        if i >= max_candidates:
+            break
+        score(frozenset(frozenset(e) for e in tree.edges))
+    best = min(scores, key=key)
+    while len(scores) < max_evaluations:
+        tree = nx.Graph(tuple(e) for e in best)
+        neighbours = []
+        for e in weight:
+            if e in best:
+                continue
+            a, b = tuple(e)
+            path = nx.shortest_path(tree, a, b)            # the cycle e closes
+            for u, v in zip(path, path[1:]):
+                neighbours.append((best - {frozenset((u, v))}) | {e})
+        if not neighbours:
+            break
+        budget = max_evaluations - len(scores)
+        fresh = [n for n in neighbours if n not in scores][:budget]
+        for n in fresh:
+            score(n)
+        candidate = min(neighbours + [best], key=lambda n: key(n) if n in scores else (np.inf,))
+        if candidate == best or score(candidate) >= score(best) * (1 - 1e-9):
+            break
+        best = candidate
+    out = nx.Graph()
+    out.add_nodes_from(block.nodes)
+    out.add_edges_from(tuple(e) for e in best)
+    return out
+
+
 def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
                  warn: Callable[[str], None] | None = None, tracks: Tracks | None = None,
-                 means: dict | None = None, max_candidates: int = 64,
+                 means: dict | None = None, max_candidates: int = 16,
                  max_frames: int = 200) -> nx.Graph:
     """Make the joint graph a forest (PAPER_NOTES 10).
 
@@ -141,10 +205,12 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
 
     * ``"max_quality"``: the maximum-quality spanning tree (Kruskal on Q), as
       PAPER_NOTES 10 prints it.
-    * ``"spanning_tree"`` (default): among the block's spanning trees of highest
-      quality (up to ``max_candidates``, in order of the product of their Qs), the one
-      whose articulated fit to the tracks leaves the least squared vertex residual
-      (over up to ``max_frames`` frames spread over the sequence); ties go to quality.
+    * ``"spanning_tree"`` (default): the block's spanning tree whose articulated fit
+      to the tracks leaves the least squared vertex residual (over up to
+      ``max_frames`` frames spread over the sequence; the pivots and references of
+      each candidate refined by a small bundle adjustment); ties go to quality.  The
+      search (:func:`best_fitting_spanning_tree`) scores the ``max_candidates`` trees
+      of highest quality product, then swaps joints while the residual drops.
       Every spanning tree of a block has the same number of pose parameters, so this
       is the maximum-likelihood structure.  It matters because Q is a per-pair
       heuristic of consecutive-frame residuals: siblings hinged a few pixels apart
@@ -177,21 +243,8 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
         if on_cycle == "max_quality" or tracks is None:
             best = nx.maximum_spanning_tree(sub, weight="weight", algorithm="kruskal")
         else:
-            n_frames = tracks.n_frames
-            frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
-                               .astype(int))
-            root = next(iter(sub.nodes))
-            scored = []
-            for i, tree in enumerate(nx.SpanningTreeIterator(sub, weight="weight",
-                                                             minimum=False)):
-                if i >= max_candidates:
-                    break
-                ssr = tree_fit_residual(tracks, means, root, _preorder_edges(tree, root),
-                                        g, frames)
-                scored.append((ssr, i, tree))
-            ssr_min = min(sc[0] for sc in scored)
-            # equal within rounding (kinematically equivalent trees): quality decides
-            best = min(scored, key=lambda sc: (sc[0] > ssr_min * (1 + 1e-9) + 1e-12, sc[1]))[2]
+            best = best_fitting_spanning_tree(sub, g, tracks, means, max_candidates,
+                                              max_frames)
         forest.add_edges_from(best.edges)
         dropped = sorted(((a, b, g.edges[a, b]["quality"]) for a, b in sub.edges
                           if not best.has_edge(a, b)), key=lambda e: -e[2])
