@@ -10,10 +10,13 @@ Per method and sigma it prints the mean, median and RMS error (px), the bias (me
 estimate - truth) with its 95% confidence interval, and the mean time per pair.  Then
 the breakdown sigma of each method: the smallest sigma at which the trial pivots differ
 significantly from the truth (Hotelling's one-sample T-squared at 95%, the 2-D form of
-the thesis's t-test), and the smallest at which the mean error passes 1 px.  Last the
-floor: the error of an oracle that knows everything except B's frame-1 pose, which it
-can only see through B's own noisy frame-1 vertices (the best similarity fit of B's true
-shape to them); no method can do better on average.
+the thesis's t-test), and the smallest at which the mean error passes 1 px.  Last two
+floors: the error of an oracle that knows everything except B's frame-1 pose, which it
+sees only through B's own noisy frame-1 vertices (the best similarity fit of B's true
+shape to them; methods that take B's frame 1 from B alone cannot beat it), and the
+Cramér-Rao bound of the full model of both features (no unbiased estimator can beat it;
+``maximum_likelihood`` gets there because A's frame-1 vertices also locate B's frame-1
+pose through the pivot).
 
     python benchmarks/pivot_noise.py            # the full run (a few minutes)
     python benchmarks/pivot_noise.py --quick    # 10 trials, 5 sigmas
@@ -166,7 +169,20 @@ def report(results, floors, out=sys.stdout):
               f"{bx:>16s} {by:>16s} {r['p']:7.3f} {1000 * r['seconds']:8.2f}{flag}\n")
         w("\n")
     w("floor (oracle lacking only B's frame-1 pose), mean error px:\n")
-    w("  " + "  ".join(f"σ={s:g}: {f:.3f}" for s, f in floors.items()) + "\n\n")
+    w("  " + "  ".join(f"σ={s:g}: {f:.3f}" for s, f in floors.items()) + "\n")
+    crb = cramer_rao_mean_error(1.0)
+    w(f"Cramér-Rao bound of the full pair model: mean error {crb:.3f} σ px\n\n")
+    if "motion_field" in results:
+        w("mean error relative to motion_field (algorithm 2) and to the Cramér-Rao bound:\n")
+        for m, per in results.items():
+            cells = []
+            for s in (0.5, 1.0, 2.0):
+                if s in per:
+                    r = per[s]["mean"]
+                    cells.append(f"σ={s:g}: {r:.3f} px = {r / results['motion_field'][s]['mean']:.2f}"
+                                 f" x alg2, {r / (crb * s):.2f} x CRB")
+            w(f"  {m:20s} " + ";  ".join(cells) + "\n")
+        w("\n")
     w(f"{'method':20s} {'breakdown σ (T², 95%)':>22s} {'breakdown σ (mean err > 1px)':>30s}\n")
     for m, per in results.items():
         sig, err = breakdown(per)

@@ -851,7 +851,7 @@ def _pair_model_terms(za, zb, s, alpha, tau, p, w, theta):
 
 
 def fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos: int = 0,
-                   iterations: int = 30, tol: float = 1e-12):
+                   iterations: int = 30, tol: float = 1e-10, pivot_tol: float = 1e-7):
     """Levenberg-Marquardt on :class:`RigidPairModel` by Schur complement.
 
     Each frame's five local parameters (B's similarity pose and A's angle) couple only
@@ -860,7 +860,9 @@ def fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos: int = 0,
     shared system: O(frames) work per iteration, the same minimum as
     scipy.optimize.least_squares on the sparse Jacobian, much faster.  The gauge is
     fixed as in :class:`RigidPairModel`: alpha = 1, tau = 0 at ``ref_pos`` and
-    theta = 0 at the first frame.  Complex arrays in, the fitted ones out.
+    theta = 0 at the first frame.  Stops when the cost decreases by less than ``tol``
+    (relative) or the pivot moves less than ``pivot_tol`` pixels in a step.  Complex
+    arrays in, the fitted ones out.
     """
     T = len(alpha)
     free = np.ones((T, 5), bool)
@@ -910,8 +912,8 @@ def fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos: int = 0,
             if c2 <= cost:
                 improved = True
                 s, alpha, tau, p, w, theta = cand
-                step = float(np.max(np.abs(np.concatenate([dg, dl.ravel()]))))
-                done = cost - c2 <= tol * max(cost, 1e-300) or step < 1e-13 * (1 + abs(p))
+                # converged when the cost stalls or the pivot stops moving (pixels)
+                done = cost - c2 <= tol * max(cost, 1e-300) or abs(dp) < pivot_tol
                 r, jl, jg, cost = r2, jl2, jg2, c2
                 lam = max(lam / 5, 1e-9)
                 break
