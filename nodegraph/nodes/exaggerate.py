@@ -92,11 +92,31 @@ def linear_trends(values: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np
     return slope, intercept
 
 
-def pose_eigenmodel(values: np.ndarray, times: np.ndarray, columns) -> PoseEigenmodel:
+def white_noise_std(x: np.ndarray) -> np.ndarray:
+    """Per-column std of the white noise in a smooth signal, from second differences.
+
+    For white noise of std sigma, the second difference has std sqrt(6) sigma, while
+    a motion smooth over a few frames contributes little to it; the median absolute
+    deviation keeps the estimate robust to the odd fast event.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[0] < 3:
+        return np.zeros(x.shape[1:])
+    d2 = np.diff(x, n=2, axis=0)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return 1.4826 * mad / np.sqrt(6.0)
+
+
+def pose_eigenmodel(values: np.ndarray, times: np.ndarray, columns,
+                    noise_floor: float = 0.0) -> PoseEigenmodel:
     """The eigenmodel of the chosen ``columns`` of ``values`` (PAPER_NOTES 18).
 
     Rows with a NaN in any chosen column are left out of the fit; columns whose
     detrended signal has no variance are left out of the model (nothing to scale).
+    With ``noise_floor`` > 0, so are columns whose detrended std is below
+    ``noise_floor`` times their white-noise std (:func:`white_noise_std`): standardising
+    would lift such a component (a root that barely turns, fitted from noisy tracks)
+    to unit variance and let its noise into the principal modes, to be exaggerated.
     """
     v = np.asarray(values, dtype=np.float64)
     t = np.asarray(times, dtype=np.float64)
@@ -112,6 +132,8 @@ def pose_eigenmodel(values: np.ndarray, times: np.ndarray, columns) -> PoseEigen
         std = resid.std(axis=0)
         # relative tolerance: a constant 1.0 scale leaves round-off, not variance
         keep = std > 1e-12 * np.maximum(1.0, np.abs(sub).max(axis=0))
+        if noise_floor > 0:
+            keep &= std > noise_floor * white_noise_std(sub)
     columns = columns[keep]
     if not columns.size:
         empty = np.zeros(0)
@@ -137,7 +159,8 @@ def modes_for_variance(eigenvalues: np.ndarray, variance_kept: float) -> int:
 
 
 def exaggeration_delta(values: np.ndarray, times: np.ndarray, columns, factor: float,
-                       variance_kept: float) -> tuple[np.ndarray, PoseEigenmodel, int]:
+                       variance_kept: float, noise_floor: float = 0.0
+                       ) -> tuple[np.ndarray, PoseEigenmodel, int]:
     """V' - V of eq. 7.29 corrected (PAPER_NOTES 18), and the model and mode count.
 
     ``V' = V_mu + U diag(f) U^T (V - V_mu)`` in detrended, standardised units, f =
@@ -146,7 +169,7 @@ def exaggeration_delta(values: np.ndarray, times: np.ndarray, columns, factor: f
     f = 1 changes nothing at all.  Zero outside the model's rows and columns.
     """
     v = np.asarray(values, dtype=np.float64)
-    model = pose_eigenmodel(v, times, columns)
+    model = pose_eigenmodel(v, times, columns, noise_floor)
     delta = np.zeros_like(v)
     if not model.columns.size:
         return delta, model, 0
@@ -251,7 +274,7 @@ def exaggeration_components(poses: Poses) -> list[int]:
 
 
 def exaggerate_poses(poses: Poses, factor: float = 2.0, variance_kept: float = 0.9,
-                     holds=None) -> Poses:
+                     holds=None, noise_floor: float = 3.0) -> Poses:
     """Motion exaggeration under constraints, eq. 7.29-7.31 corrected (PAPER_NOTES 18-19).
 
     ``V'' = V + omega * (V' - V)``.  The result's ``annotations["exaggeration"]``
@@ -263,7 +286,7 @@ def exaggerate_poses(poses: Poses, factor: float = 2.0, variance_kept: float = 0
     mask = parse_holds(holds, poses)
     columns = exaggeration_components(poses)
     delta, model, modes = exaggeration_delta(poses.values, poses.times, columns, factor,
-                                             variance_kept)
+                                             variance_kept, noise_floor)
     weights = np.ones(poses.values.shape)
     for j in range(weights.shape[1]):
         if mask[:, j].any():
@@ -386,7 +409,7 @@ class Exaggerate(Node):
     original over their frames, blending back to the exaggeration linearly.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("poses", Poses, "pose vectors to exaggerate"),)
     outputs = (Output("poses", Poses, "exaggerated poses"),)
     params = (
@@ -395,13 +418,16 @@ class Exaggerate(Node):
               "(principal) modes hold; the rest count as noise", min=1e-6, max=1.0),
         Param("holds", "json", [], "frames a feature (and its path to the root) keeps its "
               "original pose: [{\"feature\": \"foot_l\", \"frames\": \"1010-1024\"}]"),
+        Param("noise_floor", "float", 3.0, "components whose motion is below this many "
+              "times their frame-to-frame noise are left unchanged (0: use all)", min=0.0),
     )
 
     def compute(self, ctx, poses):
         try:
             return {"poses": exaggerate_poses(poses, ctx.params["factor"],
                                               ctx.params["variance_kept"],
-                                              ctx.params["holds"])}
+                                              ctx.params["holds"],
+                                              ctx.params["noise_floor"])}
         except NodegraphError as e:
             raise ctx.error(str(e)) from None
 

@@ -69,7 +69,7 @@ def test_principal_modes_scale_by_factor_squared_noise_modes_unchanged():
     cols = exaggeration_components(poses)
     assert [poses.labels[c] for c in cols] == [l for l in poses.labels
                                                if l not in ("torso.phi", "torso.r")]
-    out = exaggerate_poses(poses, factor=2.0, variance_kept=0.9)
+    out = exaggerate_poses(poses, factor=2.0, variance_kept=0.9, noise_floor=0.0)
     notes = out.annotations["exaggeration"]
     json.dumps(notes)
     assert notes["modes"] == 2                          # the two gait modes
@@ -137,7 +137,7 @@ def test_held_foot_and_its_ancestors_follow_the_original_exactly():
         "foot.theta", "shin.theta", "thigh.theta", "torso.theta", "torso.s"]
     holds = [{"feature": "foot", "frames": "1010-1024"},
              {"feature": "foot", "frames": "1070-1080"}]
-    out = exaggerate_poses(poses, factor=2.0, holds=holds)
+    out = exaggerate_poses(poses, factor=2.0, holds=holds, noise_floor=0.0)
     held = np.r_[np.arange(9, 24), np.arange(69, 80)]
     for lab in held_labels(skel, poses.labels, "foot"):
         np.testing.assert_array_equal(out.column(lab)[held], poses.column(lab)[held])
@@ -262,3 +262,22 @@ def test_walker_graph_holds_planted_feet_which_do_not_move(tmp_path):
         assert np.ptp(out.column(arm)) == pytest.approx(2 * np.ptp(truth.column(arm)), rel=0.15)
     lift = lambda P: -P["foot_l"][..., 1].min()      # y down: the highest point of the foot
     assert lift(after) > lift(before) + 5.0
+
+
+def test_a_noise_only_component_is_not_exaggerated():
+    """A component that is only tracking noise stays as it was (the noise floor);
+    with the floor off, standardising would have let its noise be scaled."""
+    from nodegraph.nodes.exaggerate import exaggeration_delta, white_noise_std
+    rng = np.random.default_rng(3)
+    t = np.arange(200.0)
+    smooth = np.stack([np.sin(2 * np.pi * t / 40), 0.5 * np.cos(2 * np.pi * t / 40 + 0.3),
+                       0.3 * np.sin(2 * np.pi * t / 25)], axis=1)
+    noise = 0.01 * rng.standard_normal(200)
+    values = np.column_stack([smooth, noise])
+    assert abs(white_noise_std(values)[3] - 0.01) < 0.002
+    assert white_noise_std(values)[0] < 0.05 * values[:, 0].std()   # smooth: little
+    delta, model, modes = exaggeration_delta(values, t, [0, 1, 2, 3], 2.0, 0.9, 3.0)
+    assert 3 not in model.columns and np.all(delta[:, 3] == 0)
+    assert np.abs(delta[:, 0]).max() > 0.5
+    delta0, model0, _ = exaggeration_delta(values, t, [0, 1, 2, 3], 2.0, 0.99, 0.0)
+    assert 3 in model0.columns and np.abs(delta0[:, 3]).max() > 0.005
