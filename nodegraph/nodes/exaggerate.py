@@ -295,7 +295,7 @@ def exaggerate_poses(poses: Poses, factor: float = 2.0, variance_kept: float = 0
     annotations = dict(poses.annotations)
     annotations["exaggeration"] = {
         "factor": float(factor), "variance_kept": float(variance_kept),
-        "modes": int(modes),
+        "noise_floor": float(noise_floor), "modes": int(modes),
         "explained": [float(x) for x in model.explained],
         "components": [poses.labels[i] for i in model.columns],
         "holds": {poses.labels[j]: format_frame_list(poses.frames[mask[:, j]])

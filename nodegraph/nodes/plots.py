@@ -167,7 +167,10 @@ def pose_space_projection(poses: Poses, original: Poses | None = None, dims: int
     from .exaggerate import exaggeration_components, pose_eigenmodel
 
     base = original if original is not None else poses
-    model = pose_eigenmodel(base.values, base.times, exaggeration_components(base))
+    # the same components Exaggerate modelled (its noise floor), when it made these
+    floor = poses.annotations.get("exaggeration", {}).get("noise_floor", 0.0)
+    model = pose_eigenmodel(base.values, base.times, exaggeration_components(base),
+                            noise_floor=floor)
     if model.columns.size < dims:
         raise InputDataError(f"the pose space has {model.columns.size} varying components; "
                              f"cannot show {dims} principal axes")
