@@ -1158,13 +1158,18 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
             lw = np.repeat(vw[..., None], 2, axis=-1)
             pivot = bisector_hough_pivot(normals.reshape(-1, 2), offsets.reshape(-1),
                                          lw.reshape(-1), lo, size)
-            est = np.full((len(idx), 2), np.nan)
-            for_solve = np.isfinite(normals).all(axis=-1) & (lw > 0)
-            for k in np.flatnonzero(for_solve.any(axis=(1, 2))):
-                m = for_solve[k]
-                q = _lines_intersection(normals[k][m], offsets[k][m], lw[k][m])
-                if q is not None:
-                    est[k] = q
+            # per interval: the weighted least-squares intersection of its bisectors
+            use = np.isfinite(normals).all(axis=-1) & (lw > 0)
+            nk = np.where(use[..., None], normals, 0.0).reshape(len(idx), -1, 2)
+            ck = np.where(use, offsets, 0.0).reshape(len(idx), -1)
+            wk = np.where(use, lw, 0.0).reshape(len(idx), -1)
+            A = np.einsum("kl,kli,klj->kij", wk, nk, nk)
+            rhs = np.einsum("kl,kli,kl->ki", wk, nk, ck)
+            ev = np.linalg.eigvalsh(A)
+            solvable = ev[:, 0] > 1e-9 * np.maximum(ev[:, 1], 1e-300)
+            A[~solvable] = np.eye(2)
+            est = np.linalg.solve(A, rhs[..., None])[..., 0]
+            est[~solvable] = np.nan
             tot = np.where(ok, vw, 0.0).sum(axis=1)
         per_w = tot / np.maximum(ok.sum(axis=1), 1)
         n_ok = ok.sum(axis=1)
@@ -1443,34 +1448,48 @@ class EstimatePivots(Node):
 
 def plot_pivot_pair(pair: PivotPair, tracks: Tracks, path: str) -> None:
     """Figure 7-4: a pair's per-interval pivots, their weighted mean, the pivot, and
-    both polygons at frame 1 (A mapped into B's frame-1 coordinates by eq. 7.1)."""
+    both polygons at frame 1 (A mapped into B's frame-1 coordinates by eq. 7.1); the
+    right panel zooms on the estimates."""
     from .plots import new_figure, save_figure
 
     a = tracks.polygons[pair.feature]
     b = tracks.polygons[pair.about]
     tr = feature_frame_transforms(b, "affine", pair.about)
     a_prime, valid = relative_motion(a, tr)
-    fig, ax = new_figure(figsize=(6, 6))
+    fig, axes = new_figure(1, 2, figsize=(11, 5))
     ref = tr.reference_index
-    if np.isfinite(tr.reference).all():
-        ax.fill(*tr.reference.T, alpha=0.25, color="tab:blue", label=f"{pair.about} (B)")
     a_ref = a_prime[ref] if valid[ref] else (a_prime[np.flatnonzero(valid)[0]]
                                              if valid.any() else None)
-    if a_ref is not None:
-        ax.fill(*a_ref.T, alpha=0.25, color="tab:orange", label=f"{pair.feature} (A)")
-    if len(pair.estimates):
-        w = pair.weights / max(pair.weights.max(), 1e-300)
-        ax.scatter(*pair.estimates.T, s=4 + 30 * w, c="k", alpha=0.5,
-                   label="per-interval estimates")
-        mean = weighted_mean_pivot(pair.estimates, pair.weights)
+    mean = weighted_mean_pivot(pair.estimates, pair.weights) if len(pair.estimates) else None
+    for ax in axes:
+        if np.isfinite(tr.reference).all():
+            ax.fill(*tr.reference.T, alpha=0.25, color="tab:blue",
+                    label=f"{pair.about} (B)")
+        if a_ref is not None:
+            ax.fill(*a_ref.T, alpha=0.25, color="tab:orange", label=f"{pair.feature} (A)")
+        if len(pair.estimates):
+            w = pair.weights / max(pair.weights.max(), 1e-300)
+            ax.scatter(*pair.estimates.T, s=4 + 30 * w, c="k", alpha=0.5,
+                       label="per-interval estimates (size = weight)")
         if mean is not None:
-            ax.plot(*mean, "s", ms=9, mfc="none", mec="tab:green", label="weighted mean")
-    ax.plot(*pair.pivot, "*", ms=14, color="tab:red", label="pivot")
-    ax.set_aspect("equal")
-    ax.invert_yaxis()                                        # image coordinates, y down
-    ax.set_title(f"pivot of {pair.feature} about {pair.about}: Q = {pair.quality:.3f}"
-                 + ("" if pair.reliable else " (unreliable)"))
-    ax.legend(loc="best", fontsize=8)
+            ax.plot(*mean, "s", ms=10, mfc="none", mec="tab:green", mew=2,
+                    label="weighted mean")
+        ax.plot(*pair.pivot, "*", ms=14, color="tab:red", label="pivot")
+        ax.set_aspect("equal")
+    # zoom: the central 80% of the estimates around the pivot
+    if len(pair.estimates):
+        d = np.linalg.norm(pair.estimates - pair.pivot, axis=1)
+        half = max(float(np.quantile(d, 0.8)) * 1.2, 2.0)
+    else:
+        half = 10.0
+    axes[1].set_xlim(pair.pivot[0] - half, pair.pivot[0] + half)
+    axes[1].set_ylim(pair.pivot[1] - half, pair.pivot[1] + half)
+    for ax in axes:
+        ax.invert_yaxis()                                    # image coordinates, y down
+    axes[1].set_title("zoom on the estimates")
+    axes[0].set_title(f"pivot of {pair.feature} about {pair.about}: Q = {pair.quality:.3f}"
+                      + ("" if pair.reliable else " (unreliable)"))
+    axes[0].legend(loc="best", fontsize=8)
     save_figure(fig, path)
 
 
