@@ -557,14 +557,16 @@ def bisector_hough_pivot(normals: np.ndarray, offsets: np.ndarray, weights: np.n
     direction = np.column_stack([-normals[:, 1], normals[:, 0]])
     pts = foot[:, None, :] + s[None, :, None] * direction[:, None, :]  # (L, S, 2)
     w = np.broadcast_to((weights * step)[:, None], pts.shape[:2])
-    hist, ex, ey = np.histogram2d(pts[..., 0].ravel(), pts[..., 1].ravel(), bins=bins,
-                                  range=((lo[0], lo[0] + size), (lo[1], lo[1] + size)),
-                                  weights=w.ravel())
+    # bin by integer index and bincount (as histogram2d does, several times faster)
+    cell = np.floor((pts - lo) / bin_size).astype(np.int64)
+    inside = ((cell >= 0) & (cell < bins)).all(axis=-1)
+    hist = np.bincount(cell[inside][:, 0] * bins + cell[inside][:, 1], weights=w[inside],
+                       minlength=bins * bins).reshape(bins, bins)
     if not hist.any():
         return None
     hist = gaussian_filter(hist, sigma_bins, mode="constant")
     i, j = np.unravel_index(np.argmax(hist), hist.shape)
-    p = np.array([(ex[i] + ex[i + 1]) / 2, (ey[j] + ey[j + 1]) / 2])
+    p = lo + (np.array([i, j]) + 0.5) * bin_size
     h2 = (bandwidth_bins * bin_size) ** 2
     for _ in range(iterations):
         dist = normals @ p - offsets
