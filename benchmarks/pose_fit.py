@@ -1,0 +1,116 @@
+"""Pose fit benchmark (thesis 7.3, PAPER_NOTES 13).
+
+1. FitPose ``least_squares`` against ``nelder_mead`` (the thesis's) on the walker
+   (12 features, 300 frames, vertex noise 1 px), same skeleton, same run: per-frame
+   time and RMS residual (fitted vs tracked vertices), and RMS error against the clean
+   truth, printed with their ratios.  Goal: least_squares at least 20x faster and no
+   less accurate.
+2. The whole structure + pose stage (EstimatePivots + RecoverStructure + FitPose) on
+   the walker at 800 frames: wall time, goal under 30 s.
+
+Run:  python benchmarks/pose_fit.py [--frames 300] [--long 800] [--noise 1.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import numpy as np
+
+import nodegraph as ng
+from nodegraph.nodes.pose import fit_poses, poses_to_tracks
+
+
+def rms(a, b, features):
+    d = np.concatenate([np.sum((a.polygons[f] - b.polygons[f]) ** 2, -1).ravel()
+                        for f in features])
+    return float(np.sqrt(np.nanmean(d)))
+
+
+def walker(length, noise, seed=1):
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", id="scene", scene="walker", length=length,
+                  noise=noise, seed=seed)
+    clean = g.add("SyntheticScene", id="clean", scene="walker", length=length,
+                  noise=0.0, seed=seed)
+    piv = g.add("EstimatePivots", id="pivots")
+    g.connect(scene, "tracks", piv, "tracks")
+    st = g.add("RecoverStructure", id="structure")
+    g.connect(scene, "tracks", st, "tracks")
+    g.connect(piv, "pivots", st, "pivots")
+    fit = g.add("FitPose", id="fit")
+    g.connect(scene, "tracks", fit, "tracks")
+    g.connect(st, "skeleton", fit, "skeleton")
+    return g
+
+
+def structure_report(g, skeleton) -> str:
+    """Figure height and whether the recovered joints and root are the true ones."""
+    truth = g.evaluate("scene", "truth_skeleton")
+    joints = lambda sk: {frozenset((j.parent, j.child)) for t in sk.trees for j in t.joints}
+    pts = np.concatenate([r.reference for r in truth.features.values()])
+    exact = joints(skeleton) == joints(truth) and \
+        [t.root for t in skeleton.trees] == [t.root for t in truth.trees]
+    return (f"figure {np.ptp(pts[:, 1]):.0f} px tall, {len(joints(skeleton))} joints "
+            f"recovered, {'exactly the true structure' if exact else 'NOT the true structure'}")
+
+
+def compare_methods(frames: int, noise: float) -> None:
+    g = walker(frames, noise)
+    tracks = g.evaluate("scene", "tracks")
+    clean = g.evaluate("clean", "tracks")
+    skeleton = g.evaluate("structure", "skeleton")
+    feats = list(skeleton.features)
+    print(f"walker: {len(feats)} features, {frames} frames, noise {noise} px, "
+          f"{structure_report(g, skeleton)}")
+    out = {}
+    for method in ("least_squares", "nelder_mead"):
+        t0 = time.perf_counter()
+        poses = fit_poses(tracks, skeleton, method=method)
+        dt = time.perf_counter() - t0
+        fitted = poses_to_tracks(poses)
+        out[method] = dict(ms=1e3 * dt / frames, residual=rms(fitted, tracks, feats),
+                           truth=rms(fitted, clean, feats))
+        print(f"  {method:13s}  {out[method]['ms']:8.2f} ms/frame   RMS residual "
+              f"{out[method]['residual']:.4f} px   RMS vs clean truth "
+              f"{out[method]['truth']:.4f} px")
+    ls, nm = out["least_squares"], out["nelder_mead"]
+    print(f"  speed-up nelder_mead/least_squares time: {nm['ms'] / ls['ms']:.1f}x "
+          f"(goal >= 20x)")
+    print(f"  residual ratio least_squares/nelder_mead: {ls['residual'] / nm['residual']:.6f} "
+          f"(goal <= 1)")
+    print(f"  truth-error ratio least_squares/nelder_mead: {ls['truth'] / nm['truth']:.6f}")
+    print(f"  input RMS vs clean truth: {rms(tracks, clean, feats):.4f} px")
+
+
+def whole_stage(frames: int, noise: float) -> None:
+    g = walker(frames, noise)
+    g.evaluate("scene", "tracks")           # the scene itself is not part of the stage
+    t0 = time.perf_counter()
+    g.evaluate("pivots", "pivots")
+    t1 = time.perf_counter()
+    g.evaluate("structure", "skeleton")
+    t2 = time.perf_counter()
+    g.evaluate("fit", "poses")
+    t3 = time.perf_counter()
+    print(f"walker at {frames} frames: {structure_report(g, g.evaluate('structure', 'skeleton'))}")
+    print(f"walker at {frames} frames, noise {noise} px: EstimatePivots {t1 - t0:.2f} s, "
+          f"RecoverStructure {t2 - t1:.2f} s, FitPose {t3 - t2:.2f} s; "
+          f"stage total {t3 - t0:.2f} s (goal < 30 s)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--long", type=int, default=800)
+    ap.add_argument("--noise", type=float, default=1.0)
+    args = ap.parse_args()
+    warnings.simplefilter("ignore", UserWarning)     # the walker's cycle warnings
+    compare_methods(args.frames, args.noise)
+    whole_stage(args.long, args.noise)
+
+
+if __name__ == "__main__":
+    main()
