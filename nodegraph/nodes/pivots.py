@@ -37,16 +37,20 @@ methods then find the fixed point of the motion of A':
     reference instead of B's single noisy frame-1 sample, and 4 instead of 6
     parameters per frame), then A' is fitted by the rigid model
     ``A'_t,i = p + R(θ_t) w_i`` (pivot p, A's shape w about the pivot, one angle per
-    frame) by alternating closed-form steps.  It is the maximum-likelihood fit of a
-    rigid rotation about a static pivot for A' and needs no interval or weighting.
+    frame) by alternating closed-form steps: the maximum-likelihood fit of a rigid
+    rotation about a static pivot for A'.  Last, B's frame-1 pose is re-located from
+    both features' frame-1 vertices (:func:`refine_frame1_pose`): B's own vertices
+    alone put a floor of about sigma/sqrt(n_B) under any estimate, and A's carry the
+    same information through the joint.  Needs no interval or weighting; on the
+    Figure 7-2 benchmark it is within a few percent of the Cramér-Rao bound.
 ``maximum_likelihood`` (ours, slower)
     starts from ``joint_least_squares`` and fits the full model of both features at
     once (:class:`RigidPairModel`: B's shape and similarity pose per frame, A's shape
     and angle per frame, the pivot) by Levenberg-Marquardt with a Schur complement
     over the per-frame parameters.  A's vertices then also inform B's frame-1 pose
-    through the pivot, which the other methods take from B's own vertices alone; on
-    the Figure 7-2 benchmark it reaches the Cramér-Rao bound (~0.5 sigma), ~30% below
-    ``joint_least_squares``, at ~10x its cost (~15 ms per 100-frame pair).
+    through the pivot in every frame, not only frame 1; on the Figure 7-2 benchmark
+    it reaches the Cramér-Rao bound (~0.5 sigma), about as ``joint_least_squares``
+    does, at ~5-50x its cost; kept as the reference fit.
 
 Per-interval results ("estimates", "weights", "angles") are kept for every method that
 has intervals; the interval methods combine them by the weighted mean Σωp/Σω (eq. 7.10
@@ -638,6 +642,44 @@ def fit_rotation_about_static_pivot(a_prime: np.ndarray, iterations: int = 500,
     return np.array([p.real, p.imag]), np.unwrap(np.angle(u / u[0])), spread
 
 
+def refine_frame1_pose(b1: np.ndarray, a1: np.ndarray, b_shape: np.ndarray,
+                       pivot: np.ndarray, a_shape: np.ndarray, angle: float,
+                       iterations: int = 50, tol: float = 1e-12) -> np.ndarray:
+    """Re-locate B's frame-1 pose from *both* features' frame-1 vertices.
+
+    The pivot is known relative to B's (denoised) shape ``b_shape``; what limits it is
+    where B sat at frame 1, which B's own noisy frame-1 vertices ``b1`` give only to
+    about sigma/sqrt(n_B).  A's frame-1 vertices ``a1`` carry the same information
+    through the joint: A is rigid (``a_shape`` about the pivot, at ``angle``), so its
+    vertices say where the pivot was.  Fits one similarity (beta, gamma) and A's angle
+    phi to ``b1 ~ beta s + gamma`` and ``a1 ~ beta (p + e^{i phi} w) + gamma`` by
+    alternating closed-form steps, and returns the pivot in the refitted frame-1
+    coordinates, ``beta p + gamma``.  (This is the frame-1 block of the full
+    likelihood, :class:`RigidPairModel`, with the shapes held.)  All inputs are in B's
+    frame-1 coordinates; ``b1``/``a1`` ``(n, 2)``, shapes complex-able ``(n, 2)``.
+    """
+    s = _as_complex(b_shape)
+    w = _as_complex(a_shape)
+    p = complex(pivot[0], pivot[1])
+    obs = np.concatenate([_as_complex(b1), _as_complex(a1)])
+    co = obs.mean()
+    phi = float(angle)
+    beta, gamma = 1.0 + 0j, 0j
+    for _ in range(iterations):
+        pts = np.concatenate([s, p + np.exp(1j * phi) * w])
+        cp = pts.mean()
+        beta = np.vdot(pts - cp, obs - co) / np.vdot(pts - cp, pts - cp)
+        gamma = co - beta * cp
+        rot = np.sum(np.conj(beta * w) * (obs[len(s):] - gamma - beta * p))
+        new_phi = float(np.angle(rot))
+        done = abs(new_phi - phi) < tol
+        phi = new_phi
+        if done:
+            break
+    q = beta * p + gamma
+    return np.array([q.real, q.imag])
+
+
 def windowed_static_pivots(a_prime: np.ndarray, valid: np.ndarray, theta: np.ndarray,
                            interval: int, stride: int = 1):
     """Per-interval pivots of the joint model, for display (Figure 7-4's scatter).
@@ -1034,7 +1076,8 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
                    interval: int = 25, stride: int = 1, weighting: str = "half_angle",
                    min_rotation: float = 0.05, feature: str = "A", about: str = "B",
                    b_transforms: FrameTransforms | None = None,
-                   usable_a: np.ndarray | None = None) -> PivotEstimate:
+                   usable_a: np.ndarray | None = None,
+                   refine_frame1: bool = True) -> PivotEstimate:
     """The static pivot of feature A about feature B, in B's frame-1 coordinates (7.2).
 
     ``a``, ``b``: ``(frames, vertices, 2)`` polygons of A and B on the same frames (NaN
@@ -1044,7 +1087,10 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
     ``joint_least_squares``, which fits every frame and is unweighted).
     ``b_transforms`` may pass B's precomputed :func:`feature_frame_transforms` (of the
     method's mapping, :data:`METHOD_MAPPING`), ``usable_a`` A's :func:`check_feature`
-    mask; ``feature``/``about`` name A and B in messages.
+    mask; ``feature``/``about`` name A and B in messages.  ``refine_frame1``
+    (``joint_least_squares`` and ``maximum_likelihood``): re-locate B's frame-1 pose
+    from both features' frame-1 vertices (:func:`refine_frame1_pose`); the
+    per-interval estimates are not refined.
 
     Degenerate input:
 
@@ -1107,6 +1153,14 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
                           f"{feature!r} does not rotate relative to {about!r} (pure "
                           "translation or scale): the pivot is undefined", span)
         pivot = pivot + origin
+        if refine_frame1 and valid[ref]:
+            # A's shape about the pivot, at the fit's angle of frame 1 (= B's frame 1)
+            frames_v = np.flatnonzero(valid)
+            u = np.exp(1j * theta)
+            a_shape = (np.conj(u)[:, None] * (_as_complex(a_prime[valid])
+                                              - complex(*pivot))).mean(axis=0)
+            pivot = refine_frame1_pose(b[ref], a[ref], b_ref, pivot, _as_real(a_shape),
+                                       float(theta[np.searchsorted(frames_v, ref)]))
         if method == "maximum_likelihood":
             pivot = maximum_likelihood_pivot(a, b, valid, ref, pivot, b_transforms)[0]
         reliable = span >= min_rotation
@@ -1351,8 +1405,8 @@ def pivot_quality_terms(a: np.ndarray, b: np.ndarray, pivot_ab: np.ndarray,
 def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: int = 25,
                         stride: int = 1, weighting: str = "half_angle",
                         min_overlap: float = 0.5, k: float = 0.1,
-                        min_rotation: float = 0.05, features=None,
-                        warn=None) -> Pivots:
+                        min_rotation: float = 0.05, refine_frame1: bool = True,
+                        features=None, warn=None) -> Pivots:
     """Pivot and quality terms for every ordered pair that overlaps enough (7.2-7.3).
 
     A pair is tested when its polygons intersect in at least ``min_overlap`` of the
@@ -1388,7 +1442,8 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
         if (fa, fb) in tested:
             estimates[(fa, fb)] = estimate_pivot(
                 polys[fa], polys[fb], method, interval, stride, weighting, min_rotation,
-                feature=fa, about=fb, b_transforms=transforms[fb], usable_a=usable[fa])
+                feature=fa, about=fb, b_transforms=transforms[fb], usable_a=usable[fa],
+                refine_frame1=refine_frame1)
 
     pairs = []
     for (fa, fb), est in estimates.items():
@@ -1438,6 +1493,8 @@ class EstimatePivots(Node):
               "resolution dependent)", min=0.0),
         Param("min_rotation", "float", 0.05, "radians of relative rotation below which "
               "a pivot is flagged unreliable", min=0.0),
+        Param("refine_frame1", "bool", True, "joint_least_squares/maximum_likelihood: "
+              "locate B's frame-1 pose from both features' frame-1 vertices"),
     )
 
     def compute(self, ctx, tracks):

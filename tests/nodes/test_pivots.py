@@ -394,8 +394,21 @@ def test_benchmark_setup_joint_least_squares_beats_motion_field_under_noise():
         for m in errors:
             errors[m].append(np.linalg.norm(P.estimate_pivot(a, b, m).pivot - truth))
     mean = {m: float(np.mean(e)) for m, e in errors.items()}
-    assert mean["joint_least_squares"] < mean["motion_field"]
-    assert mean["joint_least_squares"] < 1.3            # the Cramér-Rao bound is 0.5 px
+    assert mean["joint_least_squares"] < 0.5 * mean["motion_field"]
+    assert mean["joint_least_squares"] < 0.8            # the Cramér-Rao bound is 0.5 px
+
+
+def test_frame1_refinement_beats_bs_own_vertices():
+    # without it, B's frame-1 pose comes from B's 5 noisy vertices alone (~0.7 sigma)
+    bench = load_benchmark()
+    rng = np.random.default_rng(3)
+    err = {True: [], False: []}
+    for _ in range(10):
+        a, b, truth = bench.limb_scene(1.0, rng)
+        for refine in err:
+            est = P.estimate_pivot(a, b, "joint_least_squares", refine_frame1=refine)
+            err[refine].append(np.linalg.norm(est.pivot - truth))
+    assert np.mean(err[True]) < 0.8 * np.mean(err[False])
 
 
 @pytest.mark.slow
