@@ -10,9 +10,12 @@ and stays cached.  Then two graphs' sinks are run over the same frames, interlea
 
 Printed: seconds per frame of each (median over the repeats, wall clock and this
 process's CPU time), their ratio (goal: retexture at most 3x plain), and what
-Retexture read: source frames per output frame.
+Retexture reads: the source rows it takes texture from per output frame, and the plate
+frames it actually reads (each row's feature textures are cut once and cached).  Each
+pass builds its Retexture afresh, so its caches start cold: longer passes (--frames)
+amortise the reads as a farm chunk would.
 
-    python benchmarks/render.py [--length 48] [--frames 8] [--repeats 3]
+    python benchmarks/render.py [--length 48] [--frames 16] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -101,7 +104,7 @@ def timed_run(g: ng.Graph, sink: str, frames: str, n: int) -> tuple[float, float
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--length", type=int, default=48, help="frames in the plate")
-    ap.add_argument("--frames", type=int, default=8, help="frames timed per pass")
+    ap.add_argument("--frames", type=int, default=16, help="frames timed per pass")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="nodegraph-render-bench-") as tmp:
@@ -121,11 +124,17 @@ def main(argv=None) -> None:
         for _ in range(args.repeats):
             times["plain"].append(timed_run(g, plain, frames, args.frames))
             times["retexture"].append(timed_run(g, out, frames, args.frames))
-        # what a Retexture frame reads, from its own report
+        # what Retexture reads: source rows used per output frame (its own report) and
+        # plate frames actually read (a counting wrapper; textures are cached by row)
         from nodegraph.nodes.retexture import Retexturer
         frames_in = g.evaluate("plate", "frames")
-        r = Retexturer(frames_in, scene["tracks"], g.evaluate("exaggerate", "poses"),
-                       g.evaluate("background", "image"))
+        reads = []
+
+        def counted(n):
+            reads.append(n)
+            return frames_in.frame(n)
+        r = Retexturer(frames_in.derive(counted, cache_frames=0), scene["tracks"],
+                       g.evaluate("exaggerate", "poses"), g.evaluate("background", "image"))
         used = []
         for k in range(first - 1001, first - 1001 + args.frames):
             _, info = r.render(k, return_info=True)
@@ -143,8 +152,9 @@ def main(argv=None) -> None:
         ratio = med["retexture"] / med["plain"]
         print(f"  {clock:4s} retexture / plain = {ratio:.2f}  (goal <= 3: "
               f"{'met' if ratio <= 3 else 'NOT met'})")
-    print(f"  source frames read per output frame: mean {np.mean(used):.1f}, "
-          f"max {max(used)}")
+    print(f"  source rows textured from per output frame: mean {np.mean(used):.1f}, "
+          f"max {max(used)}; plate frames read: {len(reads) / args.frames:.1f} per output "
+          f"frame over the {args.frames} frames ({len(set(reads))} distinct)")
 
 
 if __name__ == "__main__":

@@ -395,7 +395,7 @@ class Retexturer:
                  feather: float = 2.0, occlusion_dilate: int = 1,
                  rebuild: str = "changed", change_tolerance: float = 0.25,
                  transform: str = "similarity", background_samples: int = 15,
-                 hole_extend: int = 1, edge_coverage: float = 0.2, source_cache: int = 8):
+                 hole_extend: int = 1, edge_coverage: float = 0.2, texture_cache: int = 64):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         self.plate, self.tracks, self.poses = plate, tracks, poses
@@ -429,15 +429,15 @@ class Retexturer:
                 raise ValueError(f"background is {background.shape[::-1]}, the plate "
                                  f"{self.shape[::-1]} (w x h)")
             self._background = background.stack(self.names)
-        self.source_cache = max(1, int(source_cache))
-        self._sources: OrderedDict = OrderedDict()
+        self.texture_cache = max(1, int(texture_cache))
+        self._crops: OrderedDict = OrderedDict()
         self._geometry: OrderedDict = OrderedDict()
         self._lock = Lock()
 
     def __getstate__(self):            # picklable, for frame tasks in worker processes
         state = self.__dict__.copy()
         del state["_lock"]
-        state["_sources"] = OrderedDict()
+        state["_crops"] = OrderedDict()
         state["_geometry"] = OrderedDict()
         return state
 
@@ -445,21 +445,33 @@ class Retexturer:
         self.__dict__.update(state)
         self._lock = Lock()
 
-    def _read(self, n: int):
-        """Source frame ``n`` through a small LRU of its own (``source_cache`` frames):
-        neighbouring output frames take texture from overlapping source frames."""
-        n = int(n)
+    def source_texture(self, f: str, row: int, read) -> np.ndarray:
+        """Feature ``f``'s texture at tracks row ``row`` over its source box (see
+        :meth:`source_geometry` and :meth:`source_colour`), from an LRU of rows.
+
+        When a row is first needed its frame is read once and every feature's crop is
+        cut from it, so a frame is read about once per process however many features
+        and output frames take texture from it; ``texture_cache`` rows are kept (each is
+        only the features' boxes, not the frame).
+        """
+        row = int(row)
         with self._lock:
-            img = self._sources.get(n)
-            if img is not None:
-                self._sources.move_to_end(n)
-                return img
-        img = self.plate.frame(n)
+            crops = self._crops.get(row)
+            if crops is not None:
+                self._crops.move_to_end(row)
+                return crops.get(f)
+        image = read(int(self.source_frames[row]))
+        crops = {}
+        for g in self.features:
+            if self.usable[g][row]:
+                sbox, a, _, edge = self.source_geometry(g, row)
+                if sbox is not None:
+                    crops[g] = self.source_colour(image, sbox, a, edge)
         with self._lock:
-            self._sources[n] = img
-            while len(self._sources) > self.source_cache:
-                self._sources.popitem(last=False)
-        return img
+            self._crops[row] = crops
+            while len(self._crops) > self.texture_cache:
+                self._crops.popitem(last=False)
+        return crops.get(f)
 
     # -- sequence-level pieces ----------------------------------------------------
     @property
@@ -608,7 +620,7 @@ class Retexturer:
             new = (cv2.warpAffine(good, cvM, **warp) >= 0.999) & need & ~have
             if row != start and not (new & deep).any():
                 continue
-            src = self.source_colour(read(int(self.source_frames[row])), sbox, a, edge)
+            src = self.source_texture(f, row, read)
             warped = cv2.warpAffine(src, cvM, **warp).reshape(*box.shape, C)
             colour[new] = warped[new]
             have |= new
@@ -637,7 +649,7 @@ class Retexturer:
 
         def read(n):                         # every frame this output uses, then the LRU
             if n not in used:
-                used[n] = self._read(n)
+                used[n] = self.plate.frame(n)
             return used[n]
 
         base_n = self.base_frame(k)
@@ -794,8 +806,8 @@ class Retexture(Node):
               "none is connected", min=1),
         Param("hole_extend", "int", 1, "pixels recovered texture grows into holes before "
               "the mean colour fills the rest", min=0, max=64),
-        Param("source_cache", "int", 8, "source frames kept in memory between output "
-              "frames", min=1, max=256),
+        Param("texture_cache", "int", 64, "source rows whose feature textures stay in "
+              "memory between output frames", min=1, max=100000),
         Param("edge_coverage", "float", 0.2, "least own coverage at which an edge pixel "
               "over the background is unpremultiplied into texture", min=0.01, max=1.0),
     )
