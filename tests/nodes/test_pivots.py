@@ -447,3 +447,28 @@ def test_synthetic_scene_pivots_match_the_truth_skeleton(scene):
                 assert pair is not None, f"{feature} about {about} not tested"
                 assert np.linalg.norm(pair.pivot - j.pivot) < 0.5, (feature, about)
                 assert pair.quality > 0.5
+
+
+def _synthetic_noisy(scene, length, noise, seed):
+    import nodegraph as ng
+
+    if "SyntheticScene" not in ng.registry():
+        pytest.skip("SyntheticScene is not written yet")
+    g = ng.Graph()
+    s = g.add("SyntheticScene", scene=scene, length=length, noise=noise, seed=seed)
+    return g.evaluate(s, "tracks"), g.evaluate(s, "truth_skeleton")
+
+
+@pytest.mark.parametrize("scene", ["metronome", "contraption", "walker"])
+def test_synthetic_scene_pivots_under_one_pixel_of_noise(scene):
+    tracks, truth = _synthetic_noisy(scene, 200, 1.0, 3)
+    piv = P.estimate_all_pivots(tracks)                    # joint_least_squares
+    errors = []
+    for tree in truth.trees:
+        for j in tree.joints:
+            for feature, about in ((j.child, j.parent), (j.parent, j.child)):
+                pair = piv.get(feature, about)
+                assert pair is not None and pair.reliable, (feature, about)
+                errors.append(np.linalg.norm(pair.pivot - j.pivot))
+                assert pair.quality > 0.5, (feature, about, pair.quality)
+    assert np.mean(errors) < 1.0 and np.max(errors) < 2.5
