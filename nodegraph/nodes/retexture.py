@@ -384,10 +384,11 @@ class Retexturer:
     plate; texels occluded there by a nearer feature (or outside the image) taken from
     t-1, t+1, t-2, ... up to ``hole_search`` rows; slivers still missing grown from
     their neighbours (:func:`extend_texture`, ``hole_extend`` px), then the mean colour
-    of the recovered texture.  Features are composited
-    back to front by layer with their exact anti-aliased coverage over the background,
-    inside the region covered by the subject before or after the edit (dilated, then
-    feathered); elsewhere the plate is kept as it is, grain and all.
+    of the recovered texture.  Features are composited back to front by layer with
+    their exact anti-aliased coverage over the background, inside the region covered by
+    the subject before or after the edit (dilated, then feathered); elsewhere the plate
+    is kept as it is, grain and all.  Only features that changed (mean vertex shift over
+    ``change_tolerance``) open a region, unless ``rebuild="subject"``.
     """
 
     def __init__(self, plate, tracks, poses, background=None, alpha: float = 1.0,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nodegraph.graph.types import FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks, Tree
+from nodegraph.graph.types import FeatureRef, Frames, Image, Poses, Skeleton, Tracks, Tree
 from nodegraph.nodes.pose import tree_transforms
 from nodegraph.nodes.raster import coverage_in_box, polygon_bbox
 

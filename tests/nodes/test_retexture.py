@@ -7,10 +7,9 @@ background with the renderer's own exact coverage, so any pose has an analytic t
 import numpy as np
 import pytest
 
-from nodegraph.graph.types import FeatureRef, Frames, Image, Skeleton, Tree
+from nodegraph.graph.types import FeatureRef, Image, Skeleton, Tree
 from nodegraph.nodes.retexture import (Retexturer, background_plate, choose_source_frame,
-                                       fit_reference_transforms, masked_temporal_median,
-                                       search_order)
+                                       masked_temporal_median, search_order)
 
 from .render_scenes import Scene, background, one_box_scene, psnr, rect
 
