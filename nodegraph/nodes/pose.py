@@ -11,6 +11,14 @@ A child's transform is its parent's transform composed with a rotation by its re
 angle about the parent-child pivot (frame-1 coordinates); children inherit the root's
 scale.  Labels: ``<root>.phi``, ``<root>.r``, ``<root>.theta``, ``<root>.s``, then
 ``<feature>.theta`` per non-root feature; trees follow one another in skeleton order.
+
+The fit (:func:`fit_poses`, node ``FitPose``) starts each frame from the thesis's
+initial estimate, the per-feature LCATs from frame 1 (:func:`similarity_fit`), or from
+the previous frame's pose if that fits better, then minimises the squared distances of
+the visible vertices by ``least_squares`` (Levenberg-Marquardt with the analytic
+Jacobian of :class:`TreeModel`) or ``nelder_mead`` (the thesis's).  :func:`poses_to_tracks`
+(node ``PoseToTracks``) is :func:`forward_kinematics`, its exact inverse on clean data.
+:func:`refined_fit_residual` scores a candidate structure for RecoverStructure.
 """
 
 from __future__ import annotations
@@ -478,15 +486,6 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
         Q[t] = q
         prev_q = q
     return Q, known, ssr, count
-
-
-def fit_residual(model: TreeModel, polys: dict[str, np.ndarray]) -> tuple[float, int]:
-    """Summed squared vertex residual of the least-squares fit of ``model`` to
-    ``polys`` (all frames given), and the number of visible vertices: the likelihood
-    of an articulated structure under isotropic Gaussian vertex noise, up to constants
-    (RecoverStructure uses it to choose among spanning trees of a cycle)."""
-    _, _, ssr, count = _fit_sequence(model, polys)
-    return ssr, count
 
 
 def _lcat_sequence(model: TreeModel, polys: dict[str, np.ndarray]) -> np.ndarray:

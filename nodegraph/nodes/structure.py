@@ -31,10 +31,12 @@ PLACEMENTS = ("fit", "frame1")
 #: the thesis's PAL-sized footage; scale it by (576 / plate height) for other sizes.
 DEFAULT_K = 0.1
 
-#: pairs whose quality Q passes this are joints.  Q = exp(-k sum) > 0.5 means the
-#: summed error terms are below ln 2 / k = 6.9 px at k = 0.1: generous against a few
-#: pixels of tracking noise, while a pair that does not share a static pivot leaves a
-#: residual of the order of its relative motion (tens of pixels).
+#: pairs whose quality Q passes this are joints.  Q = exp(-k sum) >= 0.5 means the
+#: summed error terms are below ln 2 / k = 6.9 px at k = 0.1: true joints stay well
+#: above it at a pixel of tracking noise (Q >= 0.61 on every synthetic scene at 1 px),
+#: and pairs with no common pivot fall far below.  Pairs that hinge near one point
+#: without being joined (siblings on one hip, a limb and its grandparent) pass it too;
+#: they always close a cycle with the true joints, and the cycle step removes them.
 DEFAULT_MIN_QUALITY = 0.5
 
 
@@ -43,13 +45,14 @@ DEFAULT_MIN_QUALITY = 0.5
 def pair_quality(pair, k: float | None = DEFAULT_K) -> float:
     """Q of one ordered pair, eq. 7.24: ``exp(-k (r1 + r2 + Phi))``.
 
-    With ``k=None``, or when a term is not finite, the pair's own ``quality`` (as
-    EstimatePivots computed it) is used.
+    With ``k=None``, or when r1 or Phi is not finite, the pair's own ``quality`` (as
+    EstimatePivots computed it) is used.  r2 is NaN when the reverse pair was not
+    estimated; it is then left out, as EstimatePivots does.
     """
-    terms = (pair.r1, pair.r2, pair.outside)
-    if k is None or not all(np.isfinite(terms)):
+    if k is None or not (np.isfinite(pair.r1) and np.isfinite(pair.outside)):
         return float(pair.quality)
-    return float(np.exp(-k * (pair.r1 + pair.r2 + pair.outside)))
+    r2 = pair.r2 if np.isfinite(pair.r2) else 0.0
+    return float(np.exp(-k * (pair.r1 + r2 + pair.outside)))
 
 
 def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = DEFAULT_K,
@@ -503,8 +506,10 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
     1. Keep the ordered pairs with quality Q (eq. 7.24, recomputed from r1, r2, Phi
        with decay ``k``) of at least ``min_quality``; merge "A about B" and "B about A"
        into one joint at the midpoint of the two estimates (:func:`candidate_joints`).
-    2. Cycles: the thesis's error (``on_cycle="error"``) or the maximum-quality
-       spanning forest with a warning naming the dropped joints (:func:`break_cycles`).
+    2. Cycles: the thesis's error (``on_cycle="error"``), or a spanning tree of each
+       cyclic block with a warning naming the dropped joints (:func:`break_cycles`):
+       by default the one whose articulated fit best explains the tracks,
+       ``"max_quality"`` the maximum-quality one.
     3. Each connected component is a subject; its root is the networkx center, ties to
        the feature that moves least, then by name (:func:`choose_root`); ``root`` (a
        feature name or a list, one per subject at most) overrides.  A feature that

@@ -267,7 +267,6 @@ def test_scene_structure_is_recovered_exactly(scene, noise):
 
 
 @needs_pivots
-@pytest.mark.slow
 def test_random_trees_are_recovered_in_at_least_95_percent_of_seeds():
     failures = []
     for seed in range(50):
