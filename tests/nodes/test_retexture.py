@@ -285,3 +285,22 @@ def test_full_pipeline_walker_exaggerated_through_the_graph():
               for n in (1005, 1020, 1035)]
     print("full pipeline walker x1.5 inside the subject:", np.round(values, 1))
     assert min(values) >= 30.0
+
+
+def test_retimed_poses_render_at_their_source_times():
+    """Retime at half speed onto output frames 1-9: each output frame shows the box at
+    source time 1001 + (k - 1) / 2, textured from the frames nearest that time (no
+    timemap needed: the poses carry their times), over the plate frame nearest it."""
+    from nodegraph.graph.types import TimeMap
+    from nodegraph.nodes.timing import retime_poses
+    s = one_box_scene()
+    tm = TimeMap(np.arange(1, 10), 1001 + 0.5 * np.arange(9))
+    slow = retime_poses(s.poses, tm)
+    r = Retexturer(s.plate, s.tracks, slow, rebuild="subject")
+    truth = s.truth(slow.values)
+    for k in range(9):
+        img, info = r.render(k, return_info=True)
+        assert abs(info["base"] - slow.times[k]) <= 0.5
+        start = info["features"]["box"]["start"]
+        assert abs(start - slow.times[k]) <= 0.5        # eq. 7.32: nearest in pose and time
+        assert psnr(img.stack("RGB"), truth[k], _inside(img)) > 35
