@@ -431,8 +431,8 @@ def chord_bisectors(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray):
 
     Inputs ``(K, n, 2)``.  Returns ``(normals (K, n, 2, 2), offsets (K, n, 2),
     theta (K, n))``: bisector j of a vertex is the line {p : normal_j . p = offset_j}
-    (unit normal along the chord); θ is the signed angle between the two bisectors
-    (= between the chords), the rotation the algorithms 3/4 weight by (eq. 7.11).
+    (unit normal along the chord); θ is the angle between the two bisectors as
+    lines, in [0, π/2] (PAPER_NOTES item 5), what algorithms 3/4 weight by (eq. 7.11).
     Degenerate chords (a vertex that does not move) give NaN.
     """
     h2, h1 = p1 - p0, p2 - p1
@@ -445,7 +445,10 @@ def chord_bisectors(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray):
     offsets = np.sum(normals * mids, axis=-1)
     cross = h2[..., 0] * h1[..., 1] - h2[..., 1] * h1[..., 0]
     dot = np.sum(h2 * h1, axis=-1)
-    theta = np.where(ok.all(axis=-1), np.arctan2(cross, dot), np.nan)
+    # the angle between the bisectors as *lines*, in [0, pi/2]: when the vertex turns
+    # back inside the interval the chords are antiparallel (chord angle near pi) and
+    # the bisectors nearly parallel, the worst-conditioned circle, not the best
+    theta = np.where(ok.all(axis=-1), np.arctan2(np.abs(cross), np.abs(dot)), np.nan)
     return normals, offsets, theta
 
 
