@@ -18,8 +18,25 @@ Cramér-Rao bound of the full model of both features (no unbiased estimator can 
 ``maximum_likelihood`` gets there because A's frame-1 vertices also locate B's frame-1
 pose through the pivot).
 
-    python benchmarks/pivot_noise.py            # the full run (a few minutes)
+    python benchmarks/pivot_noise.py            # the full run (about a minute)
     python benchmarks/pivot_noise.py --quick    # 10 trials, 5 sigmas
+
+Results of the full run (50 trials, seed 7), mean error in px:
+
+    method               σ=0.5   σ=1    σ=2    breakdown σ: T² / mean err > 1 px
+    joint_least_squares  0.258  0.492  1.170   4    / 2
+    maximum_likelihood   0.259  0.491  1.153   none / 2
+    affine_svd (alg 1)   0.446  0.860  2.366   0.75 / 1.25
+    motion_field (alg 2) 0.472  1.227  5.451   1    / 1
+    circle_hough (alg 3) 6.952  8.286  9.138   0.25 / 0.25
+    bisector_hough (4)   0.937  2.654  7.133   0.25 / 0.75
+    Cramér-Rao bound     0.252  0.503  1.006   (oracle B-only floor 0.353 0.715 1.413)
+
+Algorithm 2 breaks down near σ = 1 and algorithms 3 and 4 at a quarter of that, as the
+thesis found; algorithm 1 does not: it is as robust as 2 by the T² test (it fails it at
+0.75 through a small steady bias, not spread) and more accurate by mean error, because
+it fits a 4-parameter similarity between the samples where algorithm 2 fits a
+6-parameter affine, whose fixed point has heavy-tailed errors (RMS >> mean from σ = 1).
 """
 
 from __future__ import annotations

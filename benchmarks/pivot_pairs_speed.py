@@ -7,6 +7,11 @@ noise 0.5 px).  Times the pivots *and* quality terms of all ordered pairs (min_o
 0, so every one of the 132 pairs is estimated) with process_time, per method.
 
     python benchmarks/pivot_pairs_speed.py [--methods joint_least_squares ...]
+
+On this machine (walker, 132 pairs): joint_least_squares 3.7 s CPU (28 ms/pair),
+affine_svd 1.7 s, motion_field 2.1 s, circle_hough 5.0 s, bisector_hough 64 s,
+maximum_likelihood 181 s; with the default min_overlap 0.5, 0.6-0.9 s for the first
+three.
 """
 
 from __future__ import annotations

@@ -47,8 +47,8 @@ methods then find the fixed point of the motion of A':
     starts from ``joint_least_squares`` and fits the full model of both features at
     once (:class:`RigidPairModel`: B's shape and similarity pose per frame, A's shape
     and angle per frame, the pivot) by Levenberg-Marquardt with a Schur complement
-    over the per-frame parameters.  A's vertices then also inform B's frame-1 pose
-    through the pivot in every frame, not only frame 1; on the Figure 7-2 benchmark
+    over the per-frame parameters.  A's vertices then also inform B's pose through
+    the pivot in every frame, not only frame 1; on the Figure 7-2 benchmark
     it reaches the Cramér-Rao bound (~0.5 sigma), about as ``joint_least_squares``
     does, at ~5-50x its cost; kept as the reference fit.
 
