@@ -708,7 +708,8 @@ class FitPose(Node):
                     "nelder_mead (the thesis's)", choices=FIT_METHODS),)
 
     def compute(self, ctx, tracks, skeleton):
-        return {"poses": fit_poses(tracks, skeleton, method=ctx.params["method"])}
+        return {"poses": fit_poses(tracks, skeleton, method=ctx.params["method"],
+                                   progress=lambda frames: ctx.progress(frames, desc="FitPose"))}
 
 
 class PoseToTracks(Node):

@@ -243,3 +243,36 @@ def test_walker_fit_is_much_closer_to_the_truth_than_the_noisy_input(noise):
     ratio = rms_vertex_error(fitted, clean) / rms_vertex_error(noisy, clean)
     print(f"walker noise {noise}: fitted/input RMS vertex error {ratio:.3f}")
     assert ratio <= 0.6
+
+
+@needs_scene
+def test_walker_fit_survives_occlusion():
+    """A far arm hidden behind the torso for 20 frames, a foot out of shot for 10, a
+    few lost vertices: the fit uses what is present, interpolates the hidden angles,
+    and stays exact where the tracks are (clean data)."""
+    import warnings
+    from nodegraph.nodes.pivots import estimate_all_pivots
+    from nodegraph.nodes.structure import recover_structure
+    from nodegraph.nodes.synthetic import build_scene, scene_poses, scene_tracks
+    model = build_scene("walker", length=100)
+    clean = scene_tracks(model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        skeleton = recover_structure(clean, estimate_all_pivots(clean))
+    polys = {f: np.array(p) for f, p in clean.polygons.items()}
+    polys["upper_arm_l"][30:50] = np.nan
+    polys["forearm_l"][30:50] = np.nan
+    polys["foot_r"][60:70] = np.nan
+    polys["torso"][80, :3] = np.nan
+    poses = P.fit_poses(clean.replace(polygons=polys), skeleton)
+    assert np.isfinite(poses.values).all()
+    fitted = P.poses_to_tracks(poses)
+    seen = {f: np.isfinite(polys[f]).all(-1).any(-1) for f in polys}
+    for f in polys:
+        err = np.linalg.norm(fitted.polygons[f] - clean.polygons[f], axis=-1)[seen[f]]
+        assert err.max() < 0.01, f
+    # hidden stretches: linear in the pose angles between the frames that see them
+    truth = scene_poses(model)
+    col = poses.labels.index("upper_arm_l.theta")
+    lin = np.interp(np.arange(30, 50), [29, 50], truth.values[[29, 50], col])
+    assert np.abs(poses.values[30:50, col] - lin).max() < 1e-6
