@@ -230,6 +230,8 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
         return g
     if on_cycle == "error":
         raise _cycle_error(cycles)
+    if tracks is not None and means is None:
+        means = feature_means(tracks, g.nodes)
     forest = nx.Graph()
     forest.add_nodes_from(g.nodes)
     blocks = [b for b in nx.biconnected_components(g) if len(b) > 2]

@@ -85,7 +85,7 @@ def test_one_failing_direction_rejects_the_joint():
     assert joint_set(rec) == set()
 
 
-def test_cycle_is_broken_by_the_maximum_quality_spanning_tree_with_a_warning():
+def test_cycle_is_broken_by_a_spanning_tree_with_a_warning():
     sk = figure_skeleton()
     tracks = tracks_of(sk, figure_poses(sk))
     # upper and leg hinge near each other too, a bit worse than the true joints
@@ -95,6 +95,9 @@ def test_cycle_is_broken_by_the_maximum_quality_spanning_tree_with_a_warning():
     rec = S.recover_structure(tracks, piv, warn=warned.append)
     assert joint_set(rec) == joint_set(sk)
     assert len(warned) == 1 and ("upper-leg" in warned[0] or "leg-upper" in warned[0])
+    warned.clear()
+    rec = S.recover_structure(tracks, piv, on_cycle="max_quality", warn=warned.append)
+    assert joint_set(rec) == joint_set(sk) and "maximum-quality" in warned[0]
     with pytest.raises(CycleError) as e:
         S.recover_structure(tracks, piv, on_cycle="error")
     for f in ("torso", "upper", "leg"):
