@@ -1409,7 +1409,7 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
                         stride: int = 1, weighting: str = "half_angle",
                         min_overlap: float = 0.5, k: float = 0.1,
                         min_rotation: float = 0.05, refine_frame1: bool = True,
-                        features=None, warn=None) -> Pivots:
+                        features=None, warn=None, progress=None) -> Pivots:
     """Pivot and quality terms for every ordered pair that overlaps enough (7.2-7.3).
 
     A pair is tested when its polygons intersect in at least ``min_overlap`` of the
@@ -1419,7 +1419,8 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
     the reverse pair's pivot for r2).  An unreliable pivot (no rotation, too few
     frames) gets quality 0 and its note, whatever its terms: the thesis classifies
     rigidly joined features as not articulated.  ``features`` optionally restricts the
-    features considered; ``warn(msg)`` receives a message per unreliable pair.
+    features considered; ``warn(msg)`` receives a message per unreliable pair;
+    ``progress(iterable, total=, desc=)`` wraps the loop over pairs (e.g. ``ctx.progress``).
     Raises :class:`InputDataError` naming the feature for a feature with fewer than 3
     vertices or collinear in every frame.
     """
@@ -1441,12 +1442,14 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
             tested[(fa, fb)] = tested[(fb, fa)] = inter
 
     estimates = {}
-    for fa, fb in itertools.permutations(names, 2):
-        if (fa, fb) in tested:
-            estimates[(fa, fb)] = estimate_pivot(
-                polys[fa], polys[fb], method, interval, stride, weighting, min_rotation,
-                feature=fa, about=fb, b_transforms=transforms[fb], usable_a=usable[fa],
-                refine_frame1=refine_frame1)
+    ordered = [(fa, fb) for fa, fb in itertools.permutations(names, 2) if (fa, fb) in tested]
+    if progress is not None:
+        ordered = progress(ordered, total=len(ordered), desc="pivots")
+    for fa, fb in ordered:
+        estimates[(fa, fb)] = estimate_pivot(
+            polys[fa], polys[fb], method, interval, stride, weighting, min_rotation,
+            feature=fa, about=fb, b_transforms=transforms[fb], usable_a=usable[fa],
+            refine_frame1=refine_frame1)
 
     pairs = []
     for (fa, fb), est in estimates.items():
@@ -1502,7 +1505,9 @@ class EstimatePivots(Node):
 
     def compute(self, ctx, tracks):
         try:
-            pivots = estimate_all_pivots(tracks, warn=ctx.warn, **ctx.params)
+            pivots = estimate_all_pivots(tracks, warn=ctx.warn,
+                                         progress=getattr(ctx, "progress", None),
+                                         **ctx.params)
         except InputDataError as e:
             raise ctx.error(str(e)) from None
         return {"pivots": pivots}
