@@ -16,6 +16,11 @@ pass builds its Retexture afresh, so its caches start cold: longer passes (--fra
 amortise the reads as a farm chunk would.
 
     python benchmarks/render.py [--length 48] [--frames 16] [--repeats 3]
+
+Measured 2026-12-13 (2 cores shared with other jobs, load 3.6-4.9), defaults: plain
+0.17-0.28 s/frame wall (0.17-0.20 CPU), retexture 0.44-0.59 s/frame wall (0.36-0.46
+CPU); ratio 2.1-2.5 wall, 2.1-2.3 CPU; 28 source rows textured from per output frame,
+3.6 plate frames read per output frame over 16 frames (43 distinct).
 """
 
 from __future__ import annotations
