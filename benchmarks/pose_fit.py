@@ -6,7 +6,8 @@
    truth, printed with their ratios.  Goal: least_squares at least 20x faster and no
    less accurate.
 2. The whole structure + pose stage (EstimatePivots + RecoverStructure + FitPose) on
-   the walker at 800 frames: wall time, goal under 30 s.
+   the walker at 800 frames: wall time, goal under 30 s; at the scene's default
+   960x540 (a 38 px figure) and at 2560x1440 (about 100 px).
 
 Run:  python benchmarks/pose_fit.py [--frames 300] [--long 800] [--noise 1.0]
 """
@@ -29,12 +30,13 @@ def rms(a, b, features):
     return float(np.sqrt(np.nanmean(d)))
 
 
-def walker(length, noise, seed=1):
+def walker(length, noise, seed=1, size=(960, 540)):
     g = ng.Graph()
+    w, h = size
     scene = g.add("SyntheticScene", id="scene", scene="walker", length=length,
-                  noise=noise, seed=seed)
+                  noise=noise, seed=seed, width=w, height=h)
     clean = g.add("SyntheticScene", id="clean", scene="walker", length=length,
-                  noise=0.0, seed=seed)
+                  noise=0.0, seed=seed, width=w, height=h)
     piv = g.add("EstimatePivots", id="pivots")
     g.connect(scene, "tracks", piv, "tracks")
     st = g.add("RecoverStructure", id="structure")
@@ -80,13 +82,13 @@ def compare_methods(frames: int, noise: float) -> None:
     print(f"  speed-up nelder_mead/least_squares time: {nm['ms'] / ls['ms']:.1f}x "
           f"(goal >= 20x)")
     print(f"  residual ratio least_squares/nelder_mead: {ls['residual'] / nm['residual']:.6f} "
-          f"(goal <= 1)")
+          f"(goal <= 1; relative difference {ls['residual'] / nm['residual'] - 1:+.1e})")
     print(f"  truth-error ratio least_squares/nelder_mead: {ls['truth'] / nm['truth']:.6f}")
     print(f"  input RMS vs clean truth: {rms(tracks, clean, feats):.4f} px")
 
 
-def whole_stage(frames: int, noise: float) -> None:
-    g = walker(frames, noise)
+def whole_stage(frames: int, noise: float, size=(960, 540)) -> None:
+    g = walker(frames, noise, size=size)
     g.evaluate("scene", "tracks")           # the scene itself is not part of the stage
     t0 = time.perf_counter()
     g.evaluate("pivots", "pivots")
@@ -95,8 +97,9 @@ def whole_stage(frames: int, noise: float) -> None:
     t2 = time.perf_counter()
     g.evaluate("fit", "poses")
     t3 = time.perf_counter()
-    print(f"walker at {frames} frames: {structure_report(g, g.evaluate('structure', 'skeleton'))}")
-    print(f"walker at {frames} frames, noise {noise} px: EstimatePivots {t1 - t0:.2f} s, "
+    print(f"walker at {frames} frames in {size[0]}x{size[1]}: "
+          f"{structure_report(g, g.evaluate('structure', 'skeleton'))}")
+    print(f"  noise {noise} px: EstimatePivots {t1 - t0:.2f} s, "
           f"RecoverStructure {t2 - t1:.2f} s, FitPose {t3 - t2:.2f} s; "
           f"stage total {t3 - t0:.2f} s (goal < 30 s)")
 
@@ -109,7 +112,11 @@ def main() -> None:
     args = ap.parse_args()
     warnings.simplefilter("ignore", UserWarning)     # the walker's cycle warnings
     compare_methods(args.frames, args.noise)
+    # the scene fits the whole walk into the image, so 800 frames make a 38 px figure
+    # at 960x540 (its shoulders 2 px apart under 1 px of noise: not identifiable);
+    # 2560x1440 keeps it about 100 px tall, as in the 300-frame comparison
     whole_stage(args.long, args.noise)
+    whole_stage(args.long, args.noise, size=(2560, 1440))
 
 
 if __name__ == "__main__":
