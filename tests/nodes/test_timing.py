@@ -112,3 +112,12 @@ def test_nodes_call_the_functions():
     Ctx.params = Retime.defaults()
     out = Retime().compute(Ctx(), poses=_poses(), timemap=tm)["poses"]
     np.testing.assert_allclose(out.column("a.r"), [0, 1, 2])
+
+
+def test_plot_timemap_writes_the_figure(tmp_path):
+    from nodegraph.nodes.timing import plot_timemap
+    path = tmp_path / "t.png"
+    plot_timemap(str(path), build_timemap("salience", tracks=_pendulum_tracks()))
+    assert path.stat().st_size > 1000
+    plot_timemap(str(tmp_path / "k.svg"), build_timemap("keys", keys=[[1, 5], [9, 7]]))
+    assert (tmp_path / "k.svg").stat().st_size > 1000
