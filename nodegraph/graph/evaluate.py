@@ -458,7 +458,6 @@ class Evaluator:
         inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
         node = cls()
-        t0 = time.perf_counter()
         if isinstance(node, FrameSink):
             frames = ctx.select_frames(node.frames_to_write(ctx, **inputs))
             bar = Progress(len(frames), node_id, enabled=self.progress_enabled)
@@ -469,9 +468,10 @@ class Evaluator:
             finally:
                 bar.close()
         else:
+            t0 = time.perf_counter()
             node.compute(ctx, **inputs)
             self.stats.nodes[node_id].computed += 1
-        self.stats.nodes[node_id].seconds += time.perf_counter() - t0
+            self.stats.nodes[node_id].seconds += time.perf_counter() - t0
 
     def frame_tasks(self, node_id: str) -> list[int]:
         cls = self.graph.node_type(node_id)
@@ -480,10 +480,8 @@ class Evaluator:
         return ctx.select_frames(cls().frames_to_write(ctx, **inputs))
 
     def _write_frame(self, node, ctx, node_id, n, inputs) -> str:
-        t0 = time.perf_counter()
-        status = node.write_frame(ctx, n, **inputs)
-        st = self.stats.nodes[node_id]
-        st.frames += 1
+        # timed like a lazy frame, so the sink's own time excludes its inputs' frames
+        status = self.timer.wrap(node_id, lambda k: node.write_frame(ctx, k, **inputs))(n)
         (self.stats.skipped if status == "skipped" else self.stats.written).append((node_id, n))
         return status
 

@@ -1,0 +1,48 @@
+"""The example graphs in graphs/ load without warnings and the main job runs."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import warnings
+
+import pytest
+
+import nodegraph as ng
+from nodegraph.io import exr
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GRAPHS = sorted(glob.glob(os.path.join(ROOT, "graphs", "*.json")))
+
+
+def test_there_are_example_graphs():
+    names = {os.path.basename(p) for p in GRAPHS}
+    assert {"metronome.json", "metronome_anticipate.json", "walker_exaggerate.json",
+            "contraption_spin.json", "walker_futurist.json"} <= names
+
+
+@pytest.mark.parametrize("path", GRAPHS, ids=os.path.basename)
+def test_example_graph_is_current(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")           # e.g. a node saved at an older version
+        g = ng.load(path)
+    assert g.sinks()
+    # saved exactly as the code would save it (every param, current versions)
+    assert g.dumps() == open(path, encoding="utf-8").read()
+
+
+def test_main_job_runs_a_few_frames(tmp_path):
+    src = os.path.join(ROOT, "graphs", "metronome_anticipate.json")
+    path = tmp_path / "metronome_anticipate.json"
+    shutil.copy(src, path)
+    stats = ng.run(str(path), frames="1050-1051", progress=False)
+    written = {n for _, n in stats.written}
+    assert written == {1050, 1051}
+    exrs = sorted(glob.glob(str(tmp_path / "out" / "**" / "*.1050.exr"), recursive=True))
+    assert exrs
+    img = exr.read_exr(exrs[0])
+    assert "subject.matte" in img.pixels or len(exrs) > 1
+    hdr = exr.read_exr_header(exrs[0])
+    assert json.dumps(hdr.metadata.get("nodegraph:node", "")) != '""'
