@@ -593,9 +593,6 @@ class Retexturer:
             return None, info
         A_e, b_e = self.edit[f][0][k], self.edit[f][1][k]
         A_s, b_s, _ = self.src[f]
-        H, W = self.shape
-        corners = np.array([[box.x0, box.y0], [box.x1, box.y0], [box.x1, box.y1],
-                            [box.x0, box.y1]], np.float64)
         warp = dict(dsize=(box.shape[1], box.shape[0]),
                     flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -648,7 +645,7 @@ class Retexturer:
         H, W = self.shape
         used: dict[int, Image] = {}
 
-        def read(n):                         # every frame this output uses, then the LRU
+        def read(n):                         # every frame this output uses, read once
             if n not in used:
                 used[n] = self.plate.frame(n)
             return used[n]
