@@ -267,9 +267,7 @@ def retime_poses(poses: Poses, timemap: TimeMap, interpolation: str = "linear") 
                           0, len(src) - 1)
         layers = {k: np.asarray(v)[nearest] for k, v in poses.layers.items()}
     ann = dict(poses.annotations)
-    ann["retime"] = {"interpolation": interpolation, **{k: v for k, v in
-                                                        timemap.annotations.items()
-                                                        if k == "mode"}}
+    ann["retime"] = {"interpolation": interpolation, "mode": timemap.annotations.get("mode")}
     return poses.replace(values=values, frames=timemap.frames, times=times, layers=layers,
                          annotations=ann)
 
