@@ -469,9 +469,14 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
         rows = np.flatnonzero(visible)
         if len(rows) == 0:
             continue
-        known[t] = _observed_params(model, rows)
         start = _lcat_start(model, prev_q, s_all[t], a_all[t], d_all[t])
         candidates = [q for q in (start, prev_q) if q is not None]
+        if not candidates:
+            # the root has not been seen yet and there is no previous pose to start
+            # from: treat the frame as unseen (its pose is carried back from the first
+            # frame that can be fitted)
+            continue
+        known[t] = _observed_params(model, rows)
         # start from whichever of the LCAT estimate and the previous pose fits better
         costs = [np.sum((model.world(q)[0][rows] - obs[rows]) ** 2) for q in candidates]
         q0 = candidates[int(np.argmin(costs))]
@@ -617,8 +622,9 @@ def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str =
     thesis).  Only visible vertices give residuals.  Parameters no visible vertex
     constrains (a hidden branch; the whole tree in a frame where nothing of it is
     seen) are interpolated linearly over time from the frames that do see them, and
-    carried from the nearest such frame at the ends of the sequence.  All angles are
-    unwrapped over time; phi follows PAPER_NOTES 11.
+    carried from the nearest such frame at the ends of the sequence.  Frames before
+    the root is first seen count as unseen (there is no start for the fit).  All
+    angles are unwrapped over time; phi follows PAPER_NOTES 11.
     """
     Q, known, _, _ = _fit_sequence(model, polys, method, progress)
     if not known.any():

@@ -153,6 +153,17 @@ def test_missing_vertices_features_and_frames_are_handled():
     assert err[10].max() < 1e-4
 
 
+def test_root_hidden_at_the_start_while_a_child_is_seen():
+    sk = figure_skeleton()
+    v = figure_poses(sk, 40)
+    clean = tracks_of(sk, v)
+    polys = {f: np.array(p) for f, p in clean.polygons.items()}
+    polys["torso"][:5] = np.nan
+    poses = P.fit_poses(clean.replace(polygons=polys), sk)
+    assert np.isfinite(poses.values).all()
+    assert np.abs(poses.values[5:] - v[5:]).max() < 1e-6
+
+
 def test_phi_is_kept_while_the_root_is_at_rest():
     sk = figure_skeleton()
     v = figure_poses(sk, 40)
