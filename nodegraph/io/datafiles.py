@@ -196,6 +196,9 @@ def _read_point(path: str, v: Any, where: str, allow_lost: bool = True) -> list[
         return [float("nan"), float("nan")]
     if not (_is_number(v[0]) and _is_number(v[1])):
         raise DataFileError(f"{path}: {where}: non-numeric coordinates {v!r}")
+    if not (math.isfinite(v[0]) and math.isfinite(v[1])):
+        # JSON has no infinity, but Python's reader turns an overflowing 1e400 into one
+        raise DataFileError(f"{path}: {where}: infinite coordinates {v!r}")
     return [float(v[0]), float(v[1])]
 
 
@@ -397,7 +400,7 @@ def skeleton_from_json(doc: dict, path: str = "<skeleton>") -> Skeleton:
         if not isinstance(tdoc, dict):
             raise DataFileError(f"{path}: tree {t}: must be an object with \"root\"")
         root = tdoc.get("root")
-        if root not in features:
+        if not isinstance(root, str) or root not in features:
             raise DataFileError(f"{path}: tree {t}: root {root!r} is not a feature of "
                                 "\"features\"")
         jdocs = tdoc.get("joints", [])
@@ -411,7 +414,7 @@ def skeleton_from_json(doc: dict, path: str = "<skeleton>") -> Skeleton:
             parent, child = jd.get("parent"), jd.get("child")
             where = f"joint {parent!r} -> {child!r}"
             for role, f in (("parent", parent), ("child", child)):
-                if f not in features:
+                if not isinstance(f, str) or f not in features:
                     raise DataFileError(f"{path}: {where}: unknown feature {f!r} "
                                         f"(the {role} is not in \"features\")")
             if parent == child:
@@ -535,6 +538,10 @@ def pivots_from_json(doc: dict, path: str = "<pivots>") -> Pivots:
         estimates = [_read_point(path, e, f"{where} estimate {i}") for i, e in enumerate(est)]
         weights = _read_number_list(path, pd, "weights", where)
         angles = _read_number_list(path, pd, "angles", where)
+        for key, got in (("weights", weights), ("angles", angles)):
+            if len(got) != len(estimates):
+                raise DataFileError(f"{path}: {where}: {len(got)} {key} for "
+                                    f"{len(estimates)} estimates (one per interval)")
         reliable = pd.get("reliable", True)
         if not isinstance(reliable, bool):
             raise DataFileError(f"{path}: {where}: \"reliable\" must be true or false")

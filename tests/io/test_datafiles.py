@@ -362,3 +362,36 @@ def test_infinite_coordinates_are_refused_on_write(tmp_path, tracks):
     with pytest.raises(DataFileError, match="'arm' frame 1001"):
         datafiles.write_tracks(str(tmp_path / "x.tracks.json"), bad)
     assert not (tmp_path / "x.tracks.json").exists()
+
+
+def test_skeleton_names_that_are_not_strings(tmp_path, skeleton):
+    # a list where a feature name belongs: an error naming the tree/joint, no traceback
+    doc = datafiles.skeleton_to_json(skeleton)
+    doc["trees"][0]["root"] = ["torso"]
+    _skeleton_error(tmp_path, doc, "tree 0", "root ['torso']")
+    doc = datafiles.skeleton_to_json(skeleton)
+    doc["trees"][0]["joints"][0]["parent"] = ["torso"]
+    _skeleton_error(tmp_path, doc, "unknown feature ['torso']", "parent")
+    doc = datafiles.skeleton_to_json(skeleton)
+    doc["trees"][0]["joints"][0]["child"] = {"name": "thigh_l"}
+    _skeleton_error(tmp_path, doc, "child")
+
+
+def test_overflowing_coordinates_are_refused_on_read(tmp_path, tracks):
+    text = datafiles._dumps(datafiles.tracks_to_json(tracks))
+    doc = json.loads(text)
+    doc["features"]["arm"]["polygons"][0][0][0] = "INF"
+    path = tmp_path / "inf.tracks.json"
+    path.write_text(json.dumps(doc).replace('"INF"', "1e400"))
+    with pytest.raises(DataFileError, match=r"'arm' frame 1001 vertex 0: infinite"):
+        datafiles.read_tracks(str(path))
+
+
+def test_pivots_per_interval_lists_must_agree(tmp_path, pivots):
+    doc = datafiles.pivots_to_json(pivots)
+    doc["pairs"][0]["weights"] = doc["pairs"][0]["weights"][:2]
+    path = tmp_path / "bad.pivots.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(DataFileError, match=r"'thigh_l' about 'torso'.*2 weights for 3 "
+                                            "estimates"):
+        datafiles.read_pivots(str(path))
