@@ -144,6 +144,16 @@ def _reject_constant(name: str):
     raise ValueError(f"{name} is not valid JSON; write null for a missing value")
 
 
+def _write_json(path: str, what: str, doc_of, value) -> None:
+    """Write ``doc_of(value)`` as a JSON data file, atomically; a value JSON cannot
+    hold (an infinity) is a DataFileError naming the file and ``what`` it is."""
+    try:
+        text = _dumps(doc_of(value))
+    except ValueError as e:
+        raise DataFileError(f"{path}: cannot write {what}: {e}") from None
+    atomic_write_text(path, text, error=DataFileError)
+
+
 def _check_header(path: str, doc: dict, fmt: str) -> None:
     got = doc.get("format")
     if got != fmt:
@@ -343,11 +353,7 @@ def read_tracks(path: str) -> Tracks:
 
 def write_tracks(path: str, tracks: Tracks) -> None:
     """Write ``tracks`` to a ``*.tracks.json`` file, atomically."""
-    try:
-        text = _dumps(tracks_to_json(tracks))
-    except ValueError as e:
-        raise DataFileError(f"{path}: cannot write tracks: {e}") from None
-    atomic_write_text(path, text, error=DataFileError)
+    _write_json(path, "tracks", tracks_to_json, tracks)
 
 
 # ============================================================================ skeleton
@@ -469,11 +475,7 @@ def read_skeleton(path: str) -> Skeleton:
 
 def write_skeleton(path: str, skeleton: Skeleton) -> None:
     """Write ``skeleton`` to a ``*.skeleton.json`` file, atomically."""
-    try:
-        text = _dumps(skeleton_to_json(skeleton))
-    except ValueError as e:
-        raise DataFileError(f"{path}: cannot write skeleton: {e}") from None
-    atomic_write_text(path, text, error=DataFileError)
+    _write_json(path, "skeleton", skeleton_to_json, skeleton)
 
 
 # ============================================================================ pivots
@@ -568,11 +570,7 @@ def read_pivots(path: str) -> Pivots:
 
 def write_pivots(path: str, pivots: Pivots) -> None:
     """Write ``pivots`` to a ``*.pivots.json`` file, atomically."""
-    try:
-        text = _dumps(pivots_to_json(pivots))
-    except ValueError as e:
-        raise DataFileError(f"{path}: cannot write pivots: {e}") from None
-    atomic_write_text(path, text, error=DataFileError)
+    _write_json(path, "pivots", pivots_to_json, pivots)
 
 
 # ============================================================================ poses
