@@ -814,6 +814,13 @@ class Retexture(Node):
         if plate.pixel_aspect != 1.0:
             raise ctx.error(f"pixel aspect {plate.pixel_aspect} is not supported "
                             "(square pixels only)")
+        if background is None:
+            # sequence-level work: through ctx.cached, farm workers share one clean plate
+            # instead of each building its own
+            p = ctx.params
+            rgb, names, _ = ctx.cached("background", lambda: background_plate(
+                plate, tracks, p["background_samples"], p["dilate"]))
+            background = Image({n: rgb[..., i] for i, n in enumerate(names)})
         try:
             r = Retexturer(plate, tracks, poses, background, **ctx.params)
         except ValueError as e:
