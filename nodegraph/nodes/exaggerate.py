@@ -224,6 +224,23 @@ def held_labels(skeleton: Skeleton, labels, feature: str) -> list[str]:
     return out
 
 
+def frame_rows(frames, poses: Poses, where: str = "") -> tuple[list[int], list[int]]:
+    """The frame numbers of ``frames`` (a frame-list string or a list of numbers, in
+    the poses' own frame numbers) and their rows in ``poses``; ParamError (prefixed by
+    ``where``) for a malformed list or frames outside the poses."""
+    try:
+        numbers = parse_frame_list(frames) if isinstance(frames, str) else \
+            [int(x) for x in frames]
+    except (ValueError, TypeError) as e:
+        raise ParamError(f"{where}bad frames {frames!r}: {e}") from None
+    row_of = {int(f): i for i, f in enumerate(poses.frames)}
+    outside = [n for n in numbers if n not in row_of]
+    if outside:
+        raise ParamError(f"{where}frames {format_frame_list(outside)} are outside the "
+                         f"poses' frames {format_frame_list(poses.frames)}")
+    return numbers, [row_of[n] for n in numbers]
+
+
 def parse_holds(holds, poses: Poses) -> np.ndarray:
     """``(frames, dims)`` bool: where each pose component is held (PAPER_NOTES 19).
 
@@ -239,7 +256,6 @@ def parse_holds(holds, poses: Poses) -> np.ndarray:
     if not isinstance(holds, list):
         raise ParamError(f"holds must be a list of {{'feature': ..., 'frames': ...}}, "
                          f"got {holds!r}")
-    row_of = {int(f): i for i, f in enumerate(poses.frames)}
     features = set(poses.skeleton.features)
     for k, hold in enumerate(holds):
         if not isinstance(hold, dict) or set(hold) - {"feature", "frames"} or \
@@ -247,20 +263,10 @@ def parse_holds(holds, poses: Poses) -> np.ndarray:
             raise ParamError(f"holds[{k}] must be {{'feature': name, 'frames': "
                              f"'1010-1024'}}, got {hold!r}")
         name, frames = hold["feature"], hold["frames"]
-        if name not in features:
+        if not isinstance(name, str) or name not in features:
             raise ParamError(f"holds[{k}]: unknown feature {name!r}; the skeleton has "
                              f"{', '.join(sorted(features))}")
-        try:
-            numbers = parse_frame_list(frames) if isinstance(frames, str) else \
-                [int(x) for x in frames]
-        except (ValueError, TypeError) as e:
-            raise ParamError(f"holds[{k}] ({name}): bad frames {frames!r}: {e}") from None
-        outside = [n for n in numbers if n not in row_of]
-        if outside:
-            raise ParamError(
-                f"holds[{k}] ({name}): frames {format_frame_list(outside)} are outside the "
-                f"poses' frames {format_frame_list(poses.frames)}")
-        rows = [row_of[n] for n in numbers]
+        _, rows = frame_rows(frames, poses, f"holds[{k}] ({name}): ")
         for lab in held_labels(poses.skeleton, poses.labels, name):
             mask[rows, poses.labels.index(lab)] = True
     return mask
@@ -370,29 +376,20 @@ def override_pose(poses: Poses, component: str, frames=None, values=None, keys=N
     col = resolve_component(poses, component)
     if mode not in ("set", "add"):
         raise ParamError(f"mode must be 'set' or 'add', got {mode!r}")
-    row_of = {int(f): i for i, f in enumerate(poses.frames)}
     if frames is None:
         if keys is not None and values is None:
             try:
                 kf = [float(k[0]) for k in keys]
             except (TypeError, ValueError, IndexError, KeyError):
                 raise ParamError("keys must be a list of [frame, value] pairs") from None
-            numbers = [int(f) for f in poses.frames if min(kf) <= f <= max(kf)]
+            if not kf:
+                raise ParamError("keys is empty: give at least one [frame, value] pair")
+            frames = [int(f) for f in poses.frames if min(kf) <= f <= max(kf)]
         else:
-            numbers = [int(f) for f in poses.frames]
-    else:
-        try:
-            numbers = parse_frame_list(frames) if isinstance(frames, str) else \
-                [int(f) for f in frames]
-        except (ValueError, TypeError) as e:
-            raise ParamError(f"bad frames {frames!r}: {e}") from None
-        outside = [n for n in numbers if n not in row_of]
-        if outside:
-            raise ParamError(f"frames {format_frame_list(outside)} are outside the poses' "
-                             f"frames {format_frame_list(poses.frames)}")
+            frames = [int(f) for f in poses.frames]
+    numbers, rows = frame_rows(frames, poses)
     new = override_values(np.array(numbers), values, keys, interpolation)
     out = np.array(poses.values, copy=True)
-    rows = [row_of[n] for n in numbers]
     out[rows, col] = new if mode == "set" else out[rows, col] + new
     return poses.replace(values=out)
 

@@ -170,6 +170,8 @@ def test_hold_errors_name_the_problem():
         parse_holds([{"feature": "foot"}], poses)
     with pytest.raises(ParamError, match="bad frames"):
         parse_holds([{"feature": "foot", "frames": "10-a"}], poses)
+    with pytest.raises(ParamError, match=r"holds\[0\]: unknown feature \['foot'\]"):
+        parse_holds([{"feature": ["foot"], "frames": "1001"}], poses)
     with pytest.raises(NodegraphError, match="unknown feature"):
         Exaggerate().compute(Ctx(Exaggerate, holds=[{"feature": "x", "frames": "1001"}]),
                              poses=poses)
@@ -216,6 +218,8 @@ def test_override_values_keys_modes_and_errors():
         override_pose(poses, "arm", frames="1001-1002", values=[1, 2, 3])
     with pytest.raises(ParamError, match="exactly one of values or keys"):
         override_pose(poses, "arm", frames="1001-1002")
+    with pytest.raises(ParamError, match="keys is empty"):
+        override_pose(poses, "arm", keys=[])
     res = OverridePose().compute(Ctx(OverridePose, component="arm", values=0.25), poses=poses)
     assert (res["poses"].column("arm.theta") == 0.25).all()
     with pytest.raises(NodegraphError, match="outside"):
