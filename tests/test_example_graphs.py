@@ -46,3 +46,16 @@ def test_main_job_runs_a_few_frames(tmp_path):
     assert "subject.matte" in img.pixels or len(exrs) > 1
     hdr = exr.read_exr_header(exrs[0])
     assert json.dumps(hdr.metadata.get("nodegraph:node", "")) != '""'
+
+
+def test_the_builder_reproduces_every_example_graph():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "build_examples", os.path.join(ROOT, "graphs", "build_examples.py"))
+    builder = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(builder)
+    assert set(builder.EXAMPLES) == {os.path.basename(p)[:-5] for p in GRAPHS}
+    for name in builder.EXAMPLES:
+        built = getattr(builder, name)()
+        built.path = os.path.join(ROOT, "graphs", f"{name}.json")
+        assert built.dumps() == open(built.path, encoding="utf-8").read(), name

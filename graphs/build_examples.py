@@ -1,0 +1,230 @@
+"""Build the example graphs in this folder with the Python API.
+
+    python graphs/build_examples.py            # rewrite every example graph
+    python graphs/build_examples.py NAME ...   # only these (file names without .json)
+
+The graph files are what users run; this script is how they were made, so a change of
+node params or versions can be applied to all of them at once.  The walker's holds
+are derived from the synthetic truth: the frames where a foot is planted.
+"""
+
+import math
+import os
+import sys
+
+import numpy as np
+
+import nodegraph as ng
+from nodegraph.graph.framelist import format_frame_list, parse_frame_list
+from nodegraph.nodes.pose import forward_kinematics
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def planted_frames(poses, feature, speed=0.5):
+    """Frames where the foot neither arrives nor leaves by ``speed`` px or more."""
+    poly = forward_kinematics(poses.skeleton, poses.values, poses.labels)[feature]
+    step = np.linalg.norm(np.diff(poly, axis=0), axis=2).max(axis=1)   # px per frame
+    still = (np.r_[0.0, step] < speed) & (np.r_[step, 0.0] < speed)
+    return poses.frames[still]
+
+
+def runs(frames):
+    return [r for r in format_frame_list(frames).split(",") if "-" in r]  # drop lone frames
+
+
+def walker_holds(speed=0.5):
+    """Hold each foot of the synthetic walker (100 frames) while it is planted."""
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", id="scene", scene="walker", length=100, seed=0)
+    truth = g.evaluate(scene, "truth_poses")
+    holds = []
+    for foot in ("foot_l", "foot_r"):
+        for r in runs(planted_frames(truth, foot, speed)):
+            holds.append({"feature": foot, "frames": r})
+    holds.sort(key=lambda h: parse_frame_list(h["frames"])[0])
+    return holds
+
+
+def analysis(g, scene, length=100):
+    sc = g.add("SyntheticScene", id="scene", scene=scene, length=length)
+    piv = g.add("EstimatePivots", id="pivots")
+    g.connect(sc, "tracks", piv, "tracks")
+    st = g.add("RecoverStructure", id="structure")
+    g.connect(sc, "tracks", st, "tracks")
+    g.connect(piv, "pivots", st, "pivots")
+    fit = g.add("FitPose", id="fit")
+    g.connect(sc, "tracks", fit, "tracks")
+    g.connect(st, "skeleton", fit, "skeleton")
+    bg = g.add("BackgroundPlate", id="background")
+    g.connect(sc, "frames", bg, "plate")
+    g.connect(sc, "tracks", bg, "tracks")
+    return sc, fit, bg
+
+
+def retexture(g, name, sc, poses, bg):
+    rt = g.add("Retexture", id="retexture")
+    g.connect(sc, "frames", rt, "plate")
+    g.connect(sc, "tracks", rt, "tracks")
+    g.connect(poses, "poses", rt, "poses")
+    g.connect(bg, "image", rt, "background")
+    w = g.add("WriteImages", id="write", path=f"out/{name}/{name}.####.exr", compression="zip",
+              preview=f"out/{name}/preview/{name}.####.png")
+    g.connect(rt, "frames", w, "frames")
+    # the edited polygons drawn over the re-textured frames, for checking by eye
+    tt = g.add("PoseToTracks", id="edited_tracks")
+    g.connect(poses, "poses", tt, "poses")
+    ov = g.add("OverlayTracks", id="overlay", labels=False, thickness=1)
+    g.connect(rt, "frames", ov, "frames")
+    g.connect(tt, "tracks", ov, "tracks")
+    wo = g.add("WriteImages", id="write_overlay", path=f"out/{name}/overlay/{name}_overlay.####.exr",
+               compression="zip", preview=f"out/{name}/overlay/{name}_overlay.####.png")
+    g.connect(ov, "frames", wo, "frames")
+
+
+def metronome_anticipate():
+    g = ng.Graph()
+    sc, fit, bg = analysis(g, "metronome")
+    an = g.add("Anticipate", id="anticipate", components=["beater"], accel_threshold=0.5,
+               min_frames=3, pause=0.0, skew=0.6, catch_up=0.85, emphasis=8.0)
+    g.connect(fit, "poses", an, "poses")
+    retexture(g, "metronome_anticipate", sc, an, bg)
+    return g
+
+
+def walker_exaggerate():
+    g = ng.Graph()
+    sc, fit, bg = analysis(g, "walker")
+    ex = g.add("Exaggerate", id="exaggerate", factor=2.0, holds=walker_holds())
+    g.connect(fit, "poses", ex, "poses")
+    retexture(g, "walker_exaggerate", sc, ex, bg)
+    return g
+
+
+def contraption_spin():
+    g = ng.Graph()
+    sc, fit, bg = analysis(g, "contraption")
+    ov = g.add("OverridePose", id="spin", component="pink",
+               keys=[[1001, 0.0], [1050, 2 * math.pi]])
+    g.connect(fit, "poses", ov, "poses")
+    retexture(g, "contraption_spin", sc, ov, bg)
+    return g
+
+
+def walker_futurist():
+    g = ng.Graph()
+    sc = g.add("SyntheticScene", id="scene", scene="walker", length=100)
+    bg = g.add("BackgroundPlate", id="background")
+    g.connect(sc, "frames", bg, "plate")
+    g.connect(sc, "tracks", bg, "tracks")
+    tm = g.add("TimeMap", id="salience", mode="salience", frames="1-8")
+    g.connect(sc, "tracks", tm, "tracks")
+    fc = g.add("FuturistComposite", id="futurist", instants=8)
+    g.connect(sc, "frames", fc, "plate")
+    g.connect(sc, "tracks", fc, "tracks")
+    g.connect(tm, "timemap", fc, "timemap")
+    g.connect(bg, "image", fc, "background")
+    for ext in ("exr", "png"):
+        w = g.add("WriteImage", id=f"write_{ext}", path=f"out/walker_futurist/walker_futurist.{ext}")
+        g.connect(fc, "image", w, "image")
+    # Figure 7-14 right: the salience-driven T(t) over every frame, against the identity
+    full = g.add("TimeMap", id="salience_all_frames", mode="salience")
+    g.connect(sc, "tracks", full, "tracks")
+    plot = g.add("PlotTimeMap", id="plot_timemap", path="out/walker_futurist/timemap.png",
+                 title="WALKER: salience-driven T(t) (blue), identity (red)")
+    g.connect(full, "timemap", plot, "timemap")
+    return g
+
+
+def metronome_anticipate_poses():
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", id="scene", scene="metronome", length=100, seed=0)
+    ant = g.add("Anticipate", id="anticipate", components=["beater"])
+    g.connect(scene, "truth_poses", ant, "poses")
+    w = g.add("WritePoses", id="write_poses", path="out/metronome_anticipate_poses/anticipated.poses.csv")
+    g.connect(ant, "poses", w, "poses")
+    pp = g.add("PlotPoses", id="plot_poses", path="out/metronome_anticipate_poses/beater.png",
+               title="METRONOME beater angle: original (blue), anticipated (black)")
+    g.connect(ant, "poses", pp, "poses")
+    g.connect(scene, "truth_poses", pp, "original")
+    cart = g.add("CartoonFilter", id="cartoon", components=["beater"], amount=1.0, sigma=3.0)
+    g.connect(scene, "truth_poses", cart, "poses")
+    pc = g.add("PlotPoses", id="plot_cartoon", path="out/metronome_anticipate_poses/beater_cartoon_filter.png",
+               components=["beater"],
+               title="the same through CartoonFilter (Wang et al. 2006, A = 1, sigma = 3), for comparison")
+    g.connect(cart, "poses", pc, "poses")
+    g.connect(scene, "truth_poses", pc, "original")
+    tr = g.add("PoseToTracks", id="to_tracks")
+    g.connect(ant, "poses", tr, "poses")
+    ov = g.add("OverlayTracks", id="overlay")
+    g.connect(scene, "frames", ov, "frames")
+    g.connect(tr, "tracks", ov, "tracks")
+    g.connect(scene, "truth_skeleton", ov, "skeleton")
+    wi = g.add("WriteImages", id="write_overlay",
+               path="out/metronome_anticipate_poses/overlay/overlay.####.exr",
+               preview="out/metronome_anticipate_poses/overlay/overlay.####.png")
+    g.connect(ov, "frames", wi, "frames")
+    return g
+
+
+def walker_exaggerate_poses():
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", id="scene", scene="walker", length=100, seed=0)
+    holds = walker_holds()
+    ex = g.add("Exaggerate", id="exaggerate", factor=2.0, variance_kept=0.9, holds=holds)
+    g.connect(scene, "truth_poses", ex, "poses")
+    w = g.add("WritePoses", id="write_poses", path="out/walker_exaggerate_poses/exaggerated.poses.csv")
+    g.connect(ex, "poses", w, "poses")
+    pp = g.add("PlotPoses", id="plot_legs", path="out/walker_exaggerate_poses/legs.png",
+               components=["thigh_l", "shin_l", "foot_l", "thigh_r", "shin_r", "foot_r"],
+               title="WALKER legs: original (blue), exaggerated x2 (black), held frames grey")
+    g.connect(ex, "poses", pp, "poses")
+    g.connect(scene, "truth_poses", pp, "original")
+    pa = g.add("PlotPoses", id="plot_upper", path="out/walker_exaggerate_poses/upper_body.png",
+               components=["torso.theta", "head", "upper_arm_l", "forearm_l", "upper_arm_r",
+                           "forearm_r"],
+               title="WALKER torso, head and arms: original (blue), exaggerated x2 (black)")
+    g.connect(ex, "poses", pa, "poses")
+    g.connect(scene, "truth_poses", pa, "original")
+    for dims in (2, 3):
+        ps = g.add("PlotPoseSpace", id=f"plot_space_{dims}d", dims=dims,
+                   path=f"out/walker_exaggerate_poses/pose_space_{dims}d.png")
+        g.connect(ex, "poses", ps, "poses")
+        g.connect(scene, "truth_poses", ps, "original")
+    tr = g.add("PoseToTracks", id="to_tracks")
+    g.connect(ex, "poses", tr, "poses")
+    ov = g.add("OverlayTracks", id="overlay")
+    g.connect(scene, "frames", ov, "frames")
+    g.connect(tr, "tracks", ov, "tracks")
+    g.connect(scene, "truth_skeleton", ov, "skeleton")
+    wi = g.add("WriteImages", id="write_overlay",
+               path="out/walker_exaggerate_poses/overlay/overlay.####.exr",
+               preview="out/walker_exaggerate_poses/overlay/overlay.####.png")
+    g.connect(ov, "frames", wi, "frames")
+    return g
+
+
+def metronome():
+    g = ng.Graph()
+    s = g.add("SyntheticScene", id="scene", scene="metronome", length=100)
+    w = g.add("WriteImages", id="write_plate", path="out/metronome/plate.####.exr")
+    t = g.add("WriteTracks", id="write_tracks", path="out/metronome/metronome.tracks.json")
+    g.connect(s, "frames", w, "frames")
+    g.connect(s, "tracks", t, "tracks")
+    return g
+
+
+EXAMPLES = ("metronome", "metronome_anticipate", "walker_exaggerate", "contraption_spin",
+            "walker_futurist", "metronome_anticipate_poses", "walker_exaggerate_poses")
+
+
+def main(names):
+    for name in names or EXAMPLES:
+        if name not in EXAMPLES:
+            sys.exit(f"unknown example {name!r}; known: {', '.join(EXAMPLES)}")
+        path = globals()[name]().save(os.path.join(HERE, f"{name}.json"))
+        print("saved", path)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
