@@ -7,12 +7,14 @@ import numpy as np
 import pytest
 
 from nodegraph.errors import NodegraphError, ParamError
-from nodegraph.graph.types import FeatureRef, Joint, Poses, Skeleton, Tree
+from nodegraph.graph.types import Poses
 from nodegraph.nodes.anticipate import (
     CATMULL_ROM_MATRIX, CATMULL_ROM_MATRIX_PRINTED, HERMITE_MATRIX, Anticipate,
     CartoonFilter, anticipate_poses, anticipate_signal, anticipation_curve, blend,
     blend_derivative, cartoon_filter_signal, literal_recoil_points, resolve_components)
 from nodegraph.nodes.pose import pose_labels
+
+from .pose_fixtures import Ctx, chain_skeleton
 
 
 # ----------------------------------------------------------------------------- signals
@@ -31,18 +33,6 @@ def projectile(n=120, speed=2.0, ignition=40, thrust=0.5, burn=8.0):
     # x'' = thrust * exp(-u / burn) for u >= 0; integrate twice from rest at u = 0
     extra = thrust * burn * (u - burn * (1 - np.exp(-u / burn)))
     return speed * t + extra
-
-
-class Ctx:
-    """The little of the evaluator's ctx a node's compute needs."""
-
-    def __init__(self, cls, **params):
-        self.params = {p.name: p.default for p in cls.params}
-        self.params.update(params)
-        self.node_id = "n"
-
-    def error(self, msg):
-        return NodegraphError(f"n ({self.node_id}): {msg}")
 
 
 # ----------------------------------------------------------------------------- blending
@@ -276,16 +266,6 @@ def test_cartoon_filter_anticipates_and_follows_through_a_step():
 
 # ----------------------------------------------------------------------------- poses
 
-def chain_skeleton():
-    """torso -> arm; torso -> thigh -> shin -> foot (square references)."""
-    sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
-    feats = {n: FeatureRef(sq + off) for n, off in
-             [("torso", (100, 100)), ("arm", (100, 80)), ("thigh", (100, 120)),
-              ("shin", (100, 140)), ("foot", (100, 160))]}
-    joints = (Joint("torso", "arm", [105, 100]), Joint("torso", "thigh", [105, 120]),
-              Joint("thigh", "shin", [105, 140]), Joint("shin", "foot", [105, 160]))
-    return Skeleton((Tree("torso", joints),), feats, frame1=1001, image_size=(320, 240))
-
 
 def test_anticipate_poses_defaults_annotations_and_node():
     skel = chain_skeleton()
@@ -296,9 +276,9 @@ def test_anticipate_poses_defaults_annotations_and_node():
     vals[:, labels.index("torso.s")] = 1.0
     vals[:, labels.index("arm.theta")] = pendulum(n)
     poses = Poses(vals, labels, skel, frames=np.arange(1001, 1001 + n))
+    # every angle, in pose order (pre-order: torso, arm, thigh, shin, foot)
     assert resolve_components(poses, None) == [
-        "torso.theta", "arm.theta", "foot.theta", "shin.theta", "thigh.theta"] or \
-        set(resolve_components(poses, None)) == {l for l in labels if l.endswith(".theta")}
+        "torso.theta", "arm.theta", "thigh.theta", "shin.theta", "foot.theta"]
     assert resolve_components(poses, ["torso"]) == ["torso.theta", "torso.s"]
     out = anticipate_poses(poses, None, pause=0.1, skew=0.6, catch_up=0.8, emphasis=8.0)
     np.testing.assert_array_equal(out.column("torso.r"), poses.column("torso.r"))

@@ -7,33 +7,14 @@ import numpy as np
 import pytest
 
 from nodegraph.errors import NodegraphError, ParamError
-from nodegraph.graph.types import FeatureRef, Joint, Poses, Skeleton, Tree
+from nodegraph.graph.types import Poses
 from nodegraph.nodes.exaggerate import (
     Exaggerate, OverridePose, exaggerate_poses, exaggeration_components,
     exaggeration_delta, held_labels, hold_weights, override_pose, parse_holds,
     pose_eigenmodel)
 from nodegraph.nodes.pose import forward_kinematics, pose_labels
 
-
-class Ctx:
-    def __init__(self, cls, **params):
-        self.params = {p.name: p.default for p in cls.params}
-        self.params.update(params)
-        self.node_id = "n"
-
-    def error(self, msg):
-        return NodegraphError(f"n: {msg}")
-
-
-def chain_skeleton():
-    """torso -> arm; torso -> thigh -> shin -> foot (10 px squares)."""
-    sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
-    feats = {n: FeatureRef(sq + off) for n, off in
-             [("torso", (100, 100)), ("arm", (100, 80)), ("thigh", (100, 120)),
-              ("shin", (100, 140)), ("foot", (100, 160))]}
-    joints = (Joint("torso", "arm", [105, 100]), Joint("torso", "thigh", [105, 120]),
-              Joint("thigh", "shin", [105, 140]), Joint("shin", "foot", [105, 160]))
-    return Skeleton((Tree("torso", joints),), feats, frame1=1001, image_size=(320, 240))
+from .pose_fixtures import Ctx, chain_skeleton
 
 
 def gait_poses(n=120, noise=0.01, seed=0):

@@ -11,14 +11,7 @@ from nodegraph.nodes.plots import (PlotPoses, PlotPoseSpace, default_plot_compon
                                    plot_pose_space, plot_poses, pose_space_projection)
 from nodegraph.nodes.pose import pose_labels
 
-
-class Ctx:
-    def __init__(self, cls, **params):
-        self.params = {p.name: p.default for p in cls.params}
-        self.params.update(params)
-
-    def error(self, msg):
-        return NodegraphError(f"n: {msg}")
+from .pose_fixtures import Ctx
 
 
 def poses_for_plots(n=150, seed=1):
