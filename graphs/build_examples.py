@@ -89,6 +89,18 @@ def metronome_anticipate():
                min_frames=3, pause=0.0, skew=0.6, catch_up=0.85, emphasis=8.0)
     g.connect(fit, "poses", an, "poses")
     retexture(g, "metronome_anticipate", sc, an, bg)
+    # what the analysis found and what the edit did, beside the frames
+    ws = g.add("WriteSkeleton", id="write_skeleton",
+               path="out/metronome_anticipate/metronome.skeleton.json")
+    g.connect("structure", "skeleton", ws, "skeleton")
+    wp = g.add("WritePoses", id="write_poses",
+               path="out/metronome_anticipate/anticipated.poses.csv")
+    g.connect(an, "poses", wp, "poses")
+    pp = g.add("PlotPoses", id="plot_poses", path="out/metronome_anticipate/beater.png",
+               components=["beater"],
+               title="METRONOME beater angle: fitted (blue), anticipated (black)")
+    g.connect(an, "poses", pp, "poses")
+    g.connect(fit, "poses", pp, "original")
     return g
 
 
