@@ -117,61 +117,54 @@ class WriteImage(Node):
         return {}
 
 
-class WriteTracks(Node):
+class _WriteDataFile(Node, register=False):
+    """A sink writing its one input to one of the project's data files with
+    ``write(path, value)``."""
+
+    version = 1
+    category = "sink"
+    write = None  # staticmethod(path, value), set by each subclass
+
+    def compute(self, ctx, **inputs):
+        type(self).write(ctx.params["path"], inputs[self.inputs[0].name])
+        return {}
+
+
+class WriteTracks(_WriteDataFile):
     """Write tracked polygons to a ``*.tracks.json`` file."""
 
-    version = 1
-    category = "sink"
     inputs = (Input("tracks", Tracks, "tracked polygons to write"),)
     params = (Param("path", "path", None, "output file (*.tracks.json)", required=True),)
-
-    def compute(self, ctx, tracks):
-        datafiles.write_tracks(ctx.params["path"], tracks)
-        return {}
+    write = staticmethod(datafiles.write_tracks)
 
 
-class WriteSkeleton(Node):
+class WriteSkeleton(_WriteDataFile):
     """Write an articulated structure to a ``*.skeleton.json`` file."""
 
-    version = 1
-    category = "sink"
     inputs = (Input("skeleton", Skeleton, "the structure to write"),)
     params = (Param("path", "path", None, "output file (*.skeleton.json)", required=True),)
-
-    def compute(self, ctx, skeleton):
-        datafiles.write_skeleton(ctx.params["path"], skeleton)
-        return {}
+    write = staticmethod(datafiles.write_skeleton)
 
 
-class WritePivots(Node):
+class WritePivots(_WriteDataFile):
     """Write pivot estimates to a ``*.pivots.json`` file.
 
     The per-interval estimates, weights and angles are kept, so PlotPivots can be fed
     from the file through ReadPivots.
     """
 
-    version = 1
-    category = "sink"
     inputs = (Input("pivots", Pivots, "pivot estimates to write"),)
     params = (Param("path", "path", None, "output file (*.pivots.json)", required=True),)
-
-    def compute(self, ctx, pivots):
-        datafiles.write_pivots(ctx.params["path"], pivots)
-        return {}
+    write = staticmethod(datafiles.write_pivots)
 
 
-class WritePoses(Node):
+class WritePoses(_WriteDataFile):
     """Write pose vectors to a ``*.poses.csv`` file.
 
     Columns: ``frame``, ``source_time`` when re-timed, then the pose labels.  Reading
     it back needs the skeleton file too (WriteSkeleton).
     """
 
-    version = 1
-    category = "sink"
     inputs = (Input("poses", Poses, "pose vectors to write"),)
     params = (Param("path", "path", None, "output file (*.poses.csv)", required=True),)
-
-    def compute(self, ctx, poses):
-        datafiles.write_poses(ctx.params["path"], poses)
-        return {}
+    write = staticmethod(datafiles.write_poses)

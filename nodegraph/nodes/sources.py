@@ -149,40 +149,40 @@ class ReadImages(Node):
                                         p.get("missing", "error"))}
 
 
-class ReadTracks(Node):
+class _ReadDataFile(Node, register=False):
+    """A source reading one of the project's data files: ``read(path)`` gives its one
+    output."""
+
+    version = 1
+    category = "source"
+    read = None  # staticmethod(path) -> value, set by each subclass
+
+    def compute(self, ctx):
+        return {self.outputs[0].name: type(self).read(ctx.params["path"])}
+
+
+class ReadTracks(_ReadDataFile):
     """Read tracked polygons from a ``*.tracks.json`` file."""
 
-    version = 1
-    category = "source"
     outputs = (Output("tracks", Tracks, "tracked polygons per feature and frame"),)
     params = (Param("path", "path", None, "tracks file (*.tracks.json)", required=True),)
-
-    def compute(self, ctx):
-        return {"tracks": datafiles.read_tracks(ctx.params["path"])}
+    read = staticmethod(datafiles.read_tracks)
 
 
-class ReadSkeleton(Node):
+class ReadSkeleton(_ReadDataFile):
     """Read an articulated structure from a ``*.skeleton.json`` file."""
 
-    version = 1
-    category = "source"
     outputs = (Output("skeleton", Skeleton, "the forest of joints and feature references"),)
     params = (Param("path", "path", None, "skeleton file (*.skeleton.json)", required=True),)
-
-    def compute(self, ctx):
-        return {"skeleton": datafiles.read_skeleton(ctx.params["path"])}
+    read = staticmethod(datafiles.read_skeleton)
 
 
-class ReadPivots(Node):
+class ReadPivots(_ReadDataFile):
     """Read pivot estimates from a ``*.pivots.json`` file."""
 
-    version = 1
-    category = "source"
     outputs = (Output("pivots", Pivots, "pivot and quality terms per ordered pair"),)
     params = (Param("path", "path", None, "pivots file (*.pivots.json)", required=True),)
-
-    def compute(self, ctx):
-        return {"pivots": datafiles.read_pivots(ctx.params["path"])}
+    read = staticmethod(datafiles.read_pivots)
 
 
 class ReadPoses(Node):
