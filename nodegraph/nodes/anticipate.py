@@ -634,6 +634,12 @@ def _component_list(value):
         raise ValueError("must be a list of pose labels or feature names")
 
 
+#: the ``components`` param of the per-component pose filters (Anticipate, CartoonFilter)
+COMPONENTS_PARAM = Param("components", "json", None, "pose labels or feature names to "
+                         "filter (default: every angle; roots' phi and r left out)",
+                         nullable=True, validate=_component_list)
+
+
 class Anticipate(Node):
     """Add cartoon anticipation to pose components (thesis 7.4.1, PAPER_NOTES 14-17).
 
@@ -648,9 +654,7 @@ class Anticipate(Node):
     inputs = (Input("poses", Poses, "pose vectors to anticipate"),)
     outputs = (Output("poses", Poses, "anticipated poses, windows and landmarks annotated"),)
     params = (
-        Param("components", "json", None, "pose labels or feature names to filter "
-              "(default: every angle; roots' phi and r left out)", nullable=True,
-              validate=_component_list),
+        COMPONENTS_PARAM,
         Param("accel_threshold", "float", 0.5, "|p''| above which a window opens: a "
               "fraction of the component's median |p''|, floored at 4 sigma of its "
               "noise (relative), or units per frame^2 (absolute)", min=0.0),
@@ -697,9 +701,7 @@ class CartoonFilter(Node):
     inputs = (Input("poses", Poses, "pose vectors to filter"),)
     outputs = (Output("poses", Poses, "filtered poses"),)
     params = (
-        Param("components", "json", None, "pose labels or feature names to filter "
-              "(default: every angle; roots' phi and r left out)", nullable=True,
-              validate=_component_list),
+        COMPONENTS_PARAM,
         Param("amount", "float", 1.0, "A: strength (unitless; a step overshoots by "
               "about 0.24*A of its height)"),
         Param("sigma", "float", 4.0, "width of the Laplacian of Gaussian, frames",
