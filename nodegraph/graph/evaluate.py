@@ -337,7 +337,12 @@ class Evaluator:
         self.cache = DiskCache(cache_dir) if cache_dir else None
         self.force = force                       # recompute, ignoring caches
         self.rewrite = force if rewrite is None else rewrite   # sinks re-write outputs
-        self.frame_selection = parse_frame_list(frames) if frames else None
+        self.frame_selection = None
+        if frames is not None:
+            try:
+                self.frame_selection = parse_frame_list(frames)
+            except ValueError as e:
+                raise NodegraphError(f"--frames {frames!r}: {e}") from None
         self.memo = memo if memo is not None else {}
         self.progress_enabled = progress
         self.stats = RunStats()
@@ -519,7 +524,8 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
     t_start = time.perf_counter()
     for note in graph.validate():
         warnings.warn(note)
-    frames = frames or graph.attrs.get("frames")
+    if frames is None:
+        frames = graph.attrs.get("frames")
     targets = list(outputs) if outputs else graph.sinks()
     if not targets:
         raise NodegraphError("the graph has no sinks to run; name a node with --output")

@@ -190,6 +190,13 @@ class Graph:
     def validate(self) -> list[str]:
         """Check the whole graph against the registry; return warnings, raise errors."""
         notes = []
+        frames = self.attrs.get("frames")
+        if frames is not None:
+            from .framelist import parse_frame_list
+            try:
+                parse_frame_list(frames)
+            except ValueError as e:
+                raise GraphFileError(f"graph field 'frames': {e}") from None
         if not nx.is_directed_acyclic_graph(self.nx):
             cycle = nx.find_cycle(self.nx)
             names = " -> ".join([cycle[0][0]] + [e[1] for e in cycle])

@@ -1,0 +1,62 @@
+"""User mistakes on the command line: one line on stderr, exit status 2, no traceback."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+import nodegraph as ng
+from nodegraph import cli
+
+from . import enginetestnodes as tn  # noqa: F401  (registers the test node types)
+
+
+def chain(tmp_path):
+    g = ng.Graph()
+    a = g.add("TestRamp", id="ramp", length=5)
+    b = g.add("TestScale", id="scale")
+    c = g.add("TestWriteJSON", id="write", path="out/times.json")
+    g.connect(a, "timemap", b, "timemap")
+    g.connect(b, "timemap", c, "timemap")
+    return g.save(str(tmp_path / "chain.json"))
+
+
+def frames_graph(tmp_path):
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=10)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", w, "frames")
+    return g.save(str(tmp_path / "frames.json"))
+
+
+def one_line_error(capsys, argv, *expected):
+    """Run the CLI in this process; check exit 2 and one line naming ``expected``."""
+    status = cli.main(argv)
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert status == 2, err
+    assert len(lines) == 1 and lines[0].startswith("nodegraph: error: "), err
+    assert "Traceback" not in err
+    for text in expected:
+        assert text in lines[0], err
+    return lines[0]
+
+
+@pytest.mark.parametrize("frames, expected", [
+    ("garbage", "'garbage'"), ("5-1", "backwards"), ("", "empty frame list"),
+    ("1-10x0", "step"), ("1,,3", "frame list item")])
+def test_bad_frames_option(tmp_path, capsys, frames, expected):
+    path = frames_graph(tmp_path)
+    one_line_error(capsys, ["run", path, "--frames", frames, "--quiet"], "--frames", expected)
+    assert not (tmp_path / "frames").exists()
+
+
+def test_bad_frames_attribute_in_the_graph_file(tmp_path, capsys):
+    path = frames_graph(tmp_path)
+    data = json.load(open(path))
+    data["graph"]["frames"] = "1001-"
+    with open(path, "w") as f:
+        json.dump(data, f)
+    one_line_error(capsys, ["validate", path], "frames.json", "'frames'", "1001-")
