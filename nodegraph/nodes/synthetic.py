@@ -698,8 +698,9 @@ def metronome_angle(t, rng: np.random.Generator, length: int,
     wobble_phase = rng.uniform(0.0, 2.0 * np.pi)
     n_bursts = max(1, int(round(length / motion.burst_every_frames)))
     # burst starts spread over the middle of the sequence, one per equal slot, jittered
+    # (a slot shorter than a burst, in a scene of under 10 frames, starts at its start)
     slots = np.linspace(0.15 * length, 0.85 * length, n_bursts + 1)
-    starts = np.array([rng.uniform(a, b - motion.burst_frames[1])
+    starts = np.array([rng.uniform(a, max(a, b - motion.burst_frames[1]))
                        for a, b in zip(slots[:-1], slots[1:])])
     jumps = rng.uniform(*motion.burst_phase, n_bursts)
     widths = rng.uniform(*motion.burst_frames, n_bursts)

@@ -418,3 +418,11 @@ def test_tile_warp_matches_exact_texture_evaluation():
     exact = synthetic.render_frame(model, tf, exact=True)
     d = np.abs(fast - exact)
     assert d.max() < 0.03 and d.mean() < 1e-3
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_every_scene_builds_at_the_shortest_length(name):
+    # length's minimum is 2 frames; the metronome's bursts used to need 10
+    for length in (2, 5, 9):
+        model = build_scene(name, length=length, width=128, height=96)
+        assert model.values.shape[0] == length and np.isfinite(model.values).all()
