@@ -112,8 +112,16 @@ def cmd_show(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage mistake is one line on stderr (exit status 2) too."""
+
+    def error(self, message):
+        self.exit(2, f"nodegraph: error: {' '.join(message.split())} "
+                     f"(see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nodegraph", description=(
+    p = _Parser(prog="nodegraph", description=(
         "Cartoon timing for live-action footage: run node graphs headless."))
     sub = p.add_subparsers(dest="command", required=True)
 

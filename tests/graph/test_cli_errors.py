@@ -60,3 +60,21 @@ def test_bad_frames_attribute_in_the_graph_file(tmp_path, capsys):
     with open(path, "w") as f:
         json.dump(data, f)
     one_line_error(capsys, ["validate", path], "frames.json", "'frames'", "1001-")
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["run", "G", "--jobs", "abc"], "--jobs"),
+    (["run", "G", "--bogus"], "--bogus"),
+    (["run"], "graph"),
+    (["frobnicate"], "frobnicate"),
+    ([], "command"),
+])
+def test_usage_mistakes_are_one_line(tmp_path, capsys, argv, expected):
+    path = chain(tmp_path)
+    argv = [path if a == "G" else a for a in argv]
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("nodegraph"), err
+    assert expected in err
