@@ -7,7 +7,6 @@ families' plots (PlotPivots) use :func:`new_figure` and :func:`save_figure`.
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 
@@ -15,26 +14,22 @@ from ..errors import InputDataError, NodegraphError, ParamError
 from ..graph.framelist import parse_frame_list
 from ..graph.node import Input, Node, Param
 from ..graph.types import Poses
+from ..io.atomic import atomic_write
 
 
 def save_figure(fig, path: str) -> None:
-    """Save a matplotlib figure atomically; the format follows the extension."""
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in (".png", ".svg", ".pdf"):
-        raise NodegraphError(f"{path}: plot path must end in .png, .svg or .pdf")
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=folder)
-    os.close(fd)
+    """Save a matplotlib figure atomically (:func:`~nodegraph.io.atomic.atomic_write`);
+    the format follows the extension.  The figure is closed either way."""
+    import matplotlib.pyplot as plt
+
     try:
-        fig.savefig(tmp, format=ext[1:], dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
-    except OSError as e:
-        raise NodegraphError(f"{path}: cannot write plot: {e.strerror or e}") from None
+        ext = os.path.splitext(path)[1].lower()
+        if ext not in (".png", ".svg", ".pdf"):
+            raise NodegraphError(f"{path}: plot path must end in .png, .svg or .pdf")
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format=ext[1:], dpi=110,
+                                                   bbox_inches="tight"),
+                     error=NodegraphError, what=" (plot)")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        import matplotlib.pyplot as plt
         plt.close(fig)
 
 

@@ -55,6 +55,13 @@ def test_plot_poses_marks_anticipation_and_writes_png_and_svg(tmp_path):
         PlotPoses().compute(Ctx(PlotPoses, path=str(tmp_path / "x.jpg")), poses=out)
     with pytest.raises(NodegraphError, match="unknown pose component"):
         PlotPoses().compute(Ctx(PlotPoses, path=str(png), components=["arm"]), poses=out)
+    # a folder that cannot be made (a file is in the way): an error naming the path,
+    # and no temporary left behind
+    (tmp_path / "file").write_text("")
+    with pytest.raises(NodegraphError, match=r"file/x\.png \(plot\): cannot write"):
+        PlotPoses().compute(Ctx(PlotPoses, path=str(tmp_path / "file" / "x.png")),
+                            poses=out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["antic.png", "antic.svg", "file"]
 
 
 def test_plot_poses_shades_held_frames(tmp_path):
