@@ -858,6 +858,10 @@ class WalkerGait:
     elbow_range_deg: tuple[float, float] = (25.0, 35.0)
     nod_deg: tuple[float, float] = (8.0, 11.0)    # head nod, at step frequency
     head_drift_deg: float = 6.0    # and a slow look up/down over ~2.7 strides
+    # The whole walk is fitted into the frame; past this many strides a long take
+    # shows a slower walk instead of an ever smaller walker (whose hips and shoulders
+    # would end up closer together than the tracking noise).
+    max_strides: float = 3.75     # 100 frames (27-31 per stride) are never slowed
 
 
 def _foot_angle(p, g: WalkerGait):
@@ -930,6 +934,7 @@ def walker_design(length: int, rng: np.random.Generator, body: WalkerBody = Walk
     """
     b, g = body, gait
     cycle = rng.uniform(*g.cycle_frames)
+    cycle = max(cycle, length / g.max_strides)
     stride = rng.uniform(*g.stride)
     phase0 = rng.uniform(0.0, 1.0)
     arm = np.deg2rad(rng.uniform(*g.arm_swing_deg))

@@ -426,3 +426,17 @@ def test_every_scene_builds_at_the_shortest_length(name):
     for length in (2, 5, 9):
         model = build_scene(name, length=length, width=128, height=96)
         assert model.values.shape[0] == length and np.isfinite(model.values).all()
+
+
+def test_a_long_walker_walks_slower_rather_than_shrinking():
+    """800 frames fit the frame by a slower gait, not a smaller figure: at the default
+    size the hips and shoulders stay further apart than the tracking noise."""
+    from nodegraph.nodes.synthetic import build_scene
+
+    def height(model):
+        pts = np.concatenate([f.reference for f in model.skeleton.features.values()])
+        return np.ptp(pts[:, 1])
+
+    short, long_ = build_scene("walker", length=100), build_scene("walker", length=800)
+    assert height(long_) == pytest.approx(height(short), rel=0.05)
+    assert height(short) > 0.4 * 540
