@@ -164,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format="nodegraph: %(message)s")
+    # Dask's own chatter (cluster start-up, connections) is not the user's business;
+    # its warnings (a worker died and was restarted) are.  Read by dask.config when
+    # distributed is first imported, here and in the workers it starts.
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
         print(f"nodegraph: warning: {message}", file=sys.stderr)

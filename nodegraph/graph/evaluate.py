@@ -537,6 +537,8 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
         jobs = os.cpu_count() or 1
     if jobs < 0:
         raise NodegraphError(f"--jobs {jobs}: give a number of processes, or 0 for one per core")
+    if scheduler is not None:
+        parallel.check_scheduler(scheduler)
     distributed_run = scheduler is not None or jobs > 1
     if distributed_run and cache_dir is None:
         tmp_cache = tempfile.TemporaryDirectory(prefix="nodegraph-cache-")

@@ -22,6 +22,7 @@ import warnings
 
 from ..errors import NodegraphError
 from .evaluate import Progress
+from .framelist import format_frame_list
 
 #: environment variables that size the thread pools of the libraries under us
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
@@ -93,6 +94,15 @@ def render_frames_task(graph_data: dict, graph_path: str | None, cache_dir: str,
     return statuses, ev.stats
 
 
+def _dask_task(*args):
+    """:func:`render_frames_task` for Dask: a user error comes back as a value, so
+    that Dask's ``retries`` (meant for flaky workers) do not repeat it."""
+    try:
+        return render_frames_task(*args)
+    except NodegraphError as e:
+        return e
+
+
 def _chunks(frames: list[int], workers: int) -> list[list[int]]:
     """Chunks small enough to balance load, big enough to amortise the graph load."""
     if not frames:
@@ -158,7 +168,14 @@ def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev) -> None:
                     except cf.process.BrokenProcessPool:
                         raise NodegraphError(
                             f"a worker process died while writing frames "
-                            f"{chunk[0]}-{chunk[-1]} of node '{sink_id}'") from None
+                            f"{format_frame_list(chunk)} of node '{sink_id}' "
+                            "(out of memory?)") from None
+                    except NodegraphError:
+                        raise
+                    except Exception as e:   # a bug: keep its traceback, name the frames
+                        e.add_note(f"while writing frames {format_frame_list(chunk)} "
+                                   f"of node '{sink_id}' in a worker process")
+                        raise
             except BaseException:
                 for f in futures:
                     f.cancel()
@@ -173,18 +190,45 @@ def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev) -> None:
                 os.environ[k] = v
 
 
+def local_workers(scheduler: str) -> int | None:
+    """N of ``local:N`` (the core count for ``local``), None for a scheduler address."""
+    if scheduler != "local" and not scheduler.startswith("local:"):
+        return None
+    _, _, n = scheduler.partition(":")
+    try:
+        n_workers = int(n) if n else (os.cpu_count() or 1)
+    except ValueError:
+        n_workers = 0
+    if n_workers < 1:
+        raise NodegraphError(f"--scheduler {scheduler}: write local:N with N at least 1, "
+                             "or tcp://HOST:PORT")
+    return n_workers
+
+
+def check_scheduler(scheduler: str) -> None:
+    """Refuse a malformed ``--scheduler`` before any work is done."""
+    if local_workers(scheduler) is not None:
+        return
+    try:
+        from distributed.comm.addressing import get_address_host_port
+        get_address_host_port(scheduler)
+    except ImportError:  # pragma: no cover - it is a dependency
+        raise NodegraphError("--scheduler needs dask[distributed] installed") from None
+    except ValueError as e:
+        raise NodegraphError(f"--scheduler {scheduler}: {e}; write tcp://HOST:PORT "
+                             "or local:N") from None
+
+
 def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev) -> None:
     try:
+        import dask
         from distributed import Client, LocalCluster, as_completed
+        from distributed.scheduler import KilledWorker
     except ImportError:  # pragma: no cover - it is a dependency
         raise NodegraphError("--scheduler needs dask[distributed] installed") from None
     cluster = None
-    if scheduler.startswith("local"):
-        _, _, n = scheduler.partition(":")
-        try:
-            n_workers = int(n) if n else (os.cpu_count() or 1)
-        except ValueError:
-            raise NodegraphError(f"--scheduler {scheduler}: write local:N") from None
+    n_workers = local_workers(scheduler)
+    if n_workers is not None:
         env = thread_env(threads_per_worker(n_workers))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -195,31 +239,36 @@ def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev) -> N
         address = scheduler
     try:
         try:
-            client = Client(address, timeout="20s")
-        except (OSError, TimeoutError) as e:
+            # the connect timeout is Dask's distributed.comm.timeouts.connect
+            client = Client(address)
+        except (OSError, TimeoutError, ValueError) as e:
             raise NodegraphError(f"--scheduler {scheduler}: cannot reach the Dask "
                                  f"scheduler ({e})") from None
+        # a task whose worker process dies is rescheduled this many times by Dask
+        allowed_failures = dask.config.get("distributed.scheduler.allowed-failures")
         try:
             workers = max(1, len(client.scheduler_info().get("workers", {})))
             futures = {}
             for sink_id, frames in frame_work:
                 for chunk in _chunks(frames, workers):
-                    fut = client.submit(render_frames_task, data, path, cache_dir, force,
+                    fut = client.submit(_dask_task, data, path, cache_dir, force,
                                         sink_id, chunk, pure=False, retries=2)
                     futures[fut] = (sink_id, chunk)
             for fut in as_completed(list(futures)):
                 sink_id, chunk = futures[fut]
+                where = f"frames {format_frame_list(chunk)} of node '{sink_id}'"
                 try:
-                    _collect(ev, bar, fut.result())
-                except NodegraphError:
-                    raise
-                except Exception as e:
-                    if isinstance(e, NodegraphError):
-                        raise
-                    kind = type(e).__name__
+                    result = fut.result()
+                except KilledWorker:
                     raise NodegraphError(
-                        f"frames {chunk[0]}-{chunk[-1]} of node '{sink_id}' failed on "
-                        f"the cluster ({kind}: {e})") from None
+                        f"{where}: every worker that ran them died (retried on "
+                        f"{allowed_failures + 1} workers); out of memory?") from None
+                except Exception as e:
+                    e.add_note(f"while writing {where} on the cluster")
+                    raise
+                if isinstance(result, NodegraphError):
+                    raise result
+                _collect(ev, bar, result)
         finally:
             client.close()
     finally:

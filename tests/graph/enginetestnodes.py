@@ -96,3 +96,25 @@ class TestWriteFrames(FrameSink):
             f.write(f"{float(frames.frame(n).pixels['R'].mean())} {h}\n")
         os.replace(tmp, path)
         return "written"
+
+
+class TestDieOnce(Node):
+    """Pass frames through; the first time frame ``frame`` is computed (no ``marker``
+    file yet) the process dies on the spot, as a worker killed by the OOM killer would
+    (test node: use only on a Dask cluster, never in the test process)."""
+    inputs = (Input("frames", Frames, "input"),)
+    outputs = (Output("frames", Frames, "the same frames"),)
+    params = (Param("marker", "path", "died.marker", "file created just before dying"),
+              Param("frame", "int", 1, "the frame that kills its process once"))
+
+    def compute(self, ctx, frames):
+        marker, fatal = ctx.params["marker"], ctx.params["frame"]
+
+        def frame(n):
+            if n == fatal and not os.path.exists(marker):
+                with open(marker, "w") as f:
+                    f.write(str(os.getpid()))
+                os._exit(1)
+            return frames.frame(n)
+
+        return {"frames": frames.derive(frame)}

@@ -78,3 +78,16 @@ def test_usage_mistakes_are_one_line(tmp_path, capsys, argv, expected):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("nodegraph"), err
     assert expected in err
+
+
+@pytest.mark.parametrize("scheduler, expected", [
+    ("garbage", "port"), ("local:0", "at least 1"), ("local:x", "local:N"),
+    ("foo://x:1", "scheme"), ("tcp://127.0.0.1:1", "cannot reach")])
+def test_bad_or_unreachable_scheduler(tmp_path, capsys, scheduler, expected):
+    pytest.importorskip("distributed")
+    import dask
+    path = frames_graph(tmp_path)
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        one_line_error(capsys, ["run", path, "--scheduler", scheduler, "--quiet"],
+                       f"--scheduler {scheduler}", expected)
+    assert not (tmp_path / "frames").exists()

@@ -76,3 +76,21 @@ def test_two_processes_on_one_cache_both_finish_with_identical_outputs(tmp_path,
     # a third run finds everything done and valid
     stats = ng.run(path, progress=False)
     assert len(stats.skipped) == 24 and stats.nodes["ramp"].computed == 0
+
+
+@pytest.mark.slow
+def test_dask_worker_that_dies_is_replaced_and_the_run_completes(tmp_path, plugin_env):
+    pytest.importorskip("distributed")
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=12)
+    d = g.add("TestDieOnce", id="die", marker="died.marker", frame=5)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", d, "frames")
+    g.connect(d, "frames", w, "frames")
+    path = g.save(str(tmp_path / "graph.json"))
+    stats = ng.run(path, scheduler="local:2", progress=False)
+    assert (tmp_path / "died.marker").exists()          # a worker did die
+    # the dead worker's half-written temporary file is left; the frame itself is whole
+    frames = {k: v for k, v in read_all(tmp_path).items() if not k.endswith(".tmp")}
+    assert len(frames) == 12 and len(stats.written) == 12
+    assert [float(v.split()[0]) for v in frames.values()] == list(range(1, 13))
