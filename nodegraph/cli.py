@@ -16,23 +16,21 @@ from .errors import NodegraphError
 
 
 def _parse_set(items: list[str]) -> dict:
+    """``{"node.param": text}`` of the ``--set`` options; the graph reads the text."""
     out = {}
     for item in items or []:
         key, eq, text = item.partition("=")
         if not eq or "." not in key:
             raise NodegraphError(f"--set {item!r}: write NODE.PARAM=VALUE")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text   # a bare word is a string
-        out[key] = value
+        out[key] = text
     return out
 
 
 def cmd_run(args) -> int:
     from .graph.graph import run
     stats = run(args.graph, frames=args.frames, outputs=args.output or None,
-                force=args.force, cache_dir=args.cache, overrides=_parse_set(args.set),
+                force=args.force, cache_dir=args.cache,
+                overrides_text=_parse_set(args.set),
                 jobs=args.jobs, scheduler=args.scheduler,
                 progress=not args.quiet)
     if args.stats:

@@ -16,6 +16,7 @@ edges carry ``source_port`` and ``target_port``; connections live only in edges.
 from __future__ import annotations
 
 import copy
+import json
 import os
 import warnings
 from typing import Any, Iterable
@@ -360,16 +361,41 @@ def load(path: str, cache_dir: str | None = None) -> Graph:
     return g
 
 
+def _override_value(decl, text: str):
+    """The value ``--set NODE.PARAM=TEXT`` gives: TEXT read as JSON, except that a
+    str, path or frames param takes TEXT as written (``--set n.frames=1001`` is the
+    string "1001"), unless TEXT is a quoted JSON string or ``null``."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        return text   # a bare word is a string
+    if decl is not None and decl.kind in ("str", "path", "frames") \
+            and value is not None and not isinstance(value, str):
+        return text
+    return value
+
+
+def apply_overrides(g: Graph, overrides: dict | None, from_text: bool = False) -> None:
+    """Apply ``{"node.param": value}`` (``from_text``: values as typed after
+    ``--set NODE.PARAM=``) to ``g``.  A node id may itself contain dots."""
+    for key, value in (overrides or {}).items():
+        node, _, param = key.rpartition(".")
+        if not node or not param:
+            raise ParamError(f"--set {key}: write NODE.PARAM=VALUE")
+        if from_text:
+            value = _override_value(g.node_type(node).param(param), value)
+        g.set(node, **{param: value})
+
+
 def run(path: str, frames: str | None = None, outputs: Iterable[str] | None = None,
         force: bool = False, cache_dir: str | None = None, overrides: dict | None = None,
-        jobs: int | None = 1, scheduler: str | None = None, progress: bool | None = None):
-    """What ``nodegraph run`` does: load, apply ``overrides`` (``{"node.param": value}``),
-    and run the sinks.  Returns the run's statistics."""
+        jobs: int | None = 1, scheduler: str | None = None, progress: bool | None = None,
+        overrides_text: dict | None = None):
+    """What ``nodegraph run`` does: load, apply ``overrides`` (``{"node.param": value}``;
+    ``overrides_text`` likewise with the values as typed on the command line), and run
+    the sinks.  Returns the run's statistics."""
     g = load(path, cache_dir=cache_dir)
-    for key, value in (overrides or {}).items():
-        node, _, param = key.partition(".")
-        if not param:
-            raise ParamError(f"--set {key}: write NODE.PARAM=VALUE")
-        g.set(node, **{param: value})
+    apply_overrides(g, overrides)
+    apply_overrides(g, overrides_text, from_text=True)
     return g.run(frames=frames, outputs=outputs, force=force, jobs=jobs,
                  scheduler=scheduler, progress=progress)

@@ -91,3 +91,28 @@ def test_bad_or_unreachable_scheduler(tmp_path, capsys, scheduler, expected):
         one_line_error(capsys, ["run", path, "--scheduler", scheduler, "--quiet"],
                        f"--scheduler {scheduler}", expected)
     assert not (tmp_path / "frames").exists()
+
+
+@pytest.mark.parametrize("item, expected", [
+    ("garbage", "NODE.PARAM=VALUE"), ("=1", "NODE.PARAM=VALUE"),
+    ("scale.=1", "NODE.PARAM=VALUE"), (".factor=1", "NODE.PARAM=VALUE"),
+    ("scale.factor=", "'factor'"), ("scale.factor=[1", "'factor'"),
+    ("scale.factor=1e999", "'factor'"), ("scale.factor=null", "'factor'"),
+    ("scale.mode=7", "'mode'"), ("scale.fator=2", "unknown param 'fator'"),
+    ("nosuch.factor=1", "no node 'nosuch'"), ("ramp.length=2.5", "'length'")])
+def test_bad_set_option(tmp_path, capsys, item, expected):
+    path = chain(tmp_path)
+    one_line_error(capsys, ["run", path, "--set", item, "--quiet"], expected)
+    assert not (tmp_path / "out").exists()
+
+
+def test_set_reads_text_params_as_written_and_node_ids_may_hold_dots(tmp_path, capsys):
+    g = ng.Graph()
+    a = g.add("TestRamp", id="shot.ramp", length=3)
+    c = g.add("TestWriteJSON", id="write", path="out/times.json")
+    g.connect(a, "timemap", c, "timemap")
+    path = g.save(str(tmp_path / "dots.json"))
+    # a path param given a number keeps it as text; JSON numbers elsewhere
+    assert cli.main(["run", path, "--quiet", "--set", "write.path=1001",
+                     "--set", "shot.ramp.length=2"]) == 0, capsys.readouterr().err
+    assert json.load(open(tmp_path / "1001")) == [1.0, 2.0]
