@@ -238,10 +238,13 @@ def _fps_fraction(value: Any) -> Fraction | None:
     """``framesPerSecond`` given as [n, d], "n/d", an int or a float, as a Fraction."""
     if value is None:
         return None
-    if isinstance(value, (list, tuple)) and len(value) == 2:
-        return Fraction(int(value[0]), int(value[1]))
-    if isinstance(value, str):
-        return Fraction(value)
+    try:
+        if isinstance(value, (list, tuple)) and len(value) == 2:
+            return Fraction(int(value[0]), int(value[1]))
+        if isinstance(value, str):
+            return Fraction(value)
+    except ZeroDivisionError:
+        raise ValueError(f"framesPerSecond {value!r} has a zero denominator") from None
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         # 23.976 -> 24000/1001, 29.97 -> 30000/1001, as guessExactFps does
         return Fraction(value).limit_denominator(1001)
@@ -689,8 +692,10 @@ def _writable_array(name: str, a: np.ndarray, want: str | None, path: str,
                                 "cannot store")
     if target == np.uint32 and a.dtype != np.uint32 and a.size \
             and (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.signedinteger)) \
-            and (np.nanmin(a) < 0 or np.nanmax(a) > 2**32 - 1):
-        raise _err(path, frame, f"channel {name!r} holds values outside uint range")
+            and (not np.isfinite(a).all() or a.min() < 0 or a.max() > 2**32 - 1):
+        # NaN or infinity would be cast to an arbitrary id
+        raise _err(path, frame, f"channel {name!r} holds values outside uint range "
+                                "(negative, too large, NaN or infinite)")
     return a.astype(target, copy=False)
 
 

@@ -139,6 +139,26 @@ def test_other_dtypes_are_mapped_and_forced_types_applied(tmp_path):
     assert back.pixels["R"].dtype == np.float16 and back.pixels["mask"].dtype == np.uint32
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -1.0, 2.0**33])
+def test_ids_that_uint_cannot_hold_are_refused(tmp_path, bad):
+    # NaN or infinity used to be cast silently to an arbitrary id
+    ids = np.full((2, 3), 7.0)
+    ids[1, 2] = bad
+    path = tmp_path / "ids.exr"
+    with pytest.raises(ImageIOError, match=r"ids\.exr \(frame 1001\): channel 'id'.*uint"):
+        exr.write_exr(str(path), Image({"id": ids}), channel_types={"id": "uint"},
+                      frame=1001)
+    assert not path.exists()
+
+
+def test_zero_frame_rate_denominator_is_bad_metadata(tmp_path):
+    img = Image({"R": np.zeros((2, 3), np.float32)})
+    with pytest.raises(ImageIOError, match="bad metadata: framesPerSecond.*zero"):
+        exr.write_exr(str(tmp_path / "f.exr"), img, metadata={"framesPerSecond": [24, 0]})
+    with pytest.raises(ImageIOError, match="bad metadata"):
+        exr.write_exr(str(tmp_path / "f.exr"), img, metadata={"framesPerSecond": "24/0"})
+
+
 def _write_with_windows(path, data, display, channels):
     """An EXR with its own data and display windows, via the OpenEXR bindings."""
     def box(x, y, w, h):
