@@ -134,17 +134,34 @@ def check_schema(data: Any, source: str) -> None:
 
 
 def upgrade(data: dict, source: str) -> dict:
-    """Bring a graph dict to :data:`FORMAT_VERSION`, or refuse a newer one by name."""
-    version = data.get("graph", {}).get("nodegraph", 0 if "graph" not in data else FORMAT_VERSION)
-    if not isinstance(version, int):
-        raise GraphFileError(f"{source}: graph.nodegraph must be an integer format number")
+    """Bring a graph dict to :data:`FORMAT_VERSION`, or refuse a newer one by name.
+
+    Runs before the schema check: the schema is this format's, and a newer file
+    must be refused as newer, an older one migrated, not either called malformed.
+    """
+    if not isinstance(data, dict):
+        raise GraphFileError(f"{source}: a graph file must hold a JSON object, "
+                             f"not {type(data).__name__}")
+    if "graph" not in data:
+        version = 0
+    elif not isinstance(data["graph"], dict):
+        raise GraphFileError(f"{source}: field 'graph' must be an object, "
+                             f"not {type(data['graph']).__name__}")
+    else:
+        version = data["graph"].get("nodegraph", FORMAT_VERSION)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 0:
+        raise GraphFileError(f"{source}: field 'graph.nodegraph' must be the file "
+                             f"format number (0 or more), not {version!r}")
     if version > FORMAT_VERSION:
         raise GraphFileError(
             f"{source}: graph file format {version} is newer than this nodegraph "
             f"understands (format {FORMAT_VERSION}); upgrade nodegraph to read it")
-    while version < FORMAT_VERSION:
-        data = MIGRATIONS[version](data)
-        version += 1
+    for v in range(version, FORMAT_VERSION):
+        try:
+            data = MIGRATIONS[v](data)
+        except (TypeError, ValueError, KeyError, AttributeError) as e:
+            raise GraphFileError(f"{source}: cannot migrate graph file format {v} to "
+                                 f"{v + 1}: {type(e).__name__}: {e}") from None
     return data
 
 
@@ -168,9 +185,6 @@ def parse_graph_text(text: str, source: str) -> dict:
     except json.JSONDecodeError as e:
         raise GraphFileError(f"{source}: not valid JSON: {e.msg} at line {e.lineno} "
                              f"column {e.colno}") from None
-    if isinstance(data, dict) and "graph" in data and isinstance(data["graph"], dict):
-        pass
-    check_schema(data, source)
     data = upgrade(data, source)
     check_schema(data, source)
     return data

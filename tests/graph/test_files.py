@@ -1,0 +1,69 @@
+"""Graph files: format numbers and migrations, refusals, relative paths."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import nodegraph as ng
+from nodegraph import cli
+from nodegraph.errors import GraphFileError
+
+from . import enginetestnodes as tn  # noqa: F401  (registers the test node types)
+
+
+def current():
+    g = ng.Graph()
+    a = g.add("TestRamp", id="ramp", length=3)
+    b = g.add("TestScale", id="scale", factor=3.0)
+    g.connect(a, "timemap", b, "timemap")
+    return g
+
+
+def write(tmp_path, data, name="g.json"):
+    p = tmp_path / name
+    p.write_text(json.dumps(data))
+    return str(p)
+
+
+def test_format_0_file_is_migrated(tmp_path):
+    # format 0 (pre-release) kept params at the node's top level and had no "graph"
+    old = {"directed": True, "multigraph": True,
+           "nodes": [{"id": "ramp", "type": "TestRamp", "length": 3},
+                     {"id": "scale", "type": "TestScale", "factor": 3.0}],
+           "edges": [{"source": "ramp", "target": "scale", "source_port": "timemap",
+                      "target_port": "timemap"}]}
+    g = ng.load(write(tmp_path, old))
+    assert g.params("scale") == {"factor": 3.0} and g.params("ramp") == {"length": 3}
+    assert g.dumps() == current().dumps()       # saved as the current format
+    assert json.loads(g.dumps())["graph"]["nodegraph"] == 1
+
+
+def test_newer_file_is_refused_as_newer_even_if_its_shape_changed(tmp_path):
+    data = json.loads(current().dumps())
+    data["graph"]["nodegraph"] = 7
+    data["nodes"][0]["inputs"] = {"x": 1}          # not in this format's schema
+    data["links"] = data.pop("edges")
+    with pytest.raises(GraphFileError, match="format 7 is newer"):
+        ng.load(write(tmp_path, data))
+
+
+@pytest.mark.parametrize("graph, expected", [
+    ([1], "'graph' must be an object"), ({"nodegraph": -1}, "format number"),
+    ({"nodegraph": "1"}, "format number"), ({"nodegraph": True}, "format number")])
+def test_bad_format_numbers(tmp_path, capsys, graph, expected):
+    data = json.loads(current().dumps())
+    data["graph"] = graph
+    path = write(tmp_path, data)
+    with pytest.raises(GraphFileError, match=expected):
+        ng.load(path)
+    assert cli.main(["validate", path]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and expected in err
+
+
+def test_format_0_file_that_cannot_be_migrated(tmp_path):
+    path = write(tmp_path, {"nodes": ["ramp"], "edges": []})
+    with pytest.raises(GraphFileError, match="g.json.*(migrate|nodes)"):
+        ng.load(path)
