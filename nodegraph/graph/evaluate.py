@@ -315,7 +315,8 @@ def _file_signature(base_dir: str, value: str) -> list:
             st = os.stat(f)
         except OSError:
             continue
-        sig.append((os.path.relpath(f, base_dir), st.st_size, int(st.st_mtime)))
+        # nanoseconds: a file rewritten within the same second must not look unchanged
+        sig.append((os.path.relpath(f, base_dir), st.st_size, st.st_mtime_ns))
     return [os.path.relpath(full, base_dir), sig]
 
 

@@ -67,3 +67,38 @@ def test_format_0_file_that_cannot_be_migrated(tmp_path):
     path = write(tmp_path, {"nodes": ["ramp"], "edges": []})
     with pytest.raises(GraphFileError, match="g.json.*(migrate|nodes)"):
         ng.load(path)
+
+
+def _tracks_graph(folder):
+    g = ng.Graph()
+    r = g.add("ReadTracks", id="read", path="data/walk.tracks.json")
+    w = g.add("WriteTracks", id="write", path="out/copy.tracks.json")
+    g.connect(r, "tracks", w, "tracks")
+    return ng.load(g.save(str(folder / "graph.json")))
+
+
+def test_input_files_hash_by_relative_path_size_and_mtime(tmp_path):
+    import os
+    import shutil
+    from nodegraph.graph.evaluate import Evaluator
+    a = tmp_path / "a"
+    (a / "data").mkdir(parents=True)
+    (a / "data" / "walk.tracks.json").write_text("x" * 100)
+    g = _tracks_graph(a)
+    h0 = Evaluator(g).node_hash("read")
+    w0 = Evaluator(g).node_hash("write")
+    # the project mounted elsewhere (mtimes kept): the same hashes, so a shared cache
+    b = tmp_path / "mounted" / "elsewhere"
+    shutil.copytree(a, b)
+    assert Evaluator(ng.load(str(b / "graph.json"))).node_hash("read") == h0
+    # the output existing, or changing, does not change anything: outputs by name
+    (a / "out").mkdir()
+    (a / "out" / "copy.tracks.json").write_text("old output")
+    assert Evaluator(g).node_hash("write") == w0
+    # rewritten with the same size within the same second: a new hash all the same
+    st = os.stat(a / "data" / "walk.tracks.json")
+    os.utime(a / "data" / "walk.tracks.json", ns=(st.st_atime_ns, st.st_mtime_ns + 1000))
+    h1 = Evaluator(g).node_hash("read")
+    assert h1 != h0 and Evaluator(g).node_hash("write") != w0
+    (a / "data" / "walk.tracks.json").write_text("y" * 101)
+    assert Evaluator(g).node_hash("read") not in (h0, h1)
