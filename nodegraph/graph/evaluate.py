@@ -21,6 +21,7 @@ import logging
 import os
 import pickle
 import re
+import secrets
 import sys
 import tempfile
 import threading
@@ -32,6 +33,7 @@ from glob import glob
 from typing import Any, Iterable
 
 from ..errors import NodegraphError
+from ..io.atomic import describe_os_error
 from .framelist import parse_frame_list
 from .node import FrameSink, Node
 from .types import Frames, hash_values
@@ -66,6 +68,11 @@ class DiskCache:
                 blob = f.read()
         except FileNotFoundError:
             return None
+        except (PermissionError, NotADirectoryError) as e:
+            # not one entry but the whole folder: say so once, do not warn per node
+            raise NodegraphError(
+                f"cache folder {self.root}: cannot read {path} ({describe_os_error(e)}); "
+                "fix its permissions or choose another folder with --cache DIR") from None
         except OSError as e:
             warnings.warn(f"cache entry {path}: cannot read ({e.strerror}); recomputing")
             return None
@@ -91,7 +98,10 @@ class DiskCache:
         tmp = None
         try:
             os.makedirs(folder, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+            # os.open with 0o666, not mkstemp's 0o600: the umask decides, so that the
+            # other users of a shared farm cache can read the entry
+            tmp = os.path.join(folder, f".tmp-{secrets.token_hex(8)}")
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
             with os.fdopen(fd, "wb") as f:
                 f.write(self.MAGIC + hashlib.sha256(payload).digest() + payload)
                 f.flush()
@@ -100,8 +110,8 @@ class DiskCache:
             tmp = None
         except OSError as e:
             raise NodegraphError(
-                f"cache folder {self.root}: cannot write ({e.strerror or e}); free some "
-                "space or choose another folder with --cache DIR") from None
+                f"cache folder {self.root}: cannot write ({describe_os_error(e)}); free "
+                "some space or choose another folder with --cache DIR") from None
         finally:
             if tmp and os.path.exists(tmp):
                 os.unlink(tmp)

@@ -21,8 +21,6 @@ names the file and the node id / field.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from typing import Any, Callable
 
 from ..errors import GraphFileError
@@ -196,16 +194,6 @@ def dumps_graph(data: dict) -> str:
 
 
 def write_text_atomic(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise GraphFileError(f"{path}: cannot write: {e.strerror or e}") from None
+    """Write a graph file atomically, with the umask's permissions (not 0600)."""
+    from ..io.atomic import atomic_write_text
+    atomic_write_text(path, text, error=GraphFileError)

@@ -1,0 +1,73 @@
+"""The disk cache: shared permissions, unusable folders, atomic entries."""
+
+from __future__ import annotations
+
+import errno
+import os
+import stat
+
+import pytest
+
+import nodegraph as ng
+from nodegraph import cli
+from nodegraph.graph import evaluate
+
+from . import enginetestnodes as tn
+from .test_cli_errors import chain, one_line_error
+
+
+@pytest.fixture(autouse=True)
+def reset_counts():
+    tn.CALLS.clear()
+
+
+def test_entries_and_graph_files_get_the_umask_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        path = chain(tmp_path)
+        ng.run(path, progress=False)
+    finally:
+        os.umask(old)
+    entries = list((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
+    assert entries
+    for p in entries + [tmp_path / "chain.json"]:   # readable by the farm's other users
+        assert stat.S_IMODE(os.stat(p).st_mode) == 0o644, p
+
+
+def test_cache_folder_that_is_a_file(tmp_path, capsys):
+    path = chain(tmp_path)
+    (tmp_path / "notafolder").write_text("x")
+    one_line_error(capsys, ["run", path, "--quiet", "--cache", str(tmp_path / "notafolder")],
+                   "cache folder", "notafolder", "--cache")
+
+
+def test_unreadable_cache_folder(tmp_path, capsys, monkeypatch):
+    path = chain(tmp_path)
+    ng.run(path, progress=False)
+    real_open = open
+
+    def no_read(p, *a, **k):
+        if ".nodegraph-cache" in str(p):
+            raise PermissionError(errno.EACCES, "Permission denied", str(p))
+        return real_open(p, *a, **k)
+
+    monkeypatch.setattr(evaluate, "open", no_read, raising=False)
+    one_line_error(capsys, ["run", path, "--quiet"], "cache folder", "cannot read",
+                   "permission denied")
+
+
+def test_read_only_cache_folder(tmp_path, capsys, monkeypatch):
+    path = chain(tmp_path)
+    ng.run(path, progress=False)
+    assert cli.main(["run", path, "--quiet"]) == 0     # all cached: reading is enough
+    capsys.readouterr()
+    real = os.open
+
+    def read_only(p, flags, *a, **k):
+        if flags & os.O_CREAT and ".nodegraph-cache" in str(p):
+            raise OSError(errno.EROFS, "Read-only file system", str(p))
+        return real(p, flags, *a, **k)
+
+    monkeypatch.setattr(evaluate.os, "open", read_only)
+    one_line_error(capsys, ["run", path, "--quiet", "--force"], "cache folder",
+                   "cannot write", "read-only")
