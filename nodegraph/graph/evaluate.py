@@ -464,7 +464,13 @@ class Evaluator:
                 raise TypeError(f"{cls.type_name}.compute returned {type(value).__name__} "
                                 f"for output {out.name!r}, declared {out.type_name}")
             if isinstance(value, Frames):
-                value.identity = self.output_hash(node_id, out.name)
+                identity = self.output_hash(node_id, out.name)
+                if getattr(value, "_owner", identity) != identity:
+                    # a node handing on the Frames it was given: give this output its
+                    # own object, or re-labelling it would change the upstream's hashes
+                    value = result[out.name] = value.derive(value.frame)
+                value.identity = identity
+                value._owner = identity
                 value._compute = self.timer.wrap(node_id, value._compute)
         return result
 

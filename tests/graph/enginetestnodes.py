@@ -118,3 +118,13 @@ class TestDieOnce(Node):
             return frames.frame(n)
 
         return {"frames": frames.derive(frame)}
+
+
+class TestPassFrames(Node):
+    """Hand on the input frames object itself (test node)."""
+    inputs = (Input("frames", Frames, "input"),)
+    outputs = (Output("frames", Frames, "the very same object"),)
+    params = (Param("note", "str", "", "changes the hash only"),)
+
+    def compute(self, ctx, frames):
+        return {"frames": frames}

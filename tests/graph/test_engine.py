@@ -333,3 +333,18 @@ def test_ctx_cached_is_shared_through_the_disk_cache(tmp_path):
     ev = Evaluator(ng.load(path), cache_dir=str(tmp_path / "c"), force=True)
     ev.context("scale").cached("table", lambda: calls.append(1) or [1, 2, 3])
     assert calls == [1, 1]
+
+
+def test_a_node_handing_on_its_input_frames_does_not_relabel_them():
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=3)
+    p = g.add("TestPassFrames", id="pass")
+    g.connect(s, "frames", p, "frames")
+    src = g.evaluate(s)
+    before = (src.identity, src.frame_hash(2))
+    passed = g.evaluate(p)
+    assert (src.identity, src.frame_hash(2)) == before   # upstream keeps its hashes
+    assert passed.identity and passed.identity != src.identity
+    assert passed.frame(2).pixels["R"][0, 0] == 2
+    g.set(p, note="other")                               # a param of the passer counts
+    assert g.evaluate(p).frame_hash(2) != passed.frame_hash(2)
