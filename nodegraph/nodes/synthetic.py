@@ -399,6 +399,14 @@ def _rooted_joints(joints: list[tuple[str, str, np.ndarray]], root: str):
     return out
 
 
+def _unwrap_finite(angles: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` over the finite entries of a 1-D signal; NaN stays NaN there only."""
+    out = np.array(angles, dtype=np.float64)
+    ok = np.isfinite(out)
+    out[ok] = np.unwrap(out[ok])
+    return out
+
+
 def _unwrap_phi(t: np.ndarray) -> np.ndarray:
     """Polar angle of the root translations ``t`` ``(F, 2)``, unwrapped, held over the
     frames where it is undefined (r ~ 0): PAPER_NOTES 11 ("keep the previous phi")."""
@@ -406,12 +414,14 @@ def _unwrap_phi(t: np.ndarray) -> np.ndarray:
     defined = r > 1e-9
     phi = np.zeros(len(t))
     if not defined.any():
+        phi[np.isnan(r)] = np.nan
         return phi
     raw = np.unwrap(np.arctan2(t[defined, 1], t[defined, 0]))
     idx = np.nonzero(defined)[0]
     # each frame takes the last defined value before it; leading frames the first one
     pos = np.searchsorted(idx, np.arange(len(t)), side="right") - 1
     phi = raw[np.clip(pos, 0, len(idx) - 1)]
+    phi[np.isnan(r)] = np.nan          # undefined, not held: the frame has no pose
     return phi
 
 
@@ -427,9 +437,11 @@ def transforms_to_values(skeleton: Skeleton, transforms: Mapping[str, tuple[np.n
     col = {lab: i for i, lab in enumerate(labels)}
     n = len(next(iter(transforms.values()))[0])
     values = np.zeros((n, len(labels)))
+    # unwrapped over the frames where the part is posed: np.unwrap alone would turn
+    # every frame after one NaN transform (a part missing from the poses) into NaN
+    angle = {f: _unwrap_finite(np.arctan2(A[:, 1, 0], A[:, 0, 0]))
+             for f, (A, _) in transforms.items()}
     for tree in skeleton.trees:
-        angle = {f: np.unwrap(np.arctan2(A[:, 1, 0], A[:, 0, 0]))
-                 for f, (A, _) in transforms.items()}
         A, b = transforms[tree.root]
         c = reference_centroid(skeleton.features[tree.root].reference)
         t = np.einsum("fij,j->fi", A, c) + b - c
@@ -1415,7 +1427,7 @@ class SyntheticScene(Node):
     that re-texturing is measured against.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("poses", Poses, "optional poses to show the subject at (default: its "
                     "own motion)", optional=True),)
     outputs = (Output("frames", Frames, "the plate: RGBA float32, rendered per frame on request"),

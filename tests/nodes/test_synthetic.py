@@ -369,6 +369,14 @@ def test_poses_of_another_skeleton_are_mapped_onto_the_scene():
     vals = transforms_to_values(other, tf, labels)
     poses = Poses(vals, labels, other, model.frames)
     np.testing.assert_allclose(poses_on_scene(model, poses), model.values, atol=1e-8)
+    # a frame the poses leave undefined (NaN) is undefined in the truth: that frame
+    # only, not every frame after it (np.unwrap spreads a NaN forward)
+    holed = vals.copy()
+    holed[7] = np.nan
+    got = poses_on_scene(model, Poses(holed, labels, other, model.frames))
+    assert np.isnan(got[7]).all()
+    keep = np.arange(len(got)) != 7
+    np.testing.assert_allclose(got[keep], model.values[keep], atol=1e-8)
 
 
 def test_frame_transforms_agree_with_forward_kinematics():
