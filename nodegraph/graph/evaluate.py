@@ -283,6 +283,7 @@ class Context:
         ev = self._ev
         key = hash_values(self.node_hash, "cached", name)
         if key in ev.memo and (not ev.force or key in ev._fresh):
+            ev._persist(key)
             return ev.memo[key]
         value = None
         if ev.cache is not None and not ev.force:
@@ -292,6 +293,8 @@ class Context:
             ev._fresh.add(key)
             if ev.cache is not None:
                 ev.cache.put(key, value)
+        if ev.cache is not None:
+            ev._on_disk.add((ev.cache.root, key))
         ev.memo[key] = value
         return value
 
@@ -362,6 +365,8 @@ class Evaluator:
         self.timer = self.memo.setdefault("__timer__", _Timer(self.stats))
         self.timer.stats = self.stats
         self._hashes: dict[str, str] = {}
+        # (cache folder, key) of memoised values known to be on disk, across evaluators
+        self._on_disk: set = self.memo.setdefault("__on_disk__", set())
         self._fresh: set[str] = set()   # hashes computed by this evaluator (for force)
 
     # -- hashing ------------------------------------------------------------------
@@ -425,15 +430,18 @@ class Evaluator:
     def outputs(self, node_id: str) -> dict:
         h = self.node_hash(node_id)
         st = self.stats.nodes[node_id]
+        cls = self.graph.node_type(node_id)
         if h in self.memo and (not self.force or h in self._fresh):
             st.memory_hits += 1
+            if _cacheable(cls):
+                self._persist(h)
             return self.memo[h]
-        cls = self.graph.node_type(node_id)
         if self.cache is not None and _cacheable(cls) and not self.force:
             cached = self.cache.get(h, label=f"node '{node_id}'")
             if cached is not None:
                 st.disk_hits += 1
                 self.memo[h] = cached
+                self._on_disk.add((self.cache.root, h))
                 return cached
         inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
@@ -451,7 +459,21 @@ class Evaluator:
         self._fresh.add(h)
         if self.cache is not None and _cacheable(cls):
             self.cache.put(h, result)
+            self._on_disk.add((self.cache.root, h))
         return result
+
+    def _persist(self, key: str) -> None:
+        """Make sure a memoised value is in this evaluator's disk cache too.
+
+        It may have been computed by an evaluator with another cache or none (an
+        unsaved graph evaluated in Python, then run with ``jobs``), and worker
+        processes only see the disk cache: without this they would recompute it.
+        """
+        if self.cache is None or (self.cache.root, key) in self._on_disk:
+            return
+        if not os.path.exists(self.cache.path(key)):
+            self.cache.put(key, self.memo[key])
+        self._on_disk.add((self.cache.root, key))
 
     def _check_result(self, node_id: str, cls: type[Node], result) -> dict:
         if not isinstance(result, dict):

@@ -94,3 +94,19 @@ def test_dask_worker_that_dies_is_replaced_and_the_run_completes(tmp_path, plugi
     frames = {k: v for k, v in read_all(tmp_path).items() if not k.endswith(".tmp")}
     assert len(frames) == 12 and len(stats.written) == 12
     assert [float(v.split()[0]) for v in frames.values()] == list(range(1, 13))
+
+
+def test_workers_do_not_recompute_what_the_parent_had_only_in_memory(tmp_path, plugin_env,
+                                                                      monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    g = ng.Graph()                  # unsaved: no cache folder of its own
+    r = g.add("TestRamp", id="ramp", length=6, first=1001)
+    s = g.add("TestFrameSource", id="src")
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(r, "timemap", s, "timemap")
+    g.connect(s, "frames", w, "frames")
+    g.evaluate("ramp")              # in memory only
+    stats = g.run(jobs=2, progress=False)
+    assert len(stats.written) == 6
+    # the parent had it memoised, the workers found it in the run's disk cache
+    assert stats.nodes["ramp"].computed == 0 and stats.nodes["ramp"].disk_hits >= 1
