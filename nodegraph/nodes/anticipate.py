@@ -662,14 +662,17 @@ class Anticipate(Node):
               choices=("relative", "absolute")),
         Param("min_frames", "int", 3, "shortest run of high acceleration that makes a "
               "window, frames", min=1),
-        Param("pause", "float", 0.0, "rho: length of the freeze at tau, fraction of the "
-              "working interval", min=0.0, max=1.0),
-        Param("skew", "float", 0.6, "s: time of the recoil's extreme (release), fraction "
-              "of the working interval", min=0.0, max=1.0),
-        Param("catch_up", "float", 0.85, "r: time the recoil is back at p(tau), fraction "
-              "of the working interval", min=0.0, max=1.0),
-        Param("emphasis", "float", 8.0, "epsilon: recoil size E = emphasis*|p''(tau)|, "
-              "frames^2", min=0.0),
+        Param("pause", "float", 0.0, "rho: how long the motion freezes at tau (L2), as a "
+              "fraction of the working interval; pause <= skew <= catch_up", min=0.0,
+              max=1.0),
+        Param("skew", "float", 0.6, "s: when the recoil is deepest (L3), as a fraction of "
+              "the working interval; pause <= skew <= catch_up", min=0.0, max=1.0),
+        Param("catch_up", "float", 0.85, "r: when the recoil is back at p(tau) (L4), as a "
+              "fraction of the working interval; then it rejoins the original by its end",
+              min=0.0, max=1.0),
+        Param("emphasis", "float", 8.0, "epsilon: recoil depth E = emphasis*|p''(tau)|, in "
+              "frames^2 (E is then in the component's units; 8 = as far as the motion's "
+              "own acceleration carries it in 4 frames)", min=0.0),
         Param("max_recoil", "float", 0.5, "cap on E as a fraction of how far the "
               "original moves over the working interval (null: uncapped, as printed)",
               min=0.0, nullable=True),

@@ -410,11 +410,14 @@ class Exaggerate(Node):
     inputs = (Input("poses", Poses, "pose vectors to exaggerate"),)
     outputs = (Output("poses", Poses, "exaggerated poses"),)
     params = (
-        Param("factor", "float", 2.0, "F: scale of the principal modes (1: unchanged)"),
+        Param("factor", "float", 2.0, "F: scale of the principal modes (1: unchanged, 2: "
+              "twice the motion about the mean pose)"),
         Param("variance_kept", "float", 0.9, "fraction of the variance the scaled "
               "(principal) modes hold; the rest count as noise", min=1e-6, max=1.0),
-        Param("holds", "json", [], "frames a feature (and its path to the root) keeps its "
-              "original pose: [{\"feature\": \"foot_l\", \"frames\": \"1010-1024\"}]"),
+        Param("holds", "json", [], "features kept at their original pose over frame "
+              "ranges (plate frame numbers; a held feature also holds its parents up to the "
+              "root), blending back to the exaggeration linearly between holds: "
+              "[{\"feature\": \"foot_l\", \"frames\": \"1010-1024\"}]"),
         Param("noise_floor", "float", 3.0, "components whose motion is below this many "
               "times their frame-to-frame noise are left unchanged (0: use all)", min=0.0),
     )
@@ -444,9 +447,11 @@ class OverridePose(Node):
               "(its theta)", required=True),
         Param("frames", "frames", None, "frames to edit (default: all for values, the "
               "keys' span for keys)", nullable=True),
-        Param("values", "json", None, "a number, or a list with one value per frame",
+        Param("values", "json", None, "a number for every frame edited, or a list with one "
+              "value per frame edited (give values or keys)", nullable=True),
+        Param("keys", "json", None, "keyframes [[frame, value], ...] in plate frame "
+              "numbers; the end values hold outside them (give values or keys)",
               nullable=True),
-        Param("keys", "json", None, "keyframes [[frame, value], ...]", nullable=True),
         Param("interpolation", "str", "linear", "between keys",
               choices=("linear", "cubic")),
         Param("mode", "str", "set", "set the component, or add to it",

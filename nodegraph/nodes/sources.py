@@ -139,8 +139,9 @@ class ReadImages(Node):
               required=True),
         Param("first", "int", None, "first frame (default: the first frame on disk)"),
         Param("last", "int", None, "last frame (default: the last frame on disk)"),
-        Param("missing", "str", "error", "a missing frame: error, black, or hold the "
-              "previous frame", choices=MISSING_MODES),
+        Param("missing", "str", "error", "a frame missing on disk: error, black (zeros), or "
+              "hold the nearest earlier frame on disk (the first one, before it)",
+              choices=MISSING_MODES),
     )
 
     def compute(self, ctx):
