@@ -271,10 +271,14 @@ def test_read_write_data_file_nodes_round_trip(tmp_path, kind):
     g.run(progress=False)
     assert open(dst).read() == open(src).read()
     read_back = g.evaluate(r)
-    assert read_back.content_hash() == value.content_hash() or kind == "Poses"
-    if kind == "Poses":
+    if kind != "Poses":
+        assert read_back.content_hash() == value.content_hash()
+    else:   # the CSV holds values, labels, frames and times; not layers or annotations
+        assert read_back.labels == po.labels
+        assert np.array_equal(read_back.frames, po.frames)
         assert np.array_equal(read_back.values, po.values)
         assert np.array_equal(read_back.times, po.times)
+        assert read_back.skeleton.content_hash() == sk.content_hash()
 
 
 def test_read_node_error_names_the_file(tmp_path):
