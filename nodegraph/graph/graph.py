@@ -69,9 +69,11 @@ class Graph:
     ``.nodegraph-cache/`` beside the graph file; none for an unsaved graph)."""
 
     def __init__(self, path: str | None = None, cache_dir: str | None = None,
-                 frames: str | None = None):
+                 frames: str | None = None, base_dir: str | None = None):
         self.nx = nx.MultiDiGraph()
         self.path = os.path.abspath(path) if path else None
+        # where relative paths resolve when there is no file (default: the cwd)
+        self._base_dir = os.path.abspath(base_dir) if base_dir else None
         self.cache_dir = cache_dir
         self.attrs: dict[str, Any] = {"nodegraph": serialize.FORMAT_VERSION}
         if frames:
@@ -82,7 +84,9 @@ class Graph:
     # ------------------------------------------------------------------ building
     @property
     def base_dir(self) -> str:
-        return os.path.dirname(self.path) if self.path else os.getcwd()
+        if self.path:
+            return os.path.dirname(self.path)
+        return self._base_dir or os.getcwd()
 
     @property
     def nodes(self) -> list[str]:
@@ -325,11 +329,11 @@ class Graph:
 
     @classmethod
     def from_dict(cls, data: dict, path: str | None = None, source: str | None = None,
-                  cache_dir: str | None = None) -> "Graph":
+                  cache_dir: str | None = None, base_dir: str | None = None) -> "Graph":
         source = source or path or "<graph>"
         data = serialize.upgrade(data, source)
         serialize.check_schema(data, source)
-        g = cls(path, cache_dir=cache_dir)
+        g = cls(path, cache_dir=cache_dir, base_dir=base_dir)
         g.attrs.update({k: v for k, v in data.get("graph", {}).items()})
         g.attrs["nodegraph"] = serialize.FORMAT_VERSION
         try:

@@ -72,18 +72,23 @@ _WORKER_GRAPHS: dict = {}
 
 
 def render_frames_task(graph_data: dict, graph_path: str | None, cache_dir: str,
-                       force: bool, sink_id: str, frames: list[int]):
-    """Write ``frames`` of ``sink_id``; runs in a worker.  Returns (statuses, stats)."""
+                       force: bool, sink_id: str, frames: list[int],
+                       base_dir: str | None = None):
+    """Write ``frames`` of ``sink_id``; runs in a worker.  Returns (statuses, stats).
+
+    ``base_dir`` is the parent's folder for relative paths of a graph with no file
+    (a worker's own working folder may be anything)."""
     from ..graph.graph import Graph
     from .evaluate import Evaluator
     from .types import hash_values
     configure_threads()
-    key = (hash_values(graph_data), graph_path, cache_dir, force)
+    key = (hash_values(graph_data), graph_path, base_dir, cache_dir, force)
     state = _WORKER_GRAPHS.get(key)
     if state is None:
         _WORKER_GRAPHS.clear()  # one graph at a time per worker keeps memory bounded
         from .. import nodes  # noqa: F401
-        g = Graph.from_dict(graph_data, path=graph_path, cache_dir=cache_dir)
+        g = Graph.from_dict(graph_data, path=graph_path, cache_dir=cache_dir,
+                            base_dir=base_dir)
         state = _WORKER_GRAPHS[key] = (g, {})
     g, memo = state
     # force has already recomputed the analysis in the parent: re-use its cache here,
@@ -126,9 +131,11 @@ def write_frames_distributed(graph, ev, frame_work, cache_dir: str, force: bool,
     bar = Progress(total, "frames", enabled=progress)
     try:
         if scheduler:
-            _run_dask(data, graph.path, cache_dir, force, frame_work, scheduler, bar, ev)
+            _run_dask(data, graph.path, cache_dir, force, frame_work, scheduler, bar, ev,
+                      graph.base_dir)
         else:
-            _run_pool(data, graph.path, cache_dir, force, frame_work, jobs, bar, ev)
+            _run_pool(data, graph.path, cache_dir, force, frame_work, jobs, bar, ev,
+                      graph.base_dir)
     finally:
         bar.close()
 
@@ -139,7 +146,7 @@ def _collect(ev, bar, result) -> None:
     bar.update(len(statuses))
 
 
-def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev) -> None:
+def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev, base_dir) -> None:
     import sys
     env = thread_env(threads_per_worker(jobs))
     saved = {k: os.environ.get(k) for k in env}
@@ -158,7 +165,7 @@ def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev) -> None:
             for sink_id, frames in frame_work:
                 for chunk in _chunks(frames, jobs):
                     fut = pool.submit(render_frames_task, data, path, cache_dir, force,
-                                      sink_id, chunk)
+                                      sink_id, chunk, base_dir)
                     futures[fut] = (sink_id, chunk)
             try:
                 for fut in cf.as_completed(futures):
@@ -219,7 +226,8 @@ def check_scheduler(scheduler: str) -> None:
                              "or local:N") from None
 
 
-def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev) -> None:
+def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev,
+              base_dir) -> None:
     try:
         import dask
         from distributed import Client, LocalCluster, as_completed
@@ -252,7 +260,7 @@ def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev) -> N
             for sink_id, frames in frame_work:
                 for chunk in _chunks(frames, workers):
                     fut = client.submit(_dask_task, data, path, cache_dir, force,
-                                        sink_id, chunk, pure=False, retries=2)
+                                        sink_id, chunk, base_dir, pure=False, retries=2)
                     futures[fut] = (sink_id, chunk)
             for fut in as_completed(list(futures)):
                 sink_id, chunk = futures[fut]

@@ -110,3 +110,21 @@ def test_workers_do_not_recompute_what_the_parent_had_only_in_memory(tmp_path, p
     assert len(stats.written) == 6
     # the parent had it memoised, the workers found it in the run's disk cache
     assert stats.nodes["ramp"].computed == 0 and stats.nodes["ramp"].disk_hits >= 1
+
+
+def test_a_worker_resolves_an_unsaved_graphs_paths_against_the_parents_folder(
+        tmp_path, monkeypatch, plugin_env):
+    from nodegraph.graph.parallel import render_frames_task
+    project, elsewhere = tmp_path / "project", tmp_path / "worker"
+    project.mkdir()
+    elsewhere.mkdir()
+    monkeypatch.chdir(project)
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=3)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", w, "frames")
+    monkeypatch.chdir(elsewhere)    # a Dask worker's working folder is its own
+    statuses, _ = render_frames_task(g.to_dict(), None, str(tmp_path / "cache"), False,
+                                     "out", [2], str(project))
+    assert statuses == [(2, "written")]
+    assert os.listdir(project / "frames") == ["f.0002.txt"] and not os.listdir(elsewhere)
