@@ -448,7 +448,8 @@ def transforms_to_values(skeleton: Skeleton, transforms: Mapping[str, tuple[np.n
         values[:, col[f"{tree.root}.phi"]] = _unwrap_phi(t)
         values[:, col[f"{tree.root}.r"]] = np.hypot(t[:, 0], t[:, 1])
         values[:, col[f"{tree.root}.theta"]] = angle[tree.root]
-        values[:, col[f"{tree.root}.s"]] = np.sqrt(np.abs(np.linalg.det(A)))
+        with np.errstate(invalid="ignore"):      # NaN frames stay NaN, quietly
+            values[:, col[f"{tree.root}.s"]] = np.sqrt(np.abs(np.linalg.det(A)))
         for j in tree.joints:
             values[:, col[f"{j.child}.theta"]] = angle[j.child] - angle[j.parent]
     return values

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -88,15 +89,15 @@ def test_tracks_round_trip_is_exact(tmp_path, tracks):
     for f in tracks.features:
         assert bits_equal(back.polygons[f], tracks.polygons[f]), f
         assert bits_equal(back.layers[f], tracks.layers[f]), f
-    doc = json.load(open(path))
+    doc = json.loads(Path(path).read_text())
     assert doc["features"]["torso"]["layer"] == 3             # one number when constant
     assert len(doc["features"]["arm"]["layer"]) == 4          # one per frame otherwise
     assert doc["features"]["arm"]["polygons"][3] is None       # not visible
     assert doc["features"]["torso"]["polygons"][2][3] == [None, None]   # lost vertex
     # stable: writing again gives the same bytes
-    text = open(path).read()
+    text = Path(path).read_text()
     datafiles.write_tracks(path, back)
-    assert open(path).read() == text
+    assert Path(path).read_text() == text
 
 
 def test_skeleton_round_trip_is_exact(tmp_path, skeleton):
@@ -130,7 +131,7 @@ def test_pivots_round_trip_is_exact(tmp_path, pivots):
     assert back.method == "motion_field"
     assert np.array_equal(back.frames, pivots.frames)
     assert back.content_hash() == pivots.content_hash()
-    doc = json.load(open(path))
+    doc = json.loads(Path(path).read_text())
     assert set(doc["pairs"][0]) >= {"feature", "about", "pivot", "r1", "r2", "outside",
                                     "quality", "estimates", "weights", "angles",
                                     "reliable", "note"}
@@ -143,7 +144,7 @@ def test_poses_round_trip_is_exact(tmp_path, skeleton, retimed):
     path = str(tmp_path / "a.poses.csv")
     datafiles.write_skeleton(sk_path, skeleton)
     datafiles.write_poses(path, poses)
-    header = open(path).readline().strip().split(",")
+    header = Path(path).read_text().splitlines()[0].strip().split(",")
     assert header[0] == "frame"
     assert (header[1] == "source_time") == retimed
     back = datafiles.read_poses(path, sk_path)

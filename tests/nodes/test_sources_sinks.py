@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import OpenEXR
@@ -269,7 +270,7 @@ def test_read_write_data_file_nodes_round_trip(tmp_path, kind):
     w = g.add(f"Write{kind}", path=dst)
     g.connect(r, kind.lower(), w, kind.lower())
     g.run(progress=False)
-    assert open(dst).read() == open(src).read()
+    assert Path(dst).read_text() == Path(src).read_text()
     read_back = g.evaluate(r)
     if kind != "Poses":
         assert read_back.content_hash() == value.content_hash()
