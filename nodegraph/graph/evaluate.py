@@ -529,7 +529,11 @@ class Evaluator:
         (self.stats.skipped if status == "skipped" else self.stats.written).append((node_id, n))
         return status
 
-    def write_frames(self, node_id: str, frames: list[int]) -> list[tuple[int, str]]:
+    def write_frames(self, node_id: str, frames: list[int],
+                     done=None) -> list[tuple[int, str]]:
+        """Write ``frames`` of frame sink ``node_id`` here; ``done()`` after each.
+
+        An error names the frame it happened in."""
         cls = self.graph.node_type(node_id)
         inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
@@ -543,6 +547,8 @@ class Evaluator:
                 if f"frame {n}" not in msg:
                     msg = f"{msg} (while writing frame {n} of node '{node_id}')"
                 raise NodegraphError(msg) from None
+            if done is not None:
+                done()
         return out
 
 
@@ -591,14 +597,22 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
             cls = graph.node_type(node_id)
             if not cls.is_sink():
                 ev.outputs(node_id)
-            elif issubclass(cls, FrameSink) and distributed_run:
+            elif issubclass(cls, FrameSink):
                 frame_work.append((node_id, ev.frame_tasks(node_id)))
             else:
                 ev.run_sink(node_id)
-        if frame_work:
+        if frame_work and distributed_run:
             parallel.write_frames_distributed(graph, ev, frame_work, cache_dir=cache_dir,
                                               force=force, jobs=jobs, scheduler=scheduler,
                                               progress=progress)
+        elif frame_work:
+            # one progress bar over every frame sink's frames, as with workers
+            bar = Progress(sum(len(f) for _, f in frame_work), "frames", enabled=progress)
+            try:
+                for node_id, frame_list in frame_work:
+                    ev.write_frames(node_id, frame_list, done=bar.update)
+            finally:
+                bar.close()
     finally:
         if tmp_cache is not None:
             tmp_cache.cleanup()

@@ -348,3 +348,15 @@ def test_a_node_handing_on_its_input_frames_does_not_relabel_them():
     assert passed.frame(2).pixels["R"][0, 0] == 2
     g.set(p, note="other")                               # a param of the passer counts
     assert g.evaluate(p).frame_hash(2) != passed.frame_hash(2)
+
+
+def test_one_progress_report_over_every_frame_sink(tmp_path, capsys):
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=3)
+    for name in ("a", "b"):
+        w = g.add("TestWriteFrames", id=name, path=f"{name}/f.####.txt")
+        g.connect(s, "frames", w, "frames")
+    path = g.save(str(tmp_path / "two.json"))
+    ng.run(path, progress=True)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "frames: 6/6 (100%)" and all(l.startswith("frames: ") for l in err)
