@@ -75,7 +75,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputDataError
+from ..errors import InputDataError, NodegraphError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PivotPair, Pivots, Tracks
 
@@ -1535,7 +1535,8 @@ def plot_pivot_pair(pair: PivotPair, tracks: Tracks, path: str) -> None:
         if a_ref is not None:
             ax.fill(*a_ref.T, alpha=0.25, color="tab:orange", label=f"{pair.feature} (A)")
         if len(pair.estimates):
-            w = pair.weights / max(pair.weights.max(), 1e-300)
+            w = np.nan_to_num(pair.weights / max(np.nanmax(pair.weights, initial=0.0),
+                                                 1e-300))
             ax.scatter(*pair.estimates.T, s=4 + 30 * w, c="k", alpha=0.5,
                        label="per-interval estimates (size = weight)")
         if mean is not None:
@@ -1563,31 +1564,35 @@ def plot_pivot_pair(pair: PivotPair, tracks: Tracks, path: str) -> None:
 class PlotPivots(Node):
     """Plot one pair's pivot estimates over its polygons at frame 1 (Figure 7-4)."""
 
-    version = 1
+    version = 2
     inputs = (Input("pivots", Pivots, "pivot estimates"),
               Input("tracks", Tracks, "the tracks the pivots were estimated from"))
     outputs = ()
     params = (
         Param("path", "path", None, "output image (.png or .svg)", required=True),
-        Param("feature", "str", None, "feature A of the pair (default: the best pair)",
-              nullable=True),
-        Param("about", "str", None, "feature B of the pair (default: the best pair)",
-              nullable=True),
+        Param("feature", "str", None, "feature A of the pair (default: that of the best "
+              "pair about 'about', or of the best pair)", nullable=True),
+        Param("about", "str", None, "feature B of the pair (default: that of the best "
+              "pair of 'feature', or of the best pair)", nullable=True),
     )
 
     def compute(self, ctx, pivots, tracks):
         p = ctx.params
-        if p.get("feature") and p.get("about"):
-            pair = pivots.get(p["feature"], p["about"])
-            if pair is None:
-                raise ctx.error(f"no pivot estimated for {p['feature']!r} about "
-                                f"{p['about']!r}")
-        else:
-            if not pivots.pairs:
-                raise ctx.error("no pivot pairs to plot")
-            pair = max(pivots.pairs, key=lambda q: q.quality)
+        feature, about = p.get("feature"), p.get("about")
+        pairs = [q for q in pivots.pairs if (not feature or q.feature == feature)
+                 and (not about or q.about == about)]
+        if not pairs:
+            if feature or about:
+                raise ctx.error(f"no pivot estimated for {feature or 'any feature'!r} "
+                                f"about {about or 'any feature'!r}")
+            raise ctx.error("no pivot pairs to plot")
+        # the named pair, or the best of those that match what is named
+        pair = max(pairs, key=lambda q: q.quality)
         for name in (pair.feature, pair.about):
             if name not in tracks.polygons:
                 raise ctx.error(f"feature {name!r} is not in the tracks")
-        plot_pivot_pair(pair, tracks, p["path"])
+        try:
+            plot_pivot_pair(pair, tracks, p["path"])
+        except NodegraphError as e:
+            raise ctx.error(str(e)) from None
         return {}

@@ -380,6 +380,27 @@ def test_estimate_pivots_node_in_a_graph(tmp_path):
     PlotCtx.params = {"path": str(tmp_path / "p.svg"), "feature": "limb", "about": "ball"}
     with pytest.raises(NodegraphError, match="ball"):
         plot().compute(PlotCtx, pivots=out, tracks=tracks)
+    # only one of the two named: the best pair that matches it, not some other pair
+    drawn = []
+    monkey = pytest.MonkeyPatch()
+    monkey.setattr(P, "plot_pivot_pair", lambda pair, tracks, path: drawn.append(pair))
+    try:
+        for named in ({"feature": "body", "about": None}, {"feature": None, "about": "limb"},
+                      {"feature": None, "about": None}):
+            PlotCtx.params = {"path": str(tmp_path / "p.svg"), **named}
+            plot().compute(PlotCtx, pivots=out, tracks=tracks)
+    finally:
+        monkey.undo()
+    assert (drawn[0].feature, drawn[0].about) == ("body", "limb")
+    assert (drawn[1].feature, drawn[1].about) == ("body", "limb")
+    assert drawn[2] is max(out.pairs, key=lambda q: q.quality)
+    PlotCtx.params = {"path": str(tmp_path / "p.svg"), "feature": "ball", "about": None}
+    with pytest.raises(NodegraphError, match="no pivot estimated for 'ball'"):
+        plot().compute(PlotCtx, pivots=out, tracks=tracks)
+    # a bad path: the error names the node
+    PlotCtx.params = {"path": str(tmp_path / "p.jpg"), "feature": "limb", "about": "body"}
+    with pytest.raises(NodegraphError, match=r"node 'piv'.*p\.jpg.*must end in"):
+        plot().compute(PlotCtx, pivots=out, tracks=tracks)
 
 
 # ----------------------------------------------------------------------------- noise
