@@ -568,7 +568,8 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
     from . import parallel
     t_start = time.perf_counter()
     for note in graph.validate():
-        warnings.warn(note)
+        if note not in getattr(graph, "_warned_notes", ()):
+            warnings.warn(note)
     if frames is None:
         frames = graph.attrs.get("frames")
     targets = list(outputs) if outputs else graph.sinks()

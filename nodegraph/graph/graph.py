@@ -362,6 +362,7 @@ def load(path: str, cache_dir: str | None = None) -> Graph:
     g = Graph.from_dict(data, path=os.path.abspath(path), source=path, cache_dir=cache_dir)
     for note in getattr(g, "notes", []):
         warnings.warn(f"{path}: {note}", stacklevel=2)
+    g._warned_notes = set(getattr(g, "notes", []))   # run() does not repeat them
     return g
 
 

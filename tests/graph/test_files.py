@@ -102,3 +102,16 @@ def test_input_files_hash_by_relative_path_size_and_mtime(tmp_path):
     assert h1 != h0 and Evaluator(g).node_hash("write") != w0
     (a / "data" / "walk.tracks.json").write_text("y" * 101)
     assert Evaluator(g).node_hash("read") not in (h0, h1)
+
+
+def test_an_old_node_version_is_warned_about_once(tmp_path, capsys):
+    g = ng.Graph()
+    a = g.add("TestRamp", id="ramp", length=3)
+    c = g.add("TestWriteJSON", id="write", path="o.json")
+    g.connect(a, "timemap", c, "timemap")
+    data = json.loads(g.dumps())
+    data["nodes"][0]["version"] = 0
+    path = write(tmp_path, data)
+    assert cli.main(["run", path, "--quiet"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "node 'ramp'" in err[0] and "version 0" in err[0], err
