@@ -95,3 +95,40 @@ def test_every_param_changes_the_hash(type_name):
         g2 = ng.Graph()
         g2.add(type_name, id="n", **{**_required_params(cls), p.name: new})
         assert Evaluator(g2).node_hash("n") != base, f"{type_name}.{p.name} is not hashed"
+
+
+# one tiny source per port type, to feed any input (hashing needs no computing)
+from nodegraph.graph.node import Node, Output, Param  # noqa: E402
+from nodegraph.graph.types import PORT_TYPES  # noqa: E402
+
+SOURCES = {}
+for _name, _type in PORT_TYPES.items():
+    SOURCES[_name] = type(f"ContractSource{_name}", (Node,), {
+        "__doc__": f"A {_name} source for the contract tests.",
+        "__module__": __name__,
+        "outputs": (Output("value", _type, "the value"),),
+        "params": (Param("seed", "int", 0, "changes the hash only"),),
+    }).type_name
+
+
+@pytest.mark.parametrize("type_name", [t for t in TYPES if REGISTRY[t].inputs])
+def test_every_input_changes_the_hash_and_nothing_upstream(type_name):
+    cls = REGISTRY[type_name]
+
+    def build(perturbed=None):
+        g = ng.Graph()
+        for inp in cls.inputs:
+            g.add(SOURCES[inp.type_name], id=f"src_{inp.name}",
+                  seed=1 if inp.name == perturbed else 0)
+        g.add(type_name, id="n", **_required_params(cls))
+        for inp in cls.inputs:
+            g.connect(f"src_{inp.name}", "value", "n", inp.name)
+        ev = Evaluator(g)
+        return {node: ev.node_hash(node) for node in g.nodes}
+
+    base = build()
+    for inp in cls.inputs:
+        h = build(perturbed=inp.name)
+        assert h["n"] != base["n"], f"{type_name}.{inp.name} is not hashed"
+        others = {k: v for k, v in h.items() if k not in ("n", f"src_{inp.name}")}
+        assert others == {k: base[k] for k in others}, "an upstream hash moved"

@@ -116,3 +116,20 @@ def test_set_reads_text_params_as_written_and_node_ids_may_hold_dots(tmp_path, c
     assert cli.main(["run", path, "--quiet", "--set", "write.path=1001",
                      "--set", "shot.ramp.length=2"]) == 0, capsys.readouterr().err
     assert json.load(open(tmp_path / "1001")) == [1.0, 2.0]
+
+
+def test_graph_with_no_sinks(tmp_path, capsys):
+    g = ng.Graph()
+    g.add("TestRamp", id="ramp")
+    path = g.save(str(tmp_path / "nosink.json"))
+    one_line_error(capsys, ["run", path, "--quiet"], "no sinks", "--output")
+
+
+def test_unknown_output_node(tmp_path, capsys):
+    one_line_error(capsys, ["run", chain(tmp_path), "--quiet", "--output", "nosuchnode"],
+                   "no node 'nosuchnode'")
+
+
+def test_negative_jobs(tmp_path, capsys):
+    one_line_error(capsys, ["run", chain(tmp_path), "--quiet", "--jobs", "-1"], "--jobs -1")
+    assert not (tmp_path / "out").exists()
