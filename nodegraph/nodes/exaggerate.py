@@ -142,7 +142,10 @@ def pose_eigenmodel(values: np.ndarray, times: np.ndarray, columns,
     slope, intercept, std = slope[keep], intercept[keep], std[keep]
     z = (sub[:, keep] - intercept - np.outer(t[rows], slope)) / std
     mean = z.mean(axis=0)
-    _, sing, vt = np.linalg.svd(z - mean, full_matrices=True)
+    # only V is used: the thin SVD (a full one builds a frames x frames U, 15 s and
+    # 3 GB at 20000 frames); full only when there are fewer frames than components,
+    # so that V is still a whole basis
+    _, sing, vt = np.linalg.svd(z - mean, full_matrices=len(rows) < len(columns))
     eig = np.zeros(len(columns))
     eig[:len(sing)] = sing ** 2 / max(len(rows) - 1, 1)
     return PoseEigenmodel(columns, slope, intercept, std, mean, vt.T, eig, rows)

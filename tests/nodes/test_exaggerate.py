@@ -36,6 +36,27 @@ def gait_poses(n=120, noise=0.01, seed=0):
     return Poses(vals, labels, skel, frames=np.arange(1001, 1001 + n))
 
 
+def test_eigenmodel_is_a_whole_basis_with_fewer_frames_than_components():
+    poses = gait_poses(n=4)                   # 4 frames, 6 modelled components
+    cols = exaggeration_components(poses)
+    model = pose_eigenmodel(poses.values, poses.times, cols)
+    k = len(model.columns)
+    assert k > 4 and model.axes.shape == (k, k)
+    np.testing.assert_allclose(model.axes.T @ model.axes, np.eye(k), atol=1e-12)
+    delta, _, _ = exaggeration_delta(poses.values, poses.times, cols, 2.0, 0.9)
+    assert np.isfinite(delta).all()
+
+
+def test_long_sequences_are_cheap():
+    # the eigenmodel must not build a frames x frames matrix (a full SVD took 15 s
+    # and 3 GB at 20000 frames)
+    import time
+    poses = gait_poses(n=20000)
+    start = time.perf_counter()
+    exaggerate_poses(poses, factor=2.0)
+    assert time.perf_counter() - start < 5.0
+
+
 def test_factor_one_is_the_identity():
     poses = gait_poses()
     out = exaggerate_poses(poses, factor=1.0)
