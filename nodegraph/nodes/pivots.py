@@ -358,7 +358,9 @@ def affine_svd_intervals(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.n
     D[:, 1::2, 1] = x[..., 0]
     D[:, 1::2, 3] = 1
     D[:, 1::2, 4] = -y[..., 1]
-    v = np.linalg.svd(D)[2][:, -1, :]                        # (K, 5) null vectors
+    # thin SVD: only V is used (the full U is (K, 2n, 2n), seconds and GBs for dense
+    # polygons); 2n >= 6 > 5, so V is whole
+    v = np.linalg.svd(D, full_matrices=False)[2][:, -1, :]   # (K, 5) null vectors
     scale = v[:, 4]
     ok = np.abs(scale) > 1e-12 * np.linalg.norm(v, axis=1)
     v = v / np.where(ok, scale, 1.0)[:, None]
