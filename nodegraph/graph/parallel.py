@@ -148,6 +148,11 @@ def _collect(ev, bar, result) -> None:
 
 def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev, base_dir) -> None:
     import sys
+    tasks = [(sink_id, chunk) for sink_id, frames in frame_work
+             for chunk in _chunks(frames, jobs)]
+    # never more processes than tasks: --jobs 64 for 3 frames starts 3 (each
+    # spawned worker costs an interpreter and the node imports)
+    jobs = max(1, min(jobs, len(tasks)))
     env = thread_env(threads_per_worker(jobs))
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)   # spawned workers inherit it before importing numpy
@@ -162,11 +167,10 @@ def _run_pool(data, path, cache_dir, force, frame_work, jobs, bar, ev, base_dir)
         ctx = mp.get_context("spawn")
         with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
             futures = {}
-            for sink_id, frames in frame_work:
-                for chunk in _chunks(frames, jobs):
-                    fut = pool.submit(render_frames_task, data, path, cache_dir, force,
-                                      sink_id, chunk, base_dir)
-                    futures[fut] = (sink_id, chunk)
+            for sink_id, chunk in tasks:
+                fut = pool.submit(render_frames_task, data, path, cache_dir, force,
+                                  sink_id, chunk, base_dir)
+                futures[fut] = (sink_id, chunk)
             try:
                 for fut in cf.as_completed(futures):
                     sink_id, chunk = futures[fut]

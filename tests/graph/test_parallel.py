@@ -128,3 +128,26 @@ def test_a_worker_resolves_an_unsaved_graphs_paths_against_the_parents_folder(
                                      "out", [2], str(project))
     assert statuses == [(2, "written")]
     assert os.listdir(project / "frames") == ["f.0002.txt"] and not os.listdir(elsewhere)
+
+
+def test_no_more_worker_processes_than_tasks(tmp_path, plugin_env, monkeypatch):
+    import concurrent.futures as cf
+    from nodegraph.graph import parallel
+    seen = {}
+    real = cf.ProcessPoolExecutor
+
+    def pool(max_workers=None, **kw):
+        seen["workers"] = max_workers
+        seen["threads"] = os.environ.get("NODEGRAPH_THREADS")
+        return real(max_workers=max_workers, **kw)
+
+    monkeypatch.setattr(parallel.cf, "ProcessPoolExecutor", pool)
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 8)
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=2)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", w, "frames")
+    stats = ng.run(g.save(str(tmp_path / "g.json")), jobs=64, progress=False)
+    assert len(stats.written) == 2
+    # two one-frame tasks: two workers, sharing the 8 cores
+    assert seen == {"workers": 2, "threads": "4"}
