@@ -405,12 +405,18 @@ def motion_field_intervals(x: np.ndarray, y: np.ndarray, valid: np.ndarray | Non
     Lt = np.linalg.pinv(x - cx[:, None]) @ (y - cy[:, None])  # (K, 2, 2) = L^T
     L = np.swapaxes(Lt, 1, 2)
     tr = cy - np.einsum("kij,kj->ki", L, cx)
-    # the triangle of largest area in each interval's first sample
+    # the triangle of largest area in each interval's first sample; C = n choose 3
+    # triangles per interval, so intervals go in chunks of about 500k triangles (all at
+    # once was (K, C, 3, 2): 600 MB for one pair of 80-vertex polygons)
     combos = np.array(list(itertools.combinations(range(x.shape[1]), 3)))
-    tri = x[:, combos]                                        # (K, C, 3, 2)
-    e1, e2 = tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]
-    area = np.abs(e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])
-    X = tri[np.arange(K), np.argmax(area, axis=1)]            # (K, 3, 2) rows = vertices
+    best = np.empty(K, np.int64)
+    step = max(1, 500_000 // max(len(combos), 1))
+    for k0 in range(0, K, step):
+        tri = x[k0:k0 + step][:, combos]                      # (chunk, C, 3, 2)
+        e1, e2 = tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]
+        area = np.abs(e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])
+        best[k0:k0 + step] = np.argmax(area, axis=1)
+    X = x[np.arange(K)[:, None], combos[best]]                # (K, 3, 2) rows = vertices
     moved = np.einsum("kij,kvj->kvi", L, X) + tr[:, None, :]  # M X
     V = np.swapaxes(moved - X, 1, 2)                          # (K, 2, 3) = (M - I) X
     system = np.concatenate([V, np.ones((K, 1, 3))], axis=1)  # + barycentric row
