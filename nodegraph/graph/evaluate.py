@@ -44,6 +44,22 @@ log = logging.getLogger("nodegraph")
 # ------------------------------------------------------------------------ disk cache
 
 
+_LAYOUT: list = []
+
+
+def _types_layout() -> str:
+    """A digest of every port type's field names (see :meth:`DiskCache.path`)."""
+    if not _LAYOUT:
+        import dataclasses
+        from . import types
+        _LAYOUT.append(hash_values(sorted(
+            (name, [f.name for f in dataclasses.fields(cls)])
+            for name, cls in vars(types).items()
+            if isinstance(cls, type) and dataclasses.is_dataclass(cls)
+            and cls.__module__ == types.__name__)))
+    return _LAYOUT[0]
+
+
 class DiskCache:
     """Pickled node results in ``root/ab/abcdef....pkl``, each checksummed.
 
@@ -59,7 +75,10 @@ class DiskCache:
         self.root = os.path.abspath(root)
 
     def path(self, key: str) -> str:
-        return os.path.join(self.root, key[:2], key + ".pkl")
+        # the file name also carries the port types' layout: code whose Tracks, Poses...
+        # gained or lost a field never unpickles entries written by other code
+        name = hash_values(_types_layout(), key)
+        return os.path.join(self.root, name[:2], name + ".pkl")
 
     def get(self, key: str, label: str = "") -> Any | None:
         path = self.path(key)

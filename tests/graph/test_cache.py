@@ -71,3 +71,13 @@ def test_read_only_cache_folder(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(evaluate.os, "open", read_only)
     one_line_error(capsys, ["run", path, "--quiet", "--force"], "cache folder",
                    "cannot write", "read-only")
+
+
+def test_entries_of_code_with_other_port_type_fields_are_not_loaded(tmp_path, monkeypatch):
+    path = chain(tmp_path)
+    ng.run(path, progress=False)
+    tn.CALLS.clear()
+    # as if TimeMap had gained a field since the cache was written
+    monkeypatch.setattr(evaluate, "_LAYOUT", ["another layout"])
+    ng.run(path, progress=False)
+    assert tn.CALLS["TestRamp"] == 1 and tn.CALLS["TestScale"] == 1
