@@ -570,13 +570,20 @@ def bisector_hough_pivot(normals: np.ndarray, offsets: np.ndarray, weights: np.n
     s = np.arange(-half, half + step, step)
     foot = centre + normals * (offsets - normals @ centre)[:, None]   # nearest to centre
     direction = np.column_stack([-normals[:, 1], normals[:, 0]])
-    pts = foot[:, None, :] + s[None, :, None] * direction[:, None, :]  # (L, S, 2)
-    w = np.broadcast_to((weights * step)[:, None], pts.shape[:2])
-    # bin by integer index and bincount (as histogram2d does, several times faster)
-    cell = np.floor((pts - lo) / bin_size).astype(np.int64)
-    inside = ((cell >= 0) & (cell < bins)).all(axis=-1)
-    hist = np.bincount(cell[inside][:, 0] * bins + cell[inside][:, 1], weights=w[inside],
-                       minlength=bins * bins).reshape(bins, bins)
+    hist = np.zeros(bins * bins)
+    # lines in chunks of about 1M samples: all at once, the (L, S, 2) samples of a
+    # 3000-frame pair took 1.7 GB
+    chunk = max(1, 1_000_000 // len(s))
+    for l0 in range(0, len(normals), chunk):
+        sl = slice(l0, l0 + chunk)
+        pts = foot[sl, None, :] + s[None, :, None] * direction[sl, None, :]  # (l, S, 2)
+        w = np.broadcast_to((weights[sl] * step)[:, None], pts.shape[:2])
+        # bin by integer index and bincount (as histogram2d does, several times faster)
+        cell = np.floor((pts - lo) / bin_size).astype(np.int64)
+        inside = ((cell >= 0) & (cell < bins)).all(axis=-1)
+        hist += np.bincount(cell[inside][:, 0] * bins + cell[inside][:, 1],
+                            weights=w[inside], minlength=bins * bins)
+    hist = hist.reshape(bins, bins)
     if not hist.any():
         return None
     hist = gaussian_filter(hist, sigma_bins, mode="constant")
