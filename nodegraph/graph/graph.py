@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import re
 import warnings
 from typing import Any, Iterable
 
@@ -122,6 +123,9 @@ class Graph:
         """Add a node of ``type_name`` with ``params``; return its id."""
         cls = node_class(type_name, f"node '{id}': " if id else "")
         node_id = id or self._new_id(type_name)
+        if not isinstance(node_id, str) or not re.fullmatch(serialize.ID_PATTERN, node_id):
+            raise ValidationError(f"node id {node_id!r}: use letters, digits and _ . : - "
+                                  "only (the graph file must be able to hold it)")
         if node_id in self.nx:
             raise ValidationError(f"node '{node_id}' already exists")
         checked = self._check_params(node_id, cls, params)

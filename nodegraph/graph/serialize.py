@@ -49,7 +49,9 @@ def migrate_0_to_1(data: dict) -> dict:
 MIGRATIONS: list[Callable[[dict], dict]] = [migrate_0_to_1]
 assert len(MIGRATIONS) == FORMAT_VERSION
 
-_ID = {"type": "string", "minLength": 1, "pattern": r"^[A-Za-z0-9_.:\-]+$"}
+#: what a node id may hold
+ID_PATTERN = r"^[A-Za-z0-9_.:\-]+$"
+_ID = {"type": "string", "minLength": 1, "pattern": ID_PATTERN}
 
 GRAPH_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",

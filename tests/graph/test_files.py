@@ -115,3 +115,13 @@ def test_an_old_node_version_is_warned_about_once(tmp_path, capsys):
     assert cli.main(["run", path, "--quiet"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "node 'ramp'" in err[0] and "version 0" in err[0], err
+
+
+@pytest.mark.parametrize("bad", ["a b", "é", "x/y", "a\nb"])
+def test_a_node_id_the_file_could_not_hold_is_refused_when_added(tmp_path, bad):
+    from nodegraph.errors import ValidationError
+    g = ng.Graph()
+    with pytest.raises(ValidationError, match="node id"):
+        g.add("TestRamp", id=bad)
+    g.add("TestRamp", id="shot_01:ramp.v2-a")      # what the schema allows is allowed
+    assert ng.load(g.save(str(tmp_path / "ok.json"))).nodes == ["shot_01:ramp.v2-a"]
