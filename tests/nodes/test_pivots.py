@@ -117,13 +117,21 @@ def test_frames_where_a_feature_is_missing_are_skipped(method):
     assert not est.valid[[10, 11, 12, 13, 30, 31, 32, 50]].any()
 
 
-def test_accumulator_methods_are_exact_only_because_of_the_refinement():
+@pytest.mark.parametrize("method, peak", [("bisector_hough", "bisector_hough_pivot"),
+                                          ("circle_hough", "circle_hough_pivot")])
+def test_accumulator_methods_are_exact_only_because_of_the_refinement(method, peak,
+                                                                      monkeypatch):
     # the raw peak is on a grid of bins; the refinement makes it exact (PAPER_NOTES 7)
     a, b = hinged_pair()
-    est = P.estimate_pivot(a, b, "bisector_hough")
+    est = P.estimate_pivot(a, b, method)
     lo, size = P.accumulator_bounds(est.a_prime[:1], est.transforms.reference)
     assert size / 128 > 1e-3                              # bins are far coarser than 1e-6
     assert np.linalg.norm(est.pivot - PIVOT) < 1e-6
+    # without the refinement the pivot is only as good as the grid
+    unrefined = getattr(P, peak)
+    monkeypatch.setattr(P, peak, lambda *args, **kw: unrefined(*args, **kw, iterations=0))
+    raw = P.estimate_pivot(a, b, method).pivot
+    assert 1e-6 < np.linalg.norm(raw - PIVOT) < size / 32
 
 
 # ----------------------------------------------------------------------------- weights
