@@ -266,6 +266,7 @@ class Context:
         self.params = params
         self.node_hash = node_hash
         self.force = evaluator.rewrite
+        self._is_sink = cls.is_sink()
         self.graph_path = evaluator.graph.path
         graph_name = os.path.basename(evaluator.graph.path) if evaluator.graph.path else ""
         self.metadata = {"nodegraph:graph": graph_name, "nodegraph:node": node_id}
@@ -318,6 +319,11 @@ class Context:
         return value
 
     def select_frames(self, frames: Iterable[int]) -> list[int]:
+        """The frames of ``frames`` that the run's ``--frames`` asks for (sinks only:
+        ``--frames`` is not part of any hash, so a node whose result depended on it
+        would be cached under the same hash for every chunk)."""
+        if not self._is_sink:
+            raise TypeError(f"{self.node_type}: only sinks may use ctx.select_frames")
         frames = [int(f) for f in frames]
         sel = self._ev.frame_selection
         if sel is None:

@@ -360,3 +360,15 @@ def test_one_progress_report_over_every_frame_sink(tmp_path, capsys):
     ng.run(path, progress=True)
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "frames: 6/6 (100%)" and all(l.startswith("frames: ") for l in err)
+
+
+def test_only_sinks_may_read_the_frame_selection():
+    from nodegraph.graph.evaluate import Evaluator
+    g = ng.Graph()
+    a = g.add("TestRamp", id="ramp")
+    w = g.add("TestWriteJSON", id="write")
+    g.connect(a, "timemap", w, "timemap")
+    ev = Evaluator(g, frames="1-3")
+    assert ev.context("write").select_frames([2, 3, 4]) == [2, 3]
+    with pytest.raises(TypeError, match="only sinks"):
+        ev.context("ramp").select_frames([1, 2])
