@@ -127,7 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("graph", help="graph file (JSON)")
     r.add_argument("--frames", help="frames to write, e.g. 1001-1100, 1001,1010-1020, 1-100x5")
     r.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE",
-                   help="override a param (VALUE as JSON, or a bare string); repeatable")
+                   help="override a param (VALUE as JSON; text params take it as "
+                        "written); repeatable")
     r.add_argument("--cache", metavar="DIR",
                    help="cache folder (default .nodegraph-cache/ beside the graph file)")
     r.add_argument("--force", action="store_true",

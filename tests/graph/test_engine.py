@@ -372,3 +372,22 @@ def test_only_sinks_may_read_the_frame_selection():
     assert ev.context("write").select_frames([2, 3, 4]) == [2, 3]
     with pytest.raises(TypeError, match="only sinks"):
         ev.context("ramp").select_frames([1, 2])
+
+
+def test_stats_table_names_every_node_with_its_counts(tmp_path, capsys):
+    g = ng.Graph()
+    r = g.add("TestRamp", id="ramp", length=4)
+    s = g.add("TestFrameSource", id="src")
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(r, "timemap", s, "timemap")
+    g.connect(s, "frames", w, "frames")
+    path = g.save(str(tmp_path / "g.json"))
+    assert cli.main(["run", path, "--quiet", "--stats", "--jobs", "1"]) == 0
+    rows = {line.split()[0]: line.split()[1:] for line in
+            capsys.readouterr().err.strip().splitlines()[1:-1]}
+    assert rows["ramp"][:2] == ["1", "0"]             # computed once, nothing cached
+    assert rows["src"][2] == "4" and rows["out"][2] == "4"   # frames each produced
+    assert cli.main(["run", path, "--quiet", "--stats", "--jobs", "1"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("frames written 0, skipped 4")
+    assert {l.split()[0]: l.split()[1:3] for l in err[1:-1]}["ramp"] == ["0", "1"]
