@@ -259,6 +259,10 @@ def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev,
         # a task whose worker process dies is rescheduled this many times by Dask
         allowed_failures = dask.config.get("distributed.scheduler.allowed-failures")
         try:
+            if n_workers is not None:
+                # tasks submitted before every worker has registered all land on the
+                # first one, and work stealing moves whole chunks back only slowly
+                client.wait_for_workers(n_workers, timeout=60)
             workers = max(1, len(client.scheduler_info().get("workers", {})))
             futures = {}
             for sink_id, frames in frame_work:
