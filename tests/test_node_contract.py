@@ -28,12 +28,26 @@ def test_the_catalogue_holds_the_contract_nodes():
     assert not missing, f"node types not registered: {sorted(missing)}"
 
 
+_PATHS = ("x.dat", "x.exr", "x.####.exr", "x.png", "x.json", "x.csv")
+
+
 def _required_params(cls):
+    """A value for each required param, the first of a few candidates its checks take
+    (a path param may insist on an extension)."""
     out = {}
     for p in cls.params:
         if p.required:
-            out[p.name] = {"path": "x.dat", "str": "x", "frames": "1-2", "int": 1,
-                           "float": 1.0, "bool": True, "json": []}[p.kind]
+            candidates = {"path": _PATHS, "str": ("x",), "frames": ("1-2",), "int": (1,),
+                          "float": (1.0,), "bool": (True,), "json": ([],)}[p.kind]
+            for value in candidates:
+                try:
+                    p.check(value, cls.type_name)
+                except Exception:
+                    continue
+                out[p.name] = value
+                break
+            else:
+                out[p.name] = candidates[0]     # let the test report the refusal
     return out
 
 
