@@ -128,3 +128,25 @@ class TestPassFrames(Node):
 
     def compute(self, ctx, frames):
         return {"frames": frames}
+
+
+class TestFailFrame(Node):
+    """Pass frames through; frame ``frame`` is a user error, each attempt logged to
+    ``log`` (test node)."""
+    inputs = (Input("frames", Frames, "input"),)
+    outputs = (Output("frames", Frames, "the same frames"),)
+    params = (Param("log", "path", "attempts.log", "one line per attempt at the frame"),
+              Param("frame", "int", 1, "the frame that fails"))
+
+    def compute(self, ctx, frames):
+        log, bad = ctx.params["log"], ctx.params["frame"]
+        err = ctx.error
+
+        def frame(n):
+            if n == bad:
+                with open(log, "a") as f:
+                    f.write(f"{os.getpid()}\n")
+                raise err(f"frame {n} cannot be made")
+            return frames.frame(n)
+
+        return {"frames": frames.derive(frame)}

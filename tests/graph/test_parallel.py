@@ -151,3 +151,19 @@ def test_no_more_worker_processes_than_tasks(tmp_path, plugin_env, monkeypatch):
     assert len(stats.written) == 2
     # two one-frame tasks: two workers, sharing the 8 cores
     assert seen == {"workers": 2, "threads": "4"}
+
+
+@pytest.mark.slow
+def test_dask_user_error_names_the_frame_and_is_not_retried(tmp_path, plugin_env):
+    pytest.importorskip("distributed")
+    from nodegraph.errors import NodegraphError
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=8)
+    f = g.add("TestFailFrame", id="fail", log="attempts.log", frame=6)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", f, "frames")
+    g.connect(f, "frames", w, "frames")
+    path = g.save(str(tmp_path / "graph.json"))
+    with pytest.raises(NodegraphError, match=r"node 'fail'.*frame 6 cannot be made"):
+        ng.run(path, scheduler="local:2", progress=False)
+    assert len((tmp_path / "attempts.log").read_text().splitlines()) == 1
