@@ -647,6 +647,9 @@ def poses_from_csv(text: str, skeleton: Skeleton, path: str = "<poses>") -> Pose
                                     f"{cell!r} is not a number") from None
         frames.append(frame)
         if retimed:
+            if not math.isfinite(nums[0]):
+                raise DataFileError(f"{path}: line {line_no} (frame {frame}): source_time "
+                                    f"{row[1].strip()!r} is not a finite time")
             times.append(nums[0])
             nums = nums[1:]
         values.append(nums)

@@ -334,6 +334,15 @@ def test_poses_ragged_rows_bad_values_and_frame_order(tmp_path, skeleton):
     _poses_error(tmp_path, skeleton, "\n".join(cut), "line 3", "not an integer")
 
 
+def test_poses_source_time_must_be_finite(tmp_path, skeleton):
+    lines = datafiles.poses_to_csv(_poses(skeleton, True)).splitlines()
+    cells = lines[3].split(",")
+    cells[1] = "nan"
+    bad = lines[:3] + [",".join(cells)] + lines[4:]
+    _poses_error(tmp_path, skeleton, "\n".join(bad), "line 4", "frame 1003",
+                 "source_time 'nan'")
+
+
 def test_poses_need_the_skeleton_file(tmp_path, skeleton):
     path = tmp_path / "p.poses.csv"
     datafiles.write_poses(str(path), _poses(skeleton, False))
