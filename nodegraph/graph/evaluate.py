@@ -88,6 +88,12 @@ class DiskCache:
         except FileNotFoundError:
             return None
         except (PermissionError, NotADirectoryError) as e:
+            if isinstance(e, PermissionError) and os.access(os.path.dirname(path),
+                                                            os.R_OK | os.W_OK | os.X_OK):
+                # one entry (another user's, say): recompute it and replace it
+                warnings.warn(f"cache entry {path}: cannot read "
+                              f"({describe_os_error(e)}); recomputing it")
+                return None
             # not one entry but the whole folder: say so once, do not warn per node
             raise NodegraphError(
                 f"cache folder {self.root}: cannot read {path} ({describe_os_error(e)}); "

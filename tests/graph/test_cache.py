@@ -51,9 +51,30 @@ def test_unreadable_cache_folder(tmp_path, capsys, monkeypatch):
             raise PermissionError(errno.EACCES, "Permission denied", str(p))
         return real_open(p, *a, **k)
 
+    real_access = os.access
     monkeypatch.setattr(evaluate, "open", no_read, raising=False)
+    monkeypatch.setattr(evaluate.os, "access", lambda p, mode: (
+        ".nodegraph-cache" not in str(p) and real_access(p, mode)))
     one_line_error(capsys, ["run", path, "--quiet"], "cache folder", "cannot read",
                    "permission denied")
+
+
+def test_one_unreadable_entry_is_recomputed_and_replaced(tmp_path, capsys, monkeypatch):
+    path = chain(tmp_path)
+    ng.run(path, progress=False)
+    entries = sorted((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
+    real_open = open
+
+    def no_read(p, *a, **k):          # as if written 0600 by another user
+        if str(p) == str(entries[0]):
+            raise PermissionError(errno.EACCES, "Permission denied", str(p))
+        return real_open(p, *a, **k)
+
+    monkeypatch.setattr(evaluate, "open", no_read, raising=False)
+    tn.CALLS.clear()
+    with pytest.warns(UserWarning, match="cannot read"):
+        ng.run(path, progress=False)
+    assert tn.CALLS["TestRamp"] + tn.CALLS["TestScale"] >= 1   # that node ran again
 
 
 def test_read_only_cache_folder(tmp_path, capsys, monkeypatch):
