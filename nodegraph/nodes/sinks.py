@@ -18,6 +18,25 @@ from ..io.exr import (COMPRESSIONS, frame_path, has_frame_token, read_output_has
                       write_exr, write_image, write_preview)
 
 
+def _frame_pattern(value: str) -> None:
+    """Param check: an output sequence pattern has a frame-number token."""
+    if not has_frame_token(value):
+        raise ValueError(f"{value!r} has no frame number token (write e.g. out.####.exr)")
+
+
+def _preview_pattern(value: str) -> None:
+    """Param check: a preview pattern has a frame token and a .png/.jpg extension."""
+    _frame_pattern(value)
+    if os.path.splitext(value)[1].lower() not in (".png", ".jpg", ".jpeg"):
+        raise ValueError(f"{value!r}: previews are .png, .jpg or .jpeg")
+
+
+def _still_path(value: str) -> None:
+    """Param check: a still's path ends in .exr, .png, .jpg or .jpeg."""
+    if os.path.splitext(value)[1].lower() not in (".exr", ".png", ".jpg", ".jpeg"):
+        raise ValueError(f"{value!r}: a still is written as .exr, .png, .jpg or .jpeg")
+
+
 def output_frame_hash(frames: Frames, frame: int, node_hash: str) -> str:
     """The hash stamped into output frame ``frame``: the input frame's hash and the
     writing node's (its params, so a change of compression or path rewrites)."""
@@ -62,10 +81,10 @@ class WriteImages(FrameSink):
     inputs = (Input("frames", Frames, "the image sequence to write"),)
     params = (
         Param("path", "path", None, "output pattern: name.####.exr or name.%04d.exr",
-              required=True),
+              required=True, validate=_frame_pattern),
         Param("compression", "str", "zip", "EXR compression", choices=COMPRESSIONS),
         Param("preview", "path", None, "optional preview pattern (name.####.png or "
-              ".jpg), 8-bit sRGB"),
+              ".jpg), 8-bit sRGB", validate=_preview_pattern),
     )
 
     def _patterns(self, ctx):
@@ -102,7 +121,7 @@ class WriteImage(Node):
     inputs = (Input("image", Image, "the still to write"),)
     params = (
         Param("path", "path", None, "output file: .exr, .png, .jpg or .jpeg",
-              required=True),
+              required=True, validate=_still_path),
         Param("compression", "str", "zip", "EXR compression (ignored for PNG/JPEG)",
               choices=COMPRESSIONS),
     )

@@ -195,10 +195,24 @@ def test_preview_sequence(tmp_path):
 
 
 def test_write_images_refuses_a_path_without_frame_token(tmp_path):
+    # refused when the graph is built (or loaded), before any analysis has run
     src = _write_plate(str(tmp_path), frames=(1001,))
-    g = _copy_graph(src, str(tmp_path / "o.exr"))
-    with pytest.raises(NodegraphError, match="frame number token"):
-        g.run(progress=False)
+    with pytest.raises(NodegraphError, match="frame number token") as e:
+        _copy_graph(src, str(tmp_path / "o.exr"))
+    assert "'out'" in str(e.value) and "'path'" in str(e.value)
+    with pytest.raises(NodegraphError, match="'preview'.*previews are .png"):
+        _copy_graph(src, str(tmp_path / "o.####.exr"), preview=str(tmp_path / "p.####.tif"))
+    with pytest.raises(NodegraphError, match="'path'.*still is written as"):
+        ng.Graph().add("WriteImage", path=str(tmp_path / "still.tif"))
+    # a graph file holding such a path fails to load, naming the node
+    good = _copy_graph(src, "o.####.exr").save(str(tmp_path / "g.json"))
+    doc = json.loads(Path(good).read_text())
+    for node in doc["nodes"]:
+        if node["id"] == "out":
+            node["params"]["path"] = "o.exr"
+    Path(good).write_text(json.dumps(doc))
+    with pytest.raises(NodegraphError, match="'out'.*frame number token"):
+        ng.load(good)
 
 
 def test_saved_graph_runs_with_relative_paths(tmp_path):
