@@ -575,7 +575,7 @@ class Evaluator:
                 out.append((n, self._write_frame(node, ctx, node_id, n, inputs)))
             except NodegraphError as e:
                 msg = str(e)
-                if f"frame {n}" not in msg:
+                if not re.search(rf"\bframe {n}\b", msg):   # "frame 10" is not frame 1
                     msg = f"{msg} (while writing frame {n} of node '{node_id}')"
                 raise NodegraphError(msg) from None
             if done is not None:

@@ -391,3 +391,20 @@ def test_stats_table_names_every_node_with_its_counts(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("frames written 0, skipped 4")
     assert {l.split()[0]: l.split()[1:3] for l in err[1:-1]}["ramp"] == ["0", "1"]
+
+
+def test_a_frame_error_names_its_own_frame(tmp_path, monkeypatch):
+    from nodegraph.graph.evaluate import Evaluator
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=12)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", w, "frames")
+    ev = Evaluator(ng.load(g.save(str(tmp_path / "g.json"))))
+
+    def write(self, node, ctx, node_id, n, inputs):
+        raise NodegraphError(f"node '{node_id}': the plate's frame 10 is missing")
+
+    monkeypatch.setattr(Evaluator, "_write_frame", write)
+    with pytest.raises(NodegraphError, match=r"frame 10 is missing \(while writing "
+                                             r"frame 1 of node 'out'\)"):
+        ev.write_frames("out", [1])
