@@ -78,6 +78,7 @@ import numpy as np
 from ..errors import InputDataError, NodegraphError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PivotPair, Pivots, Tracks
+from .plots import plot_path
 
 #: every method :func:`estimate_pivot` accepts (the first is EstimatePivots' default)
 METHODS = ("joint_least_squares", "affine_svd", "motion_field", "circle_hough",
@@ -1584,7 +1585,8 @@ class PlotPivots(Node):
               Input("tracks", Tracks, "the tracks the pivots were estimated from"))
     outputs = ()
     params = (
-        Param("path", "path", None, "output image (.png or .svg)", required=True),
+        Param("path", "path", None, "output image (.png or .svg)", required=True,
+              validate=plot_path),
         Param("feature", "str", None, "feature A of the pair (default: that of the best "
               "pair about 'about', or of the best pair)", nullable=True),
         Param("about", "str", None, "feature B of the pair (default: that of the best "

@@ -17,6 +17,15 @@ from ..graph.types import Poses
 from ..io.atomic import atomic_write
 
 
+PLOT_EXTENSIONS = (".png", ".svg", ".pdf")
+
+
+def plot_path(value: str) -> None:
+    """Param check of a plot sink's ``path``: it ends in .png, .svg or .pdf."""
+    if os.path.splitext(value)[1].lower() not in PLOT_EXTENSIONS:
+        raise ValueError(f"{value!r}: a plot path must end in .png, .svg or .pdf")
+
+
 def save_figure(fig, path: str) -> None:
     """Save a matplotlib figure atomically (:func:`~nodegraph.io.atomic.atomic_write`);
     the format follows the extension.  The figure is closed either way."""
@@ -24,7 +33,7 @@ def save_figure(fig, path: str) -> None:
 
     try:
         ext = os.path.splitext(path)[1].lower()
-        if ext not in (".png", ".svg", ".pdf"):
+        if ext not in PLOT_EXTENSIONS:
             raise NodegraphError(f"{path}: plot path must end in .png, .svg or .pdf")
         atomic_write(path, lambda tmp: fig.savefig(tmp, format=ext[1:], dpi=110,
                                                    bbox_inches="tight"),
@@ -253,7 +262,8 @@ class PlotPoses(Node):
                     optional=True))
     outputs = ()
     params = (
-        Param("path", "path", None, "output image (.png or .svg)", required=True),
+        Param("path", "path", None, "output image (.png or .svg)", required=True,
+              validate=plot_path),
         Param("components", "json", None, "pose labels or feature names, one panel each "
               "(default: the edited ones, else all but phi and r, at most 8)",
               nullable=True),
@@ -279,7 +289,8 @@ class PlotPoseSpace(Node):
                     "axes", optional=True))
     outputs = ()
     params = (
-        Param("path", "path", None, "output image (.png or .svg)", required=True),
+        Param("path", "path", None, "output image (.png or .svg)", required=True,
+              validate=plot_path),
         Param("dims", "int", 2, "principal axes shown (2 or 3)", min=2, max=3),
         Param("title", "str", "", "figure title (default: says what the axes are)"),
     )

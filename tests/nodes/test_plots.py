@@ -53,6 +53,11 @@ def test_plot_poses_marks_anticipation_and_writes_png_and_svg(tmp_path):
     assert text.lstrip().startswith("<?xml") and "L5" in text
     with pytest.raises(NodegraphError, match="must end in"):
         PlotPoses().compute(Ctx(PlotPoses, path=str(tmp_path / "x.jpg")), poses=out)
+    # and in a graph it is refused when the node is added, before anything runs
+    import nodegraph as ng
+    for node in ("PlotPoses", "PlotPoseSpace", "PlotPivots"):
+        with pytest.raises(NodegraphError, match=r"param 'path'.*x\.jpg.*must end in"):
+            ng.Graph().add(node, path=str(tmp_path / "x.jpg"))
     with pytest.raises(NodegraphError, match="unknown pose component"):
         PlotPoses().compute(Ctx(PlotPoses, path=str(png), components=["arm"]), poses=out)
     # a folder that cannot be made (a file is in the way): an error naming the path,
