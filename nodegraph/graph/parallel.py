@@ -263,7 +263,11 @@ def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev,
                 # tasks submitted before every worker has registered all land on the
                 # first one, and work stealing moves whole chunks back only slowly
                 client.wait_for_workers(n_workers, timeout=60)
-            workers = max(1, len(client.scheduler_info().get("workers", {})))
+            workers = len(client.scheduler_info().get("workers", {}))
+            if not workers:
+                warnings.warn(f"--scheduler {scheduler}: the cluster has no workers yet; "
+                              "the frames wait until some join")
+            workers = max(1, workers)
             futures = {}
             for sink_id, frames in frame_work:
                 for chunk in _chunks(frames, workers):

@@ -167,3 +167,24 @@ def test_dask_user_error_names_the_frame_and_is_not_retried(tmp_path, plugin_env
     with pytest.raises(NodegraphError, match=r"node 'fail'.*frame 6 cannot be made"):
         ng.run(path, scheduler="local:2", progress=False)
     assert len((tmp_path / "attempts.log").read_text().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_a_cluster_without_workers_is_warned_about_and_waited_for(tmp_path, plugin_env):
+    pytest.importorskip("distributed")
+    import threading
+    import warnings
+    from distributed import LocalCluster
+    path = build(tmp_path, "empty")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cluster = LocalCluster(n_workers=0, processes=True, dashboard_address=None)
+    try:
+        timer = threading.Timer(2.0, lambda: cluster.scale(1))
+        timer.start()
+        with pytest.warns(UserWarning, match="no workers yet"):
+            stats = ng.run(path, scheduler=cluster.scheduler_address, progress=False)
+        timer.join()
+        assert len(stats.written) == 24
+    finally:
+        cluster.close()
