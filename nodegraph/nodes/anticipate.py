@@ -55,6 +55,7 @@ from scipy.signal import savgol_filter
 from ..errors import NodegraphError, ParamError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Poses
+from .pose import unwrap_pose_angles
 
 # ----------------------------------------------------------------------------- blending
 
@@ -597,7 +598,7 @@ def anticipate_poses(poses: Poses, components=None, **options) -> Poses:
     here are kept from the input.
     """
     labels = resolve_components(poses, components)
-    values = np.array(poses.values, copy=True)
+    values = unwrap_pose_angles(poses.values, poses.labels)
     notes = dict(poses.annotations.get("anticipation", {}))
     for lab in labels:
         i = poses.labels.index(lab)
@@ -613,7 +614,7 @@ def cartoon_filter_poses(poses: Poses, components=None, amount: float = 1.0,
                          sigma: float = 4.0) -> Poses:
     """Apply :func:`cartoon_filter_signal` to each chosen component of ``poses``."""
     labels = resolve_components(poses, components)
-    values = np.array(poses.values, copy=True)
+    values = unwrap_pose_angles(poses.values, poses.labels)
     for lab in labels:
         i = poses.labels.index(lab)
         values[:, i] = cartoon_filter_signal(values[:, i], amount, sigma)
@@ -650,7 +651,7 @@ class Anticipate(Node):
     ``annotations["anticipation"]`` for PlotPoses.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("poses", Poses, "pose vectors to anticipate"),)
     outputs = (Output("poses", Poses, "anticipated poses, windows and landmarks annotated"),)
     params = (
@@ -700,7 +701,7 @@ class CartoonFilter(Node):
     motion.  Ends are padded by odd reflection (a motion continues at its end speed).
     """
 
-    version = 1
+    version = 2
     inputs = (Input("poses", Poses, "pose vectors to filter"),)
     outputs = (Output("poses", Poses, "filtered poses"),)
     params = (

@@ -32,6 +32,7 @@ from ..errors import NodegraphError, ParamError
 from ..graph.framelist import format_frame_list, parse_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Poses, Skeleton
+from .pose import unwrap_pose_angles
 
 # ----------------------------------------------------------------------------- eigenmodel
 
@@ -294,13 +295,14 @@ def exaggerate_poses(poses: Poses, factor: float = 2.0, variance_kept: float = 0
         raise ParamError(f"variance_kept must be in (0, 1], got {variance_kept!r}")
     mask = parse_holds(holds, poses)
     columns = exaggeration_components(poses)
-    delta, model, modes = exaggeration_delta(poses.values, poses.times, columns, factor,
+    base = unwrap_pose_angles(poses.values, poses.labels)
+    delta, model, modes = exaggeration_delta(base, poses.times, columns, factor,
                                              variance_kept, noise_floor)
     weights = np.ones(poses.values.shape)
     for j in range(weights.shape[1]):
         if mask[:, j].any():
             weights[:, j] = hold_weights(mask[:, j], poses.frames)
-    values = poses.values + weights * delta
+    values = base + weights * delta
     annotations = dict(poses.annotations)
     annotations["exaggeration"] = {
         "factor": float(factor), "variance_kept": float(variance_kept),
@@ -409,7 +411,7 @@ class Exaggerate(Node):
     original over their frames, blending back to the exaggeration linearly.
     """
 
-    version = 2
+    version = 3
     inputs = (Input("poses", Poses, "pose vectors to exaggerate"),)
     outputs = (Output("poses", Poses, "exaggerated poses"),)
     params = (

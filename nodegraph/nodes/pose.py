@@ -30,6 +30,32 @@ from ..graph.types import Skeleton, Tree
 ROOT_COMPONENTS = ("phi", "r", "theta", "s")
 
 
+def unwrap_finite(angles: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` over the finite entries of a 1-D signal; a NaN stays NaN there only
+    (``np.unwrap`` itself would turn every later entry NaN)."""
+    out = np.array(angles, dtype=np.float64)
+    ok = np.isfinite(out)
+    out[ok] = np.unwrap(out[ok])
+    return out
+
+
+def is_angle_label(label: str) -> bool:
+    """A pose component in radians: ``<root>.phi``, ``<root>.theta``, ``<feature>.theta``."""
+    return label.endswith((".theta", ".phi"))
+
+
+def unwrap_pose_angles(values: np.ndarray, labels) -> np.ndarray:
+    """``values`` with every angle column unwrapped over time (DESIGN.md "Conventions":
+    angles are unwrapped before any filter).  Poses from FitPose already are; poses
+    read from a file or overridden by hand may jump by 2 pi, which a filter would
+    smear.  A 2 pi shift changes no polygon, so forward kinematics is unaffected."""
+    out = np.array(values, dtype=np.float64, copy=True)
+    for i, lab in enumerate(labels):
+        if is_angle_label(lab):
+            out[:, i] = unwrap_finite(out[:, i])
+    return out
+
+
 def pose_labels(skeleton: Skeleton) -> list[str]:
     """Column labels of the pose vector of ``skeleton`` (eq. 7.25), all trees."""
     labels: list[str] = []

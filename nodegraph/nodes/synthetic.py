@@ -56,7 +56,8 @@ from ..graph.framelist import format_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import (FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks, Tree,
                            hash_values)
-from .pose import forward_kinematics, pose_labels, reference_centroid, tree_transforms
+from .pose import (forward_kinematics, pose_labels, reference_centroid, tree_transforms,
+                   unwrap_finite)
 from .raster import coverage_in_box, over, polygon_bbox
 
 SCENES = ("metronome", "contraption", "walker", "random_tree")
@@ -401,14 +402,6 @@ def _rooted_joints(joints: list[tuple[str, str, np.ndarray]], root: str):
     return out
 
 
-def _unwrap_finite(angles: np.ndarray) -> np.ndarray:
-    """``np.unwrap`` over the finite entries of a 1-D signal; NaN stays NaN there only."""
-    out = np.array(angles, dtype=np.float64)
-    ok = np.isfinite(out)
-    out[ok] = np.unwrap(out[ok])
-    return out
-
-
 def _unwrap_phi(t: np.ndarray) -> np.ndarray:
     """Polar angle of the root translations ``t`` ``(F, 2)``, unwrapped, held over the
     frames where it is undefined (r ~ 0): PAPER_NOTES 11 ("keep the previous phi")."""
@@ -441,7 +434,7 @@ def transforms_to_values(skeleton: Skeleton, transforms: Mapping[str, tuple[np.n
     values = np.zeros((n, len(labels)))
     # unwrapped over the frames where the part is posed: np.unwrap alone would turn
     # every frame after one NaN transform (a part missing from the poses) into NaN
-    angle = {f: _unwrap_finite(np.arctan2(A[:, 1, 0], A[:, 0, 0]))
+    angle = {f: unwrap_finite(np.arctan2(A[:, 1, 0], A[:, 0, 0]))
              for f, (A, _) in transforms.items()}
     for tree in skeleton.trees:
         A, b = transforms[tree.root]

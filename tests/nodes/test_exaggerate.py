@@ -287,3 +287,20 @@ def test_a_noise_only_component_is_not_exaggerated():
     assert np.abs(delta[:, 0]).max() > 0.5
     delta0, model0, _ = exaggeration_delta(values, t, [0, 1, 2, 3], 2.0, 0.99, 0.0)
     assert 3 in model0.columns and np.abs(delta0[:, 3]).max() > 0.005
+
+
+def test_filters_unwrap_angles_read_wrapped():
+    """Angles that arrive wrapped to (-pi, pi] (a file, a hand override) are unwrapped
+    before filtering: the result is the unwrapped signal's, 2 pi shifts aside."""
+    from nodegraph.nodes.anticipate import anticipate_poses, cartoon_filter_poses
+    poses = gait_poses(noise=0.0)
+    i = poses.labels.index("arm.theta")
+    vals = np.array(poses.values)
+    vals[:, i] += 0.05 * np.arange(len(vals))           # spins past pi
+    spun = poses.replace(values=vals)
+    wrapped = spun.replace(values=np.where(
+        np.arange(vals.shape[1]) == i, np.angle(np.exp(1j * vals)), vals))
+    for edit in (lambda p: exaggerate_poses(p, factor=2.0),
+                 lambda p: cartoon_filter_poses(p, ["arm"]),
+                 lambda p: anticipate_poses(p, ["arm"])):
+        np.testing.assert_allclose(edit(wrapped).values, edit(spun).values, atol=1e-9)
