@@ -148,6 +148,19 @@ def walker_futurist():
     return g
 
 
+def edited_overlay(g, scene, poses, name):
+    """The edited polygons (and the true skeleton) drawn over the synthetic plate."""
+    tr = g.add("PoseToTracks", id="to_tracks")
+    g.connect(poses, "poses", tr, "poses")
+    ov = g.add("OverlayTracks", id="overlay")
+    g.connect(scene, "frames", ov, "frames")
+    g.connect(tr, "tracks", ov, "tracks")
+    g.connect(scene, "truth_skeleton", ov, "skeleton")
+    wi = g.add("WriteImages", id="write_overlay", path=f"out/{name}/overlay/overlay.####.exr",
+               preview=f"out/{name}/overlay/overlay.####.png")
+    g.connect(ov, "frames", wi, "frames")
+
+
 def metronome_anticipate_poses():
     g = ng.Graph()
     scene = g.add("SyntheticScene", id="scene", scene="metronome", length=100, seed=0)
@@ -166,16 +179,7 @@ def metronome_anticipate_poses():
                title="the same through CartoonFilter (Wang et al. 2006, A = 1, sigma = 3), for comparison")
     g.connect(cart, "poses", pc, "poses")
     g.connect(scene, "truth_poses", pc, "original")
-    tr = g.add("PoseToTracks", id="to_tracks")
-    g.connect(ant, "poses", tr, "poses")
-    ov = g.add("OverlayTracks", id="overlay")
-    g.connect(scene, "frames", ov, "frames")
-    g.connect(tr, "tracks", ov, "tracks")
-    g.connect(scene, "truth_skeleton", ov, "skeleton")
-    wi = g.add("WriteImages", id="write_overlay",
-               path="out/metronome_anticipate_poses/overlay/overlay.####.exr",
-               preview="out/metronome_anticipate_poses/overlay/overlay.####.png")
-    g.connect(ov, "frames", wi, "frames")
+    edited_overlay(g, scene, ant, "metronome_anticipate_poses")
     return g
 
 
@@ -203,16 +207,7 @@ def walker_exaggerate_poses():
                    path=f"out/walker_exaggerate_poses/pose_space_{dims}d.png")
         g.connect(ex, "poses", ps, "poses")
         g.connect(scene, "truth_poses", ps, "original")
-    tr = g.add("PoseToTracks", id="to_tracks")
-    g.connect(ex, "poses", tr, "poses")
-    ov = g.add("OverlayTracks", id="overlay")
-    g.connect(scene, "frames", ov, "frames")
-    g.connect(tr, "tracks", ov, "tracks")
-    g.connect(scene, "truth_skeleton", ov, "skeleton")
-    wi = g.add("WriteImages", id="write_overlay",
-               path="out/walker_exaggerate_poses/overlay/overlay.####.exr",
-               preview="out/walker_exaggerate_poses/overlay/overlay.####.png")
-    g.connect(ov, "frames", wi, "frames")
+    edited_overlay(g, scene, ex, "walker_exaggerate_poses")
     return g
 
 
