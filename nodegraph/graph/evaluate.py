@@ -232,11 +232,22 @@ class RunStats:
 
 
 class _Timer:
-    """Exclusive time per node, across nested lazy frame computations."""
+    """Exclusive time per node, across nested lazy frame computations.
+
+    ``stats`` is per thread: a Dask worker with several threads runs tasks of one
+    memo at once, each evaluator counting into its own stats."""
 
     def __init__(self, stats: RunStats):
-        self.stats = stats
         self.local = threading.local()
+        self._first = stats
+
+    @property
+    def stats(self) -> RunStats:
+        return getattr(self.local, "stats", self._first)
+
+    @stats.setter
+    def stats(self, stats: RunStats) -> None:
+        self.local.stats = stats
 
     def wrap(self, node_id: str, fn):
         def timed(n):

@@ -408,3 +408,28 @@ def test_a_frame_error_names_its_own_frame(tmp_path, monkeypatch):
     with pytest.raises(NodegraphError, match=r"frame 10 is missing \(while writing "
                                              r"frame 1 of node 'out'\)"):
         ev.write_frames("out", [1])
+
+
+def test_frame_stats_of_concurrent_evaluators_on_one_memo_stay_apart():
+    import threading
+    from nodegraph.graph.evaluate import Evaluator
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=40)
+    frames = g.evaluate(s)                     # memoised, timer attached
+    barrier = threading.Barrier(2)
+    counted = {}
+
+    def task(name, numbers):
+        ev = Evaluator(g, memo=g._memo, progress=False)
+        barrier.wait()                         # both evaluators exist before pulling
+        for n in numbers:
+            frames.frame(n)
+        counted[name] = ev.stats.nodes["src"].frames
+
+    threads = [threading.Thread(target=task, args=("a", range(1, 21))),
+               threading.Thread(target=task, args=("b", range(21, 31)))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert counted == {"a": 20, "b": 10}
