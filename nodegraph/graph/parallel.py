@@ -262,7 +262,13 @@ def _run_dask(data, path, cache_dir, force, frame_work, scheduler, bar, ev,
             if n_workers is not None:
                 # tasks submitted before every worker has registered all land on the
                 # first one, and work stealing moves whole chunks back only slowly
-                client.wait_for_workers(n_workers, timeout=60)
+                try:
+                    client.wait_for_workers(n_workers, timeout=60)
+                except TimeoutError:
+                    raise NodegraphError(
+                        f"--scheduler {scheduler}: only "
+                        f"{len(client.scheduler_info().get('workers', {}))} of "
+                        f"{n_workers} local workers started within 60 s") from None
             workers = len(client.scheduler_info().get("workers", {}))
             if not workers:
                 warnings.warn(f"--scheduler {scheduler}: the cluster has no workers yet; "

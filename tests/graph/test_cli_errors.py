@@ -133,3 +133,16 @@ def test_unknown_output_node(tmp_path, capsys):
 def test_negative_jobs(tmp_path, capsys):
     one_line_error(capsys, ["run", chain(tmp_path), "--quiet", "--jobs", "-1"], "--jobs -1")
     assert not (tmp_path / "out").exists()
+
+
+def test_local_cluster_whose_workers_do_not_start(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    import distributed
+
+    def never(self, n_workers, timeout=None):
+        raise TimeoutError(f"only 0/{n_workers} workers arrived after {timeout}")
+
+    monkeypatch.setattr(distributed.Client, "wait_for_workers", never)
+    path = frames_graph(tmp_path)
+    one_line_error(capsys, ["run", path, "--quiet", "--scheduler", "local:1"],
+                   "--scheduler local:1", "of 1 local workers started")
