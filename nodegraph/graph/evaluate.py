@@ -133,6 +133,7 @@ class DiskCache:
                 os.fsync(f.fileno())
             os.replace(tmp, path)
             tmp = None
+            self._sweep(folder)
         except OSError as e:
             raise NodegraphError(
                 f"cache folder {self.root}: cannot write ({describe_os_error(e)}); free "
@@ -140,6 +141,24 @@ class DiskCache:
         finally:
             if tmp and os.path.exists(tmp):
                 os.unlink(tmp)
+
+    #: a temporary file this old was left by a killed process, not one still writing
+    STALE_TMP_SECONDS = 3600
+
+    def _sweep(self, folder: str) -> None:
+        """Remove temporary files that processes killed mid-write left in ``folder``."""
+        now = time.time()
+        try:
+            names = [n for n in os.listdir(folder) if n.startswith(".tmp-")]
+        except OSError:
+            return
+        for name in names:
+            p = os.path.join(folder, name)
+            try:
+                if now - os.stat(p).st_mtime > self.STALE_TMP_SECONDS:
+                    os.unlink(p)
+            except OSError:
+                pass
 
 
 # ------------------------------------------------------------------------- progress

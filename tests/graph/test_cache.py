@@ -102,3 +102,17 @@ def test_entries_of_code_with_other_port_type_fields_are_not_loaded(tmp_path, mo
     monkeypatch.setattr(evaluate, "_LAYOUT", ["another layout"])
     ng.run(path, progress=False)
     assert tn.CALLS["TestRamp"] == 1 and tn.CALLS["TestScale"] == 1
+
+
+def test_temporary_files_of_killed_writers_are_swept(tmp_path):
+    import time
+    path = chain(tmp_path)
+    ng.run(path, progress=False)
+    entry = next((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
+    old, fresh = entry.parent / ".tmp-killedlongago", entry.parent / ".tmp-stillwriting"
+    old.write_bytes(b"partial")
+    fresh.write_bytes(b"partial")
+    os.utime(old, (time.time() - 7200, time.time() - 7200))
+    entry.unlink()                                   # the next run writes this folder
+    ng.run(path, progress=False)
+    assert not old.exists() and fresh.exists() and entry.exists()
