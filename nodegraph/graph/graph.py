@@ -342,6 +342,10 @@ class Graph:
         g.attrs["nodegraph"] = serialize.FORMAT_VERSION
         try:
             for n in data["nodes"]:
+                if not re.fullmatch(serialize.ID_PATTERN, n["id"]):
+                    # the schema's pattern lets a trailing newline through ($ in re)
+                    raise ValidationError(f"node {n['id']!r}: a node id holds letters, "
+                                          "digits and _ . : - only")
                 if n["id"] in g.nx:
                     raise ValidationError(f"node '{n['id']}' appears twice")
                 ncls = node_class(n["type"], f"node '{n['id']}': ")

@@ -125,3 +125,12 @@ def test_a_node_id_the_file_could_not_hold_is_refused_when_added(tmp_path, bad):
         g.add("TestRamp", id=bad)
     g.add("TestRamp", id="shot_01:ramp.v2-a")      # what the schema allows is allowed
     assert ng.load(g.save(str(tmp_path / "ok.json"))).nodes == ["shot_01:ramp.v2-a"]
+
+
+def test_a_node_id_with_a_trailing_newline_in_a_file_is_refused(tmp_path):
+    from nodegraph.errors import ValidationError
+    data = json.loads(current().dumps())
+    data["nodes"][0]["id"] = "ramp\n"
+    data["edges"][0]["source"] = "ramp\n"
+    with pytest.raises(ValidationError, match=r"node 'ramp\\n'"):
+        ng.load(write(tmp_path, data))
