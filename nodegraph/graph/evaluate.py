@@ -34,7 +34,7 @@ from typing import Any, Iterable
 
 from ..errors import NodegraphError
 from ..io.atomic import describe_os_error
-from .framelist import parse_frame_list
+from .framelist import format_frame_list, parse_frame_list
 from .node import FrameSink, Node
 from .types import Frames, hash_values
 
@@ -582,7 +582,14 @@ class Evaluator:
         cls = self.graph.node_type(node_id)
         inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
-        return ctx.select_frames(cls().frames_to_write(ctx, **inputs))
+        every = cls().frames_to_write(ctx, **inputs)
+        frames = ctx.select_frames(every)
+        if every and not frames:
+            # a farm chunk outside the shot, or plate frames typed 0-based
+            warnings.warn(f"node '{node_id}': none of its frames "
+                          f"({format_frame_list(every)}) is among --frames "
+                          f"{format_frame_list(self.frame_selection)}; nothing to write")
+        return frames
 
     def _write_frame(self, node, ctx, node_id, n, inputs) -> str:
         # timed like a lazy frame, so the sink's own time excludes its inputs' frames
