@@ -207,7 +207,7 @@ class Node:
 
     @classmethod
     def summary(cls) -> str:
-        return cls.doc().split("\n\n")[0].replace("\n", " ")
+        return " ".join(cls.doc().split("\n\n")[0].split())
 
     # -- behaviour ----------------------------------------------------------------
     def compute(self, ctx, **inputs) -> dict[str, Any]:  # pragma: no cover - abstract

@@ -109,10 +109,15 @@ def _dask_task(*args):
 
 
 def _chunks(frames: list[int], workers: int) -> list[list[int]]:
-    """Chunks small enough to balance load, big enough to amortise the graph load."""
+    """Runs of consecutive frames, about two per worker (at most 24 frames each).
+
+    Neighbouring output frames read the same source frames (and a re-texturer keeps
+    them), so a worker that renders a run reads each source frame once; a few
+    chunks per worker still balance the load and bound the work a kill loses.
+    """
     if not frames:
         return []
-    size = max(1, min(8, len(frames) // (workers * 4) or 1))
+    size = max(1, min(24, -(-len(frames) // (workers * 2))))
     return [frames[i:i + size] for i in range(0, len(frames), size)]
 
 

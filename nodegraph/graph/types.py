@@ -504,10 +504,22 @@ class Frames:
         return len(self.frame_numbers)
 
     def __contains__(self, n) -> bool:
-        return int(n) in set(self.frame_numbers)
+        return int(n) in self._frame_set
+
+    @property
+    def _frame_set(self) -> frozenset:
+        fs = self.__dict__.get("_frame_set_cache")
+        if fs is None:
+            fs = self.__dict__["_frame_set_cache"] = frozenset(self.frame_numbers)
+        return fs
 
     def frame(self, n: int) -> Image:
         n = int(n)
+        if n not in self._frame_set:
+            from ..errors import NodegraphError
+            from .framelist import format_frame_list
+            raise NodegraphError(f"frame {n} is not in the sequence (frames "
+                                 f"{format_frame_list(self.frame_numbers) or 'none'})")
         with self._lock:
             img = self._lru.get(n)
             if img is not None:
