@@ -22,6 +22,7 @@ import numpy as np
 
 import nodegraph as ng
 from nodegraph.nodes.pose import fit_poses, poses_to_tracks
+from nodegraph.recipes import add_doll_analysis
 
 
 def rms(a, b, features):
@@ -37,14 +38,7 @@ def walker(length, noise, seed=1, size=(960, 540)):
                   noise=noise, seed=seed, width=w, height=h)
     clean = g.add("SyntheticScene", id="clean", scene="walker", length=length,
                   noise=0.0, seed=seed, width=w, height=h)
-    piv = g.add("EstimatePivots", id="pivots")
-    g.connect(scene, "tracks", piv, "tracks")
-    st = g.add("RecoverStructure", id="structure")
-    g.connect(scene, "tracks", st, "tracks")
-    g.connect(piv, "pivots", st, "pivots")
-    fit = g.add("FitPose", id="fit")
-    g.connect(scene, "tracks", fit, "tracks")
-    g.connect(st, "skeleton", fit, "skeleton")
+    add_doll_analysis(g, scene)
     return g
 
 

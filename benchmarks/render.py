@@ -37,6 +37,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import nodegraph as ng  # noqa: E402
+from nodegraph.recipes import add_doll_analysis  # noqa: E402
 from nodegraph.graph.types import Image  # noqa: E402
 from nodegraph.io import exr  # noqa: E402
 from nodegraph.nodes.synthetic import synthetic_scene  # noqa: E402
@@ -62,14 +63,7 @@ def build(folder: str, plate: str, length: int) -> tuple[ng.Graph, str, str, str
     g = ng.Graph(cache_dir=os.path.join(folder, "cache"))
     read = g.add("ReadImages", id="plate", path=plate)
     sc = g.add("SyntheticScene", id="scene", scene="walker", length=length, width=W, height=H)
-    piv = g.add("EstimatePivots", id="pivots")
-    g.connect(sc, "tracks", piv, "tracks")
-    st = g.add("RecoverStructure", id="structure")
-    g.connect(sc, "tracks", st, "tracks")
-    g.connect(piv, "pivots", st, "pivots")
-    fit = g.add("FitPose", id="fit")
-    g.connect(sc, "tracks", fit, "tracks")
-    g.connect(st, "skeleton", fit, "skeleton")
+    fit = add_doll_analysis(g, sc)["fit"]
     ex = g.add("Exaggerate", id="exaggerate", factor=2.0)
     g.connect(fit, "poses", ex, "poses")
     bg = g.add("BackgroundPlate", id="background")

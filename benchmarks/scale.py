@@ -25,23 +25,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import nodegraph as ng  # noqa: E402
 from nodegraph.graph import parallel  # noqa: E402
+from nodegraph.recipes import add_doll_analysis  # noqa: E402
 
 
 def build(folder: str, frames: int, width: int, height: int) -> str:
     g = ng.Graph()
     scene = g.add("SyntheticScene", id="scene", scene="walker", length=frames,
                   width=width, height=height, noise=0.5)
-    piv = g.add("EstimatePivots", id="pivots")
-    st = g.add("RecoverStructure", id="structure")
-    fit = g.add("FitPose", id="fit")
+    fit = add_doll_analysis(g, scene)["fit"]
     ex = g.add("Exaggerate", id="exaggerate", factor=1.5)
     rt = g.add("Retexture", id="retexture")
     w = g.add("WriteImages", id="write", path="out/run/frame.####.exr", compression="zip")
-    g.connect(scene, "tracks", piv, "tracks")
-    g.connect(scene, "tracks", st, "tracks")
-    g.connect(piv, "pivots", st, "pivots")
-    g.connect(scene, "tracks", fit, "tracks")
-    g.connect(st, "skeleton", fit, "skeleton")
     g.connect(fit, "poses", ex, "poses")
     g.connect(scene, "frames", rt, "plate")
     g.connect(scene, "tracks", rt, "tracks")

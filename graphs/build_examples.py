@@ -17,6 +17,7 @@ import numpy as np
 import nodegraph as ng
 from nodegraph.graph.framelist import format_frame_list, parse_frame_list
 from nodegraph.nodes.pose import forward_kinematics
+from nodegraph.recipes import add_doll_analysis
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -48,14 +49,7 @@ def walker_holds(speed=0.5):
 
 def analysis(g, scene, length=100):
     sc = g.add("SyntheticScene", id="scene", scene=scene, length=length)
-    piv = g.add("EstimatePivots", id="pivots")
-    g.connect(sc, "tracks", piv, "tracks")
-    st = g.add("RecoverStructure", id="structure")
-    g.connect(sc, "tracks", st, "tracks")
-    g.connect(piv, "pivots", st, "pivots")
-    fit = g.add("FitPose", id="fit")
-    g.connect(sc, "tracks", fit, "tracks")
-    g.connect(st, "skeleton", fit, "skeleton")
+    fit = add_doll_analysis(g, sc)["fit"]
     bg = g.add("BackgroundPlate", id="background")
     g.connect(sc, "frames", bg, "plate")
     g.connect(sc, "tracks", bg, "tracks")
