@@ -100,7 +100,7 @@ def smooth_segments(trajectory, smoothing: int = 7, split: str = "speed_minima",
         return [(0, max(T - 1, 0))]
     win = min(int(smoothing) | 1, T if T % 2 else T - 1)
     if win >= 5:
-        x = savgol_filter(x, win, 3 if win > 3 else 2, axis=0, mode="interp")
+        x = savgol_filter(x, win, 3, axis=0, mode="interp")
     v = np.gradient(x, axis=0)
     speed = np.hypot(v[:, 0], v[:, 1])
     if split == "speed_minima":
