@@ -87,26 +87,16 @@ class WriteImages(FrameSink):
               ".jpg), 8-bit sRGB", validate=_preview_pattern),
     )
 
-    def _patterns(self, ctx):
-        pattern = ctx.params["path"]
-        if not has_frame_token(pattern):
-            raise ctx.error(f"param 'path' {pattern!r} has no frame number token "
-                            "(write e.g. out.####.exr)")
-        preview = ctx.params.get("preview")
-        if preview and not has_frame_token(preview):
-            raise ctx.error(f"param 'preview' {preview!r} has no frame number token "
-                            "(write e.g. preview.####.png)")
-        return pattern, preview
-
+    # path and preview already hold a frame token: their params' validate checks it
+    # whenever the graph is built, changed or loaded
     def frames_to_write(self, ctx, frames):
-        self._patterns(ctx)
         return list(frames.frame_numbers)
 
     def write_frame(self, ctx, frame, frames):
-        pattern, preview = self._patterns(ctx)
-        return write_sequence_frame(frames, frame, pattern, ctx.params["compression"],
-                                    ctx.node_hash, dict(ctx.metadata), force=ctx.force,
-                                    preview=preview)
+        return write_sequence_frame(frames, frame, ctx.params["path"],
+                                    ctx.params["compression"], ctx.node_hash,
+                                    dict(ctx.metadata), force=ctx.force,
+                                    preview=ctx.params.get("preview"))
 
 
 class WriteImage(Node):
@@ -127,12 +117,9 @@ class WriteImage(Node):
     )
 
     def compute(self, ctx, image):
-        path = ctx.params["path"]
-        if path.lower().endswith(".exr"):
-            write_image(path, image, compression=ctx.params["compression"],
-                        metadata={**image.metadata, **ctx.metadata}, hash=ctx.node_hash)
-        else:
-            write_image(path, image)
+        # write_image dispatches by extension; a PNG/JPEG preview ignores the EXR args
+        write_image(ctx.params["path"], image, compression=ctx.params["compression"],
+                    metadata={**image.metadata, **ctx.metadata}, hash=ctx.node_hash)
         return {}
 
 
