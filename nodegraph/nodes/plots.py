@@ -98,10 +98,10 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
     antic = poses.annotations.get("anticipation", {})
     holds = poses.annotations.get("exaggeration", {}).get("holds", {})
     for ax, lab in zip(axes[:, 0], labels):
-        for first, last in _frame_spans(parse_frame_list(holds[lab])) if lab in holds else []:
+        held = _frame_spans(parse_frame_list(holds[lab])) if lab in holds else []
+        for k, (first, last) in enumerate(held):
             ax.axvspan(first - 0.5, last + 0.5, color="0.85", lw=0,
-                       label="held" if first == _frame_spans(
-                           parse_frame_list(holds[lab]))[0][0] else None)
+                       label="held" if k == 0 else None)
         windows = antic.get(lab, {}).get("windows", [])
         first_edited = next((k for k, w in enumerate(windows) if "landmarks" in w), None)
         first_skipped = next((k for k, w in enumerate(windows) if "skipped" in w), None)
