@@ -69,7 +69,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..errors import ImageIOError, frame_label
-from ..graph.types import Image
+from ..graph.types import PIXEL_TYPES, Image
 from .atomic import atomic_write
 
 try:  # imported lazily by callers that only parse patterns; both are hard deps
@@ -84,10 +84,8 @@ COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dw
 #: largest window (pixels) a reader will allocate: 16k x 16k
 MAX_PIXELS = 16384 * 16384
 
-#: the numpy dtype of each EXR pixel type name, and back
-_NUMPY_OF = {"half": np.float16, "float": np.float32, "uint": np.uint32}
-_TYPE_OF_DTYPE = {np.dtype(np.float16): "half", np.dtype(np.float32): "float",
-                  np.dtype(np.uint32): "uint"}
+#: the EXR pixel type name of each numpy dtype (PIXEL_TYPES gives the other way)
+_TYPE_OF_DTYPE = {np.dtype(t): name for name, t in PIXEL_TYPES.items()}
 
 
 def _err(path: str, frame: int | None, msg: str) -> ImageIOError:
@@ -481,7 +479,7 @@ def _spec_channel_types(spec, path: str, frame: int | None) -> list[str]:
     types = []
     for name, f in zip(spec.channelnames, formats):
         t = str(f)
-        if t not in _NUMPY_OF:
+        if t not in PIXEL_TYPES:
             raise _err(path, frame, f"channel {name!r} has pixel type {t}, not "
                                     "half, float or uint")
         types.append(t)
@@ -582,7 +580,7 @@ def _decode_with_openexr(path: str, header: ExrHeader, wanted) -> dict | None:
             if name not in wanted:
                 continue
             a = chans[name].pixels
-            if a.dtype != np.dtype(_NUMPY_OF[t]) or a.shape != (dh, dw):
+            if a.dtype != np.dtype(PIXEL_TYPES[t]) or a.shape != (dh, dw):
                 return None
             out[name] = a
         return out
@@ -607,8 +605,8 @@ def _decode_with_oiio(inp, path: str, frame: int | None, header: ExrHeader,
             raise _err(path, frame, f"cannot read pixels (truncated or corrupt "
                                     f"file?): {_oiio_error(inp)}")
         arr = np.asarray(arr)
-        if arr.dtype != np.dtype(_NUMPY_OF[t]):
-            arr = arr.astype(_NUMPY_OF[t])
+        if arr.dtype != np.dtype(PIXEL_TYPES[t]):
+            arr = arr.astype(PIXEL_TYPES[t])
         arr = arr.reshape(dw[3], dw[2], end - begin)
         for k in range(end - begin):
             if names[begin + k] in wanted:
@@ -678,9 +676,9 @@ def _writable_array(name: str, a: np.ndarray, want: str | None, path: str,
     other integers -> uint)."""
     a = np.asarray(a)
     if want is not None:
-        if want not in _NUMPY_OF:
+        if want not in PIXEL_TYPES:
             raise _err(path, frame, f"channel {name!r}: unknown pixel type {want!r}")
-        target = np.dtype(_NUMPY_OF[want])
+        target = np.dtype(PIXEL_TYPES[want])
     elif a.dtype in _TYPE_OF_DTYPE:
         target = a.dtype
     elif np.issubdtype(a.dtype, np.floating):

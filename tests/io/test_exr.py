@@ -13,7 +13,7 @@ import OpenImageIO as oiio
 import pytest
 
 from nodegraph.errors import ImageIOError
-from nodegraph.graph.types import Image
+from nodegraph.graph.types import PIXEL_TYPES, Image
 from nodegraph.io import atomic, exr
 
 SAMPLES = Path(__file__).resolve().parents[2].parent / "shared" / "samples" / "exr"
@@ -249,7 +249,7 @@ def test_sample_files_are_read_or_refused_clearly(path, decoder):
     x, y, w, hh = h.display_window
     assert img.shape == (hh, w)
     for name, t in h.channels:
-        assert img.pixels[name].dtype == np.dtype(exr._NUMPY_OF[t])
+        assert img.pixels[name].dtype == np.dtype(PIXEL_TYPES[t])
     json.dumps(img.metadata)
     assert "PixelAspectRatio" in img.metadata
 
