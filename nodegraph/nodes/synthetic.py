@@ -51,8 +51,6 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from ..errors import InputDataError
-from ..graph.framelist import format_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import (FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks, Tree,
                            hash_values)
@@ -1327,11 +1325,7 @@ class _RenderAtPoses:
         self.layers = layers
 
     def __call__(self, n: int) -> Image:
-        i = self.index.get(int(n))
-        if i is None:
-            frames = format_frame_list(sorted(self.index))
-            raise InputDataError(f"SyntheticScene: frame {n} is not in the scene "
-                                 f"(frames {frames})")
+        i = self.index[int(n)]          # Frames.frame refuses a frame it does not hold
         lay = None if self.layers is None else {f: float(v[i]) for f, v in self.layers.items()}
         rgba = render_frame(self.model, frame_transforms(self.model, self.values[i]), lay)
         return Image({c: rgba[..., k] for k, c in enumerate("RGBA")},

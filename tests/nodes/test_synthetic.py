@@ -413,7 +413,7 @@ def test_the_node_through_the_graph():
 def test_a_frame_outside_the_scene_is_a_clear_error():
     from nodegraph.errors import NodegraphError
     frames = scene_frames(build_scene("metronome", length=10, width=128, height=96))
-    with pytest.raises(NodegraphError, match=r"frame 1011 is not in the (scene|sequence) "
+    with pytest.raises(NodegraphError, match=r"frame 1011 is not in the sequence "
                                              r"\(frames 1001-1010\)"):
         frames.frame(1011)
 
