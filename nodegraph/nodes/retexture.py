@@ -456,11 +456,9 @@ class Retexturer:
         only the features' boxes, not the frame).
         """
         row = int(row)
-        with self._lock:
-            crops = self._crops.get(row)
-            if crops is not None:
-                self._crops.move_to_end(row)
-                return crops.get(f)
+        crops = self._lru_get(self._crops, row)
+        if crops is not None:
+            return crops.get(f)
         image = read(int(self.source_frames[row]))
         crops = {}
         for g in self.features:
@@ -468,11 +466,23 @@ class Retexturer:
                 sbox, a, _, edge = self.source_geometry(g, row)
                 if sbox is not None:
                     crops[g] = self.source_colour(image, sbox, a, edge)
-        with self._lock:
-            self._crops[row] = crops
-            while len(self._crops) > self.texture_cache:
-                self._crops.popitem(last=False)
+        self._lru_put(self._crops, row, crops, self.texture_cache)
         return crops.get(f)
+
+    def _lru_get(self, cache: OrderedDict, key):
+        """``cache[key]`` marked as most recently used, or None."""
+        with self._lock:
+            got = cache.get(key)
+            if got is not None:
+                cache.move_to_end(key)
+            return got
+
+    def _lru_put(self, cache: OrderedDict, key, value, size: int) -> None:
+        """Store ``value``, dropping the least recently used beyond ``size`` entries."""
+        with self._lock:
+            cache[key] = value
+            while len(cache) > size:
+                cache.popitem(last=False)
 
     # -- sequence-level pieces ----------------------------------------------------
     @property
@@ -525,11 +535,9 @@ class Retexturer:
         tracks only, so it is cached: many output frames read the same rows.
         """
         key = (f, int(row))
-        with self._lock:
-            got = self._geometry.get(key)
-            if got is not None:
-                self._geometry.move_to_end(key)
-                return got
+        got = self._lru_get(self._geometry, key)
+        if got is not None:
+            return got
         poly = self.src_polys[f][row]
         sbox = polygon_bbox(poly, self.shape, pad=2)
         if sbox is None:
@@ -549,10 +557,7 @@ class Retexturer:
                 edge &= polygons_mask(farther, sbox) == 0
             good = (clear & (a >= 0.999)) | edge
             got = (sbox, a, good.astype(np.float32), edge)
-        with self._lock:
-            self._geometry[key] = got
-            while len(self._geometry) > 64 * max(1, len(self.features)):
-                self._geometry.popitem(last=False)
+        self._lru_put(self._geometry, key, got, 64 * max(1, len(self.features)))
         return got
 
     def source_colour(self, image, sbox: BBox, coverage, edge) -> np.ndarray:
