@@ -380,15 +380,6 @@ def affine_svd_intervals(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.n
 # ----------------------------------------------------------------- algorithm 2 (7.12-7.21)
 
 
-def largest_triangle(polygon: np.ndarray) -> tuple[int, int, int]:
-    """Indices of the three vertices spanning the largest triangle (PAPER_NOTES item 4)."""
-    combos = np.array(list(itertools.combinations(range(len(polygon)), 3)))
-    p = polygon[combos]                                       # (C, 3, 2)
-    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    return tuple(int(i) for i in combos[np.argmax(area)])
-
-
 def motion_field_intervals(x: np.ndarray, y: np.ndarray, valid: np.ndarray | None = None
                            ) -> np.ndarray:
     """Algorithm 2 on stacked intervals: the fixed point of the affine x -> y.
