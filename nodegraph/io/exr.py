@@ -225,13 +225,6 @@ def timecode_from_string(text: str) -> int:
             | (0x40 if drop else 0))
 
 
-def frames_per_second(metadata: Mapping[str, Any]) -> float | None:
-    """The frame rate of ``metadata`` as a float (``framesPerSecond`` in any accepted
-    form), or None when absent."""
-    fps = _fps_fraction(metadata.get("framesPerSecond"))
-    return None if fps is None else float(fps)
-
-
 def _fps_fraction(value: Any) -> Fraction | None:
     """``framesPerSecond`` given as [n, d], "n/d", an int or a float, as a Fraction."""
     if value is None:
@@ -436,15 +429,14 @@ class ExrHeader:
     """What a reader needs before the pixels: channels, windows, metadata.
 
     ``channels`` is ``[(name, type)]`` with type ``half``/``float``/``uint``;
-    ``display_window`` and ``data_window`` are ``(x, y, width, height)``.
+    ``display_window`` and ``data_window`` are ``(x, y, width, height)``;
+    ``subimages`` is the number of parts (only single-part files go to the bindings).
     """
 
     channels: tuple[tuple[str, str], ...]
     display_window: tuple[int, int, int, int]
     data_window: tuple[int, int, int, int]
     metadata: dict[str, Any]
-    tiled: bool = False
-    miplevels: int = 1
     subimages: int = 1
 
 
@@ -506,16 +498,14 @@ def _header_of(inp, path: str, frame: int | None) -> ExrHeader:
             raise _err(path, frame, f"implausible {label} window {ww}x{hh} (corrupt "
                                     "header?)")
     try:
-        miplevels = int(spec.get_int_attribute("oiio:miplevels", 1))
         subimages = int(spec.get_int_attribute("oiio:subimages", 1))
     except Exception:
-        miplevels, subimages = 1, 1
+        subimages = 1
     return ExrHeader(
         channels=tuple(zip(names, types)),
         display_window=(spec.full_x, spec.full_y, spec.full_width, spec.full_height),
         data_window=(spec.x, spec.y, spec.width, spec.height),
-        metadata=metadata_from_spec(spec),
-        tiled=spec.tile_width > 0, miplevels=miplevels, subimages=subimages)
+        metadata=metadata_from_spec(spec), subimages=subimages)
 
 
 def read_exr_header(path: str, frame: int | None = None) -> ExrHeader:
