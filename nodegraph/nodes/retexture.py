@@ -174,7 +174,6 @@ def polygons_mask(polygons, box: BBox, dilate: int = 0) -> np.ndarray:
     random polygons: 5% of the touched pixels, with up to 0.44 coverage).
     """
     m = np.zeros(box.shape, np.uint8)
-    pts = []
     for p in polygons:
         p = np.asarray(p, dtype=np.float64)
         if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
@@ -182,8 +181,7 @@ def polygons_mask(polygons, box: BBox, dilate: int = 0) -> np.ndarray:
         if (p[:, 0].max() < box.x0 or p[:, 0].min() > box.x1 or p[:, 1].max() < box.y0
                 or p[:, 1].min() > box.y1):
             continue
-        pts.append(np.round((p - (box.x0 + 0.5, box.y0 + 0.5)) * 16).astype(np.int32))
-    for q in pts:
+        q = np.round((p - (box.x0 + 0.5, box.y0 + 0.5)) * 16).astype(np.int32)
         # one call per polygon: given several, fillPoly fills by the even-odd rule and
         # leaves where two polygons overlap empty
         cv2.fillPoly(m, [q], 1, cv2.LINE_8, shift=4)
