@@ -94,8 +94,8 @@ def _err(path: str, frame: int | None, msg: str) -> ImageIOError:
 
 # ============================================================================ patterns
 
-# one frame-number token: a run of '#', a run of '@', or printf %d / %0Nd
-_TOKEN = re.compile(r"#+|@+|%0?(\d*)d")
+#: one frame-number token: a run of '#', a run of '@', or printf %d / %0Nd (group 1: N)
+FRAME_TOKEN = re.compile(r"#+|@+|%0?(\d*)d")
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,7 @@ def parse_pattern(pattern: str) -> SequencePattern:
     Raises ``ValueError`` if the file name holds no token.
     """
     folder, name = os.path.split(pattern)
-    matches = list(_TOKEN.finditer(name))
+    matches = list(FRAME_TOKEN.finditer(name))
     if not matches:
         raise ValueError(f"{pattern!r} has no frame number token "
                          "(write e.g. name.####.exr or name.%04d.exr)")
@@ -132,7 +132,7 @@ def parse_pattern(pattern: str) -> SequencePattern:
 
 def has_frame_token(pattern: str) -> bool:
     """True if the file name of ``pattern`` holds a frame-number token."""
-    return bool(_TOKEN.search(os.path.basename(pattern)))
+    return bool(FRAME_TOKEN.search(os.path.basename(pattern)))
 
 
 def frame_path(pattern: str, frame: int) -> str:
