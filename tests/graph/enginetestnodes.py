@@ -150,3 +150,28 @@ class TestFailFrame(Node):
             return frames.frame(n)
 
         return {"frames": frames.derive(frame)}
+
+
+# ----------------------------------------------------------------- test graphs
+
+
+def ramp_chain(tmp_path, factor=2.0):
+    """Saved graph ramp -> scale -> write (times.json); returns (graph, path)."""
+    from nodegraph.graph.graph import Graph
+    g = Graph()
+    a = g.add("TestRamp", id="ramp", length=5)
+    b = g.add("TestScale", id="scale", factor=factor)
+    c = g.add("TestWriteJSON", id="write", path="out/times.json")
+    g.connect(a, "timemap", b, "timemap")
+    g.connect(b, "timemap", c, "timemap")
+    return g, g.save(str(tmp_path / "chain.json"))
+
+
+def frame_chain(tmp_path, length=100):
+    """Saved graph src -> out (frames/f.####.txt); returns (graph, path)."""
+    from nodegraph.graph.graph import Graph
+    g = Graph()
+    s = g.add("TestFrameSource", id="src", length=length)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", w, "frames")
+    return g, g.save(str(tmp_path / "frames.json"))

@@ -9,25 +9,15 @@ import pytest
 import nodegraph as ng
 from nodegraph import cli
 
-from . import enginetestnodes as tn  # noqa: F401  (registers the test node types)
+from .enginetestnodes import frame_chain, ramp_chain    # also registers the test node types
 
 
 def chain(tmp_path):
-    g = ng.Graph()
-    a = g.add("TestRamp", id="ramp", length=5)
-    b = g.add("TestScale", id="scale")
-    c = g.add("TestWriteJSON", id="write", path="out/times.json")
-    g.connect(a, "timemap", b, "timemap")
-    g.connect(b, "timemap", c, "timemap")
-    return g.save(str(tmp_path / "chain.json"))
+    return ramp_chain(tmp_path)[1]
 
 
 def frames_graph(tmp_path):
-    g = ng.Graph()
-    s = g.add("TestFrameSource", id="src", length=10)
-    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
-    g.connect(s, "frames", w, "frames")
-    return g.save(str(tmp_path / "frames.json"))
+    return frame_chain(tmp_path, length=10)[1]
 
 
 def one_line_error(capsys, argv, *expected):

@@ -17,23 +17,13 @@ from nodegraph.errors import (CycleError, GraphFileError, NodegraphError, ParamE
 from nodegraph.graph.framelist import format_frame_list, parse_frame_list
 
 from . import enginetestnodes as tn
+from .enginetestnodes import frame_chain, ramp_chain
 
 
 @pytest.fixture(autouse=True)
 def reset_counts():
     tn.CALLS.clear()
     tn.FRAME_CALLS.clear()
-
-
-def chain(tmp_path, factor=2.0):
-    g = ng.Graph()
-    a = g.add("TestRamp", id="ramp", length=5)
-    b = g.add("TestScale", id="scale", factor=factor)
-    c = g.add("TestWriteJSON", id="write", path="out/times.json")
-    g.connect(a, "timemap", b, "timemap")
-    g.connect(b, "timemap", c, "timemap")
-    path = g.save(str(tmp_path / "chain.json"))
-    return g, path
 
 
 # ------------------------------------------------------------------ frame lists
@@ -95,7 +85,7 @@ def test_cycle_is_refused():
 
 
 def test_save_load_round_trip_is_exact(tmp_path):
-    g, path = chain(tmp_path)
+    g, path = ramp_chain(tmp_path)
     text = open(path).read()
     data = json.loads(text)
     assert data["directed"] and data["multigraph"] and data["graph"]["nodegraph"] == 1
@@ -191,7 +181,7 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys, case):
 def test_cli_missing_graph_file_and_bad_set(tmp_path, capsys):
     assert cli.main(["run", str(tmp_path / "nope.json")]) == 2
     assert "no such graph file" in capsys.readouterr().err
-    g, path = chain(tmp_path)
+    g, path = ramp_chain(tmp_path)
     assert cli.main(["run", path, "--set", "scale.factor=oops", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "node 'scale'" in err and "factor" in err
@@ -210,7 +200,7 @@ def test_console_script_exit_status(tmp_path):
 # ------------------------------------------------------------------ caching
 
 def test_second_run_recomputes_nothing_and_param_change_only_downstream(tmp_path):
-    g, path = chain(tmp_path)
+    g, path = ramp_chain(tmp_path)
     ng.run(path, progress=False)
     assert tn.CALLS == {"TestRamp": 1, "TestScale": 1, "TestWriteJSON": 1}
     assert json.load(open(tmp_path / "out/times.json")) == [2.0, 4.0, 6.0, 8.0, 10.0]
@@ -232,7 +222,7 @@ def test_second_run_recomputes_nothing_and_param_change_only_downstream(tmp_path
 
 
 def test_cache_folder_option_and_corrupt_entry(tmp_path):
-    g, path = chain(tmp_path)
+    g, path = ramp_chain(tmp_path)
     cache = tmp_path / "elsewhere"
     ng.run(path, cache_dir=str(cache), progress=False)
     entries = list(cache.rglob("*.pkl"))
@@ -274,16 +264,8 @@ def test_in_memory_evaluate_is_memoised():
 
 # ------------------------------------------------------------------ frames
 
-def frames_graph(tmp_path):
-    g = ng.Graph()
-    s = g.add("TestFrameSource", id="src", length=100)
-    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
-    g.connect(s, "frames", w, "frames")
-    return g, g.save(str(tmp_path / "frames.json"))
-
-
 def test_frames_are_lazy_and_frame_selection_writes_one(tmp_path):
-    g, path = frames_graph(tmp_path)
+    g, path = frame_chain(tmp_path)
     stats = ng.run(path, frames="5-5", progress=False)
     assert tn.FRAME_CALLS == [5]
     assert [n for _, n in stats.written] == [5]
@@ -291,7 +273,7 @@ def test_frames_are_lazy_and_frame_selection_writes_one(tmp_path):
 
 
 def test_frame_sink_resumes_and_force_rewrites(tmp_path):
-    g, path = frames_graph(tmp_path)
+    g, path = frame_chain(tmp_path)
     ng.run(path, frames="1-10", progress=False)
     tn.FRAME_CALLS.clear()
     stats = ng.run(path, frames="1-12", progress=False)
@@ -302,7 +284,7 @@ def test_frame_sink_resumes_and_force_rewrites(tmp_path):
 
 
 def test_graph_level_frames_attribute_is_the_default_range(tmp_path):
-    g, _ = frames_graph(tmp_path)
+    g, _ = frame_chain(tmp_path)
     g.attrs["frames"] = "2-3"
     path = g.save(str(tmp_path / "f2.json"))
     stats = ng.run(path, progress=False)
@@ -310,7 +292,7 @@ def test_graph_level_frames_attribute_is_the_default_range(tmp_path):
 
 
 def test_show_and_nodes_commands(tmp_path, capsys):
-    g, path = chain(tmp_path)
+    g, path = ramp_chain(tmp_path)
     assert cli.main(["show", path]) == 0
     out = capsys.readouterr().out
     assert "scale (TestScale)" in out and "timemap <- ramp.timemap" in out
@@ -323,7 +305,7 @@ def test_show_and_nodes_commands(tmp_path, capsys):
 
 def test_ctx_cached_is_shared_through_the_disk_cache(tmp_path):
     from nodegraph.graph.evaluate import Evaluator
-    g, path = chain(tmp_path)
+    g, path = ramp_chain(tmp_path)
     calls = []
     for _ in range(2):                      # two evaluators, as two processes would be
         ev = Evaluator(ng.load(path), cache_dir=str(tmp_path / "c"))

@@ -28,6 +28,17 @@ def build(tmp_path, name):
     return g.save(str(tmp_path / name / "graph.json"))   # each with its own cache
 
 
+def frames_through(tmp_path, length, node_type, **params):
+    """A saved graph: test frames -> one ``node_type`` filter -> a frame writer."""
+    g = ng.Graph()
+    s = g.add("TestFrameSource", id="src", length=length)
+    f = g.add(node_type, **params)
+    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
+    g.connect(s, "frames", f, "frames")
+    g.connect(f, "frames", w, "frames")
+    return g.save(str(tmp_path / "graph.json"))
+
+
 def read_all(folder):
     folder = os.path.join(folder, "frames")
     return {f: open(os.path.join(folder, f)).read() for f in sorted(os.listdir(folder))}
@@ -81,13 +92,8 @@ def test_two_processes_on_one_cache_both_finish_with_identical_outputs(tmp_path,
 @pytest.mark.slow
 def test_dask_worker_that_dies_is_replaced_and_the_run_completes(tmp_path, plugin_env):
     pytest.importorskip("distributed")
-    g = ng.Graph()
-    s = g.add("TestFrameSource", id="src", length=12)
-    d = g.add("TestDieOnce", id="die", marker="died.marker", frame=5)
-    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
-    g.connect(s, "frames", d, "frames")
-    g.connect(d, "frames", w, "frames")
-    path = g.save(str(tmp_path / "graph.json"))
+    path = frames_through(tmp_path, 12, "TestDieOnce", id="die", marker="died.marker",
+                          frame=5)
     stats = ng.run(path, scheduler="local:2", progress=False)
     assert (tmp_path / "died.marker").exists()          # a worker did die
     # the dead worker's half-written temporary file is left; the frame itself is whole
@@ -157,13 +163,8 @@ def test_no_more_worker_processes_than_tasks(tmp_path, plugin_env, monkeypatch):
 def test_dask_user_error_names_the_frame_and_is_not_retried(tmp_path, plugin_env):
     pytest.importorskip("distributed")
     from nodegraph.errors import NodegraphError
-    g = ng.Graph()
-    s = g.add("TestFrameSource", id="src", length=8)
-    f = g.add("TestFailFrame", id="fail", log="attempts.log", frame=6)
-    w = g.add("TestWriteFrames", id="out", path="frames/f.####.txt")
-    g.connect(s, "frames", f, "frames")
-    g.connect(f, "frames", w, "frames")
-    path = g.save(str(tmp_path / "graph.json"))
+    path = frames_through(tmp_path, 8, "TestFailFrame", id="fail", log="attempts.log",
+                          frame=6)
     with pytest.raises(NodegraphError, match=r"node 'fail'.*frame 6 cannot be made"):
         ng.run(path, scheduler="local:2", progress=False)
     assert len((tmp_path / "attempts.log").read_text().splitlines()) == 1
