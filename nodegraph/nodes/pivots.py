@@ -1512,8 +1512,7 @@ class EstimatePivots(Node):
 
     def compute(self, ctx, tracks):
         try:
-            pivots = estimate_all_pivots(tracks, warn=ctx.warn,
-                                         progress=getattr(ctx, "progress", None),
+            pivots = estimate_all_pivots(tracks, warn=ctx.warn, progress=ctx.progress,
                                          **ctx.params)
         except InputDataError as e:
             raise ctx.error(str(e)) from None

@@ -369,6 +369,12 @@ def test_estimate_pivots_node_in_a_graph(tmp_path):
         params = {**cls.defaults(), "method": "motion_field"}
         node_id = "piv"
         warn = staticmethod(lambda msg: None)
+        progressed = []
+
+        @classmethod
+        def progress(cls, iterable, total=None, desc=None):
+            cls.progressed.append((total, desc))
+            return iterable
 
         @staticmethod
         def error(msg):
@@ -376,6 +382,7 @@ def test_estimate_pivots_node_in_a_graph(tmp_path):
 
     out = cls().compute(Ctx, tracks=tracks)["pivots"]
     assert out.method == "motion_field"
+    assert Ctx.progressed == [(len(out.pairs), "pivots")]   # the loop reports progress
     assert np.linalg.norm(out.get("limb", "body").pivot - PIVOT) < 1e-6
 
     plot = ng.registry()["PlotPivots"]
