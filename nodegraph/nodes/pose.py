@@ -318,15 +318,6 @@ class TreeModel:
         """Observed vertices of the tree at one frame, ``(V, 2)``, NaN where missing."""
         return np.concatenate([tracks_polys[f][frame_index] for f in self.order], axis=0)
 
-    def to_pose(self, q: np.ndarray) -> np.ndarray:
-        """Internal vector -> eq. 7.25 ``[phi, r, theta, s, theta_1..]`` (phi from t)."""
-        return np.concatenate([[np.arctan2(q[1], q[0]), np.hypot(q[0], q[1]), q[2], q[3]],
-                               q[4:]])
-
-    def from_pose(self, v: np.ndarray) -> np.ndarray:
-        """eq. 7.25 pose vector -> internal vector (t in Cartesian form)."""
-        return np.concatenate([[v[1] * np.cos(v[0]), v[1] * np.sin(v[0]), v[2], v[3]], v[4:]])
-
 
 def _initial_estimates(model: TreeModel, polys: dict[str, np.ndarray]):
     """Per-frame LCATs of every feature of the tree from its reference (7.3).
