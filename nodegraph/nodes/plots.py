@@ -1,12 +1,14 @@
 """Plot sinks (PNG or SVG by the path's extension) and their shared helpers.
 
 ``PlotPoses`` (Figure 7-7, bottom) and ``PlotPoseSpace`` (Figure 7-8) live here; other
-families' plots (PlotPivots) use :func:`new_figure` and :func:`save_figure`.
+families' plots (PlotPivots) use :func:`new_figure` and :func:`save_figure`, or
+:func:`plot_figure`, which does both and closes a figure whose drawing fails.
 """
 
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -48,6 +50,21 @@ def new_figure(*args, **kw):
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
     return plt.subplots(*args, **kw)
+
+
+@contextmanager
+def plot_figure(path: str, *args, **kw):
+    """``with plot_figure(path, ...) as (fig, axes):`` draw on a :func:`new_figure`
+    (same arguments), saved by :func:`save_figure` when the block ends; closed
+    unsaved if it raises, so a failed plot leaves no figure open in pyplot."""
+    fig, axes = new_figure(*args, **kw)
+    try:
+        yield fig, axes
+    except BaseException:
+        import matplotlib.pyplot as plt
+        plt.close(fig)
+        raise
+    save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- pose plots
@@ -93,70 +110,71 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
         resolve_components(poses, components)
     if not labels:
         raise ParamError("no pose components to plot")
-    fig, axes = new_figure(len(labels), 1, figsize=(11, 2.3 * len(labels) + 0.6),
-                           sharex=True, squeeze=False)
-    antic = poses.annotations.get("anticipation", {})
-    holds = poses.annotations.get("exaggeration", {}).get("holds", {})
-    for ax, lab in zip(axes[:, 0], labels):
-        held = _frame_spans(parse_frame_list(holds[lab])) if lab in holds else []
-        for k, (first, last) in enumerate(held):
-            ax.axvspan(first - 0.5, last + 0.5, color="0.85", lw=0,
-                       label="held" if k == 0 else None)
-        windows = antic.get(lab, {}).get("windows", [])
-        first_edited = next((k for k, w in enumerate(windows) if "landmarks" in w), None)
-        first_skipped = next((k for k, w in enumerate(windows) if "skipped" in w), None)
-        for k, w in enumerate(windows):
-            if "skipped" in w:      # cut off by an end of the data, or too short
-                ax.axvspan(w["first"], w["last"], facecolor="none", edgecolor="0.7",
-                           hatch="///", lw=0,
-                           label="window left alone" if k == first_skipped else None)
-                continue
-            ax.axvspan(w["first"], w["last"], color="#fde6c8", lw=0,
-                       label="window" if k == first_edited else None)
-            if "landmarks" in w:
+    with plot_figure(path, len(labels), 1, figsize=(11, 2.3 * len(labels) + 0.6),
+                     sharex=True, squeeze=False) as (fig, axes):
+        antic = poses.annotations.get("anticipation", {})
+        holds = poses.annotations.get("exaggeration", {}).get("holds", {})
+        for ax, lab in zip(axes[:, 0], labels):
+            held = _frame_spans(parse_frame_list(holds[lab])) if lab in holds else []
+            for k, (first, last) in enumerate(held):
+                ax.axvspan(first - 0.5, last + 0.5, color="0.85", lw=0,
+                           label="held" if k == 0 else None)
+            windows = antic.get(lab, {}).get("windows", [])
+            first_edited = next((k for k, w in enumerate(windows) if "landmarks" in w),
+                                None)
+            first_skipped = next((k for k, w in enumerate(windows) if "skipped" in w),
+                                 None)
+            for k, w in enumerate(windows):
+                if "skipped" in w:      # cut off by an end of the data, or too short
+                    ax.axvspan(w["first"], w["last"], facecolor="none", edgecolor="0.7",
+                               hatch="///", lw=0,
+                               label="window left alone" if k == first_skipped else None)
+                    continue
+                ax.axvspan(w["first"], w["last"], color="#fde6c8", lw=0,
+                           label="window" if k == first_edited else None)
+                if "landmarks" in w:
+                    L = np.array(w["landmarks"])
+                    ax.axvspan(L[0, 0], L[4, 0], color="#f9c784", lw=0, alpha=0.6,
+                               label="working interval" if k == first_edited else None)
+            if original is not None and lab in original.labels:
+                ax.plot(original.frames, original.column(lab), color="tab:blue", lw=1.2,
+                        label="original")
+            ax.plot(poses.frames, poses.column(lab), color="k", lw=1.2,
+                    label="edited" if original is not None else lab)
+            shown = [poses.column(lab)] + ([original.column(lab)] if original is not None
+                                            and lab in original.labels else [])
+            finite = np.concatenate([c[np.isfinite(c)] for c in shown])
+            value_range = float(np.ptp(finite)) if finite.size else 1.0
+            value_range = value_range if value_range > 0 else 1.0
+            first_marked = True
+            for w in windows:
+                if "landmarks" not in w:
+                    continue
                 L = np.array(w["landmarks"])
-                ax.axvspan(L[0, 0], L[4, 0], color="#f9c784", lw=0, alpha=0.6,
-                           label="working interval" if k == first_edited else None)
-        if original is not None and lab in original.labels:
-            ax.plot(original.frames, original.column(lab), color="tab:blue", lw=1.2,
-                    label="original")
-        ax.plot(poses.frames, poses.column(lab), color="k", lw=1.2,
-                label="edited" if original is not None else lab)
-        shown = [poses.column(lab)] + ([original.column(lab)] if original is not None
-                                        and lab in original.labels else [])
-        finite = np.concatenate([c[np.isfinite(c)] for c in shown])
-        value_range = float(np.ptp(finite)) if finite.size else 1.0
-        value_range = value_range if value_range > 0 else 1.0
-        first_marked = True
-        for w in windows:
-            if "landmarks" not in w:
-                continue
-            L = np.array(w["landmarks"])
-            ax.plot(L[:, 0], L[:, 1], "o", ms=4, mfc="tab:red", mec="none",
-                    label="landmarks" if first_marked else None)
-            if first_marked:
-                for i, (t, v) in enumerate(L):
-                    ax.annotate(f"L{i + 1}", (t, v), textcoords="offset points",
-                                xytext=(3, 4), fontsize=7, color="tab:red")
-            # the Hermite segment's end tangents: over the segment's duration, but no
-            # taller than a tenth of the panel's value range
-            span = max(L[4, 0] - L[3, 0], 1.0)
-            for (t, v), slope, colour in ((L[3], w["slope_L4"], "tab:green"),
-                                          (L[4], w["slope_L5"], "tab:red")):
-                dt = span if abs(slope) * span <= 0.1 * value_range else \
-                    0.1 * value_range / abs(slope)
-                ax.annotate("", xy=(t + dt, v + slope * dt), xytext=(t, v),
-                            arrowprops=dict(arrowstyle="->", color=colour, lw=1.2))
-            ax.axvline(w["tau"], color="tab:red", lw=0.6, ls=":")
-            first_marked = False
-        ax.set_ylabel(lab, fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7,
-                  framealpha=0.8)
-    axes[-1, 0].set_xlabel("frame")
-    if title:
-        axes[0, 0].set_title(title)
-    save_figure(fig, path)
+                ax.plot(L[:, 0], L[:, 1], "o", ms=4, mfc="tab:red", mec="none",
+                        label="landmarks" if first_marked else None)
+                if first_marked:
+                    for i, (t, v) in enumerate(L):
+                        ax.annotate(f"L{i + 1}", (t, v), textcoords="offset points",
+                                    xytext=(3, 4), fontsize=7, color="tab:red")
+                # the Hermite segment's end tangents: over the segment's duration, but no
+                # taller than a tenth of the panel's value range
+                span = max(L[4, 0] - L[3, 0], 1.0)
+                for (t, v), slope, colour in ((L[3], w["slope_L4"], "tab:green"),
+                                              (L[4], w["slope_L5"], "tab:red")):
+                    dt = span if abs(slope) * span <= 0.1 * value_range else \
+                        0.1 * value_range / abs(slope)
+                    ax.annotate("", xy=(t + dt, v + slope * dt), xytext=(t, v),
+                                arrowprops=dict(arrowstyle="->", color=colour, lw=1.2))
+                ax.axvline(w["tau"], color="tab:red", lw=0.6, ls=":")
+                first_marked = False
+            ax.set_ylabel(lab, fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7,
+                      framealpha=0.8)
+        axes[-1, 0].set_xlabel("frame")
+        if title:
+            axes[0, 0].set_title(title)
 
 
 def pose_space_projection(poses: Poses, original: Poses | None = None, dims: int = 2
@@ -219,37 +237,31 @@ def plot_pose_space(path: str, poses: Poses, original: Poses | None = None,
     (blue) and edited (red), mean at the origin, arrowheads showing time's direction."""
     edited, orig, explained = pose_space_projection(poses, original, dims)
     three_d = dims == 3
-    if three_d:
-        import matplotlib
-        matplotlib.use("Agg", force=True)
-        import matplotlib.pyplot as plt
-        fig = plt.figure(figsize=(7, 6.5))
-        ax = fig.add_subplot(projection="3d")
-    else:
-        fig, ax = new_figure(figsize=(7, 6.5))
-    every = max(len(edited) // 24, 1)
-    shown = np.concatenate([xy for xy in (edited, orig) if xy is not None])
-    shown = shown[np.isfinite(shown).all(axis=1)]
-    arrow = 0.06 * float(np.ptp(shown, axis=0).max()) if len(shown) else 1.0
-    for xy, colour, name in ((orig, "tab:blue", "original"),
-                             (edited, "tab:red", "edited" if orig is not None else "poses")):
-        if xy is None:
-            continue
-        ax.plot(*xy.T, color=colour, lw=1.0, label=name)
-        _arrowheads(ax, xy, colour, every, three_d, size=arrow)
-    ax.plot(*np.zeros(dims), "k+", ms=10, label="mean")
-    names = [f"PC{i + 1} ({100 * e:.0f}%)" for i, e in enumerate(explained)]
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1])
-    if three_d:
-        ax.set_zlabel(names[2])
-    else:
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(title or "pose space (standardised, detrended; roots' phi, r left out)",
-                 fontsize=10)
-    save_figure(fig, path)
+    with plot_figure(path, figsize=(7, 6.5),
+                     subplot_kw={"projection": "3d"} if three_d else None) as (fig, ax):
+        every = max(len(edited) // 24, 1)
+        shown = np.concatenate([xy for xy in (edited, orig) if xy is not None])
+        shown = shown[np.isfinite(shown).all(axis=1)]
+        arrow = 0.06 * float(np.ptp(shown, axis=0).max()) if len(shown) else 1.0
+        for xy, colour, name in ((orig, "tab:blue", "original"),
+                                 (edited, "tab:red",
+                                  "edited" if orig is not None else "poses")):
+            if xy is None:
+                continue
+            ax.plot(*xy.T, color=colour, lw=1.0, label=name)
+            _arrowheads(ax, xy, colour, every, three_d, size=arrow)
+        ax.plot(*np.zeros(dims), "k+", ms=10, label="mean")
+        names = [f"PC{i + 1} ({100 * e:.0f}%)" for i, e in enumerate(explained)]
+        ax.set_xlabel(names[0])
+        ax.set_ylabel(names[1])
+        if three_d:
+            ax.set_zlabel(names[2])
+        else:
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+        ax.set_title(title or "pose space (standardised, detrended; roots' phi, r left "
+                     "out)", fontsize=10)
 
 
 class PlotPoses(Node):

@@ -95,3 +95,19 @@ def test_pose_space_projection_doubles_the_principal_coordinates(tmp_path):
         assert _is_png(path)
     plot_pose_space(str(tmp_path / "alone.svg"), poses)           # no original: own axes
     assert (tmp_path / "alone.svg").stat().st_size > 0
+
+
+def test_a_plot_that_fails_while_drawing_leaves_no_figure_open(tmp_path):
+    import matplotlib.pyplot as plt
+
+    poses = poses_for_plots()
+    # a window record without its "last" frame: drawing fails after the figure is made
+    bad = poses.replace(annotations={"anticipation": {
+        "beater.theta": {"windows": [{"first": 1010}]}}})
+    before = plt.get_fignums()
+    with pytest.raises(KeyError):
+        plot_poses(str(tmp_path / "bad.png"), bad)
+    assert plt.get_fignums() == before
+    assert not (tmp_path / "bad.png").exists()
+    plot_pose_space(str(tmp_path / "ok.png"), poses)
+    assert plt.get_fignums() == before and _is_png(tmp_path / "ok.png")
