@@ -54,6 +54,7 @@ import numpy as np
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import (FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks, Tree,
                            hash_values)
+from .pose import _rot as _rot_many   # (..., 2, 2) rotation matrices
 from .pose import (forward_kinematics, pose_labels, reference_centroid, tree_transforms,
                    unwrap_finite)
 from .raster import coverage_in_box, over, polygon_bbox
@@ -138,11 +139,6 @@ def ensure_range(signal: np.ndarray, min_range: float) -> np.ndarray:
 def _rot(theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s], [s, c]])
-
-
-def _rot_many(theta: np.ndarray) -> np.ndarray:
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
 def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
