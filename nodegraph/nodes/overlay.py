@@ -110,13 +110,11 @@ def overlay_image(image: Image, premult: np.ndarray, alpha: np.ndarray) -> Image
     every other channel (A, ids, mattes) passes through unchanged, types kept.
     """
     pixels = dict(image.pixels)
-    names = [c for c in _COLOUR_NAMES if c in pixels]
-    if names:
-        targets = [(c, premult[..., i]) for i, c in enumerate(_COLOUR_NAMES) if c in pixels]
-    elif "Y" in pixels:
+    targets = [(c, premult[..., i]) for i, c in enumerate(_COLOUR_NAMES) if c in pixels]
+    if not targets:
+        if "Y" not in pixels:
+            return image
         targets = [("Y", premult @ np.array([0.2126, 0.7152, 0.0722], np.float32))]
-    else:
-        return image
     keep = 1.0 - alpha
     for c, p in targets:
         src = pixels[c]

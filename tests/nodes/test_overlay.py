@@ -85,3 +85,14 @@ def test_overlay_node_derives_lazy_frames():
     assert calls == []
     out.frame(1002)
     assert calls == [1002]
+
+
+def test_overlay_on_a_luminance_plate_draws_into_y_and_skips_colourless_images():
+    tracks, _ = _scene()
+    y = Image({"Y": np.full((48, 64), 0.18, np.float16)})
+    out = overlay_frame(y, tracks, 1001, labels=False, thickness=1)
+    assert out.channels == ["Y"] and out.pixels["Y"].dtype == np.float16
+    changed = np.abs(out.pixels["Y"].astype(np.float32) - 0.18) > 1e-3
+    assert changed[10, 15] and not changed[20, 20]
+    ids = Image({"id": np.zeros((48, 64), np.float32)})
+    assert overlay_frame(ids, tracks, 1001) is ids
