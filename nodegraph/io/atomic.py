@@ -53,7 +53,7 @@ def describe_os_error(e: OSError) -> str:
 
 def atomic_write(path: str, write: Callable[[str], None],
                  error: type[NodegraphError] = NodegraphError, what: str = "",
-                 make_dirs: bool = True, fsync: bool = True) -> None:
+                 fsync: bool = True) -> None:
     """Write ``path`` atomically: ``write(tmp)`` fills a temporary file, then rename.
 
     ``write`` receives the temporary path and must create that file completely (it
@@ -66,8 +66,7 @@ def atomic_write(path: str, write: Callable[[str], None],
     folder = os.path.dirname(path)
     tmp = None
     try:
-        if make_dirs:
-            os.makedirs(folder, exist_ok=True)
+        os.makedirs(folder, exist_ok=True)
         tmp = temp_path_for(path)
         write(tmp)
         if not os.path.exists(tmp):
@@ -84,9 +83,7 @@ def atomic_write(path: str, write: Callable[[str], None],
         if tmp is not None:
             try:
                 os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            except OSError:
+            except OSError:  # already gone, or not removable: the original error matters
                 pass
 
 
