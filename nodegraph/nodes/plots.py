@@ -28,6 +28,11 @@ def plot_path(value: str) -> None:
         raise ValueError(f"{value!r}: a plot path must end in .png, .svg or .pdf")
 
 
+#: the ``path`` param of a plot sink (PlotPoses, PlotPoseSpace), checked by plot_path
+PLOT_PATH_PARAM = Param("path", "path", None, "output image (.png or .svg)", required=True,
+                        validate=plot_path)
+
+
 def save_figure(fig, path: str) -> None:
     """Save a matplotlib figure atomically (:func:`~nodegraph.io.atomic.atomic_write`);
     the format follows the extension.  The figure is closed either way."""
@@ -274,8 +279,7 @@ class PlotPoses(Node):
                     optional=True))
     outputs = ()
     params = (
-        Param("path", "path", None, "output image (.png or .svg)", required=True,
-              validate=plot_path),
+        PLOT_PATH_PARAM,
         Param("components", "json", None, "pose labels or feature names, one panel each "
               "(default: the edited ones, else all but phi and r, at most 8)",
               nullable=True),
@@ -301,8 +305,7 @@ class PlotPoseSpace(Node):
                     "axes", optional=True))
     outputs = ()
     params = (
-        Param("path", "path", None, "output image (.png or .svg)", required=True,
-              validate=plot_path),
+        PLOT_PATH_PARAM,
         Param("dims", "int", 2, "principal axes shown (2 or 3)", min=2, max=3),
         Param("title", "str", "", "figure title (default: says what the axes are)"),
     )
