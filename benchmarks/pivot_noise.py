@@ -60,6 +60,13 @@ BODY = np.array([[200, 150], [340, 150], [340, 210], [270, 240], [200, 210]], fl
 PIVOT = np.array([325.0, 185.0])
 
 
+def limb_angles(frames: int = 100, amplitude_deg: float = 35.0, period: float = 100.0,
+                base_deg: float = 60.0) -> np.ndarray:
+    """The limb's angle per frame (radians): base + amplitude * sin(2 pi t / period)."""
+    t = np.arange(frames)
+    return np.radians(base_deg + amplitude_deg * np.sin(2 * np.pi * t / period))
+
+
 def limb_scene(sigma: float, rng: np.random.Generator, frames: int = 100,
                amplitude_deg: float = 35.0, period: float = 100.0,
                base_deg: float = 60.0):
@@ -69,8 +76,7 @@ def limb_scene(sigma: float, rng: np.random.Generator, frames: int = 100,
     (70 degrees).  The body is still, so the truth in its frame-1 coordinates is the
     world pivot.
     """
-    t = np.arange(frames)
-    ang = np.radians(base_deg + amplitude_deg * np.sin(2 * np.pi * t / period))
+    ang = limb_angles(frames, amplitude_deg, period, base_deg)
     c, s = np.cos(ang), np.sin(ang)
     local = LIMB - LIMB_PIVOT
     x = c[:, None] * local[None, :, 0] - s[:, None] * local[None, :, 1]
@@ -108,8 +114,7 @@ def cramer_rao_mean_error(sigma: float, frames: int = 100, samples: int = 200000
 
     limb, body, truth = limb_scene(0.0, np.random.default_rng(0), frames)
     model = RigidPairModel(limb, body, np.arange(frames), 0)
-    t = np.arange(frames)
-    ang = np.radians(60.0 + 35.0 * np.sin(2 * np.pi * t / 100.0))
+    ang = limb_angles(frames)
     w = np.exp(1j * ang[0]) * _as_complex(LIMB - LIMB_PIVOT)
     x = model.pack(_as_complex(BODY), np.ones(frames, complex), np.zeros(frames, complex),
                    complex(*truth), w, ang - ang[0])
@@ -136,8 +141,7 @@ def hotelling_p_value(errors: np.ndarray) -> float:
     return float(stats.f.sf(f, 2, n - 2))
 
 
-def run(sigmas, trials: int, methods=METHODS, seed: int = 7, interval: int = 25,
-        out=sys.stdout):
+def run(sigmas, trials: int, methods=METHODS, seed: int = 7, interval: int = 25):
     """Run the experiment; return {method: {sigma: dict of figures}}."""
     results = {m: {} for m in methods}
     floors = {}
