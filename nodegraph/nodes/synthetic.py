@@ -480,6 +480,10 @@ class SceneModel:
     def features(self) -> list[str]:
         return list(self.skeleton.features)
 
+    def constant_layers(self, n: int) -> dict[str, np.ndarray]:
+        """Each part's layer repeated over ``n`` frames (per-frame layers of Tracks/Poses)."""
+        return {f: np.full(n, self.layers[f]) for f in self.features}
+
     def background_image(self) -> np.ndarray:
         """The rendered background (cached), float32 ``(h, w, 4)`` RGBA, alpha 1."""
         with self._lock:
@@ -1222,9 +1226,8 @@ def build_scene(scene: str = "metronome", length: int = 100, first_frame: int = 
 
 def scene_poses(model: SceneModel) -> Poses:
     """The truth poses of a scene (eq. 7.25, pose.py conventions), with layers."""
-    n = len(model.frames)
     return Poses(model.values, model.labels, model.skeleton, model.frames,
-                 layers={f: np.full(n, model.layers[f]) for f in model.features})
+                 layers=model.constant_layers(len(model.frames)))
 
 
 def scene_tracks(model: SceneModel, values: np.ndarray | None = None, frames=None,
@@ -1242,9 +1245,8 @@ def scene_tracks(model: SceneModel, values: np.ndarray | None = None, frames=Non
     if noise > 0:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), NOISE_STREAM]))
         polys = {f: p + rng.normal(0.0, float(noise), p.shape) for f, p in polys.items()}
-    n = len(frames)
     if layers is None:
-        layers = {f: np.full(n, model.layers[f]) for f in model.features}
+        layers = model.constant_layers(len(frames))
     return Tracks(frames, model.image_size, {f: polys[f] for f in model.features}, layers)
 
 
@@ -1391,7 +1393,7 @@ def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: in
     else:
         values = poses_on_scene(model, poses)
         n = len(poses.frames)
-        layers = {f: np.full(n, model.layers[f]) for f in model.features}
+        layers = model.constant_layers(n)
         if poses.layers is not None and all(
                 f in poses.layers and len(poses.layers[f]) == n for f in model.features):
             layers = {f: np.asarray(poses.layers[f], dtype=np.float64) for f in model.features}
