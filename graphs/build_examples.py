@@ -90,11 +90,9 @@ def metronome_anticipate():
     wp = g.add("WritePoses", id="write_poses",
                path="out/metronome_anticipate/anticipated.poses.csv")
     g.connect(an, "poses", wp, "poses")
-    pp = g.add("PlotPoses", id="plot_poses", path="out/metronome_anticipate/beater.png",
-               components=["beater"],
-               title="METRONOME beater angle: fitted (blue), anticipated (black)")
-    g.connect(an, "poses", pp, "poses")
-    g.connect(fit, "poses", pp, "original")
+    plot_against(g, "PlotPoses", an, (fit, "poses"), id="plot_poses",
+                 path="out/metronome_anticipate/beater.png", components=["beater"],
+                 title="METRONOME beater angle: fitted (blue), anticipated (black)")
     return g
 
 
@@ -142,6 +140,14 @@ def walker_futurist():
     return g
 
 
+def plot_against(g, node_type, edited, original, **params):
+    """A plot sink of ``edited`` poses drawn over ``original`` = (node, port) poses."""
+    plot = g.add(node_type, **params)
+    g.connect(edited, "poses", plot, "poses")
+    g.connect(original[0], original[1], plot, "original")
+    return plot
+
+
 def edited_overlay(g, scene, poses, name):
     """The edited polygons (and the true skeleton) drawn over the synthetic plate."""
     tr = g.add("PoseToTracks", id="to_tracks")
@@ -162,17 +168,16 @@ def metronome_anticipate_poses():
     g.connect(scene, "truth_poses", ant, "poses")
     w = g.add("WritePoses", id="write_poses", path="out/metronome_anticipate_poses/anticipated.poses.csv")
     g.connect(ant, "poses", w, "poses")
-    pp = g.add("PlotPoses", id="plot_poses", path="out/metronome_anticipate_poses/beater.png",
-               title="METRONOME beater angle: original (blue), anticipated (black)")
-    g.connect(ant, "poses", pp, "poses")
-    g.connect(scene, "truth_poses", pp, "original")
+    truth = (scene, "truth_poses")
+    plot_against(g, "PlotPoses", ant, truth, id="plot_poses",
+                 path="out/metronome_anticipate_poses/beater.png",
+                 title="METRONOME beater angle: original (blue), anticipated (black)")
     cart = g.add("CartoonFilter", id="cartoon", components=["beater"], amount=1.0, sigma=3.0)
     g.connect(scene, "truth_poses", cart, "poses")
-    pc = g.add("PlotPoses", id="plot_cartoon", path="out/metronome_anticipate_poses/beater_cartoon_filter.png",
-               components=["beater"],
-               title="the same through CartoonFilter (Wang et al. 2006, A = 1, sigma = 3), for comparison")
-    g.connect(cart, "poses", pc, "poses")
-    g.connect(scene, "truth_poses", pc, "original")
+    plot_against(g, "PlotPoses", cart, truth, id="plot_cartoon",
+                 path="out/metronome_anticipate_poses/beater_cartoon_filter.png",
+                 components=["beater"], title="the same through CartoonFilter "
+                 "(Wang et al. 2006, A = 1, sigma = 3), for comparison")
     edited_overlay(g, scene, ant, "metronome_anticipate_poses")
     return g
 
@@ -185,22 +190,19 @@ def walker_exaggerate_poses():
     g.connect(scene, "truth_poses", ex, "poses")
     w = g.add("WritePoses", id="write_poses", path="out/walker_exaggerate_poses/exaggerated.poses.csv")
     g.connect(ex, "poses", w, "poses")
-    pp = g.add("PlotPoses", id="plot_legs", path="out/walker_exaggerate_poses/legs.png",
-               components=["thigh_l", "shin_l", "foot_l", "thigh_r", "shin_r", "foot_r"],
-               title="WALKER legs: original (blue), exaggerated x2 (black), held frames grey")
-    g.connect(ex, "poses", pp, "poses")
-    g.connect(scene, "truth_poses", pp, "original")
-    pa = g.add("PlotPoses", id="plot_upper", path="out/walker_exaggerate_poses/upper_body.png",
-               components=["torso.theta", "head", "upper_arm_l", "forearm_l", "upper_arm_r",
-                           "forearm_r"],
-               title="WALKER torso, head and arms: original (blue), exaggerated x2 (black)")
-    g.connect(ex, "poses", pa, "poses")
-    g.connect(scene, "truth_poses", pa, "original")
+    truth = (scene, "truth_poses")
+    plot_against(g, "PlotPoses", ex, truth, id="plot_legs",
+                 path="out/walker_exaggerate_poses/legs.png",
+                 components=["thigh_l", "shin_l", "foot_l", "thigh_r", "shin_r", "foot_r"],
+                 title="WALKER legs: original (blue), exaggerated x2 (black), held frames grey")
+    plot_against(g, "PlotPoses", ex, truth, id="plot_upper",
+                 path="out/walker_exaggerate_poses/upper_body.png",
+                 components=["torso.theta", "head", "upper_arm_l", "forearm_l", "upper_arm_r",
+                             "forearm_r"],
+                 title="WALKER torso, head and arms: original (blue), exaggerated x2 (black)")
     for dims in (2, 3):
-        ps = g.add("PlotPoseSpace", id=f"plot_space_{dims}d", dims=dims,
-                   path=f"out/walker_exaggerate_poses/pose_space_{dims}d.png")
-        g.connect(ex, "poses", ps, "poses")
-        g.connect(scene, "truth_poses", ps, "original")
+        plot_against(g, "PlotPoseSpace", ex, truth, id=f"plot_space_{dims}d", dims=dims,
+                     path=f"out/walker_exaggerate_poses/pose_space_{dims}d.png")
     edited_overlay(g, scene, ex, "walker_exaggerate_poses")
     return g
 
