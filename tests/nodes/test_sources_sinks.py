@@ -244,8 +244,16 @@ def test_write_image_by_extension(tmp_path):
     assert back.pixels["id"].dtype == np.uint32 and back.metadata["framesPerSecond"] == [25, 1]
     assert back.metadata["displayWindow"] == [10, 20, 5, 4]
     assert back.metadata["nodegraph:node"] == "still"
+    assert back.metadata["nodegraph:hash"] == "h" * 64
     WriteImage().compute(_Ctx(path=str(tmp_path / "s.png"), compression="zip"), image=img)
-    assert os.path.getsize(tmp_path / "s.png") > 0
+    import OpenImageIO as oiio
+    inp = oiio.ImageInput.open(str(tmp_path / "s.png"))
+    try:    # an 8-bit RGB preview (no alpha in the image), not an EXR named .png
+        assert inp.format_name() == "png"
+        assert (inp.spec().width, inp.spec().height, inp.spec().nchannels) == (5, 4, 3)
+        assert str(inp.spec().format) == "uint8"
+    finally:
+        inp.close()
 
 
 # ------------------------------------------------------------------------ data files
