@@ -466,9 +466,8 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
                   progress=None):
     """The per-frame fit loop of :func:`fit_tree_poses`.
 
-    Returns ``(Q, known, ssr, count)``: internal vectors ``(F, n_params)`` (NaN where
-    nothing of the tree is seen), which parameters the visible vertices constrain,
-    and the summed squared vertex residual and number of visible vertices.
+    Returns ``(Q, known)``: internal vectors ``(F, n_params)`` (NaN where nothing of
+    the tree is seen) and which parameters the visible vertices constrain.
     """
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; one of {', '.join(FIT_METHODS)}")
@@ -477,7 +476,6 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
     s_all, a_all, d_all = _initial_estimates(model, polys)
     Q = np.full((n_frames, model.n_params), np.nan)
     known = np.zeros((n_frames, model.n_params), bool)
-    ssr, count = 0.0, 0
     prev_q = None
     frames = range(n_frames) if progress is None else progress(range(n_frames))
     for t in frames:
@@ -503,11 +501,9 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
         if prev_q is not None:
             q[2] = wrap_near(q[2], prev_q[2])
             q[4:] = wrap_near(q[4:], prev_q[4:])
-        ssr += float(np.sum((model.world(q)[0][rows] - obs[rows]) ** 2))
-        count += len(rows)
         Q[t] = q
         prev_q = q
-    return Q, known, ssr, count
+    return Q, known
 
 
 def _lcat_sequence(model: TreeModel, polys: dict[str, np.ndarray]) -> np.ndarray:
@@ -643,7 +639,7 @@ def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str =
     the root is first seen count as unseen (there is no start for the fit).  All
     angles are unwrapped over time; phi follows PAPER_NOTES 11.
     """
-    Q, known, _, _ = _fit_sequence(model, polys, method, progress)
+    Q, known = _fit_sequence(model, polys, method, progress)
     if not known.any():
         return Q
     Q = _fill_unobserved(np.where(known, Q, np.nan), known)
