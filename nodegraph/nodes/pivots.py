@@ -274,6 +274,14 @@ def relative_motion(a: np.ndarray, transforms: FrameTransforms,
     return a_prime, valid
 
 
+def frame1_polygon(a_prime: np.ndarray, valid: np.ndarray, ref: int) -> np.ndarray | None:
+    """A' at B's frame 1 ``ref``, or at the first frame both are usable if A is not
+    then; None if there is none."""
+    if valid[ref]:
+        return a_prime[ref]
+    return a_prime[np.flatnonzero(valid)[0]] if valid.any() else None
+
+
 # ----------------------------------------------------------------------------- weights
 
 
@@ -1131,8 +1139,7 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
     a_prime, valid = relative_motion(a, b_transforms, usable_a)
     ref = b_transforms.reference_index
     b_ref = b_transforms.reference
-    a_ref = a_prime[ref] if valid[ref] else (a_prime[np.flatnonzero(valid)[0]]
-                                             if valid.any() else None)
+    a_ref = frame1_polygon(a_prime, valid, ref)
     empty = np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
 
     def result(pivot, estimates, weights, angles, starts, reliable, note, span):
@@ -1530,9 +1537,7 @@ def plot_pivot_pair(pair: PivotPair, tracks: Tracks, path: str) -> None:
     tr = feature_frame_transforms(b, "affine", pair.about)
     a_prime, valid = relative_motion(a, tr)
     fig, axes = new_figure(1, 2, figsize=(11, 5))
-    ref = tr.reference_index
-    a_ref = a_prime[ref] if valid[ref] else (a_prime[np.flatnonzero(valid)[0]]
-                                             if valid.any() else None)
+    a_ref = frame1_polygon(a_prime, valid, tr.reference_index)
     mean = weighted_mean_pivot(pair.estimates, pair.weights) if len(pair.estimates) else None
     for ax in axes:
         if np.isfinite(tr.reference).all():
