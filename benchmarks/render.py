@@ -45,8 +45,8 @@ from nodegraph.nodes.synthetic import synthetic_scene  # noqa: E402
 W, H = 1920, 1080
 
 
-def write_plate(folder: str, length: int) -> tuple[str, object]:
-    """The walker's plate as RGBA half zip EXRs; returns (pattern, tracks)."""
+def write_plate(folder: str, length: int) -> tuple[str, dict]:
+    """The walker's plate as RGBA half zip EXRs; returns (pattern, the synthetic scene)."""
     scene = synthetic_scene("walker", length=length, width=W, height=H)
     pattern = os.path.join(folder, "plate", "walker.####.exr")
     os.makedirs(os.path.dirname(pattern))
@@ -58,8 +58,8 @@ def write_plate(folder: str, length: int) -> tuple[str, object]:
     return pattern, scene
 
 
-def build(folder: str, plate: str, length: int) -> tuple[ng.Graph, str, str, str]:
-    """One graph holding both passes; returns (graph, plain sink, retexture sink, rt)."""
+def build(folder: str, plate: str, length: int) -> tuple[ng.Graph, str, str]:
+    """One graph holding both passes; returns (graph, plain sink, retexture sink)."""
     g = ng.Graph(cache_dir=os.path.join(folder, "cache"))
     read = g.add("ReadImages", id="plate", path=plate)
     sc = g.add("SyntheticScene", id="scene", scene="walker", length=length, width=W, height=H)
@@ -80,7 +80,7 @@ def build(folder: str, plate: str, length: int) -> tuple[ng.Graph, str, str, str
     out = g.add("WriteImages", id="write_retexture", compression="zip",
                 path=os.path.join(folder, "retexture", "retexture.####.exr"))
     g.connect(rt, "frames", out, "frames")
-    return g, plain, out, rt
+    return g, plain, out
 
 
 def timed_run(g: ng.Graph, sink: str, frames: str, n: int) -> tuple[float, float]:
@@ -109,7 +109,7 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory(prefix="nodegraph-render-bench-") as tmp:
         t0 = time.perf_counter()
         plate, scene = write_plate(tmp, args.length)
-        g, plain, out, rt = build(tmp, plate, args.length)
+        g, plain, out = build(tmp, plate, args.length)
         first = 1001 + (args.length - args.frames) // 2
         frames = f"{first}-{first + args.frames - 1}"
         # the analysis, once: it lands in the memory and disk caches
