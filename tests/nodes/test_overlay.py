@@ -83,8 +83,10 @@ def test_overlay_node_derives_lazy_frames():
         params = OverlayTracks.defaults()
     out = OverlayTracks().compute(Ctx(), frames=frames, tracks=tracks, skeleton=skel)["frames"]
     assert calls == []
-    out.frame(1002)
+    img = out.frame(1002)
     assert calls == [1002]
+    # the overlay is drawn: the node passes its params and the skeleton through
+    assert np.abs(img.pixels["R"].astype(np.float32) - 0.18).max() > 0.1
 
 
 def test_overlay_on_a_luminance_plate_draws_into_y_and_skips_colourless_images():
