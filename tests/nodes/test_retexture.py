@@ -1,6 +1,6 @@
 """Retexture and BackgroundPlate on constructed scenes with exact ground truth.
 
-The scenes (tests/nodes/_scene.py) paint textured rigid features over a textured
+The scenes (tests/nodes/render_scenes.py) paint textured rigid features over a textured
 background with the renderer's own exact coverage, so any pose has an analytic truth.
 """
 
