@@ -119,14 +119,19 @@ def _dumps(doc: dict) -> str:
     return _dump(doc, 0) + "\n"
 
 
-def _load_json(path: str, what: str) -> dict:
+def _read_text(path: str, what: str, newline: str | None = None) -> str:
+    """The UTF-8 text of a ``what`` data file; a DataFileError naming it otherwise."""
     try:
-        with open(path, "r", encoding="utf-8") as f:
-            text = f.read()
+        with open(path, "r", encoding="utf-8", newline=newline) as f:
+            return f.read()
     except FileNotFoundError:
         raise DataFileError(f"{path}: no such {what} file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise DataFileError(f"{path}: cannot read {what} file: {e}") from None
+
+
+def _load_json(path: str, what: str) -> dict:
+    text = _read_text(path, what)
     try:
         doc = json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as e:
@@ -663,13 +668,7 @@ def read_poses(path: str, skeleton: Skeleton | str) -> Poses:
     """Read a ``*.poses.csv`` file; ``skeleton`` is a Skeleton or a skeleton file path."""
     if isinstance(skeleton, (str, os.PathLike)):
         skeleton = read_skeleton(os.fspath(skeleton))
-    try:
-        with open(path, "r", encoding="utf-8", newline="") as f:
-            text = f.read()
-    except FileNotFoundError:
-        raise DataFileError(f"{path}: no such poses file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataFileError(f"{path}: cannot read poses file: {e}") from None
+    text = _read_text(path, "poses", newline="")   # the csv module's own line ends
     try:
         return poses_from_csv(text, skeleton, path)
     except csv.Error as e:

@@ -238,9 +238,11 @@ def test_tracks_polygon_count_and_image_size(tmp_path, tracks):
     _tracks_error(tmp_path, doc, "image_size")
 
 
-def test_missing_file(tmp_path):
+def test_missing_file(tmp_path, skeleton):
     with pytest.raises(DataFileError, match="no such tracks file"):
         datafiles.read_tracks(str(tmp_path / "none.tracks.json"))
+    with pytest.raises(DataFileError, match=r"none\.poses\.csv: no such poses file"):
+        datafiles.read_poses(str(tmp_path / "none.poses.csv"), skeleton)
 
 
 def _skeleton_error(tmp_path, doc, *needles):
