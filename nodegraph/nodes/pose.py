@@ -314,10 +314,6 @@ class TreeModel:
         """Observed vertices of the tree in every frame, ``(F, V, 2)``."""
         return np.concatenate([tracks_polys[f] for f in self.order], axis=1)
 
-    def gather(self, tracks_polys: dict[str, np.ndarray], frame_index: int) -> np.ndarray:
-        """Observed vertices of the tree at one frame, ``(V, 2)``, NaN where missing."""
-        return np.concatenate([tracks_polys[f][frame_index] for f in self.order], axis=0)
-
 
 def _initial_estimates(model: TreeModel, polys: dict[str, np.ndarray]):
     """Per-frame LCATs of every feature of the tree from its reference (7.3).
@@ -477,9 +473,10 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
     Q = np.full((n_frames, model.n_params), np.nan)
     known = np.zeros((n_frames, model.n_params), bool)
     prev_q = None
+    obs_all = model.gather_all(polys)
     frames = range(n_frames) if progress is None else progress(range(n_frames))
     for t in frames:
-        obs = model.gather(polys, t)
+        obs = obs_all[t]
         visible = np.isfinite(obs).all(-1)
         rows = np.flatnonzero(visible)
         if len(rows) == 0:
