@@ -10,7 +10,8 @@ from shapely.geometry import Point, Polygon, box as shapely_box
 
 from nodegraph.graph.types import Poses, Skeleton, Tree
 from nodegraph.nodes import synthetic
-from nodegraph.nodes.pose import forward_kinematics, pose_labels, tree_transforms
+from nodegraph.nodes.pose import (forward_kinematics, pose_labels, similarity_fit,
+                                  tree_transforms)
 from nodegraph.nodes.raster import coverage_in_box, over, polygon_bbox, polygon_coverage
 from nodegraph.nodes.synthetic import (SCENES, build_scene, frame_transforms, poses_on_scene,
                                        scene_frames, scene_tracks, synthetic_scene,
@@ -26,11 +27,12 @@ def _expected_root(model):
     moved = {f: np.linalg.norm(p - p[0], axis=-1).mean() for f, p in tracks.polygons.items()}
     return min(nx.center(g), key=lambda f: (moved[f], f))
 LENGTH = 40          # frames per scene in these tests (renders are per frame anyway)
+SEED = 3
 
 
 @pytest.fixture(scope="module", params=SCENES)
 def scene(request):
-    return request.param, build_scene(request.param, length=LENGTH, seed=3)
+    return request.param, build_scene(request.param, length=LENGTH, seed=SEED)
 
 
 # ============================================================================ raster
@@ -170,6 +172,18 @@ def test_forward_kinematics_of_the_truth_gives_the_clean_tracks(scene):
         # frame 1 is the reference itself
         np.testing.assert_allclose(tracks.polygons[f][0], model.skeleton.features[f].reference,
                                    atol=1e-9, rtol=0)
+    # scene_tracks is FK itself, so also check the truth against the design it came from:
+    # the design's own motion (its root, its rest shapes), placed in the image by one
+    # scale and shift, is the tracks (the same generator build_scene draws the design from)
+    rng = np.random.default_rng(np.random.SeedSequence([SEED, SCENES.index(name)]))
+    design = getattr(synthetic, f"{name}_design")(LENGTH, rng)
+    dskel = synthetic.design_skeleton(design)
+    dpolys = forward_kinematics(dskel, design.values, pose_labels(dskel))
+    src = np.concatenate([dpolys[f] for f in model.features], axis=1)
+    dst = np.concatenate([tracks.polygons[f] for f in model.features], axis=1)
+    s, th, d = similarity_fit(src[:1], dst[:1])
+    assert abs(th[0]) < 1e-12                       # placing only scales and shifts
+    np.testing.assert_allclose(s[0] * src + d[0], dst, atol=1e-8, rtol=0)
     # pose conventions at frame 1: relative angles 0, root [phi, r, theta, s] = [., 0, 0, 1]
     first = dict(zip(model.labels, model.values[0]))
     for lab, v in first.items():
