@@ -532,14 +532,20 @@ def circle_hough_pivot(centres: np.ndarray, radii: np.ndarray, weights: np.ndarr
     return mode[:2]
 
 
-def _lines_intersection(normals, offsets, weights):
-    """Weighted least-squares point nearest to lines n . p = c; None if ill-posed."""
-    A = np.einsum("l,li,lj->ij", weights, normals, normals)
-    rhs = np.einsum("l,li,l->i", weights, normals, offsets)
+def lines_intersection(normals, offsets, weights):
+    """Weighted least-squares point nearest to lines n . p = c, batched.
+
+    ``normals`` ``(..., L, 2)``, ``offsets`` and ``weights`` ``(..., L)``.  Returns
+    ``(..., 2)``, NaN where ill-posed (the lines nearly parallel, or too few).
+    """
+    A = np.einsum("...l,...li,...lj->...ij", weights, normals, normals)
+    rhs = np.einsum("...l,...li,...l->...i", weights, normals, offsets)
     ev = np.linalg.eigvalsh(A)
-    if not ev[0] > 1e-9 * max(ev[1], 1e-300):
-        return None
-    return np.linalg.solve(A, rhs)
+    solvable = ev[..., 0] > 1e-9 * np.maximum(ev[..., 1], 1e-300)
+    A[~solvable] = np.eye(2)
+    p = np.linalg.solve(A, rhs[..., None])[..., 0]
+    p[~solvable] = np.nan
+    return p
 
 
 def bisector_hough_pivot(normals: np.ndarray, offsets: np.ndarray, weights: np.ndarray,
@@ -593,8 +599,8 @@ def bisector_hough_pivot(normals: np.ndarray, offsets: np.ndarray, weights: np.n
     for _ in range(iterations):
         dist = normals @ p - offsets
         k = weights * np.exp(-dist ** 2 / (2 * h2))
-        new = _lines_intersection(normals, offsets, k)
-        if new is None:
+        new = lines_intersection(normals, offsets, k)
+        if not np.isfinite(new).all():
             break
         shift = np.linalg.norm(new - p)
         p = new
@@ -1236,13 +1242,7 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
             nk = np.where(use[..., None], normals, 0.0).reshape(len(idx), -1, 2)
             ck = np.where(use, offsets, 0.0).reshape(len(idx), -1)
             wk = np.where(use, lw, 0.0).reshape(len(idx), -1)
-            A = np.einsum("kl,kli,klj->kij", wk, nk, nk)
-            rhs = np.einsum("kl,kli,kl->ki", wk, nk, ck)
-            ev = np.linalg.eigvalsh(A)
-            solvable = ev[:, 0] > 1e-9 * np.maximum(ev[:, 1], 1e-300)
-            A[~solvable] = np.eye(2)
-            est = np.linalg.solve(A, rhs[..., None])[..., 0]
-            est[~solvable] = np.nan
+            est = lines_intersection(nk, ck, wk)
             tot = np.where(ok, vw, 0.0).sum(axis=1)
         per_w = tot / np.maximum(ok.sum(axis=1), 1)
         n_ok = ok.sum(axis=1)

@@ -134,6 +134,16 @@ def test_accumulator_methods_are_exact_only_because_of_the_refinement(method, pe
     assert 1e-6 < np.linalg.norm(raw - PIVOT) < size / 32
 
 
+def test_lines_intersection_batched_and_single():
+    normals = np.array([[[1.0, 0], [0, 1]], [[1.0, 0], [1.0, 0]]])   # crossing; parallel
+    offsets = np.array([[3.0, -2.0], [1.0, 2.0]])
+    got = P.lines_intersection(normals, offsets, np.ones((2, 2)))
+    np.testing.assert_allclose(got[0], [3, -2])
+    assert np.isnan(got[1]).all()
+    np.testing.assert_allclose(P.lines_intersection(normals[0], offsets[0], np.ones(2)),
+                               [3, -2])
+
+
 # ----------------------------------------------------------------------------- weights
 
 
