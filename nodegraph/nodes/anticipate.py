@@ -536,8 +536,8 @@ def laplacian_of_gaussian_kernel(sigma: float, truncate: float = 4.0) -> np.ndar
 # ----------------------------------------------------------------------------- components
 
 
-def resolve_components(poses: Poses, components, default: str = "angles",
-                       where: str = "components") -> list[str]:
+def resolve_components(poses: Poses, components, default: str = "angles"
+                       ) -> list[str]:
     """Pose labels named by ``components`` (labels or feature names), in pose order.
 
     A feature name stands for its components other than the root's translation
@@ -554,7 +554,7 @@ def resolve_components(poses: Poses, components, default: str = "angles",
     if isinstance(components, str):
         components = [components]
     if not isinstance(components, (list, tuple)):
-        raise ParamError(f"{where} must be a list of pose labels or feature names, "
+        raise ParamError(f"components must be a list of pose labels or feature names, "
                          f"got {components!r}")
     chosen: set[str] = set()
     for name in components:
@@ -564,7 +564,7 @@ def resolve_components(poses: Poses, components, default: str = "angles",
         own = [lab for lab in labels if lab.rsplit(".", 1)[0] == name
                and not lab.endswith((".phi", ".r"))]
         if not own:
-            raise ParamError(f"{where}: unknown pose component or feature {name!r}; "
+            raise ParamError(f"components: unknown pose component or feature {name!r}; "
                              f"the poses have {', '.join(labels)}")
         chosen.update(own)
     return [lab for lab in labels if lab in chosen]
