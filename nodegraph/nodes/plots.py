@@ -82,13 +82,15 @@ def default_plot_components(poses: Poses) -> list[str]:
     """What PlotPoses shows unless told: the components an edit touched (anticipation
     windows that were edited, then held components), else every component but the
     roots' phi and r; at most :data:`MAX_DEFAULT_PANELS`."""
+    from .anticipate import resolve_components
+
     notes = poses.annotations.get("anticipation", {})
     chosen = [lab for lab in poses.labels if lab in notes
               and any("skipped" not in w for w in notes[lab].get("windows", []))]
     holds = poses.annotations.get("exaggeration", {}).get("holds", {})
     chosen += [lab for lab in poses.labels if lab in holds and lab not in chosen]
     if not chosen:
-        chosen = [lab for lab in poses.labels if not lab.endswith((".phi", ".r"))]
+        chosen = resolve_components(poses, None, default="no_translation")
     return chosen[:MAX_DEFAULT_PANELS]
 
 

@@ -43,6 +43,9 @@ def test_plot_poses_marks_anticipation_and_writes_png_and_svg(tmp_path):
                            emphasis=8.0)
     assert default_plot_components(out) == ["beater.theta"]
     assert "body.phi" not in default_plot_components(poses)
+    # nothing edited: every component but the root's phi and r, in pose order
+    assert default_plot_components(poses) == ["body.theta", "body.s", "beater.theta",
+                                              "weight.theta"]
     png = tmp_path / "antic.png"
     plot_poses(str(png), out, poses)
     assert _is_png(png) and png.stat().st_size > 10_000
