@@ -26,6 +26,8 @@ def _expected_root(model):
     tracks = scene_tracks(model)
     moved = {f: np.linalg.norm(p - p[0], axis=-1).mean() for f, p in tracks.polygons.items()}
     return min(nx.center(g), key=lambda f: (moved[f], f))
+
+
 LENGTH = 40          # frames per scene in these tests (renders are per frame anyway)
 SEED = 3
 
@@ -461,8 +463,6 @@ def test_every_scene_builds_at_the_shortest_length(name):
 def test_a_long_walker_walks_slower_rather_than_shrinking():
     """800 frames fit the frame by a slower gait, not a smaller figure: at the default
     size the hips and shoulders stay further apart than the tracking noise."""
-    from nodegraph.nodes.synthetic import build_scene
-
     def height(model):
         pts = np.concatenate([f.reference for f in model.skeleton.features.values()])
         return np.ptp(pts[:, 1])
