@@ -244,7 +244,6 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
         for a, b in g.subgraph(block).edges:
             sub.add_edge(a, b, weight=float(np.log(max(g.edges[a, b]["quality"], 1e-300))))
         in_block.update(frozenset(e) for e in sub.edges)
-        best = None
         if on_cycle == "max_quality" or tracks is None:
             best = nx.maximum_spanning_tree(sub, weight="weight", algorithm="kruskal")
         else:
@@ -407,14 +406,6 @@ def place_references(tracks: Tracks, means: dict[str, np.ndarray],
     return refs, to_frame1
 
 
-def reference_polygons(tracks: Tracks, trees: list[tuple[str, list[tuple[str, str]]]]
-                       ) -> dict[str, np.ndarray]:
-    """Frame-1 reference polygon of every feature of the given trees (PAPER_NOTES 13):
-    :func:`feature_means` placed by :func:`place_references`."""
-    names = [r for r, _ in trees] + [c for _, e in trees for _, c in e]
-    return place_references(tracks, feature_means(tracks, names), trees)[0]
-
-
 def refine_reference_placement(tracks: Tracks, skeleton: Skeleton, iterations: int = 3,
                                max_frames: int = 400) -> Skeleton:
     """Place each reference polygon at its frame-1 pose as the articulated fit over all
@@ -516,11 +507,11 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
        the feature that moves least, then by name (:func:`choose_root`); ``root`` (a
        feature name or a list, one per subject at most) overrides.  A feature that
        joins nothing is a rigid subject of its own.
-    4. References: the Procrustes mean of each feature's polygons, placed at its
-       frame-1 pose (:func:`reference_polygons`); with ``placement="fit"`` (default)
-       that pose is then re-estimated from all frames through the articulated fit
-       (:func:`refine_reference_placement`), ``"frame1"`` keeps the similarity fit to
-       the frame-1 polygon.  Layer: the median of the feature's layers.
+    4. References: the Procrustes mean of each feature's polygons (:func:`feature_means`),
+       placed at its frame-1 pose (:func:`place_references`); with ``placement="fit"``
+       (default) that pose is then re-estimated from all frames through the articulated
+       fit (:func:`refine_reference_placement`), ``"frame1"`` keeps the similarity fit
+       to the frame-1 polygon.  Layer: the median of the feature's layers.
 
     ``warn`` receives warning messages (default: :func:`warnings.warn`).
     """
