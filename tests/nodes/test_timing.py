@@ -73,6 +73,10 @@ def test_salience_times_inverts_the_cumulative_salience():
     f = np.arange(11.0)
     t = salience_times(f, np.ones(11), 21)
     np.testing.assert_allclose(t, np.linspace(0, 10, 21))
+    # non-uniform: C = [0, 1, 1.5] (trapezoids), so equal steps of C dwell on the
+    # salient first interval and hurry through the last
+    np.testing.assert_allclose(salience_times([0.0, 1.0, 2.0], [1.0, 1.0, 0.0], 4),
+                               [0.0, 0.5, 1.0, 2.0])
 
 
 def test_retime_identity_half_speed_and_composition():
