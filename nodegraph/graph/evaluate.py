@@ -21,7 +21,6 @@ import logging
 import os
 import pickle
 import re
-import secrets
 import sys
 import tempfile
 import threading
@@ -33,7 +32,7 @@ from glob import glob
 from typing import Any, Iterable
 
 from ..errors import NodegraphError
-from ..io.atomic import describe_os_error
+from ..io.atomic import atomic_write, describe_os_error
 from .framelist import format_frame_list, parse_frame_list
 from .node import FrameSink, Node
 from .types import Frames, hash_values
@@ -58,6 +57,10 @@ def _types_layout() -> str:
             if isinstance(cls, type) and dataclasses.is_dataclass(cls)
             and cls.__module__ == types.__name__)))
     return _LAYOUT[0]
+
+
+class _CacheWriteError(NodegraphError):
+    """atomic_write's failure, re-worded for the cache folder by DiskCache.put."""
 
 
 class DiskCache:
@@ -118,29 +121,23 @@ class DiskCache:
 
     def put(self, key: str, value: Any) -> None:
         path = self.path(key)
-        folder = os.path.dirname(path)
         payload = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp = None
+        blob = self.MAGIC + hashlib.sha256(payload).digest() + payload
+
+        def write(tmp: str) -> None:
+            # plain open: the umask decides the mode, so the other users of a shared
+            # farm cache can read the entry
+            with open(tmp, "wb") as f:
+                f.write(blob)
+
         try:
-            os.makedirs(folder, exist_ok=True)
-            # os.open with 0o666, not mkstemp's 0o600: the umask decides, so that the
-            # other users of a shared farm cache can read the entry
-            tmp = os.path.join(folder, f".tmp-{secrets.token_hex(8)}")
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-            with os.fdopen(fd, "wb") as f:
-                f.write(self.MAGIC + hashlib.sha256(payload).digest() + payload)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-            tmp = None
-            self._sweep(folder)
-        except OSError as e:
+            atomic_write(path, write, error=_CacheWriteError)
+        except _CacheWriteError as e:
+            reason = str(e).rpartition("cannot write: ")[2]
             raise NodegraphError(
-                f"cache folder {self.root}: cannot write ({describe_os_error(e)}); free "
-                "some space or choose another folder with --cache DIR") from None
-        finally:
-            if tmp and os.path.exists(tmp):
-                os.unlink(tmp)
+                f"cache folder {self.root}: cannot write ({reason}); free some space or "
+                "choose another folder with --cache DIR") from None
+        self._sweep(os.path.dirname(path))
 
     #: a temporary file this old was left by a killed process, not one still writing
     STALE_TMP_SECONDS = 3600
@@ -149,7 +146,7 @@ class DiskCache:
         """Remove temporary files that processes killed mid-write left in ``folder``."""
         now = time.time()
         try:
-            names = [n for n in os.listdir(folder) if n.startswith(".tmp-")]
+            names = [n for n in os.listdir(folder) if n.startswith(".") and n.endswith(".tmp")]
         except OSError:
             return
         for name in names:

@@ -82,14 +82,14 @@ def test_read_only_cache_folder(tmp_path, capsys, monkeypatch):
     ng.run(path, progress=False)
     assert cli.main(["run", path, "--quiet"]) == 0     # all cached: reading is enough
     capsys.readouterr()
-    real = os.open
+    real = os.replace
 
-    def read_only(p, flags, *a, **k):
-        if flags & os.O_CREAT and ".nodegraph-cache" in str(p):
-            raise OSError(errno.EROFS, "Read-only file system", str(p))
-        return real(p, flags, *a, **k)
+    def read_only(src, dst, *a, **k):     # root can write anywhere: refuse the rename
+        if ".nodegraph-cache" in str(dst):
+            raise OSError(errno.EROFS, "Read-only file system", str(dst))
+        return real(src, dst, *a, **k)
 
-    monkeypatch.setattr(evaluate.os, "open", read_only)
+    monkeypatch.setattr(evaluate.os, "replace", read_only)
     one_line_error(capsys, ["run", path, "--quiet", "--force"], "cache folder",
                    "cannot write", "read-only")
 
@@ -109,10 +109,14 @@ def test_temporary_files_of_killed_writers_are_swept(tmp_path):
     path = chain(tmp_path)
     ng.run(path, progress=False)
     entry = next((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
-    old, fresh = entry.parent / ".tmp-killedlongago", entry.parent / ".tmp-stillwriting"
+    # the hidden temporary names nodegraph.io.atomic writes entries under
+    old = entry.parent / f".{entry.name}.killedlongago.tmp"
+    fresh = entry.parent / f".{entry.name}.stillwriting.tmp"
     old.write_bytes(b"partial")
     fresh.write_bytes(b"partial")
     os.utime(old, (time.time() - 7200, time.time() - 7200))
     entry.unlink()                                   # the next run writes this folder
     ng.run(path, progress=False)
     assert not old.exists() and fresh.exists() and entry.exists()
+    assert not [p for p in entry.parent.iterdir()
+                if p.name.endswith(".tmp") and p not in (fresh,)]   # the write left none

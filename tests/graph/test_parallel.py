@@ -83,7 +83,7 @@ def test_two_processes_on_one_cache_both_finish_with_identical_outputs(tmp_path,
     assert len(frames) == 24
     assert all(len(v.split()) == 2 for v in frames.values())   # complete files only
     cache = tmp_path / "race" / ".nodegraph-cache"
-    assert not [p for p in cache.rglob("*") if p.name.startswith(".tmp")]
+    assert not [p for p in cache.rglob("*") if p.name.endswith(".tmp")]
     # a third run finds everything done and valid
     stats = ng.run(path, progress=False)
     assert len(stats.skipped) == 24 and stats.nodes["ramp"].computed == 0
