@@ -380,11 +380,12 @@ _EXR_NAME_OF = {"PixelAspectRatio": "pixelAspectRatio", "ImageDescription": "com
                 "XResolution": "xDensity"}
 
 
-def _openexr_header_attributes(metadata: Mapping[str, Any]) -> dict[str, Any]:
-    """The metadata as OpenEXR-bindings header entries (same inference as for OIIO)."""
+def _openexr_header_attributes(attrs, metadata: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`_oiio_attributes`'s ``attrs`` of ``metadata`` as OpenEXR-bindings header
+    entries (the timecode is taken from ``metadata``'s own string)."""
     import OpenEXR
     out: dict[str, Any] = {}
-    for name, t, value in _oiio_attributes(metadata):
+    for name, t, value in attrs:
         exr_name = _EXR_NAME_OF.get(name, name)
         if t == oiio.TypeRational:
             out[exr_name] = Fraction(*value)
@@ -736,11 +737,11 @@ _EXR_COMPRESSION = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION",
 
 
 def _write_with_openexr(tmp: str, arrays: dict[str, np.ndarray], window, compression,
-                        metadata) -> None:
+                        attrs, metadata) -> None:
     import OpenEXR
     x, y, w, h = window
     box = (np.array([x, y], np.int32), np.array([x + w - 1, y + h - 1], np.int32))
-    header = _openexr_header_attributes(metadata)
+    header = _openexr_header_attributes(attrs, metadata)
     header.update({"compression": getattr(OpenEXR, _EXR_COMPRESSION[compression]),
                    "type": OpenEXR.scanlineimage, "dataWindow": box,
                    "displayWindow": box})
@@ -802,7 +803,7 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
 
     def _write(tmp: str) -> None:
         if has_uint:
-            _write_with_openexr(tmp, arrays, window, compression, meta)
+            _write_with_openexr(tmp, arrays, window, compression, attrs, meta)
         else:
             _write_with_oiio(tmp, arrays, window, compression, attrs)
 
