@@ -1288,16 +1288,15 @@ def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, n
             ref = (pix - b) @ np.linalg.inv(A).T
             tex = np.ones((bh, bw, 4), np.float32)
             tex[..., :3] = texture_rgb(model.textures[f], ref)
-            view = out[box.slices]
-            over(view, tex, cov, out=view)
-            continue
-        tile, lo = model.texture_tile(f)
-        # output pixel (u, v) of the box is the point box0 + (u, v) + 0.5 = A X + b, tile
-        # pixel (c, r) the reference point X = lo + (c, r) + 0.5: an affine map tile -> box
-        shift = A @ (lo + 0.5) + b - (np.array([box.x0, box.y0]) + 0.5)
-        M = np.hstack([A, shift[:, None]])
-        tex = cv2.warpAffine(tile, M, (bw, bh), flags=cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE)
+        else:
+            tile, lo = model.texture_tile(f)
+            # output pixel (u, v) of the box is the point box0 + (u, v) + 0.5 = A X + b,
+            # tile pixel (c, r) the reference point X = lo + (c, r) + 0.5: an affine map
+            # tile -> box
+            shift = A @ (lo + 0.5) + b - (np.array([box.x0, box.y0]) + 0.5)
+            M = np.hstack([A, shift[:, None]])
+            tex = cv2.warpAffine(tile, M, (bw, bh), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REPLICATE)
         # all four channels: alpha stays 1 (1 + a (1 - 1)) and the view is contiguous
         view = out[box.slices]
         over(view, tex, cov, out=view)
