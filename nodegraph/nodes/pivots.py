@@ -992,23 +992,17 @@ def fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos: int = 0,
 
 
 def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, ref: int,
-                             initial_pivot: np.ndarray, b_transforms: FrameTransforms,
-                             solver: str = "schur", max_nfev: int = 50):
+                             initial_pivot: np.ndarray, b_transforms: FrameTransforms):
     """Refine a pivot by the full maximum-likelihood fit of :class:`RigidPairModel`.
 
     Starts from ``initial_pivot`` (the joint least-squares fit) and B's similarity
     transforms, and minimises every vertex residual of both features over B's shape,
-    B's pose per frame, A's shape and angle per frame and the pivot
-    (``solver="schur"``: :func:`fit_rigid_pair`; ``"scipy"``:
-    scipy.optimize.least_squares, trust region, analytic sparse Jacobian; the two
-    reach the same minimum, the first some 20x faster).  Unlike
-    the other methods, A's vertices at frame 1 also inform B's frame-1 pose through
+    B's pose per frame, A's shape and angle per frame and the pivot, by
+    :func:`fit_rigid_pair`.  Unlike the other methods, A's vertices at frame 1 also inform B's frame-1 pose through
     the pivot, so it can beat the σ/sqrt(n_B) floor of methods that take B's frame-1
     pose from B alone.  Uses the frames where both features are usable, plus B's
     reference frame.  Returns ``(pivot (2,), theta (T,), frames)``.
     """
-    from scipy.optimize import least_squares
-
     frames = np.flatnonzero(valid | (np.arange(len(valid)) == ref))
     frames = frames[np.isfinite(a[frames]).all(axis=(1, 2))]  # A needed in every frame
     if ref not in frames:
@@ -1031,15 +1025,8 @@ def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, re
     theta = np.unwrap(np.angle(u))
     theta = theta - theta[0]
     w = w * np.exp(1j * np.angle(u[0]))
-    if solver == "schur":
-        s, alpha, tau, p, w, theta = fit_rigid_pair(model.za, model.zb, s, alpha, tau, p,
-                                                    w, theta, model.ref_pos)
-    else:
-        x0 = model.pack(s, alpha, tau, p, w, theta)
-        sol = least_squares(model.residuals, x0, jac=model.jacobian, method="trf",
-                            tr_solver="lsmr", x_scale="jac", max_nfev=max_nfev,
-                            xtol=1e-12, ftol=1e-12, gtol=1e-12)
-        s, alpha, tau, p, w, theta = model.unpack(sol.x)
+    s, alpha, tau, p, w, theta = fit_rigid_pair(model.za, model.zb, s, alpha, tau, p, w,
+                                                theta, model.ref_pos)
     return np.array([p.real, p.imag]), theta, frames
 
 

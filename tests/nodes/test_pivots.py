@@ -457,6 +457,18 @@ def test_frame1_refinement_beats_bs_own_vertices():
     assert np.mean(err[True]) < 0.8 * np.mean(err[False])
 
 
+def test_rigid_pair_model_jacobian_matches_its_residuals():
+    # the benchmark's Cramér-Rao bound is built from this analytic Jacobian
+    a, b = hinged_pair(frames=6)
+    model = P.RigidPairModel(a, b, np.arange(6), 0)
+    x = np.random.default_rng(2).normal(size=model._offsets()[-1])
+    J = model.jacobian(x).toarray()
+    h = 1e-6
+    numeric = np.stack([(model.residuals(x + h * e) - model.residuals(x - h * e)) / (2 * h)
+                        for e in np.eye(len(x))], axis=1)
+    np.testing.assert_allclose(J, numeric, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_benchmark_maximum_likelihood_reaches_the_cramer_rao_bound():
     bench = load_benchmark()
