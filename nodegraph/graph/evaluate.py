@@ -33,7 +33,7 @@ from typing import Any, Iterable
 
 from ..errors import NodegraphError
 from ..io.atomic import atomic_write, describe_os_error
-from .framelist import format_frame_list, parse_frame_list
+from .framelist import FRAME_TOKEN, format_frame_list, parse_frame_list
 from .node import FrameSink, Node
 from .types import Frames, hash_values
 
@@ -367,7 +367,6 @@ class Context:
 
 # ---------------------------------------------------------------------- evaluator
 
-_PATTERN = re.compile(r"#+|@+|%0?\d*d")
 
 
 def _file_signature(base_dir: str, value: str) -> list:
@@ -379,7 +378,7 @@ def _file_signature(base_dir: str, value: str) -> list:
     if os.path.isfile(full):
         files = [full]
     else:
-        files = sorted(glob(_PATTERN.sub("*", glob_escape(full)))) if _PATTERN.search(full) else []
+        files = sorted(glob(FRAME_TOKEN.sub("*", glob_escape(full)))) if FRAME_TOKEN.search(full) else []
     sig = []
     for f in files:
         try:

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import re
 
+#: a frame-number token in a sequence path: ``####``, ``@@@@``, ``%04d``, ``%d``
+#: (the number of ``#``/``@`` is the padding; the group holds printf's width)
+FRAME_TOKEN = re.compile(r"#+|@+|%0?(\d*)d")
+
 _RANGE = re.compile(r"^\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*(?:x\s*(\d+))?)?\s*$")
 
 
