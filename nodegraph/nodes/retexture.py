@@ -775,8 +775,9 @@ class Retexture(Node):
     of the plate, grain included, is kept.  Output: the plate's colour channels, A = 1
     and ``subject.matte`` (the edited subject's coverage).
 
-    Connect a BackgroundPlate node's image as ``background``: it is then computed once
-    and cached; without it each process builds its own from the plate on first use.
+    Connect a BackgroundPlate node's image as ``background`` to choose its params;
+    without it one is built from the plate (``background_samples`` frames, polygons
+    grown by ``dilate``) and cached like sequence-level work, so farm workers share it.
     """
 
     version = 1
