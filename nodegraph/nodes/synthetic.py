@@ -696,7 +696,7 @@ class MetronomeMotion:
 
 def metronome_angle(t, rng: np.random.Generator, length: int,
                     motion: MetronomeMotion = MetronomeMotion()):
-    """The beater's angle from vertical over frame offsets ``t`` and the burst times."""
+    """The beater's angle from vertical over frame offsets ``t``."""
     t = np.asarray(t, dtype=np.float64)
     period = rng.uniform(*motion.period_frames)
     amp = np.deg2rad(rng.uniform(*motion.amplitude_deg))
@@ -715,7 +715,7 @@ def metronome_angle(t, rng: np.random.Generator, length: int,
         phase = phase + j * smootherstep((t - s0) / w)
     a = amp * (1.0 + motion.amplitude_wobble * np.sin(2 * np.pi * t / (3.1 * period)
                                                        + wobble_phase))
-    return a * np.sin(phase), starts
+    return a * np.sin(phase)
 
 
 def metronome_design(length: int, rng: np.random.Generator) -> SceneDesign:
@@ -732,7 +732,7 @@ def metronome_design(length: int, rng: np.random.Generator) -> SceneDesign:
              PartDesign("beater", beater, 1.0, "stripes", hue + 0.5)]
     design = SceneDesign("metronome", parts, [("body", "beater", pivot)], "body",
                          np.zeros((length, 0)), "body", ground_y=0.0)
-    angle, _ = metronome_angle(np.arange(length), rng, length)
+    angle = metronome_angle(np.arange(length), rng, length)
     skel = design_skeleton(design)
     design.values = design_values(skel, 0.0, np.zeros((length, 2)), 1.0, {"beater": angle})
     return design
