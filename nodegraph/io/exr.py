@@ -145,7 +145,8 @@ def find_frames(pattern: str) -> list[int]:
 
     A file counts when its number is written exactly as :func:`frame_path` would
     write it (so ``name.0001.exr`` matches ``####`` but ``name.1.exr`` does not);
-    hidden files (temporaries of an interrupted write) never match.
+    hidden files (temporaries of an interrupted write, ``.name.0001.exr.<hex>.tmp``)
+    never match, as the match is anchored at the name's prefix and its suffix.
     """
     seq = parse_pattern(pattern)
     folder, prefix = os.path.split(seq.prefix)
@@ -156,7 +157,7 @@ def find_frames(pattern: str) -> list[int]:
     frames = set()
     for entry in os.listdir(folder):
         m = rx.match(entry)
-        if not m or entry.startswith(".") and not prefix.startswith("."):
+        if not m:
             continue
         n = int(m.group(1))
         if f"{n:0{seq.padding}d}" == m.group(1):

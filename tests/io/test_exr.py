@@ -75,7 +75,7 @@ def test_pattern_without_token_is_refused():
 
 def test_find_frames_lists_exact_padding_and_ignores_temporaries(tmp_path):
     for name in ["s.0001.exr", "s.0002.exr", "s.0010.exr", "s.1.exr", "s.00003.exr",
-                 ".s.0004.exr.ab12.tmp", "s.0005.exr.bak", "t.0006.exr"]:
+                 ".s.0004.exr.ab12.tmp", ".s.0007.exr", "s.0005.exr.bak", "t.0006.exr"]:
         (tmp_path / name).write_bytes(b"")
     assert exr.find_frames(str(tmp_path / "s.####.exr")) == [1, 2, 10]
     assert exr.find_frames(str(tmp_path / "s.%d.exr")) == [1]
