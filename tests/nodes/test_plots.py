@@ -79,6 +79,12 @@ def test_plot_poses_shades_held_frames(tmp_path):
     path = tmp_path / "held.png"
     plot_poses(str(path), out, poses)
     assert _is_png(path)
+    # the held span is drawn (its legend entry), and only on held components (the
+    # weight and its ancestors' theta and s; never the root's translation)
+    held, free = tmp_path / "held.svg", tmp_path / "free.svg"
+    plot_poses(str(held), out, poses, components=["weight"])
+    plot_poses(str(free), out, poses, components=["body.r"])
+    assert "held" in held.read_text() and "held" not in free.read_text()
 
 
 def test_pose_space_projection_doubles_the_principal_coordinates(tmp_path):
