@@ -395,6 +395,19 @@ def test_estimate_pivots_node_in_a_graph(tmp_path):
     assert Ctx.progressed == [(len(out.pairs), "pivots")]   # the loop reports progress
     assert np.linalg.norm(out.get("limb", "body").pivot - PIVOT) < 1e-6
 
+    # and evaluated in a real graph, the node gives what the function gives
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", scene="metronome", length=60)
+    node = g.add("EstimatePivots", method="motion_field")
+    g.connect(scene, "tracks", node, "tracks")
+    in_graph = g.evaluate(node, "pivots")
+    direct = P.estimate_all_pivots(g.evaluate(scene, "tracks"), method="motion_field")
+    assert in_graph.method == "motion_field" and len(in_graph.pairs) == len(direct.pairs) > 0
+    for got, want in zip(in_graph.pairs, direct.pairs):
+        assert (got.feature, got.about) == (want.feature, want.about)
+        np.testing.assert_array_equal(got.pivot, want.pivot)
+        assert got.quality == want.quality
+
     plot = ng.registry()["PlotPivots"]
 
     class PlotCtx(Ctx):
