@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, ClassVar, Iterable
+from typing import Any, Callable, ClassVar
 
 from ..errors import ParamError
 from .types import PORT_TYPES
@@ -229,7 +229,3 @@ class FrameSink(Node, register=False):
         for n in ctx.select_frames(self.frames_to_write(ctx, **inputs)):
             self.write_frame(ctx, n, **inputs)
         return {}
-
-
-def iter_registry() -> Iterable[type[Node]]:
-    return (REGISTRY[k] for k in sorted(REGISTRY))

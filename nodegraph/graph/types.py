@@ -273,12 +273,6 @@ class Skeleton:
             g.add_node(name)
         return g
 
-    def tree_of(self, feature: str) -> Tree:
-        for tree in self.trees:
-            if tree.root == feature or any(j.child == feature for j in tree.joints):
-                return tree
-        raise KeyError(feature)
-
     def preorder(self, tree: Tree) -> list[str]:
         """Features of ``tree`` in pre-order, children visited by name (PAPER_NOTES 11)."""
         children: dict[str, list[str]] = {}

@@ -415,3 +415,17 @@ def test_frame_stats_of_concurrent_evaluators_on_one_memo_stay_apart():
     for t in threads:
         t.join()
     assert counted == {"a": 20, "b": 10}
+
+
+def test_disconnect_frees_the_input_for_another_source():
+    g = ng.Graph()
+    a = g.add("TestRamp", id="a", first=1)
+    b = g.add("TestRamp", id="b", first=100)
+    s = g.add("TestScale", id="s", factor=1.0)
+    g.connect(a, "timemap", s, "timemap")
+    with pytest.raises(PortError, match="already connected"):
+        g.connect(b, "timemap", s, "timemap")
+    g.disconnect(s, "timemap")
+    assert g.input_edges(s) == {}
+    g.connect(b, "timemap", s, "timemap")
+    assert g.evaluate(s).times[0] == 100.0
