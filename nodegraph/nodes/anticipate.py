@@ -47,7 +47,7 @@ addition) at half of how far the original moves over the working interval.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.signal import savgol_filter

@@ -24,7 +24,6 @@ so a factor of 1, a held frame and a component left out are the original bit for
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 

@@ -11,7 +11,7 @@ from nodegraph.graph.types import Poses
 from nodegraph.nodes.exaggerate import (
     Exaggerate, OverridePose, exaggerate_poses, exaggeration_components,
     exaggeration_delta, held_labels, hold_weights, override_pose, parse_holds,
-    pose_eigenmodel)
+    pose_eigenmodel, white_noise_std)
 from nodegraph.nodes.pose import forward_kinematics, pose_labels
 
 from .pose_fixtures import Ctx, chain_skeleton
@@ -273,7 +273,6 @@ def test_walker_graph_holds_planted_feet_which_do_not_move(tmp_path):
 def test_a_noise_only_component_is_not_exaggerated():
     """A component that is only tracking noise stays as it was (the noise floor);
     with the floor off, standardising would have let its noise be scaled."""
-    from nodegraph.nodes.exaggerate import exaggeration_delta, white_noise_std
     rng = np.random.default_rng(3)
     t = np.arange(200.0)
     smooth = np.stack([np.sin(2 * np.pi * t / 40), 0.5 * np.cos(2 * np.pi * t / 40 + 0.3),
