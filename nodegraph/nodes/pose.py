@@ -229,16 +229,30 @@ class TreeModel:
         self.reference = np.concatenate(refs, axis=0)               # (V, 2)
         self.feature_of_vertex = np.repeat(np.arange(n), self.n_vertices)
         self.offsets = np.concatenate([[0], np.cumsum(self.n_vertices)])
-        # edge vectors P_i - P_parent, rotated by Theta_parent to chain the pivots
-        self.edge = self.pivot - self.pivot[self.parent]
-        self.edge[0] = 0.0
-        self.local = self.reference - self.pivot[self.feature_of_vertex]
+        self._derive_geometry()
         self.n_params = 4 + n - 1
         # size of the tree (rms vertex radius about the root centroid), to put angles
         # and scale on a pixel scale for the prior and the Nelder-Mead simplex
         self.size = float(np.sqrt(np.mean(np.sum((self.reference - self.centroid) ** 2, -1))))
         self.size = max(self.size, 1.0)
         self.param_scale = np.array([1.0, 1.0, self.size, self.size] + [self.size] * (n - 1))
+
+    def _derive_geometry(self) -> None:
+        # edge vectors P_i - P_parent, rotated by Theta_parent to chain the pivots
+        self.edge = self.pivot - self.pivot[self.parent]
+        self.edge[0] = 0.0
+        self.local = self.reference - self.pivot[self.feature_of_vertex]
+
+    def with_geometry(self, reference: np.ndarray, pivots: np.ndarray) -> "TreeModel":
+        """A copy with new reference vertices ``(V, 2)`` and joint pivots ``(n - 1, 2)``
+        (the root's centroid, size and parameter scales are kept)."""
+        import copy
+        m = copy.copy(self)
+        m.reference = reference
+        m.pivot = self.pivot.copy()
+        m.pivot[1:] = pivots
+        m._derive_geometry()
+        return m
 
     # -- evaluation ---------------------------------------------------------------
     def angles(self, q: np.ndarray) -> np.ndarray:
@@ -605,19 +619,11 @@ def refined_fit_residual(model: TreeModel, polys: dict[str, np.ndarray],
     tree is scored at its own best geometry, so the comparison is a likelihood ratio
     between structures.
     """
-    import copy
     obs = model.gather_all(polys)
     Q, ssr = _gauss_newton_frames(model, obs, _lcat_sequence(model, polys), iterations=6)
     m = model
     for _ in range(iterations):
-        ref, piv = _solve_geometry(m, obs, Q)
-        m = copy.copy(m)
-        m.reference = ref
-        m.pivot = m.pivot.copy()
-        m.pivot[1:] = piv
-        m.edge = m.pivot - m.pivot[m.parent]
-        m.edge[0] = 0.0
-        m.local = m.reference - m.pivot[m.feature_of_vertex]
+        m = m.with_geometry(*_solve_geometry(m, obs, Q))
         Q, ssr = _gauss_newton_frames(m, obs, Q, iterations=2)
     return ssr
 
