@@ -16,7 +16,7 @@ import numpy as np
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PIXEL_TYPES, Frames, Image, TimeMap, Tracks
 from .raster import coverage_in_box, polygon_bbox
-from .retexture import background_plate, colour_channels
+from .retexture import background_plate, colour_channels, spaced_indices
 from .timing import SPLITS, build_timemap, tracks_salience
 
 ORDERS = ("salience", "time")
@@ -41,9 +41,7 @@ def choose_instants(tracks: Tracks, plate_frames, instants: int = 8,
                               **salience).times
     else:
         times = np.asarray(timemap.times, np.float64)
-        if len(times) > instants:
-            times = times[np.unique(np.round(np.linspace(0, len(times) - 1,
-                                                         int(instants))).astype(int))]
+        times = times[spaced_indices(len(times), instants)]
     picked = shared[np.abs(shared[None, :] - times[:, None]).argmin(axis=1)]
     return sorted(set(int(f) for f in picked))
 

@@ -254,6 +254,11 @@ def inpaint_holes(image: np.ndarray, holes: np.ndarray, radius: int = 5) -> np.n
     return out
 
 
+def spaced_indices(n: int, count: int) -> np.ndarray:
+    """Up to ``count`` indices into ``n`` items, evenly spaced, first and last included."""
+    return np.unique(np.round(np.linspace(0, n - 1, min(int(count), n)))).astype(int)
+
+
 def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
                      inpaint_radius: int = 5):
     """A clean plate: the per-pixel temporal median over frames where no feature covers
@@ -269,8 +274,7 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
     shared = [f for f in plate.frame_numbers if f in set(int(v) for v in tracks.frames)]
     if not shared:
         raise ValueError("the plate and the tracks share no frame")
-    pick = np.unique(np.round(np.linspace(0, len(shared) - 1,
-                                          min(int(samples), len(shared)))).astype(int))
+    pick = spaced_indices(len(shared), samples)
     W, H = plate.width, plate.height
     full = BBox(0, 0, W, H)
     stack = np.empty((len(pick), H, W, len(names)), np.float16)
