@@ -1001,14 +1001,14 @@ def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, re
     :func:`fit_rigid_pair`.  Unlike the other methods, A's vertices at frame 1 also inform B's frame-1 pose through
     the pivot, so it can beat the σ/sqrt(n_B) floor of methods that take B's frame-1
     pose from B alone.  Uses the frames where both features are usable, plus B's
-    reference frame.  Returns ``(pivot (2,), theta (T,), frames)``.
+    reference frame.  Returns the pivot ``(2,)``.
     """
     frames = np.flatnonzero(valid | (np.arange(len(valid)) == ref))
     frames = frames[np.isfinite(a[frames]).all(axis=(1, 2))]  # A needed in every frame
     if ref not in frames:
         # A is missing at B's frame 1: keep B's frame 1 with A's nearest frame's data
         # out of the fit; fall back to the initial pivot.
-        return np.asarray(initial_pivot, float), None, frames
+        return np.asarray(initial_pivot, float)
     model = RigidPairModel(a, b, frames, ref)
     inv = b_transforms.inverse()[frames]                      # frame-1 -> world at t
     alpha = inv[:, 1, 0] * 1j + inv[:, 0, 0]
@@ -1027,7 +1027,7 @@ def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, re
     w = w * np.exp(1j * np.angle(u[0]))
     s, alpha, tau, p, w, theta = fit_rigid_pair(model.za, model.zb, s, alpha, tau, p, w,
                                                 theta, model.ref_pos)
-    return np.array([p.real, p.imag]), theta, frames
+    return np.array([p.real, p.imag])
 
 
 # ----------------------------------------------------------------------------- the API
@@ -1172,7 +1172,7 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
             pivot = refine_frame1_pose(b[ref], a[ref], b_ref, pivot, _as_real(a_shape),
                                        float(theta[np.searchsorted(frames_v, ref)]))
         if method == "maximum_likelihood":
-            pivot = maximum_likelihood_pivot(a, b, valid, ref, pivot, b_transforms)[0]
+            pivot = maximum_likelihood_pivot(a, b, valid, ref, pivot, b_transforms)
         reliable = span >= min_rotation
         note = "" if reliable else (
             f"{feature!r} rotates only {math.degrees(span):.2f} degrees relative to "
