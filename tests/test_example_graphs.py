@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import glob
-import json
 import os
 import shutil
 import warnings
@@ -38,14 +37,19 @@ def test_main_job_runs_a_few_frames(tmp_path):
     path = tmp_path / "metronome_anticipate.json"
     shutil.copy(src, path)
     stats = ng.run(str(path), frames="1050-1051", progress=False)
-    written = {n for _, n in stats.written}
-    assert written == {1050, 1051}
-    exrs = sorted(glob.glob(str(tmp_path / "out" / "**" / "*.1050.exr"), recursive=True))
-    assert exrs
-    img = exr.read_exr(exrs[0])
-    assert "subject.matte" in img.pixels or len(exrs) > 1
-    hdr = exr.read_exr_header(exrs[0])
-    assert json.dumps(hdr.metadata.get("nodegraph:node", "")) != '""'
+    assert sorted(stats.written) == [("write", 1050), ("write", 1051),
+                                     ("write_overlay", 1050), ("write_overlay", 1051)]
+    out = tmp_path / "out" / "metronome_anticipate"
+    img = exr.read_exr(str(out / "metronome_anticipate.1050.exr"))
+    assert {"R", "G", "B", "A", "subject.matte"} <= set(img.pixels)
+    matte = img.pixels["subject.matte"]
+    assert 0 < float(matte.mean()) < 1 and float(matte.max()) == 1.0   # the beater
+    hdr = exr.read_exr_header(str(out / "metronome_anticipate.1050.exr"))
+    assert hdr.metadata["nodegraph:node"] == "write"
+    assert hdr.metadata["nodegraph:graph"] == "metronome_anticipate.json"
+    assert (out / "preview" / "metronome_anticipate.1050.png").exists()
+    for name in ("metronome.skeleton.json", "anticipated.poses.csv", "beater.png"):
+        assert (out / name).exists(), name
 
 
 def test_the_builder_reproduces_every_example_graph():
