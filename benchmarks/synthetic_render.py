@@ -4,7 +4,7 @@
         [--repeats 15] [--sequence 100]
 
 Renders frames of the scene and writes each as a half-float, zip-compressed RGBA EXR
-through OpenImageIO, interleaved (render, write, render, write, ...) so both see the
+with the sinks' writer (``nodegraph.io.exr.write_exr``, OpenImageIO), interleaved (render, write, render, write, ...) so both see the
 same machine load; prints the medians and their ratio.  With ``--sequence N`` it also
 times rendering all N frames of a fresh scene (no writing), the wall time a plate costs.
 """
@@ -17,23 +17,12 @@ import statistics
 import tempfile
 import time
 
-import numpy as np
 import OpenImageIO as oiio
 
+from nodegraph.io.exr import write_exr
 from nodegraph.nodes.synthetic import build_scene, frame_transforms, render_frame, scene_frames
 
-
-def write_exr_half_zip(path: str, rgba: np.ndarray) -> None:
-    h, w, c = rgba.shape
-    spec = oiio.ImageSpec(w, h, c, oiio.HALF)
-    spec.channelnames = ("R", "G", "B", "A")
-    spec.attribute("compression", "zip")
-    out = oiio.ImageOutput.create(path)
-    if out is None or not out.open(path, spec):
-        raise RuntimeError(oiio.geterror())
-    if not out.write_image(rgba):
-        raise RuntimeError(out.geterror())
-    out.close()
+HALF = {c: "half" for c in "RGBA"}
 
 
 def main(argv=None):
@@ -49,22 +38,20 @@ def main(argv=None):
                         height=args.height)
     frames = scene_frames(model)
     t0 = time.perf_counter()
-    first = frames.frame(frames.frame_numbers[0]).rgba()    # background + texture tiles
+    frames.frame(frames.frame_numbers[0])       # background + texture tiles too
     setup = time.perf_counter() - t0
-    render, convert, write = [], [], []
+    render, write = [], []
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "frame.exr")
         for n in frames.frame_numbers[1:args.repeats + 1]:
             t0 = time.perf_counter()
             image = frames.frame(n)
             t1 = time.perf_counter()
-            rgba = image.rgba()             # the interleaved array a writer needs
+            # as a sink writes it, less the fsync (a disk's figure, not the writer's)
+            write_exr(path, image, compression="zip", channel_types=HALF, fsync=False)
             t2 = time.perf_counter()
-            write_exr_half_zip(path, rgba)
-            t3 = time.perf_counter()
             render.append(t1 - t0)
-            convert.append(t2 - t1)
-            write.append(t3 - t2)
+            write.append(t2 - t1)
         size = os.path.getsize(path)
     # the alternative: evaluate the procedural texture at every inverse-mapped pixel
     exact = []
@@ -78,8 +65,6 @@ def main(argv=None):
           f"{oiio.get_int_attribute('threads')} OIIO threads")
     print(f"first frame (background and texture tiles too): {setup * 1e3:7.1f} ms")
     print(f"render (median):                                  {r * 1e3:7.1f} ms")
-    print(f"Image.rgba() for the writer (median):             "
-          f"{statistics.median(convert) * 1e3:7.1f} ms")
     print(f"EXR write half/zip (median, {size / 1e6:.1f} MB):         {w * 1e3:7.1f} ms")
     print(f"render with exact texture evaluation (median):   {statistics.median(exact) * 1e3:7.1f} ms")
     print(f"render / write:                                   {r / w:7.2f}")
