@@ -82,16 +82,30 @@ def test_sigkill_mid_render_leaves_only_valid_frames_and_rerun_renders_the_rest(
     assert len(stats.written) == 60 - len(frames)
 
 
-@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0,
-                    reason="root can write into read-only folders")
-def test_read_only_output_folder_is_a_clear_error(tmp_path):
+def test_read_only_output_folder_is_a_clear_error(tmp_path, monkeypatch, capsys):
+    """Through the CLI: one line naming the frame's path, no frame left behind.  A
+    real read-only folder where the user is not root; else the refusal is simulated
+    at the rename, since root may write anywhere."""
+    from nodegraph import cli
     path = scene_graph(tmp_path / "ro", length=2)
     out = tmp_path / "ro" / "out"
     out.mkdir()
     out.chmod(0o555)
+    if hasattr(os, "geteuid") and os.geteuid() == 0:
+        import errno
+        real = os.replace
+
+        def refuse(src, dst, *a, **k):
+            if str(dst).startswith(str(out)):
+                raise OSError(errno.EROFS, "Read-only file system", str(dst))
+            return real(src, dst, *a, **k)
+
+        monkeypatch.setattr(os, "replace", refuse)
     try:
-        with pytest.raises(NodegraphError, match="plate"):
-            ng.run(path, progress=False)
+        assert cli.main(["run", path, "--quiet", "--jobs", "1"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "plate.1001.exr" in err[0] and "read-only" in err[0]
+        assert os.listdir(out) == []
     finally:
         out.chmod(0o755)
 
