@@ -201,17 +201,17 @@ def hold_weights(held: np.ndarray, frames: np.ndarray | None = None) -> np.ndarr
     if not held.any():
         return np.ones(n)
     idx = np.flatnonzero(held)
+    free = np.flatnonzero(~held)
+    k = np.searchsorted(idx, free)
+    fi = f[free]
+    fp = f[idx[np.maximum(k - 1, 0)]]           # nearest held frame before (if any)
+    fn = f[idx[np.minimum(k, len(idx) - 1)]]    # and after (if any)
+    with np.errstate(divide="ignore", invalid="ignore"):   # in the branches not taken
+        between = np.minimum(fi - fp, fn - fi) / ((fn - fp) / 2.0)
+        after = (fi - fp) / (f[-1] - fp)        # after the last held window
+        before = (fn - fi) / (fn - f[0])        # before the first held window
     w = np.zeros(n)
-    for i in np.flatnonzero(~held):
-        k = np.searchsorted(idx, i)
-        prev = idx[k - 1] if k > 0 else None
-        nxt = idx[k] if k < len(idx) else None
-        if prev is not None and nxt is not None:
-            w[i] = min(f[i] - f[prev], f[nxt] - f[i]) / ((f[nxt] - f[prev]) / 2.0)
-        elif prev is not None:                  # after the last held window
-            w[i] = (f[i] - f[prev]) / (f[-1] - f[prev])
-        else:                                   # before the first held window
-            w[i] = (f[nxt] - f[i]) / (f[nxt] - f[0])
+    w[free] = np.where(k == 0, before, np.where(k == len(idx), after, between))
     return w
 
 
