@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from nodegraph.graph.types import FeatureRef, Frames, Image, Poses, Skeleton, Tracks, Tree
-from nodegraph.nodes.pose import tree_transforms
+from nodegraph.nodes.pose import forward_kinematics, tree_transforms
 from nodegraph.nodes.raster import coverage_in_box, polygon_bbox
 
 
@@ -56,8 +56,7 @@ class Scene:
         self.seeds = seeds or {f: i for i, f in enumerate(self.refs)}
         self.poses = Poses(self.values, self.labels, skeleton, self.frames)
         tf = self.transforms(self.values)
-        polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
-                 for f, (A, b) in tf.items()}
+        polys = forward_kinematics(skeleton, self.values, self.labels)
         self.tracks = Tracks(self.frames, (w, h), polys, self.layers)
         self._images = {int(n): self.render_row(tf, k) for k, n in enumerate(self.frames)}
         self.plate = Frames(self.frames, [(c, "float") for c in "RGBA"], (0, 0, w, h),
