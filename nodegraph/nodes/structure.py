@@ -21,7 +21,8 @@ import numpy as np
 
 from ..errors import CycleError, InputDataError, ParamError
 from ..graph.types import FeatureRef, Joint, Pivots, Skeleton, Tracks, Tree
-from .pose import apply_similarity, similarity_fit
+from .pose import (TreeModel, _gauss_newton_frames, _lcat_sequence, apply_similarity,
+                   refined_fit_residual, similarity_fit)
 
 ON_CYCLE = ("spanning_tree", "max_quality", "error")
 PLACEMENTS = ("fit", "frame1")
@@ -111,7 +112,6 @@ def tree_fit_residual(tracks: Tracks, means: dict, root: str, edges: list[tuple[
                       g: nx.Graph, frames: np.ndarray) -> float:
     """Summed squared vertex residual of the articulated fit of one candidate tree
     (``root``, pre-order ``edges``, joints from ``g``) to the tracks at ``frames``."""
-    from .pose import TreeModel, refined_fit_residual
     refs, to_frame1 = place_references(tracks, means, [(root, edges)])
     skeleton = Skeleton(trees=(Tree(root, tuple(_joint(g, p, c, to_frame1) for p, c in edges)),),
                         features={f: FeatureRef(refs[f]) for f in refs})
@@ -422,7 +422,6 @@ def refine_reference_placement(tracks: Tracks, skeleton: Skeleton, iterations: i
     (about sigma / sqrt(vertices) per parameter), which every re-synthesised frame
     then carries; fitted over the whole sequence it is nearly exact.
     """
-    from .pose import TreeModel, _gauss_newton_frames, _lcat_sequence
     n_frames = tracks.n_frames
     frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
                        .astype(int))
