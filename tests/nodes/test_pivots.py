@@ -497,19 +497,19 @@ def test_benchmark_maximum_likelihood_reaches_the_cramer_rao_bound():
 # ----------------------------------------------------------------------------- scenes
 
 
-def _synthetic_scene(scene, length):
+def _synthetic_scene(scene, **params):
+    """SyntheticScene's tracks and truth skeleton (no skip: the node exists, and a
+    skip would hide it breaking)."""
     import nodegraph as ng
 
-    if "SyntheticScene" not in ng.registry():
-        pytest.skip("SyntheticScene is not written yet")
     g = ng.Graph()
-    s = g.add("SyntheticScene", scene=scene, length=length)
+    s = g.add("SyntheticScene", scene=scene, **params)
     return g.evaluate(s, "tracks"), g.evaluate(s, "truth_skeleton")
 
 
 @pytest.mark.parametrize("scene", ["metronome", "contraption"])
 def test_synthetic_scene_pivots_match_the_truth_skeleton(scene):
-    tracks, truth = _synthetic_scene(scene, 150)
+    tracks, truth = _synthetic_scene(scene, length=150)
     piv = P.estimate_all_pivots(tracks)
     for tree in truth.trees:
         for j in tree.joints:
@@ -520,19 +520,9 @@ def test_synthetic_scene_pivots_match_the_truth_skeleton(scene):
                 assert pair.quality > 0.5
 
 
-def _synthetic_noisy(scene, length, noise, seed):
-    import nodegraph as ng
-
-    if "SyntheticScene" not in ng.registry():
-        pytest.skip("SyntheticScene is not written yet")
-    g = ng.Graph()
-    s = g.add("SyntheticScene", scene=scene, length=length, noise=noise, seed=seed)
-    return g.evaluate(s, "tracks"), g.evaluate(s, "truth_skeleton")
-
-
 @pytest.mark.parametrize("scene", ["metronome", "contraption", "walker"])
 def test_synthetic_scene_pivots_under_one_pixel_of_noise(scene):
-    tracks, truth = _synthetic_noisy(scene, 200, 1.0, 3)
+    tracks, truth = _synthetic_scene(scene, length=200, noise=1.0, seed=3)
     piv = P.estimate_all_pivots(tracks)                    # joint_least_squares
     errors = []
     for tree in truth.trees:
