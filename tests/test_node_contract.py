@@ -89,6 +89,14 @@ def _perturbed(p):
         return (v or "x") + "_other" if p.validate is None else None
     if p.kind == "frames":
         return "1-3"
+    if p.kind == "json":       # another JSON value; a param's own check may refuse it
+        for cand in ([], "x", [{"feature": "x", "frames": "1-2"}], 1.5):
+            if cand != v:
+                try:
+                    p.check(cand, "test")
+                    return cand
+                except Exception:
+                    continue
     return None
 
 
@@ -98,6 +106,7 @@ def test_every_param_changes_the_hash(type_name):
     g = ng.Graph()
     n = g.add(type_name, id="n", **_required_params(cls))
     base = Evaluator(g).node_hash(n)
+    checked = []
     for p in cls.params:
         new = _perturbed(p)
         if new is None or new == p.default:
@@ -109,6 +118,8 @@ def test_every_param_changes_the_hash(type_name):
         g2 = ng.Graph()
         g2.add(type_name, id="n", **{**_required_params(cls), p.name: new})
         assert Evaluator(g2).node_hash("n") != base, f"{type_name}.{p.name} is not hashed"
+        checked.append(p.name)
+    assert checked or not cls.params, f"{type_name}: no param could be perturbed"
 
 
 # one tiny source per port type, to feed any input (hashing needs no computing)
