@@ -15,8 +15,8 @@ import os
 import cv2
 import numpy as np
 
-from nodegraph.nodes.pose import tree_transforms
-from nodegraph.nodes.synthetic import SCENES, linear_to_srgb, synthetic_scene
+from nodegraph.nodes.synthetic import (SCENES, build_scene, frame_transforms, linear_to_srgb,
+                                       scene_frames, scene_tracks)
 
 #: fixed-point bits for cv2's sub-pixel drawing (vertices at 1/256 pixel)
 SHIFT = 8
@@ -27,7 +27,7 @@ def _to_fixed(points: np.ndarray) -> np.ndarray:
     return np.round((np.asarray(points) - 0.5) * (1 << SHIFT)).astype(np.int32)
 
 
-def annotate(rgb8: np.ndarray, tracks, skeleton, values, labels, index: int) -> np.ndarray:
+def annotate(rgb8: np.ndarray, tracks, model, index: int) -> np.ndarray:
     """Outline every tracked polygon of frame ``index`` and dot the truth pivots."""
     img = rgb8.copy()
     scale = max(1, img.shape[0] // 540)
@@ -36,11 +36,11 @@ def annotate(rgb8: np.ndarray, tracks, skeleton, values, labels, index: int) -> 
         if not np.isfinite(poly).all():
             continue
         cv2.polylines(img, [_to_fixed(poly)], True, (255, 255, 255), scale, cv2.LINE_AA, SHIFT)
-    for tree in skeleton.trees:
-        tf = tree_transforms(skeleton, tree, values[index:index + 1], labels)
+    tf = frame_transforms(model, model.values[index])
+    for tree in model.skeleton.trees:
         for j in tree.joints:
             A, b = tf[j.parent]
-            p = A[0] @ j.pivot + b[0]
+            p = A @ j.pivot + b
             cv2.circle(img, tuple(_to_fixed(p)), 3 * scale << SHIFT, (255, 40, 40), -1,
                        cv2.LINE_AA, SHIFT)
     return img
@@ -50,16 +50,15 @@ def contact_sheet(scene: str, n: int = 6, width: int = 960, height: int = 540,
                   seed: int = 0, noise: float = 0.0, length: int = 100,
                   columns: int = 3) -> np.ndarray:
     """An ``(rows*h, columns*w, 3)`` uint8 sRGB sheet of ``n`` frames of ``scene``."""
-    out = synthetic_scene(scene, length=length, width=width, height=height, seed=seed,
-                          noise=noise)
-    frames, tracks, poses = out["frames"], out["tracks"], out["truth_poses"]
+    model = build_scene(scene, length=length, width=width, height=height, seed=seed)
+    frames, tracks = scene_frames(model), scene_tracks(model, noise=noise, seed=seed)
     idx = np.linspace(0, len(tracks.frames) - 1, n).round().astype(int)
     tiles = []
     for i in idx:
         fr = int(tracks.frames[i])
         rgb = frames.frame(fr).rgba()[..., :3]
         rgb8 = (linear_to_srgb(rgb) * 255.0 + 0.5).astype(np.uint8)
-        tile = annotate(rgb8, tracks, out["truth_skeleton"], poses.values, poses.labels, i)
+        tile = annotate(rgb8, tracks, model, i)
         cv2.putText(tile, f"{scene} {fr}", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
                     (255, 255, 255), 2, cv2.LINE_AA)
         tiles.append(tile)
