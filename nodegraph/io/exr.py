@@ -69,6 +69,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..errors import ImageIOError, frame_label
+from ..graph.framelist import FRAME_TOKEN
 from ..graph.types import PIXEL_TYPES, Image
 from .atomic import atomic_write
 
@@ -94,8 +95,8 @@ def _err(path: str, frame: int | None, msg: str) -> ImageIOError:
 
 # ============================================================================ patterns
 
-#: one frame-number token: a run of '#', a run of '@', or printf %d / %0Nd (group 1: N)
-FRAME_TOKEN = re.compile(r"#+|@+|%0?(\d*)d")
+# one frame-number token (FRAME_TOKEN): a run of '#', a run of '@', or printf %d /
+# %0Nd, group 1 holding N; defined with the frame lists, shared with the engine
 
 
 @dataclass(frozen=True)
