@@ -182,6 +182,13 @@ def noise_acceleration(signal: np.ndarray, window: int, polyorder: int = 3) -> f
 NOISE_FLOOR_SIGMAS = 4.0
 
 
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Inclusive ``(first, last)`` index pairs of the maximal runs of True in ``mask``."""
+    edges = np.diff(np.concatenate([[0], np.asarray(mask).astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(),
+                    (np.flatnonzero(edges == -1) - 1).tolist()))
+
+
 def find_windows(acceleration: np.ndarray, threshold: float, min_frames: int
                  ) -> list[tuple[int, int]]:
     """Maximal runs where |p''| > ``threshold`` lasting at least ``min_frames``.
@@ -189,10 +196,7 @@ def find_windows(acceleration: np.ndarray, threshold: float, min_frames: int
     Returns inclusive ``(first, last)`` index pairs (PAPER_NOTES 14).
     """
     above = np.abs(np.asarray(acceleration)) > threshold
-    edges = np.diff(np.concatenate([[0], above.astype(np.int8), [0]]))
-    starts = np.flatnonzero(edges == 1)
-    stops = np.flatnonzero(edges == -1) - 1
-    return [(int(a), int(b)) for a, b in zip(starts, stops) if b - a + 1 >= min_frames]
+    return [(a, b) for a, b in true_runs(above) if b - a + 1 >= min_frames]
 
 
 def split_at_turning_points(velocity: np.ndarray, first: int, last: int
@@ -380,10 +384,7 @@ def literal_recoil_points(landmarks: np.ndarray, samples: int = 400) -> np.ndarr
 
 def finite_runs(signal: np.ndarray) -> list[tuple[int, int]]:
     """Inclusive ``(first, last)`` index pairs of the signal's runs of finite values."""
-    ok = np.isfinite(np.asarray(signal, dtype=np.float64))
-    edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(edges == 1).tolist(),
-                    (np.flatnonzero(edges == -1) - 1).tolist()))
+    return true_runs(np.isfinite(np.asarray(signal, dtype=np.float64)))
 
 
 def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
