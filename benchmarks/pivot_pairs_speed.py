@@ -1,10 +1,8 @@
 """CPU time of EstimatePivots on every ordered pair of a 12-feature, 800-frame sequence.
 
-Uses SyntheticScene's walker (length 800) when that node exists, else builds a
-12-feature articulated figure here (a torso with head, two three-part arms and two
-two-part legs, every joint swinging at its own rate, the torso walking across, vertex
-noise 0.5 px).  Times the pivots *and* quality terms of all ordered pairs (min_overlap
-0, so every one of the 132 pairs is estimated) with process_time, per method.
+Uses SyntheticScene's walker (length 800).  Times the pivots *and* quality terms of
+all ordered pairs (min_overlap 0, so every one of the 132 pairs is estimated) with
+process_time, per method.
 
     python benchmarks/pivot_pairs_speed.py [--methods joint_least_squares ...]
 
@@ -19,77 +17,15 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
-from nodegraph.graph.types import Tracks
-from nodegraph.nodes.pivots import METHODS, estimate_all_pivots
-
-#: (name, parent, length px, width px); the pivot sits 10 px from the child's end
-FIGURE = [("torso", None, 0, 0), ("head", "torso", 50, 40),
-          ("upper_arm_l", "torso", 70, 22), ("lower_arm_l", "upper_arm_l", 65, 18),
-          ("hand_l", "lower_arm_l", 30, 20), ("upper_arm_r", "torso", 70, 22),
-          ("lower_arm_r", "upper_arm_r", 65, 18), ("hand_r", "lower_arm_r", 30, 20),
-          ("thigh_l", "torso", 90, 30), ("shin_l", "thigh_l", 85, 24),
-          ("thigh_r", "torso", 90, 30), ("shin_r", "thigh_r", 85, 24)]
-#: where each child hangs on its parent, in the parent's local coordinates
-ATTACH = {"head": (0, -80), "upper_arm_l": (-35, -60), "upper_arm_r": (35, -60),
-          "thigh_l": (-20, 70), "thigh_r": (20, 70)}
-TORSO = np.array([[-40, -80], [40, -80], [45, 0], [35, 80], [-35, 80], [-45, 0]], float)
-
-
-def _limb(length, width):
-    """6-vertex limb along +y from its pivot (10 px of it behind the pivot)."""
-    w = width / 2
-    return np.array([[-w, -10], [w, -10], [w * 0.9, length / 2], [w * 0.8, length],
-                     [-w * 0.8, length], [-w * 0.9, length / 2]], float)
-
-
-def articulated_sequence(frames: int = 800, noise: float = 0.5, seed: int = 0) -> Tracks:
-    """The 12-feature figure over ``frames`` frames, as Tracks (frames from 1001)."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(frames)
-    shapes, world = {}, {}
-    pose = {}   # feature -> (angle (F,), origin (F, 2)) of its local frame in world
-    for name, parent, length, width in FIGURE:
-        if parent is None:
-            shapes[name] = TORSO
-            angle = 0.15 * np.sin(2 * np.pi * t / 90)
-            origin = np.stack([200 + 0.8 * t, 300 + 8 * np.sin(2 * np.pi * t / 45)], -1)
-        else:
-            shapes[name] = _limb(length, width)
-            pa, po = pose[parent]
-            if name in ATTACH:
-                attach = np.array(ATTACH[name], float)
-            else:                                          # the parent limb's far end
-                attach = np.array([0.0, FIGURE[[f[0] for f in FIGURE].index(parent)][2] - 10])
-            c, s = np.cos(pa), np.sin(pa)
-            origin = po + np.stack([c * attach[0] - s * attach[1],
-                                    s * attach[0] + c * attach[1]], -1)
-            rest = np.pi if name == "head" else 0.0
-            swing = rng.uniform(0.4, 0.9) * np.sin(2 * np.pi * t / rng.uniform(40, 120)
-                                                   + rng.uniform(0, 2 * np.pi))
-            angle = pa + rest + swing
-        pose[name] = (angle, origin)
-        c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-        x, y = shapes[name][:, 0], shapes[name][:, 1]
-        poly = np.stack([c * x - s * y, s * x + c * y], -1) + origin[:, None, :]
-        world[name] = poly + rng.normal(0, noise, poly.shape)
-    return Tracks(frames=np.arange(1001, 1001 + frames), image_size=(1280, 720),
-                  polygons=world, layers={n: i for i, n in enumerate(world)})
+import nodegraph as ng
+from nodegraph.nodes.pivots import estimate_all_pivots
 
 
 def walker_tracks(frames: int):
-    """SyntheticScene's walker if the node exists, else None."""
-    try:
-        import nodegraph as ng
-        if "SyntheticScene" not in ng.registry():
-            return None
-        g = ng.Graph()
-        s = g.add("SyntheticScene", scene="walker", length=frames)
-        return g.evaluate(s, "tracks")
-    except Exception as e:                                # report, then build our own
-        print(f"(SyntheticScene walker unavailable: {e})")
-        return None
+    """SyntheticScene's walker over ``frames`` frames, as Tracks."""
+    g = ng.Graph()
+    s = g.add("SyntheticScene", scene="walker", length=frames)
+    return g.evaluate(s, "tracks")
 
 
 def main(argv=None):
@@ -97,14 +33,11 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="*", default=["joint_least_squares", "affine_svd",
                                                      "motion_field"])
     ap.add_argument("--frames", type=int, default=800)
-    ap.add_argument("--own", action="store_true", help="always use the built-in figure")
     args = ap.parse_args(argv)
-    tracks = None if args.own else walker_tracks(args.frames)
-    source = "SyntheticScene walker"
-    if tracks is None or len(tracks.features) < 2:
-        tracks, source = articulated_sequence(args.frames), "built-in 12-feature figure"
+    tracks = walker_tracks(args.frames)
     n = len(tracks.features)
-    print(f"{source}: {n} features, {tracks.n_frames} frames, {n * (n - 1)} ordered pairs")
+    print(f"SyntheticScene walker: {n} features, {tracks.n_frames} frames, "
+          f"{n * (n - 1)} ordered pairs")
     for method in args.methods:
         t0 = time.process_time()
         piv = estimate_all_pivots(tracks, method=method, min_overlap=0.0)
