@@ -49,9 +49,14 @@ def cmd_validate(args) -> int:
     return 0
 
 
-def catalogue(type_name: str | None = None, markdown: bool = False) -> str:
+def catalogue(type_name: str | None = None, markdown: bool = False,
+              package_only: bool = False) -> str:
+    """The node catalogue from the declarations; ``package_only`` leaves out node types
+    registered from outside nodegraph (plugins, tests), as the README's does."""
     from .graph.graph import node_class, registry
     reg = registry()
+    if package_only:
+        reg = {k: v for k, v in reg.items() if v.__module__.startswith("nodegraph.")}
     names = [type_name] if type_name else sorted(reg)
     lines = []
     for name in names:

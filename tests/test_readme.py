@@ -15,15 +15,11 @@ def readme() -> str:
         return f.read()
 
 
-def test_catalogue_section_is_generated_from_the_declarations(monkeypatch):
-    from nodegraph.graph.node import REGISTRY
-    for name, cls in list(REGISTRY.items()):     # the engine tests' own node types
-        if not cls.__module__.startswith("nodegraph."):
-            monkeypatch.delitem(REGISTRY, name)
+def test_catalogue_section_is_generated_from_the_declarations():
     text = readme()
     m = re.search(r"<!-- catalogue:start -->\n(.*?)<!-- catalogue:end -->", text, re.S)
     assert m, "README has no catalogue markers"
-    assert m.group(1) == catalogue(markdown=True), (
+    assert m.group(1) == catalogue(markdown=True, package_only=True), (
         "README catalogue is stale: run `python docs/update_readme.py`")
 
 
