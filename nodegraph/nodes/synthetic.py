@@ -580,7 +580,7 @@ def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
         to_frame[f] = (M, b - np.einsum("fij,j->fi", M, b[0]))
     truth_root = design.truth_root
     if truth_root == CENTRE_ROOT:
-        truth_root = centre_root(design.joints, {f: polys[f] for f in polys})
+        truth_root = centre_root(design.joints, polys)
     joints = []
     for parent, child, piv in _rooted_joints(design.joints, truth_root):
         A, b = world[parent]
@@ -599,7 +599,7 @@ def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
             values[0, i] = 1.0 if lab.endswith(".s") else 0.0
     # textures live in frame-1 reference pixels; their period follows the part's size
     textures = {}
-    for i, p in enumerate(design.parts):
+    for p in design.parts:
         period = max(MIN_TEXTURE_PERIOD, min(0.5 * _minor_extent(ref[p.name]), height / 12.0))
         textures[p.name] = make_texture(rng, p.texture, p.hue, reference_centroid(ref[p.name]),
                                         period, p.shade, p.saturation)
