@@ -1,8 +1,8 @@
 """FitPose / PoseToTracks (thesis 7.3, eq. 7.25; PAPER_NOTES 11-13).
 
 Scenes are built here from a hand-made skeleton and poses through forward kinematics,
-so the fit can be checked against exact truth; the SyntheticScene walker tests join
-them once that node exists.
+so the fit can be checked against exact truth; the SyntheticScene walker tests run the
+whole chain through ng.Graph.
 """
 
 from __future__ import annotations
@@ -177,26 +177,16 @@ def test_phi_is_kept_while_the_root_is_at_rest():
     assert np.allclose(phi, 0.3, atol=1e-6)
 
 
-def test_nodes_through_the_graph_api():
+def test_nodes_are_registered_with_their_defaults():
     import nodegraph as ng
     from nodegraph.nodes.pose import FitPose, PoseToTracks
     assert FitPose.param("method").default == "least_squares"
     assert PoseToTracks.outputs[0].name == "tracks"
-    # full graph tests need a tracks source; the scene tests in test_structure.py
-    # run FitPose and PoseToTracks through ng.Graph
+    # the walker tests below run FitPose and PoseToTracks through ng.Graph
     assert "FitPose" in ng.registry() and "PoseToTracks" in ng.registry()
 
 
 # ----------------------------------------------------------------------------- walker
-
-def _have(node_type):
-    import nodegraph as ng
-    return node_type in ng.registry()
-
-
-needs_scene = pytest.mark.skipif(not (_have("SyntheticScene") and _have("EstimatePivots")),
-                                 reason="SyntheticScene / EstimatePivots not written yet")
-
 
 def walker_graph(noise):
     """SyntheticScene walker -> EstimatePivots -> RecoverStructure -> FitPose ->
@@ -220,7 +210,6 @@ def walker_graph(noise):
     return g
 
 
-@needs_scene
 def test_walker_round_trips_on_clean_tracks():
     import warnings
     g = walker_graph(0.0)
@@ -241,7 +230,6 @@ def test_walker_round_trips_on_clean_tracks():
         assert np.array_equal(fitted.layers[f], clean.layers[f])
 
 
-@needs_scene
 @pytest.mark.parametrize("noise", [0.5, 1.0])
 def test_walker_fit_is_much_closer_to_the_truth_than_the_noisy_input(noise):
     import warnings
@@ -256,7 +244,6 @@ def test_walker_fit_is_much_closer_to_the_truth_than_the_noisy_input(noise):
     assert ratio <= 0.6
 
 
-@needs_scene
 def test_walker_fit_survives_occlusion():
     """A far arm hidden behind the torso for 20 frames, a foot out of shot for 10, a
     few lost vertices: the fit uses what is present, interpolates the hidden angles,

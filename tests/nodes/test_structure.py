@@ -216,15 +216,6 @@ def four_bar_tracks(n_frames=120, noise=0.0, seed=0):
     return Tracks(1001 + np.arange(n_frames), (400, 300), out, layers)
 
 
-def _have(node_type):
-    import nodegraph as ng
-    return node_type in ng.registry()
-
-
-needs_pivots = pytest.mark.skipif(not _have("EstimatePivots"),
-                                  reason="EstimatePivots is not written yet")
-
-
 def structure_graph(scene=None, tracks_path=None, **scene_params):
     """SyntheticScene (or ReadTracks) -> EstimatePivots -> RecoverStructure, defaults."""
     import nodegraph as ng
@@ -251,7 +242,6 @@ def compare_to_truth(skeleton, truth):
     return want.keys() - got.keys(), got.keys() - want.keys(), roots, worst
 
 
-@needs_pivots
 @pytest.mark.parametrize("noise", [0.0, 0.5, 1.0])
 @pytest.mark.parametrize("scene", ["metronome", "contraption", "walker"])
 def test_scene_structure_is_recovered_exactly(scene, noise):
@@ -269,7 +259,6 @@ def test_scene_structure_is_recovered_exactly(scene, noise):
     print(f"{scene} noise {noise}: worst pivot error {worst:.3f} px")
 
 
-@needs_pivots
 def test_random_trees_are_recovered_in_at_least_95_percent_of_seeds():
     failures = []
     for seed in range(50):
@@ -285,7 +274,6 @@ def test_random_trees_are_recovered_in_at_least_95_percent_of_seeds():
     assert len(failures) <= 2, failures
 
 
-@needs_pivots
 def test_closed_loop_gives_a_tree_and_a_warning_or_the_thesis_error(tmp_path):
     from nodegraph.io.datafiles import write_tracks
     path = tmp_path / "four_bar.tracks.json"
