@@ -92,7 +92,8 @@ def test_over_composites_in_place():
     a = np.array([[0.0, 0.25], [0.5, 1.0]], np.float32)
     out = over(dst, src, a)
     np.testing.assert_allclose(out[..., 0], a)
-    over(dst, src, a, out=dst)
+    assert out is not dst and not dst.any()          # without out=, dst is left alone
+    assert over(dst, src, a, out=dst) is dst
     np.testing.assert_allclose(dst[..., 1], a)
 
 
