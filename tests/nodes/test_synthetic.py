@@ -8,6 +8,7 @@ import pytest
 import shapely
 from shapely.geometry import Point, Polygon, box as shapely_box
 
+import nodegraph as ng
 from nodegraph.graph.types import Poses, Skeleton, Tree
 from nodegraph.nodes import synthetic
 from nodegraph.nodes.pose import (forward_kinematics, pose_labels, similarity_fit,
@@ -409,7 +410,6 @@ def test_frame_transforms_agree_with_forward_kinematics():
 
 
 def test_the_node_through_the_graph():
-    ng = pytest.importorskip("nodegraph")
     g = ng.Graph()
     s = g.add("SyntheticScene", scene="metronome", length=10, width=320, height=180)
     tracks = g.evaluate(s, "tracks")
