@@ -17,6 +17,7 @@ import hashlib
 import json
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from functools import cached_property
 from threading import Lock
 from typing import Any, Callable, Mapping
 
@@ -500,12 +501,9 @@ class Frames:
     def __contains__(self, n) -> bool:
         return int(n) in self._frame_set
 
-    @property
+    @cached_property
     def _frame_set(self) -> frozenset:
-        fs = self.__dict__.get("_frame_set_cache")
-        if fs is None:
-            fs = self.__dict__["_frame_set_cache"] = frozenset(self.frame_numbers)
-        return fs
+        return frozenset(self.frame_numbers)
 
     def frame(self, n: int) -> Image:
         n = int(n)
