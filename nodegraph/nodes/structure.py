@@ -120,6 +120,12 @@ def tree_fit_residual(tracks: Tracks, means: dict, root: str, edges: list[tuple[
     return refined_fit_residual(model, polys)
 
 
+def _spread_frames(n_frames: int, max_frames: int) -> np.ndarray:
+    """Up to ``max_frames`` frame indices spread evenly over ``n_frames`` (ends kept)."""
+    return np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
+                     .astype(int))
+
+
 def _preorder_edges(tree: nx.Graph, root: str) -> list[tuple[str, str]]:
     """(parent, child) edges of ``tree`` from ``root`` in pre-order, children by name."""
     edges, stack, seen = [], [root], {root}
@@ -145,9 +151,7 @@ def best_fitting_spanning_tree(block: nx.Graph, g: nx.Graph, tracks: Tracks, mea
     whose residuals agree to rounding (kinematically equivalent: a closed linkage) are
     ranked by quality.  ``block`` edges carry ``weight = log Q``.
     """
-    n_frames = tracks.n_frames
-    frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
-                       .astype(int))
+    frames = _spread_frames(tracks.n_frames, max_frames)
     root = next(iter(block.nodes))
     weight = {frozenset(e): block.edges[e]["weight"] for e in block.edges}
     scores: dict[frozenset, float] = {}
@@ -422,9 +426,7 @@ def refine_reference_placement(tracks: Tracks, skeleton: Skeleton, iterations: i
     (about sigma / sqrt(vertices) per parameter), which every re-synthesised frame
     then carries; fitted over the whole sequence it is nearly exact.
     """
-    n_frames = tracks.n_frames
-    frames = np.unique(np.linspace(0, n_frames - 1, min(n_frames, max_frames)).round()
-                       .astype(int))
+    frames = _spread_frames(tracks.n_frames, max_frames)
     refs = {f: np.asarray(r.reference, dtype=np.float64) for f, r in skeleton.features.items()}
     for tree in skeleton.trees:
         if not tree.joints:
