@@ -164,8 +164,6 @@ class Node:
     inputs: ClassVar[tuple[Input, ...]] = ()
     outputs: ClassVar[tuple[Output, ...]] = ()
     params: ClassVar[tuple[Param, ...]] = ()
-    #: the node's result does not depend on the frame (a still): cached once
-    category: ClassVar[str] = ""
 
     def __init_subclass__(cls, register: bool = True, **kw):
         super().__init_subclass__(**kw)

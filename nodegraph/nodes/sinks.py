@@ -77,7 +77,6 @@ class WriteImages(FrameSink):
     """
 
     version = 1
-    category = "sink"
     inputs = (Input("frames", Frames, "the image sequence to write"),)
     params = (
         Param("path", "path", None, "output pattern: name.####.exr or name.%04d.exr",
@@ -107,7 +106,6 @@ class WriteImage(Node):
     """
 
     version = 1
-    category = "sink"
     inputs = (Input("image", Image, "the still to write"),)
     params = (
         Param("path", "path", None, "output file: .exr, .png, .jpg or .jpeg",
@@ -128,7 +126,6 @@ class _WriteDataFile(Node, register=False):
     ``write(path, value)``."""
 
     version = 1
-    category = "sink"
     write = None  # staticmethod(path, value), set by each subclass
 
     def compute(self, ctx, **inputs):

@@ -132,7 +132,6 @@ class ReadImages(Node):
     """
 
     version = 1
-    category = "source"
     outputs = (Output("frames", Frames, "the image sequence, one lazy frame per number"),)
     params = (
         Param("path", "path", None, "sequence pattern: name.####.exr or name.%04d.exr",
@@ -155,7 +154,6 @@ class _ReadDataFile(Node, register=False):
     output."""
 
     version = 1
-    category = "source"
     read = None  # staticmethod(path) -> value, set by each subclass
 
     def compute(self, ctx):
@@ -190,7 +188,6 @@ class ReadPoses(Node):
     """Read pose vectors from a ``*.poses.csv`` file and the skeleton they belong to."""
 
     version = 1
-    category = "source"
     outputs = (Output("poses", Poses, "pose vector per frame, labelled by the skeleton"),)
     params = (
         Param("path", "path", None, "poses file (*.poses.csv)", required=True),

@@ -390,7 +390,6 @@ class PlotTimeMap(Node):
     and the temporal salience with the sampled instants when it has one."""
 
     version = 1
-    category = "sink"
     inputs = (Input("timemap", TimeMap, "the map to plot"),)
     outputs = ()
     params = (Param("path", "path", None, "output image (.png or .svg)", required=True),
