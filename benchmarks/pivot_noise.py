@@ -104,23 +104,32 @@ def floor_error(sigma: float, rng: np.random.Generator) -> float:
 def cramer_rao_mean_error(sigma: float, frames: int = 100, samples: int = 200000) -> float:
     """Mean pivot error of an efficient unbiased estimator (the Cramér-Rao bound).
 
-    The Fisher information of the full pair model (:class:`RigidPairModel`: B's shape
-    and similarity pose per frame, A's shape and angle per frame, the pivot) at the
-    truth is J^T J / sigma^2; the pivot's block of its inverse is the smallest
-    covariance any unbiased estimator can have.  Returns E|error| under that
-    covariance (Monte Carlo over ``samples`` draws), which is proportional to sigma.
+    The Fisher information of the full pair model (the one ``maximum_likelihood``
+    fits, :func:`~nodegraph.nodes.pivots.fit_rigid_pair`: B's shape and similarity
+    pose per frame, A's shape and angle per frame, the pivot) at the truth is
+    J^T J / sigma^2; the pivot's block of its inverse is the smallest covariance any
+    unbiased estimator can have.  Returns E|error| under that covariance (Monte Carlo
+    over ``samples`` draws), which is proportional to sigma.
     """
-    from nodegraph.nodes.pivots import RigidPairModel, _as_complex
+    from nodegraph.nodes.pivots import _as_complex, _pair_model_terms
 
     limb, body, truth = limb_scene(0.0, np.random.default_rng(0), frames)
-    model = RigidPairModel(limb, body, np.arange(frames), 0)
     ang = limb_angles(frames)
     w = np.exp(1j * ang[0]) * _as_complex(LIMB - LIMB_PIVOT)
-    x = model.pack(_as_complex(BODY), np.ones(frames, complex), np.zeros(frames, complex),
-                   complex(*truth), w, ang - ang[0])
-    J = model.jacobian(x).toarray()
-    cov = np.linalg.inv(J.T @ J)
-    o = model._offsets()[3]
+    _, jl, jg = _pair_model_terms(_as_complex(limb), _as_complex(body), _as_complex(BODY),
+                                  np.ones(frames, complex), np.zeros(frames, complex),
+                                  complex(*truth), w, ang - ang[0])
+    # the whole Jacobian: each frame's 5 local columns (block diagonal), then the
+    # shared ones; the gauge (frame 0's pose and angle) fixed, so those columns go
+    T, R, G = jg.shape
+    J = np.zeros((T * R, 5 * T + G))
+    for t in range(T):
+        J[t * R:(t + 1) * R, 5 * t:5 * t + 5] = jl[t]
+    J[:, 5 * T:] = jg.reshape(T * R, G)
+    free = np.ones(5 * T + G, bool)
+    free[:5] = False
+    cov = np.linalg.inv(J[:, free].T @ J[:, free])
+    o = 5 * T - 5 + 2 * len(BODY)                        # the pivot, after B's shape
     cov_p = cov[o:o + 2, o:o + 2]
     draws = np.random.default_rng(1).multivariate_normal(np.zeros(2), cov_p, samples)
     return float(sigma * np.linalg.norm(draws, axis=1).mean())

@@ -45,7 +45,7 @@ methods then find the fixed point of the motion of A':
     Figure 7-2 benchmark it is within a few percent of the Cramér-Rao bound.
 ``maximum_likelihood`` (ours, slower)
     starts from ``joint_least_squares`` and fits the full model of both features at
-    once (:class:`RigidPairModel`: B's shape and similarity pose per frame, A's shape
+    once (:func:`fit_rigid_pair`: B's shape and similarity pose per frame, A's shape
     and angle per frame, the pivot) by Levenberg-Marquardt with a Schur complement
     over the per-frame parameters.  A's vertices then also inform B's pose through
     the pivot in every frame, not only frame 1; on the Figure 7-2 benchmark
@@ -679,7 +679,7 @@ def refine_frame1_pose(b1: np.ndarray, a1: np.ndarray, b_shape: np.ndarray,
     phi to ``b1 ~ beta s + gamma`` and ``a1 ~ beta (p + e^{i phi} w) + gamma`` by
     alternating closed-form steps, and returns the pivot in the refitted frame-1
     coordinates, ``beta p + gamma``.  (This is the frame-1 block of the full
-    likelihood, :class:`RigidPairModel`, with the shapes held.)  All inputs are in B's
+    likelihood, :func:`fit_rigid_pair`, with the shapes held.)  All inputs are in B's
     frame-1 coordinates; ``b1``/``a1`` ``(n, 2)``, shapes complex-able ``(n, 2)``.
     """
     s = _as_complex(b_shape)
@@ -747,129 +747,18 @@ def windowed_static_pivots(a_prime: np.ndarray, valid: np.ndarray, theta: np.nda
 # ------------------------------------------------------- maximum likelihood (ours, slow)
 
 
-def _cmul_block(c: np.ndarray) -> np.ndarray:
-    """(..., 2, 2) real matrices of multiplication by complex ``c``."""
-    return np.stack([np.stack([c.real, -c.imag], -1), np.stack([c.imag, c.real], -1)], -2)
+def _pair_model_terms(za, zb, s, alpha, tau, p, w, theta):
+    """Residuals and Jacobians of the rigid pair model, split per frame.
 
-
-class RigidPairModel:
-    """The full likelihood of a pair under "A rotates about a static pivot on B".
-
-    Observations: B's and A's vertices in the frames ``frames`` (indices).  Unknowns:
-    B's shape ``s`` at its frame-1 pose (n_B points), B's similarity pose per frame
-    (world = alpha_t x + tau_t, complex; alpha = 1, tau = 0 at B's frame 1, which fixes
-    the gauge so that the pivot comes out in B's frame-1 coordinates), the pivot ``p``,
-    A's shape ``w`` about the pivot, and A's angle per frame (0 at the first frame).
+    The full likelihood of a pair under "A rotates about a static pivot on B".
+    Observations: B's and A's vertices ``zb`` ``(T, n_B)`` and ``za`` ``(T, n_A)``
+    (complex) in T frames.  Unknowns: B's shape ``s`` at its frame-1 pose (n_B
+    points), B's similarity pose per frame (world = alpha_t x + tau_t, complex), the
+    pivot ``p``, A's shape ``w`` about the pivot, and A's angle per frame ``theta``.
     Residuals (pixels)::
 
         B_t,i - (alpha_t s_i + tau_t)
         A_t,i - (alpha_t (p + e^{i theta_t} w_i) + tau_t)
-
-    :meth:`jacobian` is analytic and sparse (each frame's residuals touch that frame's
-    five pose/angle parameters plus the shared shapes and pivot).
-    """
-
-    def __init__(self, a: np.ndarray, b: np.ndarray, frames: np.ndarray, ref: int):
-        self.frames = np.asarray(frames)
-        self.ref_pos = int(np.flatnonzero(self.frames == ref)[0])
-        self.za = _as_complex(a[self.frames])                 # (T, nA)
-        self.zb = _as_complex(b[self.frames])                 # (T, nB)
-        self.T, self.na = self.za.shape
-        self.nb = self.zb.shape[1]
-        self.free_pose = np.delete(np.arange(self.T), self.ref_pos)
-        self.free_theta = np.arange(1, self.T)
-
-    # parameter vector: [s (2nB), alpha (2(T-1)), tau (2(T-1)), p (2), w (2nA), theta (T-1)]
-    def _offsets(self):
-        nb, na, T = self.nb, self.na, self.T
-        o_s = 0
-        o_al = o_s + 2 * nb
-        o_tau = o_al + 2 * (T - 1)
-        o_p = o_tau + 2 * (T - 1)
-        o_w = o_p + 2
-        o_th = o_w + 2 * na
-        return o_s, o_al, o_tau, o_p, o_w, o_th, o_th + (T - 1)
-
-    def pack(self, s, alpha, tau, p, w, theta) -> np.ndarray:
-        return np.concatenate([
-            _as_real(s).ravel(), _as_real(alpha[self.free_pose]).ravel(),
-            _as_real(tau[self.free_pose]).ravel(), _as_real(np.atleast_1d(p)).ravel(),
-            _as_real(w).ravel(), theta[self.free_theta]])
-
-    def unpack(self, x: np.ndarray):
-        o_s, o_al, o_tau, o_p, o_w, o_th, end = self._offsets()
-        c = lambda v: v[0::2] + 1j * v[1::2]
-        s = c(x[o_s:o_al])
-        alpha = np.ones(self.T, complex)
-        tau = np.zeros(self.T, complex)
-        alpha[self.free_pose] = c(x[o_al:o_tau])
-        tau[self.free_pose] = c(x[o_tau:o_p])
-        p = complex(x[o_p], x[o_p + 1])
-        w = c(x[o_w:o_th])
-        theta = np.zeros(self.T)
-        theta[self.free_theta] = x[o_th:end]
-        return s, alpha, tau, p, w, theta
-
-    def residuals(self, x: np.ndarray) -> np.ndarray:
-        s, alpha, tau, p, w, theta = self.unpack(x)
-        rb = self.zb - (alpha[:, None] * s[None, :] + tau[:, None])
-        shape_a = p + np.exp(1j * theta)[:, None] * w[None, :]
-        ra = self.za - (alpha[:, None] * shape_a + tau[:, None])
-        return np.concatenate([_as_real(rb).ravel(), _as_real(ra).ravel()])
-
-    def jacobian(self, x: np.ndarray):
-        from scipy import sparse
-
-        s, alpha, tau, p, w, theta = self.unpack(x)
-        o_s, o_al, o_tau, o_p, o_w, o_th, n_par = self._offsets()
-        T, na, nb = self.T, self.na, self.nb
-        pose_col = np.full(T, -1)
-        pose_col[self.free_pose] = np.arange(T - 1)
-        theta_col = np.full(T, -1)
-        theta_col[self.free_theta] = np.arange(T - 1)
-        rows, cols, vals = [], [], []
-
-        def put(row0, col0, blocks):
-            """Scatter (..., 2, 2) blocks at residual pair row0 and parameter pair col0."""
-            r = row0[..., None, None] + np.arange(2)[:, None]
-            c = col0[..., None, None] + np.arange(2)[None, :]
-            r, c, blocks = np.broadcast_arrays(r, c, blocks)
-            keep = np.broadcast_to((col0 >= 0)[..., None, None], r.shape)
-            rows.append(r[keep]); cols.append(c[keep]); vals.append(blocks[keep])
-
-        t_idx = np.arange(T)[:, None]
-        # B residuals: rows 2 (t nb + i)
-        rb0 = 2 * (t_idx * nb + np.arange(nb)[None, :])
-        put(rb0, o_s + 2 * np.broadcast_to(np.arange(nb), (T, nb)),
-            -_cmul_block(np.broadcast_to(alpha[:, None], (T, nb))))
-        col_al = np.where(pose_col >= 0, o_al + 2 * pose_col, -1)[:, None]
-        col_tau = np.where(pose_col >= 0, o_tau + 2 * pose_col, -1)[:, None]
-        put(rb0, np.broadcast_to(col_al, (T, nb)), -_cmul_block(np.broadcast_to(s, (T, nb))))
-        put(rb0, np.broadcast_to(col_tau, (T, nb)), -np.broadcast_to(np.eye(2), (T, nb, 2, 2)))
-        # A residuals
-        base = 2 * T * nb
-        ra0 = base + 2 * (t_idx * na + np.arange(na)[None, :])
-        rot = np.exp(1j * theta)[:, None]
-        shape_a = p + rot * w[None, :]
-        put(ra0, np.broadcast_to(col_al, (T, na)), -_cmul_block(shape_a))
-        put(ra0, np.broadcast_to(col_tau, (T, na)), -np.broadcast_to(np.eye(2), (T, na, 2, 2)))
-        put(ra0, np.full((T, na), o_p), -_cmul_block(np.broadcast_to(alpha[:, None], (T, na))))
-        put(ra0, o_w + 2 * np.broadcast_to(np.arange(na), (T, na)),
-            -_cmul_block(alpha[:, None] * rot * np.ones((1, na))))
-        d_theta = -(alpha[:, None] * 1j * rot * w[None, :])  # (T, na) complex
-        tc = np.where(theta_col >= 0, o_th + theta_col, -1)[:, None]
-        tc = np.broadcast_to(tc, (T, na))
-        keep = tc >= 0
-        for comp, part in ((0, d_theta.real), (1, d_theta.imag)):
-            rows.append((ra0 + comp)[keep]); cols.append(tc[keep]); vals.append(part[keep])
-        n_res = 2 * T * (nb + na)
-        return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
-                                                          np.concatenate(cols))),
-                                 shape=(n_res, n_par))
-
-
-def _pair_model_terms(za, zb, s, alpha, tau, p, w, theta):
-    """Residuals and Jacobians of :class:`RigidPairModel`, split per frame.
 
     Returns ``(r (T, R), J_local (T, R, 5), J_global (T, R, G))`` with residual rows
     ``[B vertices (re, im)..., A vertices (re, im)...]`` per frame, local columns
@@ -920,15 +809,16 @@ def _pair_model_terms(za, zb, s, alpha, tau, p, w, theta):
 
 def fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos: int = 0,
                    iterations: int = 30, tol: float = 1e-10, pivot_tol: float = 1e-7):
-    """Levenberg-Marquardt on :class:`RigidPairModel` by Schur complement.
+    """Levenberg-Marquardt on the rigid pair model (:func:`_pair_model_terms`) by Schur
+    complement.
 
     Each frame's five local parameters (B's similarity pose and A's angle) couple only
     to the shared ones (B's shape, the pivot, A's shape), so the normal equations are
     solved by eliminating the 5x5 per-frame blocks (batched) and solving the small
     shared system: O(frames) work per iteration, the same minimum as
-    scipy.optimize.least_squares on the sparse Jacobian, much faster.  The gauge is
-    fixed as in :class:`RigidPairModel`: alpha = 1, tau = 0 at ``ref_pos`` and
-    theta = 0 at the first frame.  Stops when the cost decreases by less than ``tol``
+    scipy.optimize.least_squares on the sparse Jacobian, much faster.  The gauge:
+    alpha = 1, tau = 0 at ``ref_pos`` (B's frame 1, so that the pivot comes out in
+    B's frame-1 coordinates) and theta = 0 at the first frame.  Stops when the cost decreases by less than ``tol``
     (relative) or the pivot moves less than ``pivot_tol`` pixels in a step.  Complex
     arrays in, the fitted ones out.
     """
@@ -993,7 +883,7 @@ def fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos: int = 0,
 
 def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, ref: int,
                              initial_pivot: np.ndarray, b_transforms: FrameTransforms):
-    """Refine a pivot by the full maximum-likelihood fit of :class:`RigidPairModel`.
+    """Refine a pivot by the full maximum-likelihood fit of the rigid pair model.
 
     Starts from ``initial_pivot`` (the joint least-squares fit) and B's similarity
     transforms, and minimises every vertex residual of both features over B's shape,
@@ -1009,15 +899,16 @@ def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, re
         # A is missing at B's frame 1: keep B's frame 1 with A's nearest frame's data
         # out of the fit; fall back to the initial pivot.
         return np.asarray(initial_pivot, float)
-    model = RigidPairModel(a, b, frames, ref)
+    ref_pos = int(np.flatnonzero(frames == ref)[0])
+    za, zb = _as_complex(a[frames]), _as_complex(b[frames])
     inv = b_transforms.inverse()[frames]                      # frame-1 -> world at t
     alpha = inv[:, 1, 0] * 1j + inv[:, 0, 0]
     tau = inv[:, 0, 2] + 1j * inv[:, 1, 2]
     # the gauge: B's frame-1 coordinates are world coordinates at B's frame 1
-    alpha[model.ref_pos], tau[model.ref_pos] = 1.0, 0.0
+    alpha[ref_pos], tau[ref_pos] = 1.0, 0.0
     s = _as_complex(b_transforms.reference)
     p = complex(*initial_pivot)
-    a_prime = (_as_complex(a[frames]) - tau[:, None]) / alpha[:, None]
+    a_prime = (za - tau[:, None]) / alpha[:, None]
     u = np.sum(np.conj(a_prime[0] - p) * (a_prime - p), axis=1)
     u = u / np.maximum(np.abs(u), 1e-300)
     w = (np.conj(u)[:, None] * (a_prime - p)).mean(axis=0)
@@ -1025,8 +916,7 @@ def maximum_likelihood_pivot(a: np.ndarray, b: np.ndarray, valid: np.ndarray, re
     theta = np.unwrap(np.angle(u))
     theta = theta - theta[0]
     w = w * np.exp(1j * np.angle(u[0]))
-    s, alpha, tau, p, w, theta = fit_rigid_pair(model.za, model.zb, s, alpha, tau, p, w,
-                                                theta, model.ref_pos)
+    s, alpha, tau, p, w, theta = fit_rigid_pair(za, zb, s, alpha, tau, p, w, theta, ref_pos)
     return np.array([p.real, p.imag])
 
 

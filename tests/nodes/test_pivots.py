@@ -470,16 +470,31 @@ def test_frame1_refinement_beats_bs_own_vertices():
     assert np.mean(err[True]) < 0.8 * np.mean(err[False])
 
 
-def test_rigid_pair_model_jacobian_matches_its_residuals():
-    # the benchmark's Cramér-Rao bound is built from this analytic Jacobian
+def test_rigid_pair_model_jacobians_match_its_residuals():
+    # maximum_likelihood's fit and the benchmark's Cramér-Rao bound use these Jacobians
     a, b = hinged_pair(frames=6)
-    model = P.RigidPairModel(a, b, np.arange(6), 0)
-    x = np.random.default_rng(2).normal(size=model._offsets()[-1])
-    J = model.jacobian(x).toarray()
+    za, zb = P._as_complex(a), P._as_complex(b)
+    T, nb, na = 6, zb.shape[1], za.shape[1]
+    rng = np.random.default_rng(2)
+
+    def terms(x):
+        loc, glob = x[:5 * T].reshape(T, 5), x[5 * T:]
+        c = lambda v: v[0::2] + 1j * v[1::2]
+        return P._pair_model_terms(za, zb, c(glob[:2 * nb]), loc[:, 0] + 1j * loc[:, 1],
+                                   loc[:, 2] + 1j * loc[:, 3],
+                                   complex(glob[2 * nb], glob[2 * nb + 1]),
+                                   c(glob[2 * nb + 2:]), loc[:, 4])
+
+    x = rng.normal(size=5 * T + 2 * (nb + 1 + na))
+    _, jl, jg = terms(x)
     h = 1e-6
-    numeric = np.stack([(model.residuals(x + h * e) - model.residuals(x - h * e)) / (2 * h)
-                        for e in np.eye(len(x))], axis=1)
-    np.testing.assert_allclose(J, numeric, atol=1e-6)
+    numeric = np.stack([(terms(x + h * e)[0] - terms(x - h * e)[0]) / (2 * h)
+                        for e in np.eye(len(x))], axis=-1)      # (T, R, 5T + G)
+    for t in range(T):
+        np.testing.assert_allclose(jl[t], numeric[t, :, 5 * t:5 * t + 5], atol=1e-6)
+        others = np.delete(numeric[t, :, :5 * T], np.s_[5 * t:5 * t + 5], axis=1)
+        assert np.abs(others).max() < 1e-6                    # no other frame's params
+    np.testing.assert_allclose(jg, numeric[:, :, 5 * T:], atol=1e-6)
 
 
 @pytest.mark.slow
