@@ -17,6 +17,7 @@ from scipy.signal import argrelmin, savgol_filter
 from ..graph.framelist import parse_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Poses, TimeMap, Tracks
+from .plots import PLOT_PATH_PARAM, plot_figure
 
 MODES = ("identity", "keys", "salience")
 KEY_INTERPOLATIONS = ("linear", "monotone")
@@ -359,30 +360,28 @@ class Retime(Node):
 def plot_timemap(path: str, timemap: TimeMap, title: str = "") -> None:
     """The transfer function T(t) in blue over the identity in red, as Figure 7-14
     (right); with the salience curve underneath when the map carries one."""
-    from .plots import new_figure, save_figure
     sal = timemap.annotations.get("salience")
     rows = 2 if sal else 1
-    fig, axes = new_figure(rows, 1, figsize=(7, 3.2 * rows), squeeze=False)
-    ax = axes[0, 0]
-    out = np.asarray(timemap.frames, np.float64)
-    src = np.asarray(timemap.times, np.float64)
-    # the identity maps the output span onto the source span, for maps that rename frames
-    ax.plot(out, np.linspace(src[0], src[-1], len(out)) if len(out) > 1 else src,
-            color="tab:red", lw=1, label="identity")
-    ax.plot(out, src, color="tab:blue", lw=1.5, marker="." if len(out) <= 30 else None,
-            label="T(t)")
-    ax.set_xlabel("output frame t")
-    ax.set_ylabel("source time T(t)")
-    ax.legend(loc="upper left", frameon=False)
-    ax.set_title(title or f"T(t), mode {timemap.annotations.get('mode', '?')}")
-    if sal:
-        ax2 = axes[1, 0]
-        ax2.plot(timemap.annotations["salience_frames"], sal, color="black", lw=1)
-        for t in src:
-            ax2.axvline(t, color="tab:blue", lw=0.6, alpha=0.6)
-        ax2.set_xlabel("source frame")
-        ax2.set_ylabel("temporal salience")
-    save_figure(fig, path)
+    with plot_figure(path, rows, 1, figsize=(7, 3.2 * rows), squeeze=False) as (fig, axes):
+        ax = axes[0, 0]
+        out = np.asarray(timemap.frames, np.float64)
+        src = np.asarray(timemap.times, np.float64)
+        # the identity maps the output span onto the source span, for maps that rename frames
+        ax.plot(out, np.linspace(src[0], src[-1], len(out)) if len(out) > 1 else src,
+                color="tab:red", lw=1, label="identity")
+        ax.plot(out, src, color="tab:blue", lw=1.5, marker="." if len(out) <= 30 else None,
+                label="T(t)")
+        ax.set_xlabel("output frame t")
+        ax.set_ylabel("source time T(t)")
+        ax.legend(loc="upper left", frameon=False)
+        ax.set_title(title or f"T(t), mode {timemap.annotations.get('mode', '?')}")
+        if sal:
+            ax2 = axes[1, 0]
+            ax2.plot(timemap.annotations["salience_frames"], sal, color="black", lw=1)
+            for t in src:
+                ax2.axvline(t, color="tab:blue", lw=0.6, alpha=0.6)
+            ax2.set_xlabel("source frame")
+            ax2.set_ylabel("temporal salience")
 
 
 class PlotTimeMap(Node):
@@ -392,7 +391,7 @@ class PlotTimeMap(Node):
     version = 1
     inputs = (Input("timemap", TimeMap, "the map to plot"),)
     outputs = ()
-    params = (Param("path", "path", None, "output image (.png or .svg)", required=True),
+    params = (PLOT_PATH_PARAM,
               Param("title", "str", "", "figure title"))
 
     def compute(self, ctx, timemap):
