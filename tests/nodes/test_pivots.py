@@ -246,11 +246,15 @@ def test_fewer_frames_than_the_interval(method):
         assert np.isfinite(est.pivot).all()
 
 
-def test_a_feature_never_visible_is_unreliable():
+@pytest.mark.parametrize("method", P.METHODS)
+def test_a_feature_never_visible_is_unreliable(method):
     a, b = hinged_pair()
     a = np.full_like(a, np.nan)
-    est = P.estimate_pivot(a, b, "joint_least_squares")
+    est = P.estimate_pivot(a, b, method)
     assert not est.reliable and np.isfinite(est.pivot).all()
+    assert "usable in" in est.note and " 0 frames" in est.note
+    # the placeholder: B's frame-1 centre, A being nowhere
+    np.testing.assert_allclose(est.pivot, b[0].mean(axis=0))
 
 
 def test_unknown_method_is_a_value_error():
