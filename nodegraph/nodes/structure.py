@@ -604,8 +604,6 @@ class RecoverStructure(Node):
                                          min_quality=p["min_quality"],
                                          on_cycle=p["on_cycle"], root=p["root"],
                                          warn=ctx.warn, placement=p["placement"])
-        except CycleError as e:
-            raise CycleError(f"{ctx.node_id} (RecoverStructure): {e}") from None
-        except (ParamError, InputDataError) as e:
+        except (CycleError, ParamError, InputDataError) as e:
             raise type(e)(f"{ctx.node_id} (RecoverStructure): {e}") from None
         return {"skeleton": skeleton}
