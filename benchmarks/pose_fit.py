@@ -36,8 +36,8 @@ def walker(length, noise, seed=1, size=(960, 540)):
     w, h = size
     scene = g.add("SyntheticScene", id="scene", scene="walker", length=length,
                   noise=noise, seed=seed, width=w, height=h)
-    clean = g.add("SyntheticScene", id="clean", scene="walker", length=length,
-                  noise=0.0, seed=seed, width=w, height=h)
+    g.add("SyntheticScene", id="clean", scene="walker", length=length,
+          noise=0.0, seed=seed, width=w, height=h)
     add_doll_analysis(g, scene)
     return g
 
