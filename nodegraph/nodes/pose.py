@@ -23,9 +23,12 @@ Jacobian of :class:`TreeModel`) or ``nelder_mead`` (the thesis's).  :func:`poses
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
-from ..graph.types import Skeleton, Tree
+from ..errors import InputDataError
+from ..graph.types import Poses, Skeleton, Tracks, Tree
 
 ROOT_COMPONENTS = ("phi", "r", "theta", "s")
 
@@ -246,7 +249,6 @@ class TreeModel:
     def with_geometry(self, reference: np.ndarray, pivots: np.ndarray) -> "TreeModel":
         """A copy with new reference vertices ``(V, 2)`` and joint pivots ``(n - 1, 2)``
         (the root's centroid, size and parameter scales are kept)."""
-        import copy
         m = copy.copy(self)
         m.reference = reference
         m.pivot = self.pivot.copy()
@@ -661,8 +663,6 @@ def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progres
     skeleton's features.  Raises ``InputDataError`` if a skeleton feature is missing
     from the tracks or a tree is never visible.
     """
-    from ..errors import InputDataError
-    from ..graph.types import Poses
     missing = [f for f in skeleton.features if f not in tracks.polygons]
     if missing:
         raise InputDataError(f"the tracks lack skeleton features {', '.join(missing)}")
@@ -693,7 +693,6 @@ def poses_to_tracks(poses, skeleton: Skeleton | None = None):
     visibility); layers come from ``poses.layers`` where it has the feature, else the
     skeleton's layer; ``frames = poses.frames``; image size from the skeleton.
     """
-    from ..graph.types import Tracks
     skeleton = poses.skeleton if skeleton is None else skeleton
     polys = forward_kinematics(skeleton, poses.values, poses.labels)
     n = len(poses.frames)
@@ -711,7 +710,6 @@ def poses_to_tracks(poses, skeleton: Skeleton | None = None):
 # ============================================================================ nodes
 
 from ..graph.node import Input, Node, Output, Param  # noqa: E402
-from ..graph.types import Poses, Tracks  # noqa: E402
 
 
 class FitPose(Node):
