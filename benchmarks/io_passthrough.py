@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -29,6 +28,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import nodegraph as ng  # noqa: E402
 from nodegraph.graph.types import Image  # noqa: E402
 from nodegraph.io import exr  # noqa: E402
+from timing_report import print_medians  # noqa: E402
 
 W, H = 1920, 1080
 
@@ -151,12 +151,7 @@ def main(argv=None) -> None:
           f"runs, {size:.1f} MB per frame, {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f}")
     for clock, idx in (("wall", 0), ("cpu", 1)):
-        med = {k: statistics.median(t[idx] for t in v) for k, v in times.items()}
-        for k in times:
-            lo = min(t[idx] for t in times[k]) * 1e3
-            hi = max(t[idx] for t in times[k]) * 1e3
-            print(f"  {clock:4s} {k:12s} {med[k] * 1e3:7.1f} ms/frame (median; range "
-                  f"{lo:.0f}-{hi:.0f} ms)")
+        med = print_medians(times, clock, idx, unit="ms", scale=1e3, digits=1, width=12)
         ratio = med["engine"] / med["bare"]
         print(f"  {clock:4s} engine / bare        = {ratio:.3f}  (goal < 1.10: "
               f"{'met' if ratio < 1.10 else 'NOT met'})")

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -41,6 +40,7 @@ from nodegraph.recipes import add_doll_analysis  # noqa: E402
 from nodegraph.graph.types import Image  # noqa: E402
 from nodegraph.io import exr  # noqa: E402
 from nodegraph.nodes.synthetic import synthetic_scene  # noqa: E402
+from timing_report import print_medians  # noqa: E402
 
 W, H = 1920, 1080
 
@@ -143,11 +143,7 @@ def main(argv=None) -> None:
           f"frames ({frames}) x {args.repeats} interleaved repeats; {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f}; setup and analysis {setup:.0f} s")
     for clock, idx in (("wall", 0), ("cpu", 1)):
-        med = {k: statistics.median(t[idx] for t in v) for k, v in times.items()}
-        for k in times:
-            lo = min(t[idx] for t in times[k])
-            hi = max(t[idx] for t in times[k])
-            print(f"  {clock:4s} {k:9s} {med[k]:6.3f} s/frame (median; range {lo:.3f}-{hi:.3f})")
+        med = print_medians(times, clock, idx)
         ratio = med["retexture"] / med["plain"]
         print(f"  {clock:4s} retexture / plain = {ratio:.2f}  (goal <= 3: "
               f"{'met' if ratio <= 3 else 'NOT met'})")
