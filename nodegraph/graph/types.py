@@ -76,12 +76,16 @@ class Tracks:
     ``layers[name]`` is ``(frames,)`` float64 paint order: larger is nearer the camera,
     drawn later.  ``frames`` holds the plate's frame numbers, ``image_size`` is
     ``(width, height)`` of the display window.  Feature order is the dict's order.
+    ``confidence[name]``, where present, is ``(frames,)`` float64 in [0, 1] (NaN where
+    the tracker said nothing, e.g. where the feature is not visible); features a tracker
+    did not score have no entry.
     """
 
     frames: np.ndarray
     image_size: tuple[int, int]
     polygons: Mapping[str, np.ndarray]
     layers: Mapping[str, np.ndarray]
+    confidence: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
         frames = _frozen_array(self.frames, np.int64)
@@ -99,8 +103,19 @@ class Tracks:
             lay = self.layers.get(name, 0.0) if self.layers is not None else 0.0
             lay = np.broadcast_to(np.asarray(lay, dtype=np.float64), (len(frames),))
             layers[str(name)] = _frozen_array(lay)
+        conf = {}
+        for name, c in (self.confidence or {}).items():
+            if name not in polys:
+                raise ValueError(f"Tracks: confidence for unknown feature {name!r}")
+            arr = _frozen_array(c)
+            if arr.shape != (len(frames),):
+                raise ValueError(
+                    f"Tracks: feature {name!r} confidence has shape {arr.shape}, "
+                    f"expected ({len(frames)},)")
+            conf[str(name)] = arr
         object.__setattr__(self, "polygons", polys)
         object.__setattr__(self, "layers", layers)
+        object.__setattr__(self, "confidence", conf)
 
     @property
     def features(self) -> list[str]:
@@ -121,12 +136,15 @@ class Tracks:
         return np.isfinite(self.polygons[name]).all(axis=2).any(axis=1)
 
     def content_hash(self) -> str:
+        # confidence joins the hash only when present, so tracks without it keep the
+        # hashes (and cache entries) they had before the field existed
+        extra = [list(self.confidence.items())] if self.confidence else []
         return hash_values("Tracks", self.frames, list(self.image_size),
-                           list(self.polygons.items()), list(self.layers.items()))
+                           list(self.polygons.items()), list(self.layers.items()), *extra)
 
     def replace(self, **changes) -> "Tracks":
         kw = dict(frames=self.frames, image_size=self.image_size,
-                  polygons=self.polygons, layers=self.layers)
+                  polygons=self.polygons, layers=self.layers, confidence=self.confidence)
         kw.update(changes)
         return Tracks(**kw)
 
@@ -557,5 +575,73 @@ class Frames:
                 f"channels={self.channel_names})")
 
 
+# ----------------------------------------------------------------------------- Camera
+
+#: camera motion models, from fewest to most degrees of freedom
+CAMERA_MODELS = ("translation", "similarity", "affine", "homography")
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """The camera's image motion: per frame a 3x3 homography from the plate's pixels at
+    that frame to the reference (stabilised) space.
+
+    ``homographies`` is ``(frames, 3, 3)`` float64 acting on continuous pixel
+    coordinates (as everywhere: pixel (i, j) covers [i, i+1) x [j, j+1)) as column
+    vectors, ``x_ref ~ H @ [x, y, 1]``; the reference frame's is the identity; a frame
+    that could not be registered is all NaN.  ``image_size`` is the plate's display
+    window ``(width, height)``; ``model`` one of :data:`CAMERA_MODELS`.
+    """
+
+    frames: np.ndarray
+    reference: int
+    model: str
+    image_size: tuple[int, int]
+    homographies: np.ndarray
+
+    def __post_init__(self):
+        frames = _frozen_array(self.frames, np.int64)
+        H = _frozen_array(self.homographies)
+        if H.shape != (len(frames), 3, 3):
+            raise ValueError(f"Camera: homographies have shape {H.shape}, "
+                             f"expected ({len(frames)}, 3, 3)")
+        if self.model not in CAMERA_MODELS:
+            raise ValueError(f"Camera: unknown model {self.model!r}")
+        object.__setattr__(self, "frames", frames)
+        object.__setattr__(self, "homographies", H)
+        object.__setattr__(self, "reference", int(self.reference))
+        object.__setattr__(self, "image_size", (int(self.image_size[0]), int(self.image_size[1])))
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+    def index_of(self, frame: int) -> int:
+        idx = np.searchsorted(self.frames, frame)
+        if idx >= len(self.frames) or self.frames[idx] != frame:
+            raise KeyError(frame)
+        return int(idx)
+
+    def registered(self) -> np.ndarray:
+        """(frames,) bool: the frame has a homography (is not null)."""
+        return np.isfinite(self.homographies).all(axis=(1, 2))
+
+    def matrix(self, frame: int) -> np.ndarray | None:
+        """The 3x3 plate -> reference matrix of ``frame``, or None if not registered."""
+        H = self.homographies[self.index_of(frame)]
+        return None if not np.isfinite(H).all() else H
+
+    def content_hash(self) -> str:
+        return hash_values("Camera", self.frames, self.reference, self.model,
+                           list(self.image_size), self.homographies)
+
+    def replace(self, **changes) -> "Camera":
+        kw = dict(frames=self.frames, reference=self.reference, model=self.model,
+                  image_size=self.image_size, homographies=self.homographies)
+        kw.update(changes)
+        return Camera(**kw)
+
+
 #: every port type by name, as used in node declarations and error messages
-PORT_TYPES = {t.__name__: t for t in (Tracks, Pivots, Skeleton, Poses, TimeMap, Frames, Image)}
+PORT_TYPES = {t.__name__: t for t in (Tracks, Pivots, Skeleton, Poses, TimeMap, Frames, Image,
+                                      Camera)}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import os
 import stat
+import warnings
 
 import pytest
 
@@ -63,18 +64,30 @@ def test_one_unreadable_entry_is_recomputed_and_replaced(tmp_path, capsys, monke
     path = chain(tmp_path)
     ng.run(path, progress=False)
     entries = sorted((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
+    assert len(entries) >= 2
     real_open = open
+    blocked = []
 
     def no_read(p, *a, **k):          # as if written 0600 by another user
-        if str(p) == str(entries[0]):
+        if blocked and str(p) == str(blocked[0]):
             raise PermissionError(errno.EACCES, "Permission denied", str(p))
         return real_open(p, *a, **k)
 
     monkeypatch.setattr(evaluate, "open", no_read, raising=False)
-    tn.CALLS.clear()
-    with pytest.warns(UserWarning, match="cannot read"):
-        ng.run(path, progress=False)
-    assert tn.CALLS["TestRamp"] + tn.CALLS["TestScale"] >= 1   # that node ran again
+    # which entry a run reads first depends on the hashes (an upstream entry is never
+    # read while its consumer's entry is there), so block each in turn: every run
+    # succeeds, and the entry that is read warns and is recomputed
+    warned = 0
+    for entry in entries:
+        blocked[:] = [entry]
+        tn.CALLS.clear()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ng.run(path, progress=False)
+        if any("cannot read" in str(w.message) for w in caught):
+            warned += 1
+            assert tn.CALLS["TestRamp"] + tn.CALLS["TestScale"] >= 1   # that node ran again
+    assert warned >= 1
 
 
 def test_read_only_cache_folder(tmp_path, capsys, monkeypatch):
