@@ -1231,17 +1231,21 @@ def scene_poses(model: SceneModel) -> Poses:
 
 
 def scene_tracks(model: SceneModel, values: np.ndarray | None = None, frames=None,
-                 noise: float = 0.0, seed: int = 0, layers=None) -> Tracks:
+                 noise: float = 0.0, seed: int = 0, layers=None,
+                 roto_error: float = 0.0) -> Tracks:
     """Tracks of the scene at pose ``values`` (default: its truth), plus vertex noise.
 
-    Polygons are ``forward_kinematics(model.skeleton, values, labels)`` exactly, then
-    Gaussian noise of std ``noise`` pixels is added to every vertex coordinate (the
-    thesis's G(0, sigma), 7.2.5); the truth stays exact.  The noise has its own seeded
-    stream, so changing ``noise`` does not change the motion.
+    Polygons are ``forward_kinematics(model.skeleton, values, labels)`` exactly,
+    offset by ``roto_error`` pixels if it is not 0 (:func:`offset_polygons`; negative
+    = inside the part), then Gaussian noise of std ``noise`` pixels is added to every
+    vertex coordinate (the thesis's G(0, sigma), 7.2.5); the truth stays exact.  The
+    noise has its own seeded stream, so changing ``noise`` does not change the motion.
     """
     values = model.values if values is None else np.asarray(values, dtype=np.float64)
     frames = model.frames if frames is None else np.asarray(frames)
     polys = forward_kinematics(model.skeleton, values, model.labels)
+    if roto_error != 0.0:
+        polys = {f: offset_polygons(p, roto_error) for f, p in polys.items()}
     if noise > 0:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), NOISE_STREAM]))
         polys = {f: p + rng.normal(0.0, float(noise), p.shape) for f, p in polys.items()}
@@ -1312,34 +1316,210 @@ def frame_transforms(model: SceneModel, values_row: np.ndarray) -> dict:
     return out
 
 
+# ============================================================================ realism
+
+
+@dataclass(frozen=True)
+class Realism:
+    """How the camera degrades the ideal render (issue 19): all off by default.
+
+    ``motion_blur`` is the shutter as a fraction of the frame interval, centred on the
+    frame time; ``grain`` the std of Gaussian sensor noise added to the display-referred
+    (sRGB-encoded) image; ``quantise`` rounds the display-referred image to 8 bits.
+    The frames stay scene-linear float: encode, degrade, decode.  ``seed`` seeds the
+    grain (its own stream per frame, so frame n's grain does not depend on which frames
+    were rendered before it).
+    """
+
+    motion_blur: float = 0.0
+    grain: float = 0.0
+    quantise: bool = False
+    seed: int = 0
+
+    @property
+    def is_ideal(self) -> bool:
+        return self.motion_blur == 0.0 and self.grain == 0.0 and not self.quantise
+
+
+#: SeedSequence key of the grain stream (apart from the scene's and the vertex noise's)
+GRAIN_STREAM = 1001
+
+#: the largest image-space step, pixels, between two sub-frame samples of the shutter:
+#: a moving edge then averages over samples closer than half a pixel, a ramp without
+#: visible steps
+BLUR_SAMPLE_STEP = 0.25
+
+#: sub-frame samples per frame are bounded (the cost is one render each)
+BLUR_SAMPLES_MAX = 96
+
+
+def shutter_times(frame: float, shutter: float, samples: int) -> np.ndarray:
+    """Sample times of a shutter open over ``shutter`` of a frame interval centred on
+    ``frame``: the midpoints of ``samples`` equal sub-intervals (midpoint rule for the
+    time integral the sensor performs)."""
+    k = (np.arange(samples) + 0.5) / samples - 0.5
+    return float(frame) + float(shutter) * k
+
+
+class PoseCurve:
+    """Pose values between frames: a cubic spline through the frames' poses.
+
+    The root's ``(phi, r)`` are splined as the Cartesian translation ``r (cos phi,
+    sin phi)`` (phi jumps where r passes near 0; the translation does not), every other
+    component (angles already unwrapped, scale) as it is.  A time whose nearest frame
+    has no pose (NaN) gets none.
+    """
+
+    def __init__(self, frames, values, labels, roots):
+        from scipy.interpolate import CubicSpline
+        self.frames = np.asarray(frames, dtype=np.float64)
+        v = np.array(values, dtype=np.float64)
+        self.labels = tuple(labels)
+        col = {lab: i for i, lab in enumerate(self.labels)}
+        self.polar = [(col[f"{r}.phi"], col[f"{r}.r"]) for r in roots]
+        for ip, ir in self.polar:
+            v[:, ip], v[:, ir] = v[:, ir] * np.cos(v[:, ip]), v[:, ir] * np.sin(v[:, ip])
+        self.valid = np.isfinite(v).all(1)
+        self.t, self.v = self.frames[self.valid], v[self.valid]
+        self.spline = CubicSpline(self.t, self.v, axis=0) if len(self.t) >= 4 else None
+
+    def _values(self, times: np.ndarray) -> np.ndarray:
+        if self.spline is not None:
+            return np.asarray(self.spline(times), dtype=np.float64)
+        if len(self.t) >= 2:
+            return np.stack([np.interp(times, self.t, self.v[:, j])
+                             for j in range(self.v.shape[1])], -1)
+        if len(self.t) == 1:
+            return np.repeat(self.v, len(times), 0)
+        return np.full((len(times), len(self.labels)), np.nan)
+
+    def __call__(self, times) -> np.ndarray:
+        times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+        out = self._values(times).reshape(len(times), -1).copy()
+        nearest = np.clip(np.searchsorted(self.frames, times - 0.5), 0, len(self.frames) - 1)
+        out[~self.valid[nearest]] = np.nan
+        for ip, ir in self.polar:
+            x, y = out[:, ip].copy(), out[:, ir].copy()
+            out[:, ip], out[:, ir] = np.arctan2(y, x), np.hypot(x, y)
+        return out
+
+
+def blur_samples(model: SceneModel, values_around: np.ndarray, shutter: float) -> int:
+    """Sub-frame samples for one frame: enough that no vertex of any part moves more
+    than :data:`BLUR_SAMPLE_STEP` pixels between two samples, given the poses at a few
+    times across the shutter (``values_around`` ``(k, dims)``, in time order)."""
+    if shutter <= 0.0:
+        return 1
+    ok = np.isfinite(values_around).all(1)
+    if ok.sum() < 2:
+        return 1
+    polys = forward_kinematics(model.skeleton, values_around[ok], model.labels)
+    path = 0.0
+    for p in polys.values():
+        step = np.linalg.norm(np.diff(p, axis=0), axis=-1)     # (k-1, V)
+        path = max(path, float(np.nan_to_num(step).sum(0).max()))
+    return int(np.clip(math.ceil(path / BLUR_SAMPLE_STEP), 2, BLUR_SAMPLES_MAX))
+
+
+def encode_srgb(linear) -> np.ndarray:
+    """Scene-linear to sRGB display values, not clipped (the exact inverse of
+    :func:`srgb_to_linear` on [0, 1], extended as odd-symmetric beyond)."""
+    x = np.asarray(linear, dtype=np.float64)
+    a = np.abs(x)
+    enc = np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)
+    return np.sign(x) * enc
+
+
+def decode_srgb(display) -> np.ndarray:
+    """sRGB display values to scene-linear, odd-symmetric beyond [0, 1] (grain can push
+    a value just past either end when it is not quantised)."""
+    c = np.asarray(display, dtype=np.float64)
+    return np.sign(c) * srgb_to_linear(np.abs(c))
+
+
+def degrade_display(rgb: np.ndarray, grain: float, quantise: bool,
+                    rng: np.random.Generator | None) -> np.ndarray:
+    """Sensor grain and 8-bit rounding applied where a camera applies them: to the
+    display-referred image.  ``rgb`` is scene-linear ``(h, w, 3)``; the result is
+    scene-linear float32 again (encode, add N(0, grain), round to /255, decode)."""
+    d = encode_srgb(rgb)
+    if grain > 0.0:
+        d = d + rng.normal(0.0, float(grain), d.shape)
+    if quantise:
+        d = np.round(np.clip(d, 0.0, 1.0) * 255.0) / 255.0
+    return decode_srgb(d).astype(np.float32)
+
+
 class _RenderAtPoses:
     """The per-frame function of a scene's lazy Frames (picklable, for frame tasks)."""
 
-    def __init__(self, model: SceneModel, frames, values, layers):
+    def __init__(self, model: SceneModel, frames, values, layers,
+                 realism: Realism | None = None):
         self.model = model
+        self.frames = np.asarray(frames, dtype=np.int64)
         self.index = {int(n): i for i, n in enumerate(frames)}
         self.values = np.asarray(values, dtype=np.float64)
         self.layers = layers
+        self.realism = realism if realism is not None and not realism.is_ideal else None
+        self._curve = None
 
-    def __call__(self, n: int) -> Image:
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_curve"] = None          # rebuilt on first use
+        return state
+
+    def curve(self) -> PoseCurve:
+        if self._curve is None:
+            self._curve = PoseCurve(self.frames, self.values, self.model.labels,
+                                    [t.root for t in self.model.skeleton.trees])
+        return self._curve
+
+    def render(self, n: int) -> np.ndarray:
+        """Frame ``n`` as RGBA float32, through the shutter and the sensor."""
         i = self.index[int(n)]          # Frames.frame refuses a frame it does not hold
         lay = None if self.layers is None else {f: float(v[i]) for f, v in self.layers.items()}
-        rgba = render_frame(self.model, frame_transforms(self.model, self.values[i]), lay)
+        real = self.realism
+        if real is None:
+            return render_frame(self.model, frame_transforms(self.model, self.values[i]), lay)
+        if real.motion_blur > 0.0 and len(self.frames) > 1:
+            curve = self.curve()
+            probe = curve(shutter_times(n, real.motion_blur, 9))
+            m = blur_samples(self.model, probe, real.motion_blur)
+            rgba = None
+            for row in curve(shutter_times(n, real.motion_blur, m)):
+                one = render_frame(self.model, frame_transforms(self.model, row), lay)
+                rgba = one.astype(np.float64) if rgba is None else rgba + one
+            rgba = (rgba / m).astype(np.float32)
+        else:
+            rgba = render_frame(self.model, frame_transforms(self.model, self.values[i]), lay)
+        if real.grain > 0.0 or real.quantise:
+            rng = np.random.default_rng(np.random.SeedSequence(
+                [int(real.seed), GRAIN_STREAM, int(n) - int(self.frames[0])]))
+            rgba[..., :3] = degrade_display(rgba[..., :3], real.grain, real.quantise, rng)
+        return rgba
+
+    def __call__(self, n: int) -> Image:
+        rgba = self.render(n)
         return Image({c: rgba[..., k] for k, c in enumerate("RGBA")},
                      {"nodegraph:scene": self.model.name, "nodegraph:frame": int(n)})
 
 
 def scene_frames(model: SceneModel, values: np.ndarray | None = None, frames=None,
-                 layers: Mapping[str, np.ndarray] | None = None) -> Frames:
+                 layers: Mapping[str, np.ndarray] | None = None,
+                 realism: Realism | None = None) -> Frames:
     """The scene's plate as lazy ``Frames``: frame ``n`` is rendered when asked for,
-    alone (RGBA float32, 25 fps)."""
+    alone (RGBA float32, 25 fps), through ``realism`` (motion blur, grain, 8 bits)."""
     values = model.values if values is None else values
     frames = model.frames if frames is None else frames
     w, h = model.image_size
+    identity = hash_values(model.identity, values, frames)
+    if realism is not None and not realism.is_ideal:
+        identity = hash_values(identity, realism.motion_blur, realism.grain,
+                               realism.quantise, realism.seed)
     return Frames(frames, [(c, "float") for c in "RGBA"], (0, 0, w, h),
-                  _RenderAtPoses(model, frames, values, layers),
+                  _RenderAtPoses(model, frames, values, layers, realism),
                   metadata={"framesPerSecond": [int(FPS), 1], "PixelAspectRatio": 1.0},
-                  identity=hash_values(model.identity, values, frames))
+                  identity=identity)
 
 
 def _similarity_to(src: np.ndarray, dst: np.ndarray):
@@ -1380,12 +1560,161 @@ def poses_on_scene(model: SceneModel, poses: Poses) -> np.ndarray:
     return transforms_to_values(model.skeleton, tf, model.labels)
 
 
+def offset_polygons(polygons: np.ndarray, distance: float) -> np.ndarray:
+    """Every polygon offset outwards by ``distance`` pixels (inwards if negative), with
+    mitre joins, keeping its vertices and their correspondence.
+
+    Each edge's line moves ``distance`` along its outward normal and each vertex goes to
+    where its two edges' moved lines meet: along the angle bisector by
+    ``distance / cos(a / 2)`` (``a`` the turn between the edges' normals), which is
+    shapely's ``buffer(distance, join_style="mitre")`` of the polygon for a simple
+    polygon whose edges are all longer than the offset.  Mitres are limited to 5 times
+    ``distance`` (shapely's default limit) at very sharp corners.  ``polygons`` is
+    ``(..., V, 2)``; orientation (clockwise or not) is read per polygon; NaN stays NaN.
+    """
+    P = np.asarray(polygons, dtype=np.float64)
+    if distance == 0.0:
+        return P.copy()
+    nxt = np.roll(P, -1, axis=-2)
+    edge = nxt - P                                               # edge i: v_i -> v_i+1
+    x, y = P[..., 0], P[..., 1]
+    area2 = (x * nxt[..., 1] - nxt[..., 0] * y).sum(-1)          # twice the signed area
+    orient = np.where(area2 >= 0.0, 1.0, -1.0)[..., None, None]
+    length = np.linalg.norm(edge, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal = orient * np.stack([edge[..., 1], -edge[..., 0]], -1) / length
+    # a zero-length edge borrows its neighbour's normal
+    normal = np.where(length > 1e-12, normal, np.roll(normal, 1, axis=-2))
+    n_in, n_out = np.roll(normal, 1, axis=-2), normal            # edges ending/starting at v_i
+    bisector = n_in + n_out
+    half_cos = 0.5 * np.linalg.norm(bisector, axis=-1, keepdims=True)   # cos(a / 2)
+    # a spike folding straight back has no bisector of normals: it points along the edge
+    along = np.roll(edge / np.where(length > 1e-12, length, 1.0), 1, axis=-2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        direction = np.where(half_cos > 1e-9, bisector / (2.0 * half_cos), along)
+    reach = 1.0 / np.maximum(half_cos, 1.0 / MITRE_LIMIT)
+    out = P + float(distance) * reach * direction
+    flat_p, flat_o = P.reshape(-1, *P.shape[-2:]), out.reshape(-1, *P.shape[-2:])
+    flat_n = (normal * float(distance)).reshape(flat_o.shape)
+    return np.stack([_onto_buffer(a, _collapse_reversed_edges(a, b, n), distance)
+                     for a, b, n in zip(flat_p, flat_o, flat_n)]).reshape(P.shape)
+
+
+def _onto_buffer(polygon: np.ndarray, moved: np.ndarray, distance: float) -> np.ndarray:
+    """Each mitred vertex put on the outline of shapely's mitred buffer of the polygon
+    (the nearest point of it).  Where the polygon is an ordinary one the mitre points
+    are on that outline already and nothing moves; at a spike sharper than the mitre
+    limit, or one an inward offset eats away, the buffer is the true offset shape and
+    the vertex goes to it instead of looping through the part."""
+    import shapely
+    if not np.isfinite(moved).all():
+        return moved
+    poly = shapely.make_valid(shapely.Polygon(polygon))
+    grown = shapely.buffer(poly, float(distance), join_style="mitre",
+                           mitre_limit=MITRE_LIMIT)
+    if grown.is_empty:
+        return moved
+    if grown.geom_type != "Polygon":
+        grown = max(getattr(grown, "geoms", [grown]), key=lambda g: g.area)
+        if grown.geom_type != "Polygon":
+            return moved
+    coords = shapely.get_coordinates(grown.exterior)
+    if (_signed_area(coords) >= 0.0) != (_signed_area(polygon) >= 0.0):
+        coords = coords[::-1]                    # walk the outline the polygon's way
+    ring = shapely.LineString(coords)
+    at = shapely.line_locate_point(ring, shapely.points(moved))
+    # keep the vertices in the outline's order (a vertex that would step back, as at
+    # an eaten spike, waits where its predecessor is), so the polygon does not fold
+    length = ring.length
+    ahead = np.maximum.accumulate(np.mod(at - at[0], length))
+    on = shapely.line_interpolate_point(ring, np.mod(at[0] + ahead, length))
+    return shapely.get_coordinates(on)
+
+
+def _signed_area(polygon: np.ndarray) -> float:
+    x, y = polygon[:, 0], polygon[:, 1]
+    return 0.5 * float((x * np.roll(y, -1) - np.roll(x, -1) * y).sum())
+
+
+def _collapse_reversed_edges(before: np.ndarray, after: np.ndarray,
+                             shift: np.ndarray) -> np.ndarray:
+    """An edge shorter than the offset turns back on itself (an inward offset past a
+    short toe, an outward one past a spike): it vanishes, as in the straight skeleton,
+    both its vertices going to where the neighbouring edges' offset lines meet, so the
+    vertex count stays and the polygon does not loop.  ``shift`` (V, 2) is each edge's
+    offset vector (``distance`` times its outward normal)."""
+    out = after.copy()
+    if not np.isfinite(out).all():
+        return out
+    v = len(out)
+    for _ in range(v):
+        old_edge = np.roll(before, -1, 0) - before
+        new_edge = np.roll(out, -1, 0) - out
+        flipped = np.nonzero((old_edge * new_edge).sum(-1) < 0.0)[0]
+        if not len(flipped):
+            break
+        k = int(flipped[0])
+        a, b = (k - 1) % v, (k + 1) % v
+        # line of edge i after the offset: through before[i] + shift[i], along old_edge[i]
+        pa, da = before[a] + shift[a], old_edge[a]
+        pb, db = before[b] + shift[b], old_edge[b]
+        m = np.array([da, -db]).T
+        if abs(np.linalg.det(m)) > 1e-12:
+            t = np.linalg.solve(m, pb - pa)[0]
+            meet = pa + t * da
+        else:
+            meet = 0.5 * (out[k] + out[(k + 1) % v])
+        out[k] = out[(k + 1) % v] = meet
+        before = before.copy()
+        before[k] = before[(k + 1) % v] = 0.5 * (before[k] + before[(k + 1) % v])
+    return out
+
+
+#: the longest mitre, in multiples of the offset distance (shapely's default)
+MITRE_LIMIT = 5.0
+
+
+def key_tracks(tracks: Tracks, key_frames) -> Tracks:
+    """``tracks`` kept at ``key_frames`` only, NaN elsewhere (a roto artist's key
+    shapes: sparse Tracks, layers and confidence kept)."""
+    keep = np.isin(tracks.frames, np.asarray(list(key_frames), dtype=np.int64))
+    polys = {f: np.where(keep[:, None, None], p, np.nan) for f, p in tracks.polygons.items()}
+    return Tracks(tracks.frames, tracks.image_size, polys, tracks.layers,
+                  dict(tracks.confidence))
+
+
+def resolve_key_frames(key_frames, frames) -> list[int]:
+    """The key frames asked for (a frame-list string, a list, or None for the first
+    frame), checked against the scene's ``frames``; ValueError naming any outside."""
+    from ..graph.framelist import parse_frame_list
+    frames = [int(n) for n in frames]
+    if key_frames is None:
+        return frames[:1]
+    keys = parse_frame_list(key_frames) if isinstance(key_frames, str) else \
+        [int(k) for k in key_frames]
+    outside = [k for k in keys if k not in set(frames)]
+    if outside:
+        raise ValueError(f"key_frames {outside} are outside the scene's frames "
+                         f"{frames[0]}-{frames[-1]}")
+    return keys
+
+
 def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: int = 1001,
                     width: int = 960, height: int = 540, noise: float = 0.0, seed: int = 0,
-                    parts: int = 6, poses: Poses | None = None) -> dict:
-    """Everything SyntheticScene outputs: ``frames``, ``tracks``, ``truth_skeleton``,
-    ``truth_poses``.  With ``poses`` the subject is shown at those poses (frame numbers
-    the poses'), the ground truth that re-texturing is measured against."""
+                    parts: int = 6, poses: Poses | None = None, motion_blur: float = 0.0,
+                    grain: float = 0.0, quantise: bool = False, key_frames=None,
+                    roto_error: float = 0.0) -> dict:
+    """Everything SyntheticScene outputs: ``frames``, ``tracks``, ``keys``,
+    ``truth_skeleton``, ``truth_poses``.  With ``poses`` the subject is shown at those
+    poses (frame numbers the poses'), the ground truth that re-texturing is measured
+    against.
+
+    ``motion_blur``, ``grain``, ``quantise`` degrade the plate (:class:`Realism`);
+    ``key_frames`` (default the first frame) picks the frames of ``keys``, the truth
+    polygons there and NaN elsewhere; ``roto_error`` offsets the polygons of ``tracks``
+    and ``keys`` by that many pixels (negative: inside the part;
+    :func:`offset_polygons`), as rough roto would; the truth outputs stay exact.
+    """
     model = build_scene(scene, length, first_frame, width, height, seed, parts)
     if poses is None:
         truth = scene_poses(model)
@@ -1398,10 +1727,15 @@ def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: in
             layers = {f: np.asarray(poses.layers[f], dtype=np.float64) for f in model.features}
         truth = Poses(values, model.labels, model.skeleton, poses.frames, times=poses.times,
                       layers=layers, annotations=poses.annotations)
-    tracks = scene_tracks(model, truth.values, truth.frames, noise, seed, truth.layers)
-    frames = scene_frames(model, truth.values, truth.frames, truth.layers)
-    return {"frames": frames, "tracks": tracks, "truth_skeleton": model.skeleton,
-            "truth_poses": truth}
+    keys = resolve_key_frames(key_frames, truth.frames)
+    tracks = scene_tracks(model, truth.values, truth.frames, noise, seed, truth.layers,
+                          roto_error)
+    exact = tracks if noise == 0 else scene_tracks(model, truth.values, truth.frames, 0.0,
+                                                   seed, truth.layers, roto_error)
+    realism = Realism(float(motion_blur), float(grain), bool(quantise), int(seed))
+    frames = scene_frames(model, truth.values, truth.frames, truth.layers, realism)
+    return {"frames": frames, "tracks": tracks, "keys": key_tracks(exact, keys),
+            "truth_skeleton": model.skeleton, "truth_poses": truth}
 
 
 # ============================================================================ node
@@ -1416,12 +1750,14 @@ class SyntheticScene(Node):
     that re-texturing is measured against.
     """
 
-    version = 2
+    version = 3
     inputs = (Input("poses", Poses, "optional poses to show the subject at (default: its "
                     "own motion)", optional=True),)
     outputs = (Output("frames", Frames, "the plate: RGBA float32, rendered per frame on request"),
                Output("tracks", Tracks, "tracked polygons of every part (FK of the truth, "
-                      "plus vertex noise)"),
+                      "offset by roto_error, plus vertex noise)"),
+               Output("keys", Tracks, "key shapes: the polygons at key_frames (offset by "
+                      "roto_error, no vertex noise), NaN at every other frame"),
                Output("truth_skeleton", Skeleton, "the true structure (frame 1 = first frame)"),
                Output("truth_poses", Poses, "the true pose vectors (eq. 7.25)"))
     params = (Param("scene", "str", "metronome", "which subject", choices=SCENES),
@@ -1431,14 +1767,28 @@ class SyntheticScene(Node):
               Param("height", "int", 540, "image height in pixels", min=64, max=16384),
               Param("noise", "float", 0.0, "std of Gaussian noise added to tracked vertices, "
                     "pixels (the truth stays exact)", min=0.0),
-              Param("seed", "int", 0, "random seed of the motion, shapes, colours and noise",
-                    min=0),
-              Param("parts", "int", 6, "number of parts (random_tree only)", min=2, max=40))
+              Param("seed", "int", 0, "random seed of the motion, shapes, colours, noise "
+                    "and grain", min=0),
+              Param("parts", "int", 6, "number of parts (random_tree only)", min=2, max=40),
+              Param("motion_blur", "float", 0.0, "shutter as a fraction of the frame "
+                    "interval, centred on the frame time (0 = none, 0.5 = a 180-degree "
+                    "shutter)", min=0.0, max=1.0),
+              Param("grain", "float", 0.0, "std of Gaussian sensor noise added to the "
+                    "display-referred (sRGB) image", min=0.0),
+              Param("quantise", "bool", False, "round the display-referred (sRGB) image to "
+                    "8 bits, as an 8-bit camera file would (frames stay linear float)"),
+              Param("key_frames", "frames", None, "frames of the keys output, e.g. "
+                    "\"1001,1051\" (default: the first frame)"),
+              Param("roto_error", "float", 0.0, "pixels every polygon of tracks and keys is "
+                    "offset outwards (negative: inwards), as rough roto; truth stays exact"))
 
     def compute(self, ctx, poses=None):
         p = ctx.params
         try:
             return synthetic_scene(p["scene"], p["length"], p["first_frame"], p["width"],
-                                   p["height"], p["noise"], p["seed"], p["parts"], poses)
+                                   p["height"], p["noise"], p["seed"], p["parts"], poses,
+                                   motion_blur=p["motion_blur"], grain=p["grain"],
+                                   quantise=p["quantise"], key_frames=p["key_frames"],
+                                   roto_error=p["roto_error"])
         except ValueError as e:
             raise ctx.error(str(e)) from None

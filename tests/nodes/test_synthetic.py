@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import cv2
 import networkx as nx
 import numpy as np
 import pytest
 import shapely
-from shapely.geometry import Point, Polygon, box as shapely_box
+from shapely.geometry import LineString, Point, Polygon, box as shapely_box
 
 import nodegraph as ng
 from nodegraph.graph.types import Poses, Skeleton, Tree
@@ -471,3 +472,195 @@ def test_a_long_walker_walks_slower_rather_than_shrinking():
     short, long_ = build_scene("walker", length=100), build_scene("walker", length=800)
     assert height(long_) == pytest.approx(height(short), rel=0.05)
     assert height(short) > 0.4 * 540
+
+
+# ============================================================================ realism (issue 19)
+
+
+def _display(rgba):
+    return synthetic.encode_srgb(rgba[..., :3].astype(np.float64))
+
+
+def test_grain_has_the_asked_std_on_the_display_image_and_is_seeded():
+    kw = dict(length=12, width=320, height=180, seed=5)
+    clean = synthetic_scene("walker", **kw)["frames"]
+    grainy = synthetic_scene("walker", grain=0.03, **kw)["frames"]
+    d = _display(grainy.frame(1006).rgba()) - _display(clean.frame(1006).rgba())
+    assert d.std() == pytest.approx(0.03, rel=0.02) and abs(d.mean()) < 1e-3
+    again = synthetic_scene("walker", grain=0.03, **kw)["frames"]
+    np.testing.assert_array_equal(again.frame(1006).rgba(), grainy.frame(1006).rgba())
+    other = _display(grainy.frame(1007).rgba()) - _display(clean.frame(1007).rgba())
+    assert abs(np.corrcoef(d.ravel(), other.ravel())[0, 1]) < 0.02   # fresh grain per frame
+    assert grainy.frame(1006).rgba().dtype == np.float32
+    np.testing.assert_array_equal(grainy.frame(1006).rgba()[..., 3], 1.0)
+
+
+def test_quantise_rounds_the_display_image_to_8_bits():
+    kw = dict(length=6, width=320, height=180, seed=1)
+    clean = _display(synthetic_scene("contraption", **kw)["frames"].frame(1003).rgba())
+    q = _display(synthetic_scene("contraption", quantise=True, **kw)["frames"]
+                 .frame(1003).rgba())
+    levels = q * 255.0
+    assert np.abs(levels - np.round(levels)).max() < 2e-3       # float32 linear round trip
+    assert np.abs(q - clean).max() <= 0.5 / 255 + 2e-5
+    assert len(np.unique(np.round(levels))) > 50                  # rounded, not posterised
+    assert np.abs(q - clean).mean() == pytest.approx(0.25 / 255, rel=0.15)  # uniform error
+
+
+def _one_box_model(speed, width=160, height=64):
+    """A flat-coloured axis-aligned box sliding right at ``speed`` px/frame."""
+    from nodegraph.graph.types import FeatureRef
+    rect = np.array([[40.0, 20.0], [80.0, 20.0], [80.0, 44.0], [40.0, 44.0]])
+    skel = Skeleton((Tree("box", ()),), {"box": FeatureRef(rect, 0.0)}, frame1=1,
+                    image_size=(width, height))
+    labels = tuple(pose_labels(skel))
+    n = 9
+    values = np.zeros((n, len(labels)))
+    values[:, labels.index("box.r")] = speed * np.arange(n)
+    values[:, labels.index("box.s")] = 1.0
+    colour = np.array([0.9, 0.05, 0.02])
+    tex = synthetic.TextureSpec("stripes", colour, colour, 10.0, 0.0, rect.mean(0))
+    bg = synthetic.make_background(np.random.default_rng(0), width, height, None)
+    model = synthetic.SceneModel("box", (width, height), np.arange(1, n + 1), skel, labels,
+                                 values, {"box": 0.0}, {"box": tex}, bg)
+    return model, rect, colour
+
+
+def _box_alpha(model, colour, realism, frame):
+    rgba = scene_frames(model, realism=realism).frame(frame).rgba()
+    bg = model.background_image()[..., :3].astype(np.float64)
+    diff = colour - bg
+    return ((rgba[..., :3] - bg) * diff).sum(-1) / (diff * diff).sum(-1)
+
+
+def test_motion_blur_turns_a_moving_edge_into_a_ramp_of_the_shutters_width():
+    speed, shutter, frame = 8.0, 0.5, 5
+    model, rect, colour = _one_box_model(speed)
+    alpha = _box_alpha(model, colour, synthetic.Realism(motion_blur=shutter), frame)
+    row = alpha[32]
+    # the right edge sweeps [e - w/2, e + w/2]: pixel j's mean coverage of x < edge
+    edge = rect[1, 0] + speed * (frame - 1)
+    w = speed * shutter
+    sweep = np.linspace(edge - w / 2, edge + w / 2, 4001)
+    j = np.arange(len(row))
+    want = np.clip(sweep[:, None] - j, 0.0, 1.0).mean(0)
+    right = slice(int(edge) - 8, int(edge) + 8)
+    np.testing.assert_allclose(row[right], want[right], atol=0.01)
+    ramp = ((row[right] > 0.02) & (row[right] < 0.98)).sum()
+    assert ramp == int(w)         # 4 px of travel from a pixel boundary: 4 pixels partly covered
+    sharp = _box_alpha(model, colour, synthetic.Realism(), frame)[32]
+    assert ((sharp[right] > 0.02) & (sharp[right] < 0.98)).sum() <= 1
+    # a full-open shutter doubles it; the box's inside stays the box's colour
+    full = _box_alpha(model, colour, synthetic.Realism(motion_blur=1.0), frame)[32]
+    assert ((full[right] > 0.02) & (full[right] < 0.98)).sum() == int(speed)
+    np.testing.assert_allclose(full[int(edge) - 30:int(edge) - 10], 1.0, atol=1e-4)
+
+
+def test_sub_frame_poses_pass_through_the_frames_and_keep_a_steady_slide_steady():
+    model, _, _ = _one_box_model(6.0)
+    curve = synthetic.PoseCurve(model.frames, model.values, model.labels, ["box"])
+    defined = model.values[:, model.labels.index("box.r")] > 0     # phi is moot at r = 0
+    np.testing.assert_allclose(curve(model.frames)[defined], model.values[defined], atol=1e-9)
+    t = np.array([2.25, 4.5, 6.75])
+    np.testing.assert_allclose(curve(t)[:, model.labels.index("box.r")], 6.0 * (t - 1),
+                               atol=1e-9)
+    scene = build_scene("walker", length=20, seed=1)
+    c = synthetic.PoseCurve(scene.frames, scene.values, scene.labels, ["torso"])
+    fk = forward_kinematics(scene.skeleton, scene.values, scene.labels)
+    fk_curve = forward_kinematics(scene.skeleton, c(scene.frames), scene.labels)
+    for f in fk:
+        np.testing.assert_allclose(fk_curve[f], fk[f], atol=1e-9)
+    # between frames the curve bends as the motion does: a half-frame pose departs from
+    # its neighbours' mean by about an eighth of the local second difference (the
+    # midpoint error of a straight line), never by half of it (end intervals aside:
+    # the spline's end conditions are a guess there)
+    v = scene.values[:, 2:]                      # theta, s, joint angles (phi is moot)
+    mid = c(scene.frames[:-1] + 0.5)[:, 2:]
+    bend = np.abs(np.diff(v, 2, axis=0))
+    local = np.maximum(np.r_[bend[:1], bend], np.r_[bend, bend[-1:]])   # (F-1, dims)
+    dev = np.abs(mid - 0.5 * (v[:-1] + v[1:]))
+    assert (dev[1:-1] <= 0.5 * local[1:-1] + 1e-9).all()
+
+
+def test_motion_blur_leaves_still_parts_and_the_tracks_alone():
+    kw = dict(length=20, width=320, height=180, seed=2)
+    sharp = synthetic_scene("metronome", **kw)
+    blurred = synthetic_scene("metronome", motion_blur=0.5, **kw)
+    a, b = sharp["frames"].frame(1010).rgba(), blurred["frames"].frame(1010).rgba()
+    model = build_scene("metronome", **kw)
+    body = polygon_coverage(sharp["tracks"].polygons["body"][9], (180, 320)) == 1.0
+    beater = np.zeros((180, 320), bool)
+    curve = synthetic.PoseCurve(model.frames, model.values, model.labels, ["body"])
+    swept = forward_kinematics(model.skeleton, curve(np.linspace(1009.6, 1010.4, 41)),
+                               model.labels)["beater"]
+    for poly in swept:           # wherever the beater is while the shutter is open
+        beater |= polygon_coverage(poly, (180, 320)) > 0
+    beater = cv2.dilate(beater.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    still = body & ~beater
+    assert still.sum() > 500
+    np.testing.assert_allclose(b[still], a[still], atol=1e-5)
+    assert np.abs(b - a)[beater].max() > 0.05       # the swinging beater is smeared
+    for f in sharp["tracks"].features:
+        np.testing.assert_array_equal(blurred["tracks"].polygons[f],
+                                      sharp["tracks"].polygons[f])
+    assert model.name == "metronome"
+
+
+def test_keys_are_the_truth_at_the_key_frames_and_nan_elsewhere():
+    out = synthetic_scene("walker", length=30, width=320, height=180, noise=0.7,
+                          key_frames="1001,1021")
+    keys, truth = out["keys"], out["truth_poses"]
+    fk = forward_kinematics(out["truth_skeleton"], truth.values, truth.labels)
+    at = np.isin(keys.frames, [1001, 1021])
+    assert at.sum() == 2
+    for f in keys.features:
+        np.testing.assert_allclose(keys.polygons[f][at], fk[f][at], atol=1e-9)  # no noise
+        assert np.isnan(keys.polygons[f][~at]).all()
+        np.testing.assert_array_equal(keys.layers[f], out["tracks"].layers[f])
+    default = synthetic_scene("walker", length=30, width=320, height=180)["keys"]
+    have = np.isfinite(default.polygons["torso"]).all(axis=(1, 2))
+    np.testing.assert_array_equal(np.nonzero(have)[0], [0])     # the first frame only
+
+
+def test_key_frames_outside_the_scene_are_a_user_error():
+    from nodegraph.errors import NodegraphError
+    g = ng.Graph()
+    s = g.add("SyntheticScene", scene="metronome", length=10, width=320, height=180,
+              key_frames="1005,1050")
+    with pytest.raises(NodegraphError, match=r"key_frames \[1050\]"):
+        g.evaluate(s, "keys")
+
+
+@pytest.mark.parametrize("distance", [-3.0, 2.5])
+def test_roto_error_offsets_every_outline_by_that_distance(distance):
+    kw = dict(length=12, width=960, height=540, seed=1)
+    for name in ("walker", "contraption", "metronome"):
+        exact = synthetic_scene(name, **kw)
+        rough = synthetic_scene(name, roto_error=distance, key_frames="1001,1007", **kw)
+        np.testing.assert_array_equal(rough["truth_poses"].values,
+                                      exact["truth_poses"].values)
+        for f in exact["tracks"].features:
+            for i in (0, 6, 11):
+                true = Polygon(exact["tracks"].polygons[f][i])
+                got = rough["tracks"].polygons[f][i]
+                assert got.shape == exact["tracks"].polygons[f][i].shape
+                off = Polygon(got)
+                # the result is shapely's mitred buffer of the true outline, with the
+                # same vertices: each on the buffer's outline, the shapes agreeing
+                ref = true.buffer(distance, join_style="mitre",
+                                  mitre_limit=synthetic.MITRE_LIMIT)
+                on = [ref.exterior.distance(Point(v)) for v in got]
+                assert max(on) < 1e-6, f
+                assert off.is_valid, f
+                # (up to the corners the buffer cuts with vertices of its own: a sliver
+                # along a tenth of the outline at most)
+                assert off.symmetric_difference(ref).area < 0.1 * abs(distance) * true.length
+                # so (almost) every edge is at the distance from the true outline
+                mids = 0.5 * (got + np.roll(got, -1, 0))
+                near = np.array([true.exterior.distance(Point(m)) for m in mids])
+                assert np.mean(np.abs(near - abs(distance)) < 1e-6) >= 0.75, f
+                assert (off.area < true.area) == (distance < 0)
+                if i in (0, 6):
+                    np.testing.assert_allclose(rough["keys"].polygons[f][i], got)
+                else:
+                    assert np.isnan(rough["keys"].polygons[f][i]).all()
