@@ -52,8 +52,8 @@ import cv2
 import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
-from ..graph.types import (FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks, Tree,
-                           hash_values)
+from ..graph.types import (Camera, FeatureRef, Frames, Image, Joint, Poses, Skeleton, Tracks,
+                           Tree, hash_values)
 from .pose import _rot as _rot_many   # (..., 2, 2) rotation matrices
 from .pose import (forward_kinematics, pose_labels, reference_centroid, tree_transforms,
                    unwrap_finite)
@@ -289,17 +289,18 @@ def make_background(rng: np.random.Generator, width: int, height: int,
         ground_y=ground_y, panel=float(rng.uniform(90.0, 160.0) * scale), waves=waves)
 
 
-def _wave_noise(waves: np.ndarray, width: int, height: int) -> np.ndarray:
+def _wave_noise(waves: np.ndarray, width: int, height: int, origin=(0, 0)) -> np.ndarray:
     """Sum of plane waves ``(kx, ky, phase, amplitude)`` over pixel centres, normalised
-    to [-1, 1], float32 ``(height, width)``.
+    to [-1, 1], float32 ``(height, width)``; pixel (0, 0) of the result is the image's
+    pixel ``origin`` (integers; negative reaches outside the image, for overscan).
 
     The waves are 40+ pixels long, so they are evaluated on a grid four times coarser
     and resized (bicubic): 16x fewer sines, the same smooth field to ~1e-3.
     """
     f = 4
     hs, ws = -(-height // f) + 2, -(-width // f) + 2
-    y = ((np.arange(hs) - 0.5) * f + 0.5)[:, None]      # coarse sample centres, one
-    x = ((np.arange(ws) - 0.5) * f + 0.5)[None, :]      # sample beyond each edge
+    y = ((np.arange(hs) - 0.5) * f + 0.5 + origin[1])[:, None]   # coarse sample centres,
+    x = ((np.arange(ws) - 0.5) * f + 0.5 + origin[0])[None, :]   # one beyond each edge
     acc = np.zeros((hs, ws))
     for kx, ky, ph, amp in waves:
         acc += amp * np.sin(kx * x + ky * y + ph)
@@ -310,12 +311,21 @@ def _wave_noise(waves: np.ndarray, width: int, height: int) -> np.ndarray:
                           borderMode=cv2.BORDER_REPLICATE)
 
 
-def background_rgb(spec: BackgroundSpec, width: int, height: int) -> np.ndarray:
-    """Render the background: float32 ``(height, width, 3)`` linear RGB."""
-    y = (np.arange(height, dtype=np.float32) + 0.5)[:, None]
-    x = (np.arange(width, dtype=np.float32) + 0.5)[None, :]
-    noise = _wave_noise(spec.waves, width, height)[..., None]
-    ground = height if spec.ground_y is None else spec.ground_y
+def background_rgb(spec: BackgroundSpec, width: int, height: int, origin=(0, 0),
+                   image_height: int | None = None) -> np.ndarray:
+    """Render the background: float32 ``(height, width, 3)`` linear RGB.
+
+    Pixel (0, 0) is the image's pixel ``origin`` (integers): a canvas larger than the
+    image, reaching past its edges, shows the same wall and floor continued (what a
+    moving camera sees).  ``image_height`` is the scene's own image height (default
+    ``height``), which the wall's gradient and the floor's depth are laid out for.
+    """
+    ox, oy = int(origin[0]), int(origin[1])
+    scene_h = height if image_height is None else int(image_height)
+    y = (np.arange(height, dtype=np.float32) + (0.5 + oy))[:, None]
+    x = (np.arange(width, dtype=np.float32) + (0.5 + ox))[None, :]
+    noise = _wave_noise(spec.waves, width, height, (ox, oy))[..., None]
+    ground = scene_h if spec.ground_y is None else spec.ground_y
     wall_t = np.clip(y / max(ground, 1.0), 0.0, 1.0)[..., None]             # (h, 1, 1)
     wall = (spec.wall_top + (spec.wall_bottom - spec.wall_top) * wall_t).astype(np.float32)
     # faint vertical panel seams on the wall (soft, a few pixels wide): depends on x only
@@ -323,9 +333,9 @@ def background_rgb(spec: BackgroundSpec, width: int, height: int) -> np.ndarray:
     out = wall * (1.0 - 0.12 * seam[..., None]).astype(np.float32) * (1.0 + 0.08 * noise)
     if spec.ground_y is not None:
         g = spec.ground_y
-        rows = slice(max(int(np.floor(g)), 0), height)
+        rows = slice(min(max(int(np.floor(g)) - oy, 0), height), height)
         yf = y[rows]
-        depth = np.clip((yf - g) / max(height - g, 1.0), 0, 1)[..., None]
+        depth = np.clip((yf - g) / max(scene_h - g, 1.0), 0, 1)[..., None]
         floor = (spec.floor_far + (spec.floor_near - spec.floor_far) * depth).astype(np.float32)
         board = 0.5 + 0.5 * np.sin(2 * np.pi * (x + 0.35 * (yf - g)) / (0.6 * spec.panel))
         floor = floor * (1.0 + 0.10 * board[..., None] + 0.06 * noise[rows])
@@ -495,6 +505,22 @@ class SceneModel:
                 bg.setflags(write=False)
                 self._cache["background"] = bg
             return bg
+
+    def background_canvas(self, margin: int) -> np.ndarray:
+        """The background over the image grown by ``margin`` pixels on every side
+        (cached), float32 RGBA: canvas pixel (r, c) is image pixel (r - margin,
+        c - margin).  What a moving camera can see of the set."""
+        with self._lock:
+            got = self._cache.get(("canvas", int(margin)))
+            if got is None:
+                w, h = self.image_size
+                m = int(margin)
+                got = np.ones((h + 2 * m, w + 2 * m, 4), np.float32)
+                got[..., :3] = background_rgb(self.background, w + 2 * m, h + 2 * m,
+                                              (-m, -m), image_height=h)
+                got.setflags(write=False)
+                self._cache[("canvas", m)] = got
+            return got
 
     def texture_tile(self, part: str) -> tuple[np.ndarray, np.ndarray]:
         """``(tile, origin)``: the part's texture sampled at pixel centres over its
@@ -1232,18 +1258,23 @@ def scene_poses(model: SceneModel) -> Poses:
 
 def scene_tracks(model: SceneModel, values: np.ndarray | None = None, frames=None,
                  noise: float = 0.0, seed: int = 0, layers=None,
-                 roto_error: float = 0.0) -> Tracks:
+                 roto_error: float = 0.0, plate_to_ref: np.ndarray | None = None) -> Tracks:
     """Tracks of the scene at pose ``values`` (default: its truth), plus vertex noise.
 
-    Polygons are ``forward_kinematics(model.skeleton, values, labels)`` exactly,
-    offset by ``roto_error`` pixels if it is not 0 (:func:`offset_polygons`; negative
-    = inside the part), then Gaussian noise of std ``noise`` pixels is added to every
+    Polygons are ``forward_kinematics(model.skeleton, values, labels)`` exactly, in
+    plate coordinates if ``plate_to_ref`` ``(frames, 3, 3)`` (a moving camera; the
+    polygons are mapped by its inverses) is given, offset by ``roto_error`` pixels if
+    it is not 0 (:func:`offset_polygons`; negative = inside the part), then Gaussian noise of std ``noise`` pixels is added to every
     vertex coordinate (the thesis's G(0, sigma), 7.2.5); the truth stays exact.  The
     noise has its own seeded stream, so changing ``noise`` does not change the motion.
     """
     values = model.values if values is None else np.asarray(values, dtype=np.float64)
     frames = model.frames if frames is None else np.asarray(frames)
     polys = forward_kinematics(model.skeleton, values, model.labels)
+    if plate_to_ref is not None:
+        to_plate = np.linalg.inv(np.asarray(plate_to_ref, dtype=np.float64))
+        polys = {f: np.stack([apply_homography(G, q) for G, q in zip(to_plate, p)])
+                 for f, p in polys.items()}
     if roto_error != 0.0:
         polys = {f: offset_polygons(p, roto_error) for f, p in polys.items()}
     if noise > 0:
@@ -1259,7 +1290,8 @@ NOISE_STREAM = 1000
 
 
 def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, np.ndarray]],
-                 layers: Mapping[str, float] | None = None, exact: bool = False) -> np.ndarray:
+                 layers: Mapping[str, float] | None = None, exact: bool = False,
+                 background: np.ndarray | None = None) -> np.ndarray:
     """Render one frame: float32 ``(h, w, 4)`` RGBA, alpha 1 everywhere.
 
     ``transforms[f] = (A (2, 2), b (2,))`` maps part ``f``'s frame-1 reference
@@ -1270,9 +1302,11 @@ def render_frame(model: SceneModel, transforms: Mapping[str, tuple[np.ndarray, n
     ``exact`` instead maps every pixel centre of the box back through the inverse
     transform and evaluates the procedural texture there (vectorised numpy): the
     reference the tile warp is measured against (within ~1%), several times slower.
+    ``background`` (``(h, w, 4)``) replaces the scene's static background (the set as
+    a moving camera sees it).
     """
     w, h = model.image_size
-    out = model.background_image().copy()
+    out = (model.background_image() if background is None else background).copy()
     layers = model.layers if layers is None else layers
     names = model.features
     for f in sorted(names, key=lambda f: (layers[f], names.index(f))):
@@ -1319,6 +1353,126 @@ def frame_transforms(model: SceneModel, values_row: np.ndarray) -> dict:
 # ============================================================================ realism
 
 
+#: SeedSequence key of the camera-shake stream
+SHAKE_STREAM = 1002
+
+#: keys of the camera_shake param and their defaults (amplitude px, roll degrees,
+#: zoom percent, seed); a key left out is 0 (seed: the scene's seed)
+SHAKE_KEYS = ("amplitude", "roll", "zoom", "seed")
+
+#: the shake's frequencies: cycles per 100 frames (at 25 fps, 0.25-1.5 Hz: a hand-held
+#: camera's sway, not its tremor)
+SHAKE_CYCLES = (1.0, 6.0)
+SHAKE_TERMS = 4
+
+
+def check_camera_shake(value) -> None:
+    """Validation of the camera_shake param: a JSON object of :data:`SHAKE_KEYS`,
+    amounts >= 0, seed a non-negative integer (ValueError naming what is wrong)."""
+    if not isinstance(value, dict):
+        raise ValueError(f"must be an object like {{\"amplitude\": 20, \"roll\": 2, "
+                         f"\"zoom\": 3, \"seed\": 0}} or null, got {value!r}")
+    unknown = sorted(set(value) - set(SHAKE_KEYS))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown}; the keys are {list(SHAKE_KEYS)}")
+    for k, v in value.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or v < 0:
+            raise ValueError(f"{k!r} must be a number >= 0, got {v!r}")
+        if k == "seed" and float(v) != int(v):
+            raise ValueError(f"'seed' must be an integer, got {v!r}")
+
+
+@dataclass(frozen=True)
+class CameraShake:
+    """A hand-held camera's image motion: smooth random translation, roll and zoom.
+
+    Each of x, y (pixels), roll (radians) and zoom (fraction) is a sum of
+    :data:`SHAKE_TERMS` sinusoids (:class:`SmoothSignal`, 1/f amplitudes,
+    :data:`SHAKE_CYCLES` per 100 frames) whose amplitudes sum to ``amplitude``, ``roll``,
+    ``zoom`` (its peak about its mean), minus its value at the scene's first frame, so
+    the first frame is the reference (identity); measured from it a component can reach
+    twice its amplitude, and over 100 frames typically reaches about its amplitude.  The plate at time t sees the set (reference space)
+    through the similarity ``x_ref = c + (1 + zoom) R(roll) (x - c) + (tx, ty)`` about
+    the image centre ``c``: :meth:`homographies` gives that plate -> reference map,
+    analytic, so it can be sampled inside a frame for motion blur.
+    """
+
+    amplitude: float
+    roll_deg: float
+    zoom_percent: float
+    seed: int
+    first_frame: int
+    image_size: tuple[int, int]
+
+    @staticmethod
+    def from_param(value, seed: int, first_frame: int, image_size) -> "CameraShake | None":
+        if value is None:
+            return None
+        check_camera_shake(value)
+        return CameraShake(float(value.get("amplitude", 0.0)), float(value.get("roll", 0.0)),
+                           float(value.get("zoom", 0.0)), int(value.get("seed", seed)),
+                           int(first_frame), (int(image_size[0]), int(image_size[1])))
+
+    def _signals(self):
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, SHAKE_STREAM]))
+        amp = (self.amplitude, self.amplitude, np.deg2rad(self.roll_deg),
+               self.zoom_percent / 100.0)
+        return [SmoothSignal.random(rng, SHAKE_TERMS, SHAKE_CYCLES, a) for a in amp]
+
+    def homographies(self, times) -> np.ndarray:
+        """``(n, 3, 3)`` plate -> reference maps at (fractional) frame ``times``."""
+        t = np.atleast_1d(np.asarray(times, dtype=np.float64)) - self.first_frame
+        tx, ty, roll, zoom = (sig(t) - sig(0.0) for sig in self._signals())
+        k = 1.0 + zoom
+        c, s_ = k * np.cos(roll), k * np.sin(roll)
+        centre = np.array(self.image_size, dtype=np.float64) / 2.0
+        H = np.zeros((len(t), 3, 3))
+        H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1] = c, -s_, s_, c
+        H[:, 0, 2] = centre[0] - (c * centre[0] - s_ * centre[1]) + tx
+        H[:, 1, 2] = centre[1] - (s_ * centre[0] + c * centre[1]) + ty
+        H[:, 2, 2] = 1.0
+        return H
+
+    def margin(self) -> int:
+        """Pixels of set beyond the image the camera can see: a bound on how far a
+        plate pixel maps from itself (twice the translation + (zoom + roll) x the
+        half-diagonal, 1.07 for the zoom's own growth),
+        rounded up to a multiple of 4 (the background noise's coarse grid) plus 4."""
+        w, h = self.image_size
+        reach = 2.0 * (math.sqrt(2.0) * self.amplitude
+                       + (self.zoom_percent / 100.0 + np.deg2rad(self.roll_deg)) * 1.07
+                       * 0.5 * math.hypot(w, h))
+        return int(4 * math.ceil(reach / 4.0) + 4)
+
+
+def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points`` ``(..., 2)`` mapped by the 3x3 ``H`` (column vectors, divided by w)."""
+    p = np.asarray(points, dtype=np.float64)
+    q = p @ H[:2, :2].T + H[:2, 2]
+    w = p @ H[2, :2] + H[2, 2]
+    return q / w[..., None]
+
+
+def camera_view(model: SceneModel, transforms, plate_to_ref: np.ndarray, margin: int):
+    """What the moving camera sees: the part transforms composed with the reference ->
+    plate similarity (still affine, so the parts are rendered exactly through it) and
+    the overscan background canvas warped into the plate (bicubic: the set is smooth)."""
+    G = np.linalg.inv(plate_to_ref)
+    GA, Gb = G[:2, :2], G[:2, 2]
+    moved = {f: (GA @ A, GA @ b + Gb) for f, (A, b) in transforms.items()}
+    w, h = model.image_size
+    canvas = model.background_canvas(margin)
+    # plate pixel (u, v) has centre (u, v) + 0.5 -> reference H (.) -> canvas index
+    # reference + margin - 0.5
+    H = plate_to_ref
+    M = np.hstack([H[:2, :2], (H[:2, :2] @ [0.5, 0.5] + H[:2, 2] + margin - 0.5)[:, None]])
+    bg = cv2.warpAffine(canvas, M, (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                        borderMode=cv2.BORDER_REFLECT)
+    bg[..., 3] = 1.0
+    return moved, bg
+
+
 @dataclass(frozen=True)
 class Realism:
     """How the camera degrades the ideal render (issue 19): all off by default.
@@ -1335,10 +1489,12 @@ class Realism:
     grain: float = 0.0
     quantise: bool = False
     seed: int = 0
+    camera: CameraShake | None = None
 
     @property
     def is_ideal(self) -> bool:
-        return self.motion_blur == 0.0 and self.grain == 0.0 and not self.quantise
+        return (self.motion_blur == 0.0 and self.grain == 0.0 and not self.quantise
+                and self.camera is None)
 
 
 #: SeedSequence key of the grain stream (apart from the scene's and the vertex noise's)
@@ -1404,20 +1560,32 @@ class PoseCurve:
         return out
 
 
-def blur_samples(model: SceneModel, values_around: np.ndarray, shutter: float) -> int:
-    """Sub-frame samples for one frame: enough that no vertex of any part moves more
-    than :data:`BLUR_SAMPLE_STEP` pixels between two samples, given the poses at a few
-    times across the shutter (``values_around`` ``(k, dims)``, in time order)."""
+def blur_samples(model: SceneModel, values_around: np.ndarray, shutter: float,
+                 camera: "CameraShake | None" = None, times=None) -> int:
+    """Sub-frame samples for one frame: enough that no vertex of any part, and no
+    corner of the image under a moving ``camera``, moves more than
+    :data:`BLUR_SAMPLE_STEP` pixels between two samples, given the poses at a few
+    evenly spaced times across the shutter (``values_around`` ``(k, dims)``)."""
     if shutter <= 0.0:
         return 1
-    ok = np.isfinite(values_around).all(1)
-    if ok.sum() < 2:
-        return 1
-    polys = forward_kinematics(model.skeleton, values_around[ok], model.labels)
     path = 0.0
-    for p in polys.values():
-        step = np.linalg.norm(np.diff(p, axis=0), axis=-1)     # (k-1, V)
-        path = max(path, float(np.nan_to_num(step).sum(0).max()))
+    ok = np.isfinite(values_around).all(1)
+    if ok.sum() >= 2:
+        polys = forward_kinematics(model.skeleton, values_around[ok], model.labels)
+        for p in polys.values():
+            step = np.linalg.norm(np.diff(p, axis=0), axis=-1)     # (k-1, V)
+            path = max(path, float(np.nan_to_num(step).sum(0).max()))
+    if camera is not None and times is not None:
+        w, h = model.image_size
+        corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float64)
+        seen = np.stack([apply_homography(np.linalg.inv(H), corners)
+                         for H in camera.homographies(times)])
+        cam = float(np.linalg.norm(np.diff(seen, axis=0), axis=-1).sum(0).max())
+        # the parts' plate motion is at most their own plus the camera's
+        path += cam
+    # the probes are midpoints: they span (k - 1) / k of the open shutter
+    k = len(values_around)
+    path *= k / max(k - 1, 1)
     return int(np.clip(math.ceil(path / BLUR_SAMPLE_STEP), 2, BLUR_SAMPLES_MAX))
 
 
@@ -1484,14 +1652,25 @@ class _RenderAtPoses:
         if real.motion_blur > 0.0 and len(self.frames) > 1:
             curve = self.curve()
             probe = curve(shutter_times(n, real.motion_blur, 9))
-            m = blur_samples(self.model, probe, real.motion_blur)
-            rgba = None
-            for row in curve(shutter_times(n, real.motion_blur, m)):
-                one = render_frame(self.model, frame_transforms(self.model, row), lay)
-                rgba = one.astype(np.float64) if rgba is None else rgba + one
-            rgba = (rgba / m).astype(np.float32)
+            m = blur_samples(self.model, probe, real.motion_blur, real.camera,
+                             shutter_times(n, real.motion_blur, 9))
+            times = shutter_times(n, real.motion_blur, m)
+            rows = curve(times)
         else:
-            rgba = render_frame(self.model, frame_transforms(self.model, self.values[i]), lay)
+            times, rows = np.array([float(n)]), self.values[i][None]
+        cams = None if real.camera is None else real.camera.homographies(times)
+        rgba = None
+        for k, row in enumerate(rows):
+            tf = frame_transforms(self.model, row)
+            if cams is None:
+                one = render_frame(self.model, tf, lay)
+            else:
+                tf, bg = camera_view(self.model, tf, cams[k], real.camera.margin())
+                one = render_frame(self.model, tf, lay, background=bg)
+            rgba = one if len(rows) == 1 else (
+                one.astype(np.float64) if rgba is None else rgba + one)
+        if len(rows) > 1:
+            rgba = (rgba / len(rows)).astype(np.float32)
         if real.grain > 0.0 or real.quantise:
             rng = np.random.default_rng(np.random.SeedSequence(
                 [int(real.seed), GRAIN_STREAM, int(n) - int(self.frames[0])]))
@@ -1514,8 +1693,12 @@ def scene_frames(model: SceneModel, values: np.ndarray | None = None, frames=Non
     w, h = model.image_size
     identity = hash_values(model.identity, values, frames)
     if realism is not None and not realism.is_ideal:
+        cam = realism.camera
         identity = hash_values(identity, realism.motion_blur, realism.grain,
-                               realism.quantise, realism.seed)
+                               realism.quantise, realism.seed,
+                               None if cam is None else [cam.amplitude, cam.roll_deg,
+                                                         cam.zoom_percent, cam.seed,
+                                                         cam.first_frame])
     return Frames(frames, [(c, "float") for c in "RGBA"], (0, 0, w, h),
                   _RenderAtPoses(model, frames, values, layers, realism),
                   metadata={"framesPerSecond": [int(FPS), 1], "PixelAspectRatio": 1.0},
@@ -1703,7 +1886,7 @@ def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: in
                     width: int = 960, height: int = 540, noise: float = 0.0, seed: int = 0,
                     parts: int = 6, poses: Poses | None = None, motion_blur: float = 0.0,
                     grain: float = 0.0, quantise: bool = False, key_frames=None,
-                    roto_error: float = 0.0) -> dict:
+                    roto_error: float = 0.0, camera_shake: dict | None = None) -> dict:
     """Everything SyntheticScene outputs: ``frames``, ``tracks``, ``keys``,
     ``truth_skeleton``, ``truth_poses``.  With ``poses`` the subject is shown at those
     poses (frame numbers the poses'), the ground truth that re-texturing is measured
@@ -1714,6 +1897,11 @@ def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: in
     polygons there and NaN elsewhere; ``roto_error`` offsets the polygons of ``tracks``
     and ``keys`` by that many pixels (negative: inside the part;
     :func:`offset_polygons`), as rough roto would; the truth outputs stay exact.
+    ``camera_shake`` (``{"amplitude": px, "roll": degrees, "zoom": percent, "seed":
+    n}``, :class:`CameraShake`) moves the camera: the plate is rendered through it,
+    ``tracks`` and ``keys`` are in plate coordinates, the truth stays in the reference
+    (stabilised) space, and ``truth_camera`` holds each frame's plate -> reference map
+    (identity at the scene's first frame; every frame without a shake).
     """
     model = build_scene(scene, length, first_frame, width, height, seed, parts)
     if poses is None:
@@ -1728,14 +1916,21 @@ def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: in
         truth = Poses(values, model.labels, model.skeleton, poses.frames, times=poses.times,
                       layers=layers, annotations=poses.annotations)
     keys = resolve_key_frames(key_frames, truth.frames)
+    shake = CameraShake.from_param(camera_shake, seed, first_frame, model.image_size)
+    if shake is None:
+        H = np.broadcast_to(np.eye(3), (len(truth.frames), 3, 3))
+        to_plate = None
+    else:
+        H = to_plate = shake.homographies(truth.frames)
     tracks = scene_tracks(model, truth.values, truth.frames, noise, seed, truth.layers,
-                          roto_error)
+                          roto_error, to_plate)
     exact = tracks if noise == 0 else scene_tracks(model, truth.values, truth.frames, 0.0,
-                                                   seed, truth.layers, roto_error)
-    realism = Realism(float(motion_blur), float(grain), bool(quantise), int(seed))
+                                                   seed, truth.layers, roto_error, to_plate)
+    realism = Realism(float(motion_blur), float(grain), bool(quantise), int(seed), shake)
     frames = scene_frames(model, truth.values, truth.frames, truth.layers, realism)
+    camera = Camera(truth.frames, int(first_frame), "similarity", model.image_size, H)
     return {"frames": frames, "tracks": tracks, "keys": key_tracks(exact, keys),
-            "truth_skeleton": model.skeleton, "truth_poses": truth}
+            "truth_skeleton": model.skeleton, "truth_poses": truth, "truth_camera": camera}
 
 
 # ============================================================================ node
@@ -1759,7 +1954,10 @@ class SyntheticScene(Node):
                Output("keys", Tracks, "key shapes: the polygons at key_frames (offset by "
                       "roto_error, no vertex noise), NaN at every other frame"),
                Output("truth_skeleton", Skeleton, "the true structure (frame 1 = first frame)"),
-               Output("truth_poses", Poses, "the true pose vectors (eq. 7.25)"))
+               Output("truth_poses", Poses, "the true pose vectors (eq. 7.25)"),
+               Output("truth_camera", Camera, "per frame the true plate -> reference "
+                      "homography (identity at the first frame; every frame when "
+                      "locked off)"))
     params = (Param("scene", "str", "metronome", "which subject", choices=SCENES),
               Param("length", "int", 100, "number of frames", min=2, max=100000),
               Param("first_frame", "int", 1001, "frame number of the first frame"),
@@ -1780,7 +1978,12 @@ class SyntheticScene(Node):
               Param("key_frames", "frames", None, "frames of the keys output, e.g. "
                     "\"1001,1051\" (default: the first frame)"),
               Param("roto_error", "float", 0.0, "pixels every polygon of tracks and keys is "
-                    "offset outwards (negative: inwards), as rough roto; truth stays exact"))
+                    "offset outwards (negative: inwards), as rough roto; truth stays exact"),
+              Param("camera_shake", "json", None, "a hand-held camera: {\"amplitude\": px, "
+                    "\"roll\": degrees, \"zoom\": percent, \"seed\": n} (smooth random "
+                    "motion about the first frame; null: locked off); tracks and keys are "
+                    "then in plate coordinates, the truth in the reference space",
+                    validate=check_camera_shake))
 
     def compute(self, ctx, poses=None):
         p = ctx.params
@@ -1789,6 +1992,7 @@ class SyntheticScene(Node):
                                    p["height"], p["noise"], p["seed"], p["parts"], poses,
                                    motion_blur=p["motion_blur"], grain=p["grain"],
                                    quantise=p["quantise"], key_frames=p["key_frames"],
-                                   roto_error=p["roto_error"])
+                                   roto_error=p["roto_error"],
+                                   camera_shake=p["camera_shake"])
         except ValueError as e:
             raise ctx.error(str(e)) from None

@@ -664,3 +664,96 @@ def test_roto_error_offsets_every_outline_by_that_distance(distance):
                     np.testing.assert_allclose(rough["keys"].polygons[f][i], got)
                 else:
                     assert np.isnan(rough["keys"].polygons[f][i]).all()
+
+
+# ============================================================================ camera shake (issue 11)
+
+SHAKE = {"amplitude": 20, "roll": 2, "zoom": 3, "seed": 0}
+
+
+def test_plate_tracks_mapped_by_the_true_camera_are_the_locked_off_tracks():
+    kw = dict(length=30, width=320, height=180, seed=2, key_frames="1001,1020")
+    locked = synthetic_scene("walker", **kw)
+    shaken = synthetic_scene("walker", camera_shake=SHAKE, **kw)
+    cam = shaken["truth_camera"]
+    assert cam.reference == 1001 and cam.image_size == (320, 180)
+    np.testing.assert_array_equal(cam.frames, locked["tracks"].frames)
+    np.testing.assert_array_equal(cam.matrix(1001), np.eye(3))
+    assert np.abs(cam.homographies[1:] - np.eye(3)).max() > 0.01     # the camera moves
+    for out in ("tracks", "keys"):
+        for f in locked[out].features:
+            plate = shaken[out].polygons[f]
+            back = np.stack([synthetic.apply_homography(H, p)
+                             for H, p in zip(cam.homographies, plate)])
+            np.testing.assert_allclose(back, locked[out].polygons[f], atol=1e-9)
+            if out == "tracks":
+                assert np.abs(plate[1:] - locked[out].polygons[f][1:]).max() > 1.0
+    np.testing.assert_array_equal(shaken["truth_poses"].values, locked["truth_poses"].values)
+    assert shaken["truth_skeleton"].content_hash() == locked["truth_skeleton"].content_hash()
+    # locked off, the camera is the identity at every frame
+    np.testing.assert_array_equal(locked["truth_camera"].homographies,
+                                  np.broadcast_to(np.eye(3), (30, 3, 3)))
+
+
+def _stabilise(rgba, H):
+    """The plate warped into the reference space by ``H`` (pixel-centre conventions)."""
+    T = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+    return cv2.warpPerspective(rgba, T @ H @ np.linalg.inv(T), rgba.shape[1::-1],
+                               flags=cv2.INTER_CUBIC)
+
+
+def test_the_plate_is_the_set_seen_through_the_moving_camera_with_no_border():
+    kw = dict(length=40, width=320, height=180, seed=1)
+    for name in ("contraption", "walker"):
+        locked = synthetic_scene(name, **kw)
+        shaken = synthetic_scene(name, camera_shake=SHAKE, **kw)
+        cam = shaken["truth_camera"]
+        floor = locked["frames"].frame(1001).rgba()[..., :3].min()
+        for n in (1001, 1013, 1027, 1040):
+            plate = shaken["frames"].frame(n).rgba()
+            want = locked["frames"].frame(n).rgba()
+            back = _stabilise(plate, cam.matrix(n))
+            inner = np.s_[24:-24, 24:-24, :3]        # what the plate saw of the set
+            mse = max(np.mean((back[inner] - want[inner]) ** 2), 1e-12)   # 1001: exact
+            assert 10 * np.log10(1.0 / mse) > 40.0, (name, n)
+            # textured to the edges: no black (or stretched) border inside the window
+            for strip in (plate[:3], plate[-3:], plate[:, :3], plate[:, -3:]):
+                assert strip[..., :3].min() > 0.5 * floor
+                assert strip[..., :3].std() > 1e-3
+
+
+def test_the_shake_is_smooth_seeded_and_of_the_asked_size():
+    def corners(shake, length=100):
+        out = synthetic_scene("metronome", length=length, width=320, height=180,
+                              camera_shake=shake)["truth_camera"].homographies
+        c = np.array([[0.0, 0.0], [320, 0], [320, 180], [0, 180]])
+        return np.stack([synthetic.apply_homography(H, c) for H in out]) - c, out
+
+    moved, H = corners(SHAKE)
+    shift = H[:, :2, 2]
+    assert 10.0 < np.abs(shift).max() < 2 * 20 + 6   # translation about the amplitude
+    roll = np.rad2deg(np.arctan2(H[:, 1, 0], H[:, 0, 0]))
+    zoom = np.hypot(H[:, 0, 0], H[:, 1, 0]) - 1.0
+    assert 1.0 < np.abs(roll).max() <= 2 * 2 and 0.01 < np.abs(zoom).max() <= 2 * 0.03
+    # smooth: the corners' acceleration stays far below their travel per frame
+    speed = np.abs(np.diff(moved, axis=0)).max()
+    accel = np.abs(np.diff(moved, 2, axis=0)).max()
+    assert accel < 0.25 * speed
+    again, _ = corners(SHAKE)
+    np.testing.assert_array_equal(again, moved)
+    other, _ = corners({**SHAKE, "seed": 1})
+    assert np.abs(other - moved).max() > 1.0
+    roll_only, Hr = corners({"roll": 2})
+    np.testing.assert_allclose(Hr[:, :2, :2] @ [160, 90] + Hr[:, :2, 2],
+                               np.broadcast_to([160.0, 90.0], (100, 2)), atol=1e-9)
+
+
+def test_a_bad_camera_shake_is_a_user_error():
+    from nodegraph.errors import NodegraphError
+    for bad, why in (({"amplitude": -1}, "'amplitude' must be a number >= 0"),
+                     ({"wobble": 2}, "unknown key"), ([20, 2], "must be an object")):
+        g = ng.Graph()
+        with pytest.raises(NodegraphError, match=why):
+            s = g.add("SyntheticScene", scene="metronome", length=5, width=128,
+                      height=96, camera_shake=bad)
+            g.evaluate(s, "tracks")
