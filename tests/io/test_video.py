@@ -135,6 +135,12 @@ def test_untagged_video_reads_as_srgb_and_tags_choose_the_space(tmp_path, clipdi
     want = video.convert_colorspace(rgb, video.DEFAULT_CONFIG,
                                     "Gamma 2.4 Encoded Rec.709", video.SCENE_LINEAR)
     np.testing.assert_array_equal(g24.stack(list("RGB")), want)
+    # a space of other primaries mixes channels: every pixel through OCIO, same result
+    p3 = video.read_video(str(clipdir / "h264.mp4"), colorspace="sRGB Encoded P3-D65")
+    np.testing.assert_array_equal(
+        p3.frame(3).stack(list("RGB")),
+        video.convert_colorspace(rgb, video.DEFAULT_CONFIG, "sRGB Encoded P3-D65",
+                                 video.SCENE_LINEAR))
     # and that is a power 2.4 (no linear toe in this space), to OCIO's fast-pow accuracy
     np.testing.assert_allclose(want, rgb ** 2.4, rtol=5e-5, atol=1e-6)
 
