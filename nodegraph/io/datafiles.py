@@ -6,7 +6,9 @@ Formats are those of DESIGN.md "Files"; this module is their reference implement
   [w, h], "frames": [...], "features": {name: {"polygons": [...], "layer": ...}}}``.
   One polygon per frame; ``null`` = feature not visible (all NaN), ``[null, null]`` = a
   lost vertex.  ``layer`` is one number, or a list with one per frame.  A feature that
-  is never visible also stores ``"vertices": n`` so its vertex count survives.
+  is never visible also stores ``"vertices": n`` so its vertex count survives.  A
+  feature a tracker scored has ``"confidence"``: one number in [0, 1] or ``null`` per
+  frame (features without it have no confidence).
 - ``*.skeleton.json``: trees of joints and feature references, plus ``frame1`` and
   ``image_size`` (readers accept files without them: 1 and [0, 0]).
 - ``*.pivots.json``: the pairs with feature, about, pivot, r1, r2, outside, quality,
@@ -274,6 +276,14 @@ def tracks_to_json(tracks: Tracks) -> dict:
         entry: dict[str, Any] = {"polygons": out_polys, "layer": layer_json}
         if all(p is None for p in out_polys):
             entry["vertices"] = int(polys.shape[1])
+        if name in tracks.confidence:
+            conf = tracks.confidence[name]
+            bad = ~np.isnan(conf) & ~((conf >= 0) & (conf <= 1))
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise ValueError(f"feature {name!r} frame {int(tracks.frames[i])}: "
+                                 f"confidence {float(conf[i])!r} is not in [0, 1]")
+            entry["confidence"] = [_json_float(v) for v in conf]
         features[name] = entry
     return {"format": TRACKS_FORMAT, "version": FORMAT_VERSION,
             "image_size": [int(tracks.image_size[0]), int(tracks.image_size[1])],
@@ -293,6 +303,7 @@ def tracks_from_json(doc: dict, path: str = "<tracks>") -> Tracks:
     n = len(frames)
     polygons: dict[str, np.ndarray] = {}
     layers: dict[str, np.ndarray] = {}
+    confidence: dict[str, np.ndarray] = {}
     for name, entry in feats.items():
         where = f"feature {name!r}"
         if not isinstance(entry, dict):
@@ -348,7 +359,30 @@ def tracks_from_json(doc: dict, path: str = "<tracks>") -> Tracks:
         else:
             raise DataFileError(f"{path}: {where}: \"layer\" must be a number or a "
                                 f"list, got {layer!r}")
-    return Tracks(frames=frames, image_size=image_size, polygons=polygons, layers=layers)
+        if "confidence" in entry:
+            confidence[name] = _read_confidence(path, entry["confidence"], where, frames)
+    return Tracks(frames=frames, image_size=image_size, polygons=polygons, layers=layers,
+                  confidence=confidence)
+
+
+def _read_confidence(path: str, conf: Any, where: str, frames) -> np.ndarray:
+    """A feature's ``"confidence"``: one number in [0, 1] or null per frame."""
+    n = len(frames)
+    if not isinstance(conf, list):
+        raise DataFileError(f"{path}: {where}: \"confidence\" must be a list (one "
+                            f"number in [0, 1] or null per frame), got {conf!r}")
+    if len(conf) != n:
+        raise DataFileError(f"{path}: {where}: \"confidence\" has {len(conf)} values "
+                            f"for {n} frames")
+    vals = np.full(n, np.nan)
+    for i, v in enumerate(conf):
+        if v is None:
+            continue
+        if not _is_number(v) or not 0.0 <= v <= 1.0:
+            raise DataFileError(f"{path}: {where} frame {int(frames[i])}: confidence "
+                                f"{v!r} is not a number in [0, 1] or null")
+        vals[i] = float(v)
+    return vals
 
 
 def read_tracks(path: str) -> Tracks:
