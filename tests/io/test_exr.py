@@ -16,11 +16,11 @@ from nodegraph.errors import ImageIOError
 from nodegraph.graph.types import PIXEL_TYPES, Image
 from nodegraph.io import atomic, exr
 
-SAMPLES = Path(__file__).resolve().parents[2].parent / "shared" / "samples" / "exr"
+# copies of files from the openexr-images collection, with its licence (README.md there)
+SAMPLES = Path(__file__).resolve().parents[1] / "data" / "exr"
 SAMPLE_FILES = sorted(SAMPLES.glob("*/*.exr")) if SAMPLES.is_dir() else []
 needs_samples = pytest.mark.skipif(
-    not SAMPLE_FILES, reason=f"sample EXR folder {SAMPLES} is absent (CI copies shared/ "
-                             "beside the repository as ../shared)")
+    not SAMPLE_FILES, reason=f"sample EXR folder {SAMPLES} is absent")
 
 
 @pytest.fixture(params=["openexr-decode", "oiio-decode"])
