@@ -16,10 +16,8 @@
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
-import pickle
 import re
 import sys
 import tempfile
@@ -33,6 +31,7 @@ from typing import Any, Iterable
 
 from ..errors import NodegraphError
 from ..io.atomic import atomic_write, describe_os_error
+from . import cachecodec
 from .framelist import FRAME_TOKEN, format_frame_list, parse_frame_list
 from .node import FrameSink, Node
 from .types import Frames, hash_values
@@ -43,20 +42,9 @@ log = logging.getLogger("nodegraph")
 # ------------------------------------------------------------------------ disk cache
 
 
-_LAYOUT: list = []
-
-
 def _types_layout() -> str:
-    """A digest of every port type's field names (see :meth:`DiskCache.path`)."""
-    if not _LAYOUT:
-        import dataclasses
-        from . import types
-        _LAYOUT.append(hash_values(sorted(
-            (name, [f.name for f in dataclasses.fields(cls)])
-            for name, cls in vars(types).items()
-            if isinstance(cls, type) and dataclasses.is_dataclass(cls)
-            and cls.__module__ == types.__name__)))
-    return _LAYOUT[0]
+    """The port types' layout digest (see :func:`.cachecodec.types_layout`)."""
+    return cachecodec.types_layout()
 
 
 class _CacheWriteError(NodegraphError):
@@ -64,30 +52,34 @@ class _CacheWriteError(NodegraphError):
 
 
 class DiskCache:
-    """Pickled node results in ``root/ab/abcdef....pkl``, each checksummed.
+    """Node results in ``root/ab/abcdef....ngc``, data only (:mod:`.cachecodec`).
 
-    A write goes to a temporary file in the same folder and is renamed into place,
+    Reading an entry parses JSON and plain ``.npy`` arrays and builds port type values
+    from them, so an entry (whoever wrote it) can hold wrong data but never run code;
+    a checksum catches corruption.  Entries of the old pickled format (``*.pkl``) are
+    never opened: their nodes are recomputed.  A write goes to a temporary file in the same folder and is renamed into place,
     so two processes computing the same node at once both succeed and one wins
     cleanly, and a killed process never leaves a partial entry.  An entry whose
     checksum fails is reported, removed and recomputed, never trusted.
     """
 
-    MAGIC = b"NGCACHE1"
+    MAGIC = cachecodec.MAGIC
 
     def __init__(self, root: str):
         self.root = os.path.abspath(root)
 
     def path(self, key: str) -> str:
         # the file name also carries the port types' layout: code whose Tracks, Poses...
-        # gained or lost a field never unpickles entries written by other code
+        # gained or lost a field never reads entries written by other code
         name = hash_values(_types_layout(), key)
-        return os.path.join(self.root, name[:2], name + ".pkl")
+        return os.path.join(self.root, name[:2], name + ".ngc")
 
     def get(self, key: str, label: str = "") -> Any | None:
         path = self.path(key)
         try:
             with open(path, "rb") as f:
-                blob = f.read()
+                # a bytearray: decoded arrays are writable views of it, not copies
+                blob = bytearray(f.read())
         except FileNotFoundError:
             return None
         except (PermissionError, NotADirectoryError) as e:
@@ -104,25 +96,30 @@ class DiskCache:
         except OSError as e:
             warnings.warn(f"cache entry {path}: cannot read ({e.strerror}); recomputing")
             return None
-        head, digest, payload = blob[:8], blob[8:40], blob[40:]
-        if head != self.MAGIC or hashlib.sha256(payload).digest() != digest:
-            warnings.warn(f"cache entry {path}{' for ' + label if label else ''} is "
-                          "corrupt (checksum mismatch); recomputing it")
-            try:
-                os.unlink(path)
-            except OSError:
-                pass
+        where = f"cache entry {path}{' for ' + label if label else ''}"
+        if not cachecodec.check_entry(blob):
+            warnings.warn(f"{where} is corrupt (checksum mismatch); recomputing it")
+            self._remove(path)
             return None
         try:
-            return pickle.loads(payload)
-        except Exception:  # an entry from an incompatible code version
-            warnings.warn(f"cache entry {path} cannot be loaded; recomputing it")
+            return cachecodec.decode_entry(blob, key)
+        except cachecodec.CacheFormatError as e:
+            # not data this code wrote: foreign, from another version, or crafted; it
+            # is replaced by the recomputed value
+            warnings.warn(f"{where} is not a valid data-only entry ({e}); recomputing it")
+            self._remove(path)
             return None
 
-    def put(self, key: str, value: Any) -> None:
+    @staticmethod
+    def _remove(path: str) -> None:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+    def put(self, key: str, value: Any, label: str = "value") -> None:
         path = self.path(key)
-        payload = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
-        blob = self.MAGIC + hashlib.sha256(payload).digest() + payload
+        blob = cachecodec.encode_entry(key, value, label)
 
         def write(tmp: str) -> None:
             # plain open: the umask decides the mode, so the other users of a shared
@@ -345,7 +342,8 @@ class Context:
             value = compute()
             ev._fresh.add(key)
             if ev.cache is not None:
-                ev.cache.put(key, value)
+                ev.cache.put(key, value, f"node '{self.node_id}' ({self.node_type}) "
+                                         f"ctx.cached({name!r})")
         if ev.cache is not None:
             ev._on_disk.add((ev.cache.root, key))
         ev.memo[key] = value
@@ -515,7 +513,7 @@ class Evaluator:
         self.memo[h] = result
         self._fresh.add(h)
         if self.cache is not None and _cacheable(cls):
-            self.cache.put(h, result)
+            self.cache.put(h, result, f"node '{node_id}' ({cls.type_name}) outputs")
             self._on_disk.add((self.cache.root, h))
         return result
 

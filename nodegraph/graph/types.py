@@ -5,6 +5,11 @@ Each is a small immutable value class holding numpy arrays, with a ``content_has
 graph from outside, and a JSON-able form (``to_json`` / ``from_json``) that the file
 readers and writers in :mod:`nodegraph.io` build on.
 
+The disk cache stores every dataclass of this module field by field, without pickle
+(:mod:`nodegraph.graph.cachecodec`): a new value class must be a dataclass here whose
+``__init__`` takes every field and whose fields are numbers, strings, bools, None,
+numpy arrays of plain dtypes, lists/tuples/dicts of these, or other such classes.
+
 Coordinates everywhere are continuous pixel coordinates of the plate's display window:
 origin at the top-left corner of the top-left pixel, x right, y down; pixel (i, j)
 covers [i, i+1) x [j, j+1), so its centre is (i + 0.5, j + 0.5) (the OpenImageIO/EXR

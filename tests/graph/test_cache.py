@@ -11,7 +11,7 @@ import pytest
 
 import nodegraph as ng
 from nodegraph import cli
-from nodegraph.graph import evaluate
+from nodegraph.graph import cachecodec, evaluate
 
 from . import enginetestnodes as tn
 from .test_cli_errors import chain, one_line_error
@@ -29,7 +29,7 @@ def test_entries_and_graph_files_get_the_umask_permissions(tmp_path):
         ng.run(path, progress=False)
     finally:
         os.umask(old)
-    entries = list((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
+    entries = list((tmp_path / ".nodegraph-cache").rglob("*.ngc"))
     assert entries
     for p in entries + [tmp_path / "chain.json"]:   # readable by the farm's other users
         assert stat.S_IMODE(os.stat(p).st_mode) == 0o644, p
@@ -63,7 +63,7 @@ def test_unreadable_cache_folder(tmp_path, capsys, monkeypatch):
 def test_one_unreadable_entry_is_recomputed_and_replaced(tmp_path, capsys, monkeypatch):
     path = chain(tmp_path)
     ng.run(path, progress=False)
-    entries = sorted((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
+    entries = sorted((tmp_path / ".nodegraph-cache").rglob("*.ngc"))
     assert len(entries) >= 2
     real_open = open
     blocked = []
@@ -112,7 +112,7 @@ def test_entries_of_code_with_other_port_type_fields_are_not_loaded(tmp_path, mo
     ng.run(path, progress=False)
     tn.CALLS.clear()
     # as if TimeMap had gained a field since the cache was written
-    monkeypatch.setattr(evaluate, "_LAYOUT", ["another layout"])
+    monkeypatch.setattr(cachecodec, "_LAYOUT", ["another layout"])
     ng.run(path, progress=False)
     assert tn.CALLS["TestRamp"] == 1 and tn.CALLS["TestScale"] == 1
 
@@ -121,14 +121,15 @@ def test_temporary_files_of_killed_writers_are_swept(tmp_path):
     import time
     path = chain(tmp_path)
     ng.run(path, progress=False)
-    entry = next((tmp_path / ".nodegraph-cache").rglob("*.pkl"))
+    entry = next((tmp_path / ".nodegraph-cache").rglob("*.ngc"))
     # the hidden temporary names nodegraph.io.atomic writes entries under
     old = entry.parent / f".{entry.name}.killedlongago.tmp"
     fresh = entry.parent / f".{entry.name}.stillwriting.tmp"
     old.write_bytes(b"partial")
     fresh.write_bytes(b"partial")
     os.utime(old, (time.time() - 7200, time.time() - 7200))
-    entry.unlink()                                   # the next run writes this folder
+    for e in (tmp_path / ".nodegraph-cache").rglob("*.ngc"):
+        e.unlink()                                   # the next run writes this folder
     ng.run(path, progress=False)
     assert not old.exists() and fresh.exists() and entry.exists()
     assert not [p for p in entry.parent.iterdir()

@@ -225,7 +225,7 @@ def test_cache_folder_option_and_corrupt_entry(tmp_path):
     g, path = ramp_chain(tmp_path)
     cache = tmp_path / "elsewhere"
     ng.run(path, cache_dir=str(cache), progress=False)
-    entries = list(cache.rglob("*.pkl"))
+    entries = list(cache.rglob("*.ngc"))
     assert len(entries) == 2 and not (tmp_path / ".nodegraph-cache").exists()
     for e in entries:                               # flip a byte in every entry
         blob = bytearray(e.read_bytes())
