@@ -28,7 +28,7 @@ import nodegraph as ng  # noqa: E402
 from nodegraph.graph import cachecodec  # noqa: E402
 from nodegraph.graph.evaluate import DiskCache  # noqa: E402
 from nodegraph.graph.types import hash_values  # noqa: E402
-from nodegraph.io.atomic import atomic_write  # noqa: E402
+from nodegraph.graph.atomic import atomic_write  # noqa: E402
 from nodegraph.recipes import add_doll_analysis  # noqa: E402
 
 

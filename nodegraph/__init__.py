@@ -24,11 +24,11 @@ __all__ = ["NodegraphError", "Frames", "Image", "Joint", "FeatureRef", "PivotPai
 
 
 def __getattr__(name):
-    # The engine imports every node family; load it on first use so that
-    # `import nodegraph.graph.types` stays light for workers and algorithm tests.
+    # The engine loads every node family (entry points) on first use of the registry,
+    # so that `import nodegraph.graph.types` stays light for workers and algorithm tests.
     if name in ("Graph", "load", "run", "registry"):
         from .graph import graph as _graph
-        from . import nodes as _nodes  # noqa: F401  (registers node types)
+        _graph.registry()
         return {"Graph": _graph.Graph, "load": _graph.load, "run": _graph.run,
                 "registry": _graph.registry}[name]
     raise AttributeError(name)

@@ -30,7 +30,7 @@ from glob import glob
 from typing import Any, Iterable
 
 from ..errors import NodegraphError
-from ..io.atomic import atomic_write, describe_os_error
+from .atomic import atomic_write, describe_os_error
 from . import cachecodec
 from .framelist import FRAME_TOKEN, format_frame_list, parse_frame_list
 from .node import FrameSink, Node

@@ -29,18 +29,54 @@ from . import serialize
 from .node import REGISTRY, Node
 
 
+#: the entry-point group under which a distribution registers its node families: each
+#: entry point names a module whose import registers node types
+ENTRY_POINT_GROUP = "nodegraph.nodes"
+#: the package's own families, by name: imported through the entry point nodegraph
+#: declares, or directly when the installed metadata predates it
+BUILTIN_FAMILIES = "nodegraph.nodes"
+
 _PLUGINS_LOADED: set[str] = set()
+_ENTRY_POINTS_LOADED: list[bool] = []
+
+
+def _load_entry_points() -> None:
+    """Import every module registered under :data:`ENTRY_POINT_GROUP`, once per process
+    (so on every farm worker too, with no variable to set).  A plugin that fails to
+    import is reported and skipped: its node types are then unknown, by name."""
+    import importlib
+    from importlib.metadata import entry_points
+    if _ENTRY_POINTS_LOADED:
+        return
+    _ENTRY_POINTS_LOADED.append(True)
+    modules = []
+    for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.value):
+        module = ep.value.partition(":")[0].strip()
+        if module not in modules:
+            modules.append(module)
+    if BUILTIN_FAMILIES not in modules:
+        modules.insert(0, BUILTIN_FAMILIES)   # an install made before the entry point
+    for module in modules:
+        try:
+            importlib.import_module(module)
+        except Exception as e:   # a third party's bug must not stop every other graph
+            if module == BUILTIN_FAMILIES:
+                raise
+            warnings.warn(f"node plugin {module!r} (entry point group "
+                          f"{ENTRY_POINT_GROUP}): cannot import it ({type(e).__name__}: "
+                          f"{e}); its node types are unavailable")
 
 
 def registry() -> dict[str, type[Node]]:
     """Every registered node type by name.
 
-    Imports every node family first, and the modules named in the environment
-    variable ``NODEGRAPH_PLUGINS`` (comma-separated), so that a studio's own node types
-    are known to farm workers too.
+    On first use, imports the node families registered under the entry-point group
+    ``nodegraph.nodes`` (the package's own and every installed plugin's), then the
+    modules named in the environment variable ``NODEGRAPH_PLUGINS`` (comma-separated;
+    for modules that are not installed as a distribution).
     """
     import importlib
-    from .. import nodes  # noqa: F401
+    _load_entry_points()
     for mod in filter(None, os.environ.get("NODEGRAPH_PLUGINS", "").split(",")):
         mod = mod.strip()
         if mod and mod not in _PLUGINS_LOADED:
@@ -365,7 +401,7 @@ class Graph:
 
 def load(path: str, cache_dir: str | None = None) -> Graph:
     """Read and check a graph file; relative paths in it resolve against its folder."""
-    from .. import nodes  # noqa: F401  (register node types)
+    registry()   # every node family, before the file names its types
     data = serialize.read_graph_file(path)
     g = Graph.from_dict(data, path=os.path.abspath(path), source=path, cache_dir=cache_dir)
     for note in getattr(g, "notes", []):

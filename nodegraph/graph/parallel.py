@@ -86,7 +86,8 @@ def render_frames_task(graph_data: dict, graph_path: str | None, cache_dir: str,
     state = _WORKER_GRAPHS.get(key)
     if state is None:
         _WORKER_GRAPHS.clear()  # one graph at a time per worker keeps memory bounded
-        from .. import nodes  # noqa: F401
+        from .graph import registry
+        registry()   # node families, by entry point: ours and every installed plugin's
         g = Graph.from_dict(graph_data, path=graph_path, cache_dir=cache_dir,
                             base_dir=base_dir)
         state = _WORKER_GRAPHS[key] = (g, {})

@@ -197,5 +197,5 @@ def dumps_graph(data: dict) -> str:
 
 def write_text_atomic(path: str, text: str) -> None:
     """Write a graph file atomically, with the umask's permissions (not 0600)."""
-    from ..io.atomic import atomic_write_text
+    from .atomic import atomic_write_text
     atomic_write_text(path, text, error=GraphFileError)

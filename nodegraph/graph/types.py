@@ -218,6 +218,10 @@ class Pivots:
 
 # ----------------------------------------------------------------------------- Skeleton
 
+#: the root's pose components (eq. 7.25): translation in polar form, rotation, scale
+ROOT_COMPONENTS = ("phi", "r", "theta", "s")
+
+
 
 @dataclass(frozen=True, eq=False)
 class Joint:
@@ -322,6 +326,17 @@ class Skeleton:
         while (j := self.joint_of(path[-1])) is not None:
             path.append(j.parent)
         return path
+
+    def pose_labels(self) -> list[str]:
+        """Column labels of this skeleton's pose vector (eq. 7.25), every tree in
+        order: ``<root>.phi``, ``<root>.r``, ``<root>.theta``, ``<root>.s``, then
+        ``<feature>.theta`` per non-root feature in :meth:`preorder`."""
+        labels: list[str] = []
+        for tree in self.trees:
+            order = self.preorder(tree)
+            labels += [f"{tree.root}.{c}" for c in ROOT_COMPONENTS]
+            labels += [f"{f}.theta" for f in order[1:]]
+        return labels
 
     def content_hash(self) -> str:
         return hash_values(

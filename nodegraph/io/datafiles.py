@@ -582,8 +582,7 @@ def write_pivots(path: str, pivots: Pivots) -> None:
 
 
 def _labels_of(skeleton: Skeleton) -> list[str]:
-    from ..nodes.pose import pose_labels  # the one definition of the pose vector
-    return pose_labels(skeleton)
+    return skeleton.pose_labels()  # the one definition of the pose vector
 
 
 def poses_to_csv(poses: Poses) -> str:

@@ -28,9 +28,7 @@ import copy
 import numpy as np
 
 from ..errors import InputDataError
-from ..graph.types import Poses, Skeleton, Tracks, Tree
-
-ROOT_COMPONENTS = ("phi", "r", "theta", "s")
+from ..graph.types import ROOT_COMPONENTS, Poses, Skeleton, Tracks, Tree  # noqa: F401
 
 
 def unwrap_finite(angles: np.ndarray) -> np.ndarray:
@@ -60,13 +58,9 @@ def unwrap_pose_angles(values: np.ndarray, labels) -> np.ndarray:
 
 
 def pose_labels(skeleton: Skeleton) -> list[str]:
-    """Column labels of the pose vector of ``skeleton`` (eq. 7.25), all trees."""
-    labels: list[str] = []
-    for tree in skeleton.trees:
-        order = skeleton.preorder(tree)
-        labels += [f"{tree.root}.{c}" for c in ROOT_COMPONENTS]
-        labels += [f"{f}.theta" for f in order[1:]]
-    return labels
+    """Column labels of the pose vector of ``skeleton`` (eq. 7.25), all trees: the
+    rule lives with the type, :meth:`Skeleton.pose_labels`."""
+    return skeleton.pose_labels()
 
 
 def reference_centroid(reference: np.ndarray) -> np.ndarray:
