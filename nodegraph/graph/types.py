@@ -5,6 +5,11 @@ Each is a small immutable value class holding numpy arrays, with a ``content_has
 graph from outside, and a JSON-able form (``to_json`` / ``from_json``) that the file
 readers and writers in :mod:`nodegraph.io` build on.
 
+The disk cache stores every dataclass of this module field by field, without pickle
+(:mod:`nodegraph.graph.cachecodec`): a new value class must be a dataclass here whose
+``__init__`` takes every field and whose fields are numbers, strings, bools, None,
+numpy arrays of plain dtypes, lists/tuples/dicts of these, or other such classes.
+
 Coordinates everywhere are continuous pixel coordinates of the plate's display window:
 origin at the top-left corner of the top-left pixel, x right, y down; pixel (i, j)
 covers [i, i+1) x [j, j+1), so its centre is (i + 0.5, j + 0.5) (the OpenImageIO/EXR
@@ -213,6 +218,10 @@ class Pivots:
 
 # ----------------------------------------------------------------------------- Skeleton
 
+#: the root's pose components (eq. 7.25): translation in polar form, rotation, scale
+ROOT_COMPONENTS = ("phi", "r", "theta", "s")
+
+
 
 @dataclass(frozen=True, eq=False)
 class Joint:
@@ -317,6 +326,17 @@ class Skeleton:
         while (j := self.joint_of(path[-1])) is not None:
             path.append(j.parent)
         return path
+
+    def pose_labels(self) -> list[str]:
+        """Column labels of this skeleton's pose vector (eq. 7.25), every tree in
+        order: ``<root>.phi``, ``<root>.r``, ``<root>.theta``, ``<root>.s``, then
+        ``<feature>.theta`` per non-root feature in :meth:`preorder`."""
+        labels: list[str] = []
+        for tree in self.trees:
+            order = self.preorder(tree)
+            labels += [f"{tree.root}.{c}" for c in ROOT_COMPONENTS]
+            labels += [f"{f}.theta" for f in order[1:]]
+        return labels
 
     def content_hash(self) -> str:
         return hash_values(
