@@ -396,20 +396,27 @@ def _observed_params(model: TreeModel, visible_vertex: np.ndarray) -> np.ndarray
 
 
 def _fit_frame_least_squares(model: TreeModel, obs: np.ndarray, rows: np.ndarray,
-                             q0: np.ndarray, prior: np.ndarray) -> np.ndarray:
+                             q0: np.ndarray, prior: np.ndarray,
+                             row_weight: np.ndarray | None = None) -> np.ndarray:
     """scipy.optimize.least_squares (Levenberg-Marquardt, analytic Jacobian) on the
-    vertex residuals of the visible vertices plus the weak prior (PAPER_NOTES 13)."""
+    vertex residuals of the visible vertices plus the weak prior (PAPER_NOTES 13).
+    ``row_weight`` (one per row of ``rows``) weights each vertex's squared residual
+    (the robust pass of :func:`fit_tree_poses`)."""
     from scipy.optimize import least_squares
     target = obs[rows].ravel()
     w = PRIOR_WEIGHT * model.param_scale
+    sw = 1.0 if row_weight is None else np.repeat(np.sqrt(row_weight), 2)
 
     def residuals(q):
         y, _, _ = model.world(q)
-        return np.concatenate([(y[rows].ravel() - target), w * (q - prior)])
+        return np.concatenate([sw * (y[rows].ravel() - target), w * (q - prior)])
 
     def jac(q):
         y, _, W = model.world(q)
-        return np.vstack([model.jacobian(q, y, W, rows), np.diag(w)])
+        J = model.jacobian(q, y, W, rows)
+        if row_weight is not None:
+            J = J * sw[:, None]
+        return np.vstack([J, np.diag(w)])
 
     res = least_squares(residuals, q0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12,
                         gtol=1e-12, max_nfev=200)
@@ -417,19 +424,23 @@ def _fit_frame_least_squares(model: TreeModel, obs: np.ndarray, rows: np.ndarray
 
 
 def _fit_frame_nelder_mead(model: TreeModel, obs: np.ndarray, rows: np.ndarray,
-                           q0: np.ndarray, prior: np.ndarray) -> np.ndarray:
+                           q0: np.ndarray, prior: np.ndarray,
+                           row_weight: np.ndarray | None = None) -> np.ndarray:
     """The thesis's fit: Nelder-Mead (scipy.optimize.minimize) on the sum of squared
-    vertex distances, from the initial estimate.  It searches in pixel-scaled
-    coordinates (angles and scale times the tree's size) so the simplex is round."""
+    vertex distances (weighted by ``row_weight`` if given), from the initial estimate.
+    It searches in pixel-scaled coordinates (angles and scale times the tree's size)
+    so the simplex is round."""
     from scipy.optimize import minimize
     target = obs[rows]
     w = PRIOR_WEIGHT * model.param_scale
     scale = model.param_scale
+    vw = np.ones(len(rows)) if row_weight is None else np.asarray(row_weight, np.float64)
 
     def cost(z):
         q = q0 + z / scale
         y, _, _ = model.world(q)
-        return float(np.sum((y[rows] - target) ** 2) + np.sum((w * (q - prior)) ** 2))
+        return float(np.sum(vw * np.sum((y[rows] - target) ** 2, -1))
+                     + np.sum((w * (q - prior)) ** 2))
 
     dim = model.n_params
     simplex = np.vstack([np.zeros(dim), np.eye(dim)])        # 1 px steps
@@ -450,6 +461,296 @@ def _fill_unobserved(values: np.ndarray, known: np.ndarray) -> np.ndarray:
             continue
         out[~ok, k] = np.interp(idx[~ok], idx[ok], values[ok, k])
     return out
+
+
+# ------------------------------------------------------------------ hidden components
+#
+# A feature hidden for a while leaves its angle unobserved while the rest of the body
+# is seen.  Linear interpolation over time ignores what the seen parts say about the
+# hidden one (a swinging arm moves with the legs); a low-rank model of the pose matrix
+# uses it: the poses of a coordinated motion lie near a few principal modes, so the
+# modes fitted to the visible components of a frame predict its hidden ones.
+
+#: largest rank tried by :func:`fill_hidden_components`
+MAX_FILL_RANK = 8
+#: iterations and tolerance (in pixel-scaled units) of the SVD imputation
+FILL_ITERATIONS = 200
+FILL_TOLERANCE = 1e-6
+
+
+def low_rank_complete(values: np.ndarray, known: np.ndarray, rank: int,
+                      iterations: int = FILL_ITERATIONS,
+                      tol: float = FILL_TOLERANCE) -> np.ndarray:
+    """Iterative SVD imputation (Troyanskaya et al. 2001, "SVDimpute"; the hard-rank
+    form of Mazumder et al. 2010's soft-impute) of a matrix ``values`` ``(F, D)``
+    whose entries are trusted where ``known``.
+
+    Start from the linear fill over time, then repeat: centre the columns, keep the
+    best rank-``rank`` approximation (truncated SVD: the principal modes), and replace
+    the unknown entries by it.  Known entries are never changed.  Each step lowers the
+    squared distance of the known entries to the rank-``rank`` affine subspace (it is
+    an EM / alternating projection), so it converges; it stops when no unknown entry
+    moves by more than ``tol``.  Columns must already be on comparable scales.
+    """
+    X = _fill_unobserved(np.where(known, values, 0.0), known)
+    miss = ~known
+    if not miss.any() or rank < 1:
+        return X
+    for _ in range(iterations):
+        mean = X.mean(0)
+        U, S, Vt = np.linalg.svd(X - mean, full_matrices=False)
+        L = (U[:, :rank] * S[:rank]) @ Vt[:rank] + mean
+        step = np.max(np.abs(L[miss] - X[miss]))
+        X[miss] = L[miss]
+        if step < tol:
+            break
+    return X
+
+
+def _gap_pattern_shifts(missing: np.ndarray, known: np.ndarray, count: int = 4):
+    """Validation masks for :func:`fill_hidden_components`: the real pattern of hidden
+    entries moved in time (whole runs, so a 20-frame gap stays a 20-frame gap) to
+    where the answer is known.  Shifts alternate forwards and backwards by multiples
+    of twice the longest run of frames with hidden entries (so known frames separate
+    a moved gap from the real one); a shift is used when most of the moved gap lands
+    on known entries.  Returns up to ``count`` boolean masks of known entries to hide."""
+    rows = missing.any(1)
+    if not rows.any():
+        return []
+    F = len(missing)
+    edges = np.diff(np.r_[0, rows.astype(np.int8), 0])
+    longest = int(np.max(np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)))
+    step = 2 * longest
+    masks = []
+    for k in range(1, F // step + 1):
+        for s in (k * step, -k * step):
+            shifted = np.zeros_like(missing)
+            if s > 0:
+                shifted[s:] = missing[:F - s]
+            else:
+                shifted[:F + s] = missing[-s:]
+            hide = shifted & known
+            if hide.any() and hide.sum() >= 0.5 * missing.sum():
+                masks.append(hide)
+            if len(masks) == count:
+                return masks
+    return masks
+
+
+def fill_hidden_components(values: np.ndarray, known: np.ndarray,
+                           scale: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Fill the entries of a pose matrix ``values`` ``(F, D)`` not ``known``.
+
+    Frames in which nothing is known have nothing to condition on: they are
+    interpolated linearly over time (carried at the ends).  In the other frames the
+    hidden components are completed from the pose space's principal modes fitted to
+    the visible ones (:func:`low_rank_complete` on the columns times ``scale``, so that
+    angles count in pixels of motion).  The rank, or plain linear interpolation when
+    the motion has no low-rank structure to use, is chosen by validation on the data
+    themselves: the same pattern of gaps moved in time to where the components are
+    known (:func:`_gap_pattern_shifts`), each candidate scored by its RMS error there.
+    Returns the filled matrix and ``{"method": "linear" | "low_rank", "rank": k,
+    "validation_rms": {candidate: error}}``.
+    """
+    values = np.asarray(values, np.float64)
+    known = np.asarray(known, bool)
+    info: dict = {"method": "linear", "rank": 0, "validation_rms": {}}
+    seen_rows = known.any(1)
+    partial = seen_rows & ~known.all(1)
+    if not partial.any() or seen_rows.sum() < 3:
+        return _fill_unobserved(values, known), info
+    scale = np.asarray(scale, np.float64)
+    Xs = np.where(known, values, 0.0)[seen_rows] * scale
+    K = known[seen_rows]
+    missing = ~K
+    D = Xs.shape[1]
+    ranks = list(range(1, min(MAX_FILL_RANK, D - 1, int(seen_rows.sum()) - 1) + 1))
+    masks = _gap_pattern_shifts(missing, K)
+    best, best_err = 0, np.inf
+    if masks and ranks:
+        errs = {0: [], **{k: [] for k in ranks}}
+        for hide in masks:
+            k_known = K & ~hide
+            truth = Xs[hide]
+            lin = _fill_unobserved(np.where(k_known, Xs, 0.0), k_known)
+            errs[0].append(np.mean((lin[hide] - truth) ** 2))
+            for k in ranks:
+                errs[k].append(np.mean((low_rank_complete(Xs, k_known, k)[hide] - truth) ** 2))
+        rms = {k: float(np.sqrt(np.mean(e))) for k, e in errs.items()}
+        info["validation_rms"] = {("linear" if k == 0 else f"rank {k}"): v
+                                  for k, v in rms.items()}
+        best = min(rms, key=lambda k: (rms[k], k))
+        best_err = rms[best]
+    out = _fill_unobserved(values, known)
+    if best > 0 and np.isfinite(best_err):
+        filled = low_rank_complete(Xs, K, best) / scale
+        sub = out[seen_rows]
+        sub[missing] = filled[missing]
+        out[seen_rows] = sub
+        # frames with nothing seen: linear between the completed neighbours
+        out = _fill_unobserved(out, np.repeat(seen_rows[:, None], D, 1))
+        info.update(method="low_rank", rank=int(best))
+    return out, info
+
+
+# ------------------------------------------------------------------ tracker glitches
+#
+# A tracker that jumps puts one feature tens of pixels off for a frame or two.  Plain
+# least squares spreads that error over the whole pose.  The robust pass measures
+# each feature's residual in each frame against the noise scale of the whole
+# sequence, and refits the frames where some feature is far out with that feature
+# down-weighted (a redescending M-estimator by iteratively reweighted least squares):
+# a grossly-off feature-frame ends with zero weight, so the other features determine
+# the pose and its own angle is filled like a hidden one.
+
+#: default for FitPose's ``outlier_threshold``: a feature's RMS residual, in noise
+#: scales, beyond which the frame's feature gets zero weight (down-weighting starts at
+#: half of it)
+OUTLIER_THRESHOLD = 6.0
+#: floor of the noise scale (px): on noise-free tracks the fit's residuals are ~1e-9 px
+#: and a scale of that size would call the optimiser's tolerance an outlier
+MIN_NOISE_SCALE = 1e-3
+
+
+def feature_residuals(model: TreeModel, obs: np.ndarray, Q: np.ndarray):
+    """Residuals of the poses ``Q`` ``(F, n_params)`` against the observed vertices
+    ``obs`` ``(F, V, 2)``.  Returns ``(rms, coords)``: ``rms`` ``(F, n)``, each
+    feature's RMS residual per coordinate in each frame (sqrt of the mean over its
+    visible vertices of |r|^2 / 2, so that it is about the noise's standard deviation
+    on clean tracks; NaN where the feature or the pose is missing), and ``coords``,
+    every finite residual coordinate (for the noise scale)."""
+    F, n = len(Q), len(model.order)
+    rms = np.full((F, n), np.nan)
+    ok = np.isfinite(Q).all(1)
+    if not ok.any():
+        return rms, np.zeros(0)
+    y, _, _ = model.world_batch(Q[ok])
+    r = y - obs[ok]
+    sq = np.sum(r ** 2, -1)                                          # (T, V), NaN hidden
+    sub = np.full((int(ok.sum()), n), np.nan)
+    for i in range(n):
+        seg = sq[:, model.offsets[i]:model.offsets[i + 1]]
+        cnt = np.isfinite(seg).sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sub[:, i] = np.where(cnt > 0, np.sqrt(np.nansum(seg, 1) / (2 * cnt)), np.nan)
+    rms[ok] = sub
+    return rms, r[np.isfinite(r)]
+
+
+def robust_noise_scale(coords: np.ndarray) -> float:
+    """The noise scale of the residual coordinates: 1.4826 x their median absolute
+    value (the MAD about zero, a consistent estimate of a Gaussian's sigma that 50%
+    of outliers cannot move), at least :data:`MIN_NOISE_SCALE`."""
+    coords = np.asarray(coords, np.float64)
+    if coords.size == 0:
+        return MIN_NOISE_SCALE
+    return max(1.4826 * float(np.median(np.abs(coords))), MIN_NOISE_SCALE)
+
+
+def outlier_weights(z: np.ndarray, threshold: float) -> np.ndarray:
+    """Weights of feature-frames whose RMS residual is ``z`` noise scales.
+
+    1 up to ``threshold / 2`` (plain least squares there: on Gaussian noise the RMS of
+    a feature's >= 4 residual coordinates passes 3 sigma with probability < 1e-6, so
+    clean tracks are fitted exactly as before), then Tukey's biweight taper
+    ``(1 - u^2)^2`` with ``u`` going 0 -> 1 between ``threshold / 2`` and
+    ``threshold``, 0 beyond (a redescending M-estimator: a gross error has no
+    influence at all).  NaN (unseen) gives 0."""
+    z = np.asarray(z, np.float64)
+    half = 0.5 * threshold
+    u = np.clip((np.nan_to_num(z, nan=np.inf) - half) / half, 0.0, 1.0)
+    return (1.0 - u ** 2) ** 2
+
+
+def track_jumps(model: TreeModel, obs: np.ndarray) -> np.ndarray:
+    """How far each feature's tracked vertices are, in each frame, from the mean of
+    the same vertices one frame before and after (px, RMS over the vertices seen in
+    all three frames): ``(F, n)``, 0 at the ends and where nothing is comparable.  A
+    one-frame tracker jump stands out; smooth motion gives about its acceleration."""
+    F, n = obs.shape[0], len(model.order)
+    out = np.zeros((F, n))
+    if F < 3:
+        return out
+    d = obs[1:-1] - 0.5 * (obs[:-2] + obs[2:])                      # (F-2, V, 2)
+    sq = np.sum(d ** 2, -1)
+    for i in range(n):
+        seg = sq[:, model.offsets[i]:model.offsets[i + 1]]
+        cnt = np.isfinite(seg).sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[1:-1, i] = np.where(cnt > 0, np.sqrt(np.nansum(seg, 1) / np.maximum(cnt, 1)), 0.0)
+    return out
+
+
+def _robust_refit(model: TreeModel, obs: np.ndarray, Q: np.ndarray, known: np.ndarray,
+                  threshold: float, method: str):
+    """The robust pass of :func:`fit_tree_poses` over the first pass's poses ``Q``.
+
+    In each frame where some feature's residual passes ``threshold / 2`` noise scales,
+    iteratively reweighted least squares with one new suspect at a time: the worst
+    feature not yet down-weighted takes its :func:`outlier_weights` weight, the frame
+    is refitted, and every down-weighted feature's weight is re-read from its new
+    residual (a neighbour the glitch had dragged away comes back to weight 1).  One
+    at a time, because the first pass spreads a glitch over the features beside it:
+    rejecting every feature it dragged would leave their angles unconstrained.
+
+    Which of the features a glitch dragged is the culprit, the data of one frame cannot
+    tell (a displaced forearm is explained as well by a rejected upper arm and a
+    rotated shoulder); the track itself can: the suspect taken first is the one whose
+    own vertices jump most against their neighbouring frames (:func:`track_jumps`),
+    then the one with the largest residual.
+
+    Returns ``(Q, known, weights, sigma)``: poses refitted (in place of ``Q``'s rows),
+    ``known`` updated (a feature at zero weight constrains nothing), the final
+    per-feature-frame weights ``(F, n)`` and the noise scale.
+    """
+    fit = _fit_frame_least_squares if method == "least_squares" else _fit_frame_nelder_mead
+    rms, coords = feature_residuals(model, obs, Q)
+    sigma = robust_noise_scale(coords)
+    target = np.where(np.isfinite(rms), outlier_weights(rms / sigma, threshold), 1.0)
+    weights = np.ones_like(target)
+    suspect = np.flatnonzero((target < 1.0).any(1))
+    jump = track_jumps(model, obs)
+    Q, known = Q.copy(), known.copy()
+    fv = model.feature_of_vertex
+    n = len(model.order)
+    for t in suspect:
+        visible = np.isfinite(obs[t]).all(-1)
+        w = np.ones(n)
+        goal = target[t]
+        neighbours = [Q[u] for u in (t - 1, t + 1)
+                      if 0 <= u < len(Q) and np.isfinite(Q[u]).all()]
+        q_t = Q[t]
+        for _ in range(2 * n):
+            fresh = (w == 1.0) & (goal < 1.0)
+            if fresh.any():                      # the likeliest new suspect only
+                cand = np.flatnonzero(fresh)
+                worst = cand[np.lexsort((goal[cand], -jump[t, cand]))[0]]
+                w = w.copy()
+                w[worst] = goal[worst]
+            rows = np.flatnonzero(visible & (w[fv] > 0))
+            if len(rows) == 0:
+                break
+            rw = w[fv[rows]]
+            candidates = [q_t] + neighbours
+            costs = [np.sum(rw * np.sum((model.world(q)[0][rows] - obs[t, rows]) ** 2, -1))
+                     for q in candidates]
+            q0 = candidates[int(np.argmin(costs))].copy()
+            q_t = fit(model, obs[t], rows, q0, q0, row_weight=rw)
+            if t > 0 and np.isfinite(Q[t - 1]).all():
+                q_t[2] = wrap_near(q_t[2], Q[t - 1, 2])
+                q_t[4:] = wrap_near(q_t[4:], Q[t - 1, 4:])
+            r_t, _ = feature_residuals(model, obs[t:t + 1], q_t[None])
+            goal = np.where(np.isfinite(r_t[0]), outlier_weights(r_t[0] / sigma, threshold), 1.0)
+            new_w = np.where(w < 1.0, goal, 1.0)
+            if np.allclose(new_w, w, atol=1e-3) and not ((new_w == 1.0) & (goal < 1.0)).any():
+                w = new_w
+                break
+            w = new_w
+        Q[t] = q_t
+        weights[t] = w
+        rows = np.flatnonzero(visible & (w[fv] > 0))
+        known[t] = _observed_params(model, rows) if len(rows) else False
+    return Q, known, weights, sigma
 
 
 def _polar_translation(q_all: np.ndarray, r_eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -630,24 +931,55 @@ def refined_fit_residual(model: TreeModel, polys: dict[str, np.ndarray],
     return ssr
 
 
+FILL_METHODS = ("low_rank", "linear")
+
+
 def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str = "least_squares",
-                   progress=None) -> np.ndarray:
+                   progress=None, outlier_threshold: float = OUTLIER_THRESHOLD,
+                   fill: str = "low_rank", info: dict | None = None) -> np.ndarray:
     """Pose vectors (eq. 7.25) of one tree in every frame, ``(F, n_params)``.
 
     Per frame: the initial estimate from the LCATs (7.3) or the previous frame's pose,
     whichever fits better, then ``least_squares`` (Levenberg-Marquardt with the
     analytic Jacobian of :class:`TreeModel`, warm-started) or ``nelder_mead`` (the
-    thesis).  Only visible vertices give residuals.  Parameters no visible vertex
-    constrains (a hidden branch; the whole tree in a frame where nothing of it is
-    seen) are interpolated linearly over time from the frames that do see them, and
-    carried from the nearest such frame at the ends of the sequence.  Frames before
-    the root is first seen count as unseen (there is no start for the fit).  All
-    angles are unwrapped over time; phi follows PAPER_NOTES 11.
+    thesis).  Only visible vertices give residuals.
+
+    Then the robust pass (unless ``outlier_threshold`` is 0): each feature's residual
+    in each frame is measured in noise scales of the whole sequence (MAD of the
+    residuals, :func:`robust_noise_scale`) and the frames where one passes half the
+    threshold are refitted with :func:`outlier_weights` by iteratively reweighted
+    least squares (:func:`_robust_refit`); a feature-frame at zero weight constrains
+    nothing.
+
+    Parameters no visible (and trusted) vertex constrains, a hidden branch or a
+    rejected feature, are filled by :func:`fill_hidden_components` (``fill=
+    "low_rank"``: the pose space's principal modes fitted to the visible components,
+    or linear interpolation where validation on the data prefers it) or linearly over
+    time (``fill="linear"``); a frame where nothing of the tree is seen is
+    interpolated linearly and carried at the ends of the sequence.  Frames before the
+    root is first seen count as unseen (there is no start for the fit).  All angles
+    are unwrapped over time; phi follows PAPER_NOTES 11.
+
+    ``info``, if given, receives ``noise_scale``, ``weights`` ``(F, n)`` and ``fill``
+    (what :func:`fill_hidden_components` chose).
     """
+    if fill not in FILL_METHODS:
+        raise ValueError(f"unknown fill {fill!r}; one of {', '.join(FILL_METHODS)}")
     Q, known = _fit_sequence(model, polys, method, progress)
     if not known.any():
         return Q
-    Q = _fill_unobserved(np.where(known, Q, np.nan), known)
+    weights = np.ones((len(Q), len(model.order)))
+    sigma = None
+    if outlier_threshold and outlier_threshold > 0:
+        Q, known, weights, sigma = _robust_refit(model, model.gather_all(polys), Q, known,
+                                                 float(outlier_threshold), method)
+    Q = np.where(known, Q, np.nan)
+    if fill == "low_rank":
+        Q, fill_info = fill_hidden_components(Q, known, model.param_scale)
+    else:
+        Q, fill_info = _fill_unobserved(Q, known), {"method": "linear", "rank": 0}
+    if info is not None:
+        info.update(noise_scale=sigma, weights=weights, fill=fill_info)
     r_eps = 1e-6 * model.size
     phi, r = _polar_translation(Q, r_eps)
     out = np.column_stack([phi, r, np.unwrap(Q[:, 2]), Q[:, 3],
@@ -655,13 +987,18 @@ def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str =
     return out
 
 
-def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progress=None):
+def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progress=None,
+              outlier_threshold: float = OUTLIER_THRESHOLD, fill: str = "low_rank"):
     """Fit the pose vectors of every tree of ``skeleton`` to ``tracks`` (7.3, eq. 7.25).
 
     Returns :class:`~nodegraph.graph.types.Poses` with labels from :func:`pose_labels`,
     ``frames = tracks.frames`` and ``layers`` the tracks' per-frame layers of the
-    skeleton's features.  Raises ``InputDataError`` if a skeleton feature is missing
-    from the tracks or a tree is never visible.
+    skeleton's features.  ``annotations["fit"]`` records the robust pass and the fill
+    (see :func:`fit_tree_poses`): ``noise_scale`` per tree root (px), ``outliers``
+    (feature -> frames given zero weight: their angles are filled, not measured),
+    ``down_weighted`` (feature -> frames with a weight between 0 and 1) and ``fill``
+    per tree root.  Raises ``InputDataError`` if a skeleton feature is missing from
+    the tracks or a tree is never visible.
     """
     missing = [f for f in skeleton.features if f not in tracks.polygons]
     if missing:
@@ -673,16 +1010,33 @@ def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progres
                 f"feature {f!r} has {tracks.polygons[f].shape[1]} vertices in the tracks "
                 f"but {nv} in the skeleton's reference")
     blocks = []
+    notes = {"noise_scale": {}, "outliers": {}, "down_weighted": {}, "fill": {}}
+    frame_numbers = np.asarray(tracks.frames)
     for tree in skeleton.trees:
         model = TreeModel(skeleton, tree)
-        vals = fit_tree_poses(model, tracks.polygons, method=method, progress=progress)
+        info: dict = {}
+        vals = fit_tree_poses(model, tracks.polygons, method=method, progress=progress,
+                              outlier_threshold=outlier_threshold, fill=fill, info=info)
         if not np.isfinite(vals).all():
             raise InputDataError(f"tree rooted at {tree.root!r} is never visible in the tracks")
         blocks.append(vals)
+        if info.get("noise_scale") is not None:
+            notes["noise_scale"][tree.root] = float(info["noise_scale"])
+        for i, f in enumerate(model.order):
+            w = info.get("weights", np.ones((len(vals), 1)))[:, i] if "weights" in info else None
+            if w is None:
+                continue
+            if (w == 0).any():
+                notes["outliers"][f] = [int(n) for n in frame_numbers[w == 0]]
+            part = (w > 0) & (w < 1)
+            if part.any():
+                notes["down_weighted"][f] = [int(n) for n in frame_numbers[part]]
+        if "fill" in info:
+            notes["fill"][tree.root] = info["fill"]
     values = np.concatenate(blocks, axis=1) if blocks else np.zeros((tracks.n_frames, 0))
     layers = {f: np.asarray(tracks.layers[f]) for f in skeleton.features}
     return Poses(values=values, labels=tuple(pose_labels(skeleton)), skeleton=skeleton,
-                 frames=tracks.frames, layers=layers)
+                 frames=tracks.frames, layers=layers, annotations={"fit": notes})
 
 
 def poses_to_tracks(poses, skeleton: Skeleton | None = None):
@@ -719,17 +1073,36 @@ class FitPose(Node):
     articulated skeleton to the visible vertices (PAPER_NOTES 11-13).
     """
 
-    version = 1
+    version = 2
     inputs = (Input("tracks", Tracks, "tracked polygons of the subject's parts"),
               Input("skeleton", Skeleton, "articulated structure from RecoverStructure"))
-    outputs = (Output("poses", Poses, "one pose vector per frame, labelled per component"),)
+    outputs = (Output("poses", Poses, "one pose vector per frame, labelled per component; "
+                      "annotations['fit'] lists the feature-frames rejected as tracker "
+                      "glitches"),)
     params = (Param("method", "str", "least_squares",
                     "optimiser: least_squares (Levenberg-Marquardt, warm-started) or "
-                    "nelder_mead (the thesis's)", choices=FIT_METHODS),)
+                    "nelder_mead (the thesis's)", choices=FIT_METHODS),
+              Param("outlier_threshold", "float", OUTLIER_THRESHOLD,
+                    "a feature whose RMS residual in a frame passes this many noise "
+                    "scales (MAD of the sequence's residuals) gets zero weight there, "
+                    "its angle filled like a hidden one; down-weighting starts at half "
+                    "of it; 0 turns the robust pass off", min=0.0),
+              Param("fill", "str", "low_rank",
+                    "hidden angles: low_rank (the pose space's principal modes fitted "
+                    "to the visible components, rank chosen by validation) or linear "
+                    "(interpolation over time)", choices=FILL_METHODS))
 
     def compute(self, ctx, tracks, skeleton):
-        return {"poses": fit_poses(tracks, skeleton, method=ctx.params["method"],
-                                   progress=lambda frames: ctx.progress(frames, desc="FitPose"))}
+        p = ctx.params
+        poses = fit_poses(tracks, skeleton, method=p["method"],
+                          progress=lambda frames: ctx.progress(frames, desc="FitPose"),
+                          outlier_threshold=p["outlier_threshold"], fill=p["fill"])
+        outliers = poses.annotations["fit"]["outliers"]
+        if outliers:
+            ctx.warn("tracker glitches rejected (angles filled): " + ", ".join(
+                f"{f} in {len(fr)} frame{'s' if len(fr) > 1 else ''}"
+                for f, fr in outliers.items()))
+        return {"poses": poses}
 
 
 class PoseToTracks(Node):
