@@ -244,33 +244,144 @@ def test_walker_fit_is_much_closer_to_the_truth_than_the_noisy_input(noise):
     assert ratio <= 0.6
 
 
-def test_walker_fit_survives_occlusion():
-    """A far arm hidden behind the torso for 20 frames, a foot out of shot for 10, a
-    few lost vertices: the fit uses what is present, interpolates the hidden angles,
-    and stays exact where the tracks are (clean data)."""
+def walker_fit_inputs(length=100, seed=0):
+    """The walker's model, clean tracks and the structure recovered from them."""
     import warnings
     from nodegraph.nodes.pivots import estimate_all_pivots
     from nodegraph.nodes.structure import recover_structure
-    from nodegraph.nodes.synthetic import build_scene, scene_poses, scene_tracks
-    model = build_scene("walker", length=100)
+    from nodegraph.nodes.synthetic import build_scene, scene_tracks
+    model = build_scene("walker", length=length, seed=seed)
     clean = scene_tracks(model)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         skeleton = recover_structure(clean, estimate_all_pivots(clean))
+    return model, clean, skeleton
+
+
+def test_walker_fit_survives_occlusion():
+    """A far arm hidden behind the torso for 20 frames mid-swing, a foot out of shot
+    for 10, a few lost vertices: the fit uses what is present, stays exact where the
+    tracks are (clean data), and fills the hidden arm's angles from the pose space's
+    principal modes at well under half the error of linear interpolation."""
+    from nodegraph.nodes.synthetic import scene_poses
+    model, clean, skeleton = walker_fit_inputs()
     polys = {f: np.array(p) for f, p in clean.polygons.items()}
     polys["upper_arm_l"][30:50] = np.nan
     polys["forearm_l"][30:50] = np.nan
     polys["foot_r"][60:70] = np.nan
     polys["torso"][80, :3] = np.nan
-    poses = P.fit_poses(clean.replace(polygons=polys), skeleton)
+    tracks = clean.replace(polygons=polys)
+    poses = P.fit_poses(tracks, skeleton)
     assert np.isfinite(poses.values).all()
     fitted = P.poses_to_tracks(poses)
     seen = {f: np.isfinite(polys[f]).all(-1).any(-1) for f in polys}
     for f in polys:
         err = np.linalg.norm(fitted.polygons[f] - clean.polygons[f], axis=-1)[seen[f]]
         assert err.max() < 0.01, f
-    # hidden stretches: linear in the pose angles between the frames that see them
     truth = scene_poses(model)
-    col = poses.labels.index("upper_arm_l.theta")
-    lin = np.interp(np.arange(30, 50), [29, 50], truth.values[[29, 50], col])
-    assert np.abs(poses.values[30:50, col] - lin).max() < 1e-6
+    linear = P.fit_poses(tracks, skeleton, fill="linear")
+    for label in ("upper_arm_l.theta", "forearm_l.theta"):
+        col = poses.labels.index(label)
+        true = truth.values[30:50, truth.labels.index(label)]
+        # fill="linear" is linear in the pose angles between the frames that see them
+        lin = np.interp(np.arange(30, 50), [29, 50], truth.values[[29, 50], truth.labels.index(label)])
+        assert np.abs(linear.values[30:50, col] - lin).max() < 1e-6
+        lin_err = np.abs(lin - true).max()
+        ours = np.abs(poses.values[30:50, col] - true).max()
+        print(f"{label}: hidden 20 frames, max error linear {lin_err:.3f} rad, "
+              f"low-rank {ours:.4f} rad")
+        assert ours <= 0.5 * lin_err
+    assert poses.annotations["fit"]["fill"]["torso"]["method"] == "low_rank"
+
+
+def test_low_rank_complete_recovers_a_rank_two_matrix_and_keeps_known_entries():
+    t = np.arange(60.0)
+    basis = np.stack([np.sin(t / 5), np.cos(t / 5)], 1)
+    X = basis @ np.array([[1.0, 0.3, -2.0, 0.7], [0.5, -1.0, 0.2, 1.5]]) + [3, -1, 0, 2]
+    known = np.ones_like(X, bool)
+    known[20:35, 1] = known[40:50, 3] = False
+    out = P.low_rank_complete(np.where(known, X, 0.0), known, 2)
+    assert np.array_equal(out[known], X[known])
+    assert np.abs(out - X).max() < 1e-4
+    # the validated choice picks the low-rank fill for it, linear for independent noise
+    filled, info = P.fill_hidden_components(np.where(known, X, np.nan), known, np.ones(4))
+    assert info["method"] == "low_rank" and np.abs(filled - X).max() < 1e-4
+    rng = np.random.default_rng(0)
+    walk = np.cumsum(rng.normal(size=(60, 4)), 0)          # no shared structure
+    _, info = P.fill_hidden_components(np.where(known, walk, np.nan), known, np.ones(4))
+    assert info["validation_rms"]["linear"] <= min(info["validation_rms"].values()) + 1e-12
+    assert info["method"] == "linear"
+
+
+def glitch_tracks(tracks, feature, fraction, rng, low=20.0, high=40.0):
+    """``tracks`` with ``fraction`` of the frames of ``feature`` displaced as a whole
+    by ``low``-``high`` px in random directions (a tracker that jumps).  Returns the
+    tracks and the glitched frame numbers."""
+    polys = {f: np.array(p) for f, p in tracks.polygons.items()}
+    rows = np.sort(rng.choice(tracks.n_frames, max(1, round(fraction * tracks.n_frames)),
+                              replace=False))
+    angle = rng.uniform(0.0, 2 * np.pi, len(rows))
+    size = rng.uniform(low, high, len(rows))
+    polys[feature][rows] += (size[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1))[:, None]
+    return tracks.replace(polygons=polys), [int(n) for n in np.asarray(tracks.frames)[rows]]
+
+
+@pytest.mark.parametrize("feature", ["forearm_r", "shin_l", "torso"])
+def test_walker_fit_rejects_tracker_glitches(feature):
+    """5% of the frames of one feature displaced by 20-40 px (noise 0.5 px): FitPose
+    flags exactly those feature-frames, and the re-synthesised polygons' RMS error
+    against the truth stays within 1.15x of the unglitched fit's.  The bound: in a
+    rejected frame the feature's angle is filled from the others (the walk's
+    principal modes), about as accurate as the fit; even if those 5% of one of 12
+    features' frames were off by 3x the noise-level error, the RMS over all features
+    would grow by sqrt(1 + 0.05 / 12 * 8) = 1.02x, so 1.15x leaves room for the
+    fill and for the neighbouring features' refits, while the plain least-squares
+    fit (robust pass off) carries the glitch into the pose, at 3x or more."""
+    import nodegraph as ng
+    g = ng.Graph()
+    g.add("SyntheticScene", id="scene", scene="walker", noise=0.5, seed=1)
+    g.add("SyntheticScene", id="clean", scene="walker", noise=0.0, seed=1)
+    noisy, clean = g.evaluate("scene", "tracks"), g.evaluate("clean", "tracks")
+    skeleton = g.evaluate("clean", "truth_skeleton")
+    bad, frames = glitch_tracks(noisy, feature, 0.05, np.random.default_rng(7))
+    base = rms_vertex_error(P.poses_to_tracks(P.fit_poses(noisy, skeleton)), clean)
+    poses = P.fit_poses(bad, skeleton)
+    robust = rms_vertex_error(P.poses_to_tracks(poses), clean)
+    plain = rms_vertex_error(P.poses_to_tracks(P.fit_poses(bad, skeleton, outlier_threshold=0)),
+                             clean)
+    print(f"{feature}: glitched/clean RMS error robust {robust / base:.3f}, "
+          f"plain {plain / base:.3f}")
+    assert robust <= 1.15 * base
+    assert plain >= 3.0 * base
+    notes = poses.annotations["fit"]
+    assert notes["outliers"] == {feature: frames}
+    assert 0.4 < notes["noise_scale"]["torso"] < 0.6       # the tracks' 0.5 px noise
+    # in a rejected frame the feature is not where the glitch put it
+    err = np.linalg.norm(P.poses_to_tracks(poses).polygons[feature] - clean.polygons[feature],
+                         axis=-1).mean(1)
+    rows = [list(clean.frames).index(n) for n in frames]
+    assert err[rows].max() < 2.0
+
+
+def test_robust_pass_leaves_clean_tracks_alone():
+    """On tracks with Gaussian noise only nothing is flagged and the poses are the
+    plain least-squares ones exactly."""
+    sk = figure_skeleton()
+    noisy = tracks_of(sk, figure_poses(sk), noise=1.0, seed=3)
+    robust = P.fit_poses(noisy, sk)
+    plain = P.fit_poses(noisy, sk, outlier_threshold=0)
+    assert robust.annotations["fit"]["outliers"] == {}
+    assert robust.annotations["fit"]["down_weighted"] == {}
+    assert np.array_equal(robust.values, plain.values)
+
+
+def test_outlier_weights_taper_and_noise_scale():
+    z = np.array([0.0, 2.9, 3.0, 4.5, 6.0, 20.0, np.nan])
+    w = P.outlier_weights(z, 6.0)
+    assert np.array_equal(w[[0, 1, 2]], [1.0, 1.0, 1.0])
+    assert 0 < w[3] < 1 and w[4] == 0 and w[5] == 0 and w[6] == 0
+    rng = np.random.default_rng(0)
+    r = rng.normal(0, 0.7, 20000)
+    r[:1000] += 30.0                                      # 5% gross errors
+    assert abs(P.robust_noise_scale(r) - 0.7) < 0.05
+    assert P.robust_noise_scale(np.zeros(10)) == P.MIN_NOISE_SCALE
