@@ -5,7 +5,14 @@
    time and RMS residual (fitted vs tracked vertices), and RMS error against the clean
    truth, printed with their ratios.  Goal: least_squares at least 20x faster and no
    less accurate.
-2. The whole structure + pose stage (EstimatePivots + RecoverStructure + FitPose) on
+2. Robustness on the walker (100 frames, noise 0.5 px, true skeleton): 5% of the
+   frames of one feature displaced by 20-40 px, RMS vertex error vs the clean truth
+   as a ratio to the unglitched fit's, with the robust pass and without
+   (``outlier_threshold=0``); the far arm hidden for 20 frames mid-swing, max angle
+   error of the low-rank fill against linear interpolation; and the fit's time
+   with the robust pass and low-rank fill against the plain fit (the previous
+   behaviour) on the unglitched tracks.
+3. The whole structure + pose stage (EstimatePivots + RecoverStructure + FitPose) on
    the walker at 800 frames: wall time, goal under 30 s; at the scene's default
    960x540 (a 38 px figure) and at 2560x1440 (about 100 px).
 
@@ -81,6 +88,60 @@ def compare_methods(frames: int, noise: float) -> None:
     print(f"  input RMS vs clean truth: {rms(tracks, clean, feats):.4f} px")
 
 
+def glitch(tracks, feature, fraction, rng, low=20.0, high=40.0):
+    polys = {f: np.array(p) for f, p in tracks.polygons.items()}
+    rows = np.sort(rng.choice(tracks.n_frames, max(1, round(fraction * tracks.n_frames)),
+                              replace=False))
+    a = rng.uniform(0, 2 * np.pi, len(rows))
+    d = rng.uniform(low, high, len(rows))
+    polys[feature][rows] += (d[:, None] * np.stack([np.cos(a), np.sin(a)], -1))[:, None]
+    return tracks.replace(polygons=polys), rows
+
+
+def robustness(noise: float = 0.5, seed: int = 1) -> None:
+    g = ng.Graph()
+    g.add("SyntheticScene", id="scene", scene="walker", noise=noise, seed=seed)
+    g.add("SyntheticScene", id="clean", scene="walker", noise=0.0, seed=seed)
+    noisy, clean = g.evaluate("scene", "tracks"), g.evaluate("clean", "tracks")
+    truth = g.evaluate("clean", "truth_poses")
+    sk = g.evaluate("clean", "truth_skeleton")
+    feats = list(sk.features)
+    times = {}
+    for name, kw in (("plain", dict(outlier_threshold=0, fill="linear")), ("robust", {})):
+        runs = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            fit_poses(noisy, sk, **kw)
+            runs.append(time.perf_counter() - t0)
+        times[name] = min(runs)
+    print(f"walker robustness: {noisy.n_frames} frames, noise {noise} px, true skeleton")
+    print(f"  fit time on unglitched tracks: robust+low-rank {times['robust']:.3f} s, plain+linear "
+          f"{times['plain']:.3f} s, ratio {times['robust'] / times['plain']:.2f}")
+    base = rms(poses_to_tracks(fit_poses(noisy, sk)), clean, feats)
+    for feature in ("forearm_r", "shin_l", "upper_arm_l", "head", "torso"):
+        bad, rows = glitch(noisy, feature, 0.05, np.random.default_rng(7))
+        poses = fit_poses(bad, sk)
+        robust = rms(poses_to_tracks(poses), clean, feats)
+        plain = rms(poses_to_tracks(fit_poses(bad, sk, outlier_threshold=0)), clean, feats)
+        flagged = poses.annotations["fit"]["outliers"]
+        exact = flagged == {feature: [int(n) for n in bad.frames[rows]]}
+        print(f"  {feature:12s} glitched in {len(rows)} frames: RMS error / clean fit's "
+              f"{base:.3f} px: robust {robust / base:.3f}, plain {plain / base:.3f}; "
+              f"flagged {'exactly the glitched frames' if exact else flagged}")
+    polys = {f: np.array(p) for f, p in clean.polygons.items()}
+    polys["upper_arm_l"][30:50] = np.nan
+    polys["forearm_l"][30:50] = np.nan
+    hidden = clean.replace(polygons=polys)
+    for label in ("upper_arm_l.theta", "forearm_l.theta"):
+        errs = {}
+        for fill in ("linear", "low_rank"):
+            v = fit_poses(hidden, sk, fill=fill)
+            errs[fill] = np.abs(v.column(label)[30:50] - truth.column(label)[30:50]).max()
+        print(f"  {label} hidden frames 30-49 (clean tracks): max error linear "
+              f"{errs['linear']:.3f} rad, low-rank {errs['low_rank']:.4f} rad, ratio "
+              f"{errs['low_rank'] / errs['linear']:.3f} (goal <= 0.5)")
+
+
 def whole_stage(frames: int, noise: float, size=(960, 540)) -> None:
     g = walker(frames, noise, size=size)
     g.evaluate("scene", "tracks")           # the scene itself is not part of the stage
@@ -106,6 +167,7 @@ def main() -> None:
     args = ap.parse_args()
     warnings.simplefilter("ignore", UserWarning)     # the walker's cycle warnings
     compare_methods(args.frames, args.noise)
+    robustness()
     # the scene fits the whole walk into the image, so 800 frames make a 38 px figure
     # at 960x540 (its shoulders 2 px apart under 1 px of noise: not identifiable);
     # 2560x1440 keeps it about 100 px tall, as in the 300-frame comparison
