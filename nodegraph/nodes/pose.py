@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import InputDataError
 from ..graph.types import Poses, Skeleton, Tracks, Tree
+from .affine import affine_points, matmul2, matvec2
 
 ROOT_COMPONENTS = ("phi", "r", "theta", "s")
 
@@ -99,7 +100,9 @@ def tree_transforms(skeleton: Skeleton, tree: Tree, values: np.ndarray,
     c = reference_centroid(skeleton.features[root].reference)
     t = np.stack([r * np.cos(phi), r * np.sin(phi)], -1)
     A_root = s[:, None, None] * _rot(theta)
-    b_root = c + t - A_root @ c
+    # fixed-order 2x2 products, not BLAS: Retexture re-derives these in every farm
+    # worker, and its pixels must not depend on the machine (nodegraph.nodes.affine)
+    b_root = c + t - matvec2(A_root, c)
     out = {root: (A_root, b_root)}
     joints = {j.child: j for j in tree.joints}
     for feat in skeleton.preorder(tree)[1:]:
@@ -108,8 +111,8 @@ def tree_transforms(skeleton: Skeleton, tree: Tree, values: np.ndarray,
         R = _rot(values[:, col[f"{feat}.theta"]])
         p = j.pivot
         # x -> A_p (p + R (x - p)) + b_p
-        A = A_p @ R
-        b = np.einsum("fij,fj->fi", A_p, p - R @ p) + b_p
+        A = matmul2(A_p, R)
+        b = matvec2(A_p, p - matvec2(R, p)) + b_p
         out[feat] = (A, b)
     return out
 
@@ -125,7 +128,7 @@ def forward_kinematics(skeleton: Skeleton, values: np.ndarray,
     for tree in skeleton.trees:
         for feat, (A, b) in tree_transforms(skeleton, tree, values, labels).items():
             ref = skeleton.features[feat].reference
-            out[feat] = np.einsum("fij,vj->fvi", A, ref) + b[:, None, :]
+            out[feat] = affine_points(A, b, ref)
     return out
 
 
@@ -1108,7 +1111,7 @@ class FitPose(Node):
 class PoseToTracks(Node):
     """Re-synthesise the polygons from pose vectors by forward kinematics (7.3)."""
 
-    version = 1
+    version = 2
     inputs = (Input("poses", Poses, "pose vectors and the skeleton they belong to"),)
     outputs = (Output("tracks", Tracks, "the polygons of every feature at each pose"),)
     params = ()

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks
+from .affine import affine_points
 from .raster import BBox, coverage_in_box, over, polygon_bbox
 
 TRANSFORM_KINDS = ("similarity", "affine")
@@ -499,7 +500,7 @@ class Retexturer:
 
     def edited_polygon(self, f: str, k: int) -> np.ndarray:
         A, b = self.edit[f]
-        return self.refs[f] @ A[k].T + b[k]
+        return affine_points(A[k], b[k], self.refs[f])
 
     def edited_layer(self, f: str, k: int) -> float:
         lay = self.poses.layers
