@@ -35,6 +35,20 @@ frames).  It runs in two stages:
    original's finite-difference velocity at L5, both scaled to the segment's duration,
    so the edit rejoins the original with matching value and slope (C1).
 
+The catch-up (issue 12, a project addition): with the working interval ending where
+the window does, a turning point's catch-up L4 -> L5 can last under a frame, and the
+edited frames then jump onto the original (a pop, not animation; Williams's third rule
+has the anticipation slower than the action, and even a snapping action drawn).  So
+the landmarks L1-L4 keep their timing from the window, and L5 moves later, onto the
+first frame where the catch-up lasts ``min_catch_up`` frames, stays under ``max_snap``
+times the original's largest speed and lands on the original within ``max_join`` of the
+component's range as the frames show it (:func:`sampled_join`), never past the next
+event's tau.  Where two events crowd too close for that, the recoil is moved earlier
+(the pause, recoil and release scaled towards tau); where even that leaves no room the
+window is left alone rather than popped.  Growing the interval, not only starting the
+recoil earlier, because the original's own motion after a turning point is what the
+catch-up must rejoin: the later it rejoins, the gentler it can be.
+
 Units of ``emphasis`` (eps): p'' is in the component's units per frame^2, so eps is in
 frames^2 and E comes out in the component's own units.  One way to read it: from rest,
 an acceleration a covers a*T^2/2 in T frames, so eps = T^2/2 recoils as far as the
@@ -379,6 +393,98 @@ def literal_recoil_points(landmarks: np.ndarray, samples: int = 400) -> np.ndarr
     return np.concatenate([first, second])
 
 
+# ----------------------------------------------------------------------------- the catch-up
+
+
+def sampled_join(edited: np.ndarray, original: np.ndarray, end: int) -> float:
+    """How far the edit is from a seamless join at the last edited frame ``e = end - 1``,
+    measured on the frames themselves (what a viewer sees), not on the curve:
+    ``|q(e) - p(e)| + |(q(e) - q(e-1)) - (p(e) - p(e-1))|``, the step the edit still
+    has to make onto the original plus the change of speed it makes doing it."""
+    e = end - 1
+    q, p = edited, original
+    return float(abs(q[e] - p[e]) + abs((q[e] - q[e - 1]) - (p[e] - p[e - 1])))
+
+
+def sampled_snap(edited: np.ndarray, original: np.ndarray, first: int, end: int) -> float:
+    """The edit's largest speed over frames ``first..end`` (sampled: |q(n+1) - q(n)|)
+    as a multiple of the original's largest speed there (inf if the original is still
+    and the edit moves)."""
+    q = np.abs(np.diff(edited[first:end + 1]))
+    p = np.abs(np.diff(original[first:end + 1]))
+    top = float(p.max()) if p.size else 0.0
+    if top <= 1e-15:
+        return 0.0 if (q.max() if q.size else 0.0) <= 1e-15 else np.inf
+    return float(q.max() / top)
+
+
+#: the recoil's timing scales tried, in order, when the catch-up has no room to be
+#: gentle before the next event: the pause, recoil and release move towards tau
+RECOIL_TIME_SCALES = (1.0, 0.75, 0.5, 0.35)
+
+
+def fit_catch_up(piece: np.ndarray, marks: np.ndarray, tau: int, last: int, limit: int,
+                 spline: str, min_catch_up: float, max_snap: float | None,
+                 max_join: float, value_range: float):
+    """Place the end of a working interval so that the catch-up L4 -> L5 is animation,
+    not a cut (issue 12): the edit over frames ``tau..L5`` and its record.
+
+    The anticipation itself (the landmarks L1-L4 of :func:`anticipation_landmarks`) is
+    kept; the catch-up to the original is what gets room.  L5 is the first frame from
+    the window's end ``last`` on, and no later than ``limit`` (the next working
+    interval's tau, or the data's end), such that
+
+    - the catch-up lasts at least ``min_catch_up`` frames (L5 - L4),
+    - the edit is never faster than ``max_snap`` times the original's largest speed
+      over the working interval (sampled; None: unbounded), and
+    - the last edited frame joins the original: :func:`sampled_join` <= ``max_join``
+      times the component's ``value_range``.
+
+    So the working interval grows past the window where the original is already far
+    from where the recoil left the edit.  A recoil too fast for ``max_snap`` is made
+    shallower (its depth E scales the recoil's speeds).  If no L5 up to ``limit`` does
+    it, the recoil is moved earlier (pause, recoil and release times scaled towards
+    tau by :data:`RECOIL_TIME_SCALES`), leaving the catch-up more room.  Failing even
+    that (two events a few frames apart, or the data's end right after) there is no
+    edit that is not a pop: None, and the window is left alone.
+    """
+    marks = np.asarray(marks, dtype=np.float64)
+    base = float(marks[0, 1])
+    tolerance = max_join * value_range
+    for scale in RECOIL_TIME_SCALES:
+        L = marks.copy()
+        L[1:4, 0] = tau + scale * (marks[1:4, 0] - tau)
+        first_end = max(last, int(np.ceil(L[3, 0] + min_catch_up - 1e-9)))
+        recoil_scale = 1.0
+        for end in range(first_end, limit + 1):
+            M = L.copy()
+            M[4] = (end, piece[end])
+            v5 = end_velocity(piece, end)
+            frames = np.arange(tau, end + 1, dtype=np.float64)
+            curve = anticipation_curve(M, v5, frames, spline)
+            if max_snap is not None and recoil_scale == 1.0:
+                # the recoil's own speed (frames up to L4) scales with its depth
+                upto = int(np.floor(M[3, 0])) - tau
+                fast = sampled_snap(curve[:upto + 1] if upto >= 1 else curve[:1],
+                                    piece[tau:end + 1], 0, max(upto, 0))
+                if fast > max_snap and np.isfinite(fast):
+                    recoil_scale = max_snap / fast
+            if recoil_scale < 1.0:
+                M[2, 1] = base + recoil_scale * (L[2, 1] - base)
+                curve = anticipation_curve(M, v5, frames, spline)
+            edited = piece.copy()
+            edited[tau + 1:end] = curve[1:-1]
+            join = sampled_join(edited, piece, end) if end - tau >= 2 else 0.0
+            snap = sampled_snap(edited, piece, tau, end)
+            ok_snap = max_snap is None or snap <= max_snap * (1 + 1e-9)
+            info = {"landmarks": M, "v5": v5, "curve": curve, "end": end,
+                    "join": join / value_range if value_range > 0 else 0.0,
+                    "snap": snap, "time_scale": scale, "recoil_scale": recoil_scale}
+            if ok_snap and join <= tolerance:
+                return info
+    return None
+
+
 # ----------------------------------------------------------------------------- the filter
 
 
@@ -391,7 +497,9 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
                       threshold_mode: str = "relative", min_frames: int = 3,
                       pause: float = 0.0, skew: float = 0.6, catch_up: float = 0.85,
                       emphasis: float = 8.0, max_recoil: float | None = 0.5,
-                      smoothing: int = 7, spline: str = "monotone"
+                      smoothing: int = 7, spline: str = "monotone",
+                      min_catch_up: float = 3.0, max_snap: float | None = 3.0,
+                      max_join: float = 0.05
                       ) -> tuple[np.ndarray, dict[str, Any]]:
     """The anticipation filter of section 7.4.1 on one 1-D signal (PAPER_NOTES 14-17).
 
@@ -401,8 +509,9 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
     ``case`` (1 or 2), ``tau``, ``omega``, ``accel`` (p''(tau), smoothed), ``recoil``
     (signed, = L3 - L1), ``landmarks`` (five ``[time, value]``), ``slope_L4`` and
     ``slope_L5`` (per frame), and ``skipped`` (a reason) for a window left alone: one
-    whose working interval is under 2 frames, or one cut off by either end of the data
-    (or by a NaN gap), whose true extent (so its case, tau and end) is unknown.
+    whose working interval is under 2 frames, one cut off by either end of the data
+    (or by a NaN gap), whose true extent (so its case, tau and end) is unknown, or one
+    with no room before the next event for a catch-up that is not a pop.
 
     ``accel_threshold`` is a fraction of :func:`acceleration_scale` (the median |p''|)
     when ``threshold_mode="relative"``, floored at NOISE_FLOOR_SIGMAS times
@@ -411,6 +520,17 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
     35% of its peak: about 70 degrees of phase either side of each turning point.
     ``max_recoil`` caps E (see :func:`anticipation_landmarks`; None: uncapped, as
     printed).  ``smoothing`` is the Savitzky-Golay window (odd, or 0 for none).
+
+    ``min_catch_up``, ``max_snap``, ``max_join``: how the edit rejoins the original
+    (:func:`fit_catch_up`): the catch-up L4 -> L5 lasts at least ``min_catch_up``
+    frames, the edit is never faster than ``max_snap`` times the original's largest
+    speed over the working interval, and at the last edited frame it is within
+    ``max_join`` of the component's range of joining (:func:`sampled_join`); the
+    working interval grows past the window's end as far as that takes, up to the next
+    working interval's tau.  Windows then also record ``window_last`` (where the window
+    ended), ``join`` (as a fraction of the range), ``snap``, and ``time_scale`` /
+    ``recoil_scale`` when the recoil had to come earlier or shallower; a window where
+    even that leaves no room is left alone (``skipped``).
     """
     check_anticipation_params(pause, skew, catch_up)
     if threshold_mode not in ("relative", "absolute"):
@@ -442,6 +562,8 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
     if threshold_mode == "relative" and scale <= 1e-12 * size:
         return edited, record          # a constant component: only round-off accelerates
 
+    finite = raw[np.isfinite(raw)]
+    value_range = float(np.ptp(finite)) if finite.size else 0.0
     for a, b in runs:
         _, d1, d2, d3 = derivs[a]
         piece = raw[a:b + 1]
@@ -449,9 +571,18 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
         for first, last in find_windows(d2, threshold, min_frames):
             parts = split_at_turning_points(d1, first, last)
             windows += [(lo, hi, len(parts) > 1) for lo, hi in parts]
-        for first, last, split in windows:
-            tau, case = choose_tau(d1, d3, first, last)
+        taus = [choose_tau(d1, d3, first, last) for first, last, _ in windows]
+        for k, (first, last, split) in enumerate(windows):
+            tau, case = taus[k]
             omega = last - tau
+            # the catch-up may grow up to the next event's tau (never into its edit),
+            # and not into a window left alone for running off the data (its extent
+            # is unknown), nor onto the data's last frame
+            limit = len(piece) - 2
+            if k + 1 < len(windows):
+                nf, nl, _ = windows[k + 1]
+                cut_off = nl == len(piece) - 1 or nf == 0
+                limit = min(limit, nf if cut_off else taus[k + 1][0])
             win: dict[str, Any] = {"first": a + first, "last": a + last, "case": case,
                                    "tau": a + tau, "omega": int(omega),
                                    "accel": float(d2[tau])}
@@ -468,16 +599,26 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
                 continue
             marks = anticipation_landmarks(tau, omega, piece[tau], piece[last], d2[tau],
                                            pause, skew, catch_up, emphasis, max_recoil)
-            v5 = end_velocity(piece, last)
-            frames = np.arange(tau, last + 1, dtype=np.float64)
-            curve = anticipation_curve(marks, v5, frames, spline)
+            fit = fit_catch_up(piece, marks, tau, last, max(limit, last), spline,
+                               min_catch_up, max_snap, max_join, value_range)
+            if fit is None:
+                win["skipped"] = ("no room for a catch-up without a pop before the next "
+                                  "event (min_catch_up, max_snap, max_join)")
+                record["windows"].append(win)
+                continue
+            marks, v5, curve, end = fit["landmarks"], fit["v5"], fit["curve"], fit["end"]
             # the ends are the raw samples already; write only the frames strictly
             # inside so the original is kept bit for bit outside (tau, tau + omega)
-            edited[a + tau + 1:a + last] = curve[1:-1]
+            edited[a + tau + 1:a + end] = curve[1:-1]
             slopes = catmull_rom_slopes(marks[1:4, 0], marks[1:4, 1])
-            win.update(recoil=float(marks[2, 1] - marks[0, 1]),
+            win.update(omega=int(end - tau), window_last=a + last,
+                       recoil=float(marks[2, 1] - marks[0, 1]),
                        landmarks=[[float(a + tm), float(v)] for tm, v in marks],
-                       slope_L4=float(slopes[2]), slope_L5=float(v5))
+                       slope_L4=float(slopes[2]), slope_L5=float(v5),
+                       join=float(fit["join"]), snap=float(fit["snap"]))
+            for key in ("time_scale", "recoil_scale"):
+                if fit[key] != 1.0:
+                    win[key] = float(fit[key])
             record["windows"].append(win)
     return edited, record
 
@@ -581,8 +722,9 @@ def _windows_in_frames(record: dict, frames: np.ndarray) -> dict:
            "threshold": record["threshold"], "windows": []}
     for w in record["windows"]:
         w = dict(w)
-        for key in ("first", "last", "tau"):
-            w[key] = int(frames[w[key]])
+        for key in ("first", "last", "tau", "window_last"):
+            if key in w:
+                w[key] = int(frames[w[key]])
         if "landmarks" in w:
             w["landmarks"] = [[to_frame(t), v] for t, v in w["landmarks"]]
         out["windows"].append(w)
@@ -648,11 +790,13 @@ class Anticipate(Node):
     Finds the windows of high acceleration of each component, picks tau (turning point,
     or sudden change of thrust), and replaces [tau, tau + omega] with a pause, a recoil
     against the acceleration and a catch-up that rejoins the original with C1
-    continuity.  Windows, cases, tau and landmarks go into
-    ``annotations["anticipation"]`` for PlotPoses.
+    continuity, given room to do it without a pop (min_catch_up, max_snap, max_join:
+    the working interval grows past the window where the catch-up needs it).
+    Windows, cases, tau and landmarks go into ``annotations["anticipation"]`` for
+    PlotPoses.
     """
 
-    version = 2
+    version = 3
     inputs = (Input("poses", Poses, "pose vectors to anticipate"),)
     outputs = (Output("poses", Poses, "anticipated poses, windows and landmarks annotated"),)
     params = (
@@ -683,6 +827,16 @@ class Anticipate(Node):
         Param("spline", "str", "monotone", "recoil curve: monotone-in-time Catmull-Rom "
               "Hermite, or the printed uniform parametric form",
               choices=("monotone", "literal")),
+        Param("min_catch_up", "float", 3.0, "shortest catch-up L4 -> L5, frames: the "
+              "working interval grows past the window (up to the next event) to give it",
+              min=0.0),
+        Param("max_snap", "float", 3.0, "the edit's largest speed as a multiple of the "
+              "original's largest speed over the working interval (null: unbounded)",
+              min=0.0, nullable=True),
+        Param("max_join", "float", 0.05, "at the last edited frame e, |q(e) - p(e)| + "
+              "|(q(e) - q(e-1)) - (p(e) - p(e-1))| at most this fraction of the "
+              "component's range: the catch-up lands on the original without a pop",
+              min=0.0),
     )
 
     def compute(self, ctx, poses):

@@ -108,7 +108,7 @@ def test_pendulum_case_one_turning_points_pause_recoil_and_c1_join():
         L = np.array(w["landmarks"])
         assert out[tau] == p[tau] and out[end] == p[end]           # L1, L5 from raw
         # the pause holds p(tau)
-        pause_frames = np.arange(tau, tau + 0.2 * omega + 1e-9).astype(int)
+        pause_frames = np.arange(tau, L[1, 0] + 1e-9).astype(int)
         assert len(pause_frames) >= 2
         np.testing.assert_array_equal(out[pause_frames], p[tau])
         # the recoil goes against the acceleration with size emphasis * |p''(tau)|
@@ -135,12 +135,14 @@ def test_pendulum_case_one_turning_points_pause_recoil_and_c1_join():
 
 def test_recoil_cap_at_a_fraction_of_the_move():
     p = pendulum()
-    _, free = anticipate_signal(p, emphasis=200.0, max_recoil=None)
-    _, capped = anticipate_signal(p, emphasis=200.0, max_recoil=0.5)
+    # (max_snap off: it would make so deep a recoil shallower on its own)
+    _, free = anticipate_signal(p, emphasis=200.0, max_recoil=None, max_snap=None)
+    _, capped = anticipate_signal(p, emphasis=200.0, max_recoil=0.5, max_snap=None)
     for wf, wc in zip(free["windows"], capped["windows"]):
         if "skipped" in wf:
             continue
-        move = abs(wc["landmarks"][4][1] - wc["landmarks"][0][1])
+        # the move over the window (the catch-up may run on past it)
+        move = abs(p[wc["window_last"]] - wc["landmarks"][0][1])
         assert abs(wf["recoil"]) == pytest.approx(200.0 * abs(wf["accel"]))
         assert abs(wc["recoil"]) == pytest.approx(0.5 * move)
         assert np.sign(wc["recoil"]) == np.sign(wf["recoil"])
@@ -153,7 +155,9 @@ def test_window_running_off_the_end_is_left_alone():
     assert first["first"] == 0 and "end of the data" in first["skipped"]
     assert last["last"] == 195 and "end of the data" in last["skipped"]
     np.testing.assert_array_equal(out[:20], p[:20])
-    np.testing.assert_array_equal(out[185:], p[185:])
+    # the catch-up before it may run on past its own window, never into this one
+    np.testing.assert_array_equal(out[last["first"]:], p[last["first"]:])
+    assert rec["windows"][-2]["landmarks"][4][0] <= last["first"]
 
 
 # ----------------------------------------------------------------------------- case 2
@@ -206,7 +210,9 @@ def test_nan_gap_splits_the_signal():
     q[48:51] = np.nan
     out, rec = anticipate_signal(q)
     assert 50 not in [w["tau"] for w in rec["windows"] if "skipped" not in w]
-    np.testing.assert_array_equal(out[38:62], q[38:62])
+    cut = [w for w in rec["windows"] if "skipped" in w and 38 <= w["first"] <= 60]
+    assert len(cut) == 2
+    np.testing.assert_array_equal(out[cut[0]["first"]:62], q[cut[0]["first"]:62])
 
 
 def test_noise_at_rest_opens_no_window_but_a_real_move_does():
@@ -335,3 +341,87 @@ def test_metronome_truth_and_example_graph(tmp_path):
     # only the beater was asked for: the body is exactly the truth
     for lab in ("body.phi", "body.r", "body.theta", "body.s"):
         np.testing.assert_array_equal(out.column(lab), truth.column(lab))
+
+
+# ----------------------------------------------------------------------------- no pops (issue 12)
+
+
+def _joins(signal, **opts):
+    """Per edited window: (tau, L4, L5, sampled join / range, sampled snap), computed
+    here from the output samples alone."""
+    out, rec = anticipate_signal(signal, **opts)
+    span = np.ptp(signal)
+    rows = []
+    for w in rec["windows"]:
+        if "skipped" in w:
+            continue
+        tau = w["tau"]
+        L4, L5 = w["landmarks"][3][0], w["landmarks"][4][0]
+        e = int(round(L5)) - 1
+        assert L5 == int(round(L5))                  # L5 is a sample of the original
+        join = abs(out[e] - signal[e]) + abs((out[e] - out[e - 1])
+                                             - (signal[e] - signal[e - 1]))
+        speed = np.abs(np.diff(out[tau:e + 2])).max()
+        rows.append((tau, L4, L5, join / span,
+                     speed / np.abs(np.diff(signal[tau:e + 2])).max()))
+    return out, rows
+
+
+def _metronome_beater(length=150):
+    from nodegraph.nodes.synthetic import synthetic_scene
+    truth = synthetic_scene("metronome", length=length)["truth_poses"]
+    return truth.values[:, truth.labels.index("beater.theta")]
+
+
+@pytest.mark.parametrize("name", ["metronome", "pendulum20", "pendulum40", "pendulum100"])
+def test_the_catch_up_lands_on_the_original_without_a_pop(name):
+    signal = _metronome_beater() if name == "metronome" else \
+        pendulum(n=300, period=float(name[len("pendulum"):]))
+    out, rows = _joins(signal)
+    assert len(rows) >= (9 if name == "metronome" else 4)
+    for tau, L4, L5, join, snap in rows:
+        assert join <= 0.05, (name, tau, join)
+        assert L5 - L4 >= 3.0 - 1e-9, (name, tau)           # min_catch_up
+        assert snap <= 3.0 + 1e-9, (name, tau)               # max_snap
+    # the unbounded edit of before (catch-up inside the window) did pop here
+    _, before = _joins(signal, min_catch_up=0.0, max_snap=None, max_join=np.inf)
+    assert max(r[3] for r in before) > 0.15
+
+
+def test_min_catch_up_and_max_snap_hold_on_their_own():
+    signal = _metronome_beater()
+    for min_catch_up in (3.0, 6.0):
+        _, rows = _joins(signal, min_catch_up=min_catch_up, max_join=np.inf)
+        assert all(L5 - L4 >= min_catch_up - 1e-9 for _, L4, L5, _, _ in rows)
+    for max_snap in (3.0, 1.5):
+        _, rows = _joins(signal, max_snap=max_snap, max_join=np.inf, emphasis=40.0)
+        assert all(snap <= max_snap + 1e-9 for *_, snap in rows)
+    # a catch-up that may not grow pops: the windows' own ends give joins far over 5%
+    _, tight = _joins(signal, min_catch_up=0.0, max_snap=None, max_join=np.inf)
+    _, fixed = _joins(signal)
+    assert np.mean([r[3] for r in tight]) > 3 * np.mean([r[3] for r in fixed])
+
+
+def test_a_crowded_window_recoils_earlier_rather_than_overlapping_the_next():
+    """Turning points 8 frames apart leave no room to grow far: the catch-up stays
+    before the next tau, and the recoil is moved earlier (and made shallower, to stay
+    under max_snap) where it must be."""
+    p = pendulum(n=120, period=16.0)
+    out, rec = anticipate_signal(p)
+    done = [w for w in rec["windows"] if "skipped" not in w]
+    for a, b in zip(done[:-1], done[1:]):
+        assert a["landmarks"][4][0] <= b["tau"]
+    assert len(done) == 13 and all(w["join"] <= 0.05 for w in done)
+    assert all(w.get("time_scale", 1.0) < 1.0 for w in done)
+    # the last turning point has the data's end 7 frames on: no catch-up fits without
+    # a pop, so it is left alone rather than popped
+    last = [w for w in rec["windows"] if w["tau"] == 112]
+    assert len(last) == 1 and "no room for a catch-up" in last[0]["skipped"]
+    np.testing.assert_array_equal(out[112:], p[112:])
+    earlier = done
+    # the landmarks moved towards tau keep their order and their proportions
+    for w in earlier:
+        L = np.array(w["landmarks"])
+        assert (np.diff(L[:, 0]) >= 0).all()
+        assert (L[3, 0] - L[0, 0]) == pytest.approx(0.85 * w["time_scale"]
+                                                    * (w["window_last"] - w["tau"]))
