@@ -78,10 +78,27 @@ def plot_figure(path: str, *args, **kw):
 MAX_DEFAULT_PANELS = 8
 
 
-def default_plot_components(poses: Poses) -> list[str]:
+#: a component whose values span no more than this, relative to their size (at least
+#: 1), never moves beyond float round-off: a static root's theta of 1e-15 rad, its scale
+#: of 1 + 4e-15, its r of 2e-12 px
+STILL_RELATIVE_SPAN = 1e-9
+
+
+def moves(values: np.ndarray) -> bool:
+    """Whether a component moves beyond float noise (:data:`STILL_RELATIVE_SPAN`)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return False
+    return float(np.ptp(v)) > STILL_RELATIVE_SPAN * max(1.0, float(np.abs(v).max()))
+
+
+def default_plot_components(poses: Poses, original: Poses | None = None) -> list[str]:
     """What PlotPoses shows unless told: the components an edit touched (anticipation
     windows that were edited, then held components), else every component but the
-    roots' phi and r; at most :data:`MAX_DEFAULT_PANELS`."""
+    roots' phi and r; of those only the ones that move beyond float noise in the
+    poses or the original (a panel of a still component is an axis of 1e-14; if none
+    moves, all are shown); at most :data:`MAX_DEFAULT_PANELS`."""
     from .anticipate import resolve_components
 
     notes = poses.annotations.get("anticipation", {})
@@ -91,7 +108,31 @@ def default_plot_components(poses: Poses) -> list[str]:
     chosen += [lab for lab in poses.labels if lab in holds and lab not in chosen]
     if not chosen:
         chosen = resolve_components(poses, None, default="no_translation")
-    return chosen[:MAX_DEFAULT_PANELS]
+
+    def moving(lab):
+        cols = [poses.column(lab)]
+        if original is not None and lab in original.labels:
+            cols.append(original.column(lab))
+        return any(moves(c) for c in cols)
+
+    kept = [lab for lab in chosen if moving(lab)]
+    return (kept or chosen)[:MAX_DEFAULT_PANELS]
+
+
+#: what the marks of a PlotPoses panel mean, for a reader who has not read the thesis
+ANTICIPATION_CAPTION = (
+    "Anticipation (thesis 7.4.1): a window is a run of frames where the motion "
+    "accelerates hard; tau (dotted red line) is its turning point or sudden push. "
+    "The edit replaces the working interval, tau to L5: L1 start (at tau), L2 end of "
+    "the pause, L3 deepest point of the recoil (the move back against the coming "
+    "action), L4 back at the starting value (release), L5 where the edit rejoins the "
+    "original; green arrow: the edit's slope leaving L4, red arrow: the original's "
+    "slope it matches at L5. Hatched: a window left alone (cut off by the end of the "
+    "shot or a gap, too short, or with no room before the next one for a catch-up "
+    "without a jump).")
+
+HOLD_CAPTION = ("Grey: frames Exaggerate holds to the original (e.g. a planted foot), "
+                "so the edit does not move them.")
 
 
 def _frame_spans(frames: list[int]) -> list[tuple[int, int]]:
@@ -113,7 +154,7 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
     Exaggerate shaded grey.  One panel per component; PNG or SVG by extension."""
     from .anticipate import resolve_components
 
-    labels = default_plot_components(poses) if components is None else \
+    labels = default_plot_components(poses, original) if components is None else \
         resolve_components(poses, components)
     if not labels:
         raise ParamError("no pose components to plot")
@@ -135,14 +176,16 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
                 if "skipped" in w:      # cut off by an end of the data, or too short
                     ax.axvspan(w["first"], w["last"], facecolor="none", edgecolor="0.7",
                                hatch="///", lw=0,
-                               label="window left alone" if k == first_skipped else None)
+                               label="window left alone (see below)"
+                               if k == first_skipped else None)
                     continue
                 ax.axvspan(w["first"], w["last"], color="#fde6c8", lw=0,
-                           label="window" if k == first_edited else None)
+                           label="window: hard acceleration" if k == first_edited else None)
                 if "landmarks" in w:
                     L = np.array(w["landmarks"])
                     ax.axvspan(L[0, 0], L[4, 0], color="#f9c784", lw=0, alpha=0.6,
-                               label="working interval" if k == first_edited else None)
+                               label="working interval: edited, tau to L5"
+                               if k == first_edited else None)
             if original is not None and lab in original.labels:
                 ax.plot(original.frames, original.column(lab), color="tab:blue", lw=1.2,
                         label="original")
@@ -159,7 +202,7 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
                     continue
                 L = np.array(w["landmarks"])
                 ax.plot(L[:, 0], L[:, 1], "o", ms=4, mfc="tab:red", mec="none",
-                        label="landmarks" if first_marked else None)
+                        label="landmarks L1-L5" if first_marked else None)
                 if first_marked:
                     for i, (t, v) in enumerate(L):
                         ax.annotate(f"L{i + 1}", (t, v), textcoords="offset points",
@@ -173,7 +216,11 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
                         0.1 * value_range / abs(slope)
                     ax.annotate("", xy=(t + dt, v + slope * dt), xytext=(t, v),
                                 arrowprops=dict(arrowstyle="->", color=colour, lw=1.2))
-                ax.axvline(w["tau"], color="tab:red", lw=0.6, ls=":")
+                ax.axvline(w["tau"], color="tab:red", lw=0.6, ls=":",
+                           label="tau" if first_marked else None)
+                if first_marked:   # legend entries for the arrows (proxies: no data)
+                    ax.plot([], [], color="tab:green", lw=1.2, label="slope leaving L4")
+                    ax.plot([], [], color="tab:red", lw=1.2, label="slope matched at L5")
                 first_marked = False
             ax.set_ylabel(lab, fontsize=9)
             ax.grid(alpha=0.3)
@@ -182,6 +229,24 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
         axes[-1, 0].set_xlabel("frame")
         if title:
             axes[0, 0].set_title(title)
+        caption = pose_plot_caption(poses, labels)
+        if caption:
+            import textwrap
+            fig.text(0.01, 0.0, textwrap.fill(caption, 150), ha="left", va="top",
+                     fontsize=7.5, color="0.25")
+
+
+def pose_plot_caption(poses: Poses, labels) -> str:
+    """The caption under a PlotPoses figure: what its marks mean, for what it shows
+    (anticipation windows, held frames); empty if it shows neither."""
+    antic = poses.annotations.get("anticipation", {})
+    holds = poses.annotations.get("exaggeration", {}).get("holds", {})
+    parts = []
+    if any(antic.get(lab, {}).get("windows") for lab in labels):
+        parts.append(ANTICIPATION_CAPTION)
+    if any(lab in holds for lab in labels):
+        parts.append(HOLD_CAPTION)
+    return " ".join(parts)
 
 
 def pose_space_projection(poses: Poses, original: Poses | None = None, dims: int = 2
@@ -273,9 +338,10 @@ def plot_pose_space(path: str, poses: Poses, original: Poses | None = None,
 
 class PlotPoses(Node):
     """Plot pose components over time: edited (black) over original (blue), with the
-    anticipation windows, landmarks and end tangents, and held frames (Figure 7-7)."""
+    anticipation windows, landmarks and end tangents, and held frames (Figure 7-7),
+    explained by the legend and a caption under the figure."""
 
-    version = 1
+    version = 2
     inputs = (Input("poses", Poses, "poses to plot (edited)"),
               Input("original", Poses, "the unedited poses, drawn underneath",
                     optional=True))
@@ -283,7 +349,8 @@ class PlotPoses(Node):
     params = (
         PLOT_PATH_PARAM,
         Param("components", "json", None, "pose labels or feature names, one panel each "
-              "(default: the edited ones, else all but phi and r, at most 8)",
+              "(default: the edited ones, else all but phi and r; only those that move; "
+              "at most 8)",
               nullable=True),
         Param("title", "str", "", "figure title"),
     )

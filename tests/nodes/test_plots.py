@@ -120,3 +120,50 @@ def test_a_plot_that_fails_while_drawing_leaves_no_figure_open(tmp_path):
     assert not (tmp_path / "bad.png").exists()
     plot_pose_space(str(tmp_path / "ok.png"), poses)
     assert plt.get_fignums() == before and _is_png(tmp_path / "ok.png")
+
+
+def test_default_panels_leave_out_components_that_never_move():
+    poses = poses_for_plots()
+    vals = poses.values.copy()
+    still = poses.labels.index("body.theta")
+    vals[:, still] = 8.6e-16 * np.sin(np.arange(len(vals)))      # float noise only
+    vals[:, poses.labels.index("body.s")] = 1.0 + 3.6e-15 * np.cos(np.arange(len(vals)))
+    quiet = poses.replace(values=vals)
+    assert default_plot_components(quiet) == ["beater.theta", "weight.theta"]
+    # a still component that the edit moved is shown (the original alone is still)
+    moved = vals.copy()
+    moved[:, still] = 0.05 * np.sin(np.arange(len(vals)) / 9.0)
+    assert "body.theta" in default_plot_components(quiet, quiet.replace(values=moved))
+    # nothing moves at all: the panels are shown rather than none
+    flat = poses.replace(values=np.where(np.isfinite(vals), 0.0, vals) + [0, 0, 0, 1, 0, 0])
+    assert default_plot_components(flat) == ["body.theta", "body.s", "beater.theta",
+                                             "weight.theta"]
+    # and a named still component is drawn when asked for
+    assert resolve(quiet, ["body.theta"]) == ["body.theta"]
+
+
+def resolve(poses, names):
+    from nodegraph.nodes.anticipate import resolve_components
+    return resolve_components(poses, names)
+
+
+def test_the_marks_are_explained_in_the_legend_and_a_caption(tmp_path):
+    from nodegraph.nodes.plots import pose_plot_caption
+    poses = poses_for_plots()
+    out = anticipate_poses(poses, ["beater"])
+    svg = tmp_path / "a.svg"
+    plot_poses(str(svg), out, poses)
+    text = svg.read_text()
+    for entry in ("window: hard acceleration", "working interval: edited, tau to L5",
+                  "window left alone", "landmarks L1-L5", "slope leaving L4",
+                  "slope matched at L5", "L2 end of", "L3 deepest point of the recoil"):
+        assert entry.replace(" ", "") in text.replace(" ", "").replace("\n", ""), entry
+    caption = pose_plot_caption(out, ["beater.theta"])
+    for mark in ("L1", "L2", "L3", "L4", "L5", "tau", "working interval", "Hatched"):
+        assert mark in caption
+    assert pose_plot_caption(poses, ["beater.theta"]) == ""      # nothing to explain
+    held = exaggerate_poses(poses, 2.0, holds=[{"feature": "weight", "frames": "1020-1030"}])
+    assert "Grey: frames Exaggerate holds" in pose_plot_caption(held, ["weight.theta"])
+    png = tmp_path / "a.png"
+    plot_poses(str(png), out, poses)
+    assert _is_png(png)
