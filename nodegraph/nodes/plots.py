@@ -232,7 +232,8 @@ def plot_poses(path: str, poses: Poses, original: Poses | None = None,
         caption = pose_plot_caption(poses, labels)
         if caption:
             import textwrap
-            fig.text(0.01, 0.0, textwrap.fill(caption, 150), ha="left", va="top",
+            # below the bottom axis's "frame" label (the tight bounding box grows to it)
+            fig.text(0.01, -0.02, textwrap.fill(caption, 150), ha="left", va="top",
                      fontsize=7.5, color="0.25")
 
 
