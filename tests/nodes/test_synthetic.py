@@ -757,3 +757,14 @@ def test_a_bad_camera_shake_is_a_user_error():
             s = g.add("SyntheticScene", scene="metronome", length=5, width=128,
                       height=96, camera_shake=bad)
             g.evaluate(s, "tracks")
+
+
+def test_camera_shake_and_the_realism_params_change_the_node_hash():
+    from nodegraph.graph.evaluate import Evaluator
+    hashes = set()
+    for extra in ({}, {"camera_shake": SHAKE}, {"camera_shake": {**SHAKE, "seed": 1}},
+                  {"motion_blur": 0.5}, {"roto_error": -3.0}, {"key_frames": "1001,1005"}):
+        g = ng.Graph()
+        g.add("SyntheticScene", id="s", length=10, **extra)
+        hashes.add(Evaluator(g).node_hash("s"))
+    assert len(hashes) == 6
