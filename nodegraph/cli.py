@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Dask scheduler for frames: tcp://HOST:PORT, or local:N")
     r.add_argument("--stats", action="store_true", help="print time spent per node")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.add_argument("--verbose", "-v", action="store_true",
+                   help="also print what the native libraries (FFmpeg, OpenImageIO, "
+                        "OpenEXR) said about the files read")
     r.set_defaults(func=cmd_run)
 
     v = sub.add_parser("validate", help="check a graph file without running it")
@@ -168,6 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format="nodegraph: %(message)s")
+    if getattr(args, "verbose", False):
+        # the libraries' own words, kept out of the terminal by nodegraph.io.native_log
+        logging.getLogger("nodegraph.native").setLevel(logging.DEBUG)
     # Dask's own chatter (cluster start-up, connections) is not the user's business;
     # its warnings (a worker died and was restarted) are.  Read by dask.config when
     # distributed is first imported, here and in the workers it starts.

@@ -444,13 +444,39 @@ class ExrHeader:
 
 
 def _oiio_error(obj=None) -> str:
-    """OIIO's pending error message (it may hold undecodable bytes from fuzzed files)."""
+    """OIIO's pending error message (it may hold undecodable bytes from fuzzed files:
+    those are shown as U+FFFD, the rest of the message kept)."""
     try:
         msg = obj.geterror() if obj is not None else oiio.geterror()
-    except UnicodeDecodeError:
-        msg = "unreadable (undecodable error message)"
+    except UnicodeDecodeError as e:
+        raw = e.object if isinstance(e.object, (bytes, bytearray)) else b""
+        msg = bytes(raw).decode("utf-8", "replace") or \
+            "unreadable (undecodable error message)"
     msg = " ".join(str(msg).split())
     return msg or "unknown error"
+
+
+_EXR_ERROR_PREFIX = re.compile(r"EXR Error \((?:[^()]|\([^()]*\))*\):\s*")
+_EXR_CODE_WORD = re.compile(r"\bEXR_ERR_([A-Z_]+)\b\s*")
+
+
+def _tidy_library_message(msg: str, path: str) -> str:
+    """One short line of what OpenImageIO/OpenEXR said about ``path``: the first of
+    its messages (the later ones are consequences of it, "missing required
+    attribute" after a broken channel list), its EXR_ERR code as words, the path
+    (already in our message) dropped; the whole text goes to the log (--verbose)."""
+    from . import native_log
+    text = " ".join(str(msg).split())
+    parts = [p.strip() for p in _EXR_ERROR_PREFIX.split(text) if p.strip()]
+    if len(parts) > 1 or (parts and parts[0] != text):
+        native_log.LOG.debug("%s: %s", path, text)
+    if not parts:
+        return text or "unknown error"
+    first = parts[0].replace(path, "the file")
+    first = _EXR_CODE_WORD.sub(
+        lambda m: m.group(1).replace("_", " ").lower() + ": ", first, count=1)
+    more = f" (and {len(parts) - 1} more; --verbose shows them)" if len(parts) > 1 else ""
+    return native_log.telling([], first) + more
 
 
 def _open_exr(path: str, frame: int | None):
@@ -461,7 +487,7 @@ def _open_exr(path: str, frame: int | None):
         raise _err(path, frame, "is a folder, not an image")
     inp = oiio.ImageInput.open(path)
     if inp is None:
-        raise _err(path, frame, f"cannot open: {_oiio_error()}")
+        raise _err(path, frame, f"cannot open: {_tidy_library_message(_oiio_error(), path)}")
     fmt = inp.format_name()
     if fmt != "openexr":
         inp.close()
@@ -545,7 +571,8 @@ def _crop_or_pad(arr: np.ndarray, data: tuple, display: tuple) -> np.ndarray:
     return out
 
 
-def _decode_with_openexr(path: str, header: ExrHeader, wanted) -> dict | None:
+def _decode_with_openexr(path: str, header: ExrHeader, wanted,
+                         native: list | None = None) -> dict | None:
     """The wanted channels as native arrays of the data window, decoded by the
     OpenEXR bindings; None when they cannot (the caller then reads with OpenImageIO,
     whose error messages are the clearer ones).
@@ -558,13 +585,24 @@ def _decode_with_openexr(path: str, header: ExrHeader, wanted) -> dict | None:
     opens and checks every file first (format, header, windows), so fuzzed headers
     never reach the bindings; on damaged pixel data they drop the part or raise, and
     we fall back.  Multi-part files go to OpenImageIO (the bindings decode all parts).
+    What the library printed meanwhile is appended to ``native``.
     """
     if header.subimages != 1:
         return None
     import OpenEXR
+    from . import native_log
     dh, dw = header.data_window[3], header.data_window[2]
     try:
-        parts = OpenEXR.File(path, separate_channels=True).parts
+        # the bindings' OpenEXR core prints its diagnostics (hundreds of lines for a
+        # damaged chunk table) straight to fd 2, and they expose no error handler:
+        # keep them for our own message and log instead of the user's terminal
+        said = None
+        try:
+            with native_log.capture_stderr(path) as said:
+                parts = OpenEXR.File(path, separate_channels=True).parts
+        finally:
+            if native is not None and said is not None:
+                native.extend(said.messages)
         if len(parts) != 1:
             return None
         chans = parts[0].channels
@@ -582,7 +620,7 @@ def _decode_with_openexr(path: str, header: ExrHeader, wanted) -> dict | None:
 
 
 def _decode_with_oiio(inp, path: str, frame: int | None, header: ExrHeader,
-                      wanted) -> dict:
+                      wanted, native=()) -> dict:
     """The wanted channels as native arrays of the data window, read with OIIO one
     run of equal-type channels at a time (``UNKNOWN`` would give the spec's single
     format, turning uint ids into normalised floats)."""
@@ -595,8 +633,13 @@ def _decode_with_oiio(inp, path: str, frame: int | None, header: ExrHeader,
             continue
         arr = inp.read_image(0, 0, begin, end, t)
         if arr is None or inp.has_error:
+            from . import native_log
+            said = _tidy_library_message(_oiio_error(inp), path)
+            kind = native_log.exr_error_kind(native)
+            if kind:    # the OpenEXR core's own words name the damage best
+                said = f"{said} (OpenEXR: {kind})"
             raise _err(path, frame, f"cannot read pixels (truncated or corrupt "
-                                    f"file?): {_oiio_error(inp)}")
+                                    f"file?): {said}")
         arr = np.asarray(arr)
         if arr.dtype != np.dtype(PIXEL_TYPES[t]):
             arr = arr.astype(PIXEL_TYPES[t])
@@ -624,9 +667,13 @@ def read_exr(path: str, frame: int | None = None,
             if c not in names:
                 raise _err(path, frame, f"has no channel {c!r} (it has "
                                         f"{', '.join(names)})")
-        data = _decode_with_openexr(path, header, set(wanted))
+        native: list[str] = []
+        data = _decode_with_openexr(path, header, set(wanted), native=native)
         if data is None:
-            data = _decode_with_oiio(inp, path, frame, header, set(wanted))
+            data = _decode_with_oiio(inp, path, frame, header, set(wanted), native)
+        if native:      # read after all: what the library said is a warning, once
+            from . import native_log
+            native_log.warn_once(path, native, frame)
         pixels = {}
         for name in wanted:
             # contiguous per channel: cv2 and .view() need it

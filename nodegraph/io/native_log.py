@@ -10,15 +10,19 @@ every message they gave is logged on the ``nodegraph.native`` logger (shown by
 - FFmpeg: PyAV's log callback is switched on (``av.logging.set_level``) and
   :func:`capture_ffmpeg` collects its messages around each call into the library;
   PyAV's Python loggers (``libav.*``) are kept from printing on their own.
-- OpenImageIO and the OpenEXR core: they report errors through ``geterror()`` (which
-  the readers already turn into messages), but the OpenEXR core library also prints
-  its own diagnostics straight to the process's stderr (file descriptor 2) from C,
-  where no Python hook reaches.  :func:`capture_stderr` redirects fd 2 to a temporary
-  file around the native call, under a process-wide lock, and hands back what was
-  written there.  Another thread that writes to stderr during that window has its
-  words captured too: they are passed on to the real stderr when the window closes
-  (as lines that did not come from the call cannot be told apart, all of them are
-  logged as the call's and re-emitted by level).
+- OpenCV: only its error-level log (:func:`quiet_opencv`); it never reads user files
+  here.
+- OpenImageIO and the OpenEXR core: OpenImageIO reports through ``geterror()``
+  (the readers turn it into the message, :func:`~nodegraph.io.exr._tidy_library_message`
+  keeping its first, most specific part), but the OpenEXR bindings' core library
+  prints its diagnostics straight to file descriptor 2 from C, and the bindings'
+  warnings go to C++'s ``std::cout``; the bindings expose no error handler (the
+  core's ``setErrorHandler`` is C++ only).  :func:`capture_stderr` redirects fds 2
+  and 1 to temporary files around that native call, under a process-wide lock, and
+  hands back the library's lines.  Another thread that writes to those descriptors
+  during the window is caught too: its lines (those that neither name the file nor
+  look like the library's, :func:`_is_library_line`) are passed on to where they were
+  going when the window closes, late but not lost.
 """
 
 from __future__ import annotations
@@ -31,11 +35,13 @@ import sys
 import tempfile
 import threading
 import warnings
+from typing import Any
 
 LOG = logging.getLogger("nodegraph.native")
 
 # words that make a library message the one worth keeping, most telling first
-_TELLING = ("corrupt", "truncat", "invalid", "moov atom not found", "unable to",
+_TELLING = ("partial file", "moov atom not found", "corrupt", "truncat", "invalid",
+            "unable to",
             "cannot", "error", "bad", "missing", "unexpected", "fail")
 _MAX_CHARS = 160
 
@@ -45,6 +51,9 @@ class Captured:
 
     def __init__(self):
         self.messages: list[str] = []
+        #: the messages at error level or worse (FFmpeg's levels; for fd captures,
+        #: every message)
+        self.errors: list[str] = []
 
 
 def _clean(msg: str) -> str:
@@ -77,22 +86,74 @@ def telling(messages, fallback: str = "") -> str:
     return f"{fallback} ({best})"
 
 
-def remember(path: str, messages, frame: int | None = None, warn: bool = False) -> None:
-    """Log ``messages`` a library gave about ``path`` (``--verbose`` shows them); with
-    ``warn``, also one warning per file and message (the file was still read)."""
+def warn_once(path: str, messages, frame: int | None = None) -> None:
+    """One warning naming ``path`` (and ``frame``) with the most telling of
+    ``messages`` a library gave about a file it still read; once per file and
+    message for the whole run, however many frames (and worker processes) repeat it.
+    The messages themselves are logged by the captures, for ``--verbose``.
+
+    In the main process it is a Python warning (the CLI prints it as one
+    ``nodegraph: warning:`` line); a worker process, which has no such formatting,
+    writes that line itself.  Workers see which warnings were given through marker
+    files in a folder named by the main process (:data:`WARNED_DIR_VAR`).
+    """
+    if not messages:
+        return
     where = path if frame is None else f"{path} (frame {frame})"
-    for m in messages:
-        m = _clean(m)
-        if m:
-            LOG.info("%s: %s", where, m)
-    if warn:
-        msg = telling(messages)
-        key = (path, msg)
-        with _WARNED_LOCK:
-            if key in _WARNED:
-                return
-            _WARNED.add(key)
-        warnings.warn(f"{path}: {msg}", stacklevel=3)
+    msg = telling([m.replace(path, "the file") for m in messages])
+    key = (path, msg)
+    with _WARNED_LOCK:
+        if key in _WARNED:
+            return
+        _WARNED.add(key)
+    if not _first_in_run(key):
+        return
+    import multiprocessing
+    if multiprocessing.parent_process() is None:
+        warnings.warn(f"{where}: {msg}", stacklevel=3)
+    else:
+        try:
+            sys.stderr.write(f"nodegraph: warning: {' '.join(f'{where}: {msg}'.split())}\n")
+            sys.stderr.flush()
+        except Exception:
+            pass
+
+
+#: environment variable naming the folder of a run's given-warning markers
+WARNED_DIR_VAR = "NODEGRAPH_WARNED_DIR"
+
+
+def _first_in_run(key) -> bool:
+    """True for the first process of the run to give warning ``key`` (a marker file
+    created with O_EXCL); True as well when there is no marker folder."""
+    import hashlib
+    folder = os.environ.get(WARNED_DIR_VAR)
+    if not folder:
+        return True
+    try:
+        os.makedirs(folder, exist_ok=True)
+        name = hashlib.sha1(repr(key).encode("utf-8", "replace")).hexdigest()[:20]
+        fd = os.open(os.path.join(folder, name), os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        os.close(fd)
+        return True
+    except FileExistsError:
+        return False
+    except OSError:
+        return True
+
+
+def _name_warned_dir() -> None:
+    """In the main process: name (not create) the run's marker folder, for the worker
+    processes it spawns to inherit; removed at exit."""
+    import atexit
+    import multiprocessing
+    import shutil
+    if os.environ.get(WARNED_DIR_VAR) or multiprocessing.parent_process() is not None:
+        return
+    folder = os.path.join(tempfile.gettempdir(),
+                          f"nodegraph-warned-{os.getpid()}-{os.urandom(4).hex()}")
+    os.environ[WARNED_DIR_VAR] = folder
+    atexit.register(shutil.rmtree, folder, True)
 
 
 _WARNED: set = set()
@@ -136,26 +197,51 @@ def _av_record_text(entry) -> str:
     # Capture yields (level, name, message) tuples
     if isinstance(entry, tuple) and len(entry) >= 3:
         name, msg = entry[1], entry[2]
+        # a demuxer's name is the list of its formats ("mov,mp4,m4a,..."): the first
+        name = (name or "").split(",")[0]
         return f"{msg.strip()}" if not name else f"{name}: {msg.strip()}"
     return str(entry).strip()
 
 
 @contextlib.contextmanager
-def capture_ffmpeg():
-    """Collect what FFmpeg logs (this thread) while the block runs; the messages are
-    in the yielded :class:`Captured` once the block ends, also when it raised."""
+def capture_ffmpeg(path: str | None = None):
+    """Collect what FFmpeg logs (any thread) while the block runs; the messages are
+    in the yielded :class:`Captured` once the block ends, also when it raised, and
+    logged (``--verbose``) under ``path``."""
     _init_av()
     import av.logging
     out = Captured()
-    cap = av.logging.Capture(True)
+    # every thread's: FFmpeg's frame threads log from threads of their own
+    cap = av.logging.Capture(False)
     logs = cap.__enter__()
     try:
         yield out
     finally:
         cap.__exit__(None, None, None)
-        out.messages.extend(t for t in (_av_record_text(e) for e in logs) if t)
+        for entry in logs:
+            text = _av_record_text(entry)
+            if not text:
+                continue
+            out.messages.append(text)
+            level = entry[0] if isinstance(entry, tuple) else av.logging.ERROR
+            if level <= av.logging.ERROR:
+                out.errors.append(text)
         for m in out.messages:
-            LOG.debug("ffmpeg: %s", m)
+            LOG.debug("%s: ffmpeg: %s", path or "?", m)
+
+
+# ============================================================================ OpenCV
+
+
+def quiet_opencv() -> None:
+    """OpenCV's own log lines (``[ WARN:0@...]``) at error level only: its failures
+    reach us as ``cv2.error`` exceptions, its warnings are not the user's business.
+    nodegraph hands OpenCV arrays, never files, so nothing about user data is lost."""
+    try:
+        import cv2
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    except Exception:   # pragma: no cover - an OpenCV without the logging module
+        pass
 
 
 # ============================================================================ fd 2
@@ -163,43 +249,83 @@ def capture_ffmpeg():
 _FD_LOCK = threading.RLock()
 
 
-@contextlib.contextmanager
-def capture_stderr():
-    """Redirect file descriptor 2 to a temporary file while the block runs (module
-    doc); the lines written there are in the yielded :class:`Captured` afterwards.
+def _is_library_line(line: str, path: str | None) -> bool:
+    """Whether a line caught on fd 2 is the native library's (it names the file, or
+    has the form of OpenEXR's/OpenImageIO's messages) rather than another thread's."""
+    if path and path in line:
+        return True
+    return line.lstrip().startswith(("Warning:", "Error", "EXR", "(EXR_ERR", "OpenEXR",
+                                     "libpng", "iCCP", "[", "exr"))
 
-    Process-wide and serialised by a lock: native code writes to fd 2 directly, so
-    this is the only way to keep it from the terminal.  Python's own ``sys.stderr``
-    is flushed first so nothing of ours is caught.
+
+@contextlib.contextmanager
+def capture_stderr(path: str | None = None):
+    """Redirect file descriptors 2 and 1 to temporary files while the block runs
+    (module doc: the OpenEXR core writes to stderr, the OpenEXR bindings' warnings go
+    to C++'s ``std::cout``); the library's lines written there are in the yielded
+    :class:`Captured` afterwards, and any other line (another thread's, by
+    :func:`_is_library_line`) is written to where it was going when the window
+    closes.
+
+    Process-wide and serialised by a lock: native code writes to the descriptors
+    directly, so this is the only way to keep it from the terminal.  Python's own
+    ``sys.stdout``/``sys.stderr`` and C's stdio are flushed first so nothing written
+    before is caught.
     """
     out = Captured()
     with _FD_LOCK:
+        _flush_all()
+        saved: dict[int, int] = {}
+        tmps: dict[int, Any] = {}
+        data: dict[int, bytes] = {}
         try:
-            sys.stderr.flush()
-        except Exception:
-            pass
-        try:
-            saved = os.dup(2)
-        except OSError:      # no fd 2 (a daemon): nothing to protect
-            yield out
-            return
-        tmp = tempfile.TemporaryFile(mode="w+b")
-        try:
-            os.dup2(tmp.fileno(), 2)
+            for fd in (2, 1):
+                try:
+                    saved[fd] = os.dup(fd)
+                except OSError:      # no such descriptor (a daemon): nothing to guard
+                    continue
+                tmps[fd] = tempfile.TemporaryFile(mode="w+b")
+                os.dup2(tmps[fd].fileno(), fd)
             try:
                 yield out
             finally:
-                _flush_c_stdio()
-                os.dup2(saved, 2)
-                tmp.seek(0)
-                data = tmp.read()
+                _flush_all()
+                for fd, keep in saved.items():
+                    os.dup2(keep, fd)
+                for fd, tmp in tmps.items():
+                    tmp.seek(0)
+                    data[fd] = tmp.read()
         finally:
-            os.close(saved)
-            tmp.close()
-    text = data.decode("utf-8", "replace")
-    out.messages.extend(line for line in text.splitlines() if line.strip())
+            for keep in saved.values():
+                os.close(keep)
+            for tmp in tmps.values():
+                tmp.close()
+    for fd, raw in data.items():
+        others = []
+        for line in raw.decode("utf-8", "replace").splitlines():
+            if not line.strip():
+                continue
+            if _is_library_line(line, path):
+                out.messages.append(line.strip())
+                out.errors.append(line.strip())
+            else:
+                others.append(line)
+        if others:
+            try:
+                os.write(fd, ("\n".join(others) + "\n").encode("utf-8", "replace"))
+            except OSError:
+                pass
     for m in out.messages:
-        LOG.debug("stderr: %s", m)
+        LOG.debug("%s", m if path and path in m else f"{path or '?'}: {m}")
+
+
+def _flush_all():
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:
+            pass
+    _flush_c_stdio()
 
 
 def _flush_c_stdio():
@@ -223,3 +349,6 @@ def exr_error_kind(messages) -> str | None:
         if hit:
             return hit.group(1)[len("EXR_ERR_"):].replace("_", " ").lower()
     return None
+
+
+_name_warned_dir()

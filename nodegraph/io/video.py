@@ -196,6 +196,8 @@ class VideoIndex:
     ``pts`` are the frames' presentation time stamps in display order (stream time
     base), ``key_pts`` the sorted ones decoding may start at.  Colour tags are FFmpeg's
     numbers (``primaries``, ``trc``, ``matrix``; ``color_range`` 1 = limited, 2 = full).
+    ``damage`` is what the demuxer said of a damaged file (a truncated one: its frames
+    up to the damage are indexed), None for a whole one.
     """
 
     path: str
@@ -214,6 +216,7 @@ class VideoIndex:
     trc: int
     matrix: int
     color_range: int
+    damage: str | None = None
 
     @property
     def n_frames(self) -> int:
@@ -232,7 +235,7 @@ def _open(path: str, frame: int | None = None):
     if os.path.isdir(path):
         raise _err(path, frame, "is a folder, not a video")
     try:
-        with native_log.capture_ffmpeg() as log:
+        with native_log.capture_ffmpeg(path) as log:
             container = av.open(path, "r")
     except av.error.FFmpegError as e:
         raise _err(path, frame, "not a readable video: "
@@ -241,9 +244,14 @@ def _open(path: str, frame: int | None = None):
         raise _err(path, frame, f"cannot open: {e}") from None
     if not container.streams.video:
         container.close()
-        raise _err(path, frame, "holds no video stream")
+        said = native_log.telling(log.messages) if log.messages else ""
+        raise _err(path, frame, "holds no video stream (damaged or not a video?)"
+                   + (f": {said}" if said else ""))
     stream = container.streams.video[0]
-    stream.thread_type = "AUTO"
+    # slice threads only: frame threads decode frames ahead, so FFmpeg's messages
+    # about a damaged frame would arrive while a frame before it is asked for, and
+    # name the wrong frame (and the conversion, not the decode, is most of the time)
+    stream.thread_type = "SLICE"
     return container, stream
 
 
@@ -277,11 +285,17 @@ def probe_video(path: str) -> VideoIndex:
     try:
         cc = stream.codec_context
         pts, keys = [], []
+        corrupt = False
+        log = None
         try:
-            with native_log.capture_ffmpeg() as log:
+            with native_log.capture_ffmpeg(path) as log:
                 for pkt in container.demux(stream):
                     if pkt.size == 0 or pkt.is_discard:
                         continue
+                    if pkt.is_corrupt:
+                        # a truncated file's last packet: it and what follows are lost
+                        corrupt = True
+                        break
                     t = pkt.pts if pkt.pts is not None else pkt.dts
                     if t is None:
                         continue
@@ -289,9 +303,15 @@ def probe_video(path: str) -> VideoIndex:
                     if pkt.is_keyframe:
                         keys.append(int(t))
         except av.error.FFmpegError as e:
-            # a damaged tail: keep the frames before it; the decoder reports any frame
-            # that then cannot be decoded
-            native_log.remember(path, log.messages or [_ffmpeg_reason(e)])
+            # a damaged tail: keep the frames before it
+            corrupt = True
+            log.errors.append(_ffmpeg_reason(e))
+        damage = None
+        if corrupt or log.errors:
+            damage = (native_log.telling(log.messages) if log.messages
+                      else "damaged data")
+        elif log.messages:      # read whole, but FFmpeg had something to say
+            native_log.warn_once(path, log.messages)
         if not pts:
             raise _err(path, None, "not a readable video: no video frames "
                        f"({native_log.telling(log.messages, 'no packets')})")
@@ -308,7 +328,8 @@ def probe_video(path: str) -> VideoIndex:
             timecode=_timecode_of(container, stream), pix_fmt=str(pix_fmt),
             bits=_bits_of(pix_fmt), codec=stream.codec_context.name,
             primaries=int(cc.color_primaries or 2), trc=int(cc.color_trc or 2),
-            matrix=int(cc.colorspace or 2), color_range=int(cc.color_range or 0))
+            matrix=int(cc.colorspace or 2), color_range=int(cc.color_range or 0),
+            damage=damage)
     finally:
         container.close()
 
@@ -412,10 +433,20 @@ class VideoDecoder:
         from av.video.reformatter import ColorRange, Colorspace, Interpolation, \
             VideoReformatter
         ix = self.index
-        with native_log.capture_ffmpeg() as log:
-            frame = self.decode(k, label)
-        if log.messages:
-            native_log.remember(ix.path, log.messages, label, warn=True)
+        log = None
+        try:
+            with native_log.capture_ffmpeg(ix.path) as log:
+                frame = self.decode(k, label)
+        except ImageIOError as e:
+            said = ix.damage or (native_log.telling(log.errors or log.messages)
+                                 if log is not None and log.messages else None)
+            if said:            # FFmpeg's own words name the damage
+                raise ImageIOError(f"{e}; the file is damaged: {said}") from None
+            raise
+        if log.errors and ix.damage is None:
+            native_log.warn_once(ix.path, log.errors, label)
+        # (a known-damaged file's frames that decode are whole: FFmpeg's words are
+        # about the damaged packets it was fed after them, logged for --verbose)
         if self._reformatter is None:
             self._reformatter = VideoReformatter()
         deep = ix.bits > 8
@@ -584,8 +615,10 @@ class VideoReader:
         k = n - self.first_frame
         ix = self.index
         if not 0 <= k < ix.n_frames:
+            damaged = f"; the file is damaged: {ix.damage}" if ix.damage else ""
             raise _err(ix.path, n, f"past the end of the video (frames "
-                       f"{self.first_frame}-{self.first_frame + ix.n_frames - 1})")
+                       f"{self.first_frame}-{self.first_frame + ix.n_frames - 1})"
+                       f"{damaged}")
         dec = decoder_for(ix)
         with dec.lock:
             planes = dec.codes(k, n)

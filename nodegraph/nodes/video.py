@@ -11,8 +11,10 @@ import numpy as np
 from ..errors import NodegraphError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image
-from ..io import video
+from ..io import native_log, video
 from ..io.video import DEFAULT_CONFIG, RAW, SCENE_LINEAR
+
+native_log.quiet_opencv()
 
 
 class ColorSpaceFrame:
@@ -49,7 +51,7 @@ class ReadVideo(Node):
     space; frames per second, timecode and pixel aspect go into the metadata.
     """
 
-    version = 1
+    version = 2     # 2: damaged (truncated) files indexed up to the damage
     outputs = (Output("frames", Frames, "the video's frames, scene-linear float RGBA"),)
     params = (
         Param("path", "path", None, "video file (.mp4, .mov, .mkv, .avi)", required=True),

@@ -28,7 +28,7 @@ def moving_pattern(n_frames: int, width: int, height: int, seed: int = 0,
 
 def write_clip(path, frames, codec="libx264", rate=24, pix_fmt="yuv420p",
                in_format="rgb24", gop=10, bframes=2, options=None, tags=None,
-               metadata=None) -> None:
+               metadata=None, container_options=None) -> None:
     """Encode RGB ``frames`` (uint8 rgb24 or uint16 rgb48le) into ``path``.
 
     ``tags``: codec colour tags to set, e.g. ``{"color_trc": 13}``; ``metadata``:
@@ -36,7 +36,7 @@ def write_clip(path, frames, codec="libx264", rate=24, pix_fmt="yuv420p",
     """
     import av
     h, w = frames[0].shape[:2]
-    with av.open(str(path), "w") as c:
+    with av.open(str(path), "w", options=dict(container_options or {})) as c:
         s = c.add_stream(codec, rate=rate)
         s.width, s.height, s.pix_fmt = w, h, pix_fmt
         opts = dict(options or {})
