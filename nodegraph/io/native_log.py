@@ -328,12 +328,17 @@ def _flush_all():
     _flush_c_stdio()
 
 
+_LIBC: list = []
+
+
 def _flush_c_stdio():
-    """fflush(stderr) of the C library, so buffered native output lands in the file."""
+    """fflush(NULL) of the C library, so buffered native output lands where it was
+    going before the descriptors are switched."""
     try:
-        import ctypes
-        libc = ctypes.CDLL(None)
-        libc.fflush(None)
+        if not _LIBC:
+            import ctypes
+            _LIBC.append(ctypes.CDLL(None))
+        _LIBC[0].fflush(None)
     except Exception:
         pass
 

@@ -1,7 +1,8 @@
 """ReadVideo and OCIOColorSpace: frame-exact lazy decoding, colour, metadata, errors.
 
 Clips are made in the tests with PyAV (tests/io/clips.py): an H.264 clip with B-frames
-and a GOP of 10, a 10-bit ProRes clip, a 16-bit FFV1 clip tagged sRGB.
+and a GOP of 10 (also in Matroska), a 10-bit ProRes clip, a 10-bit H.265 clip with
+B-frames, MJPEG in AVI, a 16-bit FFV1 clip tagged sRGB.
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ def clipdir(tmp_path_factory):
     clips.write_clip(d / "mjpeg.avi", clips.moving_pattern(12, W, H, seed=2),
                      codec="mjpeg", pix_fmt="yuvj420p")
     clips.write_clip(d / "h264.mkv", clips.moving_pattern(25, W, H, seed=3), gop=8)
+    clips.write_clip(d / "h265_10bit.mp4", clips.moving_pattern(24, W, H, seed=4,
+                                                               dtype=np.uint16),
+                     codec="libx265", pix_fmt="yuv420p10le", in_format="rgb48le",
+                     options={"x265-params": "keyint=8:min-keyint=8:scenecut=0:"
+                                             "bframes=2:log-level=error"})
     return d
 
 
@@ -50,7 +56,8 @@ def _sequential(path, **kw):
     return frames, [frames.frame(n).stack(list("RGBA")) for n in frames.frame_numbers]
 
 
-@pytest.mark.parametrize("name", ["h264.mp4", "prores.mov", "mjpeg.avi", "h264.mkv"])
+@pytest.mark.parametrize("name", ["h264.mp4", "prores.mov", "mjpeg.avi", "h264.mkv",
+                                  "h265_10bit.mp4"])
 def test_frame_read_alone_equals_sequential_decoding_bit_for_bit(clipdir, name):
     path = clipdir / name
     reference = clips.decode_all_planes(path)       # plain PyAV, first to last
