@@ -222,6 +222,11 @@ def test_unknown_colour_space_is_one_error_listing_close_matches(clipdir):
     assert "'sRGB Encoded Rec.709 (sRGB)'" in msg and "\n" not in msg
     with pytest.raises(ImageIOError, match="colorspace 'Camera Rec709'.*'Camera Rec.709'"):
         video.read_video(str(clipdir / "h264.mp4"), colorspace="Camera Rec709")
+    g.add("OCIOColorSpace", id="cfg", config=str(clipdir / "none.ocio"))
+    g.connect("plate", "frames", "cfg", "frames")
+    with pytest.raises(NodegraphError, match=r"cfg.*OpenColorIO config '.*none\.ocio' "
+                                             r"cannot be loaded"):
+        g.evaluate("cfg", "frames")
 
 
 def test_errors_name_path_and_frame(tmp_path, clipdir):
