@@ -541,9 +541,13 @@ def decoder_for(index: VideoIndex) -> VideoDecoder:
     key = (os.getpid(), index.path)
     with _DECODERS_LOCK:
         dec = _DECODERS.get(key)
-        if dec is None or dec.index != index:
-            if dec is not None:
+        if dec is not None and dec.index is not index:
+            if dec.index == index:      # an unpickled copy: compare its pts once
+                dec.index = index
+            else:                       # the file changed on disk
                 dec.close()
+                dec = None
+        if dec is None:
             dec = VideoDecoder(index)
             _DECODERS[key] = dec
         return dec
