@@ -128,6 +128,13 @@ def test_every_damaged_file_gives_one_line_naming_file_and_frame(tmp_path):
         graph, frame = _exr_case(tmp_path, src)
         cases.append((src.stem, ["run", graph, "--quiet", "--jobs", "1"]))
         files[src.stem] = frame
+    # and a whole file cut short
+    cut = tmp_path / "truncated_exr.exr"
+    whole = (ROOT / "tests" / "data" / "exr" / "ScanLines" / "Cannon.exr").read_bytes()
+    cut.write_bytes(whole[:len(whole) // 3])
+    graph, frame = _exr_case(tmp_path, cut)
+    cases.append(("truncated_exr", ["run", graph, "--quiet", "--jobs", "1"]))
+    files["truncated_exr"] = frame
     for name, data in _broken_videos(tmp_path).items():
         graph, clip = _video_case(tmp_path, name, data)
         cases.append((name, ["run", graph, "--quiet", "--jobs", "1"]))
@@ -145,7 +152,7 @@ def test_every_damaged_file_gives_one_line_naming_file_and_frame(tmp_path):
         assert len(lines) == 1, (name, lines[:5], len(lines))
         assert lines[0].startswith("nodegraph: error: " + files[name]), (name, lines)
         assert r["stdout"] == "", (name, r["stdout"][:200])
-        if name.startswith("damaged"):
+        if name.startswith("damaged") or name.endswith("exr"):
             assert "(frame 1)" in lines[0], lines
     # the libraries' own words are kept, shortened, in the one line
     assert "(OpenEXR: corrupt chunk)" in results["damaged-09"]["stderr"]
