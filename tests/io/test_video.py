@@ -175,6 +175,15 @@ def test_metadata_fps_timecode_pixel_aspect(clipdir):
     assert frames.frame(1025 - 1).metadata["timeCode"] == "01:00:00:23"
 
 
+def test_anamorphic_pixel_aspect_reaches_the_metadata(tmp_path):
+    from fractions import Fraction
+    path = tmp_path / "anamorphic.mov"
+    clips.write_clip(path, clips.moving_pattern(3, 96, 64), codec="prores_ks",
+                     pix_fmt="yuv422p10le", tags={"sample_aspect_ratio": Fraction(2, 1)})
+    frames = video.read_video(str(path))
+    assert frames.metadata["PixelAspectRatio"] == 2.0 and frames.pixel_aspect == 2.0
+
+
 def test_timecode_arithmetic_counts_drop_frames():
     from fractions import Fraction
     assert video.timecode_offset("00:00:59:23", 1, Fraction(24, 1)) == "00:01:00:00"
