@@ -54,7 +54,9 @@ Previews (:func:`write_preview`)
     "Linear Rec.709 (sRGB)" and "sRGB" to "sRGB Encoded Rec.709 (sRGB)"; note that
     "scene_linear" is a role resolving to ACEScg, the wrong primaries for a plate.
 
-Errors are :class:`~nodegraph.errors.ImageIOError` naming the path and the frame.
+Errors are :class:`~nodegraph.errors.ImageIOError` naming the path and the frame, on
+one line keeping the most telling of the libraries' words; what OpenEXR prints by itself
+is kept off the terminal and logged (:mod:`nodegraph.io.native_log`).
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ import numpy as np
 from ..errors import ImageIOError, frame_label
 from ..graph.framelist import FRAME_TOKEN
 from ..graph.types import PIXEL_TYPES, Image
+from . import native_log
 from .atomic import atomic_write
 
 try:  # imported lazily by callers that only parse patterns; both are hard deps
@@ -465,7 +468,6 @@ def _tidy_library_message(msg: str, path: str) -> str:
     its messages (the later ones are consequences of it, "missing required
     attribute" after a broken channel list), its EXR_ERR code as words, the path
     (already in our message) dropped; the whole text goes to the log (--verbose)."""
-    from . import native_log
     text = " ".join(str(msg).split())
     parts = [p.strip() for p in _EXR_ERROR_PREFIX.split(text) if p.strip()]
     if len(parts) > 1 or (parts and parts[0] != text):
@@ -590,7 +592,6 @@ def _decode_with_openexr(path: str, header: ExrHeader, wanted,
     if header.subimages != 1:
         return None
     import OpenEXR
-    from . import native_log
     dh, dw = header.data_window[3], header.data_window[2]
     try:
         # the bindings' OpenEXR core prints its diagnostics (hundreds of lines for a
@@ -633,7 +634,6 @@ def _decode_with_oiio(inp, path: str, frame: int | None, header: ExrHeader,
             continue
         arr = inp.read_image(0, 0, begin, end, t)
         if arr is None or inp.has_error:
-            from . import native_log
             said = _tidy_library_message(_oiio_error(inp), path)
             kind = native_log.exr_error_kind(native)
             if kind:    # the OpenEXR core's own words name the damage best
@@ -672,7 +672,6 @@ def read_exr(path: str, frame: int | None = None,
         if data is None:
             data = _decode_with_oiio(inp, path, frame, header, set(wanted), native)
         if native:      # read after all: what the library said is a warning, once
-            from . import native_log
             native_log.warn_once(path, native, frame)
         pixels = {}
         for name in wanted:
