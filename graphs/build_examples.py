@@ -71,8 +71,9 @@ def retexture(g, name, sc, poses, bg):
     ov = g.add("OverlayTracks", id="overlay", labels=False, thickness=1)
     g.connect(rt, "frames", ov, "frames")
     g.connect(tt, "tracks", ov, "tracks")
-    wo = g.add("WriteImages", id="write_overlay", path=f"out/{name}/overlay/{name}_overlay.####.exr",
-               compression="zip", preview=f"out/{name}/overlay/{name}_overlay.####.png")
+    # previews only: the overlay is for looking at, not for compositing
+    wo = g.add("WriteImages", id="write_overlay",
+               path=f"out/{name}/overlay/{name}_overlay.####.png")
     g.connect(ov, "frames", wo, "frames")
 
 
@@ -156,8 +157,7 @@ def edited_overlay(g, scene, poses, name):
     g.connect(scene, "frames", ov, "frames")
     g.connect(tr, "tracks", ov, "tracks")
     g.connect(scene, "truth_skeleton", ov, "skeleton")
-    wi = g.add("WriteImages", id="write_overlay", path=f"out/{name}/overlay/overlay.####.exr",
-               preview=f"out/{name}/overlay/overlay.####.png")
+    wi = g.add("WriteImages", id="write_overlay", path=f"out/{name}/overlay/overlay.####.png")
     g.connect(ov, "frames", wi, "frames")
 
 

@@ -36,8 +36,7 @@ def cmd_run(args) -> int:
     if args.stats:
         print(stats.table(), file=sys.stderr)
     if not args.quiet:
-        print(f"nodegraph: {len(stats.written)} frames written, {len(stats.skipped)} "
-              f"skipped (already up to date) in {stats.seconds:.1f} s", file=sys.stderr)
+        print(f"nodegraph: {stats.frames_summary()} in {stats.seconds:.1f} s", file=sys.stderr)
     return 0
 
 

@@ -239,9 +239,12 @@ class RunStats:
         widths = [max(len(r[i]) for r in rows) for i in range(5)]
         lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
                            for i, (c, w) in enumerate(zip(r, widths))) for r in rows]
-        lines.append(f"frames written {len(self.written)}, skipped {len(self.skipped)}, "
-                     f"wall {self.seconds:.2f} s")
+        lines.append(f"frames: {self.frames_summary()}, wall {self.seconds:.2f} s")
         return "\n".join(lines)
+
+    def frames_summary(self) -> str:
+        """``"10 written, 90 up to date"``: frames of every frame sink."""
+        return f"{len(self.written)} written, {len(self.skipped)} up to date"
 
 
 class _Timer:
@@ -295,11 +298,18 @@ class Context:
         self.node_type = cls.type_name
         self.params = params
         self.node_hash = node_hash
+        #: the node's type, version and params without its inputs (see frame_signature)
+        self.params_hash = evaluator.params_hash(node_id)
         self.force = evaluator.rewrite
         self._is_sink = cls.is_sink()
         self.graph_path = evaluator.graph.path
         graph_name = os.path.basename(evaluator.graph.path) if evaluator.graph.path else ""
         self.metadata = {"nodegraph:graph": graph_name, "nodegraph:node": node_id}
+
+    def input_hash(self, port: str) -> str | None:
+        """The hash of what is connected to input ``port`` (None if nothing is)."""
+        edge = self._ev.graph.input_edges(self.node_id).get(port)
+        return None if edge is None else self._ev.output_hash(*edge)
 
     def error(self, msg: str) -> NodegraphError:
         return NodegraphError(f"node '{self.node_id}' ({self.node_type}): {msg}")
@@ -367,6 +377,20 @@ class Context:
 
 
 
+class _FrameKey:
+    """``Frames.frame_key`` of a node with a frame signature: frame -> the hash of the
+    node's params, the output port and what the frame uses (None: the default)."""
+
+    def __init__(self, node: Node, ctx: Context, inputs: dict, port: str):
+        self.node, self.ctx, self.inputs, self.port = node, ctx, inputs, port
+
+    def __call__(self, n: int) -> str | None:
+        sig = self.node.frame_signature(self.ctx, n, self.inputs)
+        if sig is None:
+            return None
+        return hash_values("frame", self.ctx.params_hash, self.port, sig)
+
+
 def _file_signature(base_dir: str, value: str) -> list:
     """Path (relative to the graph folder), size and mtime of the file(s) a path names.
 
@@ -420,6 +444,7 @@ class Evaluator:
         self.timer = self.memo.setdefault("__timer__", _Timer(self.stats))
         self.timer.stats = self.stats
         self._hashes: dict[str, str] = {}
+        self._params_hashes: dict[str, str] = {}
         # (cache folder, key) of memoised values known to be on disk, across evaluators
         self._on_disk: set = self.memo.setdefault("__on_disk__", set())
         self._fresh: set[str] = set()   # hashes computed by this evaluator (for force)
@@ -456,7 +481,14 @@ class Evaluator:
                   for port, (src, sport) in self.graph.input_edges(node_id).items()}
         h = hash_values("node", cls.type_name, cls.version, signature, inputs)
         self._hashes[node_id] = h
+        self._params_hashes[node_id] = hash_values("params", cls.type_name, cls.version,
+                                                   signature)
         return h
+
+    def params_hash(self, node_id: str) -> str:
+        """Node type, version and params (input files by their signature), no inputs."""
+        self.node_hash(node_id)
+        return self._params_hashes[node_id]
 
     def output_hash(self, node_id: str, port: str) -> str:
         return hash_values(self.node_hash(node_id), port)
@@ -509,7 +541,7 @@ class Evaluator:
             raise NodegraphError(f"node '{node_id}' ({cls.type_name}): out of memory") from None
         st.seconds += time.perf_counter() - t0
         st.computed += 1
-        result = self._check_result(node_id, cls, result)
+        result = self._check_result(node_id, cls, result, inputs, ctx)
         self.memo[h] = result
         self._fresh.add(h)
         if self.cache is not None and _cacheable(cls):
@@ -530,7 +562,8 @@ class Evaluator:
             self.cache.put(key, self.memo[key])
         self._on_disk.add((self.cache.root, key))
 
-    def _check_result(self, node_id: str, cls: type[Node], result) -> dict:
+    def _check_result(self, node_id: str, cls: type[Node], result, inputs: dict | None = None,
+                      ctx: Context | None = None) -> dict:
         if not isinstance(result, dict):
             raise TypeError(f"{cls.type_name}.compute must return a dict of outputs")
         for out in cls.outputs:
@@ -549,6 +582,12 @@ class Evaluator:
                 value.identity = identity
                 value._owner = identity
                 value._compute = self.timer.wrap(node_id, value._compute)
+                value._frame_hashes.clear()
+                value.frame_key = None
+                if cls.has_frame_signature():
+                    value.frame_key = _FrameKey(cls(), ctx or self.context(node_id),
+                                                inputs if inputs is not None
+                                                else self.inputs_of(node_id), out.name)
         return result
 
     # -- sinks --------------------------------------------------------------------

@@ -211,6 +211,24 @@ class Node:
     def compute(self, ctx, **inputs) -> dict[str, Any]:  # pragma: no cover - abstract
         raise NotImplementedError(f"{self.type_name}.compute")
 
+    def frame_signature(self, ctx, frame: int, inputs: dict) -> Any:
+        """What frame ``frame`` of this node's ``Frames`` outputs uses, as a value to
+        hash (arrays, numbers, strings, hashes, lists of them), or None.
+
+        A frame's hash (the one image sinks stamp and resume by) is then this node's
+        type, version and params and that value, not the hash of every input: after
+        an edit that changes a few frames of an input, only those frames are written
+        again.  It must cover everything the frame's pixels depend on besides params
+        (``ctx.input_hash(port)`` names an input by its hash, ``frames.frame_hash(n)``
+        one frame of a Frames input); None, the default, means "all of the inputs",
+        as every frame of a node's output changes when any of its inputs does.
+        """
+        return None
+
+    @classmethod
+    def has_frame_signature(cls) -> bool:
+        return cls.frame_signature is not Node.frame_signature
+
 
 class FrameSink(Node, register=False):
     """A sink writing one output per frame; frames are independent tasks."""
@@ -227,3 +245,46 @@ class FrameSink(Node, register=False):
         for n in ctx.select_frames(self.frames_to_write(ctx, **inputs)):
             self.write_frame(ctx, n, **inputs)
         return {}
+
+
+def frame_local_signature(node: Node, ctx, frame: int, inputs: dict) -> list:
+    """A :meth:`Node.frame_signature` for nodes whose frame ``n`` uses frame ``n`` of
+    each ``Frames`` input, the rows of frame ``n`` of each ``Tracks`` and ``Poses``
+    input (rows matched by frame number) and every other input whole; a node class
+    opts in with ``frame_signature = frame_local_signature``."""
+    from .types import Frames, Poses, Tracks
+    out = []
+    for name in sorted(inputs):
+        v = inputs[name]
+        if isinstance(v, Frames):
+            out.append((name, v.frame_hash(frame) if frame in v else None))
+        elif isinstance(v, Tracks):
+            out.append((name, _tracks_row(v, frame)))
+        elif isinstance(v, Poses):
+            out.append((name, poses_row(v, frame)))
+        else:
+            out.append((name, ctx.input_hash(name)))
+    return out
+
+
+def _tracks_row(tracks, frame: int) -> list:
+    try:
+        i = tracks.index_of(frame)
+    except KeyError:
+        return ["no row", list(tracks.image_size), tracks.features]
+    return [list(tracks.image_size),
+            [(f, tracks.polygons[f][i], tracks.layers[f][i],
+              tracks.confidence[f][i] if f in tracks.confidence else None)
+             for f in tracks.features]]
+
+
+def poses_row(poses, frame: int) -> list:
+    """Everything of ``poses`` that concerns output frame ``frame``: its row (values,
+    source time, layers), the labels and the skeleton (for frame signatures)."""
+    import numpy as np
+    k = int(np.searchsorted(poses.frames, frame))
+    if k >= len(poses.frames) or poses.frames[k] != frame:
+        return ["no row", list(poses.labels), poses.skeleton.content_hash()]
+    layers = sorted((f, v[k]) for f, v in (poses.layers or {}).items())
+    return [poses.values[k], float(poses.times[k]), list(poses.labels), layers,
+            poses.skeleton.content_hash()]

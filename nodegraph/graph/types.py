@@ -516,6 +516,10 @@ class Frames:
         self._lru: OrderedDict[int, Image] = OrderedDict()
         self._lru_size = int(cache_frames)
         self._lock = Lock()
+        # frame -> hash of what that frame uses, from the producing node's
+        # frame_signature (set by the evaluator); None: every frame follows identity
+        self.frame_key: Callable[[int], str | None] | None = None
+        self._frame_hashes: dict[int, str] = {}
 
     @property
     def width(self) -> int:
@@ -564,7 +568,18 @@ class Frames:
         return img
 
     def frame_hash(self, n: int) -> str:
-        return hash_values(self.identity, int(n) if self.varies else 0)
+        """The identity of frame ``n``: what it uses, when the node that made it says
+        (``frame_key``), else the whole sequence's identity and the frame number."""
+        n = int(n)
+        h = self._frame_hashes.get(n)
+        if h is not None:
+            return h
+        if self.frame_key is not None:
+            h = self.frame_key(n)
+            if h is not None:
+                self._frame_hashes[n] = h
+                return h
+        return hash_values(self.identity, n if self.varies else 0)
 
     def content_hash(self) -> str:
         return self.identity or hash_values("Frames", self.frame_numbers, self.channels,
@@ -582,6 +597,10 @@ class Frames:
         state = self.__dict__.copy()
         state["_lru"] = OrderedDict()
         del state["_lock"]
+        if self.frame_key is not None:
+            # the key holds the evaluator: a copy carries the hashes it gives instead
+            state["_frame_hashes"] = {n: self.frame_hash(n) for n in self.frame_numbers}
+            state["frame_key"] = None
         return state
 
     def __setstate__(self, state):

@@ -813,13 +813,14 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
 
 
 def write_preview(path: str, image: Image, frame: int | None = None,
-                  fsync: bool = True) -> None:
+                  fsync: bool = True, hash: str | None = None) -> None:
     """Write an 8-bit PNG or JPEG preview of ``image`` through the sRGB view.
 
     Linear Rec.709 values go through OpenImageIO's ``colorconvert("linear", "sRGB")``
     (alpha unpremultiplied around the conversion), then are quantised to 8 bits;
     values above 1 clip after the transfer function.  PNG keeps alpha; JPEG drops it
-    (premultiplied colour, i.e. over black).
+    (premultiplied colour, i.e. over black).  ``hash``, when given, is stored as the
+    ``nodegraph:hash`` text attribute (:func:`read_output_hash` reads it back).
     """
     ext = os.path.splitext(path)[1].lower()
     fmt = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}.get(ext)
@@ -836,6 +837,8 @@ def write_preview(path: str, image: Image, frame: int | None = None,
         raise _err(path, frame, f"colour conversion failed: {dst.geterror()}")
     if nch == 3:
         dst = oiio.ImageBufAlgo.channels(dst, (0, 1, 2))
+    if hash is not None:
+        dst.specmod().attribute("nodegraph:hash", str(hash))
 
     def _write(tmp: str) -> None:
         if not dst.write(tmp, oiio.UINT8, fmt) or dst.has_error:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..graph.node import Input, Node, Output, Param
+from ..graph.node import frame_local_signature, Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .retexture import apply_transform, fit_reference_transforms
 
@@ -186,6 +186,10 @@ class OverlayTracks(Node):
 
         return {"frames": frames.derive(OverlayFrame(frames, tracks, skeleton, p["colour"],
                                                      p["thickness"], p["labels"]))}
+
+    # frame n draws the tracks' row n over frame n: only frames whose row or image
+    # changed are drawn again
+    frame_signature = frame_local_signature
 
 
 class OverlayFrame:

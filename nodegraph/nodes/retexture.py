@@ -836,6 +836,17 @@ class Retexture(Node):
         return {"frames": plate.derive(RenderFrame(r), frame_numbers=poses.frames,
                                        channels=r.channels())}
 
+    def frame_signature(self, ctx, frame, inputs):
+        """What output frame ``frame`` uses (see Node.frame_signature): its pose row
+        (values, source time, layers) and the skeleton, the tracks, the background,
+        and every plate frame (eq. 7.32 may take texture from any); params are in
+        the frame's hash already.  An edit of k pose rows re-renders k frames."""
+        from ..graph.node import poses_row
+        plate = inputs["plate"]
+        return [poses_row(inputs["poses"], frame), ctx.input_hash("tracks"),
+                ctx.input_hash("background"),
+                [plate.frame_hash(n) for n in plate.frame_numbers]]
+
 
 class RenderFrame:
     """``compute_frame`` of Retexture's output: frame number -> :meth:`Retexturer.render`

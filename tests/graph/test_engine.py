@@ -371,7 +371,7 @@ def test_stats_table_names_every_node_with_its_counts(tmp_path, capsys):
     assert rows["src"][2] == "4" and rows["out"][2] == "4"   # frames each produced
     assert cli.main(["run", path, "--quiet", "--stats", "--jobs", "1"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("frames written 0, skipped 4")
+    assert err[-1].startswith("frames: 0 written, 4 up to date")
     assert {l.split()[0]: l.split()[1:3] for l in err[1:-1]}["ramp"] == ["0", "1"]
 
 
