@@ -43,6 +43,7 @@ def cmd_run(args) -> int:
 def cmd_validate(args) -> int:
     from .graph.graph import load
     g = load(args.graph)
+    g.check_input_files()
     print(f"{args.graph}: valid ({len(g.nodes)} nodes, {g.nx.number_of_edges()} edges, "
           f"sinks: {', '.join(g.sinks()) or 'none'})")
     return 0

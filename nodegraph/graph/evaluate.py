@@ -611,18 +611,23 @@ class Evaluator:
             self.stats.nodes[node_id].computed += 1
             self.stats.nodes[node_id].seconds += time.perf_counter() - t0
 
-    def frame_tasks(self, node_id: str) -> list[int]:
+    def frame_tasks(self, node_id: str, warn: bool = True) -> list[int]:
+        """The frames of frame sink ``node_id`` this run writes (its own, selected)."""
+        return self.frame_tasks_of(node_id, warn)[1]
+
+    def frame_tasks_of(self, node_id: str, warn: bool = True) -> tuple[list[int], list[int]]:
+        """Every frame of frame sink ``node_id``, and those ``--frames`` selects."""
         cls = self.graph.node_type(node_id)
         inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
         every = cls().frames_to_write(ctx, **inputs)
         frames = ctx.select_frames(every)
-        if every and not frames:
-            # a farm chunk outside the shot, or plate frames typed 0-based
+        if warn and every and not frames:
+            # one sink's frames outside --frames while another's are inside
             warnings.warn(f"node '{node_id}': none of its frames "
                           f"({format_frame_list(every)}) is among --frames "
                           f"{format_frame_list(self.frame_selection)}; nothing to write")
-        return frames
+        return list(every), frames
 
     def _write_frame(self, node, ctx, node_id, n, inputs) -> str:
         # timed like a lazy frame, so the sink's own time excludes its inputs' frames
@@ -692,16 +697,25 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
         cache_dir = tmp_cache.name
     ev = Evaluator(graph, cache_dir=cache_dir, force=force, frames=frames,
                    memo=graph._memo, progress=progress)
+    # every input file the run reads is on disk, before any work is done
+    graph.check_input_files(set().union(*(graph.upstream(t) for t in targets)))
     frame_work: list[tuple[str, list[int]]] = []
     try:
         order = [n for n in graph_topological(graph) if n in set(targets)]
+        frame_sinks = [n for n in order if graph.node_type(n).is_sink()
+                       and issubclass(graph.node_type(n), FrameSink)]
+        # frame sinks' frames first: --frames outside the shot fails before any sink
+        # writes anything
+        shot = {}
+        for node_id in frame_sinks:
+            shot[node_id], selected = ev.frame_tasks_of(node_id, warn=False)
+            frame_work.append((node_id, selected))
+        _check_selection(ev, shot, frame_work)
         for node_id in order:
             cls = graph.node_type(node_id)
             if not cls.is_sink():
                 ev.outputs(node_id)
-            elif issubclass(cls, FrameSink):
-                frame_work.append((node_id, ev.frame_tasks(node_id)))
-            else:
+            elif node_id not in shot:
                 ev.run_sink(node_id)
         if frame_work and distributed_run:
             parallel.write_frames_distributed(graph, ev, frame_work, cache_dir=cache_dir,
@@ -709,7 +723,8 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
                                               progress=progress)
         elif frame_work:
             # one progress bar over every frame sink's frames, as with workers
-            bar = Progress(sum(len(f) for _, f in frame_work), "frames", enabled=progress)
+            bar = Progress(sum(len(f) for _, f in frame_work), frames_label(frame_work),
+                           enabled=progress)
             try:
                 for node_id, frame_list in frame_work:
                     ev.write_frames(node_id, frame_list, done=bar.update)
@@ -721,6 +736,36 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
     ev.stats.seconds = time.perf_counter() - t_start
     graph.last_stats = ev.stats
     return ev.stats
+
+
+def _check_selection(ev: Evaluator, shot: dict, frame_work: list) -> None:
+    """``--frames`` that selects no frame of any frame sink is a mistake (a farm would
+    count the empty task a success): refuse it naming the shot's frames.  A sink whose
+    frames are all outside while another's are inside is only warned about."""
+    if ev.frame_selection is None or not shot:
+        return
+    asked = format_frame_list(ev.frame_selection)
+    if not any(f for _, f in frame_work) and any(shot.values()):
+        ranges = ", ".join(f"node '{k}' writes frames {format_frame_list(v)}"
+                           for k, v in shot.items() if v)
+        raise NodegraphError(f"--frames {asked} is outside the shot: {ranges}; give "
+                             "frames inside it")
+    for node_id, frames in frame_work:
+        if shot[node_id] and not frames:
+            warnings.warn(f"node '{node_id}': none of its frames "
+                          f"({format_frame_list(shot[node_id])}) is among --frames "
+                          f"{asked}; nothing to write")
+
+
+def frames_label(frame_work: list) -> str:
+    """The progress bar's label: ``100 frames x 2 outputs`` (its count is frames times
+    outputs), or each sink's frame count when they differ."""
+    counts = [len(f) for _, f in frame_work if f]
+    if len(counts) <= 1:
+        return f"{sum(counts)} frames"
+    if len(set(counts)) == 1:
+        return f"{counts[0]} frames x {len(counts)} outputs"
+    return "frames (" + ", ".join(f"{k} {len(f)}" for k, f in frame_work if f) + ")"
 
 
 def graph_topological(graph) -> list[str]:

@@ -145,7 +145,11 @@ class Graph:
 
     def _known(self, node_id: str) -> str:
         if node_id not in self.nx:
-            raise ValidationError(f"no node '{node_id}' in the graph")
+            import difflib
+            close = difflib.get_close_matches(str(node_id), [str(n) for n in self.nx], n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else \
+                "; `nodegraph show GRAPH` lists the nodes"
+            raise ValidationError(f"no node '{node_id}' in the graph{hint}")
         return node_id
 
     def _new_id(self, type_name: str) -> str:
@@ -281,6 +285,37 @@ class Graph:
             raise PortError(
                 f"cannot connect {source}.{source_port} ({out.type_name}) to "
                 f"{target}.{target_port} ({inp.type_name}): port types differ")
+
+    def check_input_files(self, node_ids: Iterable[str] | None = None) -> None:
+        """Refuse, naming node and param, an input file that is not on disk: every path
+        param of a node that is not a sink names a file, or a sequence pattern with at
+        least one frame (``validate`` and ``run`` check this before any work)."""
+        from glob import glob
+        from .framelist import FRAME_TOKEN
+        base = self.base_dir
+        for n in sorted(self.nodes if node_ids is None else node_ids):
+            cls = self.node_type(n)
+            if cls.is_sink():
+                continue
+            params = self.resolved_params(n)
+            for p in cls.params:
+                v = params.get(p.name)
+                if p.kind != "path" or not p.must_exist or not isinstance(v, str) or not v:
+                    continue
+                full = os.path.normpath(os.path.join(base, os.path.expanduser(v)))
+                if os.path.isfile(full):
+                    continue
+                where = f"node '{n}' ({cls.type_name}): param '{p.name}' = {v!r}"
+                fix = ("fix the path (a relative one is read from the graph file's "
+                       f"folder {base}) or --set {n}.{p.name}=PATH")
+                if FRAME_TOKEN.search(os.path.basename(full)):
+                    pattern = FRAME_TOKEN.sub("*", re.sub(r"([\[\]*?])", r"[\1]", full))
+                    if glob(pattern):
+                        continue
+                    raise ValidationError(f"{where}: no frame of the sequence is on disk "
+                                          f"(looked for {FRAME_TOKEN.sub('*', full)}); {fix}")
+                what = "is a folder, not a file" if os.path.isdir(full) else "does not exist"
+                raise ValidationError(f"{where}: {full} {what}; {fix}")
 
     def sinks(self) -> list[str]:
         return [n for n in nx.topological_sort(self.nx) if self.node_type(n).is_sink()]

@@ -92,6 +92,9 @@ class Param:
     required: bool = False
     nullable: bool = False
     validate: Callable[[Any], None] | None = None   # raises ValueError with a reason
+    #: a path param of a node that is not a sink names an input: it must exist when
+    #: the graph is validated or run; False for a file the node itself may create
+    must_exist: bool = True
 
     def __post_init__(self):
         if self.kind not in PARAM_KINDS:

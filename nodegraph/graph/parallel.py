@@ -134,7 +134,8 @@ def write_frames_distributed(graph, ev, frame_work, cache_dir: str, force: bool,
                 ev.write_frames(sink_id, frames)
         return
     data = graph.to_dict()
-    bar = Progress(total, "frames", enabled=progress)
+    from .evaluate import frames_label
+    bar = Progress(total, frames_label(frame_work), enabled=progress)
     try:
         if scheduler:
             _run_dask(data, graph.path, cache_dir, force, frame_work, scheduler, bar, ev,

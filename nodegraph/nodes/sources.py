@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import bisect
 import os
+import warnings
 
 import numpy as np
 
@@ -34,7 +35,8 @@ class SequenceReader:
     """
 
     def __init__(self, pattern: str, channels, display_window, metadata: dict,
-                 missing: str = "error", existing=()):
+                 missing: str = "error", existing=(), node: str = ""):
+        self.node = node          # "node 'plate' (ReadImages)", for messages
         self.pattern = pattern
         self.channels = tuple(channels)
         self.display_window = tuple(display_window)
@@ -77,19 +79,28 @@ class SequenceReader:
     def __call__(self, n: int) -> Image:
         n = int(n)
         path = frame_path(self.pattern, n)
-        if os.path.exists(path) or self.missing == "error":
+        by = f" of {self.node}" if self.node else ""
+        if os.path.exists(path):
             return self.read(n)
+        if self.missing == "error":
+            raise ImageIOError(f"{path} (frame {n}): missing frame{by}; render it, or "
+                               "set the node's param 'missing' to 'hold' (the nearest "
+                               "earlier frame) or 'black'")
         if self.missing == "black":
+            warnings.warn(f"{path} (frame {n}): missing frame{by}, written black "
+                          "(param 'missing' = 'black')")
             return self._black()
         held = self._held_frame(n)
         if held is None or not os.path.exists(frame_path(self.pattern, held)):
-            raise ImageIOError(f"{path} (frame {n}): missing frame, and no frame of "
+            raise ImageIOError(f"{path} (frame {n}): missing frame{by}, and no frame of "
                                f"{self.pattern} to hold")
+        warnings.warn(f"{path} (frame {n}): missing frame{by}; holding frame {held} "
+                      "(param 'missing' = 'hold')")
         return self.read(held)
 
 
 def read_sequence(pattern: str, first: int | None = None, last: int | None = None,
-                  missing: str = "error") -> Frames:
+                  missing: str = "error", node: str = "") -> Frames:
     """A lazy :class:`Frames` of the EXR sequence ``pattern``.
 
     Frames ``first..last`` (inclusive); each bound defaults to the first/last frame on
@@ -117,7 +128,7 @@ def read_sequence(pattern: str, first: int | None = None, last: int | None = Non
     # not fail because of it; it raises (naming path and frame) when it is read
     header = read_exr_header(frame_path(pattern, existing[0]), existing[0])
     reader = SequenceReader(pattern, header.channels, header.display_window,
-                            header.metadata, missing, existing)
+                            header.metadata, missing, existing, node)
     return Frames(frames, header.channels, header.display_window, reader,
                   metadata=header.metadata)
 
@@ -145,8 +156,12 @@ class ReadImages(Node):
 
     def compute(self, ctx):
         p = ctx.params
-        return {"frames": read_sequence(p["path"], p.get("first"), p.get("last"),
-                                        p.get("missing", "error"))}
+        where = f"node '{ctx.node_id}' ({ctx.node_type})"
+        try:
+            return {"frames": read_sequence(p["path"], p.get("first"), p.get("last"),
+                                            p.get("missing", "error"), node=where)}
+        except ImageIOError as e:
+            raise ImageIOError(f"{where}: {e}") from None
 
 
 class _ReadDataFile(Node, register=False):

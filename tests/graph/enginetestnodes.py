@@ -104,7 +104,8 @@ class TestDieOnce(Node):
     (test node: use only on a Dask cluster, never in the test process)."""
     inputs = (Input("frames", Frames, "input"),)
     outputs = (Output("frames", Frames, "the same frames"),)
-    params = (Param("marker", "path", "died.marker", "file created just before dying"),
+    params = (Param("marker", "path", "died.marker", "file created just before dying",
+                    must_exist=False),
               Param("frame", "int", 1, "the frame that kills its process once"))
 
     def compute(self, ctx, frames):
@@ -135,7 +136,8 @@ class TestFailFrame(Node):
     ``log`` (test node)."""
     inputs = (Input("frames", Frames, "input"),)
     outputs = (Output("frames", Frames, "the same frames"),)
-    params = (Param("log", "path", "attempts.log", "one line per attempt at the frame"),
+    params = (Param("log", "path", "attempts.log", "one line per attempt at the frame",
+                    must_exist=False),
               Param("frame", "int", 1, "the frame that fails"))
 
     def compute(self, ctx, frames):

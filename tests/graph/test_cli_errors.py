@@ -137,10 +137,10 @@ def test_local_cluster_whose_workers_do_not_start(tmp_path, capsys, monkeypatch)
                    "--scheduler local:1", "of 1 local workers started")
 
 
-def test_frames_outside_the_shot_are_warned_about(tmp_path, capsys):
+def test_frames_outside_the_shot_exit_2_naming_its_range(tmp_path, capsys):
     path = frames_graph(tmp_path)                       # frames 1-10
-    assert cli.main(["run", path, "--quiet", "--frames", "1001-1010"]) == 0
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "warning" in err[0] and "node 'out'" in err[0]
-    assert "(1-10)" in err[0] and "1001-1010" in err[0]
+    line = one_line_error(capsys, ["run", path, "--quiet", "--frames", "1001-1010"],
+                          "--frames 1001-1010", "outside the shot", "node 'out'",
+                          "frames 1-10")
+    assert "inside" in line
     assert not (tmp_path / "frames").exists()

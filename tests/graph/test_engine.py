@@ -341,7 +341,8 @@ def test_one_progress_report_over_every_frame_sink(tmp_path, capsys):
     path = g.save(str(tmp_path / "two.json"))
     ng.run(path, progress=True)
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == "frames: 6/6 (100%)" and all(l.startswith("frames: ") for l in err)
+    label = "3 frames x 2 outputs: "
+    assert err[-1] == label + "6/6 (100%)" and all(l.startswith(label) for l in err)
 
 
 def test_only_sinks_may_read_the_frame_selection():
