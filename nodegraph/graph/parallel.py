@@ -11,6 +11,11 @@ Backends: a local process pool (``jobs=N``), or Dask distributed
 (``scheduler="tcp://host:8786"`` for an existing cluster, whose workers must see the
 same paths and cache folder, e.g. on shared storage; ``"local:N"`` starts a
 LocalCluster of N single-threaded worker processes).
+
+Tasks and their results travel as Python pickles: the process pool's and Dask's own
+transport, between processes and machines the user runs, a trusted channel like the
+cluster itself.  Nothing read from the shared cache folder is ever unpickled (see
+:mod:`.cachecodec`).
 """
 
 from __future__ import annotations

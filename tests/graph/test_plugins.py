@@ -146,3 +146,16 @@ def test_the_cli_and_worker_processes_find_the_plugin(installed, tmp_path):
         assert float(value) == n
         pids.add(int(pid))
     assert cli_pid not in pids           # written by worker processes, not the CLI
+
+
+@pytest.mark.slow
+def test_dask_workers_find_the_plugin(installed, tmp_path):
+    pytest.importorskip("distributed")
+    path = plugin_graph(tmp_path)
+    script = ("import sys\nfrom nodegraph import cli\n"
+              f"sys.exit(cli.main(['run', {path!r}, '--scheduler', 'local:2', '--quiet']))\n")
+    proc = subprocess.run([sys.executable, "-c", script], env=subprocess_env(installed),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    for n in range(1, 5):
+        assert float((tmp_path / "out" / f"f.{n:04d}.txt").read_text().split()[0]) == n
