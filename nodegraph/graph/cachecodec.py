@@ -13,8 +13,9 @@ string types), shape and place in the array data, read with ``numpy.frombuffer``
 ``.npy`` idea without its Python-literal header, as ``allow_pickle=False`` reads it:
 no object arrays).  Reading parses JSON, views bytes as plain arrays and calls the
 constructors of the value classes of :mod:`nodegraph.graph.types` (the port types and
-the records they hold) with those fields; nothing else.  The checksum only detects corruption: it is not a signature,
-and it need not be, since no content can do more than be wrong data.
+the records they hold) with those fields; nothing else.  The checksum only detects
+corruption: it is not a signature, and it need not be, since no content can do more
+than be wrong data.
 
 What can be stored (anything else is a programming error, :class:`CacheCodecError`):
 ``None``, bools, ints, floats (NaN and infinities included), strings; numpy arrays and
@@ -213,8 +214,8 @@ def decode_entry(blob: bytes, key: str) -> Any:
         return _Decoder(arrays).decode(header.get("value"))
     except CacheFormatError:
         raise
-    except (TypeError, ValueError, KeyError, IndexError, RecursionError) as e:
-        raise CacheFormatError(f"bad value ({e})") from None
+    except Exception as e:   # malformed fields make a value class's __init__ fail
+        raise CacheFormatError(f"bad value ({type(e).__name__}: {e})") from None
 
 
 class _Decoder:
