@@ -174,13 +174,27 @@ def check_entry(blob: bytes) -> bool:
     return blob[:8] == MAGIC and hashlib.sha256(memoryview(blob)[40:]).digest() == blob[8:40]
 
 
+_DTYPES: dict[str, np.dtype] = {}
+
+
+def _dtype(name) -> np.dtype | None:
+    """The numpy dtype an array record names, if it is one of the allowed ones."""
+    dt = _DTYPES.get(name) if isinstance(name, str) else None
+    if dt is None and isinstance(name, str) and _DTYPE.fullmatch(name):
+        dt = _DTYPES[name] = np.dtype(name)
+    return dt
+
+
+def _natural(v) -> bool:
+    return type(v) is int and v >= 0
+
+
 def _array(buf: bytearray, start: int, spec) -> np.ndarray:
-    if not (isinstance(spec, list) and len(spec) == 4 and isinstance(spec[0], str)
-            and _DTYPE.fullmatch(spec[0]) and isinstance(spec[1], list)
-            and all(isinstance(d, int) and d >= 0 for d in spec[1])
-            and all(isinstance(v, int) and v >= 0 for v in spec[2:])):
+    dtype = _dtype(spec[0]) if type(spec) is list and len(spec) == 4 else None
+    if dtype is None or type(spec[1]) is not list or not all(map(_natural, spec[1])) \
+            or not _natural(spec[2]) or not _natural(spec[3]):
         raise CacheFormatError(f"bad array record {spec!r:.80}")
-    dtype, shape, offset, nbytes = np.dtype(spec[0]), tuple(spec[1]), spec[2], spec[3]
+    shape, offset, nbytes = tuple(spec[1]), spec[2], spec[3]
     if nbytes != math.prod(shape) * dtype.itemsize \
             or start + offset + nbytes > len(buf):
         raise CacheFormatError("array record outside the entry")

@@ -79,7 +79,9 @@ class DiskCache:
         try:
             with open(path, "rb") as f:
                 # a bytearray: decoded arrays are writable views of it, not copies
-                blob = bytearray(f.read())
+                blob = bytearray(os.fstat(f.fileno()).st_size)
+                if f.readinto(blob) != len(blob):
+                    blob = bytearray(0)       # shrank while read: fails its checksum
         except FileNotFoundError:
             return None
         except (PermissionError, NotADirectoryError) as e:
