@@ -217,6 +217,8 @@ class RunStats:
     written: list[tuple[str, int]] = field(default_factory=list)
     skipped: list[tuple[str, int]] = field(default_factory=list)
     seconds: float = 0.0
+    #: a worker's warnings, for the parent to print (see parallel.render_frames_task)
+    warnings: list[str] = field(default_factory=list)
 
     def computed(self, node_id: str) -> int:
         return self.nodes[node_id].computed if node_id in self.nodes else 0

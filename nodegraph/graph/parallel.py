@@ -101,7 +101,12 @@ def render_frames_task(graph_data: dict, graph_path: str | None, cache_dir: str,
     # but still re-write the frames
     ev = Evaluator(g, cache_dir=cache_dir, force=False, memo=memo, progress=False,
                    rewrite=force)
-    statuses = ev.write_frames(sink_id, frames)
+    # a worker's warnings (a held frame...) go back to the parent, which prints them
+    # as its own: a worker's stderr is not the user's terminal on a cluster
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        statuses = ev.write_frames(sink_id, frames)
+    ev.stats.warnings = [str(w.message) for w in caught]
     return statuses, ev.stats
 
 
@@ -154,6 +159,8 @@ def write_frames_distributed(graph, ev, frame_work, cache_dir: str, force: bool,
 
 def _collect(ev, bar, result) -> None:
     statuses, stats = result
+    for message in stats.warnings:
+        warnings.warn(message)
     ev.stats.merge(stats)
     bar.update(len(statuses))
 

@@ -5,6 +5,7 @@ node ids in --set."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import nodegraph as ng
 from nodegraph import cli
@@ -63,13 +64,14 @@ def test_a_missing_frame_names_file_node_and_the_missing_param(tmp_path, capsys)
     assert "missing frame" in line
 
 
-def test_a_held_frame_is_reported(tmp_path, capsys):
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_a_held_frame_is_reported(tmp_path, capsys, jobs):
     plate(tmp_path / "in")
     path = plate_graph(tmp_path, missing="hold")
-    assert cli.main(["run", path, "--quiet", "--jobs", "1"]) == 0
+    assert cli.main(["run", path, "--quiet", "--jobs", jobs]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     held = [l for l in err if "holding frame" in l]
-    assert len(held) == 1, err
+    assert len(held) == 1, err           # from a worker process too, printed here
     assert held[0].startswith("nodegraph: warning: ") and "plate.0003.exr" in held[0]
     assert "holding frame 2" in held[0] and "node 'plate'" in held[0]
     assert "'missing' = 'hold'" in held[0]
