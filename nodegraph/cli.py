@@ -36,14 +36,14 @@ def cmd_run(args) -> int:
     if args.stats:
         print(stats.table(), file=sys.stderr)
     if not args.quiet:
-        print(f"nodegraph: {len(stats.written)} frames written, {len(stats.skipped)} "
-              f"skipped (already up to date) in {stats.seconds:.1f} s", file=sys.stderr)
+        print(f"nodegraph: {stats.frames_summary()} in {stats.seconds:.1f} s", file=sys.stderr)
     return 0
 
 
 def cmd_validate(args) -> int:
     from .graph.graph import load
     g = load(args.graph)
+    g.check_input_files()
     print(f"{args.graph}: valid ({len(g.nodes)} nodes, {g.nx.number_of_edges()} edges, "
           f"sinks: {', '.join(g.sinks()) or 'none'})")
     return 0

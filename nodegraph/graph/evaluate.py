@@ -79,7 +79,9 @@ class DiskCache:
         try:
             with open(path, "rb") as f:
                 # a bytearray: decoded arrays are writable views of it, not copies
-                blob = bytearray(f.read())
+                blob = bytearray(os.fstat(f.fileno()).st_size)
+                if f.readinto(blob) != len(blob):
+                    blob = bytearray(0)       # shrank while read: fails its checksum
         except FileNotFoundError:
             return None
         except (PermissionError, NotADirectoryError) as e:
@@ -215,6 +217,8 @@ class RunStats:
     written: list[tuple[str, int]] = field(default_factory=list)
     skipped: list[tuple[str, int]] = field(default_factory=list)
     seconds: float = 0.0
+    #: a worker's warnings, for the parent to print (see parallel.render_frames_task)
+    warnings: list[str] = field(default_factory=list)
 
     def computed(self, node_id: str) -> int:
         return self.nodes[node_id].computed if node_id in self.nodes else 0
@@ -239,9 +243,12 @@ class RunStats:
         widths = [max(len(r[i]) for r in rows) for i in range(5)]
         lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
                            for i, (c, w) in enumerate(zip(r, widths))) for r in rows]
-        lines.append(f"frames written {len(self.written)}, skipped {len(self.skipped)}, "
-                     f"wall {self.seconds:.2f} s")
+        lines.append(f"frames: {self.frames_summary()}, wall {self.seconds:.2f} s")
         return "\n".join(lines)
+
+    def frames_summary(self) -> str:
+        """``"10 written, 90 up to date"``: frames of every frame sink."""
+        return f"{len(self.written)} written, {len(self.skipped)} up to date"
 
 
 class _Timer:
@@ -295,11 +302,18 @@ class Context:
         self.node_type = cls.type_name
         self.params = params
         self.node_hash = node_hash
+        #: the node's type, version and params without its inputs (see frame_signature)
+        self.params_hash = evaluator.params_hash(node_id)
         self.force = evaluator.rewrite
         self._is_sink = cls.is_sink()
         self.graph_path = evaluator.graph.path
         graph_name = os.path.basename(evaluator.graph.path) if evaluator.graph.path else ""
         self.metadata = {"nodegraph:graph": graph_name, "nodegraph:node": node_id}
+
+    def input_hash(self, port: str) -> str | None:
+        """The hash of what is connected to input ``port`` (None if nothing is)."""
+        edge = self._ev.graph.input_edges(self.node_id).get(port)
+        return None if edge is None else self._ev.output_hash(*edge)
 
     def error(self, msg: str) -> NodegraphError:
         return NodegraphError(f"node '{self.node_id}' ({self.node_type}): {msg}")
@@ -367,6 +381,20 @@ class Context:
 
 
 
+class _FrameKey:
+    """``Frames.frame_key`` of a node with a frame signature: frame -> the hash of the
+    node's params, the output port and what the frame uses (None: the default)."""
+
+    def __init__(self, node: Node, ctx: Context, inputs: dict, port: str):
+        self.node, self.ctx, self.inputs, self.port = node, ctx, inputs, port
+
+    def __call__(self, n: int) -> str | None:
+        sig = self.node.frame_signature(self.ctx, n, self.inputs)
+        if sig is None:
+            return None
+        return hash_values("frame", self.ctx.params_hash, self.port, sig)
+
+
 def _file_signature(base_dir: str, value: str) -> list:
     """Path (relative to the graph folder), size and mtime of the file(s) a path names.
 
@@ -420,6 +448,7 @@ class Evaluator:
         self.timer = self.memo.setdefault("__timer__", _Timer(self.stats))
         self.timer.stats = self.stats
         self._hashes: dict[str, str] = {}
+        self._params_hashes: dict[str, str] = {}
         # (cache folder, key) of memoised values known to be on disk, across evaluators
         self._on_disk: set = self.memo.setdefault("__on_disk__", set())
         self._fresh: set[str] = set()   # hashes computed by this evaluator (for force)
@@ -456,7 +485,14 @@ class Evaluator:
                   for port, (src, sport) in self.graph.input_edges(node_id).items()}
         h = hash_values("node", cls.type_name, cls.version, signature, inputs)
         self._hashes[node_id] = h
+        self._params_hashes[node_id] = hash_values("params", cls.type_name, cls.version,
+                                                   signature)
         return h
+
+    def params_hash(self, node_id: str) -> str:
+        """Node type, version and params (input files by their signature), no inputs."""
+        self.node_hash(node_id)
+        return self._params_hashes[node_id]
 
     def output_hash(self, node_id: str, port: str) -> str:
         return hash_values(self.node_hash(node_id), port)
@@ -509,7 +545,7 @@ class Evaluator:
             raise NodegraphError(f"node '{node_id}' ({cls.type_name}): out of memory") from None
         st.seconds += time.perf_counter() - t0
         st.computed += 1
-        result = self._check_result(node_id, cls, result)
+        result = self._check_result(node_id, cls, result, inputs, ctx)
         self.memo[h] = result
         self._fresh.add(h)
         if self.cache is not None and _cacheable(cls):
@@ -530,7 +566,8 @@ class Evaluator:
             self.cache.put(key, self.memo[key])
         self._on_disk.add((self.cache.root, key))
 
-    def _check_result(self, node_id: str, cls: type[Node], result) -> dict:
+    def _check_result(self, node_id: str, cls: type[Node], result, inputs: dict | None = None,
+                      ctx: Context | None = None) -> dict:
         if not isinstance(result, dict):
             raise TypeError(f"{cls.type_name}.compute must return a dict of outputs")
         for out in cls.outputs:
@@ -549,6 +586,12 @@ class Evaluator:
                 value.identity = identity
                 value._owner = identity
                 value._compute = self.timer.wrap(node_id, value._compute)
+                value._frame_hashes.clear()
+                value.frame_key = None
+                if cls.has_frame_signature():
+                    value.frame_key = _FrameKey(cls(), ctx or self.context(node_id),
+                                                inputs if inputs is not None
+                                                else self.inputs_of(node_id), out.name)
         return result
 
     # -- sinks --------------------------------------------------------------------
@@ -572,18 +615,23 @@ class Evaluator:
             self.stats.nodes[node_id].computed += 1
             self.stats.nodes[node_id].seconds += time.perf_counter() - t0
 
-    def frame_tasks(self, node_id: str) -> list[int]:
+    def frame_tasks(self, node_id: str, warn: bool = True) -> list[int]:
+        """The frames of frame sink ``node_id`` this run writes (its own, selected)."""
+        return self.frame_tasks_of(node_id, warn)[1]
+
+    def frame_tasks_of(self, node_id: str, warn: bool = True) -> tuple[list[int], list[int]]:
+        """Every frame of frame sink ``node_id``, and those ``--frames`` selects."""
         cls = self.graph.node_type(node_id)
         inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
         every = cls().frames_to_write(ctx, **inputs)
         frames = ctx.select_frames(every)
-        if every and not frames:
-            # a farm chunk outside the shot, or plate frames typed 0-based
+        if warn and every and not frames:
+            # one sink's frames outside --frames while another's are inside
             warnings.warn(f"node '{node_id}': none of its frames "
                           f"({format_frame_list(every)}) is among --frames "
                           f"{format_frame_list(self.frame_selection)}; nothing to write")
-        return frames
+        return list(every), frames
 
     def _write_frame(self, node, ctx, node_id, n, inputs) -> str:
         # timed like a lazy frame, so the sink's own time excludes its inputs' frames
@@ -653,16 +701,25 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
         cache_dir = tmp_cache.name
     ev = Evaluator(graph, cache_dir=cache_dir, force=force, frames=frames,
                    memo=graph._memo, progress=progress)
+    # every input file the run reads is on disk, before any work is done
+    graph.check_input_files(set().union(*(graph.upstream(t) for t in targets)))
     frame_work: list[tuple[str, list[int]]] = []
     try:
         order = [n for n in graph_topological(graph) if n in set(targets)]
+        frame_sinks = [n for n in order if graph.node_type(n).is_sink()
+                       and issubclass(graph.node_type(n), FrameSink)]
+        # frame sinks' frames first: --frames outside the shot fails before any sink
+        # writes anything
+        shot = {}
+        for node_id in frame_sinks:
+            shot[node_id], selected = ev.frame_tasks_of(node_id, warn=False)
+            frame_work.append((node_id, selected))
+        _check_selection(ev, shot, frame_work)
         for node_id in order:
             cls = graph.node_type(node_id)
             if not cls.is_sink():
                 ev.outputs(node_id)
-            elif issubclass(cls, FrameSink):
-                frame_work.append((node_id, ev.frame_tasks(node_id)))
-            else:
+            elif node_id not in shot:
                 ev.run_sink(node_id)
         if frame_work and distributed_run:
             parallel.write_frames_distributed(graph, ev, frame_work, cache_dir=cache_dir,
@@ -670,7 +727,8 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
                                               progress=progress)
         elif frame_work:
             # one progress bar over every frame sink's frames, as with workers
-            bar = Progress(sum(len(f) for _, f in frame_work), "frames", enabled=progress)
+            bar = Progress(sum(len(f) for _, f in frame_work), frames_label(frame_work),
+                           enabled=progress)
             try:
                 for node_id, frame_list in frame_work:
                     ev.write_frames(node_id, frame_list, done=bar.update)
@@ -682,6 +740,36 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
     ev.stats.seconds = time.perf_counter() - t_start
     graph.last_stats = ev.stats
     return ev.stats
+
+
+def _check_selection(ev: Evaluator, shot: dict, frame_work: list) -> None:
+    """``--frames`` that selects no frame of any frame sink is a mistake (a farm would
+    count the empty task a success): refuse it naming the shot's frames.  A sink whose
+    frames are all outside while another's are inside is only warned about."""
+    if ev.frame_selection is None or not shot:
+        return
+    asked = format_frame_list(ev.frame_selection)
+    if not any(f for _, f in frame_work) and any(shot.values()):
+        ranges = ", ".join(f"node '{k}' writes frames {format_frame_list(v)}"
+                           for k, v in shot.items() if v)
+        raise NodegraphError(f"--frames {asked} is outside the shot: {ranges}; give "
+                             "frames inside it")
+    for node_id, frames in frame_work:
+        if shot[node_id] and not frames:
+            warnings.warn(f"node '{node_id}': none of its frames "
+                          f"({format_frame_list(shot[node_id])}) is among --frames "
+                          f"{asked}; nothing to write")
+
+
+def frames_label(frame_work: list) -> str:
+    """The progress bar's label: ``100 frames x 2 outputs`` (its count is frames times
+    outputs), or each sink's frame count when they differ."""
+    counts = [len(f) for _, f in frame_work if f]
+    if len(counts) <= 1:
+        return f"{sum(counts)} frames"
+    if len(set(counts)) == 1:
+        return f"{counts[0]} frames x {len(counts)} outputs"
+    return "frames (" + ", ".join(f"{k} {len(f)}" for k, f in frame_work if f) + ")"
 
 
 def graph_topological(graph) -> list[str]:

@@ -11,6 +11,11 @@ Backends: a local process pool (``jobs=N``), or Dask distributed
 (``scheduler="tcp://host:8786"`` for an existing cluster, whose workers must see the
 same paths and cache folder, e.g. on shared storage; ``"local:N"`` starts a
 LocalCluster of N single-threaded worker processes).
+
+Tasks and their results travel as Python pickles: the process pool's and Dask's own
+transport, between processes and machines the user runs, a trusted channel like the
+cluster itself.  Nothing read from the shared cache folder is ever unpickled (see
+:mod:`.cachecodec`).
 """
 
 from __future__ import annotations
@@ -96,7 +101,12 @@ def render_frames_task(graph_data: dict, graph_path: str | None, cache_dir: str,
     # but still re-write the frames
     ev = Evaluator(g, cache_dir=cache_dir, force=False, memo=memo, progress=False,
                    rewrite=force)
-    statuses = ev.write_frames(sink_id, frames)
+    # a worker's warnings (a held frame...) go back to the parent, which prints them
+    # as its own: a worker's stderr is not the user's terminal on a cluster
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        statuses = ev.write_frames(sink_id, frames)
+    ev.stats.warnings = [str(w.message) for w in caught]
     return statuses, ev.stats
 
 
@@ -134,7 +144,8 @@ def write_frames_distributed(graph, ev, frame_work, cache_dir: str, force: bool,
                 ev.write_frames(sink_id, frames)
         return
     data = graph.to_dict()
-    bar = Progress(total, "frames", enabled=progress)
+    from .evaluate import frames_label
+    bar = Progress(total, frames_label(frame_work), enabled=progress)
     try:
         if scheduler:
             _run_dask(data, graph.path, cache_dir, force, frame_work, scheduler, bar, ev,
@@ -148,6 +159,8 @@ def write_frames_distributed(graph, ev, frame_work, cache_dir: str, force: bool,
 
 def _collect(ev, bar, result) -> None:
     statuses, stats = result
+    for message in stats.warnings:
+        warnings.warn(message)
     ev.stats.merge(stats)
     bar.update(len(statuses))
 
