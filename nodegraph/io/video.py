@@ -222,6 +222,23 @@ class VideoIndex:
     def n_frames(self) -> int:
         return len(self.pts)
 
+    def to_data(self) -> dict:
+        """Plain JSON-like data (what the data-only disk cache can hold)."""
+        d = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        for f in ("time_base", "fps"):
+            d[f] = None if d[f] is None else [d[f].numerator, d[f].denominator]
+        d["pts"], d["key_pts"] = list(self.pts), list(self.key_pts)
+        return d
+
+    @classmethod
+    def from_data(cls, d: dict) -> "VideoIndex":
+        d = dict(d)
+        for f in ("time_base", "fps"):
+            d[f] = None if d[f] is None else Fraction(int(d[f][0]), int(d[f][1]))
+        d["pts"] = tuple(int(v) for v in d["pts"])
+        d["key_pts"] = tuple(int(v) for v in d["key_pts"])
+        return cls(**d)
+
     @property
     def is_rgb(self) -> bool:
         return self.pix_fmt.startswith(("rgb", "bgr", "gbr", "argb", "abgr", "0rgb"))

@@ -65,7 +65,9 @@ class ReadVideo(Node):
         p = ctx.params
         path = p["path"]
         try:
-            index = ctx.cached("index", lambda: video.probe_video(path))
+            # the cache holds data only: the index goes in as plain values
+            index = video.VideoIndex.from_data(
+                ctx.cached("index", lambda: video.probe_video(path).to_data()))
             frames = video.read_video(path, p.get("first_frame", 1), p.get("colorspace"),
                                       DEFAULT_CONFIG, index=index)
         except video.ColorSpaceError as e:

@@ -150,7 +150,9 @@ def test_every_damaged_file_gives_one_line_naming_file_and_frame(tmp_path):
         lines = r["stderr"].splitlines()
         assert r["rc"] == 2, (name, r)
         assert len(lines) == 1, (name, lines[:5], len(lines))
-        assert lines[0].startswith("nodegraph: error: " + files[name]), (name, lines)
+        # a file refused while the run checks its inputs also names the node first
+        assert lines[0].startswith("nodegraph: error: "), (name, lines)
+        assert files[name] in lines[0], (name, lines)
         assert r["stdout"] == "", (name, r["stdout"][:200])
         if name.startswith("damaged") or name.endswith("exr"):
             assert "(frame 1)" in lines[0], lines
