@@ -497,7 +497,9 @@ def pivots_to_json(pivots: Pivots) -> dict:
                       "estimates": _points_json(p.estimates),
                       "weights": [_json_float(v) for v in p.weights],
                       "angles": [_json_float(v) for v in p.angles],
-                      "reliable": bool(p.reliable), "note": str(p.note)})
+                      "reliable": bool(p.reliable), "note": str(p.note),
+                      "score": _json_float(p.score),
+                      "outliers": [int(i) for i in p.outliers]})
     return {"format": PIVOTS_FORMAT, "version": FORMAT_VERSION,
             "method": str(pivots.method), "frames": [int(f) for f in pivots.frames],
             "pairs": pairs}
@@ -564,8 +566,19 @@ def pivots_from_json(doc: dict, path: str = "<pivots>") -> Pivots:
             estimates=np.array(estimates, dtype=np.float64).reshape(-1, 2),
             weights=np.array(weights, dtype=np.float64),
             angles=np.array(angles, dtype=np.float64),
-            reliable=reliable, note=note))
+            reliable=reliable, note=note,
+            score=_read_float(path, pd, "score", where, default=float("nan")),
+            outliers=_read_outliers(path, pd, where)))
     return Pivots(pairs=tuple(pairs), method=method, frames=frames)
+
+
+def _read_outliers(path: str, d: dict, where: str) -> np.ndarray:
+    v = d.get("outliers", [])
+    if not isinstance(v, list) or not all(isinstance(i, int) and not isinstance(i, bool)
+                                          and i >= 0 for i in v):
+        raise DataFileError(f"{path}: {where}: \"outliers\" must be a list of frame "
+                            "indices (integers >= 0)")
+    return np.array(v, dtype=np.int64)
 
 
 def read_pivots(path: str) -> Pivots:

@@ -612,58 +612,229 @@ def bisector_hough_pivot(normals: np.ndarray, offsets: np.ndarray, weights: np.n
 # ------------------------------------------------------------- joint least squares (ours)
 
 
+#: the models of A's motion about the pivot: a rigid turn, or a turn and a scale
+#: (a part that turns out of the image plane foreshortens about its joint); "auto"
+#: picks per pair by the Bayesian information criterion
+MOTIONS = ("auto", "rigid", "similarity")
+
+
+def _fit_about_pivot(z: np.ndarray, weights: np.ndarray | None, scaled: bool,
+                     iterations: int = 500, tol: float = 1e-10,
+                     start: np.ndarray | None = None):
+    """``z_t,i = p + α_t w_i`` by alternating exact steps (complex ``z`` ``(V, n)``);
+    ``|α_t| = 1`` unless ``scaled``.  ``start``: initial α (a warm start, e.g. the
+    previous IRLS round's).  Returns ``(p or None, alpha (V,), w (n,))``."""
+    wt = np.ones(len(z)) if weights is None else np.asarray(weights, float)
+    wt = wt / max(wt.sum(), 1e-300)
+    cent = z.mean(axis=1)
+    scale = np.sqrt(np.mean(np.abs(z - cent[:, None]) ** 2)) + 1e-300
+
+    def frame_factor(shape, pts):
+        al = pts @ np.conj(shape)
+        if scaled:
+            return al / max(float(np.vdot(shape, shape).real), 1e-300)
+        return al / np.maximum(np.abs(al), 1e-300)
+
+    if start is None:
+        # initial rotations (and scales): Procrustes onto an iterated mean shape
+        zc = z - cent[:, None]
+        shape = zc[0]
+        for _ in range(5):
+            al = frame_factor(shape, zc)
+            shape = (wt * np.conj(al)) @ zc / float(wt @ np.abs(al) ** 2)
+    else:
+        al = np.asarray(start, complex)
+    wc = wt * cent
+    p = None
+    history = []
+    for it in range(iterations):
+        a_ = wt @ al
+        a2 = float(wt @ (al.real ** 2 + al.imag ** 2))
+        den = a2 - abs(a_) ** 2
+        if den < 1e-14 * a2:
+            return None, al, None
+        p_new = (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den
+        history.append(p_new)
+        if len(history) == 3:
+            # the alternation converges linearly (slowly when the turn is small): one
+            # Aitken step on the complex pivot sequence jumps to its limit
+            d1, d2 = history[1] - history[0], history[2] - history[1]
+            if abs(d2 - d1) > 1e-300 and abs(d2) < abs(d1):
+                p_new = history[2] - d2 * d2 / (d2 - d1)
+            history = []
+        w = (wt * np.conj(al)) @ (z - p_new) / a2
+        al = frame_factor(w, z - p_new)
+        done = p is not None and abs(p_new - p) < tol * scale
+        p = p_new
+        if done:
+            break
+    a_ = wt @ al
+    a2 = float(wt @ (al.real ** 2 + al.imag ** 2))
+    den = a2 - abs(a_) ** 2
+    if den < 1e-14 * a2:
+        return None, al, None
+    p = (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den
+    w = (wt * np.conj(al)) @ (z - p) / a2
+    return p, al, w
+
+
+def _angles_and_spread(alpha: np.ndarray, weights: np.ndarray | None = None):
+    wt = np.ones(len(alpha)) if weights is None else np.asarray(weights, float)
+    wt = wt / max(wt.sum(), 1e-300)
+    u = alpha / np.maximum(np.abs(alpha), 1e-300)
+    return np.unwrap(np.angle(u / u[0])), float(1 - abs(np.sum(wt * u)) ** 2)
+
+
 def fit_rotation_about_static_pivot(a_prime: np.ndarray, iterations: int = 500,
-                                    tol: float = 1e-10):
+                                    tol: float = 1e-10, weights: np.ndarray | None = None,
+                                    scaled: bool = False):
     """Fit ``A'_t,i = p + R(θ_t) w_i`` to all frames at once: the rigid-rotation model.
 
     ``a_prime`` is ``(V, n, 2)``, complete frames only.  Unknowns: the static pivot p,
     A's shape w about it and one rotation per frame; the fit minimises the summed
     squared vertex residuals (the maximum-likelihood fit under isotropic Gaussian
-    vertex noise) by alternating two exact steps, in complex arithmetic:
+    vertex noise), each frame's weighted by ``weights`` (``(V,)``, default 1; the
+    robust fit, :func:`robust_rotation_fit`, passes its IRLS weights), by alternating
+    two exact steps, in complex arithmetic:
 
     * given the rotations u_t = e^{iθ_t}, p and w are linear; eliminating w gives
       ``p = (mean_t c_t - ū mean_t(conj(u_t) c_t)) / (1 - |ū|^2)``, c_t the centroid
-      of A'_t and ū the mean of u_t (the centroid's circle fit with known angles);
+      of A'_t, ū the mean of u_t and the means weighted (the centroid's circle fit
+      with known angles);
     * given p and w, each u_t is the phase of Σ_i conj(w_i) (A'_t,i - p) (2-D
       Procrustes about the fixed pivot).
 
-    The rotations start from a rigid Procrustes alignment of the frames.
-    Returns ``(pivot (2,), theta (V,), spread)``: θ_t unwrapped and relative to the
-    first frame, and spread = 1 - |ū|^2 (0 for no rotation: then p is undefined and
-    returned as None).
+    ``scaled``: the similarity model ``A'_t,i = p + α_t w_i`` with a complex α_t (a
+    turn and a scale per frame: a part that foreshortens as it turns out of the image
+    plane keeps its joint fixed): the same steps with ``p = (Σ|α|² C - Σα D) /
+    (Σ|α|² - |Σα|²)`` (C = Σ c_t, D = Σ conj(α_t) c_t, weighted means) and α_t the
+    least-squares factor.  The rotations start from a Procrustes alignment of the
+    frames.  Returns ``(pivot (2,), theta (V,), spread)``: θ_t unwrapped and relative
+    to the first frame, and spread = 1 - |ū|^2 of the unit rotations (0 for no
+    rotation: then p is undefined and returned as None).
     """
-    z = _as_complex(a_prime)                                 # (V, n)
-    n = z.shape[1]
-    cent = z.mean(axis=1)
-    zc = z - cent[:, None]
-    scale = np.sqrt(np.mean(np.abs(zc) ** 2)) + 1e-300
-    # initial rotations: rigid Procrustes (rotation only) onto an iterated mean shape
+    z = _as_complex(a_prime)
+    p, alpha, _ = _fit_about_pivot(z, weights, scaled, iterations, tol)
+    theta, spread = _angles_and_spread(alpha, weights)
+    if p is None or spread < 1e-14:
+        return None, theta, spread
+    return np.array([p.real, p.imag]), theta, spread
+
+
+#: robust losses of the joint fit (scipy.optimize.least_squares' names), "linear" = none
+LOSSES = ("soft_l1", "huber", "linear")
+#: the robust loss's scale, in units of the median per-frame residual (the fit's own
+#: noise level): frames up to about this far off count fully
+ROBUST_SCALE = 2.5
+#: a frame whose residual exceeds this many median per-frame residuals is flagged
+OUTLIER_FACTOR = 5.0
+
+
+def _frame_rms(z, p, alpha, w):
+    return np.sqrt(np.mean(np.abs(z - p - alpha[:, None] * w[None, :]) ** 2, axis=1))
+
+
+def foreshortens(a_prime: np.ndarray) -> bool:
+    """Does A's size vary in B's frame more than noise explains?  (``a_prime``
+    ``(V, n, 2)``, complete frames.)
+
+    Free motion of A' fitted two ways, each frame a rigid motion or a similarity of
+    A's mean shape (Procrustes); the similarity's V - 1 extra scales are kept when
+    they pay for themselves by the Bayesian information criterion, the noise variance
+    the larger of the similarity fit's residual variance and the frame-to-frame
+    jitter (:func:`track_noise`).  A part turning out of the image plane shortens
+    (landmark tracks of a person do, by 0.2-5x here); a rigid 2-D scene does not.
+    """
+    z = _as_complex(a_prime)
+    T, n = z.shape
+    if T < 4:
+        return False
+    zc = z - z.mean(axis=1, keepdims=True)
     shape = zc[0]
     for _ in range(5):
-        u = np.sum(np.conj(shape) * zc, axis=1)
-        u = u / np.maximum(np.abs(u), 1e-300)
-        shape = (np.conj(u)[:, None] * zc).mean(axis=0)
-    p = None
-    spread = 0.0
+        al = zc @ np.conj(shape) / max(float(np.vdot(shape, shape).real), 1e-300)
+        shape = np.conj(al) @ zc / float(np.sum(np.abs(al) ** 2))
+    al = zc @ np.conj(shape) / max(float(np.vdot(shape, shape).real), 1e-300)
+    u = al / np.maximum(np.abs(al), 1e-300)
+    rss_sim = float(np.sum(np.abs(zc - al[:, None] * shape) ** 2))
+    # the rigid fit at the same shape, best scale overall: the scales' spread costs
+    energy = float(np.vdot(shape, shape).real)
+    mag = np.abs(al)
+    rss_rigid = rss_sim + energy * float(np.sum((mag - mag.mean()) ** 2))
+    dof = max(2 * n * T - (4 * T + 2 * n), 1)
+    noise2 = max(rss_sim / dof, track_noise(z) ** 2,
+                 1e-18 * float(np.mean(np.abs(zc) ** 2)))
+    del u
+    return (rss_rigid - rss_sim) / noise2 > (T - 1) * math.log(2 * n * T)
+
+
+def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: int = 4,
+                        motion: str = "rigid"):
+    """:func:`fit_rotation_about_static_pivot` under a robust loss, by iteratively
+    re-weighted least squares over frames (issue 12 item 3: tracker glitches).
+
+    A real tracker jumps: in a few frames a feature is tens of pixels off.  Under the
+    squared loss such a frame drags the pivot; the robust loss ρ of
+    scipy.optimize.least_squares (``soft_l1``: ρ(r²) = 2 f² (sqrt(1 + r²/f²) - 1),
+    ``huber``) counts a frame's residual r_t quadratically up to the scale f and about
+    linearly beyond.  IRLS: each frame's weight is ρ'(r_t²) = (1 + r_t²/f²)^-1/2
+    (soft_l1) or min(1, f / r_t) (huber), the weighted fit is redone, and so on.  The
+    scale is the data's own: f = ROBUST_SCALE x the median per-frame residual of the
+    current fit (RMS over the vertices), so it follows the noise and the pixel scale.
+    ``loss="linear"`` is the plain fit.  ``motion``: ``"rigid"``, ``"similarity"``
+    (``scaled`` in :func:`fit_rotation_about_static_pivot`) or ``"auto"``: the
+    similarity model when A's size in B's frame varies (:func:`foreshortens`).
+
+    Returns ``(pivot, theta, spread, weights (V,), outliers (V,) bool, scales (V,))``:
+    the frames whose residual passes OUTLIER_FACTOR x the median are flagged, and the
+    fit is redone without them (their weight 0); ``scales`` are |α_t| (1 when rigid).
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if motion not in MOTIONS:
+        raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
+    if motion == "auto":
+        motion = "similarity" if foreshortens(a_prime) else "rigid"
+    scaled = motion == "similarity"
+    z = _as_complex(a_prime)
+    n_frames = len(z)
+    weights = np.ones(n_frames)
+    none = np.zeros(n_frames, bool)
+
+    def pack(p, alpha, w, weights, outliers):
+        theta, spread = _angles_and_spread(alpha, weights)
+        if p is None:
+            return None, theta, spread, weights, outliers, np.abs(alpha)
+        return (np.array([p.real, p.imag]), theta, spread, weights, outliers,
+                np.abs(alpha) if scaled else np.ones(n_frames))
+
+    p, alpha, w = _fit_about_pivot(z, None, scaled)
+    if p is None or loss == "linear" or n_frames < 4:
+        return pack(p, alpha, w, weights, none)
     for _ in range(iterations):
-        ubar = u.mean()
-        spread = float(1 - abs(ubar) ** 2)
-        if spread < 1e-14:
-            return None, np.unwrap(np.angle(u / u[0])), spread
-        p_new = (cent.mean() - ubar * np.mean(np.conj(u) * cent)) / spread
-        w = (np.conj(u)[:, None] * (z - p_new)).mean(axis=0)  # A's shape about p
-        u = np.sum(np.conj(w) * (z - p_new), axis=1)
-        u = u / np.maximum(np.abs(u), 1e-300)
-        done = p is not None and abs(p_new - p) < tol * scale
-        p = p_new
-        if done:
+        r = _frame_rms(z, p, alpha, w)
+        f = ROBUST_SCALE * float(np.median(r))
+        if not f > 1e-12 * (1 + abs(p)):
+            break                                            # exact data: nothing to weigh
+        new = (1 / np.sqrt(1 + (r / f) ** 2)) if loss == "soft_l1" else np.minimum(1, f / r)
+        if np.max(np.abs(new - weights)) < 0.02:
             break
-    ubar = u.mean()
-    spread = float(1 - abs(ubar) ** 2)
-    if spread < 1e-14:
-        return None, np.unwrap(np.angle(u / u[0])), spread
-    p = (cent.mean() - ubar * np.mean(np.conj(u) * cent)) / spread
-    return np.array([p.real, p.imag]), np.unwrap(np.angle(u / u[0])), spread
+        weights = new
+        # the rounds only steer the weights: a loose tolerance; the last fit is exact
+        p_new, a_new, w_new = _fit_about_pivot(z, weights, scaled, tol=1e-6, start=alpha)
+        if p_new is None:
+            break
+        p, alpha, w = p_new, a_new, w_new
+    r = _frame_rms(z, p, alpha, w)
+    med = float(np.median(r))
+    outliers = r > OUTLIER_FACTOR * med if med > 0 else none
+    if outliers.any() and (~outliers).sum() >= 3:
+        # a flagged frame is a glitch, not a noisy sample: it leaves the fit entirely
+        weights = np.where(outliers, 0.0, weights)
+    p_new, a_new, w_new = _fit_about_pivot(z, weights, scaled, start=alpha)
+    if p_new is not None:
+        p, alpha, w = p_new, a_new, w_new
+    return pack(p, alpha, w, weights, outliers)
 
 
 def refine_frame1_pose(b1: np.ndarray, a1: np.ndarray, b_shape: np.ndarray,
@@ -950,6 +1121,8 @@ class PivotEstimate:
     a_prime: np.ndarray = field(repr=False, default=None)
     valid: np.ndarray = field(repr=False, default=None)
     transforms: FrameTransforms | None = field(repr=False, default=None)
+    #: frame indices (into the Tracks) the robust fit flagged as glitches
+    outliers: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def _placeholder_pivot(a_ref: np.ndarray | None, b_ref: np.ndarray) -> np.ndarray:
@@ -978,7 +1151,8 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
                    min_rotation: float = 0.05, feature: str = "A", about: str = "B",
                    b_transforms: FrameTransforms | None = None,
                    usable_a: np.ndarray | None = None,
-                   refine_frame1: bool = True) -> PivotEstimate:
+                   refine_frame1: bool = True, loss: str = "soft_l1",
+                   motion: str = "auto") -> PivotEstimate:
     """The static pivot of feature A about feature B, in B's frame-1 coordinates (7.2).
 
     ``a``, ``b``: ``(frames, vertices, 2)`` polygons of A and B on the same frames (NaN
@@ -991,7 +1165,11 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
     mask; ``feature``/``about`` name A and B in messages.  ``refine_frame1``
     (``joint_least_squares`` and ``maximum_likelihood``): re-locate B's frame-1 pose
     from both features' frame-1 vertices (:func:`refine_frame1_pose`); the
-    per-interval estimates are not refined.
+    per-interval estimates are not refined.  ``loss`` (those two methods): the joint
+    fit's robust loss over frames (:func:`robust_rotation_fit`; ``"linear"`` = plain
+    least squares); the frames it flags are returned as ``outliers``.  ``motion``
+    (those two methods): A's motion about the pivot, ``"rigid"``, ``"similarity"``
+    (a turn and a scale: foreshortening) or ``"auto"`` (per pair, by BIC).
 
     Degenerate input:
 
@@ -1025,13 +1203,15 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
     a_ref = frame1_polygon(a_prime, valid, ref)
     empty = np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
 
+    outliers = np.zeros(0, np.int64)
+
     def result(pivot, estimates, weights, angles, starts, reliable, note, span):
         if pivot is None:
             pivot = _placeholder_pivot(a_ref, b_ref)
             reliable = False
         return PivotEstimate(np.asarray(pivot, float), method, estimates, weights,
                              angles, starts, reliable, note, ref, float(span), a_prime,
-                             valid, b_transforms)
+                             valid, b_transforms, outliers)
 
     n_valid = int(valid.sum())
     # Work in coordinates centred near the features: the SVD systems of algorithm 1
@@ -1044,7 +1224,9 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
             return result(None, *empty, False,
                           f"{feature!r} and {about!r} are both usable in only {n_valid} "
                           "frames; at least 3 are needed", 0.0)
-        pivot, theta, spread = fit_rotation_about_static_pivot(ap[valid])
+        pivot, theta, spread, frame_w, flagged, scales = robust_rotation_fit(
+            ap[valid], loss, motion=motion)
+        outliers = np.flatnonzero(valid)[flagged]
         span = float(theta.max() - theta.min()) if len(theta) else 0.0
         starts, est, w, spans = windowed_static_pivots(ap, valid, theta, interval, stride)
         est = est + origin
@@ -1057,10 +1239,15 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
             # A's shape about the pivot, at the fit's angle of frame 1 (= B's frame 1)
             frames_v = np.flatnonzero(valid)
             u = np.exp(1j * theta)
-            a_shape = (np.conj(u)[:, None] * (_as_complex(a_prime[valid])
-                                              - complex(*pivot))).mean(axis=0)
-            pivot = refine_frame1_pose(b[ref], a[ref], b_ref, pivot, _as_real(a_shape),
-                                       float(theta[np.searchsorted(frames_v, ref)]))
+            u = u * scales
+            a_shape = (frame_w[:, None] * np.conj(u)[:, None]
+                       * (_as_complex(a_prime[valid]) - complex(*pivot))).sum(axis=0) \
+                / np.sum(frame_w * np.abs(u) ** 2)
+            at_ref = np.searchsorted(frames_v, ref)
+            # A's shape at frame 1's scale (1 for the rigid model)
+            pivot = refine_frame1_pose(b[ref], a[ref], b_ref, pivot,
+                                       _as_real(a_shape * scales[at_ref]),
+                                       float(theta[at_ref]))
         if method == "maximum_likelihood":
             pivot = maximum_likelihood_pivot(a, b, valid, ref, pivot, b_transforms)
         reliable = span >= min_rotation
@@ -1293,27 +1480,153 @@ def pivot_quality_terms(a: np.ndarray, b: np.ndarray, pivot_ab: np.ndarray,
     return QualityTerms(r1, r2, outside, quality, world)
 
 
+# ----------------------------------------------------------------------------- the test
+
+
+@dataclass(frozen=True)
+class ArticulationTest:
+    """The articulation test of one ordered pair (:func:`articulation_test`)."""
+
+    #: the static-pivot model's extra cost over free motion, in units of its BIC
+    #: penalty: <= 1 when "A turns about a static pivot in B" is the better model
+    score: float
+    #: F: the extra squared residual per constrained coordinate over the noise variance
+    f_statistic: float
+    #: RMS distance (px) the joint point wanders in B's frame, per frame
+    wander: float
+    #: the noise std (px per coordinate) the test is scaled by, from the data
+    noise: float
+    #: frames the test used
+    frames: int
+
+
+def track_noise(z: np.ndarray) -> float:
+    """Noise std per coordinate of point trajectories ``z`` ``(V, n)`` (complex, frames
+    consecutive), from their second differences: for white noise of std σ,
+    |z_{t+1} - 2 z_t + z_{t-1}|² is exponential with mean 12 σ² (each coordinate's
+    variance 6 σ²), so σ² = median / (12 ln 2).  The median keeps fast moves and
+    glitches from inflating it; smooth motion adds its acceleration, so the estimate
+    errs high (a more lenient test), never low."""
+    if len(z) < 3:
+        return 0.0
+    d = z[2:] - 2 * z[1:-1] + z[:-2]
+    return float(np.sqrt(np.median(np.abs(d) ** 2) / (12 * math.log(2))))
+
+
+def articulation_test(a_prime: np.ndarray, valid: np.ndarray, pivot: np.ndarray,
+                      exclude: np.ndarray | None = None) -> ArticulationTest:
+    """Does "A turns about a static pivot in B" explain A's motion relative to B?
+
+    A model comparison on A' (A in B's frame, eq. 7.1) over the usable frames
+    (``exclude``: frame indices left out, the robust fit's glitches):
+
+    * free motion: A' is a similarity of one shape per frame,
+      ``A'_t,i = τ_t + α_t w_i`` (complex α_t: turn and scale, so foreshortening is
+      free in both models); its residual is the rank-1 remainder of the row-centred
+      vertex matrix;
+    * the joint: the same with τ_t = p fixed, ``A'_t,i = p + α_t w_i``: 2 fewer
+      parameters per frame, p from the pivot fit; the rank-1 remainder of A' - p.
+
+    The noise variance σ² per coordinate comes from the data: the larger of the free
+    model's residual variance (shape noise) and :func:`track_noise` of A''s vertex
+    trajectories (frame-to-frame jitter, which a rigid tracker's noise is made of).
+    F = (RSS_joint - RSS_free) / ((2T - 2) σ²) is the extra cost per constrained
+    coordinate; the Bayesian information criterion prefers the joint when
+    F <= ln N (N = 2nT coordinates), so the score F / ln N is <= 1 for a joint.
+    Every term is a ratio of squared pixel quantities and counts, so the decision does
+    not depend on the pixel scale.
+    """
+    use = np.asarray(valid, bool).copy()
+    if exclude is not None and len(exclude):
+        use[np.asarray(exclude, int)] = False
+    z = _as_complex(a_prime[use])
+    T, n = z.shape if z.ndim == 2 else (0, 0)
+    if T < 3 or n < 2:
+        return ArticulationTest(float("nan"), float("nan"), float("nan"), float("nan"), T)
+    zc = z - z.mean(axis=1, keepdims=True)
+    sv_free = np.linalg.svd(zc, compute_uv=False)
+    rss_free = float(np.sum(sv_free[1:] ** 2))
+    sv_joint = np.linalg.svd(z - complex(pivot[0], pivot[1]), compute_uv=False)
+    rss_joint = float(np.sum(sv_joint[1:] ** 2))
+    extra = max(rss_joint - rss_free, 0.0)
+    dof_free = max(2 * n * T - (4 * T + 2 * n - 4), 1)
+    runs = np.flatnonzero(use)
+    consecutive = np.split(np.arange(len(runs)), np.flatnonzero(np.diff(runs) > 1) + 1)
+    jitter = [track_noise(z[c]) for c in consecutive if len(c) >= 3]
+    noise2 = max(rss_free / dof_free, float(np.median(jitter)) ** 2 if jitter else 0.0)
+    size2 = float(np.mean(np.abs(zc) ** 2))
+    noise2 = max(noise2, 1e-18 * size2)          # exact data: a floor, not a division by 0
+    f_stat = extra / ((2 * T - 2) * noise2)
+    score = f_stat / math.log(2 * n * T)
+    return ArticulationTest(float(score), float(f_stat), math.sqrt(extra / (n * T)),
+                            math.sqrt(noise2), T)
+
+
+def near_fraction(geoms_a: np.ndarray, geoms_b: np.ndarray, gap: float) -> tuple[float, int]:
+    """Fraction of co-visible frames in which two polygons are within ``gap`` pixels
+    (touching or overlapping: distance 0), and the number of co-visible frames."""
+    import shapely
+
+    both = np.array([ga is not None and gb is not None for ga, gb in zip(geoms_a, geoms_b)],
+                    dtype=bool)
+    n = int(both.sum())
+    if n == 0:
+        return 0.0, 0
+    d = shapely.distance(geoms_a[both].astype(object), geoms_b[both].astype(object))
+    return float(np.mean(d <= gap)), n
+
+
+def feature_size(geoms: np.ndarray) -> float:
+    """A feature's size: the median over its frames of sqrt(polygon area), pixels."""
+    import shapely
+
+    ok = np.array([g is not None for g in geoms], dtype=bool)
+    if not ok.any():
+        return 0.0
+    return float(np.median(np.sqrt(shapely.area(geoms[ok].astype(object)))))
+
+
 # ----------------------------------------------------------------------------- all pairs
+
+
+#: pairs are tested when their polygons come within this fraction of the larger
+#: part's size (sqrt of its area) of each other: a roto artist draws a head above a
+#: torso with the neck between them, a foot below a shin, touching or not
+DEFAULT_MAX_GAP = 0.5
+
+
+def rejection_note(feature: str, about: str, test: ArticulationTest) -> str:
+    """The reason a pair fails the articulation test, for the pivots file."""
+    return (f"articulation test: {feature!r} about {about!r} is not a static-pivot joint "
+            f"(score {test.score:.2f} > 1): its pivot wanders {test.wander:.2f} px RMS "
+            f"against {test.noise:.2f} px of track noise, so free motion explains the "
+            "pair better (BIC)")
 
 
 def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: int = 25,
                         stride: int = 1, weighting: str = "half_angle",
                         min_overlap: float = 0.5, k: float = 0.1,
                         min_rotation: float = 0.05, refine_frame1: bool = True,
-                        features=None, warn=None, progress=None) -> Pivots:
-    """Pivot and quality terms for every ordered pair that overlaps enough (7.2-7.3).
+                        max_gap: float = DEFAULT_MAX_GAP, loss: str = "soft_l1",
+                        motion: str = "auto", features=None, warn=None, progress=None) -> Pivots:
+    """Pivot, quality terms and articulation test for every ordered pair of features
+    that are near each other (7.2-7.3).
 
-    A pair is tested when its polygons intersect in at least ``min_overlap`` of the
-    frames where both are visible (PAPER_NOTES item 8; 0 tests every pair seen
-    together).  For each ordered pair (A about B) the pivot comes from
-    :func:`estimate_pivot` and r1, r2, Φ, Q from :func:`pivot_quality_terms` (using
-    the reverse pair's pivot for r2).  An unreliable pivot (no rotation, too few
-    frames) gets quality 0 and its note, whatever its terms: the thesis classifies
-    rigidly joined features as not articulated.  ``features`` optionally restricts the
-    features considered; ``warn(msg)`` receives a message per unreliable pair;
-    ``progress(iterable, total=, desc=)`` wraps the loop over pairs (e.g. ``ctx.progress``).
-    Raises :class:`InputDataError` naming the feature for a feature with fewer than 3
-    vertices or collinear in every frame.
+    A pair is tested when its polygons overlap or come within ``max_gap`` x the
+    larger one's size (sqrt of its area) of each other in at least ``min_overlap`` of
+    the frames where both are visible (PAPER_NOTES item 8 with a gap: roto artists do
+    not draw a head overlapping its torso; ``max_gap=0``: touching or overlapping
+    only; ``min_overlap=0`` tests every pair seen together).  For each ordered pair
+    (A about B) the pivot comes from :func:`estimate_pivot` (with the robust
+    ``loss``), r1, r2, Φ, Q from :func:`pivot_quality_terms` (using the reverse
+    pair's pivot for r2) and the scale-free ``score`` from :func:`articulation_test`;
+    a pair that fails the test (score > 1) says why in its ``note``.  An unreliable
+    pivot (no rotation, too few frames) gets quality 0 and its note, whatever its
+    terms: the thesis classifies rigidly joined features as not articulated.
+    ``features`` optionally restricts the features considered; ``warn(msg)`` receives
+    a message per unreliable pair; ``progress(iterable, total=, desc=)`` wraps the
+    loop over pairs (e.g. ``ctx.progress``).  Raises :class:`InputDataError` naming
+    the feature for a feature with fewer than 3 vertices or collinear in every frame.
     """
     names = list(tracks.features if features is None else features)
     unknown = [n for n in names if n not in tracks.polygons]
@@ -1324,13 +1637,14 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
     usable = {n: check_feature(polys[n], n) for n in names}
     transforms = {n: feature_frame_transforms(polys[n], mapping, n, usable[n]) for n in names}
     geoms = {n: polygon_geometries(polys[n], usable[n]) for n in names}
+    sizes = {n: feature_size(geoms[n]) for n in names}
 
     tested = {}
     for fa, fb in itertools.combinations(names, 2):
-        inter = pair_intersections(geoms[fa], geoms[fb])
-        frac, together = overlap_fraction(inter)
+        gap = max_gap * max(sizes[fa], sizes[fb])
+        frac, together = near_fraction(geoms[fa], geoms[fb], gap)
         if together >= 2 and frac >= min_overlap:
-            tested[(fa, fb)] = tested[(fb, fa)] = inter
+            tested[(fa, fb)] = tested[(fb, fa)] = pair_intersections(geoms[fa], geoms[fb])
 
     estimates = {}
     ordered = [(fa, fb) for fa, fb in itertools.permutations(names, 2) if (fa, fb) in tested]
@@ -1340,7 +1654,7 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
         estimates[(fa, fb)] = estimate_pivot(
             polys[fa], polys[fb], method, interval, stride, weighting, min_rotation,
             feature=fa, about=fb, b_transforms=transforms[fb], usable_a=usable[fa],
-            refine_frame1=refine_frame1)
+            refine_frame1=refine_frame1, loss=loss, motion=motion)
 
     pairs = []
     for (fa, fb), est in estimates.items():
@@ -1350,12 +1664,23 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
             mapping=mapping, a_transforms=transforms[fa], b_transforms=transforms[fb],
             intersections=tested[(fa, fb)], geoms_a=geoms[fa], geoms_b=geoms[fb])
         quality = terms.quality if est.reliable else 0.0
-        if not est.reliable and warn is not None:
+        note = est.note
+        score = float("nan")
+        if est.reliable:
+            test = articulation_test(est.a_prime, est.valid, est.pivot, est.outliers)
+            score = test.score
+            if score > 1:
+                note = rejection_note(fa, fb, test)
+        elif warn is not None:
             warn(f"pivot of {fa!r} about {fb!r}: {est.note}")
+        if len(est.outliers) and not note:
+            note = (f"{len(est.outliers)} frame(s) left out of the joint fit as tracker "
+                    f"glitches: {', '.join(str(int(tracks.frames[i])) for i in est.outliers)}")
         pairs.append(PivotPair(feature=fa, about=fb, pivot=est.pivot, r1=terms.r1,
                                r2=terms.r2, outside=terms.outside, quality=quality,
                                estimates=est.estimates, weights=est.weights,
-                               angles=est.angles, reliable=est.reliable, note=est.note))
+                               angles=est.angles, reliable=est.reliable, note=note,
+                               score=score, outliers=est.outliers))
     return Pivots(pairs=tuple(pairs), method=method, frames=tracks.frames)
 
 
@@ -1363,17 +1688,19 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
 
 
 class EstimatePivots(Node):
-    """Estimate the static pivot of every overlapping ordered feature pair (7.2-7.3).
+    """Estimate the static pivot of every near ordered feature pair (7.2-7.3).
 
-    For each ordered pair (A about B) whose polygons intersect in at least
-    ``min_overlap`` of their co-visible frames, the pivot of A in B's frame-1
-    coordinates, its per-interval estimates, and the quality terms r1, r2, Φ
-    (``outside``) and Q = exp(-k (r1 + r2 + Φ)).  ``k`` is per pixel: it depends on the
+    For each ordered pair (A about B) whose polygons overlap or come within
+    ``max_gap`` of each other in at least ``min_overlap`` of their co-visible frames,
+    the pivot of A in B's frame-1 coordinates (a robust joint fit; glitch frames are
+    flagged), its per-interval estimates, the quality terms r1, r2, Φ (``outside``)
+    and Q = exp(-k (r1 + r2 + Φ)), and the scale-free articulation test ``score``
+    (<= 1: a joint; a failing pair's ``note`` says why).  ``k`` is per pixel: it depends on the
     plate's resolution (0.1 suits PAL-sized plates; halve it at double resolution).
     Pairs without rotation are marked unreliable with quality 0.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("tracks", Tracks, "tracked polygons of the subject's parts"),)
     outputs = (Output("pivots", Pivots, "pivot and quality terms per ordered pair"),)
     params = (
@@ -1392,6 +1719,15 @@ class EstimatePivots(Node):
               "a pivot is flagged unreliable", min=0.0),
         Param("refine_frame1", "bool", True, "joint_least_squares/maximum_likelihood: "
               "locate B's frame-1 pose from both features' frame-1 vertices"),
+        Param("max_gap", "float", DEFAULT_MAX_GAP, "test pairs whose polygons come "
+              "within this fraction of the larger part's size (sqrt area) of each other "
+              "(0: touching or overlapping only)", min=0.0),
+        Param("loss", "str", "soft_l1", "joint_least_squares/maximum_likelihood: robust "
+              "loss of the joint fit over frames (glitch frames are flagged and left "
+              "out; linear = plain least squares)", choices=LOSSES),
+        Param("motion", "str", "auto", "joint_least_squares/maximum_likelihood: A's "
+              "motion about the pivot: rigid, similarity (turn and scale: parts that "
+              "foreshorten), or auto (per pair, by BIC)", choices=MOTIONS),
     )
 
     def compute(self, ctx, tracks):

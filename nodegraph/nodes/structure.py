@@ -13,7 +13,9 @@ first seen later: its first visible frame, brought to frame 1 through its parent
 
 from __future__ import annotations
 
+import logging
 import warnings
+from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import networkx as nx
@@ -26,6 +28,15 @@ from .pose import (TreeModel, _gauss_newton_frames, _lcat_sequence, apply_simila
 
 ON_CYCLE = ("spanning_tree", "max_quality", "error")
 PLACEMENTS = ("fit", "frame1")
+#: how a pair is decided to be a joint (docs/structure.md)
+DECISIONS = ("model_test", "quality")
+#: what to do with subjects that rejected pairs connect
+ATTACH = ("doll", "none")
+#: pairs whose articulation score passes this are joints: 1 is where the Bayesian
+#: information criterion prefers "turns about a static pivot" to free motion
+DEFAULT_MAX_SCORE = 1.0
+
+log = logging.getLogger("nodegraph")
 
 #: the thesis's decay of eq. 7.24, per pixel of summed error terms (r1 + r2 + Phi).
 #: The terms are pixel distances, so k depends on the plate's resolution: 0.1 suits
@@ -56,17 +67,48 @@ def pair_quality(pair, k: float | None = DEFAULT_K) -> float:
     return float(np.exp(-k * (pair.r1 + r2 + pair.outside)))
 
 
-def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = DEFAULT_K,
-                     min_quality: float = DEFAULT_MIN_QUALITY) -> nx.Graph:
-    """The undirected graph of kept pairs (PAPER_NOTES 9-10).
+@dataclass
+class PairDecision:
+    """Whether the unordered pair {a, b} is a joint, and why (see :func:`decide_pairs`)."""
 
-    An unordered pair {A, B} is kept when every direction that was estimated ("A about
-    B", "B about A") is reliable and has Q >= ``min_quality``: the thesis's four
-    properties hold for both directions of a real joint.  Each edge carries
-    ``quality`` (the geometric mean of the two Qs, i.e. eq. 7.24 with r1 averaged over
-    the two directions), ``pivot`` (the midpoint of the two estimates, frame-1 world
-    coordinates) and ``estimates`` {about-feature: pivot of the other about it}.
+    a: str
+    b: str
+    accepted: bool
+    #: the articulation score (worst direction; NaN under the quality rule)
+    score: float
+    #: the thesis's Q (geometric mean of the directions' Qs)
+    quality: float
+    #: the ranking weight in (0, 1]: exp(-score) or Q; higher is better
+    rank: float
+    #: what rejected pairs are attached by, best first: exp(-geometric mean of the
+    #: directions' scores) (both directions' evidence, where ``score`` is the worst
+    #: one's), or Q
+    attach_rank: float
+    #: every direction has a finite pivot and rotates (not flagged unreliable)
+    reliable: bool
+    reason: str
+    #: {about-feature: pivot of the other about it}, frame-1 coordinates
+    estimates: dict
+
+
+def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFAULT_K,
+                 min_quality: float = DEFAULT_MIN_QUALITY, decision: str = "model_test",
+                 max_score: float = DEFAULT_MAX_SCORE) -> list[PairDecision]:
+    """Decide every estimated unordered pair {A, B} (docs/structure.md).
+
+    ``decision="model_test"`` (default): a joint when every estimated direction is
+    reliable and passes the articulation test, ``score <= max_score`` (EstimatePivots'
+    :func:`~nodegraph.nodes.pivots.articulation_test`: "A turns about a static pivot
+    in B" against free motion, scaled by the tracks' own noise; 1 is the BIC's
+    break-even), so the decision does not depend on the pixel scale.  Pairs with no
+    score (pivots files of EstimatePivots version 1, hand-made pivots) fall back to
+    the quality rule.  ``decision="quality"``: the thesis's rule (PAPER_NOTES 9-10):
+    every direction reliable with Q >= ``min_quality`` (Q recomputed with decay
+    ``k``).  Both directions of a real joint have the thesis's four properties, so
+    one failing direction rejects the pair.
     """
+    if decision not in DECISIONS:
+        raise ParamError(f"decision must be one of {', '.join(DECISIONS)}, got {decision!r}")
     features = list(features)
     known = set(features)
     by_pair: dict[frozenset, dict[str, object]] = {}
@@ -74,27 +116,122 @@ def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = 
         if p.feature not in known or p.about not in known or p.feature == p.about:
             continue
         by_pair.setdefault(frozenset((p.feature, p.about)), {})[p.about] = p
-    g = nx.Graph()
-    g.add_nodes_from(features)
     order = {f: i for i, f in enumerate(features)}
+    out = []
     for key in sorted(by_pair, key=lambda s: sorted(order[f] for f in s)):
         directions = by_pair[key]
-        qs = []
-        ok = True
-        for about, p in directions.items():
-            q = pair_quality(p, k)
-            finite = np.isfinite(np.asarray(p.pivot)).all()
-            if not (p.reliable and finite and q >= min_quality):
-                ok = False
-            qs.append(q)
-        if not ok:
-            continue
         a, b = sorted(key, key=order.get)
+        qs = [pair_quality(p, k) for p in directions.values()]
+        quality = float(np.exp(np.mean(np.log(np.maximum(qs, 1e-300)))))
+        unreliable = [p for p in directions.values()
+                      if not (p.reliable and np.isfinite(np.asarray(p.pivot)).all())]
+        scores = [p.score for p in directions.values()]
+        by_test = decision == "model_test" and all(np.isfinite(scores))
+        score = float(max(scores)) if by_test else float("nan")
+        if unreliable:
+            accepted = False
+            p = unreliable[0]
+            reason = f"{p.feature} about {p.about} is unreliable: {p.note or 'no pivot'}"
+        elif by_test:
+            accepted = score <= max_score
+            worst = max(directions.values(), key=lambda p: p.score)
+            reason = "" if accepted else (
+                f"articulation test: score {score:.2f} > max_score {max_score:g} "
+                f"({worst.feature} about {worst.about}: "
+                f"{worst.note or 'free motion explains the pair better'})")
+        else:
+            accepted = min(qs) >= min_quality
+            worst = min(directions.values(), key=lambda p: pair_quality(p, k))
+            reason = "" if accepted else (
+                f"quality Q = {min(qs):.3f} < min_quality {min_quality:g} "
+                f"({worst.feature} about {worst.about})")
         est = {about: np.asarray(p.pivot, dtype=np.float64) for about, p in directions.items()}
-        pivot = np.mean(list(est.values()), axis=0)
-        g.add_edge(a, b, quality=float(np.exp(np.mean(np.log(np.maximum(qs, 1e-300))))),
-                   pivot=pivot, estimates=est)
+        rank = float(np.exp(-score)) if by_test else quality
+        attach_rank = (float(np.exp(-np.exp(np.mean(np.log(np.maximum(scores, 1e-300))))))
+                       if by_test else quality)
+        out.append(PairDecision(a, b, accepted, score, quality, rank, attach_rank,
+                                not unreliable, reason, est))
+    return out
+
+
+def _edge_attributes(d: PairDecision) -> dict:
+    return dict(quality=d.quality, rank=d.rank, score=d.score,
+                pivot=np.mean(list(d.estimates.values()), axis=0), estimates=d.estimates)
+
+
+def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = DEFAULT_K,
+                     min_quality: float = DEFAULT_MIN_QUALITY, decision: str = "quality",
+                     max_score: float = DEFAULT_MAX_SCORE,
+                     decisions: list[PairDecision] | None = None) -> nx.Graph:
+    """The undirected graph of kept pairs (PAPER_NOTES 9-10; :func:`decide_pairs`).
+
+    Each edge carries ``quality`` (the geometric mean of the two Qs, i.e. eq. 7.24
+    with r1 averaged over the two directions), ``rank`` (what cycles are broken by:
+    exp(-score) under the model test, else Q), ``score``, ``pivot`` (the midpoint of
+    the two estimates, frame-1 world coordinates) and ``estimates`` {about-feature:
+    pivot of the other about it}.
+    """
+    features = list(features)
+    if decisions is None:
+        decisions = decide_pairs(pivots, features, k, min_quality, decision, max_score)
+    g = nx.Graph()
+    g.add_nodes_from(features)
+    for d in decisions:
+        if d.accepted:
+            g.add_edge(d.a, d.b, **_edge_attributes(d))
     return g
+
+
+def attach_to_dolls(g: nx.Graph, decisions: list[PairDecision], attach: str = "doll",
+                    warn: Callable[[str], None] | None = None) -> nx.Graph:
+    """One doll per person (issue 12 item 2, issue 17): join the subjects that the
+    rejected pairs connect.
+
+    EstimatePivots tests only pairs that stay near each other for most of their life
+    (``min_overlap``, ``max_gap``), so a rejected pair between two subjects says a part
+    belongs with a doll but turns about no static pivot well enough (shoulders shrug,
+    a pelvis turns, a neck barely moves).  With ``attach="doll"`` the rejected pairs
+    are taken best first (reliable ones by the geometric mean of their two directions'
+    scores, then the unreliable ones) and each
+    pair that joins two different subjects becomes a joint, as Kruskal builds a
+    spanning tree: through its pivot estimates when the pair is reliable, else rigidly
+    at the middle of the two parts' overlap (the placeholder pivot of a pair that does
+    not turn; its swing stays near zero).  Each attachment is a warning naming the
+    part, its score, Q and the threshold.  ``attach="none"`` keeps the subjects apart
+    and warns, for each pair of subjects left unjoined, with their best pair (issue 18
+    item 4: never fail silently).
+    """
+    if attach not in ATTACH:
+        raise ParamError(f"attach must be one of {', '.join(ATTACH)}, got {attach!r}")
+    say = warn or _default_warn
+    comp = {f: i for i, c in enumerate(nx.connected_components(g)) for f in c}
+    rejected = sorted((d for d in decisions if not d.accepted),
+                      key=lambda d: (not d.reliable, -d.attach_rank))
+    out = g.copy()
+    warned = set()
+    for d in rejected:
+        ca, cb = comp[d.a], comp[d.b]
+        if ca == cb:
+            continue
+        figures = (f"score {d.score:.2f}, " if np.isfinite(d.score) else "") + f"Q = {d.quality:.3f}"
+        if attach == "none":
+            key = frozenset((ca, cb))
+            if key not in warned:
+                warned.add(key)
+                say(f"{d.a} and {d.b} stay near each other but are left unjointed "
+                    f"(their best pair: {figures}; {d.reason}); attach='doll' would "
+                    "join them into one doll")
+            continue
+        out.add_edge(d.a, d.b, **_edge_attributes(d))
+        how = ("through its best pair" if d.reliable else
+               "rigidly (it does not turn relative to it: a joint with near-zero swing)")
+        say(f"joined {d.a} and {d.b} {how} although the joint is rejected "
+            f"({figures}; {d.reason}): they stay near each other, so they are one doll")
+        merged = comp[d.b]
+        for f, c in comp.items():
+            if c == merged:
+                comp[f] = ca
+    return out
 
 
 def _cycle_error(cycles) -> CycleError:
@@ -246,7 +383,8 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
         sub = nx.Graph()
         sub.add_nodes_from(sorted(block, key=order.get))
         for a, b in g.subgraph(block).edges:
-            sub.add_edge(a, b, weight=float(np.log(max(g.edges[a, b]["quality"], 1e-300))))
+            e = g.edges[a, b]
+            sub.add_edge(a, b, weight=float(np.log(max(e.get("rank", e["quality"]), 1e-300))))
         in_block.update(frozenset(e) for e in sub.edges)
         if on_cycle == "max_quality" or tracks is None:
             best = nx.maximum_spanning_tree(sub, weight="weight", algorithm="kruskal")
@@ -254,9 +392,12 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
             best = best_fitting_spanning_tree(sub, g, tracks, means, max_candidates,
                                               max_frames)
         forest.add_edges_from(best.edges)
-        dropped = sorted(((a, b, g.edges[a, b]["quality"]) for a, b in sub.edges
-                          if not best.has_edge(a, b)), key=lambda e: -e[2])
-        notes.append(", ".join(f"{a}-{b} (Q={q:.3f})" for a, b, q in dropped))
+        dropped = sorted(((a, b, g.edges[a, b]) for a, b in sub.edges
+                          if not best.has_edge(a, b)),
+                         key=lambda e: -e[2].get("rank", e[2]["quality"]))
+        notes.append(", ".join(
+            f"{a}-{b} (" + (f"score={e['score']:.2f}, " if np.isfinite(e.get("score", np.nan))
+                            else "") + f"Q={e['quality']:.3f})" for a, b, e in dropped))
     for a, b in g.edges:            # bridges: every joint outside a cyclic block stays
         if frozenset((a, b)) not in in_block:
             forest.add_edge(a, b)
@@ -494,12 +635,17 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
                       min_quality: float = DEFAULT_MIN_QUALITY,
                       on_cycle: str = "spanning_tree", root=None,
                       warn: Callable[[str], None] | None = None,
-                      placement: str = "fit") -> Skeleton:
+                      placement: str = "fit", decision: str = "model_test",
+                      max_score: float = DEFAULT_MAX_SCORE,
+                      attach: str = "doll") -> Skeleton:
     """The articulated structure of the tracked subjects (7.3, PAPER_NOTES 8-13).
 
-    1. Keep the ordered pairs with quality Q (eq. 7.24, recomputed from r1, r2, Phi
-       with decay ``k``) of at least ``min_quality``; merge "A about B" and "B about A"
-       into one joint at the midpoint of the two estimates (:func:`candidate_joints`).
+    1. Decide each estimated pair (:func:`decide_pairs`): by default the articulation
+       test (score <= ``max_score``, scale-free); ``decision="quality"`` is the
+       thesis's rule (Q of eq. 7.24, recomputed from r1, r2, Phi with decay ``k``, at
+       least ``min_quality``).  Merge "A about B" and "B about A" into one joint at
+       the midpoint of the two estimates (:func:`candidate_joints`).  Every rejected
+       pair is logged with its reason (``nodegraph`` logger, level INFO).
     2. Cycles: the thesis's error (``on_cycle="error"``), or a spanning tree of each
        cyclic block with a warning naming the dropped joints (:func:`break_cycles`):
        by default the one whose articulated fit best explains the tracks,
@@ -514,6 +660,10 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
        fit (:func:`refine_reference_placement`), ``"frame1"`` keeps the similarity fit
        to the frame-1 polygon.  Layer: the median of the feature's layers.
 
+    Between steps 2 and 3, ``attach="doll"`` (default) joins the subjects that
+    rejected pairs connect, best pair first, with a warning each; ``"none"`` keeps
+    them apart with a warning naming the best pair (:func:`attach_to_dolls`).
+
     ``warn`` receives warning messages (default: :func:`warnings.warn`).
     """
     features = [f for f in tracks.features if _first_visible(tracks.polygons[f]) is not None]
@@ -523,9 +673,15 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
             f"features never visible with two vertices are left out: {', '.join(hidden)}")
     if not features:
         raise InputDataError("no feature of the tracks is ever visible")
-    g = candidate_joints(pivots, features, k=k, min_quality=min_quality)
+    decisions = decide_pairs(pivots, features, k=k, min_quality=min_quality,
+                             decision=decision, max_score=max_score)
+    for d in decisions:
+        if not d.accepted:
+            log.info("RecoverStructure: pair %s-%s rejected: %s", d.a, d.b, d.reason)
+    g = candidate_joints(pivots, features, decisions=decisions)
     means = feature_means(tracks, features)
     g = break_cycles(g, on_cycle=on_cycle, warn=warn, tracks=tracks, means=means)
+    g = attach_to_dolls(g, decisions, attach=attach, warn=warn)
     overrides = _root_overrides(root)
     for r in overrides:
         if r not in g:
@@ -570,22 +726,34 @@ def _check_root(value) -> None:
 
 
 class RecoverStructure(Node):
-    """Recover the articulated doll from pivots and their quality (7.3).
+    """Recover the articulated doll from pivots and their articulation test (7.3).
 
-    Keeps the pairs whose quality passes ``min_quality``, merges the two directions of
-    each pair into a joint, resolves cycles, and roots each subject.
+    Keeps the pairs that pass the articulation test (``max_score``; or the thesis's
+    quality Q, ``decision="quality"``), merges the two directions of each pair into a
+    joint, resolves cycles, joins the parts that stay near a doll into it (warns), and
+    roots each subject.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("tracks", Tracks, "tracked polygons of the subject's parts"),
               Input("pivots", Pivots, "pivot and quality terms per ordered pair"))
     outputs = (Output("skeleton", Skeleton, "joints, roots and reference polygons"),)
     params = (
+        Param("decision", "str", "model_test",
+              "joint or not: the scale-free articulation test (static pivot against "
+              "free motion, scaled by the tracks' noise), or the thesis's quality Q",
+              choices=DECISIONS),
+        Param("max_score", "float", DEFAULT_MAX_SCORE,
+              "model_test: keep pairs whose articulation score is at most this (1: "
+              "the BIC's break-even)", min=0.0),
         Param("k", "float", DEFAULT_K,
-              "decay of Q = exp(-k (r1 + r2 + Phi)) per pixel (eq. 7.24); resolution-"
-              "dependent", min=0.0),
+              "quality: decay of Q = exp(-k (r1 + r2 + Phi)) per pixel (eq. 7.24); "
+              "resolution-dependent", min=0.0),
         Param("min_quality", "float", DEFAULT_MIN_QUALITY,
-              "keep pairs whose quality Q is at least this", min=0.0, max=1.0),
+              "quality: keep pairs whose quality Q is at least this", min=0.0, max=1.0),
+        Param("attach", "str", "doll",
+              "parts near a doll whose joint is rejected: join them through their best "
+              "pair (warns), or none (strict; warns with the best pair)", choices=ATTACH),
         Param("on_cycle", "str", "spanning_tree",
               "cycles: keep the spanning tree that best fits the tracks (warns), the "
               "maximum-quality one (warns), or error (the thesis)", choices=ON_CYCLE),
@@ -603,7 +771,9 @@ class RecoverStructure(Node):
             skeleton = recover_structure(tracks, pivots, k=p["k"],
                                          min_quality=p["min_quality"],
                                          on_cycle=p["on_cycle"], root=p["root"],
-                                         warn=ctx.warn, placement=p["placement"])
+                                         warn=ctx.warn, placement=p["placement"],
+                                         decision=p["decision"], max_score=p["max_score"],
+                                         attach=p["attach"])
         except (CycleError, ParamError, InputDataError) as e:
             raise type(e)(f"{ctx.node_id} (RecoverStructure): {e}") from None
         return {"skeleton": skeleton}
