@@ -75,13 +75,24 @@ def test_one_failing_direction_rejects_the_joint():
     pairs = [p if not (p.feature == "leg" and p.about == "torso")
              else PivotPair("leg", "torso", p.pivot, r1=40.0, r2=0.3, outside=0.0)
              for p in hand_pivots(sk).pairs]
-    rec = S.recover_structure(tracks, Pivots(tuple(pairs)))
+    notes = []
+    rec = S.recover_structure(tracks, Pivots(tuple(pairs)), attach="none", warn=notes.append)
     assert ("torso", "leg") not in joint_set(rec)
     assert any(t.root == "leg" and not t.joints for t in rec.trees)   # rigid subject
+    # never silently (issue 18 item 4): the best pair, its Q and the threshold
+    left = [n for n in notes if "left unjointed" in n]
+    assert len(left) == 1 and "torso and leg" in left[0]
+    assert "Q = 0.0" in left[0] and "min_quality 0.5" in left[0]
+    # one doll per person (the default): the leg is joined through that pair, warned
+    notes = []
+    doll = S.recover_structure(tracks, Pivots(tuple(pairs)), warn=notes.append)
+    assert joint_set(doll) == joint_set(sk)
+    assert len(doll.trees) == len(rec.trees) - 1
+    assert any("joined torso and leg" in n and "rejected" in n for n in notes)
     # k and min_quality act on Q = exp(-k (r1 + r2 + Phi))
     rec = S.recover_structure(tracks, Pivots(tuple(pairs)), k=0.01)
     assert ("torso", "leg") in joint_set(rec)
-    rec = S.recover_structure(tracks, hand_pivots(sk), min_quality=0.95)
+    rec = S.recover_structure(tracks, hand_pivots(sk), min_quality=0.95, attach="none")
     assert joint_set(rec) == set()
 
 
