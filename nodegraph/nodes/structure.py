@@ -89,11 +89,15 @@ class PairDecision:
     reason: str
     #: {about-feature: pivot of the other about it}, frame-1 coordinates
     estimates: dict
+    #: how far the joint sits outside its two polygons (the thesis's Φ, the worst
+    #: direction's) over the smaller part's size; 0 when sizes are unknown
+    reach: float = 0.0
 
 
 def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFAULT_K,
                  min_quality: float = DEFAULT_MIN_QUALITY, decision: str = "model_test",
-                 max_score: float = DEFAULT_MAX_SCORE) -> list[PairDecision]:
+                 max_score: float = DEFAULT_MAX_SCORE,
+                 sizes: dict[str, float] | None = None) -> list[PairDecision]:
     """Decide every estimated unordered pair {A, B} (docs/structure.md).
 
     ``decision="model_test"`` (default): a joint when every estimated direction is
@@ -105,7 +109,8 @@ def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFA
     the quality rule.  ``decision="quality"``: the thesis's rule (PAPER_NOTES 9-10):
     every direction reliable with Q >= ``min_quality`` (Q recomputed with decay
     ``k``).  Both directions of a real joint have the thesis's four properties, so
-    one failing direction rejects the pair.
+    one failing direction rejects the pair.  ``sizes`` (feature: size in pixels)
+    gives each decision its scale-free ``reach``.
     """
     if decision not in DECISIONS:
         raise ParamError(f"decision must be one of {', '.join(DECISIONS)}, got {decision!r}")
@@ -149,13 +154,16 @@ def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFA
         rank = float(np.exp(-score)) if by_test else quality
         attach_rank = (float(np.exp(-np.exp(np.mean(np.log(np.maximum(scores, 1e-300))))))
                        if by_test else quality)
+        outside = [p.outside for p in directions.values() if np.isfinite(p.outside)]
+        size = min(sizes.get(a, 0.0), sizes.get(b, 0.0)) if sizes else 0.0
+        reach = float(max(outside)) / size if outside and size > 0 else 0.0
         out.append(PairDecision(a, b, accepted, score, quality, rank, attach_rank,
-                                not unreliable, reason, est))
+                                not unreliable, reason, est, reach))
     return out
 
 
 def _edge_attributes(d: PairDecision) -> dict:
-    return dict(quality=d.quality, rank=d.rank, score=d.score,
+    return dict(quality=d.quality, rank=d.rank, score=d.score, reach=d.reach,
                 pivot=np.mean(list(d.estimates.values()), axis=0), estimates=d.estimates)
 
 
@@ -331,10 +339,39 @@ def best_fitting_spanning_tree(block: nx.Graph, g: nx.Graph, tracks: Tracks, mea
         if candidate == best or score(candidate) >= score(best) * (1 - 1e-9):
             break
         best = candidate
+    best = _prefer_reaching_joints(scores, best, g)
     out = nx.Graph()
     out.add_nodes_from(block.nodes)
     out.add_edges_from(tuple(e) for e in best)
     return out
+
+
+#: trees whose articulated fits leave residuals within this fraction of the best one's
+#: are equally good explanations: the parts are not rigid (a bending torso), so the
+#: residual's noise floor is the model's misfit, not the tracker's noise
+TIE_FRACTION = 0.05
+
+
+def _prefer_reaching_joints(scores: dict, best: frozenset, g: nx.Graph) -> frozenset:
+    """Among the scored trees whose residual is within TIE_FRACTION of the best one's,
+    the one whose joints sit most within their polygons (the summed ``reach``: the
+    thesis's Φ over the smaller part's size, to 0.001), then the least residual.
+
+    A nearly rigid part (a head on its chest) hinges about as well on the torso as on
+    the upper arm beside it, and a bending torso makes the fits differ by a few
+    percent either way; the residual alone may then hang the head on the arm.  The
+    roto artist's layout decides such near-ties, as the thesis's Φ does: a joint lies
+    where its two polygons meet, and the head meets the torso.
+    """
+    tol = scores[best] * TIE_FRACTION
+    ties = [t for t, r in scores.items() if r <= scores[best] + tol]
+    if len(ties) < 2:
+        return best
+
+    def key(edges):
+        return (round(sum(g.edges[tuple(e)].get("reach", 0.0) for e in edges), 3), scores[edges])
+
+    return min(ties, key=key)
 
 
 def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
@@ -409,6 +446,18 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
         f"the articulated structure has cycles; kept {how} and dropped the joints "
         + ", ".join(notes))
     return forest
+
+
+def feature_size(polygons: np.ndarray) -> float:
+    """A feature's size in pixels: the median over its visible frames of sqrt(area)
+    (shoelace), the unit reach and gaps are measured in."""
+    ok = np.isfinite(polygons).all(axis=(1, 2))
+    if not ok.any():
+        return 0.0
+    p = polygons[ok]
+    area = 0.5 * np.abs(np.sum(p[:, :, 0] * np.roll(p[:, :, 1], -1, 1)
+                               - np.roll(p[:, :, 0], -1, 1) * p[:, :, 1], axis=1))
+    return float(np.median(np.sqrt(area)))
 
 
 # ----------------------------------------------------------------------------- roots
@@ -674,7 +723,8 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
     if not features:
         raise InputDataError("no feature of the tracks is ever visible")
     decisions = decide_pairs(pivots, features, k=k, min_quality=min_quality,
-                             decision=decision, max_score=max_score)
+                             decision=decision, max_score=max_score,
+                             sizes={f: feature_size(tracks.polygons[f]) for f in features})
     for d in decisions:
         if not d.accepted:
             log.info("RecoverStructure: pair %s-%s rejected: %s", d.a, d.b, d.reason)
