@@ -32,6 +32,11 @@ Results of the full run (50 trials, seed 7), mean error in px:
     bisector_hough (4)   0.937  2.654  7.133   0.25 / 0.75
     Cramér-Rao bound     0.252  0.503  1.006   (oracle B-only floor 0.353 0.715 1.413)
 
+Tracker glitches (5% of the limb's frames off by 20-40 px, the default method; the
+robust loss flags the glitch frames and leaves them out): see the last table; clean and
+glitched mean errors agree within a few percent, where the plain least-squares loss
+("linear") is 2-8x worse.
+
 Algorithm 2 breaks down near σ = 1 and algorithms 3 and 4 at a quarter of that, as the
 thesis found; algorithm 1 does not: it is as robust as 2 by the T² test (it fails it at
 0.75 through a small steady bias, not spread) and more accurate by mean error, because
@@ -86,6 +91,46 @@ def limb_scene(sigma: float, rng: np.random.Generator, frames: int = 100,
     limb = limb + rng.normal(0, sigma, limb.shape)
     body = body + rng.normal(0, sigma, body.shape)
     return limb, body, PIVOT.copy()
+
+
+def add_glitches(limb: np.ndarray, rng: np.random.Generator, fraction: float = 0.05,
+                 low: float = 20.0, high: float = 40.0):
+    """Tracker glitches (issue 12 item 3): ``fraction`` of the frames of the limb,
+    drawn at random (never frame 1, B's reference), displaced rigidly by ``low`` to
+    ``high`` px in a random direction.  Returns ``(limb, glitched frame indices)``."""
+    limb = limb.copy()
+    k = max(1, int(round(fraction * len(limb))))
+    idx = np.sort(rng.choice(np.arange(1, len(limb)), k, replace=False))
+    ang, r = rng.uniform(0, 2 * np.pi, k), rng.uniform(low, high, k)
+    limb[idx] += np.stack([r * np.cos(ang), r * np.sin(ang)], -1)[:, None, :]
+    return limb, idx
+
+
+def run_glitches(sigmas, trials: int, seed: int = 7, out=sys.stdout):
+    """The default method with and without 5% glitch frames, robust and plain loss."""
+    w = out.write
+    w("tracker glitches: 5% of the limb's frames displaced by 20-40 px "
+      f"({trials} trials per sigma; mean pivot error px)\n")
+    w(f"{'loss':10s} {'sigma':>5s} {'clean':>8s} {'glitched':>9s} {'ratio':>6s} "
+      f"{'glitch frames flagged':>22s} {'clean frames flagged':>21s}\n")
+    for loss in ("soft_l1", "linear"):
+        for sigma in sigmas:
+            rng = np.random.default_rng([seed, 99, int(round(sigma * 1000))])
+            clean, dirty, hit, false, n_glitch, n_clean = [], [], 0, 0, 0, 0
+            for _ in range(trials):
+                limb, body, truth = limb_scene(sigma, rng)
+                bad, idx = add_glitches(limb, rng)
+                clean.append(np.linalg.norm(estimate_pivot(limb, body, loss=loss).pivot - truth))
+                est = estimate_pivot(bad, body, loss=loss)
+                dirty.append(np.linalg.norm(est.pivot - truth))
+                hit += len(set(est.outliers) & set(idx))
+                false += len(set(est.outliers) - set(idx))
+                n_glitch += len(idx)
+                n_clean += len(limb) - len(idx)
+            c, d = float(np.mean(clean)), float(np.mean(dirty))
+            w(f"{loss:10s} {sigma:5.2f} {c:8.3f} {d:9.3f} {d / c if c else float('nan'):6.2f} "
+              f"{hit:>11d}/{n_glitch:<10d} {false:>10d}/{n_clean:<10d}\n")
+    w("\n")
 
 
 def floor_error(sigma: float, rng: np.random.Generator) -> float:
@@ -235,6 +280,9 @@ def main(argv=None):
     t0 = time.process_time()
     results, floors = run(sigmas, trials, args.methods, seed=args.seed)
     report(results, floors)
+    print()
+    run_glitches([s for s in (0.5, 1.0, 2.0) if s in sigmas or args.quick], trials,
+                 seed=args.seed)
     print(f"\n{trials} trials per sigma; CPU {time.process_time() - t0:.1f} s")
 
 

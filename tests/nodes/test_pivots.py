@@ -552,3 +552,108 @@ def test_synthetic_scene_pivots_under_one_pixel_of_noise(scene):
                 errors.append(np.linalg.norm(pair.pivot - j.pivot))
                 assert pair.quality > 0.5, (feature, about, pair.quality)
     assert np.mean(errors) < 1.0 and np.max(errors) < 2.5
+
+
+# ------------------------------------------------------- robust fit, articulation test
+
+
+def test_glitch_frames_are_flagged_and_do_not_move_the_pivot():
+    # issue 12 item 3: 5% of one feature's frames off by 20-40 px
+    bench = load_benchmark()
+    rng = np.random.default_rng(5)
+    clean, dirty, plain = [], [], []
+    for _ in range(10):
+        limb, body, truth = bench.limb_scene(1.0, rng)
+        bad, idx = bench.add_glitches(limb, rng)
+        clean.append(np.linalg.norm(P.estimate_pivot(limb, body).pivot - truth))
+        est = P.estimate_pivot(bad, body)
+        assert set(est.outliers) == set(idx)
+        dirty.append(np.linalg.norm(est.pivot - truth))
+        plain.append(np.linalg.norm(P.estimate_pivot(bad, body, loss="linear").pivot - truth))
+    assert np.mean(dirty) < 1.3 * np.mean(clean)
+    assert np.mean(plain) > 2 * np.mean(clean)          # what the robust loss prevents
+    # recorded on the pair, in the note too
+    tracks = Tracks(frames=np.arange(1001, 1101), image_size=(400, 300),
+                    polygons={"body": body, "limb": bad}, layers={})
+    pair = P.estimate_all_pivots(tracks).get("limb", "body")
+    np.testing.assert_array_equal(pair.outliers, idx)
+    assert "glitch" in pair.note and str(1001 + idx[0]) in pair.note
+
+
+def test_robust_fit_is_exact_on_clean_data_and_huber_works_too():
+    a, b = hinged_pair()
+    for loss in P.LOSSES:
+        est = P.estimate_pivot(a, b, loss=loss)
+        assert np.linalg.norm(est.pivot - PIVOT) < 1e-6 and len(est.outliers) == 0
+    with pytest.raises(ValueError):
+        P.estimate_pivot(a, b, loss="cauchy")
+
+
+def foreshortening_pair(frames=80, depth=0.35, sigma=0.0, seed=0):
+    """A limb turning about PIVOT and out of the image plane (its length shrinks by up
+    to ``depth`` about the joint), on a still body."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)
+    theta = 0.9 + 0.6 * np.sin(2 * np.pi * t / 45)
+    shrink = 1 - depth * (0.5 + 0.5 * np.sin(2 * np.pi * t / 31))
+    limb = LIMB - [10, 0]
+    local = limb[None] * np.stack([shrink, np.ones(frames)], -1)[:, None, :]
+    a = _rotate(local + PIVOT, theta[:, None], PIVOT)
+    b = np.broadcast_to(BODY, (frames, 5, 2)).copy()
+    return a + rng.normal(0, sigma, a.shape), b + rng.normal(0, sigma, b.shape)
+
+
+def test_a_foreshortening_limb_keeps_its_pivot_with_the_similarity_motion():
+    # a part turning out of the image plane shortens about its joint (real footage)
+    a, b = foreshortening_pair(sigma=0.3)
+    assert P.foreshortens(P.relative_motion(a, P.feature_frame_transforms(b, "similarity"))[0])
+    auto = P.estimate_pivot(a, b)
+    rigid = P.estimate_pivot(a, b, motion="rigid")
+    assert np.linalg.norm(auto.pivot - PIVOT) < 0.5
+    assert np.linalg.norm(rigid.pivot - PIVOT) > 3 * np.linalg.norm(auto.pivot - PIVOT)
+    # a rigid limb is fitted rigidly by "auto": the same pivot as motion="rigid"
+    a, b = hinged_pair()
+    a = a + np.random.default_rng(1).normal(0, 0.5, a.shape)
+    assert not P.foreshortens(P.relative_motion(a, P.feature_frame_transforms(b, "similarity"))[0])
+    np.testing.assert_allclose(P.estimate_pivot(a, b).pivot,
+                               P.estimate_pivot(a, b, motion="rigid").pivot)
+
+
+def test_articulation_test_accepts_joints_rejects_sliding_and_ignores_the_scale():
+    frames = 80
+    t = np.arange(frames)
+    for sigma in (0.0, 0.5, 2.0):
+        rng = np.random.default_rng(int(sigma * 10))
+        a, b = hinged_pair()
+        a, b = a + rng.normal(0, sigma, a.shape), b + rng.normal(0, sigma, b.shape)
+        est = P.estimate_pivot(a, b)
+        joint = P.articulation_test(est.a_prime, est.valid, est.pivot)
+        assert joint.score <= 1, (sigma, joint)
+        # A slides 0.3 px a frame along B while it turns: no static pivot explains it
+        slide = a + np.stack([0.3 * t, 0 * t], -1)[:, None, :]
+        est = P.estimate_pivot(slide, b)
+        sliding = P.articulation_test(est.a_prime, est.valid, est.pivot)
+        assert sliding.score > 1 and sliding.wander > 1.0, (sigma, sliding)
+        if sigma == 0.5:
+            # the same pair at 3x the resolution: the same score
+            est3 = P.estimate_pivot(3 * slide, 3 * b)
+            big = P.articulation_test(est3.a_prime, est3.valid, est3.pivot)
+            assert big.score == pytest.approx(sliding.score, rel=1e-6)
+            assert big.noise == pytest.approx(3 * sliding.noise, rel=1e-6)
+
+
+def test_near_pairs_are_tested_without_overlapping():
+    # a limb held 12 px clear of the body in every frame (a head above its torso, the
+    # neck left out by the roto artist), and a part far away
+    a, b = hinged_pair(moving=False)
+    apart = a.copy()
+    apart[..., 1] += (BODY[:, 1].min() - 12.0) - np.nanmax(a[..., 1], axis=1)[:, None]
+    far = a + np.array([0.0, -400.0])
+    tracks = Tracks(frames=np.arange(80), image_size=(400, 400),
+                    polygons={"body": b, "limb": apart, "far": far}, layers={})
+    geoms = {n: P.polygon_geometries(p) for n, p in tracks.polygons.items()}
+    assert P.near_fraction(geoms["limb"], geoms["body"], 0.0) == (0.0, 80)
+    assert P.near_fraction(geoms["limb"], geoms["body"], 12.5) == (1.0, 80)
+    tested = {(p.feature, p.about) for p in P.estimate_all_pivots(tracks).pairs}
+    assert tested == {("limb", "body"), ("body", "limb")}
+    assert not P.estimate_all_pivots(tracks, max_gap=0).pairs

@@ -303,3 +303,126 @@ def test_closed_loop_gives_a_tree_and_a_warning_or_the_thesis_error(tmp_path):
     for f in ("ground", "crank", "coupler", "rocker"):
         assert f in str(e.value)
     assert "structure" in str(e.value)                   # names the node
+
+
+# ----------------------------------------------------------------- real human motion
+
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import pathlib  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+from nodegraph.io.datafiles import read_tracks  # noqa: E402
+from nodegraph.nodes.pivots import estimate_all_pivots  # noqa: E402
+
+from .human_motion import walk_tracks  # noqa: E402
+
+JJ = pathlib.Path(__file__).resolve().parents[2] / "data" / "jumping_jacks"
+
+
+@pytest.fixture(scope="module")
+def landmark_tracks(tmp_path_factory):
+    """The jumping-jacks roto carried by the detector's landmarks (ideal LCAT tracks of
+    real motion) and the joints the doll should have (data/jumping_jacks/README.md)."""
+    out = tmp_path_factory.mktemp("jj")
+    subprocess.run([sys.executable, str(JJ / "landmark_tracks.py"),
+                    str(JJ / "jumping_jacks.keys.tracks.json"),
+                    str(JJ / "jumping_jacks.landmarks.json"), str(out / "lm.tracks.json"),
+                    "--truth", str(out / "lm.truth.json")], check=True)
+    truth = json.loads((out / "lm.truth.json").read_text())
+    return read_tracks(str(out / "lm.tracks.json")), {
+        frozenset((j["parent"], j["child"])): np.array(j["pivot"]) for j in truth["joints"]}
+
+
+def scaled_tracks(tracks, factor):
+    """The tracks scaled by ``factor`` about the origin (another plate resolution)."""
+    w, h = tracks.image_size
+    return dataclasses.replace(tracks, image_size=(round(w * factor), round(h * factor)),
+                               polygons={f: p * factor for f, p in tracks.polygons.items()})
+
+
+def doll_errors(skeleton, truth, factor=1.0):
+    got = {frozenset((j.parent, j.child)): j.pivot / factor
+           for t in skeleton.trees for j in t.joints}
+    assert set(got) == set(truth)
+    return {"-".join(sorted(k)): float(np.linalg.norm(got[k] - v)) for k, v in truth.items()}
+
+
+def test_jumping_jacks_landmark_tracks_give_the_whole_doll_at_any_resolution(landmark_tracks):
+    tracks, truth = landmark_tracks
+    # the thesis's rule keeps 2 of the 9 joints (issue 17): the failure this fixes
+    legacy = S.recover_structure(
+        tracks, estimate_all_pivots(tracks, max_gap=0, loss="linear", motion="rigid"),
+        decision="quality", attach="none", warn=lambda m: None)
+    assert sum(len(t.joints) for t in legacy.trees) <= 3
+    errors = []
+    for factor in (1.0, 0.5, 2.0):
+        t = scaled_tracks(tracks, factor)
+        notes = []
+        sk = S.recover_structure(t, estimate_all_pivots(t), warn=notes.append)
+        assert [tree.root for tree in sk.trees] == ["torso"]
+        err = doll_errors(sk, truth, factor)
+        for name, e in err.items():
+            if "forearm" in name or "shin" in name:        # elbows, knees: exact
+                assert e < 1.5, (factor, name, e)
+            elif "head" not in name:                        # shoulders, hips wander
+                assert e < 15, (factor, name, e)
+        errors.append(err)
+        # the torso joints fail the articulation test (the landmarks wander): they
+        # are joined into the doll with a warning naming each
+        joined = [n for n in notes if n.startswith("joined")]
+        assert joined and all("score" in n and "Q =" in n for n in joined)
+    for err in errors[1:]:                                  # the same pivots, scaled
+        for name, e in err.items():
+            assert abs(e - errors[0][name]) < 0.05, name
+
+
+def test_human_walk_is_one_connected_doll_with_its_swinging_joints_in_place():
+    # issue 12 item 2: a bending spine (the torso polygon is not rigid), a nearly
+    # rigid neck, a head that does not touch the torso; the thesis's rule splits it
+    for seed in (0, 1):
+        tracks, truth = walk_tracks(seed=seed)
+        legacy = S.recover_structure(
+            tracks, estimate_all_pivots(tracks, max_gap=0, loss="linear", motion="rigid"),
+            decision="quality", attach="none", warn=lambda m: None)
+        assert len(legacy.trees) > 1
+        sk = S.recover_structure(tracks, estimate_all_pivots(tracks), warn=lambda m: None)
+        assert len(sk.trees) == 1 and sk.trees[0].root == "torso"
+        got = {(j.parent, j.child): j.pivot for j in sk.trees[0].joints}
+        assert set(got) == set(truth)
+        for joint, pivot in truth.items():
+            if joint != ("torso", "head"):                   # the neck barely swings
+                assert np.linalg.norm(got[joint] - pivot) < 6, (seed, joint)
+
+
+def test_rejected_pairs_are_logged_with_their_reason(caplog):
+    tracks, _ = walk_tracks(frames=80)
+    piv = estimate_all_pivots(tracks)
+    # the forearm turns about no static point of the torso: rejected, reason in note
+    pair = piv.get("forearm", "torso")
+    assert pair.score > 1 and "articulation test" in pair.note
+    with caplog.at_level(logging.INFO, logger="nodegraph"):
+        S.recover_structure(tracks, piv, warn=lambda m: None)
+    lines = [r.getMessage() for r in caplog.records if "rejected" in r.getMessage()]
+    assert any("torso-forearm" in m and "score" in m and "max_score 1" in m for m in lines)
+
+
+def test_model_test_needs_no_resolution_dependent_k_and_quality_does():
+    tracks, truth = walk_tracks()
+    joints = []
+    for factor in (0.5, 4.0):
+        t = scaled_tracks(tracks, factor)
+        piv = estimate_all_pivots(t)
+        joints.append({(j.parent, j.child) for tr in
+                       S.recover_structure(t, piv, warn=lambda m: None).trees
+                       for j in tr.joints})
+        # Q's pixel-scaled terms change with the resolution; the score does not
+        q = [S.pair_quality(p) for p in piv.pairs]
+        if factor == 0.5:
+            q_small, s_small = q, [p.score for p in piv.pairs]
+        else:
+            assert not np.allclose(q, q_small, atol=0.05)
+            assert np.allclose([p.score for p in piv.pairs], s_small, rtol=1e-3, atol=1e-3)
+    assert joints[0] == joints[1] == set(truth)
