@@ -652,8 +652,11 @@ def test_near_pairs_are_tested_without_overlapping():
     tracks = Tracks(frames=np.arange(80), image_size=(400, 400),
                     polygons={"body": b, "limb": apart, "far": far}, layers={})
     geoms = {n: P.polygon_geometries(p) for n, p in tracks.polygons.items()}
+    import shapely
+    gaps = shapely.distance(geoms["limb"].astype(object), geoms["body"].astype(object))
+    assert gaps.min() == pytest.approx(12.0) and gaps.max() < 0.5 * P.feature_size(geoms["body"])
     assert P.near_fraction(geoms["limb"], geoms["body"], 0.0) == (0.0, 80)
-    assert P.near_fraction(geoms["limb"], geoms["body"], 12.5) == (1.0, 80)
+    assert P.near_fraction(geoms["limb"], geoms["body"], gaps.max()) == (1.0, 80)
     tested = {(p.feature, p.about) for p in P.estimate_all_pivots(tracks).pairs}
     assert tested == {("limb", "body"), ("body", "limb")}
     assert not P.estimate_all_pivots(tracks, max_gap=0).pairs
