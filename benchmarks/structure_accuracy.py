@@ -5,6 +5,14 @@ contraption and walker at vertex noise 0, 0.5 and 1 px: whether the recovered jo
 root are exactly the true ones, and the worst pivot error against the truth; then the
 random_tree property run (50 seeds, 3 to 9 parts, noise 0.5 px) with each failure and
 its missing/extra joints; and the fitted/input RMS vertex error of FitPose on the walker.
+Then real human motion (issue 17): the jumping-jacks landmark tracks
+(data/jumping_jacks/landmark_tracks.py: the roto carried by a pose detector's landmarks)
+at scales 1, 0.5 and 2 about the origin, each joint's error against the landmark, and
+what the thesis's rule (decision="quality", the version-1 candidate and fit settings)
+finds; the human-like walk of tests/nodes/human_motion.py (bending spine, nearly rigid
+neck); last, the time of EstimatePivots + RecoverStructure per scene against the
+version-1 settings in the same run (legacy: decision="quality", attach="none",
+max_gap=0, loss="linear", motion="rigid"; the closest the new code comes to today's).
 
 Run:  python benchmarks/structure_accuracy.py [--seeds 50] [--scene-seeds 1]
 """
@@ -12,10 +20,17 @@ Run:  python benchmarks/structure_accuracy.py [--seeds 50] [--scene-seeds 1]
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 import warnings
 
 import numpy as np
+
+from nodegraph.io.datafiles import read_tracks
 
 from nodegraph.nodes.pivots import estimate_all_pivots
 from nodegraph.nodes.pose import fit_poses, poses_to_tracks
@@ -83,5 +98,94 @@ def main() -> None:
               f"{rms(fitted, clean) / rms(r['tracks'], clean):.3f}")
 
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+LEGACY_PIVOTS = dict(max_gap=0.0, loss="linear", motion="rigid")
+LEGACY_STRUCTURE = dict(decision="quality", attach="none")
+
+
+def landmark_tracks():
+    """The jumping-jacks landmark tracks and their truth joints {frozenset: pivot}."""
+    jj = os.path.join(ROOT, "data", "jumping_jacks")
+    out = tempfile.mkdtemp(prefix="structure_accuracy_")
+    subprocess.run([sys.executable, os.path.join(jj, "landmark_tracks.py"),
+                    os.path.join(jj, "jumping_jacks.keys.tracks.json"),
+                    os.path.join(jj, "jumping_jacks.landmarks.json"),
+                    os.path.join(out, "lm.tracks.json"), "--truth",
+                    os.path.join(out, "lm.truth.json")], check=True)
+    with open(os.path.join(out, "lm.truth.json")) as f:
+        truth = json.load(f)
+    return read_tracks(os.path.join(out, "lm.tracks.json")), {
+        frozenset((j["parent"], j["child"])): np.array(j["pivot"]) for j in truth["joints"]}
+
+
+def scaled(tracks, factor):
+    w, h = tracks.image_size
+    return tracks.replace(polygons={f: p * factor for f, p in tracks.polygons.items()},
+                          image_size=(round(w * factor), round(h * factor)))
+
+
+def doll(tracks, legacy=False):
+    notes = []
+    piv = estimate_all_pivots(tracks, **(LEGACY_PIVOTS if legacy else {}))
+    sk = recover_structure(tracks, piv, warn=notes.append,
+                           **(LEGACY_STRUCTURE if legacy else {}))
+    return sk, notes
+
+
+def real_motion() -> None:
+    tracks, truth = landmark_tracks()
+    print("\njumping jacks, landmark tracks (10 parts, 9 joints): error vs the landmark, px")
+    names = sorted(truth, key=lambda k: sorted(k))
+    print(f"{'':18s}" + "".join(f"{'-'.join(sorted(k)):>22s}" for k in names))
+    for label, factor, legacy in (("quality (thesis)", 1.0, True), ("x1", 1.0, False),
+                                  ("x0.5", 0.5, False), ("x2", 2.0, False)):
+        sk, notes = doll(scaled(tracks, factor), legacy)
+        got = {frozenset((j.parent, j.child)): j.pivot / factor
+               for t in sk.trees for j in t.joints}
+        cells = "".join(f"{np.linalg.norm(got[k] - truth[k]):22.3f}" if k in got
+                        else f"{'-':>22s}" for k in names)
+        print(f"{label:18s}{cells}")
+        print(f"{'':18s}{len(set(got) & set(truth))}/9 "
+              f"joints, {len(set(got) - set(truth))} wrong, roots "
+              f"{[t.root for t in sk.trees]}, {sum(n.startswith('joined') for n in notes)} "
+              "joined with a warning")
+    sys.path.insert(0, os.path.join(ROOT, "tests", "nodes"))
+    from human_motion import walk_tracks
+    print("\nhuman-like walk (tests/nodes/human_motion.py, 7 parts, 6 joints), seeds 0-4:")
+    for legacy in (True, False):
+        rows = []
+        for seed in range(5):
+            tr, want = walk_tracks(seed=seed)
+            sk, _ = doll(tr, legacy)
+            got = {(j.parent, j.child): j.pivot for t in sk.trees for j in t.joints}
+            swinging = [np.linalg.norm(got[k] - v) for k, v in want.items()
+                        if k != ("torso", "head") and k in got]
+            rows.append((len(sk.trees), set(got) == set(want),
+                         max(swinging) if swinging else float("nan")))
+        print(f"  {'quality (thesis)' if legacy else 'model test':16s} subjects "
+              f"{[r[0] for r in rows]}, true doll {sum(r[1] for r in rows)}/5, worst swinging "
+              f"joint error {max(r[2] for r in rows):.2f} px")
+
+
+def timing(repeats: int = 3) -> None:
+    print("\ntime of EstimatePivots + RecoverStructure, best of "
+          f"{repeats} (s): version-1 settings / defaults")
+    scenes = [(s, scene_tracks(build_scene(s, length=100, seed=0), noise=1.0, seed=0))
+              for s in ("metronome", "contraption", "walker")]
+    scenes.append(("random_tree 9", scene_tracks(build_scene("random_tree", length=100,
+                                                             seed=8, parts=9), noise=0.5, seed=8)))
+    scenes.append(("jumping jacks", landmark_tracks()[0]))
+    for name, tracks in scenes:
+        best = {}
+        for _ in range(repeats):
+            for legacy in (True, False):
+                t0 = time.perf_counter()
+                doll(tracks, legacy)
+                best[legacy] = min(best.get(legacy, np.inf), time.perf_counter() - t0)
+        print(f"  {name:14s} {best[True]:7.3f} {best[False]:7.3f}  x{best[False] / best[True]:.2f}")
+
+
 if __name__ == "__main__":
     main()
+    real_motion()
+    timing()

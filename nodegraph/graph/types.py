@@ -162,8 +162,9 @@ class PivotPair:
     and ``quality`` (Q) are the terms of eq. 7.22-7.24.  ``score`` is the articulation
     test (docs/structure.md): the static-pivot model's cost against free motion in units
     of its BIC penalty, <= 1 when the articulated model explains the pair better (NaN:
-    not tested).  ``outliers`` lists the frame indices (into the Tracks) the robust
-    joint fit down-weighted as tracker glitches.
+    not tested); ``wander`` the RMS distance (px) the joint point wanders per frame under
+    that test.  ``outliers`` lists the frame indices (into the Tracks) the robust joint
+    fit left out as tracker glitches.
     """
 
     feature: str
@@ -179,12 +180,14 @@ class PivotPair:
     reliable: bool = True
     note: str = ""
     score: float = float("nan")
+    wander: float = float("nan")
     outliers: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __post_init__(self):
         object.__setattr__(self, "pivot", _frozen_array(self.pivot))
         object.__setattr__(self, "outliers", _frozen_array(self.outliers, np.int64).reshape(-1))
         object.__setattr__(self, "score", float(self.score))
+        object.__setattr__(self, "wander", float(self.wander))
         object.__setattr__(self, "estimates", _frozen_array(self.estimates).reshape(-1, 2))
         object.__setattr__(self, "weights", _frozen_array(self.weights).reshape(-1))
         object.__setattr__(self, "angles", _frozen_array(self.angles).reshape(-1))
@@ -195,7 +198,7 @@ class PivotPair:
         return hash_values("PivotPair", self.feature, self.about, self.pivot, self.r1,
                            self.r2, self.outside, self.quality, self.estimates,
                            self.weights, self.angles, self.reliable, self.note,
-                           self.score, self.outliers)
+                           self.score, self.wander, self.outliers)
 
 
 @dataclass(frozen=True, eq=False)

@@ -498,7 +498,7 @@ def pivots_to_json(pivots: Pivots) -> dict:
                       "weights": [_json_float(v) for v in p.weights],
                       "angles": [_json_float(v) for v in p.angles],
                       "reliable": bool(p.reliable), "note": str(p.note),
-                      "score": _json_float(p.score),
+                      "score": _json_float(p.score), "wander": _json_float(p.wander),
                       "outliers": [int(i) for i in p.outliers]})
     return {"format": PIVOTS_FORMAT, "version": FORMAT_VERSION,
             "method": str(pivots.method), "frames": [int(f) for f in pivots.frames],
@@ -568,6 +568,7 @@ def pivots_from_json(doc: dict, path: str = "<pivots>") -> Pivots:
             angles=np.array(angles, dtype=np.float64),
             reliable=reliable, note=note,
             score=_read_float(path, pd, "score", where, default=float("nan")),
+            wander=_read_float(path, pd, "wander", where, default=float("nan")),
             outliers=_read_outliers(path, pd, where)))
     return Pivots(pairs=tuple(pairs), method=method, frames=frames)
 

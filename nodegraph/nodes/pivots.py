@@ -1528,8 +1528,9 @@ def articulation_test(a_prime: np.ndarray, valid: np.ndarray, pivot: np.ndarray,
       parameters per frame, p from the pivot fit; the rank-1 remainder of A' - p.
 
     The noise variance σ² per coordinate comes from the data: the larger of the free
-    model's residual variance (shape noise) and :func:`track_noise` of A''s vertex
-    trajectories (frame-to-frame jitter, which a rigid tracker's noise is made of).
+    model's residual variance (shape noise) and :func:`track_noise` of the joint
+    model's residuals over time (frame-to-frame jitter, which a rigid tracker's noise
+    is made of: white, where a joint that is not there leaves a smooth drift).
     F = (RSS_joint - RSS_free) / ((2T - 2) σ²) is the extra cost per constrained
     coordinate; the Bayesian information criterion prefers the joint when
     F <= ln N (N = 2nT coordinates), so the score F / ln N is <= 1 for a joint.
@@ -1546,13 +1547,16 @@ def articulation_test(a_prime: np.ndarray, valid: np.ndarray, pivot: np.ndarray,
     zc = z - z.mean(axis=1, keepdims=True)
     sv_free = np.linalg.svd(zc, compute_uv=False)
     rss_free = float(np.sum(sv_free[1:] ** 2))
-    sv_joint = np.linalg.svd(z - complex(pivot[0], pivot[1]), compute_uv=False)
+    u, sv_joint, vh = np.linalg.svd(z - complex(pivot[0], pivot[1]), full_matrices=False)
     rss_joint = float(np.sum(sv_joint[1:] ** 2))
     extra = max(rss_joint - rss_free, 0.0)
     dof_free = max(2 * n * T - (4 * T + 2 * n - 4), 1)
+    # the joint model's residual per frame and vertex: a tracker's jitter makes it
+    # change from frame to frame, a joint that is not there makes it drift smoothly
+    residual = (z - complex(pivot[0], pivot[1])) - sv_joint[0] * np.outer(u[:, 0], vh[0])
     runs = np.flatnonzero(use)
     consecutive = np.split(np.arange(len(runs)), np.flatnonzero(np.diff(runs) > 1) + 1)
-    jitter = [track_noise(z[c]) for c in consecutive if len(c) >= 3]
+    jitter = [track_noise(residual[c]) for c in consecutive if len(c) >= 3]
     noise2 = max(rss_free / dof_free, float(np.median(jitter)) ** 2 if jitter else 0.0)
     size2 = float(np.mean(np.abs(zc) ** 2))
     noise2 = max(noise2, 1e-18 * size2)          # exact data: a floor, not a division by 0
@@ -1665,10 +1669,10 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
             intersections=tested[(fa, fb)], geoms_a=geoms[fa], geoms_b=geoms[fb])
         quality = terms.quality if est.reliable else 0.0
         note = est.note
-        score = float("nan")
+        score = wander = float("nan")
         if est.reliable:
             test = articulation_test(est.a_prime, est.valid, est.pivot, est.outliers)
-            score = test.score
+            score, wander = test.score, test.wander
             if score > 1:
                 note = rejection_note(fa, fb, test)
         elif warn is not None:
@@ -1680,7 +1684,7 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
                                r2=terms.r2, outside=terms.outside, quality=quality,
                                estimates=est.estimates, weights=est.weights,
                                angles=est.angles, reliable=est.reliable, note=note,
-                               score=score, outliers=est.outliers))
+                               score=score, wander=wander, outliers=est.outliers))
     return Pivots(pairs=tuple(pairs), method=method, frames=tracks.frames)
 
 

@@ -80,9 +80,9 @@ class PairDecision:
     quality: float
     #: the ranking weight in (0, 1]: exp(-score) or Q; higher is better
     rank: float
-    #: what rejected pairs are attached by, best first: exp(-geometric mean of the
-    #: directions' scores) (both directions' evidence, where ``score`` is the worst
-    #: one's), or Q
+    #: what rejected pairs are attached by, best first: exp(-wander / size), the worst
+    #: direction's joint wander over the smaller part's size (a geometric measure: the
+    #: scores of rejected pairs are each scaled by their own noise), or Q
     attach_rank: float
     #: every direction has a finite pivot and rotates (not flagged unreliable)
     reliable: bool
@@ -152,10 +152,13 @@ def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFA
                 f"({worst.feature} about {worst.about})")
         est = {about: np.asarray(p.pivot, dtype=np.float64) for about, p in directions.items()}
         rank = float(np.exp(-score)) if by_test else quality
-        attach_rank = (float(np.exp(-np.exp(np.mean(np.log(np.maximum(scores, 1e-300))))))
-                       if by_test else quality)
-        outside = [p.outside for p in directions.values() if np.isfinite(p.outside)]
+        wanders = [p.wander for p in directions.values()]
         size = min(sizes.get(a, 0.0), sizes.get(b, 0.0)) if sizes else 0.0
+        if by_test and all(np.isfinite(wanders)) and size > 0:
+            attach_rank = float(np.exp(-max(wanders) / size))
+        else:
+            attach_rank = quality
+        outside = [p.outside for p in directions.values() if np.isfinite(p.outside)]
         reach = float(max(outside)) / size if outside and size > 0 else 0.0
         out.append(PairDecision(a, b, accepted, score, quality, rank, attach_rank,
                                 not unreliable, reason, est, reach))
@@ -199,8 +202,8 @@ def attach_to_dolls(g: nx.Graph, decisions: list[PairDecision], attach: str = "d
     (``min_overlap``, ``max_gap``), so a rejected pair between two subjects says a part
     belongs with a doll but turns about no static pivot well enough (shoulders shrug,
     a pelvis turns, a neck barely moves).  With ``attach="doll"`` the rejected pairs
-    are taken best first (reliable ones by the geometric mean of their two directions'
-    scores, then the unreliable ones) and each
+    are taken best first (reliable ones by how little their joint wanders for the
+    parts' size, then the unreliable ones) and each
     pair that joins two different subjects becomes a joint, as Kruskal builds a
     spanning tree: through its pivot estimates when the pair is reliable, else rigidly
     at the middle of the two parts' overlap (the placeholder pivot of a pair that does
