@@ -146,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Dask scheduler for frames: tcp://HOST:PORT, or local:N")
     r.add_argument("--stats", action="store_true", help="print time spent per node")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.add_argument("--verbose", action="store_true",
+                   help="also print the nodes' decisions (e.g. why a pair is not a joint)")
     r.set_defaults(func=cmd_run)
 
     v = sub.add_parser("validate", help="check a graph file without running it")
@@ -164,10 +166,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _verbose(run, argv) -> int:
+    """``run(argv)`` with the nodes' INFO lines on stderr (``--verbose``); warnings
+    keep their one path (showwarning), errors theirs."""
+    argv = [a for a in (sys.argv[1:] if argv is None else argv) if a != "--verbose"]
+    lg = logging.getLogger("nodegraph")
+    info = logging.StreamHandler(sys.stderr)
+    info.setFormatter(logging.Formatter("nodegraph: %(message)s"))
+    info.addFilter(lambda r: r.levelno < logging.WARNING)
+    only_errors = logging.Filter()
+    only_errors.filter = lambda r: r.levelno >= logging.ERROR
+    roots = list(logging.getLogger().handlers)
+    level = lg.level
+    for h in roots:
+        h.addFilter(only_errors)
+    lg.addHandler(info)
+    lg.setLevel(logging.INFO)
+    try:
+        return run(argv)
+    finally:
+        lg.removeHandler(info)
+        lg.setLevel(level)
+        for h in roots:
+            h.removeFilter(only_errors)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format="nodegraph: %(message)s")
+    if getattr(args, "verbose", False):
+        return _verbose(main, argv)
     # Dask's own chatter (cluster start-up, connections) is not the user's business;
     # its warnings (a worker died and was restarted) are.  Read by dask.config when
     # distributed is first imported, here and in the workers it starts.

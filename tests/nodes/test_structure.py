@@ -426,3 +426,22 @@ def test_model_test_needs_no_resolution_dependent_k_and_quality_does():
             assert not np.allclose(q, q_small, atol=0.05)
             assert np.allclose([p.score for p in piv.pairs], s_small, rtol=1e-3, atol=1e-3)
     assert joints[0] == joints[1] == set(truth)
+
+
+def test_cli_verbose_prints_why_pairs_are_not_joints(tmp_path, capsys):
+    import nodegraph as ng
+    from nodegraph import cli
+
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", id="scene", scene="walker", length=40, noise=0.5)
+    piv = g.add("EstimatePivots", id="pivots")
+    rec = g.add("RecoverStructure", id="structure")
+    out = g.add("WriteSkeleton", id="write", path=str(tmp_path / "doll.skeleton.json"))
+    g.connect(scene, "tracks", piv, "tracks")
+    g.connect(scene, "tracks", rec, "tracks")
+    g.connect(piv, "pivots", rec, "pivots")
+    g.connect(rec, "skeleton", out, "skeleton")
+    g.save(str(tmp_path / "g.json"))
+    assert cli.main(["run", str(tmp_path / "g.json"), "--quiet", "--verbose"]) == 0
+    err = capsys.readouterr().err
+    assert any("rejected" in line and "articulation test" in line for line in err.splitlines())
