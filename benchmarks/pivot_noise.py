@@ -24,7 +24,7 @@ pose through the pivot).
 Results of the full run (50 trials, seed 7), mean error in px:
 
     method               σ=0.5   σ=1    σ=2    breakdown σ: T² / mean err > 1 px
-    joint_least_squares  0.258  0.492  1.170   4    / 2
+    joint_least_squares  0.258  0.492  1.170   3.5  / 2
     maximum_likelihood   0.259  0.491  1.153   none / 2
     affine_svd (alg 1)   0.446  0.860  2.366   0.75 / 1.25
     motion_field (alg 2) 0.472  1.227  5.451   1    / 1
@@ -33,9 +33,10 @@ Results of the full run (50 trials, seed 7), mean error in px:
     Cramér-Rao bound     0.252  0.503  1.006   (oracle B-only floor 0.353 0.715 1.413)
 
 Tracker glitches (5% of the limb's frames off by 20-40 px, the default method; the
-robust loss flags the glitch frames and leaves them out): see the last table; clean and
-glitched mean errors agree within a few percent, where the plain least-squares loss
-("linear") is 2-8x worse.
+robust loss flags the glitch frames and leaves them out), mean error clean / glitched:
+σ=0.5 0.267 / 0.268, σ=1 0.494 / 0.490, σ=2 1.042 / 1.028 px; every glitch frame but
+5 of 750 flagged, no clean frame; the plain least-squares loss ("linear") gives 1.985,
+1.996, 2.048 px (2-7x).
 
 Algorithm 2 breaks down near σ = 1 and algorithms 3 and 4 at a quarter of that, as the
 thesis found; algorithm 1 does not: it is as robust as 2 by the T² test (it fails it at
