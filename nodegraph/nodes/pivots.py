@@ -755,7 +755,6 @@ def foreshortens(a_prime: np.ndarray) -> bool:
         al = zc @ np.conj(shape) / max(float(np.vdot(shape, shape).real), 1e-300)
         shape = np.conj(al) @ zc / float(np.sum(np.abs(al) ** 2))
     al = zc @ np.conj(shape) / max(float(np.vdot(shape, shape).real), 1e-300)
-    u = al / np.maximum(np.abs(al), 1e-300)
     rss_sim = float(np.sum(np.abs(zc - al[:, None] * shape) ** 2))
     # the rigid fit at the same shape, best scale overall: the scales' spread costs
     energy = float(np.vdot(shape, shape).real)
@@ -764,7 +763,6 @@ def foreshortens(a_prime: np.ndarray) -> bool:
     dof = max(2 * n * T - (4 * T + 2 * n), 1)
     noise2 = max(rss_sim / dof, track_noise(z) ** 2,
                  1e-18 * float(np.mean(np.abs(zc) ** 2)))
-    del u
     return (rss_rigid - rss_sim) / noise2 > (T - 1) * math.log(2 * n * T)
 
 
