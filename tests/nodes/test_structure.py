@@ -445,3 +445,28 @@ def test_cli_verbose_prints_why_pairs_are_not_joints(tmp_path, capsys):
     assert cli.main(["run", str(tmp_path / "g.json"), "--quiet", "--verbose"]) == 0
     err = capsys.readouterr().err
     assert any("rejected" in line and "articulation test" in line for line in err.splitlines())
+
+
+def test_two_part_rig_with_two_pixels_of_noise_is_jointed_or_loudly_not():
+    # issue 18 item 4: the pivot is found within a pixel, but Q falls under
+    # min_quality at 2 px of noise; the thesis's rule then split the rig in silence
+    from .test_pivots import PIVOT, hinged_pair
+
+    a, b = hinged_pair()
+    rng = np.random.default_rng(4)
+    tracks = Tracks(frames=np.arange(1001, 1081), image_size=(400, 300),
+                    polygons={"body": b + rng.normal(0, 2, b.shape),
+                              "arm": a + rng.normal(0, 2, a.shape)},
+                    layers={"body": np.ones(80), "arm": np.full(80, 2.0)})
+    piv = estimate_all_pivots(tracks)
+    assert min(S.pair_quality(p) for p in piv.pairs) < S.DEFAULT_MIN_QUALITY
+    notes = []
+    rec = S.recover_structure(tracks, piv, warn=notes.append)        # the model test
+    assert {frozenset(j) for j in joint_set(rec)} == {frozenset(("body", "arm"))}
+    assert not notes
+    assert np.linalg.norm(rec.trees[0].joints[0].pivot - PIVOT) < 1.5
+    strict = S.recover_structure(tracks, piv, decision="quality", attach="none",
+                                 warn=notes.append)
+    assert len(strict.trees) == 2
+    assert len(notes) == 1 and "body" in notes[0] and "arm" in notes[0] and "Q = 0." in notes[0] \
+        and "min_quality 0.5" in notes[0]
