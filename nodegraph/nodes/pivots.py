@@ -1599,10 +1599,10 @@ DEFAULT_MAX_GAP = 0.5
 
 def rejection_note(feature: str, about: str, test: ArticulationTest) -> str:
     """The reason a pair fails the articulation test, for the pivots file."""
-    return (f"articulation test: {feature!r} about {about!r} is not a static-pivot joint "
-            f"(score {test.score:.2f} > 1): its pivot wanders {test.wander:.2f} px RMS "
-            f"against {test.noise:.2f} px of track noise, so free motion explains the "
-            "pair better (BIC)")
+    return (f"{feature!r} turns about no static pivot of {about!r} (articulation score "
+            f"{test.score:.2f} > 1): the joint wanders {test.wander:.2f} px RMS against "
+            f"{test.noise:.2f} px of track noise, so free motion explains the pair "
+            "better (BIC)")
 
 
 def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: int = 25,

@@ -141,9 +141,8 @@ def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFA
             accepted = score <= max_score
             worst = max(directions.values(), key=lambda p: p.score)
             reason = "" if accepted else (
-                f"articulation test: score {score:.2f} > max_score {max_score:g} "
-                f"({worst.feature} about {worst.about}: "
-                f"{worst.note or 'free motion explains the pair better'})")
+                f"score {score:.2f} > max_score {max_score:g}: "
+                + (worst.note or f"{worst.feature} about {worst.about}"))
         else:
             accepted = min(qs) >= min_quality
             worst = min(directions.values(), key=lambda p: pair_quality(p, k))
@@ -224,20 +223,20 @@ def attach_to_dolls(g: nx.Graph, decisions: list[PairDecision], attach: str = "d
         ca, cb = comp[d.a], comp[d.b]
         if ca == cb:
             continue
-        figures = (f"score {d.score:.2f}, " if np.isfinite(d.score) else "") + f"Q = {d.quality:.3f}"
         if attach == "none":
             key = frozenset((ca, cb))
             if key not in warned:
                 warned.add(key)
-                say(f"{d.a} and {d.b} stay near each other but are left unjointed "
-                    f"(their best pair: {figures}; {d.reason}); attach='doll' would "
-                    "join them into one doll")
+                say(f"{d.a} and {d.b} stay near each other but are left unjointed; their "
+                    f"best pair has Q = {d.quality:.3f}, {d.reason} (attach='doll' "
+                    "would join them into one doll)")
             continue
         out.add_edge(d.a, d.b, **_edge_attributes(d))
-        how = ("through its best pair" if d.reliable else
-               "rigidly (it does not turn relative to it: a joint with near-zero swing)")
-        say(f"joined {d.a} and {d.b} {how} although the joint is rejected "
-            f"({figures}; {d.reason}): they stay near each other, so they are one doll")
+        how = ("through their best pair" if d.reliable else
+               "rigidly (they do not turn relative to each other: a joint with near-zero "
+               "swing)")
+        say(f"joined {d.a} and {d.b} {how} although the joint is rejected: they stay near "
+            f"each other, so they are one doll (Q = {d.quality:.3f}, {d.reason})")
         merged = comp[d.b]
         for f, c in comp.items():
             if c == merged:

@@ -402,7 +402,7 @@ def test_rejected_pairs_are_logged_with_their_reason(caplog):
     piv = estimate_all_pivots(tracks)
     # the forearm turns about no static point of the torso: rejected, reason in note
     pair = piv.get("forearm", "torso")
-    assert pair.score > 1 and "articulation test" in pair.note
+    assert pair.score > 1 and "articulation score" in pair.note
     with caplog.at_level(logging.INFO, logger="nodegraph"):
         S.recover_structure(tracks, piv, warn=lambda m: None)
     lines = [r.getMessage() for r in caplog.records if "rejected" in r.getMessage()]
@@ -444,7 +444,7 @@ def test_cli_verbose_prints_why_pairs_are_not_joints(tmp_path, capsys):
     g.save(str(tmp_path / "g.json"))
     assert cli.main(["run", str(tmp_path / "g.json"), "--quiet", "--verbose"]) == 0
     err = capsys.readouterr().err
-    assert any("rejected" in line and "articulation test" in line for line in err.splitlines())
+    assert any("rejected" in line and "articulation score" in line for line in err.splitlines())
 
 
 def test_two_part_rig_with_two_pixels_of_noise_is_jointed_or_loudly_not():
@@ -468,5 +468,5 @@ def test_two_part_rig_with_two_pixels_of_noise_is_jointed_or_loudly_not():
     strict = S.recover_structure(tracks, piv, decision="quality", attach="none",
                                  warn=notes.append)
     assert len(strict.trees) == 2
-    assert len(notes) == 1 and "body" in notes[0] and "arm" in notes[0] and "Q = 0." in notes[0] \
-        and "min_quality 0.5" in notes[0]
+    assert len(notes) == 1 and "body" in notes[0] and "arm" in notes[0]
+    assert "Q = 0." in notes[0] and "min_quality 0.5" in notes[0]
