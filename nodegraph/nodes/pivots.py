@@ -734,6 +734,20 @@ def _frame_rms(z, p, alpha, w):
     return np.sqrt(np.mean(np.abs(z - p - alpha[:, None] * w[None, :]) ** 2, axis=1))
 
 
+def _spikes(c: np.ndarray, half: int = 2) -> np.ndarray:
+    """Frames where the complex trajectory ``c`` leaves its running median (window
+    2 ``half`` + 1) by more than OUTLIER_FACTOR x the median such departure."""
+    from scipy.ndimage import median_filter
+
+    if len(c) < 2 * half + 2:
+        return np.zeros(len(c), bool)
+    smooth = (median_filter(c.real, 2 * half + 1, mode="nearest")
+              + 1j * median_filter(c.imag, 2 * half + 1, mode="nearest"))
+    d = np.abs(c - smooth)
+    med = float(np.median(d))
+    return d > OUTLIER_FACTOR * med if med > 0 else np.zeros(len(c), bool)
+
+
 def foreshortens(a_prime: np.ndarray) -> bool:
     """Does A's size vary in B's frame more than noise explains?  (``a_prime``
     ``(V, n, 2)``, complete frames.)
@@ -742,7 +756,7 @@ def foreshortens(a_prime: np.ndarray) -> bool:
     A's mean shape (Procrustes); the similarity's V - 1 extra scales are kept when
     they pay for themselves by the Bayesian information criterion, the noise variance
     the larger of the similarity fit's residual variance and the frame-to-frame
-    jitter (:func:`track_noise`).  A part turning out of the image plane shortens
+    jitter (:func:`track_noise`) of the vertices about their centroid.  A part turning out of the image plane shortens
     (landmark tracks of a person do, by 0.2-5x here); a rigid 2-D scene does not.
     """
     z = _as_complex(a_prime)
@@ -761,7 +775,9 @@ def foreshortens(a_prime: np.ndarray) -> bool:
     mag = np.abs(al)
     rss_rigid = rss_sim + energy * float(np.sum((mag - mag.mean()) ** 2))
     dof = max(2 * n * T - (4 * T + 2 * n), 1)
-    noise2 = max(rss_sim / dof, track_noise(z) ** 2,
+    # jitter of the centred vertices: a glitch that moves the whole part (a tracker's
+    # jump) says nothing about its size
+    noise2 = max(rss_sim / dof, track_noise(zc) ** 2,
                  1e-18 * float(np.mean(np.abs(zc) ** 2)))
     return (rss_rigid - rss_sim) / noise2 > (T - 1) * math.log(2 * n * T)
 
@@ -779,6 +795,9 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
     (soft_l1) or min(1, f / r_t) (huber), the weighted fit is redone, and so on.  The
     scale is the data's own: f = ROBUST_SCALE x the median per-frame residual of the
     current fit (RMS over the vertices), so it follows the noise and the pixel scale.
+    The first fit leaves out the frames where A's centroid jumps off its running median
+    (:func:`_spikes`), so that a glitch cannot drag a poorly conditioned pivot (a small
+    turn) far enough to hide among the residuals; the later rounds weigh every frame.
     ``loss="linear"`` is the plain fit.  ``motion``: ``"rigid"``, ``"similarity"``
     (``scaled`` in :func:`fit_rotation_about_static_pivot`) or ``"auto"``: the
     similarity model when A's size in B's frame varies (:func:`foreshortens`).
@@ -806,15 +825,30 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
         return (np.array([p.real, p.imag]), theta, spread, weights, outliers,
                 np.abs(alpha) if scaled else np.ones(n_frames))
 
-    p, alpha, w = _fit_about_pivot(z, None, scaled)
-    if p is None or loss == "linear" or n_frames < 4:
+    if loss == "linear" or n_frames < 4:
+        p, alpha, w = _fit_about_pivot(z, None, scaled)
         return pack(p, alpha, w, weights, none)
+    # start without the frames where A' jumps away from its neighbours and back (a
+    # glitch): a poorly conditioned pivot (a small turn) would otherwise follow the
+    # glitches so far that no frame's residual stands out
+    spikes = _spikes(z.mean(axis=1))
+    p, alpha, w = _fit_about_pivot(z, np.where(spikes, 0.0, 1.0) if (~spikes).sum() >= 3
+                                   else None, scaled)
+    if p is None:
+        spikes = none
+        p, alpha, w = _fit_about_pivot(z, None, scaled)
+    if p is None:
+        return pack(p, alpha, w, weights, none)
+    # frames that fit was not made to explain and does not: out for good
+    r = _frame_rms(z, p, alpha, w)
+    med = float(np.median(r[~spikes])) if (~spikes).any() else 0.0
+    held = r > OUTLIER_FACTOR * med if med > 0 else none
     for _ in range(iterations):
-        r = _frame_rms(z, p, alpha, w)
-        f = ROBUST_SCALE * float(np.median(r))
+        f = ROBUST_SCALE * float(np.median(r[~held]))
         if not f > 1e-12 * (1 + abs(p)):
             break                                            # exact data: nothing to weigh
         new = (1 / np.sqrt(1 + (r / f) ** 2)) if loss == "soft_l1" else np.minimum(1, f / r)
+        new = np.where(held, 0.0, new)
         if np.max(np.abs(new - weights)) < 0.02:
             break
         weights = new
@@ -823,9 +857,9 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
         if p_new is None:
             break
         p, alpha, w = p_new, a_new, w_new
-    r = _frame_rms(z, p, alpha, w)
-    med = float(np.median(r))
-    outliers = r > OUTLIER_FACTOR * med if med > 0 else none
+        r = _frame_rms(z, p, alpha, w)
+    med = float(np.median(r[~held])) if (~held).any() else 0.0
+    outliers = held | (r > OUTLIER_FACTOR * med) if med > 0 else held
     if outliers.any() and (~outliers).sum() >= 3:
         # a flagged frame is a glitch, not a noisy sample: it leaves the fit entirely
         weights = np.where(outliers, 0.0, weights)
