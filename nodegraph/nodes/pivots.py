@@ -756,8 +756,9 @@ def foreshortens(a_prime: np.ndarray) -> bool:
     A's mean shape (Procrustes); the similarity's V - 1 extra scales are kept when
     they pay for themselves by the Bayesian information criterion, the noise variance
     the larger of the similarity fit's residual variance and the frame-to-frame
-    jitter (:func:`track_noise`) of the vertices about their centroid.  A part turning out of the image plane shortens
-    (landmark tracks of a person do, by 0.2-5x here); a rigid 2-D scene does not.
+    jitter (:func:`track_noise`) of the vertices about their centroid.  A part
+    turning out of the image plane shortens (landmark tracks of a person do, by
+    0.2-5x here); a rigid 2-D scene does not.
     """
     z = _as_complex(a_prime)
     T, n = z.shape
