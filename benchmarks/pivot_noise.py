@@ -34,8 +34,8 @@ Results of the full run (50 trials, seed 7), mean error in px:
 
 Tracker glitches (5% of the limb's frames off by 20-40 px, the default method; the
 robust loss flags the glitch frames and leaves them out), mean error clean / glitched:
-σ=0.5 0.267 / 0.268, σ=1 0.494 / 0.490, σ=2 1.042 / 1.028 px; every glitch frame but
-5 of 750 flagged, no clean frame; the plain least-squares loss ("linear") gives 1.985,
+σ=0.5 0.268 / 0.267, σ=1 0.494 / 0.491, σ=2 1.042 / 1.028 px; every glitch frame but
+4 of 750 flagged, no clean frame; the plain least-squares loss ("linear") gives 1.985,
 1.996, 2.048 px (2-7x).
 
 Algorithm 2 breaks down near σ = 1 and algorithms 3 and 4 at a quarter of that, as the
