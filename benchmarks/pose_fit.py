@@ -1,4 +1,4 @@
-"""Pose fit benchmark (thesis 7.3, PAPER_NOTES 13).
+"""Pose fit benchmark (thesis 7.3, docs/thesis.md item 13).
 
 1. FitPose ``least_squares`` against ``nelder_mead`` (the thesis's) on the walker
    (12 features, 300 frames, vertex noise 1 px), same skeleton, same run: per-frame

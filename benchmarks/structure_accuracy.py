@@ -1,4 +1,4 @@
-"""Structure recovery accuracy (thesis 7.3, PAPER_NOTES 8-13).
+"""Structure recovery accuracy (thesis 7.3, docs/thesis.md items 8-13).
 
 EstimatePivots + RecoverStructure at their defaults on SyntheticScene metronome,
 contraption and walker at vertex noise 0, 0.5 and 1 px: whether the recovered joints and

@@ -1,10 +1,10 @@
-"""Anticipation (thesis 7.4.1, eq. 7.26-7.28; PAPER_NOTES items 14-17) and the
+"""Anticipation (thesis 7.4.1, eq. 7.26-7.28; docs/thesis.md items 14-17) and the
 cartoon animation filter of Wang, Drucker, Agrawala and Cohen (SIGGRAPH 2006).
 
 The anticipation filter works on one pose component at a time (a 1-D signal over the
 frames).  It runs in two stages:
 
-1. **Windows** (PAPER_NOTES 14): the signal is smoothed by a Savitzky-Golay filter,
+1. **Windows** (docs/thesis.md item 14): the signal is smoothed by a Savitzky-Golay filter,
    which also gives its derivatives p', p'', p'''; a window is a maximal run of frames
    where |p''| exceeds a threshold for at least ``min_frames`` frames.  The threshold is
    relative by default: a fraction of the component's own acceleration scale (the
@@ -16,7 +16,7 @@ frames).  It runs in two stages:
    per turning point, so one edit cannot erase the next event.  NaN gaps split
    the signal into runs that are processed independently (nothing is invented across a
    gap).
-2. **Edit** (PAPER_NOTES 15-17), per window: tau is argmin |p'| when p' changes sign in
+2. **Edit** (docs/thesis.md items 15-17), per window: tau is argmin |p'| when p' changes sign in
    the window (case 1, a turning point) and argmax |p'''| otherwise (case 2, a sudden
    change of thrust); the working interval is [tau, tau + omega], tau + omega the
    window's last frame.  Five landmarks, with pause ``rho``, skew ``s`` and catch-up
@@ -73,7 +73,7 @@ from .pose import unwrap_pose_angles
 
 # ----------------------------------------------------------------------------- blending
 
-#: Catmull-Rom blending matrix of eq. 7.27, corrected (PAPER_NOTES 17): rows weight the
+#: Catmull-Rom blending matrix of eq. 7.27, corrected (docs/thesis.md item 17): rows weight the
 #: control points [P0 P1 P2 P3], columns multiply [c^3 c^2 c 1].  The printed last row
 #: [1, -0.5, 0, 0] makes the c^3 column sum to 0.5, so the curve would not end at P2.
 CATMULL_ROM_MATRIX = np.array([[-0.5, 1.0, -0.5, 0.0],
@@ -131,7 +131,7 @@ def hermite_segment(t0: float, t1: float, y0: float, y1: float, m0: float, m1: f
 
 def smoothed_derivatives(signal: np.ndarray, window: int, polyorder: int = 3
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The smoothed signal and its first three derivatives per frame (PAPER_NOTES 14).
+    """The smoothed signal and its first three derivatives per frame (docs/thesis.md item 14).
 
     Savitzky-Golay (scipy.signal.savgol_filter, ``mode="interp"`` so the ends are fitted
     rather than padded) with an odd ``window``; ``window`` of 0 uses plain central
@@ -207,7 +207,7 @@ def find_windows(acceleration: np.ndarray, threshold: float, min_frames: int
                  ) -> list[tuple[int, int]]:
     """Maximal runs where |p''| > ``threshold`` lasting at least ``min_frames``.
 
-    Returns inclusive ``(first, last)`` index pairs (PAPER_NOTES 14).
+    Returns inclusive ``(first, last)`` index pairs (docs/thesis.md item 14).
     """
     above = np.abs(np.asarray(acceleration)) > threshold
     return [(a, b) for a, b in true_runs(above) if b - a + 1 >= min_frames]
@@ -222,7 +222,7 @@ def split_at_turning_points(velocity: np.ndarray, first: int, last: int
     direction; its one working interval, from the first tau to the window's end,
     would erase the others.  The window is cut halfway between consecutive sign
     changes of p', so each part is a case-1 window of its own (a refinement of
-    PAPER_NOTES 14-15).  Returns inclusive ``(first, last)`` pairs covering the window.
+    docs/thesis.md items 14-15).  Returns inclusive ``(first, last)`` pairs covering the window.
     """
     v = velocity[first:last + 1]
     positive = v >= 0
@@ -236,7 +236,7 @@ def split_at_turning_points(velocity: np.ndarray, first: int, last: int
 
 def choose_tau(velocity: np.ndarray, jerk: np.ndarray, first: int, last: int
                ) -> tuple[int, int]:
-    """The instant tau of a window and its case (PAPER_NOTES 15).
+    """The instant tau of a window and its case (docs/thesis.md item 15).
 
     Case 1 (p' changes sign inside the window, a turning point): tau = argmin |p'|
     over the frames either side of a sign change (a plain argmin over the window can
@@ -280,7 +280,7 @@ def end_velocity(signal: np.ndarray, index: int) -> float:
 
 
 def check_anticipation_params(pause: float, skew: float, catch_up: float) -> None:
-    """Raise ParamError unless 0 <= pause <= skew <= catch_up <= 1 (PAPER_NOTES 16)."""
+    """Raise ParamError unless 0 <= pause <= skew <= catch_up <= 1 (docs/thesis.md item 16)."""
     if not (0.0 <= pause <= skew <= catch_up <= 1.0):
         raise ParamError(
             f"params must satisfy 0 <= pause <= skew <= catch_up <= 1 (fractions of the "
@@ -291,7 +291,7 @@ def anticipation_landmarks(tau: float, omega: float, value_at_tau: float,
                            value_at_end: float, accel_at_tau: float, pause: float,
                            skew: float, catch_up: float, emphasis: float,
                            max_recoil: float | None = None) -> np.ndarray:
-    """The five landmarks ``(5, 2)`` rows ``(time, value)`` (PAPER_NOTES 16).
+    """The five landmarks ``(5, 2)`` rows ``(time, value)`` (docs/thesis.md item 16).
 
     The recoil at L3 goes against the acceleration at tau by E = emphasis*|p''(tau)|
     (the printed ``L3 = (s, E)`` and ``L2 = tau + omega/rho`` are corrected).
@@ -312,7 +312,7 @@ def anticipation_landmarks(tau: float, omega: float, value_at_tau: float,
 
 
 def catmull_rom_slopes(times: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Non-uniform Catmull-Rom slopes (value per frame) at each point (PAPER_NOTES 17).
+    """Non-uniform Catmull-Rom slopes (value per frame) at each point (docs/thesis.md item 17).
 
     Interior points: (y[i+1] - y[i-1]) / (t[i+1] - t[i-1]); end points, whose control
     point is doubled as in eq. 7.27: the one-sided difference.  These are exactly the
@@ -501,7 +501,7 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
                       min_catch_up: float = 3.0, max_snap: float | None = 3.0,
                       max_join: float = 0.05
                       ) -> tuple[np.ndarray, dict[str, Any]]:
-    """The anticipation filter of section 7.4.1 on one 1-D signal (PAPER_NOTES 14-17).
+    """The anticipation filter of section 7.4.1 on one 1-D signal (docs/thesis.md items 14-17).
 
     Returns the edited signal (a new array; unchanged outside every working interval,
     bit for bit) and a JSON-able record ``{"scale", "threshold", "windows": [...]}``
@@ -544,7 +544,7 @@ def anticipate_signal(signal: np.ndarray, *, accel_threshold: float = 0.5,
     raw = np.asarray(signal, dtype=np.float64)
     edited = raw.copy()
 
-    # derivatives per finite run: NaN gaps split the signal (PAPER_NOTES 14)
+    # derivatives per finite run: NaN gaps split the signal (docs/thesis.md item 14)
     runs = [(a, b) for a, b in finite_runs(raw) if b - a + 1 >= 5]
     derivs = {}
     for a, b in runs:
@@ -684,7 +684,7 @@ def resolve_components(poses: Poses, components, default: str = "angles"
 
     A feature name stands for its components other than the root's translation
     (phi, r): a root feature gives ``theta`` and ``s``, any other its ``theta``.
-    ``None`` gives the default: ``"angles"`` every ``.theta`` label (PAPER_NOTES 11:
+    ``None`` gives the default: ``"angles"`` every ``.theta`` label (docs/thesis.md item 11:
     phi and r are left out of filters), ``"no_translation"`` every label but the roots'
     phi and r.  An unknown name is a ParamError listing what exists.
     """
@@ -735,7 +735,7 @@ def anticipate_poses(poses: Poses, components=None, **options) -> Poses:
     """Apply :func:`anticipate_signal` to each chosen component of ``poses``.
 
     ``components`` as in :func:`resolve_components` (default: every angle, the roots'
-    phi and r excluded, PAPER_NOTES 11).  The result's
+    phi and r excluded, docs/thesis.md item 11).  The result's
     ``annotations["anticipation"][label]`` holds each component's record, windows and
     landmark times in the poses' frame numbers; records of components not filtered
     here are kept from the input.
@@ -785,7 +785,7 @@ COMPONENTS_PARAM = Param("components", "json", None, "pose labels or feature nam
 
 
 class Anticipate(Node):
-    """Add cartoon anticipation to pose components (thesis 7.4.1, PAPER_NOTES 14-17).
+    """Add cartoon anticipation to pose components (thesis 7.4.1, docs/thesis.md items 14-17).
 
     Finds the windows of high acceleration of each component, picks tau (turning point,
     or sudden change of thrust), and replaces [tau, tau + omega] with a pause, a recoil

@@ -1,4 +1,4 @@
-"""Motion exaggeration (thesis 7.4.2, eq. 7.29-7.31; PAPER_NOTES items 18-19) and
+"""Motion exaggeration (thesis 7.4.2, eq. 7.29-7.31; docs/thesis.md items 18-19) and
 direct pose overrides (Figure 7-12, right).
 
 Exaggeration is a global transformation of the pose space.  The eigenmodel is built
@@ -38,7 +38,7 @@ from .pose import unwrap_pose_angles
 
 @dataclass(frozen=True)
 class PoseEigenmodel:
-    """PCA of detrended, standardised pose components (PAPER_NOTES 18).
+    """PCA of detrended, standardised pose components (docs/thesis.md item 18).
 
     ``columns`` index the components used (zero-variance ones left out); ``slope``,
     ``intercept`` their linear trends over ``times``; ``std`` the standard deviation
@@ -109,7 +109,7 @@ def white_noise_std(x: np.ndarray) -> np.ndarray:
 
 def pose_eigenmodel(values: np.ndarray, times: np.ndarray, columns,
                     noise_floor: float = 0.0) -> PoseEigenmodel:
-    """The eigenmodel of the chosen ``columns`` of ``values`` (PAPER_NOTES 18).
+    """The eigenmodel of the chosen ``columns`` of ``values`` (docs/thesis.md item 18).
 
     Rows with a NaN in any chosen column are left out of the fit; columns whose
     detrended signal has no variance are left out of the model (nothing to scale).
@@ -164,7 +164,7 @@ def modes_for_variance(eigenvalues: np.ndarray, variance_kept: float) -> int:
 def exaggeration_delta(values: np.ndarray, times: np.ndarray, columns, factor: float,
                        variance_kept: float, noise_floor: float = 0.0
                        ) -> tuple[np.ndarray, PoseEigenmodel, int]:
-    """V' - V of eq. 7.29 corrected (PAPER_NOTES 18), and the model and mode count.
+    """V' - V of eq. 7.29 corrected (docs/thesis.md item 18), and the model and mode count.
 
     ``V' = V_mu + U diag(f) U^T (V - V_mu)`` in detrended, standardised units, f =
     ``factor`` for the leading modes holding ``variance_kept`` of the variance and 1
@@ -189,7 +189,7 @@ def exaggeration_delta(values: np.ndarray, times: np.ndarray, columns, factor: f
 
 
 def hold_weights(held: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
-    """One row of the weight matrix omega of eq. 7.30 (PAPER_NOTES 19).
+    """One row of the weight matrix omega of eq. 7.30 (docs/thesis.md item 19).
 
     0 on held frames; elsewhere rising linearly with the distance (in frame numbers)
     to the nearest held frame, reaching 1 halfway between two held windows, and at a
@@ -217,7 +217,7 @@ def hold_weights(held: np.ndarray, frames: np.ndarray | None = None) -> np.ndarr
 
 def held_labels(skeleton: Skeleton, labels, feature: str) -> list[str]:
     """Pose labels a hold on ``feature`` freezes: those of every feature on its path to
-    the root (PAPER_NOTES 19); the root contributes theta and s (its phi and r are never
+    the root (docs/thesis.md item 19); the root contributes theta and s (its phi and r are never
     exaggerated anyway)."""
     out = []
     for f in skeleton.path_to_root(feature):
@@ -245,7 +245,7 @@ def frame_rows(frames, poses: Poses, where: str = "") -> tuple[list[int], list[i
 
 
 def parse_holds(holds, poses: Poses) -> np.ndarray:
-    """``(frames, dims)`` bool: where each pose component is held (PAPER_NOTES 19).
+    """``(frames, dims)`` bool: where each pose component is held (docs/thesis.md item 19).
 
     ``holds`` is a list of ``{"feature": name, "frames": "1010-1024"}`` (frames a frame
     list string, or a list of frame numbers, in the poses' own frame numbers).  An
@@ -284,7 +284,7 @@ def exaggeration_components(poses: Poses) -> list[int]:
 
 def exaggerate_poses(poses: Poses, factor: float = 2.0, variance_kept: float = 0.9,
                      holds=None, noise_floor: float = 3.0) -> Poses:
-    """Motion exaggeration under constraints, eq. 7.29-7.31 corrected (PAPER_NOTES 18-19).
+    """Motion exaggeration under constraints, eq. 7.29-7.31 corrected (docs/thesis.md items 18-19).
 
     ``V'' = V + omega * (V' - V)``.  The result's ``annotations["exaggeration"]``
     records the factor, the number of modes scaled, the explained variance per mode,
@@ -402,7 +402,7 @@ def override_pose(poses: Poses, component: str, frames=None, values=None, keys=N
 
 
 class Exaggerate(Node):
-    """Exaggerate the principal motions of the pose space (thesis 7.4.2, PAPER_NOTES 18-19).
+    """Exaggerate the principal motions of the pose space (thesis 7.4.2, docs/thesis.md items 18-19).
 
     PCA of the detrended, standardised pose components (roots' phi and r left out);
     the leading modes holding ``variance_kept`` of the variance are scaled by

@@ -1,5 +1,5 @@
 """Futurist composite: the subject at its salient instants, in one still (thesis 7.7,
-Figure 7-14; PAPER_NOTES 25).
+Figure 7-14; docs/thesis.md item 25).
 
 Duchamp painted the salient key-frames of a movement, not regular instants.  The
 instants here come from a salience-driven T(t) (:mod:`nodegraph.nodes.timing`) sampled
@@ -29,7 +29,7 @@ def choose_instants(tracks: Tracks, plate_frames, instants: int = 8,
 
     Without ``timemap``, T is the salience-driven map of :func:`build_timemap` over
     ``instants`` output frames, so the instants gather at the ends of the smooth
-    segments (PAPER_NOTES 21, 25).  A given ``timemap`` is subsampled evenly to
+    segments (docs/thesis.md item 21, 25).  A given ``timemap`` is subsampled evenly to
     ``instants`` of its output frames (all of them if it has fewer).
     """
     shared = np.asarray(sorted(set(int(f) for f in plate_frames)

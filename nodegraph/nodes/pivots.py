@@ -3,7 +3,7 @@
 For an ordered pair of tracked features (A, B) we estimate the *static pivot of A about
 B*: the point, fixed in B's frame, about which A rotates.  It is returned in **B's
 frame-1 coordinates**: world pixels at B's reference frame, which is the first frame of
-the Tracks, or B's first usable frame when B is not visible there (PAPER_NOTES item 13;
+the Tracks, or B's first usable frame when B is not visible there (docs/thesis.md item 13;
 the pivot lives in B's frame, so only B's visibility decides, and a Skeleton built from
 it agrees with B's frame-1 reference polygon).
 
@@ -12,25 +12,25 @@ Everything starts from A's motion in B's frame, eq. 7.1::
     A'_t = B_1 (B_t)^+ A_t        (homogeneous coordinates, general affine)
 
 i.e. every frame of A is mapped by the affine that best takes B_t onto B_1
-(:func:`feature_frame_transforms` with ``mapping="affine"``, PAPER_NOTES item 2).  The
+(:func:`feature_frame_transforms` with ``mapping="affine"``, docs/thesis.md item 2).  The
 methods then find the fixed point of the motion of A':
 
 ``affine_svd``
     algorithm 1, eq. 7.2-7.11: per interval [t, t+Δ] the similarity A'_t -> A'_{t+Δ}
     is the null vector of a 2n x 5 system (SVD, stacked over intervals), its fixed
-    point p = (I - R)^-1 m (PAPER_NOTES item 3).
+    point p = (I - R)^-1 m (docs/thesis.md item 3).
 ``motion_field``
     algorithm 2, eq. 7.12-7.21: the fixed point of the general affine M between the
     two samples, in barycentric coordinates of the largest-area vertex triangle
-    (PAPER_NOTES item 4); θ for its weight comes from algorithm 1.
+    (docs/thesis.md item 4); θ for its weight comes from algorithm 1.
 ``circle_hough``
     algorithm 3: circles through each vertex's three samples (t, t+⌊Δ/2⌋, t+Δ) vote
     in a bounded (x, y, r) accumulator; the peak is refined by weighted mean-shift over
-    the votes (PAPER_NOTES items 5, 7).
+    the votes (docs/thesis.md items 5, 7).
 ``bisector_hough``
     algorithm 4: both perpendicular bisectors of each vertex's chords are rasterised
     into a bounded 2-D accumulator; the peak is refined by a (Gaussian-weighted)
-    least-squares intersection of the bisectors near it (PAPER_NOTES items 6, 7).
+    least-squares intersection of the bisectors near it (docs/thesis.md items 6, 7).
 ``joint_least_squares`` (ours, the default)
     one static pivot fitted jointly to *all* frames: B's frames are mapped by a
     similarity onto B's Procrustes-mean shape placed at B's frame-1 pose (a denoised
@@ -54,12 +54,12 @@ methods then find the fixed point of the motion of A':
 
 Per-interval results ("estimates", "weights", "angles") are kept for every method that
 has intervals; the interval methods combine them by the weighted mean Σωp/Σω (eq. 7.10
-as corrected in PAPER_NOTES item 7), with ω from :func:`rotation_weights` (eq. 7.11 /
-PAPER_NOTES item 1).
+as corrected in docs/thesis.md item 7), with ω from :func:`rotation_weights` (eq. 7.11 /
+docs/thesis.md item 1).
 
 Degenerate input (see :func:`estimate_pivot`): a feature with fewer than 3 vertices, or
 collinear in every frame it is seen, raises :class:`~nodegraph.errors.InputDataError`
-naming the feature, since no affine frame can be fitted to it (PAPER_NOTES item 2).
+naming the feature, since no affine frame can be fitted to it (docs/thesis.md item 2).
 Everything else gives a result flagged ``reliable=False`` with a ``note`` saying why:
 no rotation (pure translation or scale), too few co-visible frames for one interval, a
 feature never visible.  Frames where either feature is missing (any NaN vertex) or
@@ -83,7 +83,7 @@ from .plots import plot_path
 #: every method :func:`estimate_pivot` accepts (the first is EstimatePivots' default)
 METHODS = ("joint_least_squares", "affine_svd", "motion_field", "circle_hough",
            "bisector_hough", "maximum_likelihood")
-#: interval confidence weights (eq. 7.11, PAPER_NOTES item 1)
+#: interval confidence weights (eq. 7.11, docs/thesis.md item 1)
 WEIGHTINGS = ("half_angle", "literal", "inverse_variance", "uniform")
 #: how B's motion is removed from A's (eq. 7.1)
 MAPPINGS = ("affine", "similarity")
@@ -137,7 +137,7 @@ def check_feature(polygons: np.ndarray, name: str = "feature") -> np.ndarray:
     ``polygons`` is ``(frames, vertices, 2)``.  Returns a ``(frames,)`` bool mask.
     Raises :class:`InputDataError` naming the feature when it has fewer than 3 vertices
     or its vertices are collinear in every frame where it is seen: eq. 7.1 fits a
-    general affine to the feature, which needs 3 non-collinear vertices (PAPER_NOTES
+    general affine to the feature, which needs 3 non-collinear vertices (docs/thesis.md
     item 2).  A feature never visible gives an all-False mask (not an error: the pairs
     it is in are reported unreliable).
     """
@@ -193,7 +193,7 @@ def procrustes_mean(polygons: np.ndarray, reference_index: int = 0, iterations: 
 
     Returns ``(mean, alphas)``: the mean shape as an ``(n, 2)`` polygon placed at the
     best similarity fit to frame ``reference_index`` (so it is that frame's polygon with
-    the noise of the other frames averaged away, PAPER_NOTES item 13), and per frame the
+    the noise of the other frames averaged away, docs/thesis.md item 13), and per frame the
     complex similarity factor ``alpha`` (scale * e^{iθ}) that maps the frame's centred
     vertices onto the mean's centred vertices.
     """
@@ -289,7 +289,7 @@ def rotation_weights(theta: np.ndarray, weighting: str = "half_angle") -> np.nda
     """Confidence weight ω(θ) of an interval's pivot estimate (eq. 7.11).
 
     ``half_angle`` |sin(θ/2)| (default: zero for no rotation, one at θ = π, as the text
-    says; PAPER_NOTES item 1), ``literal`` |sin 2θ| (as printed), ``inverse_variance``
+    says; docs/thesis.md item 1), ``literal`` |sin 2θ| (as printed), ``inverse_variance``
     1 - cos θ (the estimate's variance goes as 1/|I - R|^2 = 1/(2 - 2cos θ)),
     ``uniform`` 1.  Intervals with |θ| < ANGLE_EPS get 0 whatever the weighting.
     """
@@ -308,7 +308,7 @@ def rotation_weights(theta: np.ndarray, weighting: str = "half_angle") -> np.nda
 
 
 def weighted_mean_pivot(estimates: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
-    """Σ ω p / Σ ω over intervals (eq. 7.10 as corrected in PAPER_NOTES item 7).
+    """Σ ω p / Σ ω over intervals (eq. 7.10 as corrected in docs/thesis.md item 7).
 
     The printed (1/N) Σ ω p shrinks the pivot towards the origin.  None if Σ ω = 0.
     """
@@ -327,7 +327,7 @@ def interval_samples(valid: np.ndarray, interval: int, stride: int = 1,
     """Frame indices of the intervals [t, t+Δ] (and t+⌊Δ/2⌋ for three-sample methods).
 
     One interval per start t = 0, stride, 2*stride, ... whose samples are all usable
-    (PAPER_NOTES item 7: every start gives frames - Δ intervals).  Returns
+    (docs/thesis.md item 7: every start gives frames - Δ intervals).  Returns
     ``(K, samples)`` int indices, columns in time order.
     """
     valid = np.asarray(valid, bool)
@@ -353,7 +353,7 @@ def affine_svd_intervals(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.n
     ``x``, ``y`` are ``(K, n, 2)`` samples of A' at t and t+Δ.  For each interval the
     2n x 5 system of eq. 7.5 is solved by SVD (all intervals in one stacked call); its
     null vector, scaled so the last entry is 1, gives (cos θ, sin θ, m1, m2), θ by
-    atan2, and the pivot from eq. 7.7, p = (I - R)^-1 m (a 2x2 solve, PAPER_NOTES item
+    atan2, and the pivot from eq. 7.7, p = (I - R)^-1 m (a 2x2 solve, docs/thesis.md item
     3; R keeps the fitted entries, so p is the exact fixed point of the fitted map).
     Returns ``(pivots (K, 2), theta (K,))``; pivots are NaN where θ ≈ 0 (undefined).
     """
@@ -393,7 +393,7 @@ def motion_field_intervals(x: np.ndarray, y: np.ndarray, valid: np.ndarray | Non
     """Algorithm 2 on stacked intervals: the fixed point of the affine x -> y.
 
     M = A'_{t+Δ} (A'_t)^+ (eq. 7.12, least squares; computed in centred form, the same
-    solution).  With X the three vertices of largest triangle area (PAPER_NOTES item 4)
+    solution).  With X the three vertices of largest triangle area (docs/thesis.md item 4)
     the pivot p = X α solves V α = 0, V = (M - I) X (eq. 7.21), with the barycentric
     constraint Σα = 1 added as a third row: a 3x3 solve per interval, batched.
     ``valid`` marks intervals to solve (others, e.g. θ ≈ 0, give NaN).
@@ -440,7 +440,7 @@ def chord_bisectors(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray):
     Inputs ``(K, n, 2)``.  Returns ``(normals (K, n, 2, 2), offsets (K, n, 2),
     theta (K, n))``: bisector j of a vertex is the line {p : normal_j . p = offset_j}
     (unit normal along the chord); θ is the angle between the two bisectors as
-    lines, in [0, π/2] (PAPER_NOTES item 5), what algorithms 3/4 weight by (eq. 7.11).
+    lines, in [0, π/2] (docs/thesis.md item 5), what algorithms 3/4 weight by (eq. 7.11).
     Degenerate chords (a vertex that does not move) give NaN.
     """
     h2, h1 = p1 - p0, p2 - p1
@@ -475,7 +475,7 @@ def circle_centres(normals: np.ndarray, offsets: np.ndarray):
 
 
 def accumulator_bounds(*polygons: np.ndarray, margin: float = 0.5):
-    """A square box around the features, grown by ``margin`` x its size (PAPER_NOTES 5).
+    """A square box around the features, grown by ``margin`` x its size (docs/thesis.md item 5).
 
     A dense accumulator over the whole frame is too large; the pivot of two features
     that touch lies near them.  Returns ``(lo (2,), size)``.
@@ -496,9 +496,9 @@ def circle_hough_pivot(centres: np.ndarray, radii: np.ndarray, weights: np.ndarr
 
     ``centres`` ``(N, 2)``, ``radii`` ``(N,)``, ``weights`` ``(N,)`` (ω(θ) of each
     vote).  The votes are binned (numpy histogramdd with weights) and smoothed by a
-    Gaussian filter, which is exactly "a Gaussian per vote" on the grid (PAPER_NOTES
+    Gaussian filter, which is exactly "a Gaussian per vote" on the grid (docs/thesis.md
     item 5); the peak is then refined by weighted mean-shift with a Gaussian kernel
-    over the votes themselves (PAPER_NOTES item 7), so clean votes give the exact
+    over the votes themselves (docs/thesis.md item 7), so clean votes give the exact
     centre.  Returns the ``(x, y)`` of the mode, or None if no vote lands in the box.
     """
     from scipy.ndimage import gaussian_filter
@@ -557,10 +557,10 @@ def bisector_hough_pivot(normals: np.ndarray, offsets: np.ndarray, weights: np.n
     ``normals`` ``(L, 2)`` unit normals and ``offsets`` ``(L,)`` of the lines
     n . p = c, ``weights`` ``(L,)``.  Each line is sampled densely (half a bin apart)
     across the box and its samples binned with weight ω x step (weight per unit
-    length), then the grid is smoothed by a Gaussian and the peak taken (PAPER_NOTES
+    length), then the grid is smoothed by a Gaussian and the peak taken (docs/thesis.md
     item 6).  The peak is refined by the least-squares intersection of the bisectors,
     each weighted by ω x a Gaussian of its distance to the current estimate, iterated
-    (PAPER_NOTES item 7), so clean data gives the exact pivot.  Returns ``(2,)`` or
+    (docs/thesis.md item 7), so clean data gives the exact pivot.  Returns ``(2,)`` or
     None if nothing reaches the box.
     """
     from scipy.ndimage import gaussian_filter
@@ -1191,7 +1191,7 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
     ``a``, ``b``: ``(frames, vertices, 2)`` polygons of A and B on the same frames (NaN
     where not visible).  ``method`` is one of :data:`METHODS` (module docstring);
     ``interval`` Δ, ``stride`` the step between interval starts, ``weighting`` one of
-    :data:`WEIGHTINGS` (eq. 7.11, PAPER_NOTES item 1; ignored by
+    :data:`WEIGHTINGS` (eq. 7.11, docs/thesis.md item 1; ignored by
     ``joint_least_squares``, which fits every frame and is unweighted).
     ``b_transforms`` may pass B's precomputed :func:`feature_frame_transforms` (of the
     method's mapping, :data:`METHOD_MAPPING`), ``usable_a`` A's :func:`check_feature`
@@ -1363,7 +1363,7 @@ def estimate_pivot(a: np.ndarray, b: np.ndarray, method: str = DEFAULT_METHOD,
 
 @dataclass(frozen=True)
 class QualityTerms:
-    """The terms of eq. 7.22-7.24 (PAPER_NOTES item 9), all in pixels except Q."""
+    """The terms of eq. 7.22-7.24 (docs/thesis.md item 9), all in pixels except Q."""
 
     r1: float
     r2: float
@@ -1402,7 +1402,7 @@ def pair_intersections(geoms_a: np.ndarray, geoms_b: np.ndarray) -> np.ndarray:
 
 
 def overlap_fraction(intersections: np.ndarray) -> tuple[float, int]:
-    """Fraction of co-visible frames in which two polygons intersect (PAPER_NOTES 8).
+    """Fraction of co-visible frames in which two polygons intersect (docs/thesis.md item 8).
 
     ``intersections`` from :func:`pair_intersections`.  Returns ``(fraction,
     co-visible frames)``; the fraction is 0 when they are never seen together.
@@ -1444,7 +1444,7 @@ def pivot_quality_terms(a: np.ndarray, b: np.ndarray, pivot_ab: np.ndarray,
                         geoms_a: np.ndarray | None = None,
                         geoms_b: np.ndarray | None = None,
                         names: tuple[str, str] = ("A", "B")) -> QualityTerms:
-    """Quality of A's pivot about B: r1, r2, Φ and Q (eq. 7.22-7.24, PAPER_NOTES 9).
+    """Quality of A's pivot about B: r1, r2, Φ and Q (eq. 7.22-7.24, docs/thesis.md item 9).
 
     * r1: :func:`rotation_residual` of A' (A in B's frame by ``mapping``, eq. 7.1)
       about ``pivot_ab`` between consecutive frames;
@@ -1651,7 +1651,7 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
 
     A pair is tested when its polygons overlap or come within ``max_gap`` x the
     larger one's size (sqrt of its area) of each other in at least ``min_overlap`` of
-    the frames where both are visible (PAPER_NOTES item 8 with a gap: roto artists do
+    the frames where both are visible (docs/thesis.md item 8 with a gap: roto artists do
     not draw a head overlapping its torso; ``max_gap=0``: touching or overlapping
     only; ``min_overlap=0`` tests every pair seen together).  For each ordered pair
     (A about B) the pivot comes from :func:`estimate_pivot` (with the robust

@@ -254,7 +254,7 @@ def pose_space_projection(poses: Poses, original: Poses | None = None, dims: int
                           ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Coordinates of ``original`` and ``poses`` along the first ``dims`` principal axes
     of the original's detrended, standardised pose space without the roots' phi and r
-    (the eigenmodel Exaggerate uses, PAPER_NOTES 18), centred on its mean.
+    (the eigenmodel Exaggerate uses, docs/thesis.md item 18), centred on its mean.
 
     Returns ``(edited, original_or_None, explained)`` with ``explained`` the fraction
     of variance of each shown axis.  Without ``original``, ``poses`` builds the model.

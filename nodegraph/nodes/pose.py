@@ -1,4 +1,4 @@
-"""Pose vectors and forward kinematics (thesis 7.3, eq. 7.25; PAPER_NOTES items 11-13).
+"""Pose vectors and forward kinematics (thesis 7.3, eq. 7.25; docs/thesis.md items 11-13).
 
 The pose vector of one tree is ``[phi, r, theta, s]`` of the root's LCAT from frame 1
 (translation in polar form), then one relative angle per non-root feature in pre-order
@@ -82,7 +82,7 @@ def tree_transforms(skeleton: Skeleton, tree: Tree, values: np.ndarray,
     ``values`` is ``(frames, dims)`` with columns named by ``labels``.  Returns
     ``{feature: (A, b)}`` with ``A`` of shape ``(frames, 2, 2)`` and ``b`` of shape
     ``(frames, 2)`` such that a frame-1 point ``x`` maps to ``A @ x + b``
-    (PAPER_NOTES item 12).
+    (docs/thesis.md item 12).
     """
     values = np.atleast_2d(np.asarray(values, dtype=np.float64))
     col = {lab: i for i, lab in enumerate(labels)}
@@ -115,7 +115,7 @@ def forward_kinematics(skeleton: Skeleton, values: np.ndarray,
                        labels: list[str] | tuple[str, ...]) -> dict[str, np.ndarray]:
     """Polygons of every feature at each pose: ``{feature: (frames, vertices, 2)}``.
 
-    The forward map of PAPER_NOTES item 12, the exact inverse of the pose fit on
+    The forward map of docs/thesis.md item 12, the exact inverse of the pose fit on
     noise-free data.
     """
     out: dict[str, np.ndarray] = {}
@@ -133,7 +133,7 @@ def forward_kinematics(skeleton: Skeleton, values: np.ndarray,
 # frame, on an internal vector ``q = [tx, ty, theta, s, theta_1 .. theta_n]`` with the
 # root's translation in Cartesian form: the polar form of eq. 7.25 is singular at
 # r = 0 (phi undefined, d/dphi = 0), which would stall any optimiser on a subject at
-# rest; (phi, r) are read off t only when the Poses are assembled (PAPER_NOTES 11).
+# rest; (phi, r) are read off t only when the Poses are assembled (docs/thesis.md item 11).
 
 FIT_METHODS = ("least_squares", "nelder_mead")
 
@@ -190,7 +190,7 @@ def wrap_near(angle, reference):
 class TreeModel:
     """The articulated model of one tree, set up for fast residuals and Jacobians.
 
-    World position of a vertex ``x`` of feature ``i`` (PAPER_NOTES 12, unrolled)::
+    World position of a vertex ``x`` of feature ``i`` (docs/thesis.md item 12, unrolled)::
 
         y = W_i + s R(Theta_i) (x - P_i),    Theta_i = theta_0 + sum of theta_j on the
                                              path from the root to i,
@@ -396,7 +396,7 @@ def _fit_frame_least_squares(model: TreeModel, obs: np.ndarray, rows: np.ndarray
                              q0: np.ndarray, prior: np.ndarray,
                              row_weight: np.ndarray | None = None) -> np.ndarray:
     """scipy.optimize.least_squares (Levenberg-Marquardt, analytic Jacobian) on the
-    vertex residuals of the visible vertices plus the weak prior (PAPER_NOTES 13).
+    vertex residuals of the visible vertices plus the weak prior (docs/thesis.md item 13).
     ``row_weight`` (one per row of ``rows``) weights each vertex's squared residual
     (the robust pass of :func:`fit_tree_poses`)."""
     from scipy.optimize import least_squares
@@ -751,7 +751,7 @@ def _robust_refit(model: TreeModel, obs: np.ndarray, Q: np.ndarray, known: np.nd
 
 
 def _polar_translation(q_all: np.ndarray, r_eps: float) -> tuple[np.ndarray, np.ndarray]:
-    """phi and r per frame from the Cartesian translations (PAPER_NOTES 11).
+    """phi and r per frame from the Cartesian translations (docs/thesis.md item 11).
 
     phi is unwrapped over time; while r < ``r_eps`` (phi meaningless) it keeps the
     previous frame's value, and leading such frames take the first defined phi (0 if
@@ -867,7 +867,7 @@ def _solve_geometry(model: TreeModel, obs: np.ndarray, Q: np.ndarray):
     """Pivots and reference vertices that best fit the tracks given the poses ``Q``.
 
     With every pose fixed, a vertex's world position is linear in the frame-1
-    geometry (PAPER_NOTES 12 unrolled): ``y = A_f x + b_0 + sum_j (A_parent(j) - A_j)
+    geometry (docs/thesis.md item 12 unrolled): ``y = A_f x + b_0 + sum_j (A_parent(j) - A_j)
     P_j`` over the joints j on the path to feature f, with ``A_i = s R(Theta_i)`` and
     ``b_0 = c + t - A_0 c``.  One linear least-squares solve over all frames gives
     every reference vertex ``x`` and pivot ``P``; a tiny ridge keeps a joint that
@@ -955,7 +955,7 @@ def fit_tree_poses(model: TreeModel, polys: dict[str, np.ndarray], method: str =
     time (``fill="linear"``); a frame where nothing of the tree is seen is
     interpolated linearly and carried at the ends of the sequence.  Frames before the
     root is first seen count as unseen (there is no start for the fit).  All angles
-    are unwrapped over time; phi follows PAPER_NOTES 11.
+    are unwrapped over time; phi follows docs/thesis.md item 11.
 
     ``info``, if given, receives ``noise_scale``, ``weights`` ``(F, n)`` and ``fill``
     (what :func:`fill_hidden_components` chose).
@@ -1037,7 +1037,7 @@ def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progres
 
 
 def poses_to_tracks(poses, skeleton: Skeleton | None = None):
-    """Polygons of every feature at each pose by forward kinematics (PAPER_NOTES 12).
+    """Polygons of every feature at each pose by forward kinematics (docs/thesis.md item 12).
 
     The exact inverse of :func:`fit_poses` on noise-free data, so edited poses become
     edited polygons.  Every feature is produced in every frame (poses carry no
@@ -1067,7 +1067,7 @@ class FitPose(Node):
     """Fit the pose vector of eq. 7.25 to the tracked polygons of every frame (7.3).
 
     Initial estimate from the per-feature LCATs, then a least-squares fit of the
-    articulated skeleton to the visible vertices (PAPER_NOTES 11-13).
+    articulated skeleton to the visible vertices (docs/thesis.md items 11-13).
     """
 
     version = 2

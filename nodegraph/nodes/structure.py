@@ -1,4 +1,4 @@
-"""Articulated structure from pivots (thesis 7.3; PAPER_NOTES items 8-10 and 13).
+"""Articulated structure from pivots (thesis 7.3; docs/thesis.md items 8-10 and 13).
 
 From the pivots of ordered feature pairs (EstimatePivots, 7.2) and their quality terms
 (eq. 7.22-7.24), :func:`recover_structure` keeps the pairs that look like true
@@ -106,7 +106,7 @@ def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFA
     in B" against free motion, scaled by the tracks' own noise; 1 is the BIC's
     break-even), so the decision does not depend on the pixel scale.  Pairs with no
     score (pivots files of EstimatePivots version 1, hand-made pivots) fall back to
-    the quality rule.  ``decision="quality"``: the thesis's rule (PAPER_NOTES 9-10):
+    the quality rule.  ``decision="quality"``: the thesis's rule (docs/thesis.md items 9-10):
     every direction reliable with Q >= ``min_quality`` (Q recomputed with decay
     ``k``).  Both directions of a real joint have the thesis's four properties, so
     one failing direction rejects the pair.  ``sizes`` (feature: size in pixels)
@@ -173,7 +173,7 @@ def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = 
                      min_quality: float = DEFAULT_MIN_QUALITY, decision: str = "quality",
                      max_score: float = DEFAULT_MAX_SCORE,
                      decisions: list[PairDecision] | None = None) -> nx.Graph:
-    """The undirected graph of kept pairs (PAPER_NOTES 9-10; :func:`decide_pairs`).
+    """The undirected graph of kept pairs (docs/thesis.md items 9-10; :func:`decide_pairs`).
 
     Each edge carries ``quality`` (the geometric mean of the two Qs, i.e. eq. 7.24
     with r1 averaged over the two directions), ``rank`` (what cycles are broken by:
@@ -380,14 +380,14 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
                  warn: Callable[[str], None] | None = None, tracks: Tracks | None = None,
                  means: dict | None = None, max_candidates: int = 16,
                  max_frames: int = 200) -> nx.Graph:
-    """Make the joint graph a forest (PAPER_NOTES 10).
+    """Make the joint graph a forest (docs/thesis.md item 10).
 
     ``on_cycle="error"`` is the thesis's behaviour: a :class:`CycleError` naming the
     features of each cycle.  Otherwise the forest is a spanning tree of each cyclic
     block (biconnected component) of the graph, and a warning names the dropped joints:
 
     * ``"max_quality"``: the maximum-quality spanning tree (Kruskal on Q), as
-      PAPER_NOTES 10 prints it.
+      docs/thesis.md item 10 prints it.
     * ``"spanning_tree"`` (default): the block's spanning tree whose articulated fit
       to the tracks leaves the least squared vertex residual (over up to
       ``max_frames`` frames spread over the sequence; the pivots and references of
@@ -476,7 +476,7 @@ def mean_displacement(polygons: np.ndarray) -> float:
 
 
 def choose_root(component: nx.Graph, displacement: dict[str, float]) -> str:
-    """Root of one subject (PAPER_NOTES 10): the feature minimising the longest hop
+    """Root of one subject (docs/thesis.md item 10): the feature minimising the longest hop
     count to a leaf (networkx center), ties to the one that moves least, then name."""
     centre = nx.center(component) if component.number_of_nodes() > 1 else list(component)
     return min(centre, key=lambda f: (displacement[f], f))
@@ -497,7 +497,7 @@ def _root_overrides(root) -> list[str]:
 def procrustes_mean(polygons: np.ndarray, anchor: int | None = None,
                     iterations: int = 20, tol: float = 1e-10) -> np.ndarray:
     """Generalised Procrustes mean of a feature's polygons over all frames, placed at
-    its pose in frame ``anchor`` (default: the first visible frame) (PAPER_NOTES 13).
+    its pose in frame ``anchor`` (default: the first visible frame) (docs/thesis.md item 13).
 
     ``polygons`` is ``(F, V, 2)`` with NaN where hidden.  Each frame is aligned to the
     current mean by a similarity transform (the LCAT model of a rigid feature, using
@@ -564,7 +564,7 @@ def _inverse(sim):
 
 def place_references(tracks: Tracks, means: dict[str, np.ndarray],
                      trees: list[tuple[str, list[tuple[str, str]]]]):
-    """Frame-1 reference polygons of the trees' features (PAPER_NOTES 12-13).
+    """Frame-1 reference polygons of the trees' features (docs/thesis.md items 12-13).
 
     ``trees`` lists ``(root, [(parent, child), ...])`` with edges in pre-order; ``means``
     are the :func:`feature_means`.  A feature visible in frame 1 keeps its mean (placed
@@ -606,7 +606,7 @@ def refine_reference_placement(tracks: Tracks, skeleton: Skeleton, iterations: i
                                max_frames: int = 400) -> Skeleton:
     """Place each reference polygon at its frame-1 pose as the articulated fit over all
     frames sees it, rather than by fitting it to the one noisy frame-1 sample
-    (PAPER_NOTES 13).
+    (docs/thesis.md item 13).
 
     Each reference keeps its shape (the Procrustes mean); only its placement, a
     similarity ``x -> a x + d`` (4 parameters per feature), is re-estimated.  With the
@@ -689,7 +689,7 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
                       placement: str = "fit", decision: str = "model_test",
                       max_score: float = DEFAULT_MAX_SCORE,
                       attach: str = "doll") -> Skeleton:
-    """The articulated structure of the tracked subjects (7.3, PAPER_NOTES 8-13).
+    """The articulated structure of the tracked subjects (7.3, docs/thesis.md items 8-13).
 
     1. Decide each estimated pair (:func:`decide_pairs`): by default the articulation
        test (score <= ``max_score``, scale-free); ``decision="quality"`` is the

@@ -8,7 +8,7 @@ Four articulated subjects, rendered over a static textured background:
 ``contraption``  a translating base carrying a chain of four slabs (the thesis's
                  CONTRAPTION rig, 7.2.5): base -> white -> red -> yellow -> pink,
                  smooth random operator-like motion.  Root: ``red`` (the chain's centre,
-                 as the thesis reports and as RecoverStructure picks, PAPER_NOTES 10).
+                 as the thesis reports and as RecoverStructure picks, docs/thesis.md item 10).
 ``walker``       a side-on walking figure of 12 parts with a real gait cycle (planted
                  feet, heel strike and toe-off roll, arm swing, head nod).  Root:
                  ``torso``.  It walks to the right, so its right side faces the camera:
@@ -16,7 +16,7 @@ Four articulated subjects, rendered over a static textured background:
 ``random_tree``  a seeded random planar tree of ``parts`` features ``part00`` ...;
                  every joint sweeps more than 30 degrees and every pivot lies inside
                  both polygons of its joint.  Root: the tree's centre by the rule of
-                 PAPER_NOTES 10 (fewest hops to the farthest leaf, ties to the part that
+                 docs/thesis.md item 10 (fewest hops to the farthest leaf, ties to the part that
                  moves least, then name), so a recovered skeleton can match it; the
                  motion is generated from ``part00``.
 
@@ -27,7 +27,7 @@ rigid transform per frame; the whole motion is fitted into the image by one simi
 (scale and shift); then the truth is re-expressed in the project's conventions: frame 1
 is the first frame, reference polygons are the frame-1 polygons, pivots are frame-1
 pixels, all relative angles are 0 and the root's ``[phi, r, theta, s]`` is
-``[phi, 0, 0, 1]`` at frame 1 (PAPER_NOTES 11-13; phi is undefined while r = 0: it
+``[phi, 0, 0, 1]`` at frame 1 (docs/thesis.md items 11-13; phi is undefined while r = 0: it
 takes the first defined value, as FitPose does, or 0 for a root that never moves).  Tracks are then exactly
 ``forward_kinematics(truth_skeleton, truth_values, labels)`` plus optional vertex noise.
 
@@ -408,7 +408,7 @@ def _rooted_joints(joints: list[tuple[str, str, np.ndarray]], root: str):
 
 def _unwrap_phi(t: np.ndarray) -> np.ndarray:
     """Polar angle of the root translations ``t`` ``(F, 2)``, unwrapped, held over the
-    frames where it is undefined (r ~ 0): PAPER_NOTES 11 ("keep the previous phi")."""
+    frames where it is undefined (r ~ 0): docs/thesis.md item 11 ("keep the previous phi")."""
     r = np.hypot(t[:, 0], t[:, 1])
     defined = r > 1e-9
     phi = np.zeros(len(t))
@@ -430,7 +430,7 @@ def transforms_to_values(skeleton: Skeleton, transforms: Mapping[str, tuple[np.n
 
     ``transforms[f] = (A (F, 2, 2), b (F, 2))`` must be similarity transforms with
     rotations consistent with the joints (a rigid articulated motion).  The root's LCAT
-    about its reference centroid gives ``[phi, r, theta, s]`` (PAPER_NOTES 11); each
+    about its reference centroid gives ``[phi, r, theta, s]`` (docs/thesis.md item 11); each
     child's relative angle is its rotation minus its parent's, unwrapped over time.
     """
     col = {lab: i for i, lab in enumerate(labels)}
@@ -559,7 +559,7 @@ CENTRE_ROOT = "<centre>"
 
 
 def centre_root(joints, polygons: Mapping[str, np.ndarray]) -> str:
-    """The root rule of PAPER_NOTES 10: the feature minimising the longest hop count to
+    """The root rule of docs/thesis.md item 10: the feature minimising the longest hop count to
     a leaf (the tree's centre); ties to the one whose vertices move least from frame 1
     on average, then by name.  (Displacements are scale-free, so design units do.)"""
     import networkx as nx
@@ -580,7 +580,7 @@ def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
     One similarity (scale ``k``, shift ``o``) maps design units to pixels so that every
     polygon of every frame lies inside the image less :data:`VIEW_MARGIN`.  Rotations
     are unchanged by it, translations scale by ``k``.  Then the truth skeleton is built
-    from frame 1 (PAPER_NOTES 11-13) with root ``design.truth_root`` and the truth pose
+    from frame 1 (docs/thesis.md items 11-13) with root ``design.truth_root`` and the truth pose
     values are read off the parts' transforms (:func:`transforms_to_values`).
     """
     dskel = design_skeleton(design)
@@ -619,7 +619,7 @@ def place_design(design: SceneDesign, width: int, height: int, first_frame: int,
     labels = tuple(pose_labels(skel))
     values = transforms_to_values(skel, to_frame, labels)
     # frame 1 is the identity by construction; clear the ~1e-16 round-off so that the
-    # convention (all angles 0, r = 0, s = 1; PAPER_NOTES 11) holds exactly
+    # convention (all angles 0, r = 0, s = 1; docs/thesis.md item 11) holds exactly
     for i, lab in enumerate(labels):
         if not lab.endswith(".phi"):
             values[0, i] = 1.0 if lab.endswith(".s") else 0.0

@@ -1,8 +1,8 @@
 """Re-timing: the thesis's transfer function T(t) and poses resampled through it (7.7).
 
 ``TimeMap`` builds T(t) (output frame -> source time) in one of three ways
-(PAPER_NOTES 20): the identity; a keyframed curve as in a compositor's time-warp node
-(piecewise linear or monotone cubic); or driven by temporal salience (PAPER_NOTES 21).
+(docs/thesis.md item 20): the identity; a keyframed curve as in a compositor's time-warp node
+(piecewise linear or monotone cubic); or driven by temporal salience (docs/thesis.md item 21).
 ``Retime`` interpolates poses at the fractional source times T(t).
 
 T(t) is data, never code: keys are numbers in the graph file, not an expression.
@@ -29,7 +29,7 @@ POSE_INTERPOLATIONS = ("linear", "cubic")
 
 
 def keyed_times(keys, frames, interpolation: str = "linear") -> np.ndarray:
-    """Source times at output ``frames`` from time-warp ``keys`` (PAPER_NOTES 20).
+    """Source times at output ``frames`` from time-warp ``keys`` (docs/thesis.md item 20).
 
     ``keys`` is ``[[output_frame, source_time], ...]`` (any order, output frames
     distinct).  ``interpolation`` is ``"linear"`` (piecewise linear) or ``"monotone"``
@@ -85,7 +85,7 @@ def _fill_gaps(x: np.ndarray) -> np.ndarray:
 
 def smooth_segments(trajectory, smoothing: int = 7, split: str = "speed_minima",
                     min_segment: int = 4, accel_threshold: float = 2.0) -> list[tuple[int, int]]:
-    """Split a trajectory ``(T, 2)`` into smooth segments (PAPER_NOTES 21).
+    """Split a trajectory ``(T, 2)`` into smooth segments (docs/thesis.md item 21).
 
     The stand-in for chapter 6's streak-lines: the path is smoothed (Savitzky-Golay,
     window ``smoothing`` frames, since derivatives of a tracked signal need it), then
@@ -128,7 +128,7 @@ def smooth_segments(trajectory, smoothing: int = 7, split: str = "speed_minima",
 
 
 def segment_salience(n_frames: int, segments, floor: float = 0.05) -> np.ndarray:
-    """Temporal salience per frame from smooth segments (thesis 7.7, PAPER_NOTES 21).
+    """Temporal salience per frame from smooth segments (thesis 7.7, docs/thesis.md item 21).
 
     Within each segment salience is 1 at both ends and falls linearly to ``floor`` half
     way ("high at the streak-line origin, decaying to a minimum halfway, increasing
@@ -150,7 +150,7 @@ def tracks_salience(tracks: Tracks, smoothing: int = 7, split: str = "speed_mini
                     min_segment: int = 4, accel_threshold: float = 2.0,
                     floor: float = 0.05) -> np.ndarray:
     """Temporal salience of the whole subject per tracks row: the mean over features of
-    :func:`segment_salience` of each feature's trajectory (PAPER_NOTES 21)."""
+    :func:`segment_salience` of each feature's trajectory (docs/thesis.md item 21)."""
     per = []
     for name, c in feature_centroids(tracks).items():
         if not np.isfinite(c).any():
@@ -164,7 +164,7 @@ def tracks_salience(tracks: Tracks, smoothing: int = 7, split: str = "speed_mini
 
 def salience_times(source_frames, salience, n_out: int) -> np.ndarray:
     """Salience-driven T(t): ``n_out`` source times sampling the inverse of the
-    cumulative salience (thesis 7.7, PAPER_NOTES 21).
+    cumulative salience (thesis 7.7, docs/thesis.md item 21).
 
     The cumulative salience C rises fastest where salience is high, so equal steps in C
     land close together in time there: T dwells on the salient instants (the ends of
@@ -188,7 +188,7 @@ def build_timemap(mode: str = "identity", tracks: Tracks | None = None, keys=Non
                   interpolation: str = "linear", frames=None, smoothing: int = 7,
                   split: str = "speed_minima", min_segment: int = 4,
                   accel_threshold: float = 2.0, floor: float = 0.05) -> TimeMap:
-    """T(t) for ``mode`` (PAPER_NOTES 20-21); ``frames`` are the output frames.
+    """T(t) for ``mode`` (docs/thesis.md items 20-21); ``frames`` are the output frames.
 
     Default output frames: the tracks' frames (identity, salience) or the keys' span of
     output frames (keys).  Salience maps the same number of output frames onto the

@@ -1,4 +1,4 @@
-"""Anticipation (7.4.1, PAPER_NOTES 14-17) and the cartoon animation filter, on analytic
+"""Anticipation (7.4.1, docs/thesis.md items 14-17) and the cartoon animation filter, on analytic
 signals first, then on poses."""
 
 import json
@@ -60,7 +60,7 @@ def test_blending_matrices_are_partitions_of_unity():
 
 
 def test_literal_spline_interpolates_landmarks_and_runs_back_in_time_at_thesis_params():
-    # the thesis's Figure 7-7 parameters: rho = 0, s = 0.8, r = 0.9 (PAPER_NOTES 17)
+    # the thesis's Figure 7-7 parameters: rho = 0, s = 0.8, r = 0.9 (docs/thesis.md item 17)
     tau, omega = 10.0, 20.0
     L = np.array([[tau, 1.0], [tau, 1.0], [tau + 0.8 * omega, 1.5],
                   [tau + 0.9 * omega, 1.0], [tau + omega, 0.2]])

@@ -1,4 +1,4 @@
-"""Motion exaggeration (7.4.2, PAPER_NOTES 18-19) and OverridePose, on a hand-built
+"""Motion exaggeration (7.4.2, docs/thesis.md items 18-19) and OverridePose, on a hand-built
 skeleton first, then on the synthetic walker's truth."""
 
 import json

@@ -76,7 +76,7 @@ def test_every_method_recovers_the_pivot_exactly_without_noise(method):
     assert np.linalg.norm(est.pivot - PIVOT) < 1e-6
     assert est.reference_index == 0
     if method not in ("joint_least_squares", "maximum_likelihood"):
-        # every interval start (PAPER_NOTES item 7), each exact too
+        # every interval start (docs/thesis.md item 7), each exact too
         assert len(est.estimates) == 80 - 25
         assert np.abs(est.estimates - PIVOT).max() < 1e-6
 
@@ -121,7 +121,7 @@ def test_frames_where_a_feature_is_missing_are_skipped(method):
                                           ("circle_hough", "circle_hough_pivot")])
 def test_accumulator_methods_are_exact_only_because_of_the_refinement(method, peak,
                                                                       monkeypatch):
-    # the raw peak is on a grid of bins; the refinement makes it exact (PAPER_NOTES 7)
+    # the raw peak is on a grid of bins; the refinement makes it exact (docs/thesis.md item 7)
     a, b = hinged_pair()
     est = P.estimate_pivot(a, b, method)
     lo, size = P.accumulator_bounds(est.a_prime[:1], est.transforms.reference)

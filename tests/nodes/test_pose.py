@@ -1,4 +1,4 @@
-"""FitPose / PoseToTracks (thesis 7.3, eq. 7.25; PAPER_NOTES 11-13).
+"""FitPose / PoseToTracks (thesis 7.3, eq. 7.25; docs/thesis.md items 11-13).
 
 Scenes are built here from a hand-made skeleton and poses through forward kinematics,
 so the fit can be checked against exact truth; the SyntheticScene walker tests run the

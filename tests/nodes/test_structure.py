@@ -1,4 +1,4 @@
-"""RecoverStructure (thesis 7.3; PAPER_NOTES 8-13).
+"""RecoverStructure (thesis 7.3; docs/thesis.md items 8-13).
 
 The first tests feed hand-made Pivots (true pivots, chosen quality terms) to check the
 bookkeeping: merging the two directions, thresholds, cycles, roots, references.  The

@@ -23,7 +23,7 @@ ROOTS = {"metronome": "body", "contraption": "red", "walker": "torso"}
 
 
 def _expected_root(model):
-    """The root rule of PAPER_NOTES 10, computed here from the tracks."""
+    """The root rule of docs/thesis.md item 10, computed here from the tracks."""
     g = model.skeleton.graph().to_undirected()
     tracks = scene_tracks(model)
     moved = {f: np.linalg.norm(p - p[0], axis=-1).mean() for f, p in tracks.polygons.items()}
