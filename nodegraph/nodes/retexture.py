@@ -13,6 +13,8 @@ import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks
+from .matte import (MATTE_REFINEMENTS, blended_source_map, offset_polygon, polygon_distance,
+                    polygon_perimeter, rim_widths, skinning_weights, subject_matte)
 from .raster import BBox, coverage_in_box, over, polygon_bbox
 
 TRANSFORM_KINDS = ("similarity", "affine")
@@ -370,6 +372,23 @@ def _union_box(boxes) -> BBox | None:
 
 
 REBUILD_MODES = ("changed", "subject")
+RENDER_MODES = ("matte", "polygons")
+
+
+def background_dilate(mode: str, dilate: int, reach: float) -> int:
+    """Pixels the polygons grow by when Retexture builds its own clean plate: in
+    mode="matte" the subject may reach ``reach`` px beyond its roto, and a rim left in
+    the clean plate would be keyed as background."""
+    return int(dilate) + (int(np.ceil(reach)) if mode == "matte" else 0)
+
+
+def given_matte_channel(channel_names) -> str:
+    """The channel of a separate matte input used when none is named: A, else Y, else
+    the first."""
+    for name in ("A", "Y", "matte"):
+        if name in channel_names:
+            return name
+    return list(channel_names)[0]
 
 
 class Retexturer:
@@ -398,9 +417,39 @@ class Retexturer:
                  feather: float = 2.0, occlusion_dilate: int = 1,
                  rebuild: str = "changed", change_tolerance: float = 0.25,
                  transform: str = "similarity", background_samples: int = 15,
-                 hole_extend: int = 1, edge_coverage: float = 0.2, texture_cache: int = 64):
+                 hole_extend: int = 1, edge_coverage: float = 0.2, texture_cache: int = 64,
+                 mode: str = "matte", matte: str = "", matte_low: float = 0.02,
+                 matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
+                 reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
+                 blend: float = 3.0, matte_refine: str = "projection", grow: float = -1.0,
+                 matte_frames=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
+        if mode not in RENDER_MODES:
+            raise ValueError(f"unknown mode {mode!r}")
+        self.mode, self.matte_channel, self.matte_frames = mode, str(matte), matte_frames
+        self.matte_low, self.matte_high = float(matte_low), float(matte_high)
+        self.matte_radius, self.matte_eps = int(matte_radius), float(matte_eps)
+        self.reach, self.core = float(reach), float(core)
+        self.claim, self.blend = float(claim), float(blend)
+        if matte_refine not in MATTE_REFINEMENTS:
+            raise ValueError(f"unknown matte refinement {matte_refine!r}")
+        self.matte_refine = matte_refine
+        self.grow = float(grow)
+        if self.matte_channel and matte_frames is None \
+                and self.matte_channel not in plate.channel_names:
+            raise ValueError(f"matte channel {self.matte_channel!r} is not in the plate "
+                             f"(channels {plate.channel_names})")
+        if matte_frames is not None:
+            self.matte_channel = self.matte_channel or given_matte_channel(
+                matte_frames.channel_names)
+            if self.matte_channel not in matte_frames.channel_names:
+                raise ValueError(f"matte channel {self.matte_channel!r} is not in the matte "
+                                 f"input (channels {matte_frames.channel_names})")
+            if (matte_frames.height, matte_frames.width) != (plate.height, plate.width):
+                raise ValueError(f"the matte input is {matte_frames.width}x"
+                                 f"{matte_frames.height}, the plate {plate.width}x"
+                                 f"{plate.height}")
         self.plate, self.tracks, self.poses = plate, tracks, poses
         self.alpha, self.beta = float(alpha), float(beta)
         self.hole_search, self.dilate, self.feather = int(hole_search), int(dilate), float(feather)
@@ -414,6 +463,8 @@ class Retexturer:
         self.features = [f for f in sk.features]
         self.refs = {f: np.asarray(sk.features[f].reference, np.float64) for f in self.features}
         self.src = source_transforms(sk, tracks, transform)
+        self._given_refs = dict(self.refs)
+        self._grown = None
         self.src_polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
                           for f, (A, b, _) in self.src.items()}
         self.edit = edited_transforms(poses)
@@ -424,6 +475,7 @@ class Retexturer:
         in_plate = np.isin(self.source_frames, self.plate_frames)
         self.usable = {f: ok & in_plate for f, (_, _, ok) in self.src.items()}
         self._background = None
+        self._unseen = None        # pixels the clean plate never saw (inpainted), if known
         if background is not None:
             missing = [c for c in self.names if c not in background.pixels]
             if missing:
@@ -492,9 +544,10 @@ class Retexturer:
         """The clean plate (H, W, C) float32: given, or built once from the plate."""
         with self._lock:
             if self._background is None:
-                self._background = background_plate(self.plate, self.tracks,
-                                                    self.background_samples,
-                                                    self.dilate)[0]
+                rgb, _, self._unseen = background_plate(
+                    self.plate, self.tracks, self.background_samples,
+                    background_dilate(self.mode, self.dilate, self.reach))
+                self._background = rgb
         return self._background
 
     def edited_polygon(self, f: str, k: int) -> np.ndarray:
@@ -562,17 +615,21 @@ class Retexturer:
         self._lru_put(self._geometry, key, got, 64 * max(1, len(self.features)))
         return got
 
-    def source_colour(self, image, sbox: BBox, coverage, edge) -> np.ndarray:
+    def source_colour(self, image, sbox: BBox, coverage, edge, matte=None) -> np.ndarray:
         """The plate's colour over ``sbox`` (h, w, C) float32, unpremultiplied on the
         ``edge`` pixels: there the plate is ``a F + (1 - a) B`` (own coverage ``a``,
         clean plate ``B``), so ``F = (P - (1 - a) B) / a``, and an edge re-composited
-        with its new coverage blends like the plate did."""
+        with its new coverage blends like the plate did.  Given the subject's ``matte``
+        there (mode="matte") ``a`` is the matte's: a polygon's edge inside the limb
+        (rough roto) has the limb behind it, not the background."""
         ys, xs = sbox.slices
         crop = np.stack([np.asarray(image.pixels[c][ys, xs], np.float32) for c in self.names],
                         -1)
         if edge.any():
             bg = self.background[ys, xs][edge]
             w = coverage[edge][:, None]
+            if matte is not None:
+                w = np.clip(matte[edge][:, None], self.edge_coverage, 1.0)
             crop[edge] = (crop[edge] - (1.0 - w) * bg) / w
         return crop
 
@@ -657,6 +714,8 @@ class Retexturer:
                 used[n] = self.plate.frame(n)
             return used[n]
 
+        if self.mode == "matte":
+            self.fit_roto()                  # the parts' polygons first: all below uses them
         base_n = self.base_frame(k)
         base = read(base_n)
 
@@ -674,11 +733,20 @@ class Retexturer:
                     before[f] = q
         changed = []
         for f in self.features:
+            if f in after and self.mode == "matte":
+                # against the tracks in their own shape: grown polygons always differ
+                A, b = self.edit[f]
+                shift = self._given_refs[f] @ A[k].T + b[k]
+            else:
+                shift = after.get(f)
             if self.rebuild == "subject" or (f in after) != (f in before):
                 changed.append(f)
-            elif f in after and np.linalg.norm(after[f] - before[f], axis=1).mean() \
+            elif f in after and np.linalg.norm(shift - before[f], axis=1).mean() \
                     > self.change_tolerance:
                 changed.append(f)
+        if self.mode == "matte":
+            return self._render_matte(k, read, base_n, base_row, after, before, changed,
+                                      return_info)
         matte = np.zeros((H, W), np.float32)
         for f, (box, cov) in cover.items():
             sub = matte[box.slices]
@@ -721,6 +789,285 @@ class Retexturer:
         pixels["subject.matte"] = matte.astype(dtype)
         img = Image(pixels, base.metadata)
         return (img, info) if return_info else img
+
+    # -- mode="matte" -------------------------------------------------------------
+    def _part_distances(self, polygons: dict, order: list, box: BBox) -> np.ndarray:
+        """Distance maps (P, h, w) over ``box`` to each of ``polygons[f]``, f in
+        ``order``; inf beyond ``reach`` + 3 px of a part (computed on its own box)."""
+        pad = int(np.ceil(self.reach)) + 3
+        d = np.full((len(order), *box.shape), np.inf, np.float32)
+        for j, f in enumerate(order):
+            pbox = polygon_bbox(polygons[f], self.shape, pad=pad)
+            if pbox is None:
+                continue
+            inter = _intersect(pbox, box)
+            if inter.empty:
+                continue
+            d[j][_sub(box, inter)] = polygon_distance(polygons[f], pbox)[_sub(pbox, inter)]
+        return d
+
+    def fit_roto(self) -> dict:
+        """mode="matte" with ``grow`` < 0: how far each part's roto lies inside its
+        matte, estimated once and every part's reference grown by it
+        (:func:`.matte.rim_widths` over ``background_samples`` evenly spaced rows, at
+        most 5); then the polygon-exact layers take the whole limb, and a nearer limb's
+        rim is not left on the part behind it.  A fixed ``grow`` >= 0 is used as given.
+        Returns ``{feature: px}``."""
+        with self._lock:
+            if self._grown is not None:
+                return self._grown
+        if self.grow >= 0:
+            widths = {f: self.grow for f in self.features}
+        else:
+            rows = [r for r in range(len(self.source_frames))
+                    if any(self.usable[f][r] for f in self.features)]
+            area = {f: 0.0 for f in self.features}
+            length = {f: 0.0 for f in self.features}
+            for i in spaced_indices(len(rows), min(5, self.background_samples)):
+                row = rows[i]
+                got = self.row_matte(row, self.plate.frame(int(self.source_frames[row])))
+                if got is None:
+                    continue
+                cover = self._union_cover(got["polygons"].values(), got["box"])
+                perimeters = [polygon_perimeter(got["polygons"][f]) for f in got["order"]]
+                a, l = rim_widths(got["alpha"], cover, got["distances"], perimeters,
+                                  self.reach)
+                for j, f in enumerate(got["order"]):
+                    area[f] += a[j]
+                    length[f] += l[j]
+            widths = {f: float(min(self.reach, area[f] / length[f])) if length[f] > 0
+                      else 0.0 for f in self.features}
+        with self._lock:
+            if self._grown is None:
+                for f, e in widths.items():
+                    if e > 0:
+                        self.refs[f] = offset_polygon(self._given_refs[f], e)
+                        A, b, _ = self.src[f]
+                        self.src_polys[f] = np.einsum("tij,vj->tvi", A, self.refs[f]) \
+                            + b[:, None]
+                self._geometry.clear()
+                self._crops.clear()
+                self._grown = widths
+        return self._grown
+
+    def _union_cover(self, polygons, box: BBox) -> np.ndarray:
+        """Union of the polygons' exact coverage over ``box``."""
+        cover = np.zeros(box.shape, np.float32)
+        for p in polygons:
+            pbox = polygon_bbox(p, self.shape, pad=1)
+            inter = None if pbox is None else _intersect(pbox, box)
+            if inter is not None and not inter.empty:
+                c = cover[_sub(box, inter)]
+                c += coverage_in_box(p, inter) * (1.0 - c)
+        return cover
+
+    def row_matte(self, row: int, image) -> dict | None:
+        """The subject's matte in the plate frame of tracks row ``row`` (``image``):
+        over the box ``reach`` px around the parts' fitted polygons, the given matte or
+        :func:`.matte.subject_matte` against the clean plate.  Returns ``{"box",
+        "alpha", "polygons", "order" (nearest layer first), "distances" (P, h, w)}``,
+        or None if no part is tracked there."""
+        polys = {f: self.src_polys[f][row] for f in self.features
+                 if self.usable[f][row] and np.isfinite(self.src_polys[f][row]).all()}
+        pad = int(np.ceil(self.reach)) + self.matte_radius + 3
+        box = _union_box([polygon_bbox(p, self.shape, pad=pad) for p in polys.values()])
+        if box is None:
+            return None
+        layers = self.tracks.layers
+        order = sorted(polys, key=lambda f: (float(layers[f][row]) if f in layers else 0.0,
+                                             self.features.index(f)), reverse=True)
+        dist = self._part_distances(polys, order, box)
+        ys, xs = box.slices
+        plate = np.stack([np.asarray(image.pixels[c][ys, xs], np.float32)
+                          for c in self.names], -1)
+        given = None
+        if self.matte_channel:
+            n = int(self.source_frames[row])
+            src = image if self.matte_frames is None else self.matte_frames.frame(n)
+            given = np.asarray(src.pixels[self.matte_channel][ys, xs], np.float32)
+        clean = self.background[ys, xs]
+        alpha = subject_matte(plate, clean, dist.min(axis=0),
+                              self.matte_low, self.matte_high, self.matte_radius,
+                              self.matte_eps, self.reach, self.core, given,
+                              refine=self.matte_refine)
+        if given is None and self._unseen is not None and self._unseen[ys, xs].any():
+            # the clean plate is inpainted there: a key against it means nothing, the
+            # roto is all there is
+            unseen = self._unseen[ys, xs]
+            alpha[unseen] = self._union_cover(polys.values(), box)[unseen]
+        return {"box": box, "alpha": alpha, "polygons": polys, "order": order,
+                "distances": dist, "plate": plate}
+
+    def source_subject(self, base_n: int, row, read):
+        """The subject of the plate frame ``base_n`` (tracks row ``row``), what the
+        warp of mode="matte" reads: :meth:`row_matte`, the premultiplied foreground
+        ``P - (1 - a) B``, its rim (the matte beyond the polygons) and each part's
+        ownership weights (:func:`.matte.skinning_weights`).  None if the frame has no
+        tracked part."""
+        if row is None:
+            return None
+        got = self.row_matte(row, read(base_n))
+        if got is None:
+            return None
+        box, alpha, polys = got["box"], got["alpha"], got["polygons"]
+        clean = self.background[box.slices]
+        premult = np.where(alpha[..., None] > 0, got["plate"] - (1.0 - alpha[..., None]) * clean,
+                           0.0)
+        # the matte beyond the polygons: over their coverage c what the matte has more,
+        # (a - c) / (1 - c), is the rim the polygons miss (rough roto, hair, clothing)
+        cover = self._union_cover(polys.values(), box)
+        rim = np.where(cover < 1.0, np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6),
+                                            0.0, 1.0), 0.0).astype(np.float32)
+        scale = np.where(alpha > 0, rim / np.maximum(alpha, 1e-6), 0.0)[..., None]
+        weights = skinning_weights(got["distances"], self.claim, self.blend, self.reach)
+        return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
+                "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
+                "order": got["order"], "weights": weights}
+
+    def _render_matte(self, k, read, base_n, base_row, after, before, changed, return_info):
+        """Output frame ``k`` in ``mode="matte"`` (see :class:`Retexture`)."""
+        H, W = self.shape
+        base = read(base_n)
+        pixels = {name: np.array(base.pixels[name], copy=True) for name in self.names}
+        info = {"base": base_n, "changed": changed, "features": {}, "warped": 1.0}
+        src = self.source_subject(base_n, base_row, read)
+        matte = np.zeros((H, W), np.float32)
+        if src is not None:
+            matte[src["box"].slices] = src["alpha"]
+        polys = [after[f] for f in changed if f in after] + \
+                [before[f] for f in changed if f in before]
+        grow = int(np.ceil(self.reach)) + self.dilate
+        margin = grow + int(np.ceil(self.feather)) + 2
+        region_box = _union_box([polygon_bbox(p, self.shape, pad=margin) for p in polys])
+        if region_box is not None:
+            region = polygons_mask(polys, region_box, grow)
+            weight = feather_weight(region, self.feather)
+            plate = np.stack([np.asarray(base.pixels[c][region_box.slices], np.float32)
+                              for c in self.names], -1)
+            colour, alpha, warped = self._matte_region(k, read, region_box, base_row, src,
+                                                       after, plate, info)
+            info["warped"] = warped
+            for c, name in enumerate(self.names):
+                plate_px = pixels[name][region_box.slices]
+                blend = plate_px.astype(np.float32)
+                blend += weight * (colour[..., c] - blend)
+                plate_px[...] = blend.astype(plate_px.dtype)
+            sub = matte[region_box.slices]
+            sub += weight * (alpha - sub)
+        dtype = pixels[self.names[0]].dtype
+        pixels["A"] = np.ones((H, W), dtype)
+        pixels["subject.matte"] = matte.astype(dtype)
+        img = Image(pixels, base.metadata)
+        return (img, info) if return_info else img
+
+    def _matte_region(self, k, read, box: BBox, row, src, after, plate, info):
+        """Colour (h, w, C) and subject alpha (h, w) of the edited subject over ``box``.
+
+        Backward linear blend skinning: weights in the output frame from the edited
+        polygons, each pixel's source point the weighted blend of the parts' maps
+        (output -> source, :func:`texel_map`), the base frame's matte and premultiplied
+        foreground read there (cv2.remap, bilinear), composited over the base frame with
+        its subject removed (the clean plate under the source matte, the plate itself
+        elsewhere).  Where the source point belongs to another part in the base frame
+        (texture hidden there, or a nearer part's rim), the polygon-exact texture of
+        the nearer-in-pose frames fills in by that share.  Returns also the fraction of
+        the subject's alpha taken from the warp.
+        """
+        h, w = box.shape
+        clean = self.background[box.slices]
+        under = np.zeros((h, w), np.float32)       # the base frame's matte over box
+        fore = np.zeros((h, w, len(self.names)), np.float32)
+        if src is not None:
+            inter = _intersect(src["box"], box)
+            if not inter.empty:
+                under[_sub(box, inter)] = src["alpha"][_sub(src["box"], inter)]
+                fore[_sub(box, inter)] = src["premult"][_sub(src["box"], inter)]
+        # the plate with its subject taken out: the clean plate where the matte is
+        backdrop = plate - fore + under[..., None] * clean
+        pad = int(np.ceil(self.reach)) + 3
+        present = [f for f in after
+                   if not _intersect(polygon_bbox(after[f], self.shape, pad=pad), box).empty]
+        order = sorted(present, key=lambda f: (self.edited_layer(f, k),
+                                               self.features.index(f)), reverse=True)
+        if not order:
+            return backdrop, np.zeros((h, w), np.float32), 1.0
+        weights = skinning_weights(self._part_distances(after, order, box), self.claim,
+                                   self.blend, self.reach)
+        support = weights.sum(axis=0)
+        movable = [j for j, f in enumerate(order)
+                   if src is not None and f in src["order"] and self.usable[f][row]]
+        maps = [texel_map(self.edit[order[j]][0][k], self.edit[order[j]][1][k],
+                          self.src[order[j]][0][row], self.src[order[j]][1][row])
+                for j in movable]
+        alpha = np.zeros((h, w), np.float32)
+        colour = np.zeros((h, w, len(self.names)), np.float32)
+        agree = np.zeros((h, w), np.float32)
+        if movable:
+            mx, my = blended_source_map(weights[movable], [M for M, _ in maps],
+                                        [m for _, m in maps], box)
+            sbox = src["box"]
+            mx -= sbox.x0
+            my -= sbox.y0
+            remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0)
+            alpha = cv2.remap(src["rim"], mx, my, **remap) * support
+            colour = cv2.remap(src["rim_premult"], mx, my, **remap).reshape(h, w, -1) \
+                * support[..., None]
+            # share of each pixel whose source point the same parts own in the base frame
+            for j in movable:
+                owner = cv2.remap(src["weights"][src["order"].index(order[j])], mx, my,
+                                  **remap)
+                agree += np.minimum(weights[j], owner)
+        agree = np.where(support > 0, np.minimum(agree, 1.0), 1.0)
+        # a source point another part owns in the base frame is not this pixel's
+        # texture (hidden there, or that part's rim): drop that share of the warp
+        alpha *= agree
+        colour *= agree[..., None]
+        # the polygons take their interiors exactly (each part's own texture, eq.
+        # 7.32), over the warped rims
+        layers, cover = self._polygon_layers(k, read, box, order, after, info)
+        rest = alpha
+        canvas = colour + (1.0 - rest)[..., None] * backdrop
+        for inter, cov, tex in layers:
+            dst = canvas[_sub(box, inter)]
+            over(dst, tex, cov, out=dst)
+        total = cover + (1.0 - cover) * rest
+        s = float(total.sum())
+        warped = float(((1.0 - cover) * rest).sum()) / s if s > 0 else 0.0
+        return canvas, total, warped
+
+    def _polygon_layers(self, k, read, box: BBox, order, after, info):
+        """mode="polygons"' layers over ``box``: each edited feature's texture from its
+        eq. 7.32 frame (and hole search) with its exact coverage, back to front.
+        Returns ([(sub-box, coverage, texture)], union coverage (h, w))."""
+        cover = np.zeros(box.shape, np.float32)
+        back_to_front = order[::-1]
+        covs = {}
+        for f in back_to_front:
+            pbox = polygon_bbox(after[f], self.shape, pad=1)
+            inter = None if pbox is None else _intersect(pbox, box)
+            if inter is None or inter.empty:
+                continue
+            covs[f] = (inter, coverage_in_box(after[f], inter))
+        layers = []
+        for i, f in enumerate(back_to_front):
+            if f not in covs:
+                continue
+            inter, cov = covs[f]
+            hidden = np.zeros(inter.shape, bool)
+            for g in back_to_front[i + 1:]:
+                if g in covs:
+                    gi = _intersect(covs[g][0], inter)
+                    if not gi.empty:
+                        hidden[_sub(inter, gi)] |= covs[g][1][_sub(covs[g][0], gi)] >= 0.9999
+            tex, finfo = self.feature_texture(f, k, inter, cov, read, hidden)
+            info["features"][f] = finfo
+            if tex is None:
+                continue
+            layers.append((inter, cov, tex))
+            c = cover[_sub(box, inter)]
+            c += cov * (1.0 - c)
+        return layers, cover
 
     def channels(self):
         """Output channel declarations: the plate's colour channels' types, A, matte."""
@@ -781,15 +1128,37 @@ class Retexture(Node):
 
     Connect a BackgroundPlate node's image as ``background`` to choose its params;
     without it one is built from the plate (``background_samples`` frames, polygons
-    grown by ``dilate``) and cached like sequence-level work, so farm workers share it.
+    grown by ``dilate``, plus ``reach`` in mode="matte") and cached like sequence-level
+    work, so farm workers share it.
+
+    ``mode="matte"`` (default; issue 15) moves the whole subject, not only what the roto
+    covers.  The subject's matte comes from the plate against the clean plate (a
+    difference key whose edge band is solved in closed form, ``matte_refine``), or from
+    a ``matte`` channel of the plate or of the ``matte`` input, and is cut to ``reach``
+    px around the polygons (a pixel far from every part stays).  Each part's polygon
+    first grows by how far the matte reaches beyond it (``grow=-1``: estimated per
+    part over a few frames), so the polygon-exact layers above take the whole limb
+    and a nearer limb's rim is not left on the part behind it.  What the matte still
+    holds beyond the polygons (hair, clothing, uneven roto) is warped by backward
+    linear blend skinning: per output pixel, weights from its distance to each edited
+    polygon (nearer layer wins inside polygons, a softmax of distances over ``blend``
+    px outside them, so the gap at a bent knee moves half with thigh and half with
+    shin and does not tear), the source point the weighted blend of the parts' maps
+    output -> source of the base frame.  Weights in the output frame make the mapping
+    backward in one pass (no fixed-point inversion of forward skinning), so every
+    output pixel gets a value: no holes.  A warped sample whose source point another
+    part owns in the base frame is dropped.  Vacated pixels show the clean plate.
+    ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 1
+    version = 2
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
               Input("background", Image, "clean plate (default: BackgroundPlate of the "
-                    "plate)", optional=True))
+                    "plate)", optional=True),
+              Input("matte", Frames, "the subject's matte per plate frame (channel "
+                    "`matte`, else A, Y or the first)", optional=True))
     outputs = (Output("frames", Frames, "the re-synthesised frames, one per pose row"),)
     params = (
         Param("alpha", "float", 1.0, "eq. 7.32 weight of pose distance (per pixel)", min=0.0),
@@ -816,9 +1185,35 @@ class Retexture(Node):
               "memory between output frames", min=1, max=100000),
         Param("edge_coverage", "float", 0.2, "least own coverage at which an edge pixel "
               "over the background is unpremultiplied into texture", min=0.01, max=1.0),
+        Param("mode", "str", "matte", "matte: the whole subject (its matte) moves with "
+              "the parts; polygons: exactly the pixels inside each polygon",
+              choices=RENDER_MODES),
+        Param("matte", "str", "", "channel holding the subject's matte (of the matte "
+              "input, else of the plate); empty: keyed against the clean plate"),
+        Param("matte_low", "float", 0.02, "colour difference from the clean plate at "
+              "and under which a pixel is background", min=0.0),
+        Param("matte_high", "float", 0.08, "colour difference at and over which a pixel "
+              "is subject", min=0.0),
+        Param("matte_refine", "str", "projection", "edge refinement of the keyed matte: "
+              "closed-form alpha against the clean plate, or a guided filter",
+              choices=MATTE_REFINEMENTS),
+        Param("matte_radius", "int", 1, "pixels of the edge band the refinement solves "
+              "(guided filter: its radius)", min=0, max=32),
+        Param("matte_eps", "float", 1e-3, "guided filter regulariser", min=1e-8),
+        Param("reach", "float", 8.0, "pixels beyond its polygons the subject may reach; "
+              "farther matte is not the subject", min=0.0, max=256.0),
+        Param("core", "float", 4.0, "pixels inside the polygons beyond which the subject "
+              "is keyed as subject whatever its colour", min=0.0),
+        Param("grow", "float", -1.0, "pixels every part's polygon grows by; -1: "
+              "estimated per part from how far the matte reaches beyond it", min=-1.0,
+              max=256.0),
+        Param("claim", "float", 0.0, "pixels beyond its polygon within which a nearer "
+              "part owns the matte over the parts behind", min=0.0, max=64.0),
+        Param("blend", "float", 3.0, "pixels over which the parts' weights blend "
+              "outside the polygons (joints)", min=0.0, max=64.0),
     )
 
-    def compute(self, ctx, plate, tracks, poses, background=None):
+    def compute(self, ctx, plate, tracks, poses, background=None, matte=None):
         if plate.pixel_aspect != 1.0:
             raise ctx.error(f"pixel aspect {plate.pixel_aspect} is not supported "
                             "(square pixels only)")
@@ -827,10 +1222,12 @@ class Retexture(Node):
             # instead of each building its own
             p = ctx.params
             rgb, names, _ = ctx.cached("background", lambda: background_plate(
-                plate, tracks, p["background_samples"], p["dilate"]))
+                plate, tracks, p["background_samples"],
+                background_dilate(p["mode"], p["dilate"], p["reach"])))
             background = Image({n: rgb[..., i] for i, n in enumerate(names)})
         try:
-            r = Retexturer(plate, tracks, poses, background, **ctx.params)
+            r = Retexturer(plate, tracks, poses, background, matte_frames=matte,
+                           **ctx.params)
         except ValueError as e:
             raise ctx.error(str(e)) from None
         return {"frames": plate.derive(RenderFrame(r), frame_numbers=poses.frames,

@@ -101,3 +101,51 @@ def psnr(a, b, mask=None):
         d = d[np.broadcast_to(mask[..., None] if d.ndim == mask.ndim + 1 else mask, d.shape)]
     mse = d.mean()
     return float("inf") if mse == 0 else float(10 * np.log10(1.0 / mse))
+
+
+
+class RoughRotoWalker:
+    """The walker with rough roto and exaggerated poses, and the truth to compare with.
+
+    Every part's polygon is drawn ``roto_error`` px outside its true outline (negative:
+    inside; :func:`nodegraph.nodes.matte.offset_polygon` of the reference, same
+    vertices), so the tracks and the skeleton's references are the rough shapes moving
+    with the true motion.  ``poses`` (truth values on the rough skeleton) are
+    exaggerated by ``factor``; ``truth`` is SyntheticScene rendering those poses;
+    :meth:`touched` the pixels the edit touches.
+    """
+
+    def __init__(self, length, width, height, roto_error, factor=1.5, seed=0):
+        from dataclasses import replace
+
+        from nodegraph.nodes.exaggerate import exaggerate_poses
+        from nodegraph.nodes.matte import offset_polygon
+        from nodegraph.nodes.synthetic import synthetic_scene
+        sc = synthetic_scene("walker", length=length, width=width, height=height, seed=seed)
+        true_sk = sc["truth_skeleton"]
+        rough_sk = replace(true_sk, features={
+            f: FeatureRef(offset_polygon(r.reference, roto_error), r.layer)
+            for f, r in true_sk.features.items()})
+        p = sc["truth_poses"]
+        rough = Poses(p.values, p.labels, rough_sk, p.frames, layers=p.layers)
+        self.plate = sc["frames"]
+        self.tracks = Tracks(p.frames, (width, height),
+                             forward_kinematics(rough_sk, p.values, p.labels),
+                             sc["tracks"].layers)
+        self.poses = exaggerate_poses(rough, factor)
+        truth_poses = Poses(self.poses.values, p.labels, true_sk, self.poses.frames,
+                            layers=self.poses.layers)
+        self.truth = synthetic_scene("walker", length=length, width=width, height=height,
+                                     seed=seed, poses=truth_poses)["frames"]
+        self._before = sc["tracks"].polygons
+        self._after = forward_kinematics(true_sk, self.poses.values, p.labels)
+        self.shape = (height, width)
+
+    def touched(self, k, grow=2):
+        """Pixels the edit touches at row ``k``: covered by the subject's true outline
+        before or after the edit, grown by ``grow`` px (bool)."""
+        from nodegraph.nodes.raster import BBox
+        from nodegraph.nodes.retexture import polygons_mask
+        polys = [p[k] for p in self._before.values()] + [p[k] for p in self._after.values()]
+        h, w = self.shape
+        return polygons_mask(polys, BBox(0, 0, w, h), grow) > 0

@@ -48,18 +48,24 @@ def test_retexture_picks_the_eq_7_32_frame(alpha, beta, expect):
 
 # ----------------------------------------------------------------------------- identity
 
-def test_unedited_poses_reproduce_the_plate():
+@pytest.mark.parametrize("mode, area_tolerance", [("polygons", 1e-4), ("matte", 0.02)])
+def test_unedited_poses_reproduce_the_plate(mode, area_tolerance):
     s = one_box_scene()
     for rebuild in ("subject", "changed"):
-        r = Retexturer(s.plate, s.tracks, s.poses, rebuild=rebuild)
+        r = Retexturer(s.plate, s.tracks, s.poses, rebuild=rebuild, mode=mode)
         worst = min(psnr(r.render(k).stack("RGB"), s.plate.frame(n).stack("RGB"))
                     for k, n in enumerate(s.frames))
         assert worst >= 40.0, (rebuild, worst)
+        if rebuild == "changed":                 # nothing moved: nothing rebuilt
+            for k, n in enumerate(s.frames):
+                np.testing.assert_array_equal(r.render(k).stack("RGB"),
+                                              s.plate.frame(n).stack("RGB"))
     img = r.render(3)
     assert img.channels == ["R", "G", "B", "A", "subject.matte"]
     np.testing.assert_array_equal(img.pixels["A"], 1.0)
     cov = img.pixels["subject.matte"]
-    assert cov.max() == 1.0 and cov.sum() == pytest.approx(16 * 14, rel=1e-4)
+    # polygons: the exact coverage of the 16 x 14 box; matte: keyed from the plate
+    assert cov.max() == 1.0 and cov.sum() == pytest.approx(16 * 14, rel=area_tolerance)
 
 
 # ----------------------------------------------------------------------------- occlusion
@@ -78,11 +84,12 @@ def _two_layer_scene(n=15, h=72, w=110):
 
 
 def test_a_moved_feature_carries_its_texture_and_leaves_background():
+    # mode="polygons": the clean plate's inpainted rows below are its dilate's
     s = _two_layer_scene()
     k = 7                                    # the tile sits on the panel at x ~ 45-59
     vals = s.values.copy()
     vals[k, 4], vals[k, 5] = np.pi / 2, 30.0  # the tile to x 10-24, y 50-64: off the panel
-    r = Retexturer(s.plate, s.tracks, s.poses.replace(values=vals))
+    r = Retexturer(s.plate, s.tracks, s.poses.replace(values=vals), mode="polygons")
     img, info = r.render(k, return_info=True)
     out = img.stack("RGB")
     truth = s.truth(vals[k:k + 1])[0]
@@ -131,7 +138,9 @@ def test_holes_use_neighbouring_frames_before_the_mean_colour():
     assert scores[8][0] > scores[0][0] + 10
 
 
-def test_only_the_changed_region_is_rebuilt():
+@pytest.mark.parametrize("mode, right", [("polygons", 60), ("matte", 70)])
+def test_only_the_changed_region_is_rebuilt(mode, right):
+    """(mode="matte" rebuilds ``reach`` = 8 px farther round the subject)"""
     s = _two_layer_scene()
     grain = np.random.default_rng(1).normal(0, 0.01, (s.h, s.w, 3)).astype(np.float32)
 
@@ -142,7 +151,7 @@ def test_only_the_changed_region_is_rebuilt():
     plate = s.plate.derive(grainy)
     vals = s.values.copy()
     vals[3, 5] += 12.0                        # nudge the tile on one frame only
-    r = Retexturer(plate, s.tracks, s.poses.replace(values=vals))
+    r = Retexturer(plate, s.tracks, s.poses.replace(values=vals), mode=mode)
     for k in (2, 3):
         img, info = r.render(k, return_info=True)
         diff = np.abs(img.stack("RGB") - plate.frame(s.frames[k]).stack("RGB")).max(-1)
@@ -150,7 +159,7 @@ def test_only_the_changed_region_is_rebuilt():
             assert info["changed"] == [] and diff.max() == 0.0
         else:
             assert info["changed"] == ["tile"]
-            assert diff[:, :8].max() == 0.0 and diff[:, 60:].max() == 0.0  # grain kept
+            assert diff[:, :8].max() == 0.0 and diff[:, right:].max() == 0.0  # grain kept
             assert diff[20:34, 26:38].max() > 0.05                          # tile moved
 
 

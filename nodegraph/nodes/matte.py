@@ -1,0 +1,284 @@
+"""The subject matte and the parts' skinning weights of Retexture's ``mode="matte"``.
+
+A compositor does not trust roto to the pixel: the subject is separated from its
+background by a matte (here: the plate against the clean plate, refined to the image's
+edges by a guided filter), and every matte pixel is carried by the parts near it with
+smooth weights, as linear blend skinning carries a mesh's vertices with its bones.  The
+functions here are plain numpy/cv2 on one crop; :class:`.retexture.Retexturer` uses them.
+
+Everything is elementwise numpy or cv2 per-pixel filtering (distance transforms, box
+filters, remap): no BLAS products over pixel arrays, so results do not depend on library
+thread counts.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .raster import BBox
+
+
+# ----------------------------------------------------------------------------- polygons
+
+
+def offset_polygon(polygon, distance: float, miter_limit: float = 3.0) -> np.ndarray:
+    """``polygon`` (V, 2) with every edge moved ``distance`` pixels outwards (negative:
+    inwards), the same vertices: each moves along its corner's bisector by the miter
+    length ``distance / cos(half the turn)``, capped at ``miter_limit * |distance|`` so a
+    sharp corner does not shoot off.  Either vertex order.  A rough roto of a part: the
+    shape drawn a little inside (or outside) its true outline."""
+    p = np.asarray(polygon, dtype=np.float64)
+    d = float(distance)
+    if d == 0.0 or len(p) < 3:
+        return p.copy()
+    area2 = np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+    edge = np.roll(p, -1, axis=0) - p                               # edge i: v_i -> v_i+1
+    length = np.maximum(np.linalg.norm(edge, axis=1, keepdims=True), 1e-12)
+    # outward normal: the edge turned towards the outside for this winding
+    normal = np.stack([edge[:, 1], -edge[:, 0]], -1) / length * np.sign(area2)
+    prev = np.roll(normal, 1, axis=0)                               # edge i-1 ends at v_i
+    bis = prev + normal
+    cos_half2 = np.maximum(0.5 * (1.0 + np.sum(prev * normal, axis=1, keepdims=True)), 1e-12)
+    # miter: along the bisector, far enough that both edges move by d
+    shift = bis / (2.0 * cos_half2)
+    n = np.linalg.norm(shift, axis=1, keepdims=True)
+    shift = np.where(n > miter_limit, shift / n * miter_limit, shift)
+    return p + d * shift
+
+
+def polygon_distance(polygon, box: BBox, inside: np.ndarray | None = None) -> np.ndarray:
+    """Distance in pixels from every pixel centre of ``box`` to ``polygon``: 0 inside,
+    outside the distance to the nearest inside pixel centre less half a pixel (about the
+    distance to the outline).  float32 ``box.shape``; exact Euclidean
+    (cv2.distanceTransform, DIST_MASK_PRECISE).  ``inside`` may be given (uint8 0/1)."""
+    if inside is None:
+        inside = np.zeros(box.shape, np.uint8)
+        q = np.round((np.asarray(polygon, np.float64) - (box.x0 + 0.5, box.y0 + 0.5)) * 16)
+        cv2.fillPoly(inside, [q.astype(np.int32)], 1, cv2.LINE_8, shift=4)
+    if not inside.any():
+        return np.full(box.shape, np.inf, np.float32)
+    d = cv2.distanceTransform((inside == 0).astype(np.uint8), cv2.DIST_L2,
+                              cv2.DIST_MASK_PRECISE)
+    return np.maximum(d - 0.5, 0.0).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- weights
+
+
+def skinning_weights(distances, claim: float = 0.0, blend: float = 3.0,
+                     reach: float = 8.0) -> np.ndarray:
+    """Per-part weights (P, h, w) float32 from each part's distance map (P, h, w),
+    parts listed nearest the camera first; they sum to 1 within ``reach`` of some part
+    and are 0 beyond it (a pixel far from every part is not the subject).
+
+    Two stages.  Depth: a part owns, wholly, the pixels within ``claim`` px of its
+    polygon that no nearer part owns (front to back, so where parts overlap the nearer
+    wins, as the layers composite).  Joints: what no part owns (outside every polygon:
+    the rims rough roto leaves, the gap around a bending knee, hair, clothing) is shared
+    among all parts by a softmax of their distances, ``w_j ~ exp(-d_j / blend)``: a
+    pixel half way between thigh and shin moves half with each, the weight changing
+    smoothly across the joint, as in linear blend skinning's bone weights.  ``blend``
+    0 gives each such pixel wholly to its nearest part.
+    """
+    d = np.asarray(distances, dtype=np.float32)
+    P = d.shape[0]
+    w = np.zeros(d.shape, np.float32)
+    if P == 0:
+        return w
+    free = np.ones(d.shape[1:], np.float32)
+    for j in range(P):
+        own = (d[j] <= claim).astype(np.float32) * free
+        w[j] = own
+        free -= own
+    dmin = d.min(axis=0)
+    near = dmin <= reach
+    if blend > 0:
+        with np.errstate(invalid="ignore"):
+            gap = d - dmin[None]
+        # beyond 60 blends a part's weight is 0 in float32 anyway; inf - inf (no part
+        # near) would be NaN
+        gap = np.where(np.isfinite(gap), np.minimum(gap, 60.0 * blend), 60.0 * blend)
+        e = np.exp(-gap / np.float32(blend))
+    else:
+        e = (d == dmin[None]).astype(np.float32)
+    e /= e.sum(axis=0, keepdims=True)
+    w += (free * near)[None] * e
+    w *= near[None]
+    return w
+
+
+def blended_source_map(weights, M, m, box: BBox):
+    """Backward linear blend skinning: the source point of every pixel of ``box``,
+    ``y(x) = sum_j w_j(x) (M_j x + m_j)``, as cv2.remap maps (float32, cv2 pixel
+    convention: centres at integers).
+
+    ``weights`` (P, h, w) are the output-frame weights (:func:`skinning_weights` of the
+    edited polygons), ``M`` (P, 2, 2), ``m`` (P, 2) each part's map from the output
+    frame to the source frame (:func:`.retexture.texel_map`).  Pixels no part weighs
+    map to themselves.  Elementwise sums, one part at a time (no matmul over pixels).
+    """
+    h, w = box.shape
+    x = (np.arange(w, dtype=np.float64) + box.x0 + 0.5)[None, :]
+    y = (np.arange(h, dtype=np.float64) + box.y0 + 0.5)[:, None]
+    sx = np.zeros((h, w), np.float64)
+    sy = np.zeros((h, w), np.float64)
+    total = np.zeros((h, w), np.float64)
+    for j in range(len(weights)):
+        wj = weights[j].astype(np.float64)
+        sx += wj * (M[j][0, 0] * x + M[j][0, 1] * y + m[j][0])
+        sy += wj * (M[j][1, 0] * x + M[j][1, 1] * y + m[j][1])
+        total += wj
+    none = total <= 0
+    sx = np.where(none, x, sx / np.where(none, 1.0, total))
+    sy = np.where(none, y, sy / np.where(none, 1.0, total))
+    return (sx - 0.5).astype(np.float32), (sy - 0.5).astype(np.float32)
+
+
+def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
+    """How far the matte reaches beyond each part's polygon, as (area, outline) sums:
+    the width of the rim the roto missed is ``area / outline`` px.
+
+    ``alpha`` the subject matte, ``cover`` the polygons' union coverage, ``distances``
+    (P, h, w) to each polygon, ``perimeters`` (P,) their lengths.  Only pixels outside
+    every polygon and nearest part j count for j: ``area`` the matte beyond the
+    polygons over the pixels nearest j (``(a - c)`` where the coverage ``c`` is
+    less than the matte ``a``) within ``reach``; ``outline`` the length of
+    j's outline that borders no other part: its perimeter times the share of the
+    pixels less than 1 px outside it that lie outside every polygon (a ratio of pixel
+    counts, so the ring's jagged width cancels).  A part drawn on its outline has width
+    about 0; drawn 3 px inside, about 3.  Returns two (P,) float arrays.
+    """
+    d = np.asarray(distances, np.float32)
+    dmin = d.min(axis=0)
+    nearest = np.argmin(d, axis=0)
+    rim = np.where(cover < 1.0, np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6),
+                                        0.0, 1.0), 0.0)
+    # the rim's area: the uncovered share of each pixel the matte holds beyond the polygons
+    rim *= 1.0 - cover
+    outside = dmin > 0
+    area = np.zeros(len(d))
+    outline = np.zeros(len(d))
+    for j in range(len(d)):
+        mine = outside & (nearest == j)
+        area[j] = float(rim[(nearest == j) & (dmin <= reach)].sum())
+        ring = (d[j] > 0) & (d[j] <= 1.0)
+        n = int(ring.sum())
+        if n:
+            outline[j] = float(perimeters[j]) * float((ring & mine).sum()) / n
+    return area, outline
+
+
+def polygon_perimeter(polygon) -> float:
+    """Length of a closed polygon's outline."""
+    p = np.asarray(polygon, np.float64)
+    return float(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1).sum())
+
+
+# ----------------------------------------------------------------------------- matte
+
+
+MATTE_REFINEMENTS = ("projection", "guided")
+
+
+def difference_matte(plate, clean, low: float = 0.02, high: float = 0.08) -> np.ndarray:
+    """Coarse subject alpha (h, w) float32 from the plate against the clean plate
+    (difference keying): the largest channel difference ``|P - B|``, 0 at ``low`` or
+    less (grain, compression), 1 at ``high`` or more, linear between."""
+    diff = np.abs(np.asarray(plate, np.float32) - np.asarray(clean, np.float32)).max(axis=-1)
+    return np.clip((diff - low) / max(high - low, 1e-6), 0.0, 1.0).astype(np.float32)
+
+
+def refine_matte(alpha, guide, radius: int = 2, eps: float = 1e-3) -> np.ndarray:
+    """A matte snapped to the image's edges: He, Sun and Tang's guided filter (ECCV
+    2010, sec. 3: the output is locally a linear function of the guide, ``q = a I + b``
+    over every ``(2 radius + 1)^2`` window, ``eps`` the ridge regulariser), by
+    cv2.ximgproc.guidedFilter, guided by the plate's colour.  Clipped to [0, 1].
+
+    On textured subjects it is the weaker of the two refinements here (the walker,
+    edge pixels: mean alpha error 0.19 at radius 1 against 0.022 for
+    :func:`projection_matte`; benchmarks/retexture_roto.py prints both), since a
+    window holding a checker and the background is not the two-colour line the
+    filter's local linear model fits.
+    """
+    if radius <= 0:
+        return np.clip(alpha, 0.0, 1.0).astype(np.float32)
+    g = np.ascontiguousarray(np.asarray(guide, np.float32)[..., :3])
+    q = cv2.ximgproc.guidedFilter(g, np.ascontiguousarray(alpha, np.float32), int(radius),
+                                  float(eps))
+    return np.clip(q, 0.0, 1.0).astype(np.float32)
+
+
+def grow_colour(colour, have, iterations: int) -> np.ndarray:
+    """``colour`` (h, w, C) spread from the pixels in ``have`` into their neighbours,
+    one pixel a pass (each new pixel the mean of its known 3x3 neighbours)."""
+    c = np.where(have[..., None], colour, 0.0).astype(np.float32)
+    w = have.astype(np.float32)
+    C = c.shape[2]
+    for _ in range(int(iterations)):
+        cb = cv2.boxFilter(c, -1, (3, 3), normalize=False,
+                           borderType=cv2.BORDER_CONSTANT).reshape(c.shape)
+        wb = cv2.boxFilter(w, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        grow = (wb > 0) & (w == 0)
+        if not grow.any():
+            break
+        c[grow] = cb[grow] / wb[grow][:, None]
+        w[grow] = 1.0
+    return c.reshape(*c.shape[:2], C)
+
+
+def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
+    """Alpha of the edge band of a hard subject mask, in closed form from the
+    compositing equation ``P = a F + (1 - a) B`` with the background ``B`` known (the
+    clean plate) and the foreground ``F`` taken from the nearest sure-subject pixels:
+    ``a = <P - B, F - B> / |F - B|^2`` (least squares over the channels), clipped.
+
+    ``hard`` (h, w) bool; pixels more than ``radius`` px inside it are 1, more than
+    ``radius`` outside 0, the band between is solved (where ``|F - B|`` is too small
+    to tell, the hard mask stays).  This is the difference matte of a blue-screen
+    keyer with a known backing, per pixel.
+    """
+    hard = np.asarray(hard, bool).astype(np.uint8)
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    sure = cv2.erode(hard, disk) > 0
+    out = cv2.dilate(hard, disk) == 0
+    P = np.asarray(plate, np.float32)
+    B = np.asarray(clean, np.float32)
+    F = grow_colour(P, sure, 2 * radius + 1)
+    d = F - B
+    den = (d * d).sum(-1)
+    num = ((P - B) * d).sum(-1)
+    a = np.where(den > 1e-4, np.clip(num / np.maximum(den, 1e-12), 0.0, 1.0), hard)
+    return np.where(sure, 1.0, np.where(out, 0.0, a)).astype(np.float32)
+
+
+def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
+                  radius: int = 2, eps: float = 1e-3, reach: float = 8.0,
+                  core: float = 4.0, given=None, floor: float = 0.02,
+                  refine: str = "projection") -> np.ndarray:
+    """The subject's alpha over a crop (h, w) float32.
+
+    ``plate``, ``clean`` (h, w, C) the crop of the frame and of the clean plate,
+    ``distance`` (h, w) each pixel's distance to the nearest tracked polygon (0 inside).
+    Unless a matte is ``given``: :func:`difference_matte`, with the polygons' interior
+    more than ``core`` px from their outline counted as subject (a part whose colour
+    matches the background there is still the subject), refined by
+    :func:`projection_matte` (``refine="projection"``) or :func:`refine_matte`
+    (``"guided"``).  Either way the matte is cut to ``reach`` px of the polygons
+    (the subject is near its roto: elsewhere the plate stays as it is) and values under
+    ``floor`` are set to 0 (there the plate is kept exactly).
+    """
+    if given is None:
+        a = difference_matte(plate, clean, low, high)
+        if core >= 0:
+            inner = cv2.distanceTransform((distance <= 0).astype(np.uint8), cv2.DIST_L2,
+                                          cv2.DIST_MASK_PRECISE)
+            a = np.maximum(a, (inner > core).astype(np.float32))
+        if refine == "projection":
+            a = projection_matte(plate, clean, a >= 0.5, max(int(radius), 1))
+        else:
+            a = refine_matte(a, plate, radius, eps)
+    else:
+        a = np.clip(np.asarray(given, np.float32), 0.0, 1.0)
+    a = np.where((distance <= reach) & (a >= floor), a, 0.0)
+    return a.astype(np.float32)
