@@ -143,11 +143,14 @@ def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     (P, h, w) to each polygon, ``perimeters`` (P,) their lengths.  Only pixels outside
     every polygon and nearest part j count for j: ``area`` the matte beyond the
     polygons over the pixels nearest j (``(a - c)`` where the coverage ``c`` is
-    less than the matte ``a``) within ``reach``; ``outline`` the length of
+    less than the matte ``a``) within ``reach``, less what j's polygon covers beyond
+    the matte (``c - a`` where more: the first part in ``distances``' order owns a
+    pixel inside several); ``outline`` the length of
     j's outline that borders no other part: its perimeter times the share of the
     pixels less than 1 px outside it that lie outside every polygon (a ratio of pixel
     counts, so the ring's jagged width cancels).  A part drawn on its outline has width
-    about 0; drawn 3 px inside, about 3.  Returns two (P,) float arrays.
+    about 0; drawn 3 px inside, about 3; 3 px outside, about -3.  Returns two (P,)
+    float arrays.
     """
     d = np.asarray(distances, np.float32)
     dmin = d.min(axis=0)
@@ -156,12 +159,15 @@ def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
                                         0.0, 1.0), 0.0)
     # the rim's area: the uncovered share of each pixel the matte holds beyond the polygons
     rim *= 1.0 - cover
+    # and what the polygons cover that the matte does not (roto drawn outside the part)
+    spill = np.maximum(np.asarray(cover, np.float32) - alpha, 0.0)
     outside = dmin > 0
     area = np.zeros(len(d))
     outline = np.zeros(len(d))
     for j in range(len(d)):
         mine = outside & (nearest == j)
-        area[j] = float(rim[(nearest == j) & (dmin <= reach)].sum())
+        area[j] = float(rim[(nearest == j) & (dmin <= reach)].sum()) \
+            - float(spill[nearest == j].sum())
         ring = (d[j] > 0) & (d[j] <= 1.0)
         n = int(ring.sum())
         if n:

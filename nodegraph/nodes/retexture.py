@@ -421,8 +421,8 @@ class Retexturer:
                  mode: str = "matte", matte: str = "", matte_low: float = 0.02,
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
-                 blend: float = 3.0, matte_refine: str = "projection", grow: float = -1.0,
-                 matte_frames=None):
+                 blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
+                 grow: float = 0.0, matte_frames=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         if mode not in RENDER_MODES:
@@ -435,7 +435,7 @@ class Retexturer:
         if matte_refine not in MATTE_REFINEMENTS:
             raise ValueError(f"unknown matte refinement {matte_refine!r}")
         self.matte_refine = matte_refine
-        self.grow = float(grow)
+        self.fit_roto_widths, self.grow = bool(fit_roto), float(grow)
         if self.matte_channel and matte_frames is None \
                 and self.matte_channel not in plate.channel_names:
             raise ValueError(f"matte channel {self.matte_channel!r} is not in the plate "
@@ -601,7 +601,10 @@ class Retexturer:
             a = coverage_in_box(poly, sbox)
             layers = self.tracks.layers
             my_layer = layers[f][row] if f in layers else 0.0
-            others = [(g, p[row]) for g, p in self.tracks.polygons.items() if g != f]
+            # mode="matte": the parts as grown to their matte (fit_roto), not the roto
+            shapes = self.src_polys if self.mode == "matte" else self.tracks.polygons
+            others = [(g, shapes[g][row]) for g in self.tracks.polygons
+                      if g != f and g in shapes]
             nearer = [p for g, p in others if layers[g][row] > my_layer]
             farther = [p for g, p in others if layers[g][row] <= my_layer]
             clear = np.ones(sbox.shape, bool)
@@ -807,16 +810,17 @@ class Retexturer:
         return d
 
     def fit_roto(self) -> dict:
-        """mode="matte" with ``grow`` < 0: how far each part's roto lies inside its
-        matte, estimated once and every part's reference grown by it
-        (:func:`.matte.rim_widths` over ``background_samples`` evenly spaced rows, at
-        most 5); then the polygon-exact layers take the whole limb, and a nearer limb's
-        rim is not left on the part behind it.  A fixed ``grow`` >= 0 is used as given.
-        Returns ``{feature: px}``."""
+        """mode="matte" with ``fit_roto``: how far each part's roto lies inside (or
+        outside) its matte, estimated once and every part's reference grown (or
+        shrunk) by it (:func:`.matte.rim_widths` over ``background_samples`` evenly
+        spaced rows, at most 5, offset by :func:`.matte.offset_polygon`); then the
+        polygon-exact layers take the whole limb and no background, and a nearer limb's
+        rim is not left on the part behind it.  Without ``fit_roto`` every part grows
+        by ``grow``.  Returns ``{feature: px}``."""
         with self._lock:
             if self._grown is not None:
                 return self._grown
-        if self.grow >= 0:
+        if not self.fit_roto_widths:
             widths = {f: self.grow for f in self.features}
         else:
             rows = [r for r in range(len(self.source_frames))
@@ -835,12 +839,12 @@ class Retexturer:
                 for j, f in enumerate(got["order"]):
                     area[f] += a[j]
                     length[f] += l[j]
-            widths = {f: float(min(self.reach, area[f] / length[f])) if length[f] > 0
-                      else 0.0 for f in self.features}
+            widths = {f: float(np.clip(area[f] / length[f], -self.reach, self.reach))
+                      if length[f] > 0 else 0.0 for f in self.features}
         with self._lock:
             if self._grown is None:
                 for f, e in widths.items():
-                    if e > 0:
+                    if e != 0:
                         self.refs[f] = offset_polygon(self._given_refs[f], e)
                         A, b, _ = self.src[f]
                         self.src_polys[f] = np.einsum("tij,vj->tvi", A, self.refs[f]) \
@@ -1136,9 +1140,10 @@ class Retexture(Node):
     difference key whose edge band is solved in closed form, ``matte_refine``), or from
     a ``matte`` channel of the plate or of the ``matte`` input, and is cut to ``reach``
     px around the polygons (a pixel far from every part stays).  Each part's polygon
-    first grows by how far the matte reaches beyond it (``grow=-1``: estimated per
+    first grows by how far the matte reaches beyond it (``fit_roto``: estimated per
     part over a few frames), so the polygon-exact layers above take the whole limb
-    and a nearer limb's rim is not left on the part behind it.  What the matte still
+    and a nearer limb's rim is not left on the part behind it (roto drawn outside the
+    part shrinks by as much, so it takes in no background).  What the matte still
     holds beyond the polygons (hair, clothing, uneven roto) is warped by backward
     linear blend skinning: per output pixel, weights from its distance to each edited
     polygon (nearer layer wins inside polygons, a softmax of distances over ``blend``
@@ -1204,9 +1209,11 @@ class Retexture(Node):
               "farther matte is not the subject", min=0.0, max=256.0),
         Param("core", "float", 4.0, "pixels inside the polygons beyond which the subject "
               "is keyed as subject whatever its colour", min=0.0),
-        Param("grow", "float", -1.0, "pixels every part's polygon grows by; -1: "
-              "estimated per part from how far the matte reaches beyond it", min=-1.0,
-              max=256.0),
+        Param("fit_roto", "bool", True, "grow (or shrink) each part's polygon by how "
+              "far its matte reaches beyond (or falls short of) it, estimated over a few "
+              "frames"),
+        Param("grow", "float", 0.0, "pixels every part's polygon grows by when fit_roto "
+              "is off (negative: shrinks)", min=-64.0, max=64.0),
         Param("claim", "float", 0.0, "pixels beyond its polygon within which a nearer "
               "part owns the matte over the parts behind", min=0.0, max=64.0),
         Param("blend", "float", 3.0, "pixels over which the parts' weights blend "
