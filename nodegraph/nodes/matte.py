@@ -22,7 +22,7 @@ from .raster import BBox
 # ----------------------------------------------------------------------------- polygons
 
 
-def offset_polygon(polygon, distance: float, miter_limit: float = 3.0) -> np.ndarray:
+def offset_polygon(polygon, distance: float, miter_limit: float = 5.0) -> np.ndarray:
     """``polygon`` (V, 2) with every edge moved ``distance`` pixels outwards (negative:
     inwards), the same vertices: each moves along its corner's bisector by the miter
     length ``distance / cos(half the turn)``, capped at ``miter_limit * |distance|`` so a
@@ -144,8 +144,7 @@ def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     every polygon and nearest part j count for j: ``area`` the matte beyond the
     polygons over the pixels nearest j (``(a - c)`` where the coverage ``c`` is
     less than the matte ``a``) within ``reach``, less what j's polygon covers beyond
-    the matte (``c - a`` where more: the first part in ``distances``' order owns a
-    pixel inside several); ``outline`` the length of
+    the matte (``c - a`` where more, shared among the polygons holding the pixel); ``outline`` the length of
     j's outline that borders no other part: its perimeter times the share of the
     pixels less than 1 px outside it that lie outside every polygon (a ratio of pixel
     counts, so the ring's jagged width cancels).  A part drawn on its outline has width
@@ -162,12 +161,16 @@ def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     # and what the polygons cover that the matte does not (roto drawn outside the part)
     spill = np.maximum(np.asarray(cover, np.float32) - alpha, 0.0)
     outside = dmin > 0
+    # a pixel inside several polygons spills for each of them alike (the torso's spill
+    # under a limb drawn over its edge is the torso's as much as the limb's)
+    inside = d <= 0
+    spill = spill / np.maximum(inside.sum(axis=0), 1)
     area = np.zeros(len(d))
     outline = np.zeros(len(d))
     for j in range(len(d)):
         mine = outside & (nearest == j)
         area[j] = float(rim[(nearest == j) & (dmin <= reach)].sum()) \
-            - float(spill[nearest == j].sum())
+            - float(spill[inside[j]].sum())
         ring = (d[j] > 0) & (d[j] <= 1.0)
         n = int(ring.sum())
         if n:

@@ -839,8 +839,13 @@ class Retexturer:
                 for j, f in enumerate(got["order"]):
                     area[f] += a[j]
                     length[f] += l[j]
-            widths = {f: float(np.clip(area[f] / length[f], -self.reach, self.reach))
-                      if length[f] > 0 else 0.0 for f in self.features}
+            # partial pooling (empirical Bayes): a part seen mostly over other parts
+            # (little outline against the background) leans on the whole subject's
+            # width, with the weight of a quarter of its own perimeter of outline
+            pooled = sum(area.values()) / max(sum(length.values()), 1e-9)
+            prior = {f: 0.25 * polygon_perimeter(self._given_refs[f]) for f in self.features}
+            widths = {f: float(np.clip((area[f] + prior[f] * pooled) / (length[f] + prior[f]),
+                                       -self.reach, self.reach)) for f in self.features}
         with self._lock:
             if self._grown is None:
                 for f, e in widths.items():

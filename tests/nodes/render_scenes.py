@@ -107,37 +107,35 @@ def psnr(a, b, mask=None):
 class RoughRotoWalker:
     """The walker with rough roto and exaggerated poses, and the truth to compare with.
 
-    Every part's polygon is drawn ``roto_error`` px outside its true outline (negative:
-    inside; :func:`nodegraph.nodes.matte.offset_polygon` of the reference, same
-    vertices), so the tracks and the skeleton's references are the rough shapes moving
-    with the true motion.  ``poses`` (truth values on the rough skeleton) are
-    exaggerated by ``factor``; ``truth`` is SyntheticScene rendering those poses;
-    :meth:`touched` the pixels the edit touches.
+    SyntheticScene's ``roto_error`` draws every part's polygon that many px outside its
+    true outline (negative: inside), same vertices; the skeleton is the true one with
+    those rough shapes as references (frame 1's polygons, as RecoverStructure would
+    take them), so the poses are the true motion.  ``poses`` are exaggerated by
+    ``factor``; ``truth`` is SyntheticScene rendering them; :meth:`touched` the
+    pixels the edit touches.
     """
 
     def __init__(self, length, width, height, roto_error, factor=1.5, seed=0):
         from dataclasses import replace
 
         from nodegraph.nodes.exaggerate import exaggerate_poses
-        from nodegraph.nodes.matte import offset_polygon
         from nodegraph.nodes.synthetic import synthetic_scene
-        sc = synthetic_scene("walker", length=length, width=width, height=height, seed=seed)
+        sc = synthetic_scene("walker", length=length, width=width, height=height, seed=seed,
+                             roto_error=roto_error)
         true_sk = sc["truth_skeleton"]
+        self.tracks = sc["tracks"]
         rough_sk = replace(true_sk, features={
-            f: FeatureRef(offset_polygon(r.reference, roto_error), r.layer)
+            f: FeatureRef(self.tracks.polygons[f][0], r.layer)
             for f, r in true_sk.features.items()})
         p = sc["truth_poses"]
-        rough = Poses(p.values, p.labels, rough_sk, p.frames, layers=p.layers)
         self.plate = sc["frames"]
-        self.tracks = Tracks(p.frames, (width, height),
-                             forward_kinematics(rough_sk, p.values, p.labels),
-                             sc["tracks"].layers)
-        self.poses = exaggerate_poses(rough, factor)
+        self.poses = exaggerate_poses(
+            Poses(p.values, p.labels, rough_sk, p.frames, layers=p.layers), factor)
         truth_poses = Poses(self.poses.values, p.labels, true_sk, self.poses.frames,
                             layers=self.poses.layers)
         self.truth = synthetic_scene("walker", length=length, width=width, height=height,
                                      seed=seed, poses=truth_poses)["frames"]
-        self._before = sc["tracks"].polygons
+        self._before = forward_kinematics(true_sk, p.values, p.labels)
         self._after = forward_kinematics(true_sk, self.poses.values, p.labels)
         self.shape = (height, width)
 

@@ -1,0 +1,106 @@
+"""Retexture against rough roto (issue 15): mode="matte" and mode="polygons" on the walker
+with every polygon drawn ``roto_error`` px off its part, Exaggerate 1.5, against
+SyntheticScene rendering the exaggerated poses.
+
+For each roto error (default -3, 0, +3 px: inside, exact, outside) and mode, prints the
+PSNR over the pixels the edit touches (the subject's true outline before or after the
+edit, grown by 2 px), pooled over the frames (one MSE over all their pixels) and the
+worst frame; the goals: >= 36 dB at -3, >= 34 dB at +3, >= 40 dB exact.  Also the
+per-part roto widths mode="matte" estimates (the truth is -roto_error) and the subject
+matte's accuracy on one frame: mean alpha error over the edge pixels for the
+closed-form refinement and the guided filter.
+
+    python benchmarks/retexture_roto.py [--width 960 --height 540] [--length 40]
+        [--every 4] [--errors -3,0,3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+from nodegraph.nodes.matte import subject_matte  # noqa: E402
+from nodegraph.nodes.raster import BBox, coverage_in_box  # noqa: E402
+from nodegraph.nodes.retexture import Retexturer  # noqa: E402
+from tests.nodes.render_scenes import RoughRotoWalker  # noqa: E402
+
+GOALS = {-3.0: 36.0, 0.0: 40.0, 3.0: 34.0}
+
+
+def pooled_psnr(squared_errors: list[np.ndarray]) -> float:
+    mse = float(np.concatenate(squared_errors).mean())
+    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def matte_accuracy(scene: RoughRotoWalker, r: Retexturer, k: int) -> dict:
+    """Mean |alpha - true coverage| over the true edge pixels of frame row ``k``."""
+    n = int(scene.tracks.frames[k])
+    image = scene.plate.frame(n)
+    h, w = scene.shape
+    full = BBox(0, 0, w, h)
+    true = np.zeros((h, w), np.float32)
+    for p in scene._before.values():
+        c = coverage_in_box(p[k], full)
+        true += c * (1.0 - true)
+    edge = (true > 0.01) & (true < 0.99)
+    got = r.row_matte(k, image)
+    box = got["box"]
+    out = {}
+    for refine in ("projection", "guided"):
+        a = np.zeros((h, w), np.float32)
+        a[box.slices] = subject_matte(got["plate"], r.background[box.slices],
+                                      got["distances"].min(axis=0), r.matte_low,
+                                      r.matte_high, r.matte_radius, r.matte_eps, r.reach,
+                                      r.core, refine=refine)
+        out[refine] = float(np.abs(a - true)[edge].mean())
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--width", type=int, default=960)
+    ap.add_argument("--height", type=int, default=540)
+    ap.add_argument("--length", type=int, default=40)
+    ap.add_argument("--every", type=int, default=4, help="render every n-th frame")
+    ap.add_argument("--errors", default="-3,0,3", help="roto errors, px")
+    args = ap.parse_args(argv)
+    rows = list(range(1, args.length, args.every))
+    print(f"walker {args.width}x{args.height}, {args.length} frames, Exaggerate 1.5; "
+          f"rows {rows[0]}..{rows[-1]} every {args.every} ({len(rows)} frames)")
+    for err in (float(e) for e in args.errors.split(",")):
+        scene = RoughRotoWalker(args.length, args.width, args.height, err)
+        for mode in ("polygons", "matte"):
+            t0 = time.perf_counter()
+            r = Retexturer(scene.plate, scene.tracks, scene.poses, mode=mode)
+            sq, per = [], []
+            for k in rows:
+                out = r.render(k).stack("RGB").astype(np.float64)
+                truth = scene.truth.frame(scene.poses.frames[k]).stack("RGB")
+                d = ((out - truth) ** 2)[scene.touched(k)]
+                sq.append(d.ravel())
+                per.append(10 * np.log10(1.0 / d.mean()))
+            value = pooled_psnr(sq)
+            goal = GOALS.get(err)
+            verdict = "" if mode == "polygons" or goal is None else \
+                f"  (goal >= {goal:.0f}: {'met' if value >= goal else 'NOT met'})"
+            print(f"  roto {err:+.0f} px  {mode:8s}: {value:5.1f} dB pooled, worst frame "
+                  f"{min(per):5.1f}, best {max(per):5.1f}; "
+                  f"{(time.perf_counter() - t0) / len(rows):.2f} s/frame{verdict}")
+            if mode == "matte":
+                widths = np.array(list(r.fit_roto().values()))
+                print(f"      estimated roto widths (truth {-err:+.1f}): mean "
+                      f"{widths.mean():+.2f}, range {widths.min():+.2f}..{widths.max():+.2f}")
+                acc = matte_accuracy(scene, r, args.length // 2)
+                print("      matte edge error (mean |alpha - coverage| on edge pixels): "
+                      + ", ".join(f"{k} {v:.3f}" for k, v in acc.items()))
+
+
+if __name__ == "__main__":
+    main()
