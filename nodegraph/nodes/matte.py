@@ -16,7 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .raster import BBox
+from .raster import BBox, coverage_in_box
 
 
 # ----------------------------------------------------------------------------- polygons
@@ -48,14 +48,13 @@ def offset_polygon(polygon, distance: float, miter_limit: float = 5.0) -> np.nda
 
 
 def polygon_distance(polygon, box: BBox, inside: np.ndarray | None = None) -> np.ndarray:
-    """Distance in pixels from every pixel centre of ``box`` to ``polygon``: 0 inside,
-    outside the distance to the nearest inside pixel centre less half a pixel (about the
-    distance to the outline).  float32 ``box.shape``; exact Euclidean
-    (cv2.distanceTransform, DIST_MASK_PRECISE).  ``inside`` may be given (uint8 0/1)."""
+    """Distance in pixels from every pixel centre of ``box`` to ``polygon``: 0 inside
+    (at least half the pixel covered), outside the distance to the nearest inside pixel
+    centre less half a pixel (about the distance to the outline).  float32
+    ``box.shape``; exact Euclidean (cv2.distanceTransform, DIST_MASK_PRECISE).
+    ``inside`` may be given (uint8 0/1)."""
     if inside is None:
-        inside = np.zeros(box.shape, np.uint8)
-        q = np.round((np.asarray(polygon, np.float64) - (box.x0 + 0.5, box.y0 + 0.5)) * 16)
-        cv2.fillPoly(inside, [q.astype(np.int32)], 1, cv2.LINE_8, shift=4)
+        inside = (coverage_in_box(polygon, box) >= 0.5).astype(np.uint8)
     if not inside.any():
         return np.full(box.shape, np.inf, np.float32)
     d = cv2.distanceTransform((inside == 0).astype(np.uint8), cv2.DIST_L2,
@@ -170,12 +169,33 @@ def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     for j in range(len(d)):
         mine = outside & (nearest == j)
         area[j] = float(rim[(nearest == j) & (dmin <= reach)].sum()) \
-            - float(spill[inside[j]].sum())
+            - float(spill[inside[j] | mine].sum())
         ring = (d[j] > 0) & (d[j] <= 1.0)
         n = int(ring.sum())
         if n:
             outline[j] = float(perimeters[j]) * float((ring & mine).sum()) / n
     return area, outline
+
+
+def corner_coefficient(polygon) -> float:
+    """``k`` of the area of a mitred offset: offsetting a polygon by ``e`` px changes its
+    area by ``perimeter e + k e^2``, ``k = sum tan(turn_i / 2)`` over its corners (turns
+    signed: a concave corner gives back area).  4 for a rectangle."""
+    p = np.asarray(polygon, np.float64)
+    e = np.roll(p, -1, axis=0) - p
+    area2 = np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+    prev = np.roll(e, 1, axis=0)
+    cross = prev[:, 0] * e[:, 1] - prev[:, 1] * e[:, 0]
+    turn = np.arctan2(cross, np.sum(prev * e, axis=1)) * np.sign(area2)
+    return float(np.tan(np.clip(turn, -3.0, 3.0) / 2.0).sum())
+
+
+def offset_for_area(area_per_length: float, perimeter: float, corner: float) -> float:
+    """The offset ``e`` whose band has ``area_per_length`` px of area per px of outline:
+    ``perimeter e + corner e^2 = perimeter * area_per_length`` (:func:`corner_coefficient`),
+    to first order ``e = w / (1 + corner w / perimeter)``, ``w`` the plain ratio."""
+    w = float(area_per_length)
+    return w / max(1.0 + corner * w / max(perimeter, 1e-9), 0.5)
 
 
 def polygon_perimeter(polygon) -> float:

@@ -13,7 +13,8 @@ import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks
-from .matte import (MATTE_REFINEMENTS, blended_source_map, offset_polygon, polygon_distance,
+from .matte import (MATTE_REFINEMENTS, blended_source_map, corner_coefficient,
+                    offset_for_area, offset_polygon, polygon_distance,
                     polygon_perimeter, rim_widths, skinning_weights, subject_matte)
 from .raster import BBox, coverage_in_box, over, polygon_bbox
 
@@ -373,6 +374,8 @@ def _union_box(boxes) -> BBox | None:
 
 REBUILD_MODES = ("changed", "subject")
 RENDER_MODES = ("matte", "polygons")
+#: least alpha the matte must have beyond the polygons to count as a rim to warp
+RIM_FLOOR = 0.05
 
 
 def background_dilate(mode: str, dilate: int, reach: float) -> int:
@@ -844,8 +847,13 @@ class Retexturer:
             # width, with the weight of a quarter of its own perimeter of outline
             pooled = sum(area.values()) / max(sum(length.values()), 1e-9)
             prior = {f: 0.25 * polygon_perimeter(self._given_refs[f]) for f in self.features}
-            widths = {f: float(np.clip((area[f] + prior[f] * pooled) / (length[f] + prior[f]),
-                                       -self.reach, self.reach)) for f in self.features}
+            widths = {}
+            for f in self.features:
+                ref = self._given_refs[f]
+                w = (area[f] + prior[f] * pooled) / (length[f] + prior[f])
+                widths[f] = float(np.clip(offset_for_area(w, polygon_perimeter(ref),
+                                                          corner_coefficient(ref)),
+                                          -self.reach, self.reach))
         with self._lock:
             if self._grown is None:
                 for f, e in widths.items():
@@ -925,8 +933,12 @@ class Retexturer:
         # the matte beyond the polygons: over their coverage c what the matte has more,
         # (a - c) / (1 - c), is the rim the polygons miss (rough roto, hair, clothing)
         cover = self._union_cover(polys.values(), box)
-        rim = np.where(cover < 1.0, np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6),
-                                            0.0, 1.0), 0.0).astype(np.float32)
+        # (less than RIM_FLOOR beyond is the matte's own edge error, not a rim: it would
+        # paint a faint copy of the old edge; on the walker the keyed edge is off by
+        # 0.02 on average)
+        rim = np.where((cover < 1.0) & (alpha - cover >= RIM_FLOOR),
+                       np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6), 0.0, 1.0),
+                       0.0).astype(np.float32)
         scale = np.where(alpha > 0, rim / np.maximum(alpha, 1e-6), 0.0)[..., None]
         weights = skinning_weights(got["distances"], self.claim, self.blend, self.reach)
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
@@ -991,8 +1003,11 @@ class Retexturer:
             if not inter.empty:
                 under[_sub(box, inter)] = src["alpha"][_sub(src["box"], inter)]
                 fore[_sub(box, inter)] = src["premult"][_sub(src["box"], inter)]
-        # the plate with its subject taken out: the clean plate where the matte is
-        backdrop = plate - fore + under[..., None] * clean
+        # the plate with its subject taken out: the clean plate where the matte is and
+        # a little round it (an edge keyed a little thin would leave a ghost of itself),
+        # eased into the plate as it is farther out (grain, what is not the subject)
+        near = feather_weight(dilate_mask(under > 0, 2), 2.0)[..., None]
+        backdrop = plate + near * (clean - plate)
         pad = int(np.ceil(self.reach)) + 3
         present = [f for f in after
                    if not _intersect(polygon_bbox(after[f], self.shape, pad=pad), box).empty]

@@ -1,0 +1,91 @@
+"""The subject matte and skinning weights of Retexture's mode="matte" (nodegraph/nodes/matte.py)."""
+
+import numpy as np
+import pytest
+
+from nodegraph.nodes.matte import (blended_source_map, corner_coefficient, offset_for_area,
+                                   offset_polygon, polygon_distance, projection_matte,
+                                   rim_widths, skinning_weights)
+from nodegraph.nodes.raster import BBox, coverage_in_box
+
+from .render_scenes import rect
+
+
+def test_offset_polygon_moves_every_edge_and_keeps_the_vertices():
+    sq = rect(10, 10, 20, 20)
+    np.testing.assert_allclose(offset_polygon(sq, 2.0), rect(8, 8, 24, 24))
+    np.testing.assert_allclose(offset_polygon(sq[::-1], -3.0), rect(13, 13, 14, 14)[::-1])
+    assert offset_polygon(sq, 0.0) is not sq and len(offset_polygon(sq, 1.0)) == 4
+
+
+def test_polygon_distance_is_zero_inside_and_euclidean_outside():
+    box = BBox(0, 0, 40, 30)
+    d = polygon_distance(rect(10, 10, 10, 10), box)
+    assert d[15, 15] == 0.0 and d[12, 19] == 0.0
+    assert d[15, 24] == pytest.approx(4.5)            # centre 24.5, nearest inside 19.5
+    assert d[5, 5] == pytest.approx(np.hypot(5, 5) - 0.5, abs=1e-4)
+
+
+def test_skinning_weights_depth_inside_softmax_outside_zero_beyond_reach():
+    # two parts side by side, 2 px apart, the first nearest the camera
+    box = BBox(0, 0, 60, 20)
+    d = np.stack([polygon_distance(rect(5, 5, 20, 10), box),
+                  polygon_distance(rect(27, 5, 20, 10), box)])
+    w = skinning_weights(d, claim=0.0, blend=2.0, reach=6.0)
+    np.testing.assert_allclose(w.sum(0)[d.min(0) <= 6.0], 1.0, atol=1e-6)
+    assert (w[:, d.min(0) > 6.0] == 0).all()               # far from both: not the subject
+    assert w[0, 10, 10] == 1.0 and w[1, 10, 35] == 1.0      # inside: wholly its own
+    # the gap between them, x 25-27: columns 25 and 26 mirror each other
+    assert w[0, 10, 25] == pytest.approx(w[1, 10, 26])
+    assert 0.2 < w[0, 10, 26] < 0.5 < w[0, 10, 25] < 0.8   # smooth, not a step
+    # overlapping: the nearer part wins wholly; claim extends its ownership
+    d2 = np.stack([polygon_distance(rect(5, 5, 20, 10), box),
+                   polygon_distance(rect(15, 5, 30, 10), box)])
+    w2 = skinning_weights(d2, claim=2.0, blend=2.0, reach=6.0)
+    assert w2[0, 10, 20] == 1.0 and w2[0, 10, 26] == 1.0 and w2[1, 10, 28] == 1.0
+
+
+def test_blended_source_map_averages_the_parts_maps():
+    box = BBox(3, 4, 11, 10)                       # 8 x 6 pixels
+    I = np.eye(2)
+    w = np.zeros((2, 6, 8), np.float32)
+    w[0, :, :4] = 1.0
+    w[1, :, 4:] = 0.5
+    w[0, :, 4:] = 0.5
+    mx, my = blended_source_map(w, [I, I], [np.array([10.0, 0.0]), np.array([0.0, 4.0])], box)
+    x = np.arange(8) + 3.0                         # cv2 convention: centres at integers
+    np.testing.assert_allclose(mx[0, :4], x[:4] + 10.0)
+    np.testing.assert_allclose(mx[0, 4:], x[4:] + 5.0)
+    np.testing.assert_allclose(my[2, 4:], 4.0 + 2 + 2.0)
+    none = np.zeros_like(w)                        # no weight: the pixel maps to itself
+    mx, my = blended_source_map(none, [I, I], [np.ones(2), np.ones(2)], box)
+    np.testing.assert_allclose(mx[0], x)
+
+
+def test_projection_matte_recovers_anti_aliased_coverage():
+    box = BBox(0, 0, 48, 40)
+    poly = np.array([[8.3, 6.7], [39.6, 11.2], [30.1, 33.8], [11.4, 29.5]])
+    cov = coverage_in_box(poly, box)
+    rng = np.random.default_rng(0)
+    B = rng.uniform(0.2, 0.3, (40, 48, 3)).astype(np.float32)    # a textured background
+    F = np.array([0.8, 0.4, 0.1], np.float32)
+    P = cov[..., None] * F + (1 - cov[..., None]) * B
+    a = projection_matte(P, B, cov >= 0.5, radius=1)
+    edge = (cov > 0) & (cov < 1)
+    assert np.abs(a - cov)[edge].mean() < 0.01
+    assert np.abs(a - cov).max() < 0.05
+
+
+@pytest.mark.parametrize("error", [2.0, -2.0])
+def test_rim_widths_measure_how_far_the_roto_is_off(error):
+    box = BBox(0, 0, 80, 60)
+    true = np.array([[15.0, 12.0], [62.0, 15.0], [58.0, 47.0], [20.0, 44.0]])
+    alpha = coverage_in_box(true, box)
+    roto = offset_polygon(true, -error)            # drawn `error` px inside (or outside)
+    cover = coverage_in_box(roto, box)
+    d = polygon_distance(roto, box)[None]
+    perimeter = np.linalg.norm(np.roll(roto, -1, 0) - roto, axis=1).sum()
+    area, outline = rim_widths(alpha, cover, d, [perimeter], reach=8.0)
+    assert corner_coefficient(rect(0, 0, 5, 3)) == pytest.approx(4.0)
+    width = offset_for_area(area[0] / outline[0], perimeter, corner_coefficient(roto))
+    assert width == pytest.approx(error, abs=0.1)
