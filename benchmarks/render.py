@@ -3,13 +3,15 @@
 The walker of SyntheticScene at 1920x1080 is written once as an RGBA half zip plate;
 the analysis (pivots, structure, pose fit, exaggeration x2, background plate) runs once
 and stays cached.  Then two graphs' sinks are run over the same frames, interleaved
-(plain, retexture, plain, retexture, ...) so machine noise hits both alike:
+(plain, polygons, matte, plain, ...) so machine noise hits them alike:
 
     plain      ReadImages -> WriteImages                      (zip)
-    retexture  ReadImages -> Retexture -> WriteImages          (zip), same plate
+    polygons   ReadImages -> Retexture(mode=polygons) -> WriteImages   (zip), same plate
+    matte      ReadImages -> Retexture(mode=matte) -> WriteImages      (zip), same plate
 
 Printed: seconds per frame of each (median over the repeats, wall clock and this
-process's CPU time), their ratio (goal: retexture at most 3x plain), and what
+process's CPU time), their ratios (goals: retexture at most 3x plain; mode="matte" at
+most 2x mode="polygons", issue 15), and what
 Retexture reads: the source rows it takes texture from per output frame, and the plate
 frames it actually reads (each row's feature textures are cut once and cached).  Each
 pass builds its Retexture afresh, so its caches start cold: longer passes (--frames)
@@ -59,7 +61,7 @@ def write_plate(folder: str, length: int) -> tuple[str, dict]:
 
 
 def build(folder: str, plate: str, length: int) -> tuple[ng.Graph, str, str]:
-    """One graph holding both passes; returns (graph, plain sink, retexture sink)."""
+    """One graph holding every pass; returns (graph, plain sink, {mode: retexture sink})."""
     g = ng.Graph(cache_dir=os.path.join(folder, "cache"))
     read = g.add("ReadImages", id="plate", path=plate)
     sc = g.add("SyntheticScene", id="scene", scene="walker", length=length, width=W, height=H)
@@ -69,18 +71,21 @@ def build(folder: str, plate: str, length: int) -> tuple[ng.Graph, str, str]:
     bg = g.add("BackgroundPlate", id="background")
     g.connect(read, "frames", bg, "plate")
     g.connect(sc, "tracks", bg, "tracks")
-    rt = g.add("Retexture", id="retexture")
-    g.connect(read, "frames", rt, "plate")
-    g.connect(sc, "tracks", rt, "tracks")
-    g.connect(ex, "poses", rt, "poses")
-    g.connect(bg, "image", rt, "background")
+    sinks = {}
+    for mode in ("polygons", "matte"):
+        rt = g.add("Retexture", id=f"retexture_{mode}", mode=mode)
+        g.connect(read, "frames", rt, "plate")
+        g.connect(sc, "tracks", rt, "tracks")
+        g.connect(ex, "poses", rt, "poses")
+        g.connect(bg, "image", rt, "background")
+        out = g.add("WriteImages", id=f"write_{mode}", compression="zip",
+                    path=os.path.join(folder, mode, f"{mode}.####.exr"))
+        g.connect(rt, "frames", out, "frames")
+        sinks[mode] = out
     plain = g.add("WriteImages", id="write_plain", compression="zip",
                   path=os.path.join(folder, "plain", "plain.####.exr"))
     g.connect(read, "frames", plain, "frames")
-    out = g.add("WriteImages", id="write_retexture", compression="zip",
-                path=os.path.join(folder, "retexture", "retexture.####.exr"))
-    g.connect(rt, "frames", out, "frames")
-    return g, plain, out
+    return g, plain, sinks
 
 
 def timed_run(g: ng.Graph, sink: str, frames: str, n: int) -> tuple[float, float]:
@@ -109,20 +114,21 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory(prefix="nodegraph-render-bench-") as tmp:
         t0 = time.perf_counter()
         plate, scene = write_plate(tmp, args.length)
-        g, plain, out = build(tmp, plate, args.length)
+        g, plain, sinks = build(tmp, plate, args.length)
         first = 1001 + (args.length - args.frames) // 2
         frames = f"{first}-{first + args.frames - 1}"
         # the analysis, once: it lands in the memory and disk caches
         g.evaluate("exaggerate", "poses")
         g.evaluate("background", "image")
         setup = time.perf_counter() - t0
-        # warm-up of both passes (imports, page cache)
-        timed_run(g, plain, frames, args.frames)
-        timed_run(g, out, frames, args.frames)
-        times = {"plain": [], "retexture": []}
+        # warm-up of every pass (imports, page cache)
+        passes = {"plain": plain, "polygons": sinks["polygons"], "matte": sinks["matte"]}
+        for sink in passes.values():
+            timed_run(g, sink, frames, args.frames)
+        times = {name: [] for name in passes}
         for _ in range(args.repeats):
-            times["plain"].append(timed_run(g, plain, frames, args.frames))
-            times["retexture"].append(timed_run(g, out, frames, args.frames))
+            for name, sink in passes.items():
+                times[name].append(timed_run(g, sink, frames, args.frames))
         # what Retexture reads: source rows used per output frame (its own report) and
         # plate frames actually read (a counting wrapper; textures are cached by row)
         from nodegraph.nodes.retexture import Retexturer
@@ -144,9 +150,13 @@ def main(argv=None) -> None:
           f"load average {os.getloadavg()[0]:.1f}; setup and analysis {setup:.0f} s")
     for clock, idx in (("wall", 0), ("cpu", 1)):
         med = print_medians(times, clock, idx)
-        ratio = med["retexture"] / med["plain"]
-        print(f"  {clock:4s} retexture / plain = {ratio:.2f}  (goal <= 3: "
-              f"{'met' if ratio <= 3 else 'NOT met'})")
+        for mode in ("polygons", "matte"):
+            ratio = med[mode] / med["plain"]
+            print(f"  {clock:4s} retexture {mode} / plain = {ratio:.2f}  (goal <= 3: "
+                  f"{'met' if ratio <= 3 else 'NOT met'})")
+        ratio = med["matte"] / med["polygons"]
+        print(f"  {clock:4s} matte / polygons = {ratio:.2f}  (goal <= 2, issue 15: "
+              f"{'met' if ratio <= 2 else 'NOT met'})")
     print(f"  source rows textured from per output frame: mean {np.mean(used):.1f}, "
           f"max {max(used)}; plate frames read: {len(reads) / args.frames:.1f} per output "
           f"frame over the {args.frames} frames ({len(set(reads))} distinct)")

@@ -107,30 +107,41 @@ def skinning_weights(distances, claim: float = 0.0, blend: float = 3.0,
     return w
 
 
-def blended_source_map(weights, M, m, box: BBox):
-    """Backward linear blend skinning: the source point of every pixel of ``box``,
-    ``y(x) = sum_j w_j(x) (M_j x + m_j)``, as cv2.remap maps (float32, cv2 pixel
-    convention: centres at integers).
+def blended_source_points(weights, M, m, x, y):
+    """Backward linear blend skinning: the source point of output points ``(x, y)``
+    (pixel coordinates, any matching shape), ``y(p) = sum_j w_j(p) (M_j p + m_j)``.
 
-    ``weights`` (P, h, w) are the output-frame weights (:func:`skinning_weights` of the
-    edited polygons), ``M`` (P, 2, 2), ``m`` (P, 2) each part's map from the output
-    frame to the source frame (:func:`.retexture.texel_map`).  Pixels no part weighs
-    map to themselves.  Elementwise sums, one part at a time (no matmul over pixels).
+    ``weights`` (P, ...) are the output-frame weights (:func:`skinning_weights` of the
+    edited polygons, normalised here over the parts given), ``M`` (P, 2, 2), ``m``
+    (P, 2) each part's map from the output frame to the source frame
+    (:func:`.retexture.texel_map`).  A point no part weighs maps to itself.  Elementwise
+    sums, one part at a time (no matmul over pixels, so no thread-count dependence).
+    Returns ``(sx, sy)`` float64.
     """
-    h, w = box.shape
-    x = (np.arange(w, dtype=np.float64) + box.x0 + 0.5)[None, :]
-    y = (np.arange(h, dtype=np.float64) + box.y0 + 0.5)[:, None]
-    sx = np.zeros((h, w), np.float64)
-    sy = np.zeros((h, w), np.float64)
-    total = np.zeros((h, w), np.float64)
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    shape = np.broadcast(x, y).shape
+    sx = np.zeros(shape, np.float64)
+    sy = np.zeros(shape, np.float64)
+    total = np.zeros(shape, np.float64)
     for j in range(len(weights)):
-        wj = weights[j].astype(np.float64)
+        wj = np.asarray(weights[j], np.float64)
         sx += wj * (M[j][0, 0] * x + M[j][0, 1] * y + m[j][0])
         sy += wj * (M[j][1, 0] * x + M[j][1, 1] * y + m[j][1])
         total += wj
     none = total <= 0
-    sx = np.where(none, x, sx / np.where(none, 1.0, total))
-    sy = np.where(none, y, sy / np.where(none, 1.0, total))
+    safe = np.where(none, 1.0, total)
+    return np.where(none, x, sx / safe), np.where(none, y, sy / safe)
+
+
+def blended_source_map(weights, M, m, box: BBox):
+    """:func:`blended_source_points` of every pixel of ``box`` (``weights`` (P, h, w)),
+    as cv2.remap maps (float32, cv2's pixel convention: centres at integers)."""
+    h, w = box.shape
+    x = (np.arange(w, dtype=np.float64) + box.x0 + 0.5)[None, :]
+    y = (np.arange(h, dtype=np.float64) + box.y0 + 0.5)[:, None]
+    sx, sy = blended_source_points(weights, M, m, np.broadcast_to(x, (h, w)),
+                                   np.broadcast_to(y, (h, w)))
     return (sx - 0.5).astype(np.float32), (sy - 0.5).astype(np.float32)
 
 

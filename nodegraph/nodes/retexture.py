@@ -13,7 +13,7 @@ import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks
-from .matte import (MATTE_REFINEMENTS, blended_source_map, corner_coefficient,
+from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
                     offset_for_area, offset_polygon, polygon_distance,
                     polygon_perimeter, rim_widths, skinning_weights, subject_matte)
 from .raster import BBox, coverage_in_box, over, polygon_bbox
@@ -344,6 +344,20 @@ def extend_texture(colour: np.ndarray, have: np.ndarray, iterations: int = 4):
     return c, wgt > 0
 
 
+def remap_points(image: np.ndarray, x, y, row: int = 4096) -> np.ndarray:
+    """``image`` sampled bilinearly at the points ``(x, y)`` (N,) (cv2 pixel convention),
+    0 outside: (N,) or (N, C).  cv2.remap over a (N / row, row) map (its maps must be
+    under 32767 on a side)."""
+    n = len(x)
+    rows = max(1, -(-n // row))
+    mx = np.full(rows * row, -10.0, np.float32)
+    my = np.full(rows * row, -10.0, np.float32)
+    mx[:n], my[:n] = x, y
+    out = cv2.remap(image, mx.reshape(rows, row), my.reshape(rows, row), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out.reshape(rows * row, *image.shape[2:])[:n]
+
+
 def feather_weight(region: np.ndarray, feather: float) -> np.ndarray:
     """Blend weight of a rebuilt region: 1 on ``region`` (uint8), easing to 0 over
     ``feather`` pixels outside it (smoothstep of the distance), float32."""
@@ -425,7 +439,7 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, matte_frames=None):
+                 grow: float = 0.0, matte_frames=None, roto_widths: dict | None = None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         if mode not in RENDER_MODES:
@@ -468,6 +482,7 @@ class Retexturer:
         self.src = source_transforms(sk, tracks, transform)
         self._given_refs = dict(self.refs)
         self._grown = None
+        self._widths = None if roto_widths is None else dict(roto_widths)
         self.src_polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
                           for f, (A, b, _) in self.src.items()}
         self.edit = edited_transforms(poses)
@@ -797,11 +812,13 @@ class Retexturer:
         return (img, info) if return_info else img
 
     # -- mode="matte" -------------------------------------------------------------
-    def _part_distances(self, polygons: dict, order: list, box: BBox) -> np.ndarray:
+    def _part_distances(self, polygons: dict, order: list, box: BBox):
         """Distance maps (P, h, w) over ``box`` to each of ``polygons[f]``, f in
-        ``order``; inf beyond ``reach`` + 3 px of a part (computed on its own box)."""
+        ``order``, inf beyond ``reach`` + 3 px of a part (computed on its own box), and
+        the polygons' union coverage (h, w) (each coverage is computed once, for both)."""
         pad = int(np.ceil(self.reach)) + 3
         d = np.full((len(order), *box.shape), np.inf, np.float32)
+        cover = np.zeros(box.shape, np.float32)
         for j, f in enumerate(order):
             pbox = polygon_bbox(polygons[f], self.shape, pad=pad)
             if pbox is None:
@@ -809,8 +826,12 @@ class Retexturer:
             inter = _intersect(pbox, box)
             if inter.empty:
                 continue
-            d[j][_sub(box, inter)] = polygon_distance(polygons[f], pbox)[_sub(pbox, inter)]
-        return d
+            cov = coverage_in_box(polygons[f], pbox)
+            d[j][_sub(box, inter)] = polygon_distance(
+                polygons[f], pbox, (cov >= 0.5).astype(np.uint8))[_sub(pbox, inter)]
+            c = cover[_sub(box, inter)]
+            c += cov[_sub(pbox, inter)] * (1.0 - c)
+        return d, cover
 
     def fit_roto(self) -> dict:
         """mode="matte" with ``fit_roto``: how far each part's roto lies inside (or
@@ -819,11 +840,14 @@ class Retexturer:
         spaced rows, at most 5, offset by :func:`.matte.offset_polygon`); then the
         polygon-exact layers take the whole limb and no background, and a nearer limb's
         rim is not left on the part behind it.  Without ``fit_roto`` every part grows
-        by ``grow``.  Returns ``{feature: px}``."""
+        by ``grow``; ``roto_widths`` given to the constructor (sequence-level work the
+        node caches) are used as they are.  Returns ``{feature: px}``."""
         with self._lock:
             if self._grown is not None:
                 return self._grown
-        if not self.fit_roto_widths:
+        if self._widths is not None:
+            widths = {f: float(self._widths.get(f, 0.0)) for f in self.features}
+        elif not self.fit_roto_widths:
             widths = {f: self.grow for f in self.features}
         else:
             rows = [r for r in range(len(self.source_frames))
@@ -835,7 +859,7 @@ class Retexturer:
                 got = self.row_matte(row, self.plate.frame(int(self.source_frames[row])))
                 if got is None:
                     continue
-                cover = self._union_cover(got["polygons"].values(), got["box"])
+                cover = got["cover"]
                 perimeters = [polygon_perimeter(got["polygons"][f]) for f in got["order"]]
                 a, l = rim_widths(got["alpha"], cover, got["distances"], perimeters,
                                   self.reach)
@@ -867,17 +891,6 @@ class Retexturer:
                 self._grown = widths
         return self._grown
 
-    def _union_cover(self, polygons, box: BBox) -> np.ndarray:
-        """Union of the polygons' exact coverage over ``box``."""
-        cover = np.zeros(box.shape, np.float32)
-        for p in polygons:
-            pbox = polygon_bbox(p, self.shape, pad=1)
-            inter = None if pbox is None else _intersect(pbox, box)
-            if inter is not None and not inter.empty:
-                c = cover[_sub(box, inter)]
-                c += coverage_in_box(p, inter) * (1.0 - c)
-        return cover
-
     def row_matte(self, row: int, image) -> dict | None:
         """The subject's matte in the plate frame of tracks row ``row`` (``image``):
         over the box ``reach`` px around the parts' fitted polygons, the given matte or
@@ -893,7 +906,7 @@ class Retexturer:
         layers = self.tracks.layers
         order = sorted(polys, key=lambda f: (float(layers[f][row]) if f in layers else 0.0,
                                              self.features.index(f)), reverse=True)
-        dist = self._part_distances(polys, order, box)
+        dist, cover = self._part_distances(polys, order, box)
         ys, xs = box.slices
         plate = np.stack([np.asarray(image.pixels[c][ys, xs], np.float32)
                           for c in self.names], -1)
@@ -911,9 +924,9 @@ class Retexturer:
             # the clean plate is inpainted there: a key against it means nothing, the
             # roto is all there is
             unseen = self._unseen[ys, xs]
-            alpha[unseen] = self._union_cover(polys.values(), box)[unseen]
+            alpha[unseen] = cover[unseen]
         return {"box": box, "alpha": alpha, "polygons": polys, "order": order,
-                "distances": dist, "plate": plate}
+                "distances": dist, "plate": plate, "cover": cover}
 
     def source_subject(self, base_n: int, row, read):
         """The subject of the plate frame ``base_n`` (tracks row ``row``), what the
@@ -932,7 +945,7 @@ class Retexturer:
                            0.0)
         # the matte beyond the polygons: over their coverage c what the matte has more,
         # (a - c) / (1 - c), is the rim the polygons miss (rough roto, hair, clothing)
-        cover = self._union_cover(polys.values(), box)
+        cover = got["cover"]
         # (less than RIM_FLOOR beyond is the matte's own edge error, not a rim: it would
         # paint a faint copy of the old edge; on the walker the keyed edge is off by
         # 0.02 on average)
@@ -940,7 +953,13 @@ class Retexturer:
                        np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6), 0.0, 1.0),
                        0.0).astype(np.float32)
         scale = np.where(alpha > 0, rim / np.maximum(alpha, 1e-6), 0.0)[..., None]
-        weights = skinning_weights(got["distances"], self.claim, self.blend, self.reach)
+        # ownership is read only where a rim is (bilinear: and a pixel round it)
+        where = dilate_mask(rim > 0, 1) > 0
+        weights = np.zeros(got["distances"].shape, np.float32)
+        if where.any():
+            ys, xs = np.nonzero(where)
+            weights[:, ys, xs] = skinning_weights(got["distances"][:, ys, xs], self.claim,
+                                                  self.blend, self.reach)
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
                 "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
                 "order": got["order"], "weights": weights}
@@ -1015,42 +1034,40 @@ class Retexturer:
                                                self.features.index(f)), reverse=True)
         if not order:
             return backdrop, np.zeros((h, w), np.float32), 1.0
-        weights = skinning_weights(self._part_distances(after, order, box), self.claim,
-                                   self.blend, self.reach)
-        support = weights.sum(axis=0)
+        # the polygons take their interiors exactly (each part's own texture, eq.
+        # 7.32); the warp is needed only where they leave something uncovered
+        layers, cover = self._polygon_layers(k, read, box, order, after, info)
+        dist, _ = self._part_distances(after, order, box)
+        band = (dist.min(axis=0) <= self.reach) & (cover < 0.9999)
         movable = [j for j, f in enumerate(order)
                    if src is not None and f in src["order"] and self.usable[f][row]]
-        maps = [texel_map(self.edit[order[j]][0][k], self.edit[order[j]][1][k],
-                          self.src[order[j]][0][row], self.src[order[j]][1][row])
-                for j in movable]
-        alpha = np.zeros((h, w), np.float32)
+        rest = np.zeros((h, w), np.float32)
         colour = np.zeros((h, w, len(self.names)), np.float32)
-        agree = np.zeros((h, w), np.float32)
-        if movable:
-            mx, my = blended_source_map(weights[movable], [M for M, _ in maps],
-                                        [m for _, m in maps], box)
+        if movable and band.any():
+            # per band pixel (flattened): weights, source point, what is read there
+            ys, xs = np.nonzero(band)
+            weights = skinning_weights(dist[:, ys, xs], self.claim, self.blend, self.reach)
+            support = weights.sum(axis=0)
+            maps = [texel_map(self.edit[order[j]][0][k], self.edit[order[j]][1][k],
+                              self.src[order[j]][0][row], self.src[order[j]][1][row])
+                    for j in movable]
             sbox = src["box"]
-            mx -= sbox.x0
-            my -= sbox.y0
-            remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
-            alpha = cv2.remap(src["rim"], mx, my, **remap) * support
-            colour = cv2.remap(src["rim_premult"], mx, my, **remap).reshape(h, w, -1) \
-                * support[..., None]
-            # share of each pixel whose source point the same parts own in the base frame
+            mx, my = blended_source_points(weights[movable], [M for M, _ in maps],
+                                           [m for _, m in maps], xs + box.x0 + 0.5,
+                                           ys + box.y0 + 0.5)
+            mx, my = mx - 0.5 - sbox.x0, my - 0.5 - sbox.y0
+            alpha = remap_points(src["rim"], mx, my) * support
+            fore_w = remap_points(src["rim_premult"], mx, my).reshape(len(ys), -1)
+            # share of each pixel whose source point the same parts own in the base
+            # frame: another part's (hidden there, or that part's rim) is not this
+            # pixel's texture, that share of the warp is dropped
+            agree = np.zeros(len(ys), np.float32)
             for j in movable:
-                owner = cv2.remap(src["weights"][src["order"].index(order[j])], mx, my,
-                                  **remap)
+                owner = remap_points(src["weights"][src["order"].index(order[j])], mx, my)
                 agree += np.minimum(weights[j], owner)
-        agree = np.where(support > 0, np.minimum(agree, 1.0), 1.0)
-        # a source point another part owns in the base frame is not this pixel's
-        # texture (hidden there, or that part's rim): drop that share of the warp
-        alpha *= agree
-        colour *= agree[..., None]
-        # the polygons take their interiors exactly (each part's own texture, eq.
-        # 7.32), over the warped rims
-        layers, cover = self._polygon_layers(k, read, box, order, after, info)
-        rest = alpha
+            agree = np.where(support > 0, np.minimum(agree, 1.0), 1.0)
+            rest[ys, xs] = alpha * agree
+            colour[ys, xs] = fore_w * (support * agree)[:, None]
         canvas = colour + (1.0 - rest)[..., None] * backdrop
         for inter, cov, tex in layers:
             dst = canvas[_sub(box, inter)]
@@ -1255,6 +1272,11 @@ class Retexture(Node):
         try:
             r = Retexturer(plate, tracks, poses, background, matte_frames=matte,
                            **ctx.params)
+            if ctx.params["mode"] == "matte":
+                # sequence-level work: the roto widths once, shared by farm workers
+                r = Retexturer(plate, tracks, poses, background, matte_frames=matte,
+                               roto_widths=ctx.cached("roto_widths", r.fit_roto),
+                               **ctx.params)
         except ValueError as e:
             raise ctx.error(str(e)) from None
         return {"frames": plate.derive(RenderFrame(r), frame_numbers=poses.frames,

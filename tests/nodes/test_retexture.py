@@ -313,3 +313,63 @@ def test_retimed_poses_render_at_their_source_times():
         start = info["features"]["box"]["start"]
         assert abs(start - slow.times[k]) <= 0.5        # eq. 7.32: nearest in pose and time
         assert psnr(img.stack("RGB"), truth[k], _inside(img)) > 35
+
+
+# ----------------------------------------------------------------------------- rough roto
+
+def _pooled_psnr(scene, rows, **kw):
+    """PSNR over the pixels the edit touches, one MSE over all ``rows``, and the
+    Retexturer (mode and params from ``kw``)."""
+    r = Retexturer(scene.plate, scene.tracks, scene.poses, **kw)
+    sq = []
+    for k in rows:
+        out = r.render(k).stack("RGB").astype(np.float64)
+        truth = scene.truth.frame(scene.poses.frames[k]).stack("RGB")
+        sq.append(((out - truth) ** 2)[scene.touched(k)].ravel())
+    return 10 * np.log10(1.0 / np.concatenate(sq).mean()), r
+
+
+def test_rough_roto_the_matte_moves_the_whole_limb():
+    """Issue 15 at 320x180: every walker polygon 1 px inside (or outside) its part, the
+    same share of a limb as 3 px at 960x540.  At this size every resampled edge is 3x
+    as large a share of the limbs, so the polygon-exact renderer with exact roto itself
+    reaches only ~32.6 dB (40 at 960x540): the floors are the issue's margins below
+    it (36 and 34 against 40 dB: 4 dB inside, 6 outside), measured in the same run.
+    Measured: polygons -1/0/+1 px 20.4/32.6/24.0 dB, matte 30.5/31.9/30.6."""
+    from .render_scenes import RoughRotoWalker
+    rows = [4, 11]
+    got = {}
+    for err in (-1.0, 0.0, 1.0):
+        scene = RoughRotoWalker(16, W, H, err)
+        for mode in ("polygons", "matte"):
+            got[err, mode], r = _pooled_psnr(scene, rows, mode=mode)
+            if mode == "matte":       # the widths fitted to the matte: the roto's error
+                widths = np.array(list(r.fit_roto().values()))
+                assert widths.mean() == pytest.approx(-err, abs=0.15)
+                assert np.abs(widths + err).max() < 0.75
+    print({k: round(v, 1) for k, v in got.items()})
+    exact = got[0.0, "polygons"]
+    assert got[0.0, "matte"] >= exact - 1.5
+    assert got[-1.0, "matte"] >= exact - 4.0
+    assert got[1.0, "matte"] >= exact - 6.0
+    for err in (-1.0, 1.0):                   # and far above the polygon-exact renderer
+        assert got[err, "matte"] >= got[err, "polygons"] + 5.0
+
+
+@pytest.mark.slow
+def test_rough_roto_at_the_issues_size():
+    """Issue 15's case: walker 960x540, 40 frames, Exaggerate 1.5, every polygon 3 px
+    inside / outside its part: >= 36 / >= 34 dB over the pixels the edit touches;
+    exact polygons within 0.5 dB of mode="polygons" (40.0 dB on these rows; the issue
+    measured 40.6 over the subject only).  Measured: 37.7 / 35.6, exact 39.9."""
+    from .render_scenes import RoughRotoWalker
+    rows = [1, 9, 17, 25, 33]
+    inside, _ = _pooled_psnr(RoughRotoWalker(40, 960, 540, -3.0), rows)
+    outside, _ = _pooled_psnr(RoughRotoWalker(40, 960, 540, 3.0), rows)
+    exact_scene = RoughRotoWalker(40, 960, 540, 0.0)
+    exact, _ = _pooled_psnr(exact_scene, rows)
+    polygons, _ = _pooled_psnr(exact_scene, rows, mode="polygons")
+    print(f"rough roto 960x540: inside {inside:.1f}, outside {outside:.1f}, exact "
+          f"{exact:.1f} (polygons {polygons:.1f}) dB")
+    assert inside >= 36.0 and outside >= 34.0
+    assert exact >= polygons - 0.5
