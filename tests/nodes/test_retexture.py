@@ -199,6 +199,9 @@ def test_nodes_wire_the_functions():
 
         def error(self, msg):
             return ValueError(msg)
+
+        def cached(self, name, compute):
+            return compute()
     bg = BackgroundPlate().compute(Ctx(), plate=s.plate, tracks=s.tracks)["image"]
     assert bg.channels == ["R", "G", "B"] and bg.pixels["R"].dtype == np.float32
     Ctx.params = Retexture.defaults()
