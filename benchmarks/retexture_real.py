@@ -13,7 +13,7 @@ per part and seconds per frame of each mode.
         data/jumping_jacks/jumping_jacks.landmarks.json /tmp/retexture/lm.tracks.json \\
         --truth /tmp/retexture/lm.truth.json
     python benchmarks/retexture_real.py /tmp/retexture/lm.tracks.json /tmp/retexture/lm.truth.json \\
-        --out /tmp/retexture/real [--frames 11,25,40,55,70] [--reach 16]
+        --out /tmp/retexture/real [--frames 11,25,40,55,70] [--reach 16] [--bg-dilate 4]
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from nodegraph.graph.types import FeatureRef, Frames, Image, Joint, Skeleton, Tr
 from nodegraph.io.datafiles import read_tracks  # noqa: E402
 from nodegraph.nodes.exaggerate import exaggerate_poses  # noqa: E402
 from nodegraph.nodes.pose import fit_poses  # noqa: E402
-from nodegraph.nodes.retexture import Retexturer  # noqa: E402
+from nodegraph.nodes.retexture import Retexturer, background_plate  # noqa: E402
 from nodegraph.nodes.synthetic import linear_to_srgb, srgb_to_linear  # noqa: E402
 
 CLIP = os.path.join(ROOT, "data", "jumping_jacks", "jumping_jacks.mp4")
@@ -96,6 +96,8 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", default="11,25,40,55,70")
     ap.add_argument("--reach", type=float, default=16.0)
     ap.add_argument("--factor", type=float, default=1.5)
+    ap.add_argument("--bg-dilate", type=int, default=-1, help="BackgroundPlate dilate over "
+                    "all frames (default: each Retexture builds its own)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     clip = DecodedClip(CLIP)
@@ -105,8 +107,13 @@ def main(argv=None) -> None:
     tracks = read_tracks(args.tracks)
     skeleton = doll_from_truth(tracks, args.truth)
     edited = exaggerate_poses(fit_poses(tracks, skeleton), args.factor)
-    renderers = {"polygons": Retexturer(plate, tracks, edited, mode="polygons"),
-                 "matte": Retexturer(plate, tracks, edited, reach=args.reach)}
+    background = None
+    if args.bg_dilate >= 0:
+        rgb, names, unseen = background_plate(plate, tracks, len(clip.rgb), args.bg_dilate)
+        background = Image({n: rgb[..., i] for i, n in enumerate(names)})
+        print(f"clean plate: {int(unseen.sum())} pixels never clear (inpainted)")
+    renderers = {"polygons": Retexturer(plate, tracks, edited, background, mode="polygons"),
+                 "matte": Retexturer(plate, tracks, edited, background, reach=args.reach)}
     widths = renderers["matte"].fit_roto()
     print("estimated roto widths (px, + = the matte reaches beyond the polygon):",
           ", ".join(f"{f} {v:+.1f}" for f, v in widths.items()))
