@@ -51,14 +51,15 @@ def polygon_distance(polygon, box: BBox, inside: np.ndarray | None = None) -> np
     """Distance in pixels from every pixel centre of ``box`` to ``polygon``: 0 inside
     (at least half the pixel covered), outside the distance to the nearest inside pixel
     centre less half a pixel (about the distance to the outline).  float32
-    ``box.shape``; exact Euclidean (cv2.distanceTransform, DIST_MASK_PRECISE).
+    ``box.shape``; cv2.distanceTransform with the 5x5 mask (within 2% of Euclidean; the
+    precise mask's float results change with cv2's thread count, this one's do not).
     ``inside`` may be given (uint8 0/1)."""
     if inside is None:
         inside = (coverage_in_box(polygon, box) >= 0.5).astype(np.uint8)
     if not inside.any():
         return np.full(box.shape, np.inf, np.float32)
     d = cv2.distanceTransform((inside == 0).astype(np.uint8), cv2.DIST_L2,
-                              cv2.DIST_MASK_PRECISE)
+                              cv2.DIST_MASK_5)
     return np.maximum(d - 0.5, 0.0).astype(np.float32)
 
 
@@ -312,7 +313,7 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
         a = difference_matte(plate, clean, low, high)
         if core >= 0:
             inner = cv2.distanceTransform((distance <= 0).astype(np.uint8), cv2.DIST_L2,
-                                          cv2.DIST_MASK_PRECISE)
+                                          cv2.DIST_MASK_5)
             a = np.maximum(a, (inner > core).astype(np.float32))
         if refine == "projection":
             a = projection_matte(plate, clean, a >= 0.5, max(int(radius), 1))

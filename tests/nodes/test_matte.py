@@ -23,7 +23,7 @@ def test_polygon_distance_is_zero_inside_and_euclidean_outside():
     d = polygon_distance(rect(10, 10, 10, 10), box)
     assert d[15, 15] == 0.0 and d[12, 19] == 0.0
     assert d[15, 24] == pytest.approx(4.5)            # centre 24.5, nearest inside 19.5
-    assert d[5, 5] == pytest.approx(np.hypot(5, 5) - 0.5, abs=1e-4)
+    assert d[5, 5] == pytest.approx(np.hypot(5, 5) - 0.5, rel=0.02)   # the 5x5 mask
 
 
 def test_skinning_weights_depth_inside_softmax_outside_zero_beyond_reach():
