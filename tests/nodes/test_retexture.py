@@ -376,3 +376,30 @@ def test_rough_roto_at_the_issues_size():
           f"{exact:.1f} (polygons {polygons:.1f}) dB")
     assert inside >= 36.0 and outside >= 34.0
     assert exact >= polygons - 0.5
+
+
+def test_a_given_matte_is_used_as_it_is():
+    """``matte`` names a channel of the plate, or of a separate matte input: the key
+    against the clean plate is then not made.  A matte 3 px wider than the box all
+    round (as a keyer's soft edge or hair would be) is taken whole: the roto fit grows
+    the box by 3 px."""
+    from nodegraph.graph.types import Frames
+    from nodegraph.nodes.matte import offset_polygon
+    from nodegraph.nodes.raster import BBox, coverage_in_box
+    s = one_box_scene()
+    wide = {int(n): coverage_in_box(offset_polygon(s.tracks.polygons["box"][k], 3.0),
+                                    BBox(0, 0, s.w, s.h)) for k, n in enumerate(s.frames)}
+    mattes = Frames(s.frames, [("roto", "float")], (0, 0, s.w, s.h),
+                    lambda n: Image({"roto": wide[int(n)]}))
+    plate = s.plate.derive(lambda n: Image(dict(s.plate.frame(n).pixels, key=wide[int(n)])),
+                           channels=list(s.plate.channels) + [("key", "float")])
+    for r in (Retexturer(s.plate, s.tracks, s.poses, matte="roto", matte_frames=mattes),
+              Retexturer(s.plate, s.tracks, s.poses, matte_frames=mattes),
+              Retexturer(plate, s.tracks, s.poses, matte="key")):
+        widths = r.fit_roto()
+        assert widths["box"] == pytest.approx(3.0, abs=0.2)
+        np.testing.assert_allclose(r.render(4).pixels["subject.matte"], wide[1005], atol=1e-6)
+    keyed = Retexturer(s.plate, s.tracks, s.poses).fit_roto()     # the key: the box itself
+    assert abs(keyed["box"]) < 0.2
+    with pytest.raises(ValueError, match="matte channel 'nope'"):
+        Retexturer(s.plate, s.tracks, s.poses, matte="nope")
