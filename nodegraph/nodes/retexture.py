@@ -389,7 +389,9 @@ def _union_box(boxes) -> BBox | None:
 REBUILD_MODES = ("changed", "subject")
 RENDER_MODES = ("matte", "polygons")
 #: least alpha the matte must have beyond the polygons to count as a rim to warp
-RIM_FLOOR = 0.05
+RIM_FLOOR = 0.15
+#: least estimated roto width (px) the polygons are grown or shrunk by
+MIN_ROTO_WIDTH = 0.25
 
 
 def background_dilate(mode: str, dilate: int, reach: float) -> int:
@@ -875,9 +877,11 @@ class Retexturer:
             for f in self.features:
                 ref = self._given_refs[f]
                 w = (area[f] + prior[f] * pooled) / (length[f] + prior[f])
-                widths[f] = float(np.clip(offset_for_area(w, polygon_perimeter(ref),
-                                                          corner_coefficient(ref)),
-                                          -self.reach, self.reach))
+                e = offset_for_area(w, polygon_perimeter(ref), corner_coefficient(ref))
+                # under a quarter pixel is the key's own edge error (on the walker with
+                # exact roto: 0.02 px), not the roto's: the polygon stays as drawn
+                widths[f] = float(np.clip(e, -self.reach, self.reach)) \
+                    if abs(e) >= MIN_ROTO_WIDTH else 0.0
         with self._lock:
             if self._grown is None:
                 for f, e in widths.items():
@@ -947,8 +951,8 @@ class Retexturer:
         # (a - c) / (1 - c), is the rim the polygons miss (rough roto, hair, clothing)
         cover = got["cover"]
         # (less than RIM_FLOOR beyond is the matte's own edge error, not a rim: it would
-        # paint a faint copy of the old edge; on the walker the keyed edge is off by
-        # 0.02 on average)
+        # paint a faint copy of the old edge; the keyed edge is off by 0.02 on average
+        # on the walker, with a tail to ~0.1; a rim the roto missed is ~1)
         rim = np.where((cover < 1.0) & (alpha - cover >= RIM_FLOOR),
                        np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6), 0.0, 1.0),
                        0.0).astype(np.float32)
