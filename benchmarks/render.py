@@ -23,6 +23,10 @@ Measured 2026-12-13 (2 cores shared with other jobs, load 3.6-4.9), defaults: pl
 0.17-0.28 s/frame wall (0.17-0.20 CPU), retexture 0.44-0.59 s/frame wall (0.36-0.46
 CPU); ratio 2.1-2.5 wall, 2.1-2.3 CPU; 28 source rows textured from per output frame,
 3.6 plate frames read per output frame over 16 frames (43 distinct).
+
+Measured 2026-12-15 (load 8.6, --frames 8 --repeats 3), Retexture version 2: polygons
+1.01 s/frame wall (0.39 CPU), matte 1.61 wall (0.63 CPU); matte / polygons 1.60 wall,
+1.63 CPU (goal <= 2, issue 15).
 """
 
 from __future__ import annotations

@@ -5,7 +5,13 @@ SyntheticScene rendering the exaggerated poses.
 For each roto error (default -3, 0, +3 px: inside, exact, outside) and mode, prints the
 PSNR over the pixels the edit touches (the subject's true outline before or after the
 edit, grown by 2 px), pooled over the frames (one MSE over all their pixels) and the
-worst frame; the goals: >= 36 dB at -3, >= 34 dB at +3, >= 40 dB exact.  Also the
+worst frame; the goals: >= 36 dB at -3, >= 34 dB at +3, >= 40 dB exact (the issue's
+40.6 was measured over the subject only; over these pixels mode="polygons" itself gets
+39.7 with exact roto).
+
+Measured 2026-12-15 (defaults, 10 frames): polygons -3/0/+3 px 19.6/39.7/28.4 dB,
+matte 37.8/39.6/35.8 dB (worst frames 36.6/38.4/34.5); estimated widths +2.93/0.00/-3.16
+px; matte edge error 0.018 (closed form) against 0.212 (guided filter).  Also the
 per-part roto widths mode="matte" estimates (the truth is -roto_error) and the subject
 matte's accuracy on one frame: mean alpha error over the edge pixels for the
 closed-form refinement and the guided filter.
@@ -87,9 +93,12 @@ def main(argv=None) -> None:
                 sq.append(d.ravel())
                 per.append(10 * np.log10(1.0 / d.mean()))
             value = pooled_psnr(sq)
+            if mode == "polygons":
+                baseline = value
             goal = GOALS.get(err)
             verdict = "" if mode == "polygons" or goal is None else \
-                f"  (goal >= {goal:.0f}: {'met' if value >= goal else 'NOT met'})"
+                f"  (goal >= {goal:.0f}: {'met' if value >= goal else 'NOT met'}; " \
+                f"mode=polygons here {baseline:.1f})"
             print(f"  roto {err:+.0f} px  {mode:8s}: {value:5.1f} dB pooled, worst frame "
                   f"{min(per):5.1f}, best {max(per):5.1f}; "
                   f"{(time.perf_counter() - t0) / len(rows):.2f} s/frame{verdict}")

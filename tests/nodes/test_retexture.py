@@ -364,7 +364,7 @@ def test_rough_roto_at_the_issues_size():
     """Issue 15's case: walker 960x540, 40 frames, Exaggerate 1.5, every polygon 3 px
     inside / outside its part: >= 36 / >= 34 dB over the pixels the edit touches;
     exact polygons within 0.5 dB of mode="polygons" (40.0 dB on these rows; the issue
-    measured 40.6 over the subject only).  Measured: 37.7 / 35.6, exact 39.9."""
+    measured 40.6 over the subject only).  Measured: 37.9 / 35.9, exact 40.0 (40.0)."""
     from .render_scenes import RoughRotoWalker
     rows = [1, 9, 17, 25, 33]
     inside, _ = _pooled_psnr(RoughRotoWalker(40, 960, 540, -3.0), rows)
