@@ -48,18 +48,24 @@ def test_retexture_picks_the_eq_7_32_frame(alpha, beta, expect):
 
 # ----------------------------------------------------------------------------- identity
 
-def test_unedited_poses_reproduce_the_plate():
+@pytest.mark.parametrize("mode, area_tolerance", [("polygons", 1e-4), ("matte", 0.02)])
+def test_unedited_poses_reproduce_the_plate(mode, area_tolerance):
     s = one_box_scene()
     for rebuild in ("subject", "changed"):
-        r = Retexturer(s.plate, s.tracks, s.poses, rebuild=rebuild)
+        r = Retexturer(s.plate, s.tracks, s.poses, rebuild=rebuild, mode=mode)
         worst = min(psnr(r.render(k).stack("RGB"), s.plate.frame(n).stack("RGB"))
                     for k, n in enumerate(s.frames))
         assert worst >= 40.0, (rebuild, worst)
+        if rebuild == "changed":                 # nothing moved: nothing rebuilt
+            for k, n in enumerate(s.frames):
+                np.testing.assert_array_equal(r.render(k).stack("RGB"),
+                                              s.plate.frame(n).stack("RGB"))
     img = r.render(3)
     assert img.channels == ["R", "G", "B", "A", "subject.matte"]
     np.testing.assert_array_equal(img.pixels["A"], 1.0)
     cov = img.pixels["subject.matte"]
-    assert cov.max() == 1.0 and cov.sum() == pytest.approx(16 * 14, rel=1e-4)
+    # polygons: the exact coverage of the 16 x 14 box; matte: keyed from the plate
+    assert cov.max() == 1.0 and cov.sum() == pytest.approx(16 * 14, rel=area_tolerance)
 
 
 # ----------------------------------------------------------------------------- occlusion
@@ -78,11 +84,12 @@ def _two_layer_scene(n=15, h=72, w=110):
 
 
 def test_a_moved_feature_carries_its_texture_and_leaves_background():
+    # mode="polygons": the clean plate's inpainted rows below are its dilate's
     s = _two_layer_scene()
     k = 7                                    # the tile sits on the panel at x ~ 45-59
     vals = s.values.copy()
     vals[k, 4], vals[k, 5] = np.pi / 2, 30.0  # the tile to x 10-24, y 50-64: off the panel
-    r = Retexturer(s.plate, s.tracks, s.poses.replace(values=vals))
+    r = Retexturer(s.plate, s.tracks, s.poses.replace(values=vals), mode="polygons")
     img, info = r.render(k, return_info=True)
     out = img.stack("RGB")
     truth = s.truth(vals[k:k + 1])[0]
@@ -131,7 +138,9 @@ def test_holes_use_neighbouring_frames_before_the_mean_colour():
     assert scores[8][0] > scores[0][0] + 10
 
 
-def test_only_the_changed_region_is_rebuilt():
+@pytest.mark.parametrize("mode, right", [("polygons", 60), ("matte", 70)])
+def test_only_the_changed_region_is_rebuilt(mode, right):
+    """(mode="matte" rebuilds ``reach`` = 8 px farther round the subject)"""
     s = _two_layer_scene()
     grain = np.random.default_rng(1).normal(0, 0.01, (s.h, s.w, 3)).astype(np.float32)
 
@@ -142,7 +151,7 @@ def test_only_the_changed_region_is_rebuilt():
     plate = s.plate.derive(grainy)
     vals = s.values.copy()
     vals[3, 5] += 12.0                        # nudge the tile on one frame only
-    r = Retexturer(plate, s.tracks, s.poses.replace(values=vals))
+    r = Retexturer(plate, s.tracks, s.poses.replace(values=vals), mode=mode)
     for k in (2, 3):
         img, info = r.render(k, return_info=True)
         diff = np.abs(img.stack("RGB") - plate.frame(s.frames[k]).stack("RGB")).max(-1)
@@ -150,7 +159,7 @@ def test_only_the_changed_region_is_rebuilt():
             assert info["changed"] == [] and diff.max() == 0.0
         else:
             assert info["changed"] == ["tile"]
-            assert diff[:, :8].max() == 0.0 and diff[:, 60:].max() == 0.0  # grain kept
+            assert diff[:, :8].max() == 0.0 and diff[:, right:].max() == 0.0  # grain kept
             assert diff[20:34, 26:38].max() > 0.05                          # tile moved
 
 
@@ -190,6 +199,9 @@ def test_nodes_wire_the_functions():
 
         def error(self, msg):
             return ValueError(msg)
+
+        def cached(self, name, compute):
+            return compute()
     bg = BackgroundPlate().compute(Ctx(), plate=s.plate, tracks=s.tracks)["image"]
     assert bg.channels == ["R", "G", "B"] and bg.pixels["R"].dtype == np.float32
     Ctx.params = Retexture.defaults()
@@ -304,3 +316,90 @@ def test_retimed_poses_render_at_their_source_times():
         start = info["features"]["box"]["start"]
         assert abs(start - slow.times[k]) <= 0.5        # eq. 7.32: nearest in pose and time
         assert psnr(img.stack("RGB"), truth[k], _inside(img)) > 35
+
+
+# ----------------------------------------------------------------------------- rough roto
+
+def _pooled_psnr(scene, rows, **kw):
+    """PSNR over the pixels the edit touches, one MSE over all ``rows``, and the
+    Retexturer (mode and params from ``kw``)."""
+    r = Retexturer(scene.plate, scene.tracks, scene.poses, **kw)
+    sq = []
+    for k in rows:
+        out = r.render(k).stack("RGB").astype(np.float64)
+        truth = scene.truth.frame(scene.poses.frames[k]).stack("RGB")
+        sq.append(((out - truth) ** 2)[scene.touched(k)].ravel())
+    return 10 * np.log10(1.0 / np.concatenate(sq).mean()), r
+
+
+def test_rough_roto_the_matte_moves_the_whole_limb():
+    """Issue 15 at 320x180: every walker polygon 1 px inside (or outside) its part, the
+    same share of a limb as 3 px at 960x540.  At this size every resampled edge is 3x
+    as large a share of the limbs, so the polygon-exact renderer with exact roto itself
+    reaches only ~32.6 dB (40 at 960x540): the floors are the issue's margins below
+    it (36 and 34 against 40 dB: 4 dB inside, 6 outside), measured in the same run.
+    Measured: polygons -1/0/+1 px 20.4/32.6/24.0 dB, matte 30.5/31.9/30.6."""
+    from .render_scenes import RoughRotoWalker
+    rows = [4, 11]
+    got = {}
+    for err in (-1.0, 0.0, 1.0):
+        scene = RoughRotoWalker(16, W, H, err)
+        for mode in ("polygons", "matte"):
+            got[err, mode], r = _pooled_psnr(scene, rows, mode=mode)
+            if mode == "matte":       # the widths fitted to the matte: the roto's error
+                widths = np.array(list(r.fit_roto().values()))
+                assert widths.mean() == pytest.approx(-err, abs=0.15)
+                assert np.abs(widths + err).max() < 0.75
+    print({k: round(v, 1) for k, v in got.items()})
+    exact = got[0.0, "polygons"]
+    assert got[0.0, "matte"] >= exact - 1.5
+    assert got[-1.0, "matte"] >= exact - 4.0
+    assert got[1.0, "matte"] >= exact - 6.0
+    for err in (-1.0, 1.0):                   # and far above the polygon-exact renderer
+        assert got[err, "matte"] >= got[err, "polygons"] + 5.0
+
+
+@pytest.mark.slow
+def test_rough_roto_at_the_issues_size():
+    """Issue 15's case: walker 960x540, 40 frames, Exaggerate 1.5, every polygon 3 px
+    inside / outside its part: >= 36 / >= 34 dB over the pixels the edit touches;
+    exact polygons within 0.5 dB of mode="polygons" (40.0 dB on these rows; the issue
+    measured 40.6 over the subject only).  Measured: 37.9 / 35.9, exact 40.0 (40.0)."""
+    from .render_scenes import RoughRotoWalker
+    rows = [1, 9, 17, 25, 33]
+    inside, _ = _pooled_psnr(RoughRotoWalker(40, 960, 540, -3.0), rows)
+    outside, _ = _pooled_psnr(RoughRotoWalker(40, 960, 540, 3.0), rows)
+    exact_scene = RoughRotoWalker(40, 960, 540, 0.0)
+    exact, _ = _pooled_psnr(exact_scene, rows)
+    polygons, _ = _pooled_psnr(exact_scene, rows, mode="polygons")
+    print(f"rough roto 960x540: inside {inside:.1f}, outside {outside:.1f}, exact "
+          f"{exact:.1f} (polygons {polygons:.1f}) dB")
+    assert inside >= 36.0 and outside >= 34.0
+    assert exact >= polygons - 0.5
+
+
+def test_a_given_matte_is_used_as_it_is():
+    """``matte`` names a channel of the plate, or of a separate matte input: the key
+    against the clean plate is then not made.  A matte 3 px wider than the box all
+    round (as a keyer's soft edge or hair would be) is taken whole: the roto fit grows
+    the box by 3 px."""
+    from nodegraph.graph.types import Frames
+    from nodegraph.nodes.matte import offset_polygon
+    from nodegraph.nodes.raster import BBox, coverage_in_box
+    s = one_box_scene()
+    wide = {int(n): coverage_in_box(offset_polygon(s.tracks.polygons["box"][k], 3.0),
+                                    BBox(0, 0, s.w, s.h)) for k, n in enumerate(s.frames)}
+    mattes = Frames(s.frames, [("roto", "float")], (0, 0, s.w, s.h),
+                    lambda n: Image({"roto": wide[int(n)]}))
+    plate = s.plate.derive(lambda n: Image(dict(s.plate.frame(n).pixels, key=wide[int(n)])),
+                           channels=list(s.plate.channels) + [("key", "float")])
+    for r in (Retexturer(s.plate, s.tracks, s.poses, matte="roto", matte_frames=mattes),
+              Retexturer(s.plate, s.tracks, s.poses, matte_frames=mattes),
+              Retexturer(plate, s.tracks, s.poses, matte="key")):
+        widths = r.fit_roto()
+        assert widths["box"] == pytest.approx(3.0, abs=0.2)
+        np.testing.assert_allclose(r.render(4).pixels["subject.matte"], wide[1005], atol=1e-6)
+    keyed = Retexturer(s.plate, s.tracks, s.poses).fit_roto()     # the key: the box itself
+    assert abs(keyed["box"]) < 0.2
+    with pytest.raises(ValueError, match="matte channel 'nope'"):
+        Retexturer(s.plate, s.tracks, s.poses, matte="nope")
