@@ -85,8 +85,10 @@ def fit_reference_transforms(reference, polygons, kind: str = "similarity"):
 
 def apply_transform(A, b, points):
     """``points @ A.T + b`` for one transform (``A`` ``(2, 2)``, ``b`` ``(2,)``), in a
-    fixed order of operations (no BLAS: the same bits on every machine)."""
-    return affine_points(A, b, points)
+    fixed order of operations (no BLAS: the same bits on every machine); one point
+    ``(2,)`` gives one point."""
+    p = np.asarray(points, dtype=np.float64)
+    return affine_points(A, b, p.reshape(-1, 2)).reshape(p.shape)
 
 
 def source_transforms(skeleton, tracks, kind: str = "similarity"):
