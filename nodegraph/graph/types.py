@@ -314,7 +314,7 @@ class Skeleton:
         return g
 
     def preorder(self, tree: Tree) -> list[str]:
-        """Features of ``tree`` in pre-order, children visited by name (PAPER_NOTES 11)."""
+        """Features of ``tree`` in pre-order, children visited by name (docs/thesis.md item 11)."""
         children: dict[str, list[str]] = {}
         for j in tree.joints:
             children.setdefault(j.parent, []).append(j.child)
