@@ -424,17 +424,69 @@ def pixel_type_of(dtype) -> str:
     raise ValueError(f"unsupported pixel dtype {dt}")
 
 
+def window_union(a, b) -> tuple[int, int, int, int]:
+    """The smallest window ``(x, y, width, height)`` holding windows ``a`` and ``b``."""
+    x0, y0 = min(a[0], b[0]), min(a[1], b[1])
+    x1, y1 = max(a[0] + a[2], b[0] + b[2]), max(a[1] + a[3], b[1] + b[3])
+    return (int(x0), int(y0), int(x1 - x0), int(y1 - y0))
+
+
+def crop_or_pad(arr: np.ndarray, data, window) -> np.ndarray:
+    """``arr`` (pixels of window ``data``, (h, w, ...)) placed into ``window``: pixels
+    outside ``window`` are cropped, pixels of ``window`` without data are 0.  Windows
+    are ``(x, y, width, height)`` in the same (EXR) pixel coordinates."""
+    dx, dy, dw, dh = (int(v) for v in data)
+    fx, fy, fw, fh = (int(v) for v in window)
+    if (dx, dy, dw, dh) == (fx, fy, fw, fh):
+        return arr
+    out = np.zeros((fh, fw) + arr.shape[2:], arr.dtype)
+    x0, x1 = max(dx, fx), min(dx + dw, fx + fw)
+    y0, y1 = max(dy, fy), min(dy + dh, fy + fh)
+    if x0 < x1 and y0 < y1:
+        out[y0 - fy:y1 - fy, x0 - fx:x1 - fx] = arr[y0 - dy:y1 - dy, x0 - dx:x1 - dx]
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class Image:
     """One still: ``pixels`` is an ordered mapping channel name -> (height, width) array
-    (native dtype), in the display window; ``metadata`` holds header attributes."""
+    (native dtype); ``metadata`` holds header attributes.
+
+    ``data_window`` ``(x, y, width, height)``, in the EXR pixel coordinates of the
+    display window (``metadata["displayWindow"]`` / the sequence's), says where the
+    pixels lie when they are not exactly the display window: overscan (a data window
+    reaching past the display window, e.g. a stabilised frame) or a smaller data window.
+    None (the usual case) means the pixels are the display window.
+    """
 
     pixels: Mapping[str, np.ndarray]
     metadata: Mapping[str, Any] = field(default_factory=dict)
+    data_window: tuple[int, int, int, int] | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "pixels", dict(self.pixels))
         object.__setattr__(self, "metadata", dict(self.metadata))
+        if self.data_window is not None:
+            dw = tuple(int(v) for v in self.data_window)
+            if len(dw) != 4 or dw[2] <= 0 or dw[3] <= 0:
+                raise ValueError(f"Image: bad data window {self.data_window!r}")
+            for name, a in self.pixels.items():
+                if np.shape(a)[:2] != (dw[3], dw[2]):
+                    raise ValueError(f"Image: channel {name!r} is {np.shape(a)}, not the "
+                                     f"data window's {dw[3]}x{dw[2]}")
+            object.__setattr__(self, "data_window", dw)
+
+    def in_window(self, window) -> "Image":
+        """This image's pixels placed into ``window`` (typically the display window):
+        cropped outside it, 0 where it has no data; the result has no data window."""
+        if self.data_window is None:
+            return self
+        px = {}
+        for name, a in self.pixels.items():
+            out = np.ascontiguousarray(crop_or_pad(np.asarray(a), self.data_window, window))
+            out.setflags(write=False)
+            px[name] = out
+        return Image(px, self.metadata)
 
     @property
     def channels(self) -> list[str]:
@@ -465,7 +517,10 @@ class Image:
         return out
 
     def content_hash(self) -> str:
-        return hash_values("Image", list(self.pixels.items()), self.metadata)
+        # the data window joins the hash only when set: display-window images keep
+        # the hashes they had before images carried one
+        extra = [list(self.data_window)] if self.data_window is not None else []
+        return hash_values("Image", list(self.pixels.items()), self.metadata, *extra)
 
 
 class Frames:
@@ -523,7 +578,17 @@ class Frames:
     def _frame_set(self) -> frozenset:
         return frozenset(self.frame_numbers)
 
-    def frame(self, n: int) -> Image:
+    def frame(self, n: int, overscan: bool = False) -> Image:
+        """Frame ``n`` in the display window; with ``overscan`` as computed, its pixels
+        in its own data window (``Image.data_window``), which may reach past the display
+        window (a stabilised frame) or be smaller.  Nodes that do not handle overscan
+        simply ask for the display window."""
+        img = self._frame(n)
+        if overscan or img.data_window is None:
+            return img
+        return img.in_window(self.display_window)
+
+    def _frame(self, n: int) -> Image:
         n = int(n)
         if n not in self._frame_set:
             from ..errors import NodegraphError

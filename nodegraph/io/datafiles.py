@@ -11,6 +11,11 @@ Formats are those of DESIGN.md "Files"; this module is their reference implement
   ``image_size`` (readers accept files without them: 1 and [0, 0]).
 - ``*.pivots.json``: the pairs with feature, about, pivot, r1, r2, outside, quality,
   estimates, weights, angles, reliable, note; plus top-level ``method`` and ``frames``.
+- ``*.camera.json``: ``model``, ``reference`` (a frame number), ``image_size``,
+  ``frames`` and one row-major 3x3 ``homographies`` entry per frame (9 numbers, plate
+  pixels at that frame -> reference space), ``null`` for a frame not registered.  A
+  singular or non-finite matrix, a reference frame that is not among the frames or
+  whose matrix is not the identity are refused, naming the frame.
 - ``*.poses.csv``: ``frame`` then ``source_time`` (only when re-timed) then the pose
   labels of the skeleton; reading needs the skeleton.  Only values, labels, frames and
   times live in the CSV: a Poses' per-frame layers and annotations are not stored.
@@ -35,14 +40,15 @@ import networkx as nx
 import numpy as np
 
 from ..errors import DataFileError
-from ..graph.types import (FeatureRef, Joint, PivotPair, Pivots, Poses, Skeleton, Tracks,
-                           Tree)
+from ..graph.types import (CAMERA_MODELS, Camera, FeatureRef, Joint, PivotPair, Pivots,
+                           Poses, Skeleton, Tracks, Tree)
 from .atomic import atomic_write_text
 
 FORMAT_VERSION = 1
 TRACKS_FORMAT = "nodegraph.tracks"
 SKELETON_FORMAT = "nodegraph.skeleton"
 PIVOTS_FORMAT = "nodegraph.pivots"
+CAMERA_FORMAT = "nodegraph.camera"
 
 
 # ============================================================================ helpers
@@ -678,3 +684,87 @@ def read_poses(path: str, skeleton: Skeleton | str) -> Poses:
 def write_poses(path: str, poses: Poses) -> None:
     """Write ``poses`` to a ``*.poses.csv`` file, atomically."""
     atomic_write_text(path, poses_to_csv(poses), error=DataFileError)
+
+
+# ============================================================================ camera
+
+#: how far the reference frame's matrix may be from the identity (it is written exact)
+_REFERENCE_TOLERANCE = 1e-9
+
+
+def camera_to_json(camera: Camera) -> dict:
+    """The JSON document of ``camera`` (docs/formats.md "Camera")."""
+    rows = []
+    for i, H in enumerate(camera.homographies):
+        if not np.isfinite(H).all():
+            rows.append(None)
+        else:
+            rows.append([float(v) for v in np.asarray(H, np.float64).reshape(9)])
+    return {"format": CAMERA_FORMAT, "version": FORMAT_VERSION, "model": camera.model,
+            "reference": int(camera.reference),
+            "image_size": [int(camera.image_size[0]), int(camera.image_size[1])],
+            "frames": [int(f) for f in camera.frames], "homographies": rows}
+
+
+def _read_homography(path: str, v: Any, frame: int) -> np.ndarray:
+    """One ``homographies`` entry: 9 finite numbers of a non-singular 3x3, or null."""
+    where = f"frame {frame}"
+    if v is None:
+        return np.full((3, 3), np.nan)
+    if not isinstance(v, list) or len(v) != 9 or not all(_is_number(x) for x in v):
+        raise DataFileError(f"{path}: {where}: a homography is 9 numbers (the row-major "
+                            f"3x3) or null, got {v!r}")
+    H = np.array(v, dtype=np.float64).reshape(3, 3)
+    if not np.isfinite(H).all():
+        raise DataFileError(f"{path}: {where}: the homography holds an infinite value")
+    # scale-free test: a homography is defined up to scale, so compare the smallest
+    # singular value with the largest
+    sv = np.linalg.svd(H, compute_uv=False)
+    if sv[0] == 0 or sv[-1] / sv[0] < 1e-12:
+        raise DataFileError(f"{path}: {where}: the homography is singular (it cannot be "
+                            "inverted)")
+    return H
+
+
+def camera_from_json(doc: dict, path: str = "<camera>") -> Camera:
+    """Validate a camera document and build :class:`Camera` (DataFileError otherwise)."""
+    _check_header(path, doc, CAMERA_FORMAT)
+    model = doc.get("model", "homography")
+    if model not in CAMERA_MODELS:
+        raise DataFileError(f"{path}: \"model\" is {model!r}, one of "
+                            f"{', '.join(CAMERA_MODELS)}")
+    image_size = _read_image_size(path, doc, required=True)
+    frames = _read_frames(path, doc)
+    if not len(frames):
+        raise DataFileError(f"{path}: \"frames\" is empty")
+    ref = doc.get("reference")
+    if not isinstance(ref, int) or isinstance(ref, bool):
+        raise DataFileError(f"{path}: \"reference\" must be a frame number, got {ref!r}")
+    rows = doc.get("homographies")
+    if not isinstance(rows, list):
+        raise DataFileError(f"{path}: \"homographies\" must be a list (one row-major "
+                            "3x3 or null per frame)")
+    if len(rows) != len(frames):
+        raise DataFileError(f"{path}: {len(rows)} homographies for {len(frames)} frames")
+    H = np.stack([_read_homography(path, v, int(f)) for v, f in zip(rows, frames)])
+    if ref not in set(int(f) for f in frames):
+        raise DataFileError(f"{path}: reference frame {ref} is not among the frames "
+                            f"({int(frames[0])}-{int(frames[-1])})")
+    Href = H[int(np.searchsorted(frames, ref))]
+    if not np.isfinite(Href).all() or not np.allclose(
+            Href / Href[2, 2] if Href[2, 2] else Href, np.eye(3),
+            rtol=0.0, atol=_REFERENCE_TOLERANCE):
+        raise DataFileError(f"{path}: frame {ref}: the reference frame's homography must "
+                            "be the identity")
+    return Camera(frames=frames, reference=ref, model=model, image_size=image_size,
+                  homographies=H)
+
+
+def read_camera(path: str) -> Camera:
+    """Read a ``*.camera.json`` file."""
+    return camera_from_json(_load_json(path, "camera"), path)
+
+
+def write_camera(path: str, camera: Camera) -> None:
+    """Write ``camera`` to a ``*.camera.json`` file, atomically."""
+    _write_json(path, "camera", camera_to_json, camera)

@@ -15,7 +15,8 @@ Reading (:func:`read_exr`)
     (half -> float16, float -> float32, uint -> uint32), so uint ids stay exact and
     half stays half.  The
     result is an :class:`~nodegraph.graph.types.Image` in the *display window*: data
-    outside it is cropped, display pixels without data are 0.  Channels keep their
+    outside it is cropped, display pixels without data are 0 (with ``data_window=True``
+    the data window's pixels as stored instead, overscan kept).  Channels keep their
     names and come in the order OpenImageIO presents them (R, G, B, A first, then the
     others as stored).  Luminance-chroma files are returned as OpenImageIO presents
     them: a luminance-only file is a single ``Y`` channel; ``Y, RY, BY`` files come as
@@ -34,7 +35,9 @@ Metadata (:func:`metadata_from_spec`)
     be represented (undecodable names, non-finite numbers, opaque types) are left out.
 
 Writing (:func:`write_exr`)
-    Atomic (hidden temporary file, fsync, rename).  Data window = display window.
+    Atomic (hidden temporary file, fsync, rename).  Data window = display window,
+    except for an image that carries overscan (``Image.data_window``): then its data
+    window grown to cover the display window.
     Per-channel pixel types are preserved exactly.  Files without uint channels are
     written with OpenImageIO (one buffer; mixed half/float goes through float32, which
     is exact for half values); files with a uint channel are written with the OpenEXR
@@ -70,7 +73,7 @@ import numpy as np
 
 from ..errors import ImageIOError, frame_label
 from ..graph.framelist import FRAME_TOKEN
-from ..graph.types import PIXEL_TYPES, Image
+from ..graph.types import PIXEL_TYPES, Image, crop_or_pad, window_union
 from .atomic import atomic_write
 
 try:  # imported lazily by callers that only parse patterns; both are hard deps
@@ -533,16 +536,7 @@ def _channel_runs(types: Sequence[str]) -> list[tuple[int, int, str]]:
 
 def _crop_or_pad(arr: np.ndarray, data: tuple, display: tuple) -> np.ndarray:
     """``arr`` (data window, (h, w)) placed into the display window; 0 elsewhere."""
-    dx, dy, dw, dh = data
-    fx, fy, fw, fh = display
-    if data == display:
-        return arr
-    out = np.zeros((fh, fw), arr.dtype)
-    x0, x1 = max(dx, fx), min(dx + dw, fx + fw)
-    y0, y1 = max(dy, fy), min(dy + dh, fy + fh)
-    if x0 < x1 and y0 < y1:
-        out[y0 - fy:y1 - fy, x0 - fx:x1 - fx] = arr[y0 - dy:y1 - dy, x0 - dx:x1 - dx]
-    return out
+    return crop_or_pad(arr, data, display)
 
 
 def _decode_with_openexr(path: str, header: ExrHeader, wanted) -> dict | None:
@@ -608,12 +602,15 @@ def _decode_with_oiio(inp, path: str, frame: int | None, header: ExrHeader,
 
 
 def read_exr(path: str, frame: int | None = None,
-             channels: Sequence[str] | None = None) -> Image:
+             channels: Sequence[str] | None = None, data_window: bool = False) -> Image:
     """Read an EXR file into an :class:`Image` in its display window (module doc).
 
-    ``channels`` optionally restricts (and orders) the channels read.  ``frame`` is
-    only used in error messages.  Missing, truncated, corrupt and non-EXR files raise
-    :class:`ImageIOError` naming the path and the frame.
+    ``channels`` optionally restricts (and orders) the channels read.  With
+    ``data_window`` the pixels are those of the file's data window as stored (overscan
+    kept, nothing padded) and the image's ``data_window`` says where they lie (None
+    when it equals the display window).  ``frame`` is only used in error messages.
+    Missing, truncated, corrupt and non-EXR files raise :class:`ImageIOError` naming
+    the path and the frame.
     """
     inp = _open_exr(path, frame)
     try:
@@ -627,14 +624,17 @@ def read_exr(path: str, frame: int | None = None,
         data = _decode_with_openexr(path, header, set(wanted))
         if data is None:
             data = _decode_with_oiio(inp, path, frame, header, set(wanted))
+        keep = data_window and header.data_window != header.display_window
         pixels = {}
         for name in wanted:
             # contiguous per channel: cv2 and .view() need it
-            ch = np.ascontiguousarray(
-                _crop_or_pad(data[name], header.data_window, header.display_window))
+            ch = data[name] if keep else _crop_or_pad(data[name], header.data_window,
+                                                      header.display_window)
+            ch = np.ascontiguousarray(ch)
             ch.setflags(write=False)
             pixels[name] = ch
-        return Image(pixels, header.metadata)
+        return Image(pixels, header.metadata,
+                     data_window=header.data_window if keep else None)
     finally:
         inp.close()
 
@@ -699,15 +699,16 @@ def _normalise_window(window, shape) -> tuple[int, int, int, int]:
 
 
 def _write_with_oiio(tmp: str, arrays: dict[str, np.ndarray], window, compression,
-                     attrs) -> None:
+                     attrs, display=None) -> None:
     x, y, w, h = window
+    display = window if display is None else display
     names = list(arrays)
     dtypes = [arrays[n].dtype for n in names]
     uniform = all(d == dtypes[0] for d in dtypes)
     buf_dtype = dtypes[0] if uniform else np.dtype(np.float32)
     spec = oiio.ImageSpec(w, h, len(names), oiio.TypeDesc(_TYPE_OF_DTYPE[buf_dtype]))
     spec.x, spec.y = x, y
-    spec.full_x, spec.full_y, spec.full_width, spec.full_height = x, y, w, h
+    spec.full_x, spec.full_y, spec.full_width, spec.full_height = display
     spec.channelnames = tuple(names)
     if not uniform:
         spec.channelformats = tuple(oiio.TypeDesc(_TYPE_OF_DTYPE[d]) for d in dtypes)
@@ -739,14 +740,15 @@ _EXR_COMPRESSION = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION",
 
 
 def _write_with_openexr(tmp: str, arrays: dict[str, np.ndarray], window, compression,
-                        attrs, metadata) -> None:
+                        attrs, metadata, display=None) -> None:
     import OpenEXR
-    x, y, w, h = window
-    box = (np.array([x, y], np.int32), np.array([x + w - 1, y + h - 1], np.int32))
+
+    def box(x, y, w, h):
+        return (np.array([x, y], np.int32), np.array([x + w - 1, y + h - 1], np.int32))
     header = _openexr_header_attributes(attrs, metadata)
     header.update({"compression": getattr(OpenEXR, _EXR_COMPRESSION[compression]),
-                   "type": OpenEXR.scanlineimage, "dataWindow": box,
-                   "displayWindow": box})
+                   "type": OpenEXR.scanlineimage, "dataWindow": box(*window),
+                   "displayWindow": box(*(window if display is None else display))})
     header.setdefault("pixelAspectRatio", 1.0)
     channels = {n: np.ascontiguousarray(a) for n, a in arrays.items()}
     try:
@@ -763,7 +765,10 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
 
     ``display_window`` ``(x, y, width, height)`` defaults to the image metadata's
     ``displayWindow`` when its size matches the pixels, else ``(0, 0, w, h)``; the
-    data window is written equal to it.  ``metadata`` (default: the image's) becomes
+    data window is written equal to it.  An image with a ``data_window`` (overscan)
+    keeps it: the data window written is the image's grown to cover the display
+    window (display pixels without data are 0, as a reader pads them anyway), and the
+    display window (``display_window``, else the metadata's) is written apart.  ``metadata`` (default: the image's) becomes
     the header's attributes (fps, pixel aspect, timecode, the rest), with
     ``nodegraph:hash`` set to ``hash`` when given (and a stale one from the source
     dropped when not).  ``channel_types`` optionally forces a pixel type per channel
@@ -783,16 +788,26 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
         want = (channel_types or {}).get(name)
         arrays[name] = _writable_array(name, a, want, path, frame)
     meta = dict(image.metadata if metadata is None else metadata)
-    window = display_window
-    if window is None:
-        dwin = meta.get("displayWindow")
-        if isinstance(dwin, (list, tuple)) and len(dwin) == 4 \
-                and (int(dwin[3]), int(dwin[2])) == tuple(shape):
-            window = dwin
-    window = _normalise_window(window, shape)
-    if (window[3], window[2]) != tuple(shape):
-        raise _err(path, frame, f"pixels are {shape[1]}x{shape[0]} but the display "
-                                f"window is {window[2]}x{window[3]}")
+    display = None
+    if image.data_window is not None:
+        display = display_window if display_window is not None else meta.get("displayWindow")
+        if not (isinstance(display, (list, tuple)) and len(display) == 4):
+            raise _err(path, frame, "an image with a data window needs a display window")
+        display = tuple(int(v) for v in display)
+        window = window_union(image.data_window, display)
+        arrays = {n: np.ascontiguousarray(crop_or_pad(a, image.data_window, window))
+                  for n, a in arrays.items()}
+    else:
+        window = display_window
+        if window is None:
+            dwin = meta.get("displayWindow")
+            if isinstance(dwin, (list, tuple)) and len(dwin) == 4 \
+                    and (int(dwin[3]), int(dwin[2])) == tuple(shape):
+                window = dwin
+        window = _normalise_window(window, shape)
+        if (window[3], window[2]) != tuple(shape):
+            raise _err(path, frame, f"pixels are {shape[1]}x{shape[0]} but the display "
+                                    f"window is {window[2]}x{window[3]}")
     if hash is not None:
         meta["nodegraph:hash"] = str(hash)
     else:
@@ -805,9 +820,9 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
 
     def _write(tmp: str) -> None:
         if has_uint:
-            _write_with_openexr(tmp, arrays, window, compression, attrs, meta)
+            _write_with_openexr(tmp, arrays, window, compression, attrs, meta, display)
         else:
-            _write_with_oiio(tmp, arrays, window, compression, attrs)
+            _write_with_oiio(tmp, arrays, window, compression, attrs, display)
 
     atomic_write(path, _write, error=ImageIOError, what=frame_label(frame), fsync=fsync)
 

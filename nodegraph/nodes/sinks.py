@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 
 from ..graph.node import FrameSink, Input, Node, Param
-from ..graph.types import Frames, Image, Pivots, Poses, Skeleton, Tracks, hash_values
+from ..graph.types import Camera, Frames, Image, Pivots, Poses, Skeleton, Tracks, hash_values
 from ..io import datafiles
 from ..io.exr import (COMPRESSIONS, frame_path, has_frame_token, read_output_hash,
                       write_exr, write_image, write_preview)
@@ -57,12 +57,12 @@ def write_sequence_frame(frames: Frames, frame: int, pattern: str, compression: 
     h = output_frame_hash(frames, frame, node_hash)
     if not force and read_output_hash(path) == h and (ppath is None or os.path.exists(ppath)):
         return "skipped"
-    img = frames.frame(frame)
+    img = frames.frame(frame, overscan=True)
     meta = {**frames.metadata, **img.metadata, **stamp}
     write_exr(path, img, display_window=frames.display_window, compression=compression,
               metadata=meta, hash=h, channel_types=dict(frames.channels), frame=frame)
     if ppath:
-        write_preview(ppath, img, frame=frame)
+        write_preview(ppath, img.in_window(frames.display_window), frame=frame)
     return "written"
 
 
@@ -70,7 +70,8 @@ class WriteImages(FrameSink):
     """Write an image sequence as OpenEXR files, one atomic write per frame.
 
     Each channel keeps its pixel type (half, float, uint); the data window is the
-    display window; the plate's metadata is carried (frames per second, pixel aspect,
+    display window, grown to hold a frame's overscan where it has one (a stabilised
+    plate keeps every pixel); the plate's metadata is carried (frames per second, pixel aspect,
     timecode, other attributes) and each frame is stamped with the graph, node and
     frame hash.  Frames whose file already carries that hash are skipped (resume)
     unless ``--force``.  Optionally writes an sRGB PNG/JPEG preview per frame.
@@ -171,3 +172,12 @@ class WritePoses(_WriteDataFile):
     inputs = (Input("poses", Poses, "pose vectors to write"),)
     params = (Param("path", "path", None, "output file (*.poses.csv)", required=True),)
     write = staticmethod(datafiles.write_poses)
+
+
+class WriteCamera(_WriteDataFile):
+    """Write the camera's image motion to a ``*.camera.json`` file (null where a frame
+    was not registered)."""
+
+    inputs = (Input("camera", Camera, "the camera to write"),)
+    params = (Param("path", "path", None, "output file (*.camera.json)", required=True),)
+    write = staticmethod(datafiles.write_camera)

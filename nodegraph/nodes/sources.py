@@ -13,8 +13,8 @@ import numpy as np
 
 from ..errors import ImageIOError
 from ..graph.node import Node, Output, Param
-from ..graph.types import (PIXEL_TYPES, Frames, Image, Pivots, Poses, Skeleton, Tracks,
-                           pixel_type_of)
+from ..graph.types import (PIXEL_TYPES, Camera, Frames, Image, Pivots, Poses, Skeleton,
+                           Tracks, pixel_type_of)
 from ..io import datafiles
 from ..io.exr import (find_frames, frame_path, has_frame_token, read_exr,
                       read_exr_header)
@@ -61,7 +61,9 @@ class SequenceReader:
         """Frame ``n`` as stored, checked against the sequence's channels and window."""
         path = frame_path(self.pattern, n)
         names = [c for c, _ in self.channels]
-        img = read_exr(path, n, channels=names)
+        # the data window as stored: Frames.frame crops to the display window for
+        # every node but the overscan-aware ones (Stabilise, WriteImages)
+        img = read_exr(path, n, channels=names, data_window=True)
         for name, t in self.channels:
             got = img.pixels[name].dtype
             if pixel_type_of(got) != t:
@@ -126,7 +128,9 @@ class ReadImages(Node):
     """Read an OpenEXR image sequence, lazily: each frame is read when asked for.
 
     Channels keep their names and pixel types (half, float, uint); pixels come in the
-    display window (data outside cropped, missing data 0).  The channel list, display
+    display window (data outside cropped, missing data 0), while the overscan (a data
+    window reaching past the display window) is kept for the nodes that use it
+    (Stabilise, WriteImages).  The channel list, display
     window and metadata (frames per second, pixel aspect, timecode, other attributes)
     come from the first existing frame.
     """
@@ -182,6 +186,14 @@ class ReadPivots(_ReadDataFile):
     outputs = (Output("pivots", Pivots, "pivot and quality terms per ordered pair"),)
     params = (Param("path", "path", None, "pivots file (*.pivots.json)", required=True),)
     read = staticmethod(datafiles.read_pivots)
+
+
+class ReadCamera(_ReadDataFile):
+    """Read the camera's image motion from a ``*.camera.json`` file."""
+
+    outputs = (Output("camera", Camera, "per frame the plate -> reference homography"),)
+    params = (Param("path", "path", None, "camera file (*.camera.json)", required=True),)
+    read = staticmethod(datafiles.read_camera)
 
 
 class ReadPoses(Node):
