@@ -283,20 +283,29 @@ def _matrix_of(p: np.ndarray, model: str) -> np.ndarray:
     return np.append(p, 1.0).reshape(3, 3)
 
 
-def _warp_jacobian(x, y, xw, yw, D, model: str):
-    """d(xw, yw)/dp at the points: two ``(N, k)`` arrays."""
-    one, zero = np.ones_like(x), np.zeros_like(x)
+def _jacobian(x, y, xw, yw, D, gx, gy, Iw, model: str) -> np.ndarray:
+    """Rows d r / d (warp params, gain, offset) of ``r = a I(W x) + b - K(x)``, with
+    ``gx, gy`` the gain-scaled image gradient at the warped points: ``(N, k + 2)``."""
+    k = {"translation": 2, "similarity": 4, "affine": 6, "homography": 8}[model]
+    J = np.empty((len(x), k + 2))
     if model == "translation":
-        return np.stack([one, zero], 1), np.stack([zero, one], 1)
-    if model == "similarity":
-        return np.stack([x, -y, one, zero], 1), np.stack([y, x, zero, one], 1)
-    if model == "affine":
-        return (np.stack([x, y, one, zero, zero, zero], 1),
-                np.stack([zero, zero, zero, x, y, one], 1))
-    iD = 1.0 / D
-    jx = np.stack([x * iD, y * iD, iD, zero, zero, zero, -x * xw * iD, -y * xw * iD], 1)
-    jy = np.stack([zero, zero, zero, x * iD, y * iD, iD, -x * yw * iD, -y * yw * iD], 1)
-    return jx, jy
+        J[:, 0], J[:, 1] = gx, gy
+    elif model == "similarity":
+        J[:, 0] = gx * x + gy * y
+        J[:, 1] = gy * x - gx * y
+        J[:, 2], J[:, 3] = gx, gy
+    elif model == "affine":
+        J[:, 0], J[:, 1], J[:, 2] = gx * x, gx * y, gx
+        J[:, 3], J[:, 4], J[:, 5] = gy * x, gy * y, gy
+    else:
+        gxd, gyd = gx / D, gy / D
+        q = -(gxd * xw + gyd * yw)
+        J[:, 0], J[:, 1], J[:, 2] = gxd * x, gxd * y, gxd
+        J[:, 3], J[:, 4], J[:, 5] = gyd * x, gyd * y, gyd
+        J[:, 6], J[:, 7] = q * x, q * y
+    J[:, k] = Iw
+    J[:, k + 1] = 1.0
+    return J
 
 
 def _sample(stack: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -314,7 +323,7 @@ def _sample(stack: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
                  valid: np.ndarray, T: np.ndarray, model: str, robust: bool,
-                 iterations: int = 40, max_points: int = 60000, tolerance: float = 1e-3):
+                 iterations: int = 40, max_points: int = 12000, tolerance: float = 1e-3):
     """Refine ``T`` (frame -> key, cv2 coordinates) by direct image alignment: Gauss-
     Newton on ``a * I(W x) + b - K(x)`` over the key frame's background pixels ``x``
     (``W = T^-1``, ``a``, ``b`` a gain and offset), Lucas & Kanade (1981) / Baker &
@@ -361,9 +370,7 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
             sigma = 1.4826 * np.median(np.abs(r - med)) + 1e-6
             u = (r - med) / (4.685 * sigma)
             wts = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
-        jx, jy = _warp_jacobian(xn[ok], yn[ok], xw_n[ok], yw_n[ok], D[ok], model)
-        J = np.hstack([a * (Ix[:, None] * jx + Iy[:, None] * jy), Iw[:, None],
-                       np.ones((len(r), 1))])
+        J = _jacobian(xn[ok], yn[ok], xw_n[ok], yw_n[ok], D[ok], a * Ix, a * Iy, Iw, model)
         Jw = J * wts[:, None]
         A = Jw.T @ J
         g = Jw.T @ r
@@ -421,8 +428,8 @@ def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.n
         L = _translation(-0.5, -0.5) @ _scaling(1.0 / f) @ _translation(0.5, 0.5)
         Tl = L @ T @ np.linalg.inv(L)
         Tl, score = direct_align(kg[lev], kv[lev], ig[lev], iv[lev], Tl, model, robust,
-                                 iterations=40 if lev else 30,
-                                 tolerance=1e-3)
+                                 iterations=12 if lev else 15,
+                                 tolerance=0.01 if lev else 0.002)
         if Tl is None:
             return None, 0.0
         T = np.linalg.inv(L) @ Tl @ L

@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from ..errors import ImageIOError
+from ..errors import ImageIOError, NodegraphError
 from ..graph.node import Node, Output, Param
 from ..graph.types import (PIXEL_TYPES, Camera, Frames, Image, Pivots, Poses, Skeleton,
                            Tracks, pixel_type_of)
@@ -194,6 +194,13 @@ class ReadCamera(_ReadDataFile):
     outputs = (Output("camera", Camera, "per frame the plate -> reference homography"),)
     params = (Param("path", "path", None, "camera file (*.camera.json)", required=True),)
     read = staticmethod(datafiles.read_camera)
+
+    def compute(self, ctx):
+        # the file's error (naming file and frame) on one line with the node's name
+        try:
+            return super().compute(ctx)
+        except NodegraphError as e:
+            raise ctx.error(str(e)) from None
 
 
 class ReadPoses(Node):
