@@ -105,6 +105,56 @@ def walker_exaggerate():
     return g
 
 
+#: the hand-held camera of walker_handheld: 20 px sway, 2 degrees roll, 3% zoom
+HANDHELD = {"amplitude": 20, "roll": 2, "zoom": 3, "seed": 0}
+
+
+def handheld(g, scene="walker", length=100, width=960, height=540, shake=HANDHELD):
+    """A shaken synthetic plate brought into the stabilised space: the camera estimated
+    from the background (the subject's tracks masked), the plate and tracks moved into
+    the reference frame's space, where the doll analysis runs as on a locked-off plate."""
+    sc = g.add("SyntheticScene", id="scene", scene=scene, length=length, width=width,
+               height=height, camera_shake=shake)
+    cam = g.add("EstimateCamera", id="camera")
+    g.connect(sc, "frames", cam, "plate")
+    g.connect(sc, "tracks", cam, "tracks")
+    st = g.add("Stabilise", id="stabilise")
+    g.connect(sc, "frames", st, "frames")
+    g.connect(cam, "camera", st, "camera")
+    tt = g.add("TransformTracks", id="stabilised_tracks")
+    g.connect(sc, "tracks", tt, "tracks")
+    g.connect(cam, "camera", tt, "camera")
+    fit = add_doll_analysis(g, tt)["fit"]
+    bg = g.add("BackgroundPlate", id="background")
+    g.connect(st, "frames", bg, "plate")
+    g.connect(tt, "tracks", bg, "tracks")
+    return sc, cam, st, tt, fit, bg
+
+
+def walker_handheld():
+    """walker_exaggerate on a hand-held plate: analysis and edit in the stabilised space,
+    then the camera put back (Stabilise invert) for the compositor."""
+    g = ng.Graph()
+    sc, cam, st, tt, fit, bg = handheld(g)
+    ex = g.add("Exaggerate", id="exaggerate", factor=2.0, holds=walker_holds())
+    g.connect(fit, "poses", ex, "poses")
+    rt = g.add("Retexture", id="retexture")
+    g.connect(st, "frames", rt, "plate")
+    g.connect(tt, "tracks", rt, "tracks")
+    g.connect(ex, "poses", rt, "poses")
+    g.connect(bg, "image", rt, "background")
+    back = g.add("Stabilise", id="unstabilise", invert=True)
+    g.connect(rt, "frames", back, "frames")
+    g.connect(cam, "camera", back, "camera")
+    name = "walker_handheld"
+    w = g.add("WriteImages", id="write", path=f"out/{name}/{name}.####.exr", compression="zip",
+              preview=f"out/{name}/preview/{name}.####.png")
+    g.connect(back, "frames", w, "frames")
+    wc = g.add("WriteCamera", id="write_camera", path=f"out/{name}/{name}.camera.json")
+    g.connect(cam, "camera", wc, "camera")
+    return g
+
+
 def contraption_spin():
     g = ng.Graph()
     sc, fit, bg = analysis(g, "contraption")
@@ -218,7 +268,8 @@ def metronome():
 
 
 EXAMPLES = ("metronome", "metronome_anticipate", "walker_exaggerate", "contraption_spin",
-            "walker_futurist", "metronome_anticipate_poses", "walker_exaggerate_poses")
+            "walker_futurist", "metronome_anticipate_poses", "walker_exaggerate_poses",
+            "walker_handheld")
 
 
 def main(names):

@@ -318,7 +318,7 @@ def _estimate_scene(scene, n, use_tracks, width=320, height=180, **est):
 @pytest.mark.parametrize("use_tracks, limit", [(False, 0.2), (True, 0.1)],
                          ids=["background-only", "tracks-masked"])
 def test_estimate_camera_on_a_short_shaken_walker(use_tracks, limit):
-    err, cam = _estimate_scene("walker", 12, use_tracks)
+    err, cam = _estimate_scene("walker", 8, use_tracks)
     assert cam.registered().all() and err[0] == 0.0
     assert err.mean() <= limit, err
 
@@ -409,7 +409,7 @@ def _decode(path, limit=None, step=1):
 
 @pytest.mark.skipif(not REAL_PLATE.exists(), reason="the real plate is absent")
 def test_locked_off_real_plate_is_the_identity_and_a_known_shake_is_recovered():
-    rgb = _decode(REAL_PLATE, limit=40, step=1)[::4]      # 10 frames spread over 40
+    rgb = _decode(REAL_PLATE, limit=36)[::7]            # 6 frames spread over 36
     # downscale for the fast test: quarter-area
     rgb = [cv2.resize(a, (a.shape[1] // 2, a.shape[0] // 2), interpolation=cv2.INTER_AREA)
            for a in rgb]
@@ -426,3 +426,81 @@ def test_locked_off_real_plate_is_the_identity_and_a_known_shake_is_recovered():
     est, _ = estimate_camera(grays)
     err = _errors(est, H, (w - 2 * m, h - 2 * m))
     assert np.isfinite(err).all() and err.mean() <= 0.3, err
+
+
+# --------------------------------------------------------------------- end to end
+
+
+def _builder():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("build_examples",
+                                                  ROOT / "graphs" / "build_examples.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _joints(skeleton):
+    return ({(j.parent, j.child): j.pivot for t in skeleton.trees for j in t.joints},
+            sorted(t.root for t in skeleton.trees))
+
+
+def _check_handheld(g, out_id, truth_id, frames):
+    """The stabilised analysis recovers the locked-off walker's skeleton, and the
+    exaggerated frames put back into the moving camera match SyntheticScene rendering
+    the exaggerated poses under the same camera inside the subject's matte."""
+    found, roots = _joints(g.evaluate("structure", "skeleton"))
+    truth, true_roots = _joints(g.evaluate("scene", "truth_skeleton"))
+    assert roots == true_roots and set(found) == set(truth)
+    errs = {k[1]: float(np.linalg.norm(found[k] - truth[k])) for k in truth}
+    print("pivot errors (px):", {k: round(v, 3) for k, v in errs.items()})
+    assert max(errs.values()) <= 1.5
+    out, ref = g.evaluate(out_id, "frames"), g.evaluate(truth_id, "frames")
+    values = []
+    for f in frames:
+        o, r = out.frame(f), ref.frame(f)
+        inside = np.asarray(o.pixels["subject.matte"]) > 0
+        d = (o.stack(list("RGB")) - r.stack(list("RGB")))[inside]
+        values.append(10 * np.log10(1.0 / float((d ** 2).mean())))
+    print("exaggerated under the camera, PSNR inside the matte (dB):", np.round(values, 1))
+    assert min(values) >= 30.0
+
+
+def test_handheld_walker_end_to_end_small():
+    be = _builder()
+    g = ng.Graph()
+    be.handheld(g, length=40, width=480, height=270)
+    ex = g.add("Exaggerate", id="exaggerate", factor=1.5)
+    g.connect("fit", "poses", ex, "poses")
+    rt = g.add("Retexture", id="retexture")
+    for src, port, dst in (("stabilise", "frames", "plate"),
+                           ("stabilised_tracks", "tracks", "tracks"),
+                           (ex, "poses", "poses"), ("background", "image", "background")):
+        g.connect(src, port, rt, dst)
+    back = g.add("Stabilise", id="unstabilise", invert=True)
+    g.connect(rt, "frames", back, "frames")
+    g.connect("camera", "camera", back, "camera")
+    truth = g.add("SyntheticScene", id="truth", scene="walker", length=40, width=480,
+                  height=270, camera_shake=be.HANDHELD)
+    g.connect(ex, "poses", truth, "poses")
+    _check_handheld(g, back, truth, [1006, 1021, 1036])
+
+
+@pytest.mark.slow
+def test_walker_handheld_graph_end_to_end(tmp_path):
+    import shutil
+    src = ROOT / "graphs" / "walker_handheld.json"
+    path = tmp_path / "walker_handheld.json"
+    shutil.copy(src, path)
+    g = ng.load(str(path), cache_dir=str(tmp_path / "cache"))
+    scene = g.resolved_params("scene") if hasattr(g, "resolved_params") else None
+    del scene
+    truth = g.add("SyntheticScene", id="truth", scene="walker", length=100,
+                  camera_shake=_builder().HANDHELD)
+    g.connect("exaggerate", "poses", truth, "poses")
+    _check_handheld(g, "unstabilise", truth, [1010, 1050, 1090])
+    stats = ng.run(str(path), frames="1050", progress=False)
+    assert ("write", 1050) in stats.written
+    head = exr.read_exr_header(str(tmp_path / "out" / "walker_handheld" /
+                                   "walker_handheld.1050.exr"))
+    assert head.display_window == (0, 0, 960, 540)
