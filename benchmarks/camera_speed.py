@@ -8,8 +8,8 @@ Renders a SyntheticScene with camera_shake (20 px, 2 degrees roll, 3% zoom), the
 decoded to grey, so only the registration is timed) with and without the subject's
 tracks as a foreground mask.  Baseline in the same run: a plain ``cv2.
 findTransformECC`` homography registration of each frame against the first (OpenCV's
-own direct method, no masks, no pyramid), timed on the same grey frames, printed as a
-ratio.  Also prints the mean corner error against the true camera.  Goal: <= 0.3 s per
+own direct method, no masks, no pyramid) at the same analysis resolution, timed on
+the same grey frames, printed as a ratio.  Also prints the mean corner error against the true camera.  Goal: <= 0.3 s per
 frame.
 """
 
@@ -50,16 +50,20 @@ def main(argv=None):
         err = np.mean([corner_error(H[i], truth[i], (w, h)) for i in range(1, n)])
         print(f"  EstimateCamera foreground={label:6s} {per[label]:.3f} s/frame, "
               f"mean corner error {err:.3f} px")
+    # the baseline at EstimateCamera's analysis resolution (half, for 1920 wide)
+    f = 2 if w > 1024 else 1
+    small = [cv2.resize(a, (w // f, h // f), interpolation=cv2.INTER_AREA) for a in grays]
+    S, Si = np.diag([f, f, 1.0]), np.diag([1.0 / f, 1.0 / f, 1.0])
     t0 = time.perf_counter()
     errs = []
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
     for i in range(1, n):
         W = np.eye(3, dtype=np.float32)
         try:
-            _, W = cv2.findTransformECC(grays[0], grays[i], W, cv2.MOTION_HOMOGRAPHY, crit,
+            _, W = cv2.findTransformECC(small[0], small[i], W, cv2.MOTION_HOMOGRAPHY, crit,
                                         None, 5)
-            errs.append(corner_error(from_cv(np.linalg.inv(W.astype(np.float64))),
-                                     truth[i], (w, h)))
+            Hs = S @ from_cv(np.linalg.inv(W.astype(np.float64))) @ Si
+            errs.append(corner_error(Hs / Hs[2, 2], truth[i], (w, h)))
         except cv2.error:
             errs.append(float("nan"))
     base = (time.perf_counter() - t0) / (n - 1)
