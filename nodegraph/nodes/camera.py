@@ -520,8 +520,6 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
               min_correlation: float, max_features: int, analysis_width: int, on_frame):
     if model not in CAMERA_MODELS:
         raise ValueError(f"unknown camera model {model!r}")
-    H = np.full((n, 3, 3), np.nan)
-    rho = [float("nan")] * n
     first = get(ref)
     full_h, full_w = first.shape
     factor = 1
@@ -545,17 +543,44 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
 
     robust = foreground is None
     g0, v0 = prepare(ref, first)
+    Hcv, rho = _register_sequence(get, prepare, n, ref, g0, v0, model, robust,
+                                  min_correlation, max_features, None, on_frame)
+    # second pass: the reference's background restricted to what holds still in the
+    # stabilised space (foliage, water, flares and a subject that stays put are not the
+    # camera), every frame registered again from its first-pass matrix
+    stable = stable_background(get, prepare, Hcv, ref, g0, v0)
+    if stable is not None:
+        Hcv, rho = _register_sequence(get, prepare, n, ref, g0, v0 & stable, model, robust,
+                                      min_correlation, max_features, Hcv, None)
+    S, Sinv = _scaling(factor), _scaling(1.0 / factor)
+    H = np.full((n, 3, 3), np.nan)
+    for i, Hi in Hcv.items():
+        Hp = S @ from_cv(Hi) @ Sinv
+        H[i] = Hp / Hp[2, 2]
+    H[ref] = np.eye(3)
+    rho[ref] = 1.0
+    return H, rho
+
+
+def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlation,
+                       max_features, initial, on_frame):
+    """One registration pass over the sequence outward from ``ref`` (cv2 matrices by
+    frame index, and correlations); ``initial`` (a previous pass) seeds each frame."""
     h, w = g0.shape
+    rho = [float("nan")] * n
+    rho[ref] = 1.0
     keys = [_KeyFrame(ref, g0, v0, np.eye(3), max_features)]
     Hcv = {ref: np.eye(3)}
     order = list(range(ref + 1, n)) + list(range(ref - 1, -1, -1))
     for i in order:
-        neighbour = i - 1 if i > ref else i + 1
-        # the nearest registered frame towards the reference predicts this one
-        j = neighbour
-        while j not in Hcv and j != ref:
-            j = j - 1 if i > ref else j + 1
-        H0 = Hcv.get(j, np.eye(3))
+        if initial is not None and i in initial:
+            H0 = initial[i]
+        else:
+            # the nearest registered frame towards the reference predicts this one
+            j = i - 1 if i > ref else i + 1
+            while j not in Hcv and j != ref:
+                j = j - 1 if i > ref else j + 1
+            H0 = Hcv.get(j, np.eye(3))
         gray, valid = prepare(i, get(i))
         foot = apply_homography(H0, image_corners((w, h)) - 0.5)
         overlaps = [_overlap(foot, k.footprint) for k in keys]
@@ -575,13 +600,49 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
                 keys.append(_KeyFrame(i, gray, valid, Hi, max_features))
         if on_frame is not None:
             on_frame(i)
-    S, Sinv = _scaling(factor), _scaling(1.0 / factor)
-    for i, Hi in Hcv.items():
-        Hp = S @ from_cv(Hi) @ Sinv
-        H[i] = Hp / Hp[2, 2]
-    H[ref] = np.eye(3)
-    rho[ref] = 1.0
-    return H, rho
+    return Hcv, rho
+
+
+#: frames sampled for the stable-background test
+STABLE_SAMPLES = 16
+
+
+def stable_background(get, prepare, Hcv: dict, ref: int, g0: np.ndarray,
+                      v0: np.ndarray) -> np.ndarray | None:
+    """Bool mask of the reference frame's pixels that hold still in the stabilised space.
+
+    Up to :data:`STABLE_SAMPLES` registered frames, evenly spread, are aligned to the
+    reference by their first-pass matrices; a pixel whose median absolute difference
+    over them exceeds 3 times that median's median over the image (and 2 grey levels in
+    a thousand) moves on its own: foliage, water, reflections, or a subject that keeps
+    its place.  The mask is eroded by 2 pixels into the moving areas' borders.  None
+    when there are too few frames to tell, or when less than a fifth would remain.
+    """
+    others = sorted(i for i in Hcv if i != ref)
+    if len(others) < 4:
+        return None
+    pick = [others[int(k)] for k in np.linspace(0, len(others) - 1,
+                                               min(STABLE_SAMPLES, len(others)))]
+    h, w = g0.shape
+    diffs = []
+    for i in pick:
+        gray, _ = prepare(i, get(i))
+        warped, cover = _warp_to_key(gray, Hcv[i], (h, w))
+        d = np.abs(warped - g0)
+        d[~cover] = np.nan
+        diffs.append(d)
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(np.stack(diffs), axis=0)
+    known = np.isfinite(med) & v0
+    if known.sum() < 100:
+        return None
+    level = max(3.0 * float(np.median(med[known])), 2e-3)
+    moving = (np.nan_to_num(med, nan=0.0) > level).astype(np.uint8)
+    moving = cv2.dilate(moving, np.ones((5, 5), np.uint8))
+    stable = moving == 0
+    if (stable & v0).sum() < 0.2 * v0.sum():
+        return None
+    return stable
 
 
 # ============================================================================ warping

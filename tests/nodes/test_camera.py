@@ -504,3 +504,25 @@ def test_walker_handheld_graph_end_to_end(tmp_path):
     head = exr.read_exr_header(str(tmp_path / "out" / "walker_handheld" /
                                    "walker_handheld.1050.exr"))
     assert head.display_window == (0, 0, 960, 540)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not REAL_PLATE.exists(), reason="the real plate is absent")
+def test_every_frame_of_the_locked_off_real_plate_and_a_known_shake():
+    rgb = _decode(REAL_PLATE)
+    h, w = rgb[0].shape[:2]
+    grays = [analysis_gray(Image({c: a[..., k] for k, c in enumerate("RGB")})) for a in rgb]
+    est, _ = estimate_camera(grays)
+    err = _errors(est, [np.eye(3)] * len(est), (w, h))
+    print(f"locked-off real plate, {len(err)} frames: mean {err.mean():.3f} px, "
+          f"max {err.max():.3f} px from the identity")
+    assert np.isfinite(err).all() and err.max() <= 0.3
+    m = 40
+    size = (w - 2 * m, h - 2 * m)
+    H = _shake(len(rgb), size, 8, amplitude=20, roll=2, zoom=3)
+    shaken = [_shaken_frames(a, [Hi], size, m)[0] for a, Hi in zip(rgb, H)]
+    grays = [analysis_gray(Image({c: a[..., k] for k, c in enumerate("RGB")})) for a in shaken]
+    est, _ = estimate_camera(grays)
+    err = _errors(est, H, size)
+    print(f"real plate under a known shake: mean {err.mean():.3f} px, max {err.max():.3f}")
+    assert np.isfinite(err).all() and err.mean() <= 0.3
