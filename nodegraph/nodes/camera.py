@@ -16,6 +16,7 @@ OpenCV puts pixel centres at integer coordinates, the project at +0.5: a project
 from __future__ import annotations
 
 import math
+import warnings
 
 import cv2
 import numpy as np
@@ -73,19 +74,6 @@ def corner_error(H_est: np.ndarray, H_true: np.ndarray, size) -> float:
     c = image_corners(size)
     return float(np.linalg.norm(apply_homography(H_est, c) - apply_homography(H_true, c),
                                 axis=1).mean())
-
-
-def nearest_of_model(H: np.ndarray, model: str, size) -> np.ndarray:
-    """The matrix of ``model`` closest to ``H`` over the image: least squares on a grid of
-    points of the ``size`` image mapped by ``H`` (translation, similarity and affine
-    are linear in their parameters; a homography is returned as it is)."""
-    if model == "homography":
-        return H
-    w, h = size
-    gx, gy = np.meshgrid(np.linspace(0, w, 9), np.linspace(0, h, 9))
-    src = np.stack([gx.ravel(), gy.ravel()], -1)
-    dst = apply_homography(H, src)
-    return fit_least_squares(src, dst, model)
 
 
 def fit_least_squares(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarray:
@@ -407,9 +395,10 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
 
 
 def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.ndarray,
-                  model: str, robust: bool):
+                  model: str, robust: bool, finest: int = 0):
     """:func:`direct_align` coarse to fine over a Gaussian pyramid (a basin of several
-    pixels at the top level, full accuracy at the bottom)."""
+    pixels at the top level, full accuracy at the bottom); ``finest`` > 0 stops that
+    many levels above the bottom (a first pass that a refinement follows)."""
     levels = 1
     while min(gray.shape) / 2 ** levels >= 60 and levels < 4:
         levels += 1
@@ -422,7 +411,8 @@ def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.n
         iv.append(cv2.resize(iv[-1].astype(np.uint8), ig[-1].shape[::-1],
                              interpolation=cv2.INTER_NEAREST) > 0)
     score = 0.0
-    for lev in range(levels - 1, -1, -1):
+    finest = min(finest, levels - 1)
+    for lev in range(levels - 1, finest - 1, -1):
         f = 2.0 ** lev
         # cv2 coordinates at a level: x_l = (x + 0.5) / f - 0.5
         L = _translation(-0.5, -0.5) @ _scaling(1.0 / f) @ _translation(0.5, 0.5)
@@ -447,7 +437,8 @@ def _overlap(footprint_a: np.ndarray, footprint_b: np.ndarray) -> float:
 
 
 def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.ndarray,
-                   model: str, robust: bool, min_correlation: float):
+                   model: str, robust: bool, min_correlation: float,
+                   refine_only: bool = False, finest: int = 0):
     """Register one frame against a key frame: ``(T, score)``, ``T`` frame -> key (cv2)
     or None.
 
@@ -456,8 +447,15 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
     agrees better starts direct alignment (:func:`pyramid_align`), which brings it to a
     small fraction of a pixel.  A result whose background correlation is below
     ``min_correlation``, or that moves the frame's corners far from where it started, is
-    refused: never a wild matrix."""
+    refused: never a wild matrix.  ``refine_only`` (``T0`` is already close: a second
+    pass) skips the features and the coarse pyramid levels."""
     h, w = gray.shape
+    if refine_only:
+        T2, score = direct_align(key.gray, key.valid, gray, valid, T0, model, robust,
+                                 iterations=15, tolerance=0.002)
+        if T2 is None or score < min_correlation:
+            return None, score
+        return T2, score
     u8 = np.clip(gray * 255.0, 0, 255).astype(np.uint8)
     p_img, p_key = match_features(key, u8, valid, T0)
     thr = max(1.0, math.hypot(w, h) / 1000.0)
@@ -467,7 +465,7 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
         costs = [_background_cost(key, gray, valid, T) for T in starts]
         starts = [starts[int(np.argmin(costs))]]
     T1 = starts[0]
-    T2, score = pyramid_align(key, gray, valid, T1, model, robust)
+    T2, score = pyramid_align(key, gray, valid, T1, model, robust, finest)
     if T2 is None:
         return None, 0.0
     c = image_corners((w, h)) - 0.5
@@ -502,11 +500,13 @@ def estimate_camera(images, foreground=None, model: str = "homography",
     frame overlapping it most), never through a chain of frame-to-frame steps, so no
     drift accumulates and a pan that returns comes back to the same matrices.  Each
     registration is background features followed by pyramidal Lucas-Kanade (Bouguet
-    2000) and a robust fit (MAGSAC++, Barath et al. 2020), then direct ECC alignment
-    (Evangelidis & Psarakis 2008) over the background for sub-pixel accuracy; with no
-    ``foreground`` the pixels that disagree after a first alignment are masked out
-    (:func:`outlier_mask`).  Frames wider than ``analysis_width`` are analysed at
-    half (quarter...) resolution.  Returns ``(homographies (n, 3, 3), correlations)``.
+    2000) and a robust fit (MAGSAC++, Barath et al. 2020), then direct alignment
+    (:func:`direct_align`, Gauss-Newton over the background pixels; Tukey-weighted when
+    no ``foreground`` is given, so what moves against the camera drops out).  A second
+    pass restricts the reference's background to what holds still in the stabilised
+    space (:func:`stable_background`) and refines every frame from its first-pass
+    matrix.  Frames wider than ``analysis_width`` are analysed at half (quarter...)
+    resolution.  Returns ``(homographies (n, 3, 3), correlations)``.
     """
     get = images if callable(images) else (lambda i: images[i])
     n = len(images) if not callable(images) else None
@@ -543,14 +543,17 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
 
     robust = foreground is None
     g0, v0 = prepare(ref, first)
+    # (a first pass stopping at half resolution halves its cost, but measured on the
+    # real plate the refinement then ends 0.30 px from the identity instead of 0.25)
     Hcv, rho = _register_sequence(get, prepare, n, ref, g0, v0, model, robust,
                                   min_correlation, max_features, None, on_frame)
     # second pass: the reference's background restricted to what holds still in the
     # stabilised space (foliage, water, flares and a subject that stays put are not the
     # camera), every frame registered again from its first-pass matrix
-    stable = stable_background(get, prepare, Hcv, ref, g0, v0)
-    if stable is not None:
-        Hcv, rho = _register_sequence(get, prepare, n, ref, g0, v0 & stable, model, robust,
+    for _ in range(REFINE_PASSES):
+        stable = stable_background(get, prepare, Hcv, ref, g0, v0)
+        v_ref = v0 if stable is None else v0 & stable
+        Hcv, rho = _register_sequence(get, prepare, n, ref, g0, v_ref, model, robust,
                                       min_correlation, max_features, Hcv, None)
     S, Sinv = _scaling(factor), _scaling(1.0 / factor)
     H = np.full((n, 3, 3), np.nan)
@@ -563,7 +566,7 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
 
 
 def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlation,
-                       max_features, initial, on_frame):
+                       max_features, initial, on_frame, finest=0):
     """One registration pass over the sequence outward from ``ref`` (cv2 matrices by
     frame index, and correlations); ``initial`` (a previous pass) seeds each frame."""
     h, w = g0.shape
@@ -589,7 +592,8 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
         key = good[0] if good else keys[int(np.argmax(overlaps))]
         T0 = np.linalg.inv(key.H) @ H0
         T, r = register_frame(key, gray, valid, T0 / T0[2, 2], model, robust,
-                              min_correlation)
+                              min_correlation, refine_only=initial is not None
+                              and i in initial, finest=finest)
         if T is not None:
             Hi = key.H @ T
             Hi = Hi / Hi[2, 2]
@@ -602,6 +606,9 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
             on_frame(i)
     return Hcv, rho
 
+
+#: refinement passes after the first (each: stable background, then every frame again)
+REFINE_PASSES = 1
 
 #: frames sampled for the stable-background test
 STABLE_SAMPLES = 16
@@ -631,7 +638,8 @@ def stable_background(get, prepare, Hcv: dict, ref: int, g0: np.ndarray,
         d = np.abs(warped - g0)
         d[~cover] = np.nan
         diffs.append(d)
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():       # pixels no sampled frame covers: NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
         med = np.nanmedian(np.stack(diffs), axis=0)
     known = np.isfinite(med) & v0
     if known.sum() < 100:
@@ -772,10 +780,11 @@ class EstimateCamera(Node):
 
     Each frame is registered directly against a key frame (the reference while it
     overlaps), so nothing drifts: background corners followed by pyramidal
-    Lucas-Kanade, a robust fit (MAGSAC++ / RANSAC), then direct ECC alignment over the
-    background.  The subject is kept out by ``tracks`` (polygons grown by ``dilate``),
-    by a ``mask`` matte, or, with neither, by masking what disagrees after a first
-    alignment.
+    Lucas-Kanade and a robust fit (MAGSAC++ / RANSAC) start a direct (Gauss-Newton)
+    alignment of the background, then a second pass refines every frame against the
+    part of the reference that holds still in the stabilised space.  The subject is
+    kept out by ``tracks`` (polygons grown by ``dilate``), by a ``mask`` matte, or, with
+    neither, by robust (Tukey) weights.
     """
 
     version = 1
@@ -790,8 +799,8 @@ class EstimateCamera(Node):
               choices=CAMERA_MODELS),
         Param("reference", "int", None, "reference frame, whose space the others map to "
               "(default: the first frame)"),
-        Param("dilate", "float", 8.0, "pixels the foreground (tracks, mask or found "
-              "outliers) grows by before it is excluded", min=0.0),
+        Param("dilate", "float", 8.0, "pixels the foreground (tracks or mask) grows by "
+              "before it is excluded", min=0.0),
         Param("mask_channel", "str", "A", "channel of the mask input holding the matte"),
         Param("min_correlation", "float", 0.8, "a frame whose background correlates less "
               "with its key frame after alignment is not registered", min=0.0, max=1.0),

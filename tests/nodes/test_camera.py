@@ -264,7 +264,6 @@ def test_camera_not_covering_the_plate_and_invert_of_null_frame_name_node_and_fr
     size = (64, 48)
     plate = _frames_of([np.ones((48, 64, 3), np.float32)] * 4)
     H = np.stack([np.eye(3)] * 3)
-    g = ng.Graph()
     cam = Camera([1, 2, 3], 1, "homography", size, H)
     with pytest.raises(NodegraphError, match=r"node 'st' \(Stabilise\).*no frame 4"):
         stabilise(plate, cam, node="st")
@@ -275,7 +274,6 @@ def test_camera_not_covering_the_plate_and_invert_of_null_frame_name_node_and_fr
                                              "registered"):
         inv.frame(3)
     assert inv.frame(2).shape == (48, 64)
-    del g
 
 
 # --------------------------------------------------------------------- TransformTracks
@@ -363,16 +361,35 @@ def test_a_pan_away_and_back_returns_to_the_same_matrices():
     assert err[-1] < 0.05 and err.max() < 0.3, err
 
 
-def test_unregistrable_frames_are_null_with_one_warning(caplog):
+def test_a_part_of_the_set_that_moves_on_its_own_does_not_steer_the_camera():
+    # a third of the set wobbles by up to 1.5 px each frame, leaf by leaf (foliage in
+    # the wind): the robust weights and the stable-background pass keep it out
+    size = (200, 120)
+    world = _textured_set(260, 180, 5)
+    rng = np.random.default_rng(1)
+    H = _shake(10, size, 7, 6, 1, 1)
+    gx, gy = np.meshgrid(np.arange(260, dtype=np.float32), np.arange(180, dtype=np.float32))
+    frames = []
+    for Hi in H:
+        d = cv2.resize(rng.uniform(-1.5, 1.5, (2, 23, 33)).astype(np.float32).transpose(1, 2, 0),
+                       (260, 180), interpolation=cv2.INTER_CUBIC)
+        moved = world.copy()
+        wobble = cv2.remap(world, gx + d[..., 0], gy + d[..., 1], cv2.INTER_LINEAR)
+        moved[:, 170:] = wobble[:, 170:]
+        frames.append(_shaken_frames(moved, [Hi], size, 30)[0])
+    grays = [analysis_gray(Image({c: f[..., k] for k, c in enumerate("RGB")})) for f in frames]
+    est, _ = estimate_camera(grays)
+    err = _errors(est, H, size)
+    assert err.mean() < 0.1, err
+
+
+def test_unregistrable_frames_are_null_with_one_warning():
     size = (160, 100)
     world = _textured_set(220, 160, 11)
     H = _shake(5, size, 3, 8, 1, 1)
     frames = _shaken_frames(world, H, size, 30)
     frames[3] = np.random.default_rng(0).random(frames[3].shape).astype(np.float32)
     plate = _frames_of(frames)
-    g = ng.Graph()
-    src = g.add("SyntheticScene", scene="metronome", length=2)   # any node; replaced
-    del src
     from nodegraph.nodes.camera import EstimateCamera
 
     class Ctx:
@@ -493,8 +510,6 @@ def test_walker_handheld_graph_end_to_end(tmp_path):
     path = tmp_path / "walker_handheld.json"
     shutil.copy(src, path)
     g = ng.load(str(path), cache_dir=str(tmp_path / "cache"))
-    scene = g.resolved_params("scene") if hasattr(g, "resolved_params") else None
-    del scene
     truth = g.add("SyntheticScene", id="truth", scene="walker", length=100,
                   camera_shake=_builder().HANDHELD)
     g.connect("exaggerate", "poses", truth, "poses")
