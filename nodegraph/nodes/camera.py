@@ -742,6 +742,10 @@ def stabilise(frames: Frames, camera: Camera, invert: bool = False,
             f"node '{node}' (Stabilise): the camera has no frame {missing[0]} (camera "
             f"frames {format_frame_list(camera.frames.tolist())}, plate frames "
             f"{format_frame_list(list(frames.frame_numbers))})")
+    if tuple(camera.image_size) != (frames.width, frames.height):
+        raise InputDataError(
+            f"node '{node}' (Stabilise): the camera is for {camera.image_size[0]}x"
+            f"{camera.image_size[1]} frames, the plate is {frames.width}x{frames.height}")
     return frames.derive(_StabiliseFrame(frames, camera, invert, node))
 
 

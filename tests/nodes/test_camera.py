@@ -267,6 +267,9 @@ def test_camera_not_covering_the_plate_and_invert_of_null_frame_name_node_and_fr
     cam = Camera([1, 2, 3], 1, "homography", size, H)
     with pytest.raises(NodegraphError, match=r"node 'st' \(Stabilise\).*no frame 4"):
         stabilise(plate, cam, node="st")
+    with pytest.raises(NodegraphError, match=r"node 'st' \(Stabilise\).*for 32x48"):
+        stabilise(plate, Camera(range(1, 5), 1, "homography", (32, 48),
+                                np.stack([np.eye(3)] * 4)), node="st")
     H = np.stack([np.eye(3)] * 4)
     H[2] = np.nan
     inv = stabilise(plate, Camera([1, 2, 3, 4], 1, "homography", size, H), True, "st")
