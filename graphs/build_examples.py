@@ -146,6 +146,9 @@ def walker_handheld():
     back = g.add("Stabilise", id="unstabilise", invert=True)
     g.connect(rt, "frames", back, "frames")
     g.connect(cam, "camera", back, "camera")
+    # Retexture renders the display window of the stabilised space; beyond it the
+    # plate's own pixels fill the frame
+    g.connect(sc, "frames", back, "fill")
     name = "walker_handheld"
     w = g.add("WriteImages", id="write", path=f"out/{name}/{name}.####.exr", compression="zip",
               preview=f"out/{name}/preview/{name}.####.png")

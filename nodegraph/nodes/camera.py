@@ -699,11 +699,13 @@ def warp_image(img: Image, H: np.ndarray, src_origin, out_window) -> Image:
 class _StabiliseFrame:
     """The per-frame function of Stabilise's output (a plain class, so it pickles)."""
 
-    def __init__(self, frames: Frames, camera: Camera, invert: bool, node: str):
+    def __init__(self, frames: Frames, camera: Camera, invert: bool, node: str,
+                 fill: Frames | None = None):
         self.frames = frames
         self.camera = camera
         self.invert = invert
         self.node = node
+        self.fill = fill
 
     def __call__(self, n: int) -> Image:
         src = self.frames.frame(n, overscan=True)
@@ -726,16 +728,47 @@ class _StabiliseFrame:
             M = H
             window = warped_window(H, (dw, dh))
         px = warp_image(src, M, origin, window)
+        if self.invert and self.fill is not None:
+            px = fill_uncovered(px, self.fill.frame(n), src, M, origin, window)
         data = (window[0] + dx, window[1] + dy, window[2], window[3])
         return Image(px, src.metadata,
                      data_window=None if data == tuple(self.frames.display_window) else data)
 
 
+def fill_uncovered(px: dict, fill: Image, src: Image, M: np.ndarray, origin,
+                   window) -> dict:
+    """``px`` (warped channels) completed by ``fill``'s where the warped source had no
+    data: ``px + (1 - coverage) * fill``, the coverage being the source's data window
+    warped the same way (bilinear, so the seam is a pixel wide).  Channels ``fill``
+    lacks, and uint channels, are left as they are."""
+    ones = Image({"c": np.ones(np.asarray(next(iter(src.pixels.values()))).shape,
+                               np.float32)})
+    ox, oy, ow, oh = window
+    Mw = to_cv(_translation(-ox, -oy) @ M @ _translation(origin[0], origin[1]))
+    cover = cv2.warpPerspective(ones.pixels["c"], Mw / Mw[2, 2], (ow, oh),
+                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=0)
+    gap = 1.0 - np.clip(cover, 0.0, 1.0)
+    if not gap.any():
+        return px
+    out = dict(px)
+    for name, a in px.items():
+        if name not in fill.pixels or a.dtype == np.uint32:
+            continue
+        f = np.asarray(fill.pixels[name], np.float32)
+        res = (np.asarray(a, np.float32) + gap * f).astype(a.dtype)
+        res.setflags(write=False)
+        out[name] = res
+    return out
+
+
 def stabilise(frames: Frames, camera: Camera, invert: bool = False,
-              node: str = "stabilise") -> Frames:
+              node: str = "stabilise", fill: Frames | None = None) -> Frames:
     """``frames`` warped into the camera's reference space (``invert``: back from it),
     lazily, frame by frame.  Forward, each frame's data window grows to hold every
-    source pixel (overscan); inverted, the output is the display window."""
+    source pixel (overscan); inverted, the output is the display window, and where the
+    frames reach no further than their display window (an edit that kept no overscan)
+    ``fill`` (the original plate) gives the pixels they do not cover."""
     missing = [int(f) for f in frames.frame_numbers if f not in set(camera.frames.tolist())]
     if missing:
         raise InputDataError(
@@ -746,7 +779,17 @@ def stabilise(frames: Frames, camera: Camera, invert: bool = False,
         raise InputDataError(
             f"node '{node}' (Stabilise): the camera is for {camera.image_size[0]}x"
             f"{camera.image_size[1]} frames, the plate is {frames.width}x{frames.height}")
-    return frames.derive(_StabiliseFrame(frames, camera, invert, node))
+    if fill is not None:
+        if not invert:
+            raise InputDataError(f"node '{node}' (Stabilise): the fill input is used "
+                                 "with invert=true only")
+        if (fill.width, fill.height) != (frames.width, frames.height):
+            raise InputDataError(f"node '{node}' (Stabilise): fill is {fill.width}x"
+                                 f"{fill.height}, the frames {frames.width}x{frames.height}")
+        absent = [f for f in frames.frame_numbers if f not in fill]
+        if absent:
+            raise InputDataError(f"node '{node}' (Stabilise): fill has no frame {absent[0]}")
+    return frames.derive(_StabiliseFrame(frames, camera, invert, node, fill))
 
 
 # ============================================================================ tracks
@@ -874,14 +917,18 @@ class Stabilise(Node):
     version = 1
     inputs = (Input("frames", Frames, "the plate (or, with invert, frames in the reference "
                     "space)"),
-              Input("camera", Camera, "the camera's image motion, covering every frame"))
+              Input("camera", Camera, "the camera's image motion, covering every frame"),
+              Input("fill", Frames, "optional, with invert: the original plate, whose "
+                    "pixels fill what the frames do not cover (an edit without overscan)",
+                    optional=True))
     outputs = (Output("frames", Frames, "the frames in the other space, overscan in the "
                       "data window"),)
     params = (Param("invert", "bool", False, "map from the reference space back to the "
                     "plate's camera"),)
 
-    def compute(self, ctx, frames, camera):
-        return {"frames": stabilise(frames, camera, ctx.params["invert"], ctx.node_id)}
+    def compute(self, ctx, frames, camera, fill=None):
+        return {"frames": stabilise(frames, camera, ctx.params["invert"], ctx.node_id,
+                                    fill)}
 
 
 class TransformTracks(Node):

@@ -251,6 +251,22 @@ def test_stabilise_then_invert_gives_back_the_plate_with_overscan_kept():
         assert _psnr(got, plate.frame(n).stack(list("RGB"))) >= 40.0, n
 
 
+def test_invert_of_frames_without_overscan_is_filled_from_the_plate():
+    # an edit in the stabilised space that keeps only the display window (Retexture):
+    # inverted, the plate's corners the reference space does not cover come from fill
+    size = (200, 120)
+    H = _shake(4, size, 6, amplitude=12, roll=2, zoom=3)
+    plate = _frames_of(_shaken_frames(_textured_set(260, 180, 3), H, size, 30))
+    cam = Camera(plate.frame_numbers, 1, "homography", size, H)
+    stab = stabilise(plate, cam)
+    cropped = stab.derive(lambda n: stab.frame(n))          # display window only
+    bare = stabilise(cropped, cam, invert=True).frame(4).stack(list("RGB"))
+    filled = stabilise(cropped, cam, invert=True, fill=plate).frame(4).stack(list("RGB"))
+    want = plate.frame(4).stack(list("RGB"))
+    assert (bare.max(axis=2) == 0).mean() > 0.01          # black where nothing was
+    assert _psnr(filled, want) >= 35.0 and _psnr(filled, want) > _psnr(bare, want) + 10
+
+
 def test_stabilise_aligns_the_background_with_the_reference():
     size = (200, 120)
     H = _shake(3, size, 5, amplitude=10)
