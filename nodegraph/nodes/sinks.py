@@ -14,7 +14,7 @@ import os
 import numpy as np
 
 from ..graph.node import FrameSink, Input, Node, Param
-from ..graph.types import Frames, Image, Pivots, Poses, Skeleton, Tracks, hash_values
+from ..graph.types import Camera, Frames, Image, Pivots, Poses, Skeleton, Tracks, hash_values
 from ..io import datafiles
 from ..io.exr import (COMPRESSIONS, frame_path, has_frame_token, read_output_hash,
                       write_exr, write_image, write_preview)
@@ -85,7 +85,7 @@ def output_pixels(image: Image, channels: dict, requested: str) -> tuple[Image, 
         if types[n] == "half" and np.asarray(a).dtype != np.float16:
             a = np.clip(a, -HALF_MAX, HALF_MAX).astype(np.float16)   # NaN stays NaN
         pixels[n] = a
-    return Image(pixels, image.metadata), types
+    return Image(pixels, image.metadata, data_window=image.data_window), types
 
 
 def output_frame_hash(frames: Frames, frame: int, params_hash: str) -> str:
@@ -111,16 +111,16 @@ def write_sequence_frame(frames: Frames, frame: int, pattern: str, compression: 
     h = output_frame_hash(frames, frame, params_hash)
     if not force and read_output_hash(path) == h and (ppath is None or os.path.exists(ppath)):
         return "skipped"
-    img = frames.frame(frame)
+    img = frames.frame(frame, overscan=True)
     if os.path.splitext(pattern)[1].lower() in PREVIEW_EXTENSIONS:
-        write_preview(path, img, frame=frame, hash=h)
+        write_preview(path, img.in_window(frames.display_window), frame=frame, hash=h)
         return "written"
     meta = {**frames.metadata, **img.metadata, **stamp}
     out, types = output_pixels(img, dict(frames.channels), pixel_type)
     write_exr(path, out, display_window=frames.display_window, compression=compression,
               metadata=meta, hash=h, channel_types=types, frame=frame)
     if ppath:
-        write_preview(ppath, img, frame=frame)
+        write_preview(ppath, img.in_window(frames.display_window), frame=frame)
     return "written"
 
 
@@ -130,11 +130,12 @@ class WriteImages(FrameSink):
 
     Colour, alpha and mattes are written as ``pixel_type`` (half unless float is asked
     for); other channels keep their pixel type (depth, positions, ids: float or uint).
-    The data window is the display window; the plate's metadata is carried (frames
-    per second, pixel aspect, timecode, other attributes) and each frame is stamped
-    with the graph, node and frame hash.  Frames whose file already carries that hash
-    are skipped (resume) unless ``--force``.  Optionally writes an sRGB PNG/JPEG
-    preview per EXR frame.
+    The data window is the display window, grown to hold a frame's overscan where it
+    has one (a stabilised plate keeps every pixel); the plate's metadata is carried
+    (frames per second, pixel aspect, timecode, other attributes) and each frame is
+    stamped with the graph, node and frame hash.  Frames whose file already carries
+    that hash are skipped (resume) unless ``--force``.  Optionally writes an sRGB
+    PNG/JPEG preview per EXR frame.
     """
 
     version = 2
@@ -240,3 +241,12 @@ class WritePoses(_WriteDataFile):
     inputs = (Input("poses", Poses, "pose vectors to write"),)
     params = (Param("path", "path", None, "output file (*.poses.csv)", required=True),)
     write = staticmethod(datafiles.write_poses)
+
+
+class WriteCamera(_WriteDataFile):
+    """Write the camera's image motion to a ``*.camera.json`` file (null where a frame
+    was not registered)."""
+
+    inputs = (Input("camera", Camera, "the camera to write"),)
+    params = (Param("path", "path", None, "output file (*.camera.json)", required=True),)
+    write = staticmethod(datafiles.write_camera)
