@@ -659,11 +659,11 @@ class VideoReader:
 class VideoFrames(Frames):
     """The Frames of a video: a frame outside it is refused naming the file."""
 
-    def frame(self, n: int) -> Image:
+    def frame(self, n: int, overscan: bool = False) -> Image:
         if int(n) not in self:
             reader = self._compute
             return reader(int(n))       # raises naming path and frame
-        return super().frame(n)
+        return super().frame(n, overscan=overscan)
 
 
 def resolve_colorspace(index: VideoIndex, colorspace: str | None, config: str) -> str:

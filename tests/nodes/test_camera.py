@@ -21,8 +21,7 @@ from nodegraph.nodes.camera import (apply_homography, corner_error, estimate_cam
                                     analysis_gray, stabilise, to_cv, transform_tracks)
 
 ROOT = Path(__file__).resolve().parents[2]
-SAMPLE_DIRS = [ROOT.parent / "shared" / "samples" / "exr", Path("/work/shared/samples/exr")]
-SAMPLES = next((p for p in SAMPLE_DIRS if p.is_dir()), None)
+SAMPLES = ROOT / "tests" / "data" / "exr"       # the openexr-images subset shipped with the tests
 REAL_PLATE = ROOT / "data" / "jumping_jacks" / "jumping_jacks.mp4"
 SHAKE = {"amplitude": 20, "roll": 2, "zoom": 3, "seed": 3}
 
@@ -186,7 +185,6 @@ def test_overscan_image_writes_and_reads_back_its_data_window(tmp_path):
         assert np.array_equal(exr.read_exr(path).pixels["R"], px["R"][5:20, 7:27])
 
 
-@pytest.mark.skipif(SAMPLES is None, reason="the shared sample EXR folder is absent")
 @pytest.mark.parametrize("name", ["t03.exr", "t04.exr", "t05.exr"])
 def test_sample_plate_with_overscan_round_trips_its_data_window(tmp_path, name):
     # DisplayWindow/t03-t05: the data window (0, 0, 400, 300) reaches past the display
