@@ -3,7 +3,7 @@ node classes that expose it.  Importing this package registers every node type."
 
 import importlib
 
-_MODULES = ("sources", "sinks", "synthetic", "pivots", "structure", "pose",
+_MODULES = ("sources", "sinks", "synthetic", "tracking", "pivots", "structure", "pose",
             "anticipate", "exaggerate", "timing", "retexture", "futurist", "overlay",
             "plots")
 

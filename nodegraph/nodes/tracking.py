@@ -1,0 +1,891 @@
+"""Feature tracking: key shapes -> tracked polygons with a per-frame confidence (issue 19).
+
+Each feature (a rigid part drawn as a polygon at one or a few key frames) is followed
+over the plate by *direct image alignment* of its key-frame texture (the thesis's
+chapter 6 tracks each feature independently as an LCAT: translation, rotation, uniform
+scale).  The method and why it was chosen are in docs/tracking.md; in short:
+
+* every frame is aligned to the key frame's own pixels (inverse-compositional
+  Lucas-Kanade, Baker & Matthews 2004, on an image pyramid), with the frame-to-frame
+  estimate only as the starting point, so the track does not drift;
+* the template keeps only pixels that belong to the feature: pixels matching the static
+  background (a clean plate, given or estimated from a first pass) and pixels covered by
+  a nearer feature (layer order) are dropped, on the key frame and at the target frame;
+* between two keys, the track from each key is blended with weights that go to 1 at
+  the own key, so the result passes through every key polygon exactly with no jump;
+* the normalised cross-correlation of the aligned template and the share of it left
+  visible give a confidence; a feature whose confidence falls below ``min_confidence``
+  is reported lost (NaN) instead of being left stuck on the background.
+
+Plain numpy/cv2 functions first, the ``TrackFeatures`` node last.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..graph.node import Input, Node, Output, Param
+from ..graph.types import Frames, Image, Tracks
+from .retexture import colour_channels, inpaint_holes, masked_temporal_median, spaced_indices
+
+MODELS = ("similarity", "affine", "perspective")
+
+#: parameters of each motion model's incremental warp (inverse-compositional LK)
+_N_PARAMS = {"similarity": 4, "affine": 6, "perspective": 8}
+
+# Rec.709 luma weights, applied to display-referred (sRGB-encoded) values
+_LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def linear_to_display(rgb: np.ndarray) -> np.ndarray:
+    """Scene-linear RGB -> display-referred (sRGB transfer curve), clipped to [0, 1].
+
+    Tracking works on display-referred values: a camera's noise and compression errors
+    are roughly uniform in encoded values, while linear light squeezes the shadows
+    (dark trousers, a shadowed limb) into a few hundredths where gradients vanish.
+    This only undoes the read's decoding for the tracker; it makes no colour decision
+    for the plate (the plate is not changed).
+    """
+    x = np.clip(np.asarray(rgb, dtype=np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def frame_display_rgb(image: Image) -> np.ndarray:
+    """An Image's colour as display-referred ``(H, W, 3)`` float32 in [0, 1] (grey: Y)."""
+    names = colour_channels(image.channels)
+    rgb = np.stack([np.asarray(image.pixels[n], np.float32) for n in names], axis=-1)
+    if rgb.shape[-1] == 1:
+        rgb = np.repeat(rgb, 3, axis=-1)
+    elif rgb.shape[-1] == 2:
+        rgb = np.concatenate([rgb, rgb[..., 1:]], axis=-1)
+    return linear_to_display(rgb)
+
+
+def luma_pyramid(display_rgb: np.ndarray, levels: int, sigma: float = 1.0) -> list[np.ndarray]:
+    """Luma of display-referred RGB, lightly smoothed, halved ``levels - 1`` times.
+
+    Level ``l`` pixel ``(i, j)`` covers full-resolution ``[2^l i, 2^l (i+1))``: each
+    level is the 2x2 box mean of the one below (odd edges cropped), so a continuous
+    coordinate ``x`` is ``x / 2^l`` at level ``l`` and pixel centres stay at +0.5.
+    The Gaussian (``sigma`` px) keeps the image's gradients smooth at the scale the
+    Lucas-Kanade linearisation needs, on template and target alike.
+    """
+    y = np.asarray(display_rgb, np.float32) @ _LUMA
+    if sigma > 0:
+        y = cv2.GaussianBlur(y, (0, 0), sigma)
+    pyr = [y]
+    for _ in range(levels - 1):
+        h, w = pyr[-1].shape
+        if h < 16 or w < 16:
+            break
+        top = pyr[-1][: h // 2 * 2, : w // 2 * 2]
+        pyr.append(cv2.resize(top, (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+    return pyr
+
+
+def downsample_mask(mask: np.ndarray, level: int) -> np.ndarray:
+    """A float weight map (H, W) at pyramid level ``level`` (2x2 box means)."""
+    m = np.asarray(mask, np.float32)
+    for _ in range(level):
+        h, w = m.shape
+        m = cv2.resize(m[: h // 2 * 2, : w // 2 * 2], (w // 2, h // 2),
+                       interpolation=cv2.INTER_AREA)
+    return m
+
+
+def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndarray:
+    """Union of polygons (continuous coordinates, times ``scale``, minus ``origin``) as a
+    uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is (cv2 at 1/16
+    pixel).  Polygons with a NaN vertex are skipped."""
+    m = np.zeros(shape, np.uint8)
+    pts = []
+    for p in polygons:
+        p = np.asarray(p, np.float64)
+        if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
+            continue
+        q = (p * scale - np.asarray(origin, np.float64) - 0.5) * 16.0
+        pts.append(np.round(q).astype(np.int32))
+    if pts:
+        cv2.fillPoly(m, pts, 1, lineType=cv2.LINE_8, shift=4)
+    return m
+
+
+# ----------------------------------------------------------------------------- warps
+
+
+def apply_warp(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points ``(N, 2)`` through the 3x3 warp ``H`` (homogeneous, column vectors)."""
+    p = np.asarray(points, np.float64)
+    q = p @ H[:2, :2].T + H[:2, 2]
+    w = p @ H[2, :2] + H[2, 2]
+    return q / w[:, None]
+
+
+def fit_warp(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarray:
+    """The least-squares warp of ``model`` taking points ``src`` onto ``dst`` (3x3)."""
+    ok = np.isfinite(src).all(1) & np.isfinite(dst).all(1)
+    s, d = np.asarray(src, np.float64)[ok], np.asarray(dst, np.float64)[ok]
+    if model == "perspective" and len(s) >= 4:
+        H, _ = cv2.findHomography(s, d, 0)
+        if H is not None:
+            return H / H[2, 2]
+        model = "affine"
+    if model == "affine" and len(s) >= 3:
+        A = np.hstack([s, np.ones((len(s), 1))])
+        X, *_ = np.linalg.lstsq(A, d, rcond=None)
+        return np.vstack([X.T, [0, 0, 1]])
+    sc, dc = s.mean(0), d.mean(0)
+    a, b = s - sc, d - dc
+    n = max((a ** 2).sum(), 1e-12)
+    c = (a * b).sum() / n
+    r = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum() / n
+    M = np.array([[c, -r], [r, c]])
+    return np.vstack([np.hstack([M, (dc - M @ sc)[:, None]]), [0, 0, 1]])
+
+
+def _delta_matrix(p: np.ndarray, model: str) -> np.ndarray:
+    """The incremental warp D(p) (3x3) of ``model`` in normalised template coordinates."""
+    if model == "similarity":
+        tx, ty, a, b = p
+        return np.array([[1 + a, -b, tx], [b, 1 + a, ty], [0, 0, 1.0]])
+    D = np.eye(3)
+    D[0, 0] += p[0]
+    D[0, 1] += p[1]
+    D[0, 2] += p[2]
+    D[1, 0] += p[3]
+    D[1, 1] += p[4]
+    D[1, 2] += p[5]
+    if model == "perspective":
+        D[2, 0] += p[6]
+        D[2, 1] += p[7]
+    return D
+
+
+def _warp_jacobian(v: np.ndarray, model: str) -> np.ndarray:
+    """dW/dp at p = 0 for normalised points ``v`` (N, 2): (N, 2, P)."""
+    x, y = v[:, 0], v[:, 1]
+    o, z = np.ones_like(x), np.zeros_like(x)
+    if model == "similarity":
+        return np.stack([np.stack([o, z, x, -y], -1), np.stack([z, o, y, x], -1)], 1)
+    rows = [np.stack([x, y, o, z, z, z], -1), np.stack([z, z, z, x, y, o], -1)]
+    if model == "perspective":
+        rows = [np.concatenate([rows[0], np.stack([-x * x, -x * y], -1)], -1),
+                np.concatenate([rows[1], np.stack([-x * y, -y * y], -1)], -1)]
+    return np.stack(rows, 1)
+
+
+# ----------------------------------------------------------------------------- templates
+
+
+@dataclass
+class Template:
+    """A feature's texture at one pyramid level, as sample points.
+
+    ``points`` (N, 2) are level continuous coordinates of pixel centres inside the
+    feature, ``values`` their luma, ``weights`` in (0, 1] (background-matching and
+    nearer-layer pixels are already left out), ``steepest`` (N, P) the steepest-descent
+    images ``grad T . dW/dp`` in the template's normalised coordinates (centre
+    ``centre``, scale ``radius``): what inverse-compositional LK precomputes once.
+    """
+
+    points: np.ndarray
+    values: np.ndarray
+    weights: np.ndarray
+    steepest: np.ndarray
+    centre: np.ndarray
+    radius: float
+
+    @property
+    def size(self) -> int:
+        return len(self.values)
+
+
+def build_template(image: np.ndarray, polygon: np.ndarray, level: int, model: str,
+                   weight_map=None, max_points: int = 4000) -> Template | None:
+    """Sample the pixels of ``image`` (one pyramid level of a frame) inside ``polygon``
+    (full-resolution continuous coordinates) into a :class:`Template`.
+
+    ``weight_map(x0, y0, w, h)`` returns the (h, w) per-pixel weight of the level crop
+    starting at pixel ``(x0, y0)`` (1 = the feature's own pixel, 0 = background or a
+    nearer feature).  At most ``max_points`` points are kept (a regular subsample:
+    LK's precision grows only as the square root of the count, its cost linearly).
+    Returns None when fewer than 12 usable pixels remain.
+    """
+    s = 0.5 ** level
+    H, W = image.shape
+    poly = np.asarray(polygon, np.float64) * s
+    if _thickness(poly) < 2.0:
+        # thinner than two pixels at this level: every pixel is a blend with whatever
+        # is behind, which moves differently; the level would only mislead
+        return None
+    x0 = max(int(np.floor(poly[:, 0].min())) - 1, 1)
+    y0 = max(int(np.floor(poly[:, 1].min())) - 1, 1)
+    x1 = min(int(np.ceil(poly[:, 0].max())) + 2, W - 1)
+    y1 = min(int(np.ceil(poly[:, 1].max())) + 2, H - 1)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return None
+    mask = fill_polygons([poly], (y1 - y0, x1 - x0), 1.0, (x0, y0)).astype(np.float32)
+    if weight_map is not None:
+        mask *= weight_map(x0, y0, x1 - x0, y1 - y0)
+    ys, xs = np.nonzero(mask > 0.05)
+    if len(xs) < 12:
+        return None
+    if len(xs) > max_points:
+        keep = np.linspace(0, len(xs) - 1, max_points).round().astype(int)
+        ys, xs = ys[keep], xs[keep]
+    crop = image[y0 - 1:y1 + 1, x0 - 1:x1 + 1]
+    gx = cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[1:-1, 1:-1]
+    gy = cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[1:-1, 1:-1]
+    pts = np.stack([xs + x0 + 0.5, ys + y0 + 0.5], -1).astype(np.float64)
+    w = mask[ys, xs].astype(np.float64)
+    centre = (pts * w[:, None]).sum(0) / w.sum()
+    radius = float(np.sqrt((w * ((pts - centre) ** 2).sum(1)).sum() / w.sum())) + 1e-6
+    v = (pts - centre) / radius
+    grad = np.stack([gx[ys, xs], gy[ys, xs]], -1).astype(np.float64) * radius
+    steepest = np.einsum("nk,nkp->np", grad, _warp_jacobian(v, model))
+    return Template(pts, image[ys + y0, xs + x0].astype(np.float64), w, steepest,
+                    centre, radius)
+
+
+def _thickness(p) -> float:
+    """A polygon's typical width: twice its area over its perimeter (w for a long
+    w-wide strip)."""
+    per = float(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1).sum())
+    return 2 * abs(_area(p)) / per if per > 0 else 0.0
+
+
+def _sample(image: np.ndarray, pts: np.ndarray, interp=cv2.INTER_LINEAR) -> np.ndarray:
+    m = (pts - 0.5).astype(np.float32).reshape(-1, 1, 2)
+    return cv2.remap(image, m, None, interp, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=np.nan).reshape(-1)
+
+
+def weighted_zncc(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> float:
+    """Weighted zero-mean normalised cross-correlation of two samples (-1..1)."""
+    sw = w.sum()
+    if sw <= 0:
+        return 0.0
+    am, bm = (w * a).sum() / sw, (w * b).sum() / sw
+    da, db = a - am, b - bm
+    den = np.sqrt((w * da * da).sum() * (w * db * db).sum())
+    return float((w * da * db).sum() / den) if den > 1e-12 else 0.0
+
+
+@dataclass
+class Alignment:
+    warp: np.ndarray          # 3x3, template coordinates -> target (full resolution)
+    zncc: float               # correlation of template and aligned target, -1..1
+    visible: float            # share of the template's weight that landed usable
+    converged: bool
+
+
+def align_template(templates: list, target: list, H0: np.ndarray, model: str,
+                   occluder=None, iterations: int = 20, eps: float = 0.02,
+                   coarsest: int | None = None) -> Alignment:
+    """Inverse-compositional Lucas-Kanade of a template pyramid onto a target pyramid.
+
+    ``templates[l]`` is the :class:`Template` at level ``l`` (None: skip the level),
+    ``target[l]`` the target frame's luma at level ``l``, ``H0`` the starting warp
+    (full-resolution template -> target coordinates).  Minimises over the warp ``W``
+    and a gain/bias ``(g, c)``
+
+        sum_i  w_i rho( I(W(x_i)) - g T(x_i) - c )
+
+    with Tukey's biweight ``rho`` (scale from the residuals' MAD), coarse to fine; the
+    update is ``W <- W o D(dp)^-1``, ``dp = (S^T R S)^-1 S^T R r`` with the
+    precomputed steepest-descent images ``S`` (Baker & Matthews 2004, section 3.2, with
+    robust weights ``R``).  The gain/bias absorbs exposure and shading changes.
+    ``occluder(level, points)`` returns 1 where target points are covered by something
+    nearer (they get weight 0).  ``eps`` is the convergence step in level pixels;
+    ``coarsest`` the coarsest level used (from a good start, coarse levels, where thin
+    parts blur into what is behind them, can only pull it away).  The result is never
+    worse than the start: if the score at the finest level dropped, the start is
+    returned.
+    """
+    H = np.asarray(H0, np.float64).copy()
+    levels = [l for l in range(len(templates)) if templates[l] is not None and l < len(target)
+              and (coarsest is None or l <= coarsest)]
+    if iterations > 0 and levels:
+        start = align_template(templates, target, H0, model, occluder, 0, eps, coarsest)
+    result_vis, result_zncc, converged = 0.0, 0.0, False
+    for level in sorted(levels, reverse=True):
+        tpl, img = templates[level], target[level]
+        S = np.diag([0.5 ** level, 0.5 ** level, 1.0])
+        Hl = S @ H @ np.linalg.inv(S)
+        N = np.array([[1 / tpl.radius, 0, -tpl.centre[0] / tpl.radius],
+                      [0, 1 / tpl.radius, -tpl.centre[1] / tpl.radius], [0, 0, 1]])
+        Ninv = np.linalg.inv(N)
+        occ_w = None
+        for it in range(iterations):
+            q = apply_warp(Hl, tpl.points)
+            vals = _sample(img, q)
+            w = tpl.weights * np.isfinite(vals)
+            if occluder is not None and (it == 0 or it % 5 == 0):
+                occ_w = 1.0 - occluder(level, q)
+            if occ_w is not None:
+                w = w * occ_w
+            if w.sum() < 0.2 * tpl.weights.sum() or w.sum() < 8:
+                break
+            vals = np.nan_to_num(vals)
+            sw = w.sum()
+            tm, im = (w * tpl.values).sum() / sw, (w * vals).sum() / sw
+            vt = (w * (tpl.values - tm) ** 2).sum()
+            gain = (w * (tpl.values - tm) * (vals - im)).sum() / vt if vt > 1e-12 else 1.0
+            gain = float(np.clip(gain, 0.3, 3.0))
+            r = vals - (gain * (tpl.values - tm) + im)
+            sel = w > 0
+            # scale of the inliers' residuals: the mean absolute residual (1.25 sigma for
+            # Gaussian noise) is as good a start for Tukey's weights as the MAD, and
+            # needs no sort
+            sigma = 1.2533 * np.abs(r[sel]).mean() + 1e-4
+            u = r / (4.685 * sigma)
+            rw = w * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+            Sd = tpl.steepest * gain
+            A = Sd.T @ (Sd * rw[:, None])
+            b = Sd.T @ (rw * r)
+            try:
+                dp = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(len(b)), b)
+            except np.linalg.LinAlgError:
+                break
+            D = Ninv @ _delta_matrix(dp, model) @ N
+            Hl = Hl @ np.linalg.inv(D)
+            Hl /= Hl[2, 2]
+            step = np.abs(apply_warp(D, tpl.points[:: max(1, tpl.size // 50)]) -
+                          tpl.points[:: max(1, tpl.size // 50)]).max()
+            if step < eps:
+                converged = True
+                break
+        H = np.linalg.inv(S) @ Hl @ S
+        H /= H[2, 2]
+    # the score, at the finest level used
+    if levels:
+        level = min(levels)
+        tpl, img = templates[level], target[level]
+        S = np.diag([0.5 ** level, 0.5 ** level, 1.0])
+        q = apply_warp(S @ H @ np.linalg.inv(S), tpl.points)
+        vals = _sample(img, q)
+        w = tpl.weights * np.isfinite(vals)
+        if occluder is not None:
+            w = w * (1.0 - occluder(level, q))
+        result_vis = float(w.sum() / max(tpl.weights.sum(), 1e-12))
+        result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals), w)
+        if iterations > 0 and (result_zncc * min(1, result_vis / 0.5) <
+                               start.zncc * min(1, start.visible / 0.5)):
+            return start
+    return Alignment(H, result_zncc, result_vis, converged)
+
+
+# ----------------------------------------------------------------------------- sequence
+
+
+def smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def background_weight(display_rgb: np.ndarray, background: np.ndarray, tolerance: float):
+    """Per-pixel weight (H, W) float32: 0 where the frame matches the static background
+    (colour distance under ``2 tolerance``), 1 from ``4 tolerance``, smooth between.
+
+    A rough roto takes in background; those pixels would pull a moving part back to
+    where the background is (TRACKING_NOTES: thin limbs left behind), so they get no
+    vote.  ``tolerance`` is the typical colour difference of background pixels from the
+    clean plate (noise, grain, compression): see :func:`background_tolerance`.
+    """
+    d = np.sqrt(((np.asarray(display_rgb, np.float32) - background) ** 2).sum(-1))
+    return smoothstep((d - 2 * tolerance) / (2 * tolerance)).astype(np.float32)
+
+
+def background_tolerance(frames_rgb, background, clear_masks) -> float:
+    """Median colour distance of the frames' clear (background) pixels from the clean
+    plate: the noise floor the background test scales with (at least 1/255)."""
+    ds = []
+    for rgb, clear in zip(frames_rgb, clear_masks):
+        d = np.sqrt(((rgb.astype(np.float32) - background) ** 2).sum(-1))
+        ds.append(d[clear][:: max(1, int(clear.sum()) // 20000 + 1)])
+    d = np.concatenate(ds) if ds else np.zeros(1)
+    return max(float(np.median(d)) if len(d) else 0.0, 1.0 / 255)
+
+
+def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: int = 25):
+    """A clean plate (H, W, 3) display-referred: the temporal median over frames where
+    no (dilated) tracked polygon covers the pixel, inpainted where none is clear (the
+    method of retexture.background_plate, on the tracker's own first-pass polygons).
+    Also returns the clear masks of the sampled frames and their indices."""
+    pick = spaced_indices(len(frames_rgb), samples)
+    Hh, Ww = frames_rgb[0].shape[:2]
+    stack = np.empty((len(pick), Hh, Ww, 3), np.float16)
+    clear = np.empty((len(pick), Hh, Ww), bool)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate + 1, 2 * dilate + 1))
+    for s, i in enumerate(pick):
+        stack[s] = frames_rgb[i]
+        m = fill_polygons(polygons_per_frame(i), (Hh, Ww))
+        clear[s] = cv2.dilate(m, kernel) == 0
+    med, seen = masked_temporal_median(stack, clear)
+    bg = inpaint_holes(med, ~seen, 5)
+    return bg, clear, pick
+
+
+@dataclass
+class TrackResult:
+    polygons: dict     # name -> (T, V, 2)
+    confidence: dict   # name -> (T,)
+
+
+def _velocity_prediction(history):
+    """Constant-velocity guess of the next warp from the last two (similarity-ish)."""
+    if len(history) >= 2 and history[-2] is not None and history[-1] is not None:
+        G = history[-1] @ np.linalg.inv(history[-2])
+        return G @ history[-1]
+    return history[-1]
+
+
+class _Tracker:
+    """One direction's sweep state shared by the features (see track_features)."""
+
+    def __init__(self, pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
+                 min_confidence, max_points, occlusion_dilate, drift_tolerance=0.5):
+        self.drift_tolerance = drift_tolerance
+        self.key_coarsest = 1
+        self.pyr, self.rgb = pyramids, frames_rgb
+        self.keys, self.layers, self.model = keys, layers, model
+        self.levels, self.bg_weight = levels, bg_weight
+        self.min_confidence, self.max_points = min_confidence, max_points
+        self.occlusion_dilate = occlusion_dilate
+        self.T = len(pyramids)
+        # nearer first (their pixels are masked out of farther features), then bigger
+        # first (a big part's motion is the better guess for its small neighbours)
+        first = {f: keys[f][min(keys[f])] for f in keys}
+        self.order = sorted(keys, key=lambda f: (-layers[f], -abs(_area(first[f]))))
+        self.neighbours = feature_neighbours(keys)
+        self._key_templates = {}
+        self._bgw_cache = {}
+
+    # -- masks
+    def bgw(self, t):
+        if self.bg_weight is None:
+            return None
+        if t not in self._bgw_cache:
+            if len(self._bgw_cache) > 3:
+                self._bgw_cache.pop(next(iter(self._bgw_cache)))
+            self._bgw_cache[t] = self.bg_weight(t)
+        return self._bgw_cache[t]
+
+    def nearer_mask(self, polys_t, feature):
+        """Full-resolution uint8 mask of features nearer than ``feature`` at a frame."""
+        lay = self.layers[feature]
+        near = [p for g, p in polys_t.items() if self.layers[g] > lay and p is not None]
+        if not near:
+            return None
+        H, W = self.pyr[0][0].shape
+        m = fill_polygons(near, (H, W))
+        if self.occlusion_dilate > 0:
+            k = 2 * self.occlusion_dilate + 1
+            m = cv2.dilate(m, np.ones((k, k), np.uint8))
+        return m
+
+    def weight_map(self, t, nearer):
+        bgw = self.bgw(t)
+
+        def fn(level, x0, y0, w, h):
+            out = np.ones((h, w), np.float32)
+            sl = 2 ** level
+            if bgw is not None or nearer is not None:
+                X0, Y0, X1, Y1 = x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl
+                if bgw is not None:
+                    out *= downsample_mask(_crop(bgw, X0, Y0, X1, Y1), level)[:h, :w]
+                if nearer is not None:
+                    out *= 1 - downsample_mask(_crop(nearer, X0, Y0, X1, Y1), level)[:h, :w]
+            return out
+        return fn
+
+    def templates(self, t, polygon, nearer):
+        wm = self.weight_map(t, nearer)
+        out = []
+        for level in range(min(self.levels, len(self.pyr[t]))):
+            out.append(build_template(self.pyr[t][level], polygon, level, self.model,
+                                      lambda x0, y0, w, h, l=level: wm(l, x0, y0, w, h),
+                                      self.max_points))
+        # a level whose template is tiny gives no reliable step: keep the finest ones
+        return out
+
+    def occluder(self, nearer):
+        if nearer is None:
+            return None
+        H, W = nearer.shape
+
+        def fn(level, q):
+            xy = np.floor(q * 2 ** level).astype(np.int64)
+            inside = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
+            out = np.zeros(len(q))
+            out[inside] = nearer[xy[inside, 1], xy[inside, 0]]
+            return out
+        return fn
+
+    def score(self, a: Alignment) -> float:
+        return float(np.clip(a.zncc, 0, 1) * min(1.0, a.visible / 0.5))
+
+    # -- a sweep
+    def sweep(self, order, progress=None):
+        """Track every feature along frame indices ``order`` (ascending or descending),
+        restarting at each key frame met.  Returns per feature ``(T, V, 2)`` polygons
+        and ``(T,)`` confidences (NaN where the sweep has no estimate)."""
+        polys = {f: np.full((self.T,) + self.keys[f][next(iter(self.keys[f]))].shape, np.nan)
+                 for f in self.keys}
+        conf = {f: np.full(self.T, np.nan) for f in self.keys}
+        state = {f: None for f in self.keys}   # dict(ref, H history, lost, last)
+        prev_t = None
+        motion_prev = {}
+        for t in (progress(order) if progress else order):
+            polys_t = {}
+            motion = {}   # feature -> its image motion from the previous frame to t
+            for f in self.order:
+                key = self.keys[f]
+                if t in key:
+                    state[f] = dict(ref=t, hist=[np.eye(3)], lost=False, good=np.eye(3))
+                    polys[f][t] = key[t]
+                    conf[f][t] = 1.0
+                    polys_t[f] = key[t]
+                    continue
+                st = state[f]
+                if st is None:
+                    polys_t[f] = None
+                    continue
+                P = self.keys[f][st["ref"]]
+                nearer_t = self.nearer_mask(polys_t, f)
+                occ = self.occluder(nearer_t)
+                if not st["lost"]:
+                    Hp = st["hist"][-1]
+                    Hstart = _velocity_prediction(st["hist"])
+                    # frame-to-frame: the previous frame's own pixels, similar blur and
+                    # shading, find the big motion; the key then removes the drift
+                    prev_poly = apply_warp(Hp, P)
+                    prev_near = self.nearer_mask(self._prev_polys, f) if prev_t is not None else None
+                    ptpl = self.templates(prev_t, prev_poly, prev_near)
+                    G0 = Hstart @ np.linalg.inv(Hp)
+                    chain = align_template(ptpl, self.pyr[t], G0, self.model, occ)
+                    Hc = chain.warp @ Hp
+                    starts = [Hc, Hstart]
+                    base = Hp
+                else:
+                    starts = [st["good"]]
+                    base = st["good"]
+                # the parts are joined: a neighbour's motion at this frame (already
+                # tracked: bigger parts go first) is the guess for a fast thin part
+                for g in self.neighbours[f]:
+                    if g in motion:
+                        starts.append(motion[g] @ base)
+                ktpl = self._key_template(f, st["ref"])
+                best = None
+                for H0 in starts:
+                    if not _plausible(H0, P, st["good"]):
+                        continue
+                    a = align_template(ktpl, self.pyr[t], H0, self.model, occ,
+                                       coarsest=self.key_coarsest)
+                    # drift correction (after Matthews, Ishikawa & Baker 2004): the
+                    # key's alignment replaces the start only if it matches the key
+                    # at least as well and stays near (else it wandered off into
+                    # another basin: a big change of appearance, blur)
+                    at0 = align_template(ktpl, self.pyr[t], H0, self.model, occ,
+                                         iterations=0, coarsest=self.key_coarsest)
+                    d = np.linalg.norm(apply_warp(a.warp, P) - apply_warp(H0, P), axis=1).mean()
+                    if not (d <= self.drift_tolerance * max(1.0, _radius(P)) and
+                            self.score(a) >= self.score(at0) - 0.02 and
+                            _plausible(a.warp, P, st["good"])):
+                        a = at0
+                    if best is None or self.score(a) > self.score(best):
+                        best = a
+                    if self.score(best) > 0.9:
+                        break
+                c = self.score(best) if best is not None else 0.0
+                if c >= self.min_confidence:
+                    poly = apply_warp(best.warp, P)
+                    polys[f][t] = poly
+                    conf[f][t] = c
+                    if not st["lost"]:
+                        motion[f] = best.warp @ np.linalg.inv(st["hist"][-1])
+                    st["hist"] = (st["hist"] + [best.warp])[-2:]
+                    st["good"] = best.warp
+                    st["lost"] = False
+                    polys_t[f] = poly
+                else:
+                    conf[f][t] = c
+                    st["lost"] = True
+                    # a lost part is carried along by its biggest tracked neighbour,
+                    # where it is looked for again next frame
+                    carried = [g for g in self.neighbours[f] if g in motion]
+                    if carried:
+                        st["good"] = motion[carried[0]] @ st["good"]
+                    st["hist"] = [st["good"]]
+                    polys_t[f] = None
+            self._prev_polys = polys_t
+            prev_t = t
+        return polys, conf
+
+    def _key_template(self, f, ref):
+        k = (f, ref)
+        if k not in self._key_templates:
+            polys_ref = {g: self.keys[g].get(ref) for g in self.keys}
+            nearer = self.nearer_mask(polys_ref, f)
+            self._key_templates[k] = self.templates(ref, self.keys[f][ref], nearer)
+        return self._key_templates[k]
+
+
+def feature_neighbours(keys, reach: float = 0.5) -> dict:
+    """Features whose key polygons come within ``reach`` times the smaller one's size
+    of each other at a shared key frame (the parts a joint links), biggest first."""
+    from shapely.geometry import Polygon
+    out = {f: [] for f in keys}
+    names = list(keys)
+    for i, f in enumerate(names):
+        for g in names[i + 1:]:
+            shared = sorted(set(keys[f]) & set(keys[g]))
+            if not shared:
+                continue
+            k = shared[0]
+            a, b = Polygon(keys[f][k]).buffer(0), Polygon(keys[g][k]).buffer(0)
+            if a.distance(b) <= reach * min(_radius(keys[f][k]), _radius(keys[g][k])):
+                out[f].append(g)
+                out[g].append(f)
+    for f in out:
+        out[f].sort(key=lambda g: -abs(_area(keys[g][min(keys[g])])))
+    return out
+
+
+def _crop(a, x0, y0, x1, y1):
+    """``a[y0:y1, x0:x1]`` padded with zeros where the box leaves the array."""
+    H, W = a.shape[:2]
+    out = np.zeros((y1 - y0, x1 - x0), np.float32)
+    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = a[sy0:sy1, sx0:sx1]
+    return out
+
+
+def _plausible(H, polygon, H_last=None) -> bool:
+    """A warp keeps the polygon a polygon: finite, not flipped, its area within 1/3..3
+    of the key's and (given the last good warp) within 0.7..1.4 of the last frame's."""
+    if not np.isfinite(H).all():
+        return False
+    q = apply_warp(H, polygon)
+    a0, a1 = _area(polygon), _area(q)
+    if not (np.isfinite(q).all() and a0 != 0 and 1 / 3 < a1 / a0 < 3.0):
+        return False
+    if H_last is not None:
+        al = _area(apply_warp(H_last, polygon))
+        return bool(al != 0 and 0.7 < a1 / al < 1.4)
+    return True
+
+
+def _radius(p) -> float:
+    """RMS distance of a polygon's vertices from their mean (its size, pixels)."""
+    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
+
+
+def _area(p):
+    x, y = p[:, 0], p[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def blend_sweeps(forward, backward, key_indices, T):
+    """Combine the forward and backward sweeps of one feature into one track.
+
+    Between two consecutive keys ``a < b`` the forward sweep (from ``a``) gets weight
+    ``1 - s`` and the backward (from ``b``) ``s``, ``s`` the smoothstep of ``(t-a)/(b-a)``,
+    each times its confidence: at a key its own sweep has weight 1, so the result is
+    the key polygon exactly and has no jump beside it.  Before the first key only the
+    backward sweep exists, after the last only the forward.  Frames neither sweep
+    followed are NaN.  Returns ``(polygons (T, V, 2), confidence (T,))``.
+    """
+    (pf, cf), (pb, cb) = forward, backward
+    out = np.full_like(pf, np.nan)
+    conf = np.full(T, np.nan)
+    keys = sorted(key_indices)
+    for t in range(T):
+        if t in key_indices:
+            out[t], conf[t] = pf[t], 1.0
+            continue
+        before = [k for k in keys if k < t]
+        after = [k for k in keys if k > t]
+        s = 0.0 if not after else 1.0 if not before else \
+            float(smoothstep((t - before[-1]) / (after[0] - before[-1])))
+        okf = np.isfinite(pf[t]).all()
+        okb = np.isfinite(pb[t]).all()
+        wf = (1 - s) * (cf[t] if okf else 0.0)
+        wb = s * (cb[t] if okb else 0.0)
+        cfn = 0.0 if np.isnan(cf[t]) else cf[t]
+        cbn = 0.0 if np.isnan(cb[t]) else cb[t]
+        conf[t] = (1 - s) * cfn + s * cbn if (before and after) else (cfn if before else cbn)
+        if wf + wb <= 0:
+            continue
+        a = wf / (wf + wb)
+        out[t] = a * np.nan_to_num(pf[t]) + (1 - a) * np.nan_to_num(pb[t])
+        if wf > 0 and wb == 0 and after and not okb:
+            conf[t] = cfn
+        if wb > 0 and wf == 0 and before and not okf:
+            conf[t] = cbn
+    return out, conf
+
+
+def track_features(frames_rgb, keys, layers, model: str = "similarity", background=None,
+                   levels: int = 4, min_confidence: float = 0.5, max_points: int = 2000,
+                   occlusion_dilate: int = 2, progress=None) -> TrackResult:
+    """Track every feature over a sequence from its key polygons (issue 19).
+
+    ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 frames (index
+    0..T-1), ``keys[f]`` a dict ``frame index -> (V, 2) polygon``, ``layers[f]`` the
+    feature's paint order (larger is nearer), ``background`` a display-referred clean
+    plate or None (then estimated from a first pass: each pass tracks every feature
+    forward and backward from its keys, :func:`blend_sweeps` joins them; the second pass
+    drops the pixels that match the clean plate the first pass's polygons give).
+    ``progress(iterable)`` wraps the frame loops.  Returns a :class:`TrackResult`.
+    """
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}")
+    T = len(frames_rgb)
+    wrap = progress or (lambda it: it)
+    pyramids = [luma_pyramid(f, levels) for f in frames_rgb]
+    key_idx = {f: set(k) for f, k in keys.items()}
+
+    def one_pass(bg_weight):
+        tr = _Tracker(pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
+                      min_confidence, max_points, occlusion_dilate)
+        fw = tr.sweep(range(T), wrap)
+        tr = _Tracker(pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
+                      min_confidence, max_points, occlusion_dilate)
+        bw = tr.sweep(range(T - 1, -1, -1), wrap)
+        polys, conf = {}, {}
+        for f in keys:
+            polys[f], conf[f] = blend_sweeps((fw[0][f], fw[1][f]), (bw[0][f], bw[1][f]),
+                                             key_idx[f], T)
+        return TrackResult(polys, conf)
+
+    H, W = frames_rgb[0].shape[:2]
+    if background is None:
+        first = one_pass(None)
+        dilate = max(3, int(round(0.008 * max(H, W))))
+        background, clear, pick = estimate_background(
+            frames_rgb, lambda i: [p[i] for p in first.polygons.values()], dilate)
+        sampled = [frames_rgb[i] for i in pick]
+    else:
+        background = np.asarray(background, np.float32)
+        clear = []
+        for i in spaced_indices(T, 10):
+            m = fill_polygons([k[i] for k in keys.values() if i in k], (H, W))
+            clear.append(m == 0)
+        sampled = [frames_rgb[i] for i in spaced_indices(T, 10)]
+    tol = background_tolerance(sampled, background, clear)
+    return one_pass(lambda t: background_weight(frames_rgb[t], background, tol))
+
+
+# ----------------------------------------------------------------------------- node
+
+
+def key_shapes(keys: Tracks, frame_numbers, image_size, where) -> tuple[dict, dict]:
+    """The key polygons of ``keys`` at the plate's frames, as
+    ``({feature: {frame index: (V, 2)}}, {feature: layer})``.
+
+    A key is a frame where every vertex of the feature is finite.  Raises ValueError
+    naming the feature (``where`` prefixes nothing: the node adds its own name) for a
+    feature with no key inside the plate's frames, a key with fewer than 3 vertices, or
+    keys drawn for another image size.
+    """
+    if tuple(keys.image_size) != tuple(image_size):
+        raise ValueError(f"the keys are drawn for a {keys.image_size[0]}x"
+                         f"{keys.image_size[1]} image, the plate is {image_size[0]}x"
+                         f"{image_size[1]}")
+    index = {int(n): i for i, n in enumerate(frame_numbers)}
+    shapes, layers = {}, {}
+    for name in keys.features:
+        P = keys.polygons[name]
+        if P.shape[1] < 3:
+            raise ValueError(f"feature {name!r}: a key shape needs at least 3 vertices, "
+                             f"it has {P.shape[1]}")
+        k = {}
+        lay = None
+        for row, frame in enumerate(keys.frames):
+            if int(frame) in index and np.isfinite(P[row]).all():
+                k[index[int(frame)]] = np.array(P[row], np.float64)
+                if lay is None:
+                    lay = float(keys.layers[name][row])
+        if not k:
+            keyed = [int(f) for r, f in enumerate(keys.frames) if np.isfinite(P[r]).all()]
+            where_keys = (f"its key frames {keyed[:5]}{'...' if len(keyed) > 5 else ''}"
+                          if keyed else "it has no key frame at all")
+            raise ValueError(f"feature {name!r} has no key frame inside the plate's "
+                             f"frames {frame_numbers[0]}-{frame_numbers[-1]} ({where_keys})")
+        shapes[name] = k
+        layers[name] = lay
+    return shapes, layers
+
+
+class TrackFeatures(Node):
+    """Track every feature over the plate from its key shapes (issue 19; thesis ch. 6).
+
+    Each feature follows its key polygon by direct image alignment of the key frame's
+    own texture (inverse-compositional Lucas-Kanade on a pyramid, robust, with a gain
+    and bias), started from the frame-to-frame estimate and from its neighbours'
+    motion; with several keys the tracks from both sides are blended so the result
+    passes through every key exactly.  Pixels matching the static background (the
+    ``background`` clean plate, else one estimated from a first pass) and pixels of
+    nearer features (layer order) do not pull it.  Frames where it cannot be followed
+    (hidden, out of frame, lost: confidence under ``min_confidence``) are NaN.  Method
+    and measurements: docs/tracking.md.
+    """
+
+    version = 1
+    inputs = (Input("plate", Frames, "the source plate"),
+              Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
+                    "key frames, NaN (null) elsewhere"),
+              Input("background", Image, "a clean plate (default: estimated from a first "
+                    "tracking pass)", optional=True))
+    outputs = (Output("tracks", Tracks, "the tracked polygons at every plate frame, with "
+                      "per-frame confidence; NaN where lost"),)
+    params = (
+        Param("model", "str", "similarity", "each feature's motion: similarity (LCAT: "
+              "translation, rotation, uniform scale), affine, perspective", choices=MODELS),
+        Param("min_confidence", "float", 0.5, "confidence (aligned correlation times "
+              "visible share) under which a feature is reported lost", min=0.0, max=1.0),
+        Param("levels", "int", 4, "image pyramid levels (each halves the size; more "
+              "follow faster motion)", min=1, max=8),
+        Param("max_points", "int", 2000, "template pixels sampled per feature and level",
+              min=50, max=200000),
+        Param("occlusion_dilate", "int", 2, "pixels a nearer feature's polygon grows by "
+              "before its pixels are masked out", min=0, max=64),
+    )
+
+    def compute(self, ctx, plate, keys, background=None):
+        p = ctx.params
+        size = (plate.width, plate.height)
+        try:
+            shapes, layers = key_shapes(keys, plate.frame_numbers, size, ctx.node_id)
+        except ValueError as e:
+            raise ctx.error(str(e)) from None
+        frames = [frame_display_rgb(plate.frame(n))
+                  for n in ctx.progress(plate.frame_numbers, desc=f"{ctx.node_id} read")]
+        bg = None
+        if background is not None:
+            if background.shape != frames[0].shape[:2]:
+                raise ctx.error(f"the background is {background.shape[1]}x"
+                                f"{background.shape[0]}, the plate {size[0]}x{size[1]}")
+            bg = frame_display_rgb(background)
+        result = track_features(frames, shapes, layers, p["model"], bg, p["levels"],
+                                p["min_confidence"], p["max_points"],
+                                p["occlusion_dilate"],
+                                progress=lambda it: ctx.progress(it, desc=ctx.node_id))
+        T = len(frames)
+        for name, poly in result.polygons.items():
+            lost = ~np.isfinite(poly).all(axis=(1, 2))
+            if lost.all():
+                ctx.warn(f"feature {name!r} could not be followed at any frame but its keys")
+            elif lost.mean() > 0.5:
+                ctx.warn(f"feature {name!r} is lost at {int(lost.sum())} of {T} frames")
+        layer_rows = {n: np.full(T, layers[n]) for n in shapes}
+        return {"tracks": Tracks(np.array(plate.frame_numbers), size, result.polygons,
+                                 layer_rows, result.confidence)}
