@@ -574,7 +574,10 @@ class _Tracker:
                     starts = [Hc, Hstart]
                     base = Hp
                 else:
-                    starts = [st["good"]]
+                    # lost: look again where it was, and where its last motion
+                    # would have carried it by now
+                    st["drift"] = st.get("vel", np.eye(3)) @ st.get("drift", st["good"])
+                    starts = [st["good"], st["drift"]]
                     base = st["good"]
                 # the parts are joined: a neighbour's motion at this frame (already
                 # tracked: bigger parts go first) is the guess for a fast thin part
@@ -587,7 +590,7 @@ class _Tracker:
                     if not _plausible(H0, P, st["good"]):
                         continue
                     a = align_template(ktpl, self.pyr[t], H0, self.model, occ,
-                                       coarsest=self.key_coarsest)
+                                       coarsest=None if st["lost"] else self.key_coarsest)
                     # drift correction (after Matthews, Ishikawa & Baker 2004): the
                     # key's alignment replaces the start only if it matches the key
                     # at least as well and stays near (else it wandered off into
@@ -595,7 +598,7 @@ class _Tracker:
                     at0 = align_template(ktpl, self.pyr[t], H0, self.model, occ,
                                          iterations=0, coarsest=self.key_coarsest)
                     d = np.linalg.norm(apply_warp(a.warp, P) - apply_warp(H0, P), axis=1).mean()
-                    if not (d <= self.drift_tolerance * max(1.0, _radius(P)) and
+                    if not ((st["lost"] or d <= self.drift_tolerance * max(1.0, _radius(P))) and
                             self.score(a) >= self.score(at0) - 0.02 and
                             _plausible(a.warp, P, st["good"])):
                         a = at0
@@ -610,6 +613,8 @@ class _Tracker:
                     conf[f][t] = c
                     if not st["lost"]:
                         motion[f] = best.warp @ np.linalg.inv(st["hist"][-1])
+                        st["vel"] = motion[f]
+                    st.pop("drift", None)
                     st["hist"] = (st["hist"] + [best.warp])[-2:]
                     st["good"] = best.warp
                     st["lost"] = False

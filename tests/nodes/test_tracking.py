@@ -1,0 +1,277 @@
+"""TrackFeatures: direct alignment of key textures against exact, made-up truth.
+
+Small hand-made plates (textured shapes moving by known warps over a textured static
+background) so every answer is known exactly; the SyntheticScene accuracy figures are
+the slow tests at the bottom.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import nodegraph as ng
+from nodegraph import cli
+from nodegraph.errors import NodegraphError
+from nodegraph.graph.types import Frames, Image, Tracks
+from nodegraph.io.datafiles import write_tracks
+from nodegraph.nodes import tracking as T
+
+W, H = 160, 120
+
+
+def texture(seed, shape=(H, W), scale=4.0):
+    """Smooth random texture in [0.15, 0.85] (display-referred)."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    t = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), scale)
+    t = (t - t.min()) / (np.ptp(t) + 1e-9)
+    return 0.15 + 0.7 * t
+
+
+def warp_texture(tex, Hm):
+    """``tex`` seen through the warp Hm (continuous coords, template -> image)."""
+    import cv2
+    Sh = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    return cv2.warpPerspective(tex, np.linalg.inv(Sh) @ Hm @ Sh, (W, H),
+                               flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def similarity(tx, ty, angle=0.0, scale=1.0, centre=(80, 60)):
+    c, s = scale * np.cos(angle), scale * np.sin(angle)
+    M = np.array([[c, -s], [s, c]])
+    Hm = np.eye(3)
+    Hm[:2, :2] = M
+    Hm[:2, 2] = np.asarray(centre) + (tx, ty) - M @ np.asarray(centre)
+    return Hm
+
+
+def compose(background, layers):
+    """Paint (texture, polygon, warp) layers back to front over ``background``."""
+    img = background.copy()
+    for tex, poly, Hm in layers:
+        mask = T.fill_polygons([T.apply_warp(Hm, poly)], (H, W)).astype(bool)
+        img[mask] = warp_texture(tex, Hm)[mask]
+    return img
+
+
+def plate_of(display_frames, first=1):
+    """A Frames of scene-linear RGBA from display-referred grey frames."""
+    def to_linear(x):
+        x = np.asarray(x, np.float32)
+        return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    numbers = list(range(first, first + len(display_frames)))
+
+    def compute(n):
+        lin = to_linear(display_frames[n - first])
+        return Image({"R": lin, "G": lin, "B": lin, "A": np.ones_like(lin)})
+    return Frames(numbers, [(c, "float") for c in "RGBA"], (0, 0, W, H), compute)
+
+
+def keys_of(polys_by_feature, key_rows, n, layers):
+    """A sparse Tracks: the given polygons at ``key_rows``, NaN elsewhere."""
+    out = {}
+    for name, polys in polys_by_feature.items():
+        P = np.full((n,) + polys[0].shape, np.nan)
+        for r in key_rows:
+            P[r] = polys[r]
+        out[name] = P
+    return Tracks(np.arange(1, n + 1), (W, H), out, {k: np.full(n, v) for k, v in layers.items()})
+
+
+def run_node(plate, keys, background=None, **params):
+    """TrackFeatures.compute called directly (no evaluator, no cache)."""
+    cls = ng.registry()["TrackFeatures"]
+    ins = {"plate": plate, "keys": keys, "background": background}
+    return cls().compute(_Ctx(cls, params), **ins)["tracks"]
+
+
+class _Ctx:
+    """The few ctx services TrackFeatures uses, for calling compute() directly."""
+
+    def __init__(self, cls, params):
+        self.params = {p.name: params.get(p.name, p.default) for p in cls.params}
+        self.node_id = "track"
+        self.warnings = []
+
+    def error(self, msg):
+        return NodegraphError(f"node '{self.node_id}' (TrackFeatures): {msg}")
+
+    def warn(self, msg):
+        self.warnings.append(msg)
+
+    def progress(self, it, total=None, desc=None):
+        return it
+
+
+BOX = np.array([[60, 45], [100, 45], [100, 75], [60, 75.0]])
+
+
+def moving_box_scene(n=12, motion=lambda t: similarity(2.0 * t, 0.7 * t, 0.03 * t)):
+    bg = texture(1)
+    tex = texture(2, scale=2.0)
+    warps = [motion(t) for t in range(n)]
+    frames = [compose(bg, [(tex, BOX, Hm)]) for Hm in warps]
+    truth = np.stack([T.apply_warp(Hm, BOX) for Hm in warps])
+    return frames, truth, bg
+
+
+def vertex_error(tracked, truth):
+    return np.linalg.norm(tracked - truth, axis=-1).mean(-1)
+
+
+@pytest.mark.parametrize("model", T.MODELS)
+def test_each_model_follows_a_textured_part_to_a_fraction_of_a_pixel(model):
+    frames, truth, _ = moving_box_scene()
+    keys = keys_of({"box": truth}, [0], len(frames), {"box": 1.0})
+    tr = run_node(plate_of(frames), keys, model=model)
+    err = vertex_error(tr.polygons["box"], truth)
+    assert np.isfinite(err).all()
+    # eight free parameters on a 40x30 patch are less well pinned than four
+    assert err.max() < (0.4 if model == "perspective" else 0.25), err
+    c = tr.confidence["box"]
+    assert ((c >= 0) & (c <= 1)).all() and c.min() > 0.8
+
+
+def test_keys_pass_through_exactly_and_no_jump_beside_them():
+    frames, truth, _ = moving_box_scene(n=14)
+    rough = truth.copy()
+    rough[13] += (1.5, -1.0)   # the second key is drawn 1.8 px off: the tracks must meet it
+    keys = keys_of({"box": rough}, [0, 13], len(frames), {"box": 1.0})
+    P = run_node(plate_of(frames), keys).polygons["box"]
+    assert np.array_equal(P[0], rough[0]) and np.array_equal(P[13], rough[13])
+    step = np.linalg.norm(np.diff(P, axis=0), axis=-1).max(-1)
+    true_step = np.linalg.norm(np.diff(truth, axis=0), axis=-1).max(-1)
+    # beside each key the step is the true motion, not the key's offset added at once
+    assert abs(step[0] - true_step[0]) < 0.4 and abs(step[12] - true_step[12]) < 0.6
+    assert (step - true_step).max() < 0.6
+
+
+def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
+    # a thin bar slides over a textured static background; its key polygon is three
+    # times as wide as the bar: two thirds of it is background that stays put
+    bg = texture(5)
+    bar_tex = texture(6, scale=1.5) * 0.4 + 0.5
+    bar = np.array([[70, 20], [76, 20], [76, 100], [70, 100.0]])
+    roto = np.array([[64, 18], [82, 18], [82, 102], [64, 102.0]])
+    n = 12
+    warps = [similarity(2.5 * t, 0.0) for t in range(n)]
+    frames = [compose(bg, [(bar_tex, bar, Hm)]) for Hm in warps]
+    truth = np.stack([T.apply_warp(Hm, roto) for Hm in warps])
+    keys = keys_of({"bar": truth}, [0], n, {"bar": 1.0})
+    for background in (Image({c: plate_of([bg]).frame(1).pixels[c] for c in "RGB"}), None):
+        P = run_node(plate_of(frames), keys, background).polygons["bar"]
+        err = vertex_error(P, truth)
+        # a tracker that let the background vote would stay behind (27 px at the end)
+        assert np.nanmax(err) < 1.0, (background is None, err)
+
+
+def test_a_nearer_part_crossing_does_not_pull_a_farther_one():
+    bg = texture(7)
+    far_tex, near_tex = texture(8, scale=2.0), texture(9, scale=2.0)
+    near = np.array([[10, 40], [40, 40], [40, 80], [10, 80.0]])
+    n = 14
+    near_warps = [similarity(7.0 * t, 0.0) for t in range(n)]
+    frames = [compose(bg, [(far_tex, BOX, np.eye(3)), (near_tex, near, Hm)]) for Hm in near_warps]
+    truth_near = np.stack([T.apply_warp(Hm, near) for Hm in near_warps])
+    truth_far = np.repeat(BOX[None], n, 0)
+    keys = keys_of({"far": truth_far, "near": truth_near}, [0], n, {"far": 1.0, "near": 2.0})
+    tr = run_node(plate_of(frames), keys)
+    err_far = vertex_error(tr.polygons["far"], truth_far)
+    ok = np.isfinite(err_far)
+    assert ok.sum() >= n - 4          # partly covered frames may be lost, not dragged
+    assert err_far[ok].max() < 0.5, err_far
+    err_near = vertex_error(tr.polygons["near"], truth_near)
+    assert np.nanmax(err_near) < 0.5
+
+
+def test_a_fully_hidden_part_is_null_with_low_confidence():
+    bg = texture(10)
+    far_tex, near_tex = texture(11, scale=2.0), texture(12, scale=2.0)
+    small = np.array([[70, 50], [90, 50], [90, 70], [70, 70.0]])
+    cover = np.array([[0, 30], [50, 30], [50, 90], [0, 90.0]])
+    n = 16
+    # the cover slides over the small part, hides it wholly at frames 6-9, slides on
+    xs = [0, 8, 16, 24, 32, 40, 48, 52, 54, 56, 62, 70, 80, 90, 100, 110]
+    cover_warps = [similarity(x, 0.0) for x in xs]
+    frames = [compose(bg, [(far_tex, small, np.eye(3)), (near_tex, cover, Hm)])
+              for Hm in cover_warps]
+    truth_small = np.repeat(small[None], n, 0)
+    truth_cover = np.stack([T.apply_warp(Hm, cover) for Hm in cover_warps])
+    small_px = T.fill_polygons([small], (H, W)).astype(bool)
+    hidden = np.array([not (small_px & ~T.fill_polygons([c], (H, W)).astype(bool)).any()
+                       for c in truth_cover])
+    assert hidden.sum() >= 3
+    keys = keys_of({"small": truth_small, "cover": truth_cover}, [0], n,
+                   {"small": 1.0, "cover": 2.0})
+    tr = run_node(plate_of(frames), keys)
+    P, c = tr.polygons["small"], tr.confidence["small"]
+    assert np.isnan(P[hidden]).all()
+    assert (c[hidden] < 0.5).all() and ((c >= 0) & (c <= 1)).all()
+    seen = np.isfinite(P).all(axis=(1, 2))
+    assert vertex_error(P[seen], truth_small[seen]).max() < 0.5
+    # it is picked up again once the cover has passed
+    assert seen[-3:].all()
+
+
+def test_blend_sweeps_weights_go_to_one_at_each_key():
+    n, V = 11, 4
+    fw = np.zeros((n, V, 2))
+    bw = np.ones((n, V, 2))
+    fw[10], bw[0] = 1.0, 0.0   # both sweeps hold each key's own polygon at the key
+    c = np.ones(n)
+    out, conf = T.blend_sweeps((fw, c), (bw, c), {0, 10}, n)
+    assert np.array_equal(out[0], fw[0]) and np.array_equal(out[10], bw[10])
+    assert np.allclose(out[5], 0.5) and (np.diff(out[:, 0, 0]) >= 0).all()
+    assert np.diff(out[:, 0, 0]).max() < 0.2
+
+
+def test_user_errors_name_the_node_and_the_feature():
+    frames, truth, _ = moving_box_scene(n=4)
+    plate = plate_of(frames)
+    far = Tracks(np.arange(50, 54), (W, H), {"box": truth}, {"box": np.ones(4)})
+    with pytest.raises(NodegraphError, match=r"track.*'box'.*no key frame inside"):
+        run_node(plate, far)
+    line = Tracks(np.arange(1, 5), (W, H), {"stick": truth[:, :2]}, {"stick": np.ones(4)})
+    with pytest.raises(NodegraphError, match=r"track.*'stick'.*at least 3 vertices"):
+        run_node(plate, line)
+    other = Tracks(np.arange(1, 5), (2 * W, H), {"box": truth}, {"box": np.ones(4)})
+    with pytest.raises(NodegraphError, match=r"track.*320x120.*160x120"):
+        run_node(plate, other)
+
+
+def test_cli_prints_one_line_and_exits_2_for_keys_outside_the_plate(tmp_path, capsys):
+    keys = Tracks(np.arange(500, 503), (96, 64), {"beater": np.full((3, 4, 2), 5.0)},
+                  {"beater": np.ones(3)})
+    write_tracks(str(tmp_path / "keys.tracks.json"), keys)
+    g = ng.Graph()
+    s = g.add("SyntheticScene", id="scene", width=96, height=64, length=3, first_frame=1)
+    k = g.add("ReadTracks", id="keys", path="keys.tracks.json")
+    t = g.add("TrackFeatures", id="tracker")
+    w = g.add("WriteTracks", id="out", path="out.tracks.json")
+    g.connect(s, "frames", t, "plate")
+    g.connect(k, "tracks", t, "keys")
+    g.connect(t, "tracks", w, "tracks")
+    path = g.save(str(tmp_path / "track.json"))
+    assert cli.main(["run", path, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tracker" in err[0] and "'beater'" in err[0]
+
+
+# ----------------------------------------------------------------------------- slow
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["metronome", "walker", "contraption"])
+def test_synthetic_scene_accuracy_one_key(scene):
+    from nodegraph.nodes.synthetic import synthetic_scene
+    out = synthetic_scene(scene, 100, 1, 480, 270, 0.0, 0, 6, None)
+    fr, truth = out["frames"], out["tracks"]
+    keys = truth.replace(polygons={n: np.where(np.arange(100)[:, None, None] == 0, p, np.nan)
+                                   for n, p in truth.polygons.items()})
+    tr = run_node(fr, keys)
+    errs = []
+    for n in truth.features:
+        ok = np.isfinite(tr.polygons[n]).all(axis=(1, 2))
+        errs.append(vertex_error(tr.polygons[n][ok], truth.polygons[n][ok]))
+    assert np.concatenate(errs).mean() <= 0.3
