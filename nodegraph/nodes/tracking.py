@@ -465,33 +465,17 @@ class _Tracker:
         self.order = sorted(keys, key=lambda f: (-layers[f], -abs(_area(first[f]))))
         self.neighbours = feature_neighbours(keys)
         self._key_templates = {}
-        self._bgw_cache = {}
 
-    # -- masks
-    def bgw(self, t):
-        if self.bg_weight is None:
-            return None
-        if t not in self._bgw_cache:
-            if len(self._bgw_cache) > 3:
-                self._bgw_cache.pop(next(iter(self._bgw_cache)))
-            self._bgw_cache[t] = self.bg_weight(t)
-        return self._bgw_cache[t]
-
+    # -- masks (computed on crops: a full-resolution raster per feature and frame
+    #    would cost more than the alignment itself at 1920x1080)
     def nearer_mask(self, polys_t, feature):
-        """Full-resolution uint8 mask of features nearer than ``feature`` at a frame."""
+        """The features nearer than ``feature`` at a frame, as a :class:`NearerMask`."""
         lay = self.layers[feature]
         near = [p for g, p in polys_t.items() if self.layers[g] > lay and p is not None]
-        if not near:
-            return None
-        H, W = self.pyr[0][0].shape
-        m = fill_polygons(near, (H, W))
-        if self.occlusion_dilate > 0:
-            k = 2 * self.occlusion_dilate + 1
-            m = cv2.dilate(m, np.ones((k, k), np.uint8))
-        return m
+        return NearerMask(near, self.occlusion_dilate) if near else None
 
     def weight_map(self, t, nearer):
-        bgw = self.bgw(t)
+        bgw = self.bg_weight
 
         def fn(level, x0, y0, w, h):
             out = np.ones((h, w), np.float32)
@@ -499,9 +483,9 @@ class _Tracker:
             if bgw is not None or nearer is not None:
                 X0, Y0, X1, Y1 = x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl
                 if bgw is not None:
-                    out *= downsample_mask(_crop(bgw, X0, Y0, X1, Y1), level)[:h, :w]
+                    out *= downsample_mask(bgw(t, X0, Y0, X1, Y1), level)[:h, :w]
                 if nearer is not None:
-                    out *= 1 - downsample_mask(_crop(nearer, X0, Y0, X1, Y1), level)[:h, :w]
+                    out *= 1 - downsample_mask(nearer.crop(X0, Y0, X1, Y1), level)[:h, :w]
             return out
         return fn
 
@@ -518,14 +502,13 @@ class _Tracker:
     def occluder(self, nearer):
         if nearer is None:
             return None
-        H, W = nearer.shape
 
         def fn(level, q):
             xy = np.floor(q * 2 ** level).astype(np.int64)
-            inside = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
-            out = np.zeros(len(q))
-            out[inside] = nearer[xy[inside, 1], xy[inside, 0]]
-            return out
+            X0, Y0 = xy.min(0)
+            X1, Y1 = xy.max(0) + 1
+            m = nearer.crop(X0, Y0, X1, Y1)
+            return m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
         return fn
 
     def score(self, a: Alignment) -> float:
@@ -663,10 +646,27 @@ def feature_neighbours(keys, reach: float = 0.5) -> dict:
     return out
 
 
+class NearerMask:
+    """The union of nearer features' polygons, grown by ``dilate`` pixels, rasterised
+    on demand over a box (full-resolution pixels)."""
+
+    def __init__(self, polygons, dilate: int):
+        self.polygons, self.dilate = polygons, int(dilate)
+
+    def crop(self, x0, y0, x1, y1) -> np.ndarray:
+        d = self.dilate
+        m = fill_polygons(self.polygons, (int(y1 - y0) + 2 * d, int(x1 - x0) + 2 * d),
+                          1.0, (x0 - d, y0 - d))
+        if d > 0:
+            m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
+            m = m[d:m.shape[0] - d, d:m.shape[1] - d]
+        return m
+
+
 def _crop(a, x0, y0, x1, y1):
     """``a[y0:y1, x0:x1]`` padded with zeros where the box leaves the array."""
     H, W = a.shape[:2]
-    out = np.zeros((y1 - y0, x1 - x0), np.float32)
+    out = np.zeros((y1 - y0, x1 - x0) + a.shape[2:], np.float32)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = a[sy0:sy1, sx0:sx1]
@@ -786,7 +786,8 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
             clear.append(m == 0)
         sampled = [frames_rgb[i] for i in spaced_indices(T, 10)]
     tol = background_tolerance(sampled, background, clear)
-    return one_pass(lambda t: background_weight(frames_rgb[t], background, tol))
+    return one_pass(lambda t, x0, y0, x1, y1: background_weight(
+        _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol))
 
 
 # ----------------------------------------------------------------------------- node
