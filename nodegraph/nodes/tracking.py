@@ -253,6 +253,14 @@ def build_template(image: np.ndarray, polygon: np.ndarray, level: int, model: st
                     centre, radius)
 
 
+def _homography_jacobian(H, u) -> np.ndarray:
+    """d(H u)/du (2x2) of a 3x3 warp at the point ``u``."""
+    x = np.array([u[0], u[1], 1.0])
+    w = H[2] @ x
+    q = (H[:2] @ x) / w
+    return (H[:2, :2] - np.outer(q, H[2, :2])) / w
+
+
 def _thickness(p) -> float:
     """A polygon's typical width: twice its area over its perimeter (w for a long
     w-wide strip)."""
@@ -287,7 +295,8 @@ class Alignment:
 
 def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                    occluder=None, iterations: int = 20, eps: float = 0.02,
-                   coarsest: int | None = None) -> Alignment:
+                   coarsest: int | None = None, anchors=(), stiffness: float = 0.3
+                   ) -> Alignment:
     """Inverse-compositional Lucas-Kanade of a template pyramid onto a target pyramid.
 
     ``templates[l]`` is the :class:`Template` at level ``l`` (None: skip the level),
@@ -307,11 +316,20 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
     parts blur into what is behind them, can only pull it away).  The result is never
     worse than the start: if the score at the finest level dropped, the start is
     returned.
+
+    ``anchors`` are ``(point, target)`` pairs (full resolution): a joint ``point`` of
+    the template that should land on ``target`` (where the neighbouring part, already
+    tracked, puts that joint).  Each adds ``lambda |W(point) - target|^2`` to the
+    cost, linearised like the image term (``lambda`` = ``stiffness`` times the image
+    term's curvature per unit of the anchor's): the parts are joined, so a thin part
+    with little texture (a forearm, black shorts) is held at its joint instead of
+    rotating freely (thesis 7.3: the doll's physical constraints refine the tracks).
+    With anchors the start guard is off (the anchor cost is part of the objective).
     """
     H = np.asarray(H0, np.float64).copy()
     levels = [l for l in range(len(templates)) if templates[l] is not None and l < len(target)
               and (coarsest is None or l <= coarsest)]
-    if iterations > 0 and levels:
+    if iterations > 0 and levels and not anchors:
         start = align_template(templates, target, H0, model, occluder, 0, eps, coarsest)
     result_vis, result_zncc, converged = 0.0, 0.0, False
     for level in sorted(levels, reverse=True):
@@ -349,6 +367,17 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             Sd = tpl.steepest * gain
             A = Sd.T @ (Sd * rw[:, None])
             b = Sd.T @ (rw * r)
+            for point, goal in anchors:
+                ua = np.asarray(point, np.float64) * 0.5 ** level
+                ya = np.asarray(goal, np.float64) * 0.5 ** level
+                wa = apply_warp(Hl, ua[None])[0]
+                # d W(u_new)/d dp at the anchor: W o Ninv o D^-1 o N, D^-1 ~ 1 - J dp
+                Ja = _homography_jacobian(Hl, ua) @ (tpl.radius * _warp_jacobian(
+                    ((ua - tpl.centre) / tpl.radius)[None], model)[0])
+                JJ = Ja.T @ Ja
+                lam = stiffness * np.trace(A) / max(np.trace(JJ), 1e-12)
+                A = A + lam * JJ
+                b = b + lam * Ja.T @ (wa - ya)
             try:
                 dp = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(len(b)), b)
             except np.linalg.LinAlgError:
@@ -375,7 +404,7 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             w = w * (1.0 - occluder(level, q))
         result_vis = float(w.sum() / max(tpl.weights.sum(), 1e-12))
         result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals), w)
-        if iterations > 0 and (result_zncc * min(1, result_vis / 0.5) <
+        if iterations > 0 and not anchors and (result_zncc * min(1, result_vis / 0.5) <
                                start.zncc * min(1, start.visible / 0.5)):
             return start
     return Alignment(H, result_zncc, result_vis, converged)
@@ -407,8 +436,9 @@ def background_tolerance(frames_rgb, background, clear_masks) -> float:
     plate: the noise floor the background test scales with (at least 1/255)."""
     ds = []
     for rgb, clear in zip(frames_rgb, clear_masks):
-        d = np.sqrt(((rgb.astype(np.float32) - background) ** 2).sum(-1))
-        ds.append(d[clear][:: max(1, int(clear.sum()) // 20000 + 1)])
+        # every 4th pixel both ways is plenty for a median
+        d = np.sqrt(((rgb[::4, ::4].astype(np.float32) - background[::4, ::4]) ** 2).sum(-1))
+        ds.append(d[clear[::4, ::4]])
     d = np.concatenate(ds) if ds else np.zeros(1)
     return max(float(np.median(d)) if len(d) else 0.0, 1.0 / 255)
 
@@ -461,9 +491,14 @@ class _Tracker:
         self.T = len(pyramids)
         # nearer first (their pixels are masked out of farther features), then bigger
         # first (a big part's motion is the better guess for its small neighbours)
+        # bigger parts first: a big part is followed most reliably, and its motion and
+        # joints then guide its small neighbours (nearer parts not yet tracked at a
+        # frame mask with their predicted polygons)
         first = {f: keys[f][min(keys[f])] for f in keys}
-        self.order = sorted(keys, key=lambda f: (-layers[f], -abs(_area(first[f]))))
+        self.order = sorted(keys, key=lambda f: -abs(_area(first[f])))
         self.neighbours = feature_neighbours(keys)
+        self.joints = feature_joints(keys, self.neighbours)
+        self.joint_slack = 0.1
         self._key_templates = {}
 
     # -- masks (computed on crops: a full-resolution raster per feature and frame
@@ -528,6 +563,8 @@ class _Tracker:
         for t in (progress(order) if progress else order):
             polys_t = {}
             motion = {}   # feature -> its image motion from the previous frame to t
+            predicted = {f: apply_warp(_velocity_prediction(st["hist"]), self.keys[f][st["ref"]])
+                         for f, st in state.items() if st is not None and not st["lost"]}
             for f in self.order:
                 key = self.keys[f]
                 if t in key:
@@ -541,7 +578,7 @@ class _Tracker:
                     polys_t[f] = None
                     continue
                 P = self.keys[f][st["ref"]]
-                nearer_t = self.nearer_mask(polys_t, f)
+                nearer_t = self.nearer_mask({**predicted, **polys_t}, f)
                 occ = self.occluder(nearer_t)
                 if not st["lost"]:
                     Hp = st["hist"][-1]
@@ -568,6 +605,7 @@ class _Tracker:
                     if g in motion:
                         starts.append(motion[g] @ base)
                 ktpl = self._key_template(f, st["ref"])
+                starts += self._hinged_starts(f, t, st, state, polys_t, starts[0], ktpl, occ)
                 best = None
                 for H0 in starts:
                     if not _plausible(H0, P, st["good"]):
@@ -612,9 +650,83 @@ class _Tracker:
                         st["good"] = motion[carried[0]] @ st["good"]
                     st["hist"] = [st["good"]]
                     polys_t[f] = None
+            self._joined(t, state, polys, conf, polys_t)
             self._prev_polys = polys_t
             prev_t = t
         return polys, conf
+
+    def _anchors(self, f, t, state, polys_t):
+        """(joint, where the tracked neighbour puts it at t) for f's neighbours."""
+        st = state[f]
+        out = []
+        for g in self.neighbours[f]:
+            sg = state[g]
+            j = self.joints.get((f, g, st["ref"]))
+            if j is None or sg is None or polys_t.get(g) is None or sg["ref"] != st["ref"]:
+                continue
+            Hg = np.eye(3) if t == sg["ref"] else sg["good"]
+            out.append((j, apply_warp(Hg, j[None])[0]))
+        return out
+
+    def _hinged_starts(self, f, t, st, state, polys_t, H_guess, ktpl, occ, keep=2):
+        """Starting warps for a part hinged on a tracked neighbour: the guess moved so
+        the joint meets the neighbour's, turned about it by -40..40 degrees; the
+        ``keep`` that match the key best at the coarsest level (fast limbs swing)."""
+        anchors = self._anchors(f, t, state, polys_t)
+        if not anchors:
+            return []
+        j, y = anchors[0]
+        shift = y - apply_warp(H_guess, j[None])[0]
+        Hb = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ H_guess
+        coarse = max((l for l, tp in enumerate(ktpl) if tp is not None), default=None)
+        if coarse is None:
+            return []
+        cands = []
+        for deg in (-40, -30, -20, -10, 0, 10, 20, 30, 40):
+            a = np.radians(deg)
+            R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+            Ty = np.array([[1, 0, y[0]], [0, 1, y[1]], [0, 0, 1.0]])
+            Hc = Ty @ R @ np.linalg.inv(Ty) @ Hb
+            tpls = [tp if l == coarse else None for l, tp in enumerate(ktpl)]
+            sc = self.score(align_template(tpls, self.pyr[t], Hc, self.model, occ,
+                                           iterations=0))
+            cands.append((sc, deg, Hc))
+        cands.sort(key=lambda c: -c[0])
+        return [c[2] for c in cands[:keep]]
+
+    def _joined(self, t, state, polys, conf, polys_t):
+        """Second round at frame ``t``: every feature re-aligned to its key with its
+        joints held where its tracked neighbours put them (see align_template's
+        ``anchors``); a lost feature is looked for again, hung from its joints."""
+        for f in self.order:
+            st = state[f]
+            if st is None or t in self.keys[f]:
+                continue
+            anchors = self._anchors(f, t, state, polys_t)
+            if not anchors:
+                continue
+            P = self.keys[f][st["ref"]]
+            occ = self.occluder(self.nearer_mask(polys_t, f))
+            ktpl = self._key_template(f, st["ref"])
+            lost = polys_t.get(f) is None
+            H0 = st["good"]
+            if lost:
+                # move the last good pose so its joints meet their targets
+                shift = np.mean([y - apply_warp(H0, j[None])[0] for j, y in anchors], 0)
+                H0 = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ H0
+            a = align_template(ktpl, self.pyr[t], H0, self.model, occ, anchors=anchors,
+                               coarsest=None if lost else self.key_coarsest)
+            if not _plausible(a.warp, P, st["good"]):
+                continue
+            c = self.score(a)
+            if (lost and c >= self.min_confidence) or (not lost and c >= max(
+                    self.min_confidence, conf[f][t] - self.joint_slack)):
+                poly = apply_warp(a.warp, P)
+                polys[f][t], conf[f][t], polys_t[f] = poly, c, poly
+                st["good"] = a.warp
+                st["hist"] = (st["hist"][:-1] if not lost else st["hist"][-1:]) + [a.warp]
+                st["hist"] = st["hist"][-2:]
+                st["lost"] = False
 
     def _key_template(self, f, ref):
         k = (f, ref)
@@ -661,6 +773,25 @@ class NearerMask:
             m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
             m = m[d:m.shape[0] - d, d:m.shape[1] - d]
         return m
+
+
+def feature_joints(keys, neighbours, reach: float = 0.3) -> dict:
+    """``{(f, g, key frame): point}``: where neighbours ``f`` and ``g`` meet at each
+    key frame they share, the centroid of their polygons' overlap once each is grown
+    by ``reach`` times the smaller one's size (a rough joint: the doll is not known
+    yet, but two rigid parts that touch at a key are hinged near where they touch)."""
+    from shapely.geometry import Polygon
+    out = {}
+    for f, gs in neighbours.items():
+        for g in gs:
+            for k in set(keys[f]) & set(keys[g]):
+                grow = reach * min(_radius(keys[f][k]), _radius(keys[g][k]))
+                a = Polygon(keys[f][k]).buffer(grow)
+                b = Polygon(keys[g][k]).buffer(grow)
+                both = a.intersection(b)
+                if not both.is_empty and both.area > 0:
+                    out[(f, g, k)] = np.array(both.centroid.coords[0], np.float64)
+    return out
 
 
 def _crop(a, x0, y0, x1, y1):
