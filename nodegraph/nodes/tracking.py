@@ -714,11 +714,22 @@ class _Tracker:
                 # move the last good pose so its joints meet their targets
                 shift = np.mean([y - apply_warp(H0, j[None])[0] for j, y in anchors], 0)
                 H0 = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ H0
-            a = align_template(ktpl, self.pyr[t], H0, self.model, occ, anchors=anchors,
-                               coarsest=None if lost else self.key_coarsest)
-            if not _plausible(a.warp, P, st["good"]):
+            starts = [H0]
+            if len(anchors) >= 2:
+                # held at two joints (a thigh between hip and knee): the similarity
+                # that puts both where the neighbours say is the better start when
+                # the part's own texture is too plain to fix its turn
+                J = np.array([a[0] for a in anchors])
+                Y = np.array([a[1] for a in anchors])
+                starts.append(fit_warp(J, Y, "similarity"))
+            a, c = None, -1.0
+            for Hs in starts:
+                r = align_template(ktpl, self.pyr[t], Hs, self.model, occ, anchors=anchors,
+                                   coarsest=None if (lost or Hs is not H0) else self.key_coarsest)
+                if _plausible(r.warp, P, None) and self.score(r) > c:
+                    a, c = r, self.score(r)
+            if a is None:
                 continue
-            c = self.score(a)
             if (lost and c >= self.min_confidence) or (not lost and c >= max(
                     self.min_confidence, conf[f][t] - self.joint_slack)):
                 poly = apply_warp(a.warp, P)
