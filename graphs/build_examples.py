@@ -56,10 +56,10 @@ def analysis(g, scene, length=100):
     return sc, fit, bg
 
 
-def retexture(g, name, sc, poses, bg):
+def retexture(g, name, sc, poses, bg, tracks=None):
     rt = g.add("Retexture", id="retexture")
     g.connect(sc, "frames", rt, "plate")
-    g.connect(sc, "tracks", rt, "tracks")
+    g.connect(*(tracks or (sc, "tracks")), rt, "tracks")
     g.connect(poses, "poses", rt, "poses")
     g.connect(bg, "image", rt, "background")
     w = g.add("WriteImages", id="write", path=f"out/{name}/{name}.####.exr", compression="zip",
@@ -217,8 +217,42 @@ def metronome():
     return g
 
 
+def jumping_jacks():
+    """The real shot: video and a rough roto at two key frames -> tracks -> doll ->
+    exaggerated x1.5 -> re-textured plate, with overlays of the tracks and the edit."""
+    g = ng.Graph()
+    name = "jumping_jacks"
+    v = g.add("ReadVideo", id="plate", path="../data/jumping_jacks/jumping_jacks.mp4")
+    k = g.add("ReadTracks", id="keys", path="../data/jumping_jacks/jumping_jacks.keys.tracks.json")
+    t = g.add("TrackFeatures", id="track")
+    g.connect(v, "frames", t, "plate")
+    g.connect(k, "tracks", t, "keys")
+    wt = g.add("WriteTracks", id="write_tracks", path=f"out/{name}/{name}.tracks.json")
+    g.connect(t, "tracks", wt, "tracks")
+    fit = add_doll_analysis(g, t)["fit"]
+    ws = g.add("WriteSkeleton", id="write_skeleton", path=f"out/{name}/{name}.skeleton.json")
+    g.connect("structure", "skeleton", ws, "skeleton")
+    # the tracked polygons and the recovered doll over the plate
+    ot = g.add("OverlayTracks", id="overlay_tracks", labels=False, thickness=1)
+    g.connect(v, "frames", ot, "frames")
+    g.connect(t, "tracks", ot, "tracks")
+    g.connect("structure", "skeleton", ot, "skeleton")
+    wo = g.add("WriteImages", id="write_overlay_tracks",
+               path=f"out/{name}/tracks/{name}_tracks.####.exr", compression="zip",
+               preview=f"out/{name}/tracks/{name}_tracks.####.png")
+    g.connect(ot, "frames", wo, "frames")
+    ex = g.add("Exaggerate", id="exaggerate", factor=1.5)
+    g.connect(fit, "poses", ex, "poses")
+    bg = g.add("BackgroundPlate", id="background")
+    g.connect(v, "frames", bg, "plate")
+    g.connect(t, "tracks", bg, "tracks")
+    retexture(g, name, v, ex, bg, tracks=(t, "tracks"))
+    return g
+
+
 EXAMPLES = ("metronome", "metronome_anticipate", "walker_exaggerate", "contraption_spin",
-            "walker_futurist", "metronome_anticipate_poses", "walker_exaggerate_poses")
+            "walker_futurist", "metronome_anticipate_poses", "walker_exaggerate_poses",
+            "jumping_jacks")
 
 
 def main(names):

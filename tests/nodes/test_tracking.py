@@ -261,17 +261,32 @@ def test_cli_prints_one_line_and_exits_2_for_keys_outside_the_plate(tmp_path, ca
 # ----------------------------------------------------------------------------- slow
 
 
+def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
+    """(frames,) bool: no pixel of the part lies outside its nearer parts' polygons."""
+    out = np.zeros(truth.n_frames, bool)
+    for i in range(truth.n_frames):
+        own = T.fill_polygons([truth.polygons[name][i]], shape).astype(bool)
+        near = T.fill_polygons([truth.polygons[g][i] for g in truth.features
+                                if truth.layers[g][i] > truth.layers[name][i]], shape)
+        out[i] = not (own & ~near.astype(bool)).any()
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("scene", ["metronome", "walker", "contraption"])
-def test_synthetic_scene_accuracy_one_key(scene):
+@pytest.mark.parametrize("degraded", [False, True])
+def test_synthetic_scene_accuracy_one_key(scene, degraded):
+    """Issue 19: mean vertex error <= 0.3 px clean, <= 1.0 px with motion blur, grain
+    and 8-bit quantisation; fully hidden parts are null."""
     from nodegraph.nodes.synthetic import synthetic_scene
-    out = synthetic_scene(scene, 100, 1, 480, 270, 0.0, 0, 6, None)
-    fr, truth = out["frames"], out["tracks"]
-    keys = truth.replace(polygons={n: np.where(np.arange(100)[:, None, None] == 0, p, np.nan)
-                                   for n, p in truth.polygons.items()})
-    tr = run_node(fr, keys)
+    kw = dict(motion_blur=0.5, grain=0.02, quantise=True) if degraded else {}
+    w, h = 480, 270
+    out = synthetic_scene(scene, 100, 1, w, h, 0.0, 0, 6, None, **kw)
+    tr = run_node(out["frames"], out["keys"])
     errs = []
-    for n in truth.features:
+    for n in out["tracks"].features:
+        truth = out["tracks"].polygons[n]
         ok = np.isfinite(tr.polygons[n]).all(axis=(1, 2))
-        errs.append(vertex_error(tr.polygons[n][ok], truth.polygons[n][ok]))
-    assert np.concatenate(errs).mean() <= 0.3
+        errs.append(vertex_error(tr.polygons[n][ok], truth[ok]))
+        assert not ok[fully_hidden(out["tracks"], n, (h, w))].any(), n
+    assert np.concatenate(errs).mean() <= (1.0 if degraded else 0.3)

@@ -1,0 +1,143 @@
+#!/usr/bin/env python3
+"""TrackFeatures on the real shot, scored against the independent landmarks, next to a
+plain DIS-flow + RANSAC-similarity tracker computed in the same run.
+
+usage: python benchmarks/track_real.py [--out DIR] [--model similarity|affine|perspective]
+
+The tracker runs as a graph (ReadVideo -> TrackFeatures <- ReadTracks, WriteTracks) on
+data/jumping_jacks/ with its two key frames; the baseline is TRACKING_NOTES' plain
+tracker: DIS optical flow (MEDIUM) frame to frame, a RANSAC similarity per part over
+the flow vectors inside its polygon, forward and backward from each key, blended
+linearly between keys.  Both are scored by data/jumping_jacks/score_tracks.py (per
+part and overall median / 90th percentile in px, share of part-frames lost); the
+landmarks are read by the scoring script only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+DATA = os.path.join(ROOT, "data", "jumping_jacks")
+CLIP = os.path.join(DATA, "jumping_jacks.mp4")
+KEYS = os.path.join(DATA, "jumping_jacks.keys.tracks.json")
+MARKS = os.path.join(DATA, "jumping_jacks.landmarks.json")
+SCORE = os.path.join(DATA, "score_tracks.py")
+
+
+def run_tracker(out_path, model):
+    import nodegraph as ng
+    g = ng.Graph()
+    v = g.add("ReadVideo", id="plate", path=CLIP)
+    k = g.add("ReadTracks", id="keys", path=KEYS)
+    t = g.add("TrackFeatures", id="track", model=model)
+    w = g.add("WriteTracks", id="out", path=out_path)
+    g.connect(v, "frames", t, "plate")
+    g.connect(k, "tracks", t, "keys")
+    g.connect(t, "tracks", w, "tracks")
+    t0 = time.perf_counter()
+    g.run(progress=False)
+    return time.perf_counter() - t0
+
+
+def baseline(out_path):
+    """Plain DIS flow + RANSAC similarity, forward/backward from each key, linear blend."""
+    import av
+    with av.open(CLIP) as c:
+        grey = [cv2.cvtColor(f.to_ndarray(format="rgb24"), cv2.COLOR_RGB2GRAY)
+                for f in c.decode(video=0)]
+    keys = json.load(open(KEYS))
+    T = len(grey)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    fwd = [dis.calc(grey[i], grey[i + 1], None) for i in range(T - 1)]
+    bwd = [dis.calc(grey[i + 1], grey[i], None) for i in range(T - 1)]
+
+    def step(poly, flow):
+        m = np.zeros(flow.shape[:2], np.uint8)
+        cv2.fillPoly(m, [np.round(poly - 0.5).astype(np.int32)], 1)
+        ys, xs = np.nonzero(m)
+        if len(xs) < 3:
+            return None
+        src = np.stack([xs + 0.5, ys + 0.5], -1).astype(np.float32)
+        dst = src + flow[ys, xs]
+        M, _ = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC,
+                                           ransacReprojThreshold=1.0)
+        if M is None:
+            return None
+        return poly @ M[:, :2].T + M[:, 2]
+
+    out = dict(keys, features={})
+    for name, feat in keys["features"].items():
+        kidx = [i for i, p in enumerate(feat["polygons"]) if p is not None]
+        tracks = {}
+        for k in kidx:
+            for direction, flows in ((1, fwd), (-1, bwd)):
+                poly = np.array(feat["polygons"][k], float)
+                tracks[(k, k)] = poly
+                t = k
+                while 0 <= t + direction < T and poly is not None:
+                    poly = step(poly, flows[t] if direction == 1 else flows[t - 1])
+                    t += direction
+                    tracks[(k, t)] = poly
+        polys = []
+        for t in range(T):
+            before = [k for k in kidx if k <= t]
+            after = [k for k in kidx if k >= t]
+            cand = []
+            if before and after and before[-1] != after[0]:
+                a, b = before[-1], after[0]
+                s = (t - a) / (b - a)
+                pa, pb = tracks.get((a, t)), tracks.get((b, t))
+                if pa is not None and pb is not None:
+                    cand = [(1 - s) * pa + s * pb]
+                else:
+                    cand = [p for p in (pa, pb) if p is not None]
+            else:
+                k = before[-1] if before else after[0]
+                p = tracks.get((k, t))
+                cand = [p] if p is not None else []
+            polys.append(cand[0].tolist() if cand else None)
+        out["features"][name] = {"polygons": polys, "layer": feat.get("layer", 0)}
+    json.dump(out, open(out_path, "w"))
+
+
+def score(path):
+    r = subprocess.run([sys.executable, SCORE, path, KEYS, MARKS, "--json"],
+                       capture_output=True, text=True, check=True)
+    lines = r.stdout.strip().splitlines()
+    return json.loads(lines[-2]), lines
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="/tmp/track_real")
+    ap.add_argument("--model", default="similarity")
+    a = ap.parse_args()
+    os.makedirs(a.out, exist_ok=True)
+    ours = os.path.join(a.out, "tracked.tracks.json")
+    base = os.path.join(a.out, "baseline.tracks.json")
+    secs = run_tracker(ours, a.model)
+    t0 = time.perf_counter()
+    baseline(base)
+    base_secs = time.perf_counter() - t0
+    so, lines_o = score(ours)
+    sb, lines_b = score(base)
+    print(f"TrackFeatures (model {a.model}), {secs:.0f} s for 81 frames:")
+    print("\n".join("  " + l for l in lines_o[:-2] + lines_o[-1:]))
+    print(f"baseline DIS flow + RANSAC similarity, {base_secs:.0f} s:")
+    print("\n".join("  " + l for l in lines_b[:-2] + lines_b[-1:]))
+    print(f"ratio TrackFeatures / baseline: median {so['median'] / sb['median']:.2f}, "
+          f"90th percentile {so['p90'] / sb['p90']:.2f}; lost {so['lost']:.0%} vs "
+          f"{sb['lost']:.0%}  (targets: median <= 6 px, p90 <= 15 px, lost <= 10%)")
+
+
+if __name__ == "__main__":
+    main()
