@@ -845,7 +845,7 @@ def blend_sweeps(forward, backward, key_indices, T):
 
     Between two consecutive keys ``a < b`` the forward sweep (from ``a``) gets weight
     ``1 - s`` and the backward (from ``b``) ``s``, ``s`` the smoothstep of ``(t-a)/(b-a)``,
-    each times its confidence: at a key its own sweep has weight 1, so the result is
+    each times its confidence to the 4th power: at a key its own sweep has weight 1, so the result is
     the key polygon exactly and has no jump beside it.  Before the first key only the
     backward sweep exists, after the last only the forward.  Frames neither sweep
     followed are NaN.  Returns ``(polygons (T, V, 2), confidence (T,))``.
@@ -864,8 +864,10 @@ def blend_sweeps(forward, backward, key_indices, T):
             float(smoothstep((t - before[-1]) / (after[0] - before[-1])))
         okf = np.isfinite(pf[t]).all()
         okb = np.isfinite(pb[t]).all()
-        wf = (1 - s) * (cf[t] if okf else 0.0)
-        wb = s * (cb[t] if okb else 0.0)
+        # confidence to the 4th: where the two disagree the one that still matches
+        # its key well wins, rather than a polygon half way that matches neither
+        wf = (1 - s) * (cf[t] ** 4 if okf else 0.0)
+        wb = s * (cb[t] ** 4 if okb else 0.0)
         cfn = 0.0 if np.isnan(cf[t]) else cf[t]
         cbn = 0.0 if np.isnan(cb[t]) else cb[t]
         conf[t] = (1 - s) * cfn + s * cbn if (before and after) else (cfn if before else cbn)
