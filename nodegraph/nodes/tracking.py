@@ -840,6 +840,36 @@ def _area(p):
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
+def both_keys_scores(tracker, f, pf, pb, cf, cb, disagree: float = 0.2):
+    """Between two keys, where the forward and backward tracks disagree by more than
+    ``disagree`` times the part's size, each is re-scored against *both* keys'
+    textures (the mean of its scores): a track that went astray matches neither key,
+    the right one matches both.  Elsewhere the sweeps' own confidences stand.
+    Returns the new ``(cf, cb)``."""
+    keys = sorted(tracker.keys[f])
+    cf, cb = cf.copy(), cb.copy()
+    for a, b in zip(keys, keys[1:]):
+        Pa, Pb = tracker.keys[f][a], tracker.keys[f][b]
+        size = max(_radius(Pa), 1.0)
+        ta, tb = tracker._key_template(f, a), tracker._key_template(f, b)
+        for t in range(a + 1, b):
+            okf, okb = np.isfinite(pf[t]).all(), np.isfinite(pb[t]).all()
+            if not (okf and okb):
+                continue
+            if np.linalg.norm(pf[t] - pb[t], axis=1).mean() <= disagree * size:
+                continue
+            scores = []
+            for poly in (pf[t], pb[t]):
+                s = []
+                for P, tpl in ((Pa, ta), (Pb, tb)):
+                    Hm = fit_warp(P, poly, tracker.model)
+                    s.append(tracker.score(align_template(tpl, tracker.pyr[t], Hm,
+                                                          tracker.model, iterations=0)))
+                scores.append(float(np.mean(s)))
+            cf[t], cb[t] = min(cf[t], scores[0]), min(cb[t], scores[1])
+    return cf, cb
+
+
 def blend_sweeps(forward, backward, key_indices, T):
     """Combine the forward and backward sweeps of one feature into one track.
 
@@ -911,8 +941,8 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
         polys, conf = {}, {}
         for f in keys:
-            polys[f], conf[f] = blend_sweeps((fw[0][f], fw[1][f]), (bw[0][f], bw[1][f]),
-                                             key_idx[f], T)
+            cf, cb = both_keys_scores(tr, f, fw[0][f], bw[0][f], fw[1][f], bw[1][f])
+            polys[f], conf[f] = blend_sweeps((fw[0][f], cf), (bw[0][f], cb), key_idx[f], T)
         return TrackResult(polys, conf)
 
     H, W = frames_rgb[0].shape[:2]
