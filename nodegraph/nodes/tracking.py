@@ -443,7 +443,7 @@ def background_tolerance(frames_rgb, background, clear_masks) -> float:
     return max(float(np.median(d)) if len(d) else 0.0, 1.0 / 255)
 
 
-def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: int = 60):
+def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: int = 25):
     """A clean plate (H, W, 3) display-referred: the temporal median over frames where
     no (dilated) tracked polygon covers the pixel, inpainted where none is clear (the
     method of retexture.background_plate, on the tracker's own first-pass polygons).
