@@ -816,13 +816,13 @@ def _crop(a, x0, y0, x1, y1):
 
 
 def _plausible(H, polygon, H_last=None) -> bool:
-    """A warp keeps the polygon a polygon: finite, not flipped, its area within 1/3..3
+    """A warp keeps the polygon a polygon: finite, not flipped, its area within 1/2..2
     of the key's and (given the last good warp) within 0.7..1.4 of the last frame's."""
     if not np.isfinite(H).all():
         return False
     q = apply_warp(H, polygon)
     a0, a1 = _area(polygon), _area(q)
-    if not (np.isfinite(q).all() and a0 != 0 and 1 / 3 < a1 / a0 < 3.0):
+    if not (np.isfinite(q).all() and a0 != 0 and 0.5 < a1 / a0 < 2.0):
         return False
     if H_last is not None:
         al = _area(apply_warp(H_last, polygon))
