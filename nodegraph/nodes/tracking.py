@@ -559,7 +559,6 @@ class _Tracker:
         conf = {f: np.full(self.T, np.nan) for f in self.keys}
         state = {f: None for f in self.keys}   # dict(ref, H history, lost, last)
         prev_t = None
-        motion_prev = {}
         for t in (progress(order) if progress else order):
             polys_t = {}
             motion = {}   # feature -> its image motion from the previous frame to t
@@ -967,12 +966,12 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
 # ----------------------------------------------------------------------------- node
 
 
-def key_shapes(keys: Tracks, frame_numbers, image_size, where) -> tuple[dict, dict]:
+def key_shapes(keys: Tracks, frame_numbers, image_size) -> tuple[dict, dict]:
     """The key polygons of ``keys`` at the plate's frames, as
     ``({feature: {frame index: (V, 2)}}, {feature: layer})``.
 
     A key is a frame where every vertex of the feature is finite.  Raises ValueError
-    naming the feature (``where`` prefixes nothing: the node adds its own name) for a
+    naming the feature (the node adds its own name) for a
     feature with no key inside the plate's frames, a key with fewer than 3 vertices, or
     keys drawn for another image size.
     """
@@ -1044,7 +1043,7 @@ class TrackFeatures(Node):
         p = ctx.params
         size = (plate.width, plate.height)
         try:
-            shapes, layers = key_shapes(keys, plate.frame_numbers, size, ctx.node_id)
+            shapes, layers = key_shapes(keys, plate.frame_numbers, size)
         except ValueError as e:
             raise ctx.error(str(e)) from None
         frames = [frame_display_rgb(plate.frame(n))
