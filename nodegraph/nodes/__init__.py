@@ -3,8 +3,8 @@ node classes that expose it.  Importing this package registers every node type."
 
 import importlib
 
-_MODULES = ("sources", "video", "shapes", "sinks", "synthetic", "pivots", "structure", "pose",
-            "camera",
+_MODULES = ("sources", "video", "shapes", "sinks", "synthetic", "tracking", "pivots",
+            "structure", "pose", "camera",
             "anticipate", "exaggerate", "timing", "retexture", "futurist", "overlay",
             "plots")
 
