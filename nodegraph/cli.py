@@ -147,8 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--stats", action="store_true", help="print time spent per node")
     r.add_argument("--quiet", action="store_true", help="no progress output")
     r.add_argument("--verbose", "-v", action="store_true",
-                   help="also print what the native libraries (FFmpeg, OpenImageIO, "
-                        "OpenEXR) said about the files read")
+                   help="also print the nodes' decisions (e.g. why a pair is not a joint) "
+                        "and what the native libraries (FFmpeg, OpenImageIO, OpenEXR) "
+                        "said about the files read")
     r.set_defaults(func=cmd_run)
 
     v = sub.add_parser("validate", help="check a graph file without running it")
@@ -167,6 +168,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _verbose(run, argv) -> int:
+    """``run(argv)`` with the nodes' INFO lines on stderr (``--verbose``); warnings
+    keep their one path (showwarning), errors theirs."""
+    argv = [a for a in (sys.argv[1:] if argv is None else argv)
+            if a not in ("--verbose", "-v")]
+    lg = logging.getLogger("nodegraph")
+    info = logging.StreamHandler(sys.stderr)
+    info.setFormatter(logging.Formatter("nodegraph: %(message)s"))
+    info.addFilter(lambda r: r.levelno < logging.WARNING)
+    only_errors = logging.Filter()
+    only_errors.filter = lambda r: r.levelno >= logging.ERROR
+    roots = list(logging.getLogger().handlers)
+    level = lg.level
+    for h in roots:
+        h.addFilter(only_errors)
+    lg.addHandler(info)
+    lg.setLevel(logging.INFO)
+    try:
+        return run(argv)
+    finally:
+        lg.removeHandler(info)
+        lg.setLevel(level)
+        for h in roots:
+            h.removeFilter(only_errors)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -174,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "verbose", False):
         # the libraries' own words, kept out of the terminal by nodegraph.io.native_log
         logging.getLogger("nodegraph.native").setLevel(logging.DEBUG)
+        return _verbose(main, argv)
     # Dask's own chatter (cluster start-up, connections) is not the user's business;
     # its warnings (a worker died and was restarted) are.  Read by dask.config when
     # distributed is first imported, here and in the workers it starts.

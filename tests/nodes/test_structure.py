@@ -75,13 +75,24 @@ def test_one_failing_direction_rejects_the_joint():
     pairs = [p if not (p.feature == "leg" and p.about == "torso")
              else PivotPair("leg", "torso", p.pivot, r1=40.0, r2=0.3, outside=0.0)
              for p in hand_pivots(sk).pairs]
-    rec = S.recover_structure(tracks, Pivots(tuple(pairs)))
+    notes = []
+    rec = S.recover_structure(tracks, Pivots(tuple(pairs)), attach="none", warn=notes.append)
     assert ("torso", "leg") not in joint_set(rec)
     assert any(t.root == "leg" and not t.joints for t in rec.trees)   # rigid subject
+    # never silently (issue 18 item 4): the best pair, its Q and the threshold
+    left = [n for n in notes if "left unjointed" in n]
+    assert len(left) == 1 and "torso and leg" in left[0]
+    assert "Q = 0.0" in left[0] and "min_quality 0.5" in left[0]
+    # one doll per person (the default): the leg is joined through that pair, warned
+    notes = []
+    doll = S.recover_structure(tracks, Pivots(tuple(pairs)), warn=notes.append)
+    assert joint_set(doll) == joint_set(sk)
+    assert len(doll.trees) == len(rec.trees) - 1
+    assert any("joined torso and leg" in n and "rejected" in n for n in notes)
     # k and min_quality act on Q = exp(-k (r1 + r2 + Phi))
     rec = S.recover_structure(tracks, Pivots(tuple(pairs)), k=0.01)
     assert ("torso", "leg") in joint_set(rec)
-    rec = S.recover_structure(tracks, hand_pivots(sk), min_quality=0.95)
+    rec = S.recover_structure(tracks, hand_pivots(sk), min_quality=0.95, attach="none")
     assert joint_set(rec) == set()
 
 
@@ -292,3 +303,170 @@ def test_closed_loop_gives_a_tree_and_a_warning_or_the_thesis_error(tmp_path):
     for f in ("ground", "crank", "coupler", "rocker"):
         assert f in str(e.value)
     assert "structure" in str(e.value)                   # names the node
+
+
+# ----------------------------------------------------------------- real human motion
+
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import pathlib  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+from nodegraph.io.datafiles import read_tracks  # noqa: E402
+from nodegraph.nodes.pivots import estimate_all_pivots  # noqa: E402
+
+from .human_motion import walk_tracks  # noqa: E402
+
+JJ = pathlib.Path(__file__).resolve().parents[2] / "data" / "jumping_jacks"
+
+
+@pytest.fixture(scope="module")
+def landmark_tracks(tmp_path_factory):
+    """The jumping-jacks roto carried by the detector's landmarks (ideal LCAT tracks of
+    real motion) and the joints the doll should have (data/jumping_jacks/README.md)."""
+    out = tmp_path_factory.mktemp("jj")
+    subprocess.run([sys.executable, str(JJ / "landmark_tracks.py"),
+                    str(JJ / "jumping_jacks.keys.tracks.json"),
+                    str(JJ / "jumping_jacks.landmarks.json"), str(out / "lm.tracks.json"),
+                    "--truth", str(out / "lm.truth.json")], check=True)
+    truth = json.loads((out / "lm.truth.json").read_text())
+    return read_tracks(str(out / "lm.tracks.json")), {
+        frozenset((j["parent"], j["child"])): np.array(j["pivot"]) for j in truth["joints"]}
+
+
+def scaled_tracks(tracks, factor):
+    """The tracks scaled by ``factor`` about the origin (another plate resolution)."""
+    w, h = tracks.image_size
+    return dataclasses.replace(tracks, image_size=(round(w * factor), round(h * factor)),
+                               polygons={f: p * factor for f, p in tracks.polygons.items()})
+
+
+def doll_errors(skeleton, truth, factor=1.0):
+    got = {frozenset((j.parent, j.child)): j.pivot / factor
+           for t in skeleton.trees for j in t.joints}
+    assert set(got) == set(truth)
+    return {"-".join(sorted(k)): float(np.linalg.norm(got[k] - v)) for k, v in truth.items()}
+
+
+def test_jumping_jacks_landmark_tracks_give_the_whole_doll_at_any_resolution(landmark_tracks):
+    tracks, truth = landmark_tracks
+    # the thesis's rule keeps 2 of the 9 joints (issue 17): the failure this fixes
+    legacy = S.recover_structure(
+        tracks, estimate_all_pivots(tracks, max_gap=0, loss="linear", motion="rigid"),
+        decision="quality", attach="none", warn=lambda m: None)
+    assert sum(len(t.joints) for t in legacy.trees) <= 3
+    errors = []
+    for factor in (1.0, 0.5, 2.0):
+        t = scaled_tracks(tracks, factor)
+        notes = []
+        sk = S.recover_structure(t, estimate_all_pivots(t), warn=notes.append)
+        assert [tree.root for tree in sk.trees] == ["torso"]
+        err = doll_errors(sk, truth, factor)
+        for name, e in err.items():
+            if "forearm" in name or "shin" in name:        # elbows, knees: exact
+                assert e < 1.5, (factor, name, e)
+            elif "head" not in name:                        # shoulders, hips wander
+                assert e < 15, (factor, name, e)
+        errors.append(err)
+        # the torso joints fail the articulation test (the landmarks wander): they
+        # are joined into the doll with a warning naming each
+        joined = [n for n in notes if n.startswith("joined")]
+        assert joined and all("score" in n and "Q =" in n for n in joined)
+    for err in errors[1:]:                                  # the same pivots, scaled
+        for name, e in err.items():
+            assert abs(e - errors[0][name]) < 0.05, name
+
+
+def test_human_walk_is_one_connected_doll_with_its_swinging_joints_in_place():
+    # issue 12 item 2: a bending spine (the torso polygon is not rigid), a nearly
+    # rigid neck, a head that does not touch the torso; the thesis's rule splits it
+    for seed in (0, 1):
+        tracks, truth = walk_tracks(seed=seed)
+        legacy = S.recover_structure(
+            tracks, estimate_all_pivots(tracks, max_gap=0, loss="linear", motion="rigid"),
+            decision="quality", attach="none", warn=lambda m: None)
+        assert len(legacy.trees) > 1
+        sk = S.recover_structure(tracks, estimate_all_pivots(tracks), warn=lambda m: None)
+        assert len(sk.trees) == 1 and sk.trees[0].root == "torso"
+        got = {(j.parent, j.child): j.pivot for j in sk.trees[0].joints}
+        assert set(got) == set(truth)
+        for joint, pivot in truth.items():
+            if joint != ("torso", "head"):                   # the neck barely swings
+                assert np.linalg.norm(got[joint] - pivot) < 6, (seed, joint)
+
+
+def test_rejected_pairs_are_logged_with_their_reason(caplog):
+    tracks, _ = walk_tracks(frames=80)
+    piv = estimate_all_pivots(tracks)
+    # the forearm turns about no static point of the torso: rejected, reason in note
+    pair = piv.get("forearm", "torso")
+    assert pair.score > 1 and "articulation score" in pair.note
+    with caplog.at_level(logging.INFO, logger="nodegraph"):
+        S.recover_structure(tracks, piv, warn=lambda m: None)
+    lines = [r.getMessage() for r in caplog.records if "rejected" in r.getMessage()]
+    assert any("torso-forearm" in m and "score" in m and "max_score 1" in m for m in lines)
+
+
+def test_model_test_needs_no_resolution_dependent_k_and_quality_does():
+    tracks, truth = walk_tracks()
+    joints = []
+    for factor in (0.5, 4.0):
+        t = scaled_tracks(tracks, factor)
+        piv = estimate_all_pivots(t)
+        joints.append({(j.parent, j.child) for tr in
+                       S.recover_structure(t, piv, warn=lambda m: None).trees
+                       for j in tr.joints})
+        # Q's pixel-scaled terms change with the resolution; the score does not
+        q = [S.pair_quality(p) for p in piv.pairs]
+        if factor == 0.5:
+            q_small, s_small = q, [p.score for p in piv.pairs]
+        else:
+            assert not np.allclose(q, q_small, atol=0.05)
+            assert np.allclose([p.score for p in piv.pairs], s_small, rtol=1e-3, atol=1e-3)
+    assert joints[0] == joints[1] == set(truth)
+
+
+def test_cli_verbose_prints_why_pairs_are_not_joints(tmp_path, capsys):
+    import nodegraph as ng
+    from nodegraph import cli
+
+    g = ng.Graph()
+    scene = g.add("SyntheticScene", id="scene", scene="walker", length=40, noise=0.5)
+    piv = g.add("EstimatePivots", id="pivots")
+    rec = g.add("RecoverStructure", id="structure")
+    out = g.add("WriteSkeleton", id="write", path=str(tmp_path / "doll.skeleton.json"))
+    g.connect(scene, "tracks", piv, "tracks")
+    g.connect(scene, "tracks", rec, "tracks")
+    g.connect(piv, "pivots", rec, "pivots")
+    g.connect(rec, "skeleton", out, "skeleton")
+    g.save(str(tmp_path / "g.json"))
+    assert cli.main(["run", str(tmp_path / "g.json"), "--quiet", "--verbose"]) == 0
+    err = capsys.readouterr().err
+    assert any("rejected" in line and "articulation score" in line for line in err.splitlines())
+
+
+def test_two_part_rig_with_two_pixels_of_noise_is_jointed_or_loudly_not():
+    # issue 18 item 4: the pivot is found within a pixel, but Q falls under
+    # min_quality at 2 px of noise; the thesis's rule then split the rig in silence
+    from .test_pivots import PIVOT, hinged_pair
+
+    a, b = hinged_pair()
+    rng = np.random.default_rng(4)
+    tracks = Tracks(frames=np.arange(1001, 1081), image_size=(400, 300),
+                    polygons={"body": b + rng.normal(0, 2, b.shape),
+                              "arm": a + rng.normal(0, 2, a.shape)},
+                    layers={"body": np.ones(80), "arm": np.full(80, 2.0)})
+    piv = estimate_all_pivots(tracks)
+    assert min(S.pair_quality(p) for p in piv.pairs) < S.DEFAULT_MIN_QUALITY
+    notes = []
+    rec = S.recover_structure(tracks, piv, warn=notes.append)        # the model test
+    assert {frozenset(j) for j in joint_set(rec)} == {frozenset(("body", "arm"))}
+    assert not notes
+    assert np.linalg.norm(rec.trees[0].joints[0].pivot - PIVOT) < 1.5
+    strict = S.recover_structure(tracks, piv, decision="quality", attach="none",
+                                 warn=notes.append)
+    assert len(strict.trees) == 2
+    assert len(notes) == 1 and "body" in notes[0] and "arm" in notes[0]
+    assert "Q = 0." in notes[0] and "min_quality 0.5" in notes[0]
