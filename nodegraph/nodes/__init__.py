@@ -4,7 +4,7 @@ node classes that expose it.  Importing this package registers every node type."
 import importlib
 
 _MODULES = ("sources", "video", "shapes", "sinks", "synthetic", "tracking", "pivots",
-            "structure", "pose",
+            "structure", "pose", "track_refine",
             "anticipate", "exaggerate", "timing", "retexture", "futurist", "overlay",
             "plots")
 

@@ -1,0 +1,612 @@
+"""Second tracking pass constrained by the recovered doll (thesis 7.3; issue 19).
+
+The first pass (``TrackFeatures``) follows every part on its own.  It is right most of
+the time but fails with confidence where a part has little texture of its own (plain
+black shorts turning about the hip drag the shins along; a thin forearm after its last
+key).  The thesis's own remedy (7.3): fitting the doll "imposes physical constraints to
+further refine the accuracy of tracked polygons".  ``RefineTracks`` does that as an
+*articulated image alignment*: per frame, the pose vector of the doll (eq. 7.25, the
+parametrisation of :mod:`nodegraph.nodes.pose`: root LCAT plus one relative angle per
+joint) is fitted to the image directly, all parts jointly, so every part hangs from its
+parent's joint by construction and a part with weak evidence is carried by its
+neighbours.
+
+The objective at frame ``t``, over the internal pose ``q = [tx, ty, theta, s, theta_1..]``
+(:class:`~nodegraph.nodes.pose.TreeModel`), each part ``p`` weighted so it counts once
+whatever its pixel count (``1 / sum of its weights``)::
+
+    E(q) = sum_p [ sum_i R_pi rho((I_t(y_pi(q)) - g_p T_pi - c_p) / sigma_p)           (photometric)
+                 + lambda_sil sum_j S_pj ((F_t(z_pj(q)) - F_k(z_pj)) / 0.5)^2 ]     (silhouette)
+
+* ``T_pi`` are the luma samples of part ``p``'s texture at its key frame (the nearest
+  key in the sweep's direction), taken by ``tracking.build_template`` with the key's
+  background-matching pixels and the pixels of nearer parts left out; ``y_pi(q)`` is
+  where the doll's forward kinematics puts them at frame ``t``; ``g_p, c_p`` the
+  closed-form gain and bias (exposure, shading); ``rho`` Tukey's biweight with the scale
+  ``sigma_p`` from the residuals (IRLS weights ``R_pi``); target pixels covered by a
+  nearer part (layer order, at the current estimate) have no vote.
+* ``F_t`` is the foreground at ``t``: ``tracking.background_weight`` of the frame against
+  the clean plate (given, or ``tracking.estimate_background`` from the first pass's
+  polygons), blurred at the pyramid level's scale.  A part's own key-frame pixels must
+  land on foreground: this pins plain dark shorts and thin forearms, whose interior
+  texture gives the photometric term almost nothing, against the background.
+* the first-pass term is weak (its scale is the part's size): it only decides what the
+  image leaves free.
+
+It is minimised by Gauss-Newton with Levenberg damping and the analytic Jacobian
+(``dy/dtheta_j = Jrot (y - W_j)`` for the joints on a part's path, as in
+``TreeModel.jacobian``), coarse to fine on the luma pyramid of ``tracking.luma_pyramid``.
+Each frame starts from the first pass's pose (``pose.fit_poses`` of the first-pass tracks)
+and from the previous frame's refined pose (the next frame's in the backward sweep),
+and keeps the better by the image score.  Sweeps run forward and backward from every
+key frame (a frame where the whole tree is keyed restarts the sweep from the pose fitted
+to the key polygons); they are joined per part by ``tracking.blend_sweeps``, so the
+result passes exactly through every key polygon with no jump beside it.
+
+Confidence of a part at a frame: the tracker's own score (the aligned template's
+normalised correlation, clipped at 0, times the share of it visible, saturating at one
+half), times the share of the part's key foreground that lands on foreground
+(saturating at one half).  A part is reported lost (NaN) only where it is truly not there to be seen: less than
+``min_visible`` of its template is visible (hidden behind nearer parts or out of frame);
+elsewhere the doll places it even where its own evidence is weak, and its confidence
+says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import InputDataError
+from ..graph.node import Input, Node, Output, Param
+from ..graph.types import Frames, Image, Skeleton, Tracks
+from .pose import TreeModel, _rot, fit_poses, similarity_fit
+from .tracking import (NearerMask, _crop, _sample, background_tolerance, background_weight,
+                       blend_sweeps, build_template, downsample_mask, estimate_background,
+                       fill_polygons, frame_display_rgb, luma_pyramid, weighted_zncc)
+
+_JROT = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def internal_pose(values: np.ndarray, labels, skeleton: Skeleton, tree) -> np.ndarray:
+    """Pose vectors of ``tree`` (eq. 7.25 columns of ``labels``) as TreeModel's internal
+    ``q = [tx, ty, theta, s, theta_1 ..]`` per frame (the translation in Cartesian form)."""
+    col = {lab: i for i, lab in enumerate(labels)}
+    r, phi = values[:, col[f"{tree.root}.r"]], values[:, col[f"{tree.root}.phi"]]
+    cols = [r * np.cos(phi), r * np.sin(phi), values[:, col[f"{tree.root}.theta"]],
+            values[:, col[f"{tree.root}.s"]]]
+    cols += [values[:, col[f"{f}.theta"]] for f in skeleton.preorder(tree)[1:]]
+    return np.stack(cols, 1)
+
+
+def part_transform(model: TreeModel, q: np.ndarray, i: int):
+    """``(A, b, W, Theta)``: part ``i`` maps a reference point ``x`` to ``A x + b``;
+    ``W`` are the world pivots, ``Theta`` the absolute angles (TreeModel.world)."""
+    _, Theta, W = model.world(q)
+    A = q[3] * _rot(Theta[i])
+    return A, W[i] - A @ model.pivot[i], W, Theta
+
+
+def part_points_jacobian(model: TreeModel, q: np.ndarray, i: int, x: np.ndarray):
+    """World positions ``(N, 2)`` of reference points ``x`` of part ``i`` at pose ``q`` and
+    their Jacobian ``(N, 2, n_params)`` (TreeModel's, for arbitrary points of a part)."""
+    A, b, W, _ = part_transform(model, q, i)
+    y = x @ A.T + b
+    J = np.zeros((len(x), 2, model.n_params))
+    J[:, 0, 0] = 1.0
+    J[:, 1, 1] = 1.0
+    J[:, :, 3] = (y - W[0]) / q[3]
+    for j in np.flatnonzero(model.anc[i]):
+        col = 2 if j == 0 else 3 + j
+        J[:, :, col] = (y - W[j]) @ _JROT.T
+    return y, J
+
+
+def fit_key_pose(model: TreeModel, polygons: dict, q0: np.ndarray, iterations: int = 20):
+    """The pose that best fits the key polygons ``{feature: (V, 2)}`` of the tree's
+    features (least squares on the vertices, Gauss-Newton from ``q0``)."""
+    q = np.array(q0, np.float64)
+    for _ in range(iterations):
+        H = np.zeros((model.n_params,) * 2)
+        g = np.zeros(model.n_params)
+        for i, f in enumerate(model.order):
+            ref = model.reference[model.offsets[i]:model.offsets[i + 1]]
+            y, J = part_points_jacobian(model, q, i, ref)
+            r = (y - polygons[f]).reshape(-1)
+            Jf = J.reshape(-1, model.n_params)
+            H += Jf.T @ Jf
+            g += Jf.T @ r
+        dq = np.linalg.solve(H + 1e-6 * np.diag(np.diag(H)) + 1e-12 * np.eye(len(g)), g)
+        q = q - dq
+        if np.abs(dq).max() < 1e-9:
+            break
+    return q
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+@dataclass
+class FrameData:
+    """What the objective reads of one frame: luma pyramid and its gradients, the
+    foreground map blurred per level and its gradients (full-resolution coordinates
+    divided by ``2^level``)."""
+
+    luma: list
+    grad: list
+    fg: list
+    fg_grad: list
+
+
+def frame_data(display_rgb: np.ndarray, levels: int, foreground: np.ndarray | None) -> FrameData:
+    pyr = luma_pyramid(display_rgb, levels)
+    grads = [(cv2.Sobel(l, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8),
+              cv2.Sobel(l, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)) for l in pyr]
+    fg, fgg = [], []
+    if foreground is not None:
+        for lev in range(len(pyr)):
+            f = downsample_mask(foreground, lev)
+            # blurred to about the level's own sampling so its gradient reaches a part
+            # that is a few level pixels off its silhouette
+            f = cv2.GaussianBlur(f, (0, 0), 1.5)
+            fg.append(f)
+            fgg.append((cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8),
+                        cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)))
+    return FrameData(pyr, grads, fg, fgg)
+
+
+# ----------------------------------------------------------------------------- templates
+
+
+@dataclass
+class PartTemplate:
+    """Part texture at one key frame and pyramid level, in the doll's reference
+    coordinates: ``ref_points`` (N, 2), luma ``values``, ``weights``; ``key_polygon`` is
+    the key shape carried to reference coordinates (what the output polygon is)."""
+
+    ref_points: np.ndarray
+    values: np.ndarray
+    weights: np.ndarray
+
+
+def key_templates(fd: FrameData, polygons: dict, layers: dict, model: TreeModel,
+                  reference_of: dict, bg_weight, levels: int, max_points: int,
+                  occlusion_dilate: int):
+    """Per part of ``model`` (present in ``polygons``, the key shapes of one key frame):
+    ``(templates per level (None where the part is too thin), key polygon in reference
+    coordinates)``.  The key's background-matching pixels (``bg_weight(x0, y0, x1, y1)``
+    full-resolution crop, or None) and pixels of nearer parts do not count."""
+    out = {}
+    for f in model.order:
+        if f not in polygons:
+            continue
+        P = polygons[f]
+        near = [polygons[g] for g in polygons if g != f and layers[g] > layers[f]]
+        nearer = NearerMask(near, occlusion_dilate) if near else None
+        s, th, d = similarity_fit(reference_of[f], P[None])
+        # key-frame point -> reference: the inverse of the similarity reference -> key
+        Ainv = _rot(-th[0]) / s[0]
+        to_ref = lambda p, Ainv=Ainv, d=d[0]: (p - d) @ Ainv.T
+        tpls, sils = [], []
+        for lev in range(min(levels, len(fd.luma))):
+            def wm(x0, y0, w, h, lev=lev):
+                m = np.ones((h, w), np.float32)
+                sl = 2 ** lev
+                box = (x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl)
+                if bg_weight is not None:
+                    m *= downsample_mask(bg_weight(*box), lev)[:h, :w]
+                if nearer is not None:
+                    m *= 1 - downsample_mask(nearer.crop(*box), lev)[:h, :w]
+                return m
+            t = build_template(fd.luma[lev], P, lev, "similarity", wm, max_points)
+            tpls.append(None if t is None else
+                        PartTemplate(to_ref(t.points * 2 ** lev), t.values, t.weights))
+            # the silhouette: every pixel of the key polygon (background-matching ones
+            # too: a rough roto's background must stay off the subject) with its
+            # foreground value at the key; only nearer parts' pixels are left out
+            t = None
+            if fd.fg:
+                def wn(x0, y0, w, h, lev=lev):
+                    m = np.ones((h, w), np.float32)
+                    if nearer is not None:
+                        sl = 2 ** lev
+                        m *= 1 - downsample_mask(nearer.crop(x0 * sl, y0 * sl, (x0 + w) * sl,
+                                                             (y0 + h) * sl), lev)[:h, :w]
+                    return m
+                t = build_template(fd.fg[lev], P, lev, "similarity", wn, max_points)
+            sils.append(None if t is None else
+                        PartTemplate(to_ref(t.points * 2 ** lev), t.values, t.weights))
+        out[f] = (tpls, to_ref(P), sils)
+    return out
+
+
+# ----------------------------------------------------------------------------- objective
+
+
+def _nearer_weights(points, polys_now: dict, layers: dict, f: str, dilate: int):
+    """1 - (covered by a part nearer than ``f`` at its current polygon) at ``points``."""
+    near = [p for g, p in polys_now.items() if g != f and layers[g] > layers[f]
+            and p is not None and np.isfinite(p).all()]
+    if not near or len(points) == 0:
+        return np.ones(len(points))
+    xy = np.floor(points).astype(np.int64)
+    X0, Y0 = xy.min(0)
+    X1, Y1 = xy.max(0) + 1
+    m = NearerMask(near, dilate).crop(X0, Y0, X1, Y1)
+    return 1.0 - m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
+
+
+def part_scores(model, q, templates, fd: FrameData, polys_now, layers, dilate, level=0):
+    """Per part ``(zncc, visible share, silhouette agreement)`` at pose ``q``, at the
+    finest level the part has a template at (``level`` or above); the agreement is one
+    minus the mean difference of the frame's foreground from the key's over the part's
+    key polygon (nearer parts' pixels left out)."""
+    out = {}
+    for i, f in enumerate(model.order):
+        if f not in templates:
+            continue
+        tpls = templates[f][0]
+        lev = next((l for l in range(level, len(tpls)) if tpls[l] is not None), None)
+        if lev is None:
+            out[f] = (0.0, 0.0, 0.0)
+            continue
+        tp = tpls[lev]
+        y, _ = part_points_jacobian(model, q, i, tp.ref_points)
+        yl = y / 2 ** lev
+        v = _sample(fd.luma[lev], yl)
+        w = tp.weights * np.isfinite(v) * _nearer_weights(y, polys_now, layers, f, dilate)
+        vis = float(w.sum() / max(tp.weights.sum(), 1e-12))
+        z = weighted_zncc(tp.values, np.nan_to_num(v), w)
+        fgs = 1.0
+        sp = templates[f][2][lev] if len(templates[f]) > 2 else None
+        if fd.fg and sp is not None:
+            ys, _ = part_points_jacobian(model, q, i, sp.ref_points)
+            fv = _sample(fd.fg[lev], ys / 2 ** lev)
+            ws = sp.weights * np.isfinite(fv)
+            ws = ws * _nearer_weights(ys, polys_now, layers, f, dilate)
+            fgs = 1.0 - float((ws * np.abs(np.nan_to_num(fv) - sp.values)).sum()
+                              / max(ws.sum(), 1e-12))
+        out[f] = (z, vis, fgs)
+    return out
+
+
+def image_score(scores: dict) -> float:
+    """One number to compare candidate poses of a frame: the mean over parts of the
+    clipped correlation times the foreground share (each part counts once)."""
+    if not scores:
+        return 0.0
+    return float(np.mean([max(z, 0.0) * min(1.0, v / 0.5) * fg for z, v, fg in scores.values()]))
+
+
+def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameData,
+                 layers: dict, other_polys: dict, silhouette_weight: float, levels: int,
+                 iterations: int, dilate: int, hold: float = 1e-3) -> np.ndarray:
+    """Gauss-Newton (Levenberg-damped, IRLS with Tukey's biweight) on the objective of
+    the module docstring, coarse to fine, from ``q0``.  ``other_polys`` the current polygons of parts outside this tree (for occlusion)."""
+    q = np.array(q0, np.float64)
+    q_start = q.copy()
+    n = model.n_params
+    for lev in range(min(levels, len(fd.luma)) - 1, -1, -1):
+        polys_now = dict(other_polys)
+        for i, f in enumerate(model.order):
+            if f in templates:
+                polys_now[f] = part_points_jacobian(model, q, i, templates[f][1])[0]
+        occ, occ_sil = {}, {}
+        for i, f in enumerate(model.order):
+            if f not in templates:
+                continue
+            for store, tp in ((occ, templates[f][0][lev]), (occ_sil, templates[f][2][lev])):
+                if tp is not None:
+                    y, _ = part_points_jacobian(model, q, i, tp.ref_points)
+                    store[f] = _nearer_weights(y, polys_now, layers, f, dilate)
+        lam = 1e-3
+        for it in range(iterations):
+            H = np.zeros((n, n))
+            g = np.zeros(n)
+            for i, f in enumerate(model.order):
+                if f not in templates:
+                    continue
+                tp = templates[f][0][lev]
+                if tp is not None:
+                    y, J = part_points_jacobian(model, q, i, tp.ref_points)
+                    yl = y / 2 ** lev
+                    v = _sample(fd.luma[lev], yl)
+                    gx = _sample(fd.grad[lev][0], yl)
+                    gy = _sample(fd.grad[lev][1], yl)
+                    w = tp.weights * np.isfinite(v) * np.isfinite(gx) * np.isfinite(gy) * occ[f]
+                    sw = w.sum()
+                    if sw > 8:
+                        v, gx, gy = np.nan_to_num(v), np.nan_to_num(gx), np.nan_to_num(gy)
+                        tm, im = (w * tp.values).sum() / sw, (w * v).sum() / sw
+                        vt = (w * (tp.values - tm) ** 2).sum()
+                        gain = (w * (tp.values - tm) * (v - im)).sum() / vt if vt > 1e-12 else 1.0
+                        gain = float(np.clip(gain, 0.3, 3.0))
+                        r = v - (gain * (tp.values - tm) + im)
+                        # Tukey's scale from the residuals decides only which pixels are
+                        # outliers; the term itself is in units of the template's own
+                        # contrast, a fixed scale (dividing by the adaptive scale would
+                        # weaken a part's pull the further off it is)
+                        sigma = max(1.2533 * (w * np.abs(r)).sum() / sw, 0.01)
+                        u = r / (4.685 * sigma)
+                        contrast = max(vt / sw, 1e-4)
+                        # a part counts once when fully seen, and by the share of it
+                        # seen when partly hidden (its few visible pixels say less)
+                        rw = w * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0) / (
+                            tp.weights.sum() * contrast)
+                        Jr = np.einsum("nk,nkp->np", np.stack([gx, gy], -1) / 2 ** lev, J)
+                        H += Jr.T @ (Jr * rw[:, None])
+                        g += Jr.T @ (rw * r)
+                sp = templates[f][2][lev]
+                if sp is not None and fd.fg and silhouette_weight > 0:
+                    y, J = part_points_jacobian(model, q, i, sp.ref_points)
+                    yl = y / 2 ** lev
+                    fv = _sample(fd.fg[lev], yl)
+                    fx = _sample(fd.fg_grad[lev][0], yl)
+                    fy = _sample(fd.fg_grad[lev][1], yl)
+                    ws = sp.weights * np.isfinite(fv) * np.isfinite(fx) * np.isfinite(fy) * \
+                        occ_sil[f]
+                    sws = max(sp.weights.sum(), 1e-12)
+                    rs = np.nan_to_num(fv) - sp.values
+                    Js = np.einsum("nk,nkp->np",
+                                   np.nan_to_num(np.stack([fx, fy], -1)) / 2 ** lev, J)
+                    c = silhouette_weight * ws / (sws * 0.25)
+                    H += Js.T @ (Js * c[:, None])
+                    g += Js.T @ (c * rs)
+            if not np.any(H):
+                break
+            # a pull towards the start, a small fraction of the typical curvature per
+            # (pixel-scaled) parameter: it decides only what the image leaves free (a
+            # part hidden behind nearer ones keeps its start's angle)
+            D = model.param_scale ** 2
+            ridge = hold * np.trace(H / D) / n * D
+            H = H + np.diag(ridge)
+            g = g + ridge * (q - q_start)
+            dq = np.linalg.solve(H + lam * np.diag(np.diag(H)) + 1e-12 * np.eye(n), g)
+            q = q - dq
+            # converged: the largest vertex move of the step under a tenth of a level pixel
+            move = np.abs(dq[:2]).max() + model.size * np.abs(dq[2:]).max()
+            if move < 0.1 * 2 ** lev:
+                break
+    return q
+
+
+# ----------------------------------------------------------------------------- sequence
+
+
+@dataclass
+class RefineResult:
+    polygons: dict     # name -> (T, V, 2)
+    confidence: dict   # name -> (T,)
+
+
+def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
+                  background=None, levels: int = 3, max_points: int = 800,
+                  silhouette_weight: float = 1.0,
+                  iterations: int = 8, min_visible: float = 0.15,
+                  occlusion_dilate: int = 2, progress=None) -> RefineResult:
+    """RefineTracks' algorithm (module docstring) over a sequence.
+
+    ``frames_rgb`` are display-referred ``(H, W, 3)`` frames (index 0..T-1, the frames
+    of ``first``), ``first`` the first-pass tracks (with confidence), ``keys[f]`` a dict
+    ``frame index -> (V, 2)`` of each feature's key polygons, ``background`` a
+    display-referred clean plate or None (estimated from ``first``).  Features of
+    ``first`` outside the skeleton are passed through.
+    """
+    T = len(frames_rgb)
+    wrap = progress or (lambda it: it)
+    H, W = frames_rgb[0].shape[:2]
+    layers = {f: float(np.nanmedian(first.layers[f])) for f in first.polygons}
+    conf_first = {f: np.nan_to_num(np.asarray(first.confidence.get(
+        f, np.ones(T)), np.float64), nan=0.0) for f in first.polygons}
+    if background is None:
+        dilate = max(3, int(round(0.008 * max(H, W))))
+        background, clear, pick = estimate_background(
+            frames_rgb, lambda i: [p[i] for p in first.polygons.values()], dilate)
+        sampled = [frames_rgb[i] for i in pick]
+    else:
+        background = np.asarray(background, np.float32)
+        from .retexture import spaced_indices
+        pick = spaced_indices(T, 10)
+        clear = [fill_polygons([p[i] for p in first.polygons.values()], (H, W)) == 0
+                 for i in pick]
+        sampled = [frames_rgb[i] for i in pick]
+    tol = background_tolerance(sampled, background, clear)
+    fds = []
+    for t in wrap(range(T)):
+        fg = background_weight(frames_rgb[t], background, tol)
+        fds.append(frame_data(frames_rgb[t], levels, fg))
+
+    def bg_weight_of(t):
+        return lambda x0, y0, x1, y1: background_weight(
+            _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol)
+
+    poses = fit_poses(first, skeleton)
+    out_polys = {f: np.array(first.polygons[f], np.float64) for f in first.polygons}
+    out_conf = {f: conf_first[f].copy() for f in first.polygons}
+    for tree in skeleton.trees:
+        model = TreeModel(skeleton, tree)
+        feats = model.order
+        Qfirst = internal_pose(poses.values, poses.labels, skeleton, tree)
+        reference_of = {f: model.reference[model.offsets[i]:model.offsets[i + 1]]
+                        for i, f in enumerate(feats)}
+        tree_keys = sorted(set.intersection(*[set(keys[f]) for f in feats]))
+        any_keys = sorted(set().union(*[set(keys[f]) for f in feats]))
+        restart = tree_keys or any_keys
+        template_cache = {}
+
+        def templates_at(k, fs):
+            if k not in template_cache:
+                polys = {g: keys[g][k] for g in first.polygons if g in keys and k in keys[g]}
+                lay = {g: layers[g] for g in polys}
+                template_cache[k] = key_templates(fds[k], polys, lay, model, reference_of,
+                                                  bg_weight_of(k), levels, max_points,
+                                                  occlusion_dilate)
+            return {f: template_cache[k][f] for f in fs if f in template_cache[k]}
+
+        def sweep(order):
+            polys = {f: np.full_like(out_polys[f], np.nan) for f in feats}
+            conf = {f: np.full(T, np.nan) for f in feats}
+            q_prev = None
+            for t in wrap(order):
+                # each part's texture: its last key met in this sweep's direction
+                met = {f: [k for k in keys[f] if (k <= t if order[0] < order[-1] else k >= t)]
+                       for f in feats}
+                ref = {f: (max(m) if order[0] < order[-1] else min(m)) for f, m in met.items() if m}
+                if not ref:
+                    continue
+                tpls = {}
+                for f, k in ref.items():
+                    tpls.update(templates_at(k, [f]))
+                if t in restart:
+                    kpolys = {f: keys[f][t] for f in feats if t in keys[f]}
+                    start = Qfirst[t] if q_prev is None else q_prev
+                    if len(kpolys) == len(feats):
+                        q_prev = fit_key_pose(model, kpolys, start)
+                    for f, P in kpolys.items():
+                        polys[f][t], conf[f][t] = P, 1.0
+                    if len(kpolys) == len(feats):
+                        continue
+                other = {g: out_polys[g][t] for g in first.polygons if g not in feats}
+                starts = [Qfirst[t]] + ([q_prev] if q_prev is not None else [])
+                best, best_score = None, -np.inf
+                for q0 in starts:
+                    q = refine_frame(model, q0, tpls, fds[t], layers, other,
+                                     silhouette_weight, levels, iterations,
+                                     occlusion_dilate)
+                    now = {**other, **{f: part_points_jacobian(model, q, i, tpls[f][1])[0]
+                                       for i, f in enumerate(feats) if f in tpls}}
+                    sc = part_scores(model, q, tpls, fds[t], now, layers, occlusion_dilate)
+                    s = image_score(sc)
+                    if s > best_score:
+                        best, best_score, best_sc, best_now = q, s, sc, now
+                q_prev = best
+                for f in feats:
+                    if f not in tpls or t in keys[f]:
+                        if t in keys[f]:
+                            polys[f][t], conf[f][t] = keys[f][t], 1.0
+                        continue
+                    z, vis, fgs = best_sc[f]
+                    c = float(np.clip(z, 0, 1) * min(1.0, vis / 0.5) * min(1.0, fgs / 0.5))
+                    conf[f][t] = c
+                    if vis >= min_visible:
+                        polys[f][t] = best_now[f]
+            return polys, conf
+
+        fw = sweep(list(range(T)))
+        bw = sweep(list(range(T - 1, -1, -1)))
+        for f in feats:
+            p, c = blend_sweeps((fw[0][f], fw[1][f]), (bw[0][f], bw[1][f]), set(keys[f]), T)
+            out_polys[f], out_conf[f] = p, c
+    return RefineResult(out_polys, out_conf)
+
+
+def tracks_keys(tracks: Tracks, keys: Tracks | None) -> dict:
+    """Each feature's key polygons ``{feature: {frame index: (V, 2)}}``: from ``keys``
+    where given (frames of ``tracks`` where the key shape is finite), else the frames
+    where the first pass's confidence is exactly 1 (how TrackFeatures marks its keys)."""
+    index = {int(n): i for i, n in enumerate(tracks.frames)}
+    out = {}
+    for f, P in tracks.polygons.items():
+        k = {}
+        if keys is not None and f in keys.polygons:
+            for row, n in enumerate(keys.frames):
+                if int(n) in index and np.isfinite(keys.polygons[f][row]).all():
+                    k[index[int(n)]] = np.array(keys.polygons[f][row], np.float64)
+        elif f in tracks.confidence:
+            c = np.asarray(tracks.confidence[f])
+            for i in np.flatnonzero(c == 1.0):
+                if np.isfinite(P[i]).all():
+                    k[int(i)] = np.array(P[i], np.float64)
+        out[f] = k
+    return out
+
+
+# ----------------------------------------------------------------------------- node
+
+
+class RefineTracks(Node):
+    """Refine tracks by fitting the doll to the image (thesis 7.3: the doll's physical
+    constraints refine the tracked polygons).
+
+    Per frame, the pose of the skeleton (eq. 7.25) is fitted jointly to every part's
+    key-frame texture, warped by the doll's forward kinematics (background-matching and
+    nearer-layer pixels left out), and to the foreground silhouette, from the first
+    pass's pose and the neighbouring frame's; forward and backward sweeps from the keys
+    are blended so the result passes exactly through every key.  Method: module
+    docstring of nodegraph/nodes/track_refine.py.
+    """
+
+    version = 1
+    inputs = (Input("plate", Frames, "the source plate"),
+              Input("tracks", Tracks, "first-pass tracks (TrackFeatures), with confidence"),
+              Input("skeleton", Skeleton, "the doll recovered from the first pass "
+                    "(EstimatePivots -> RecoverStructure)"),
+              Input("background", Image, "a clean plate (default: estimated from the "
+                    "first-pass tracks)", optional=True),
+              Input("keys", Tracks, "the key shapes (default: the first pass's frames "
+                    "of confidence 1, TrackFeatures' keys)", optional=True))
+    outputs = (Output("tracks", Tracks, "refined polygons at every plate frame with "
+                      "per-frame confidence; NaN where the part is not visible"),)
+    params = (
+        Param("levels", "int", 3, "image pyramid levels of the fit (each halves the size)",
+              min=1, max=8),
+        Param("max_points", "int", 800, "template pixels sampled per part and level",
+              min=50, max=200000),
+        Param("silhouette_weight", "float", 1.0, "weight of the foreground term against "
+              "the photometric one (0: texture only)", min=0.0),
+        Param("iterations", "int", 8, "Gauss-Newton iterations per pyramid level",
+              min=1, max=100),
+        Param("min_visible", "float", 0.15, "share of a part's template that must be "
+              "visible (not hidden by nearer parts, inside the frame) for it to be "
+              "reported", min=0.0, max=1.0),
+        Param("occlusion_dilate", "int", 2, "pixels a nearer part's polygon grows by "
+              "before its pixels are masked out", min=0, max=64),
+    )
+
+    def compute(self, ctx, plate, tracks, skeleton, background=None, keys=None):
+        p = ctx.params
+        missing = [f for f in skeleton.features if f not in tracks.polygons]
+        if missing:
+            raise ctx.error(f"the skeleton's features {', '.join(missing)} are not in the "
+                            f"tracks (features: {', '.join(tracks.polygons) or 'none'})")
+        for f in skeleton.features:
+            nv, nt = len(skeleton.features[f].reference), tracks.polygons[f].shape[1]
+            if nv != nt:
+                raise ctx.error(f"feature {f!r} has {nt} vertices in the tracks but "
+                                f"{nv} in the skeleton")
+        if list(map(int, tracks.frames)) != list(map(int, plate.frame_numbers)):
+            raise ctx.error(f"the tracks cover frames {tracks.frames[0]}-{tracks.frames[-1]}"
+                            f", the plate {plate.frame_numbers[0]}-{plate.frame_numbers[-1]}")
+        if tuple(tracks.image_size) != (plate.width, plate.height):
+            raise ctx.error(f"the tracks are for a {tracks.image_size[0]}x"
+                            f"{tracks.image_size[1]} image, the plate is "
+                            f"{plate.width}x{plate.height}")
+        k = tracks_keys(tracks, keys)
+        nokey = [f for f in skeleton.features if not k[f]]
+        if nokey:
+            raise ctx.error(f"features {', '.join(nokey)} have no key frame (give the "
+                            f"keys input, or tracks from TrackFeatures)")
+        frames = [frame_display_rgb(plate.frame(n))
+                  for n in ctx.progress(plate.frame_numbers, desc=f"{ctx.node_id} read")]
+        bg = None
+        if background is not None:
+            if background.shape != frames[0].shape[:2]:
+                raise ctx.error(f"the background is {background.shape[1]}x"
+                                f"{background.shape[0]}, the plate {plate.width}x"
+                                f"{plate.height}")
+            bg = frame_display_rgb(background)
+        try:
+            res = refine_tracks(frames, tracks, skeleton, k, bg, p["levels"], p["max_points"],
+                                p["silhouette_weight"], p["iterations"],
+                                p["min_visible"], p["occlusion_dilate"],
+                                progress=lambda it: ctx.progress(it, desc=ctx.node_id))
+        except InputDataError as e:
+            raise ctx.error(str(e)) from None
+        return {"tracks": Tracks(np.array(tracks.frames), tracks.image_size, res.polygons,
+                                 {f: np.asarray(tracks.layers[f]) for f in res.polygons},
+                                 res.confidence)}
