@@ -241,14 +241,15 @@ def _nearer_weights(points, polys_now: dict, layers: dict, f: str, dilate: int):
     return 1.0 - m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
 
 
-def part_scores(model, q, templates, fd: FrameData, polys_now, layers, dilate, level=0):
+def part_scores(model, q, templates, fd: FrameData, polys_now, layers, dilate, level=0,
+                parts=None):
     """Per part ``(zncc, visible share, silhouette agreement)`` at pose ``q``, at the
     finest level the part has a template at (``level`` or above); the agreement is one
     minus the mean difference of the frame's foreground from the key's over the part's
     key polygon (nearer parts' pixels left out)."""
     out = {}
     for i, f in enumerate(model.order):
-        if f not in templates:
+        if f not in templates or (parts is not None and i not in parts):
             continue
         tpls = templates[f][0]
         lev = next((l for l in range(level, len(tpls)) if tpls[l] is not None), None)
@@ -276,11 +277,50 @@ def part_scores(model, q, templates, fd: FrameData, polys_now, layers, dilate, l
 
 
 def image_score(scores: dict) -> float:
-    """One number to compare candidate poses of a frame: the mean over parts of the
-    clipped correlation times the foreground share (each part counts once)."""
+    """One number to compare candidate poses of a frame: the mean over parts of
+    :func:`part_score` (each part counts once)."""
     if not scores:
         return 0.0
-    return float(np.mean([max(z, 0.0) * min(1.0, v / 0.5) * fg for z, v, fg in scores.values()]))
+    return float(np.mean([part_score(*v) for v in scores.values()]))
+
+
+def part_score(z: float, vis: float, fgs: float) -> float:
+    """A part's confidence from its :func:`part_scores` triple: the clipped correlation
+    times the visible share (saturating at one half) times the silhouette agreement."""
+    return float(np.clip(z, 0, 1) * min(1.0, vis / 0.5) * np.clip(fgs, 0, 1))
+
+
+def swing_search(model: TreeModel, q: np.ndarray, templates: dict, fd: FrameData,
+                 layers: dict, other_polys: dict, dilate: int, level: int,
+                 swings_deg=(-40, -30, -20, -10, 10, 20, 30, 40)) -> np.ndarray:
+    """Each joint in turn (parents first), the relative angle among ``q``'s and
+    ``q``'s turned by ``swings_deg`` that scores best (:func:`part_score`, mean over the
+    parts hanging from the joint, at pyramid ``level``): a fast limb swings further in
+    a frame than Gauss-Newton's basin reaches, and the doll makes the search one angle
+    at a time instead of a part's four parameters."""
+    q = np.array(q, np.float64)
+    n = len(model.order)
+    for j in range(1, n):
+        sub = set(np.flatnonzero(model.anc[:, j]).tolist())
+        if not any(model.order[i] in templates for i in sub):
+            continue
+        polys_now = dict(other_polys)
+        for i, f in enumerate(model.order):
+            if f in templates:
+                polys_now[f] = part_points_jacobian(model, q, i, templates[f][1])[0]
+
+        def sc(qq):
+            r = part_scores(model, qq, templates, fd, polys_now, layers, dilate, level, sub)
+            return np.mean([part_score(*v) for v in r.values()]) if r else 0.0
+        best, best_s = q[3 + j], sc(q)
+        for d in np.radians(swings_deg):
+            qq = q.copy()
+            qq[3 + j] += d
+            v = sc(qq)
+            if v > best_s:
+                best, best_s = qq[3 + j], v
+        q[3 + j] = best
+    return q
 
 
 def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameData,
@@ -387,7 +427,7 @@ class RefineResult:
 def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                   background=None, levels: int = 3, max_points: int = 800,
                   silhouette_weight: float = 1.0,
-                  iterations: int = 8, min_visible: float = 0.15,
+                  iterations: int = 8, min_visible: float = 0.15, swing: bool = True,
                   occlusion_dilate: int = 2, progress=None) -> RefineResult:
     """RefineTracks' algorithm (module docstring) over a sequence.
 
@@ -451,7 +491,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
         def sweep(order):
             polys = {f: np.full_like(out_polys[f], np.nan) for f in feats}
             conf = {f: np.full(T, np.nan) for f in feats}
-            q_prev = None
+            q_prev = q_prev2 = None
             for t in wrap(order):
                 # each part's texture: its last key met in this sweep's direction
                 met = {f: [k for k in keys[f] if (k <= t if order[0] < order[-1] else k >= t)]
@@ -466,15 +506,23 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                     kpolys = {f: keys[f][t] for f in feats if t in keys[f]}
                     start = Qfirst[t] if q_prev is None else q_prev
                     if len(kpolys) == len(feats):
-                        q_prev = fit_key_pose(model, kpolys, start)
+                        q_prev, q_prev2 = fit_key_pose(model, kpolys, start), None
                     for f, P in kpolys.items():
                         polys[f][t], conf[f][t] = P, 1.0
                     if len(kpolys) == len(feats):
                         continue
                 other = {g: out_polys[g][t] for g in first.polygons if g not in feats}
-                starts = [Qfirst[t]] + ([q_prev] if q_prev is not None else [])
+                starts = [Qfirst[t]]
+                if q_prev is not None:
+                    starts.append(q_prev)
+                    if q_prev2 is not None:
+                        # constant velocity in pose space
+                        starts.append(2 * q_prev - q_prev2)
                 best, best_score = None, -np.inf
                 for q0 in starts:
+                    if swing:
+                        q0 = swing_search(model, q0, tpls, fds[t], layers, other,
+                                          occlusion_dilate, min(1, levels - 1))
                     q = refine_frame(model, q0, tpls, fds[t], layers, other,
                                      silhouette_weight, levels, iterations,
                                      occlusion_dilate)
@@ -484,14 +532,14 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                     s = image_score(sc)
                     if s > best_score:
                         best, best_score, best_sc, best_now = q, s, sc, now
-                q_prev = best
+                q_prev, q_prev2 = best, q_prev
                 for f in feats:
                     if f not in tpls or t in keys[f]:
                         if t in keys[f]:
                             polys[f][t], conf[f][t] = keys[f][t], 1.0
                         continue
                     z, vis, fgs = best_sc[f]
-                    c = float(np.clip(z, 0, 1) * min(1.0, vis / 0.5) * min(1.0, fgs / 0.5))
+                    c = part_score(z, vis, fgs)
                     conf[f][t] = c
                     if vis >= min_visible:
                         polys[f][t] = best_now[f]
