@@ -62,7 +62,7 @@ import numpy as np
 from ..errors import InputDataError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
-from .pose import TreeModel, _rot, fit_poses, similarity_fit
+from .pose import TreeModel, _rot, fit_poses
 from .tracking import (NearerMask, _crop, _sample, background_tolerance, background_weight,
                        blend_sweeps, build_template, downsample_mask, estimate_background,
                        fill_polygons, frame_display_rgb, luma_pyramid, weighted_zncc)
@@ -85,40 +85,75 @@ def internal_pose(values: np.ndarray, labels, skeleton: Skeleton, tree) -> np.nd
 
 
 def part_transform(model: TreeModel, q: np.ndarray, i: int):
-    """``(A, b, W, Theta)``: part ``i`` maps a reference point ``x`` to ``A x + b``;
-    ``W`` are the world pivots, ``Theta`` the absolute angles (TreeModel.world)."""
-    _, Theta, W = model.world(q)
+    """``(A, b, W, Theta)``: part ``i`` maps a reference point ``x`` to ``A x + b`` at the
+    pose ``q`` (without slack); ``W`` are the world pivots, ``Theta`` the absolute
+    angles (TreeModel.world)."""
+    _, Theta, W = model.world(np.asarray(q, np.float64)[:model.n_params])
     A = q[3] * _rot(Theta[i])
     return A, W[i] - A @ model.pivot[i], W, Theta
 
 
+def slack_pose(model: TreeModel, q: np.ndarray) -> np.ndarray:
+    """``q`` with a zero joint slack appended: two numbers per non-root part (the
+    shift of its joint off where the parent puts it, see :func:`part_points_jacobian`)."""
+    return np.concatenate([np.asarray(q, np.float64)[:model.n_params],
+                           np.zeros(2 * (len(model.order) - 1))])
+
+
 def part_points_jacobian(model: TreeModel, q: np.ndarray, i: int, x: np.ndarray):
     """World positions ``(N, 2)`` of reference points ``x`` of part ``i`` at pose ``q`` and
-    their Jacobian ``(N, 2, n_params)`` (TreeModel's, for arbitrary points of a part)."""
-    A, b, W, _ = part_transform(model, q, i)
-    y = x @ A.T + b
-    J = np.zeros((len(x), 2, model.n_params))
+    their Jacobian ``(N, 2, len(q))`` (TreeModel's, for arbitrary points of a part).
+
+    ``q`` may carry the joint slack after the pose (:func:`slack_pose`): joint ``j``'s
+    world pivot ``W_j`` is shifted by ``delta_j``, and everything hanging from it with
+    it.  A doll recovered from real motion is approximate (shoulders shrug, the pelvis
+    turns, the pivots come from a first pass), so its joints are held softly: the
+    slack costs ``|delta_j|^2 / (joint_slack * size)^2`` in :func:`refine_frame`."""
+    n = len(model.order)
+    _, Theta, W = model.world(q[:model.n_params])
+    extended = len(q) > model.n_params
+    if extended:
+        delta = np.vstack([np.zeros((1, 2)), np.reshape(q[model.n_params:], (n - 1, 2))])
+        W = W + model.anc @ delta
+    A = q[3] * _rot(Theta[i])
+    y = x @ A.T + (W[i] - A @ model.pivot[i])
+    J = np.zeros((len(x), 2, len(q)))
     J[:, 0, 0] = 1.0
     J[:, 1, 1] = 1.0
-    J[:, :, 3] = (y - W[0]) / q[3]
+    W0 = W[0]
+    J[:, :, 3] = (y - W0) / q[3]
     for j in np.flatnonzero(model.anc[i]):
         col = 2 if j == 0 else 3 + j
         J[:, :, col] = (y - W[j]) @ _JROT.T
+        if extended and j > 0:
+            c = model.n_params + 2 * (j - 1)
+            J[:, 0, c] = 1.0
+            J[:, 1, c + 1] = 1.0
     return y, J
+
+
+def _size(polygon) -> float:
+    """RMS distance of a polygon's vertices from their mean."""
+    p = np.asarray(polygon, np.float64)
+    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
 
 
 def fit_key_pose(model: TreeModel, polygons: dict, q0: np.ndarray, iterations: int = 20):
     """The pose that best fits the key polygons ``{feature: (V, 2)}`` of the tree's
-    features (least squares on the vertices, Gauss-Newton from ``q0``)."""
+    features (least squares on the vertices, Gauss-Newton from ``q0``, with the joint
+    slack if ``q0`` has it)."""
     q = np.array(q0, np.float64)
+    n = len(q)
     for _ in range(iterations):
-        H = np.zeros((model.n_params,) * 2)
-        g = np.zeros(model.n_params)
+        H = np.zeros((n, n))
+        g = np.zeros(n)
         for i, f in enumerate(model.order):
+            if polygons.get(f) is None:
+                continue
             ref = model.reference[model.offsets[i]:model.offsets[i + 1]]
             y, J = part_points_jacobian(model, q, i, ref)
             r = (y - polygons[f]).reshape(-1)
-            Jf = J.reshape(-1, model.n_params)
+            Jf = J.reshape(-1, n)
             H += Jf.T @ Jf
             g += Jf.T @ r
         dq = np.linalg.solve(H + 1e-6 * np.diag(np.diag(H)) + 1e-12 * np.eye(len(g)), g)
@@ -175,12 +210,18 @@ class PartTemplate:
 
 
 def key_templates(fd: FrameData, polygons: dict, layers: dict, model: TreeModel,
-                  reference_of: dict, bg_weight, levels: int, max_points: int,
+                  key_pose: np.ndarray, bg_weight, levels: int, max_points: int,
                   occlusion_dilate: int):
     """Per part of ``model`` (present in ``polygons``, the key shapes of one key frame):
-    ``(templates per level (None where the part is too thin), key polygon in reference
-    coordinates)``.  The key's background-matching pixels (``bg_weight(x0, y0, x1, y1)``
-    full-resolution crop, or None) and pixels of nearer parts do not count."""
+    ``(texture templates per level (None where the part is too thin), key polygon in
+    reference coordinates, silhouette templates per level)``.  The key's
+    background-matching pixels (``bg_weight(x0, y0, x1, y1)`` full-resolution crop, or
+    None) and pixels of nearer parts do not count.
+
+    Key-frame points are carried to a part's reference coordinates by the inverse of
+    the part's transform at ``key_pose`` (the doll fitted to the key shapes): at that
+    pose the doll gives back every key polygon exactly, whatever the roto's scale or
+    the doll's pivots say about that key."""
     out = {}
     for f in model.order:
         if f not in polygons:
@@ -188,10 +229,10 @@ def key_templates(fd: FrameData, polygons: dict, layers: dict, model: TreeModel,
         P = polygons[f]
         near = [polygons[g] for g in polygons if g != f and layers[g] > layers[f]]
         nearer = NearerMask(near, occlusion_dilate) if near else None
-        s, th, d = similarity_fit(reference_of[f], P[None])
-        # key-frame point -> reference: the inverse of the similarity reference -> key
-        Ainv = _rot(-th[0]) / s[0]
-        to_ref = lambda p, Ainv=Ainv, d=d[0]: (p - d) @ Ainv.T
+        i = model.order.index(f)
+        A, b, _, _ = part_transform(model, key_pose, i)
+        Ainv = np.linalg.inv(A)
+        to_ref = lambda p, Ainv=Ainv, b=b: (p - b) @ Ainv.T
         tpls, sils = [], []
         for lev in range(min(levels, len(fd.luma))):
             def wm(x0, y0, w, h, lev=lev):
@@ -292,12 +333,14 @@ def part_score(z: float, vis: float, fgs: float) -> float:
 
 def swing_search(model: TreeModel, q: np.ndarray, templates: dict, fd: FrameData,
                  layers: dict, other_polys: dict, dilate: int, level: int,
-                 swings_deg=(-40, -30, -20, -10, 10, 20, 30, 40)) -> np.ndarray:
+                 swings_deg=(-30, -20, -10, 10, 20, 30), margin: float = 0.05) -> np.ndarray:
     """Each joint in turn (parents first), the relative angle among ``q``'s and
     ``q``'s turned by ``swings_deg`` that scores best (:func:`part_score`, mean over the
     parts hanging from the joint, at pyramid ``level``): a fast limb swings further in
     a frame than Gauss-Newton's basin reaches, and the doll makes the search one angle
-    at a time instead of a part's four parameters."""
+    at a time instead of a part's four parameters.  A turn must beat the unturned
+    angle by ``margin`` (a thin part with little texture scores nearly as well in many
+    places; without evidence the angle stays put)."""
     q = np.array(q, np.float64)
     n = len(model.order)
     for j in range(1, n):
@@ -312,7 +355,7 @@ def swing_search(model: TreeModel, q: np.ndarray, templates: dict, fd: FrameData
         def sc(qq):
             r = part_scores(model, qq, templates, fd, polys_now, layers, dilate, level, sub)
             return np.mean([part_score(*v) for v in r.values()]) if r else 0.0
-        best, best_s = q[3 + j], sc(q)
+        best, best_s = q[3 + j], sc(q) + margin
         for d in np.radians(swings_deg):
             qq = q.copy()
             qq[3 + j] += d
@@ -325,12 +368,15 @@ def swing_search(model: TreeModel, q: np.ndarray, templates: dict, fd: FrameData
 
 def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameData,
                  layers: dict, other_polys: dict, silhouette_weight: float, levels: int,
-                 iterations: int, dilate: int, hold: float = 1e-3) -> np.ndarray:
+                 iterations: int, dilate: int, hold: float = 1e-3,
+                 joint_slack: float = 0.1) -> np.ndarray:
     """Gauss-Newton (Levenberg-damped, IRLS with Tukey's biweight) on the objective of
     the module docstring, coarse to fine, from ``q0``.  ``other_polys`` the current polygons of parts outside this tree (for occlusion)."""
     q = np.array(q0, np.float64)
     q_start = q.copy()
-    n = model.n_params
+    n = len(q)
+    sizes = np.array([max(_size(templates[f][1]), 1.0) if f in templates else model.size
+                      for f in model.order[1:]])
     for lev in range(min(levels, len(fd.luma)) - 1, -1, -1):
         polys_now = dict(other_polys)
         for i, f in enumerate(model.order):
@@ -402,10 +448,15 @@ def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameDat
             # a pull towards the start, a small fraction of the typical curvature per
             # (pixel-scaled) parameter: it decides only what the image leaves free (a
             # part hidden behind nearer ones keeps its start's angle)
-            D = model.param_scale ** 2
+            D = np.concatenate([model.param_scale ** 2, np.ones(n - model.n_params)])
             ridge = hold * np.trace(H / D) / n * D
             H = H + np.diag(ridge)
             g = g + ridge * (q - q_start)
+            if n > model.n_params:
+                # the joints' slack, each joint's shift against its child's size
+                c = np.repeat(1.0 / (joint_slack * sizes) ** 2, 2)
+                H[model.n_params:, model.n_params:] += np.diag(c)
+                g[model.n_params:] += c * q[model.n_params:]
             dq = np.linalg.solve(H + lam * np.diag(np.diag(H)) + 1e-12 * np.eye(n), g)
             q = q - dq
             # converged: the largest vertex move of the step under a tenth of a level pixel
@@ -472,18 +523,24 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
         model = TreeModel(skeleton, tree)
         feats = model.order
         Qfirst = internal_pose(poses.values, poses.labels, skeleton, tree)
-        reference_of = {f: model.reference[model.offsets[i]:model.offsets[i + 1]]
-                        for i, f in enumerate(feats)}
+        # a frame where the whole tree is keyed restarts a sweep from the keys' pose
         tree_keys = sorted(set.intersection(*[set(keys[f]) for f in feats]))
-        any_keys = sorted(set().union(*[set(keys[f]) for f in feats]))
-        restart = tree_keys or any_keys
-        template_cache = {}
+        restart = tree_keys or sorted(set().union(*[set(keys[f]) for f in feats]))
+        template_cache, key_poses = {}, {}
+
+        def key_pose(k):
+            # the doll fitted to the key shapes drawn at frame k (parts not keyed
+            # there take the first pass's pose)
+            if k not in key_poses:
+                kp = {f: keys[f][k] for f in feats if k in keys[f]}
+                key_poses[k] = fit_key_pose(model, kp, Qfirst[k])
+            return key_poses[k]
 
         def templates_at(k, fs):
             if k not in template_cache:
                 polys = {g: keys[g][k] for g in first.polygons if g in keys and k in keys[g]}
                 lay = {g: layers[g] for g in polys}
-                template_cache[k] = key_templates(fds[k], polys, lay, model, reference_of,
+                template_cache[k] = key_templates(fds[k], polys, lay, model, key_pose(k),
                                                   bg_weight_of(k), levels, max_points,
                                                   occlusion_dilate)
             return {f: template_cache[k][f] for f in fs if f in template_cache[k]}
@@ -504,15 +561,14 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                     tpls.update(templates_at(k, [f]))
                 if t in restart:
                     kpolys = {f: keys[f][t] for f in feats if t in keys[f]}
-                    start = Qfirst[t] if q_prev is None else q_prev
                     if len(kpolys) == len(feats):
-                        q_prev, q_prev2 = fit_key_pose(model, kpolys, start), None
+                        q_prev, q_prev2 = slack_pose(model, key_pose(t)), None
                     for f, P in kpolys.items():
                         polys[f][t], conf[f][t] = P, 1.0
                     if len(kpolys) == len(feats):
                         continue
                 other = {g: out_polys[g][t] for g in first.polygons if g not in feats}
-                starts = [Qfirst[t]]
+                starts = [slack_pose(model, Qfirst[t])]
                 if q_prev is not None:
                     starts.append(q_prev)
                     if q_prev2 is not None:
