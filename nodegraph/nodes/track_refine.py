@@ -369,7 +369,7 @@ def swing_search(model: TreeModel, q: np.ndarray, templates: dict, fd: FrameData
 def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameData,
                  layers: dict, other_polys: dict, silhouette_weight: float, levels: int,
                  iterations: int, dilate: int, hold: float = 1e-3,
-                 joint_slack: float = 0.1) -> np.ndarray:
+                 joint_slack: float = 0.25) -> np.ndarray:
     """Gauss-Newton (Levenberg-damped, IRLS with Tukey's biweight) on the objective of
     the module docstring, coarse to fine, from ``q0``.  ``other_polys`` the current polygons of parts outside this tree (for occlusion)."""
     q = np.array(q0, np.float64)
@@ -454,7 +454,7 @@ def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameDat
             g = g + ridge * (q - q_start)
             if n > model.n_params:
                 # the joints' slack, each joint's shift against its child's size
-                c = np.repeat(1.0 / (joint_slack * sizes) ** 2, 2)
+                c = np.repeat(1.0 / (max(joint_slack, 1e-6) * sizes) ** 2, 2)
                 H[model.n_params:, model.n_params:] += np.diag(c)
                 g[model.n_params:] += c * q[model.n_params:]
             dq = np.linalg.solve(H + lam * np.diag(np.diag(H)) + 1e-12 * np.eye(n), g)
@@ -479,6 +479,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                   background=None, levels: int = 3, max_points: int = 800,
                   silhouette_weight: float = 1.0,
                   iterations: int = 8, min_visible: float = 0.15, swing: bool = True,
+                  joint_slack: float = 0.25,
                   occlusion_dilate: int = 2, progress=None) -> RefineResult:
     """RefineTracks' algorithm (module docstring) over a sequence.
 
@@ -581,7 +582,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                                           occlusion_dilate, min(1, levels - 1))
                     q = refine_frame(model, q0, tpls, fds[t], layers, other,
                                      silhouette_weight, levels, iterations,
-                                     occlusion_dilate)
+                                     occlusion_dilate, joint_slack=joint_slack)
                     now = {**other, **{f: part_points_jacobian(model, q, i, tpls[f][1])[0]
                                        for i, f in enumerate(feats) if f in tpls}}
                     sc = part_scores(model, q, tpls, fds[t], now, layers, occlusion_dilate)
@@ -665,6 +666,11 @@ class RefineTracks(Node):
               "the photometric one (0: texture only)", min=0.0),
         Param("iterations", "int", 8, "Gauss-Newton iterations per pyramid level",
               min=1, max=100),
+        Param("joint_slack", "float", 0.25, "how far a joint may shift off where the "
+              "doll puts it, in units of the child part's size (the doll from a first "
+              "pass is approximate; 0 holds the joints rigid)", min=0.0),
+        Param("swing", "bool", True, "search each joint's angle in 10-degree turns "
+              "before the fit (fast limbs)"),
         Param("min_visible", "float", 0.15, "share of a part's template that must be "
               "visible (not hidden by nearer parts, inside the frame) for it to be "
               "reported", min=0.0, max=1.0),
@@ -707,7 +713,8 @@ class RefineTracks(Node):
         try:
             res = refine_tracks(frames, tracks, skeleton, k, bg, p["levels"], p["max_points"],
                                 p["silhouette_weight"], p["iterations"],
-                                p["min_visible"], p["occlusion_dilate"],
+                                p["min_visible"], p["swing"], p["joint_slack"],
+                                p["occlusion_dilate"],
                                 progress=lambda it: ctx.progress(it, desc=ctx.node_id))
         except InputDataError as e:
             raise ctx.error(str(e)) from None
