@@ -8,48 +8,59 @@ further refine the accuracy of tracked polygons".  ``RefineTracks`` does that as
 *articulated image alignment*: per frame, the pose vector of the doll (eq. 7.25, the
 parametrisation of :mod:`nodegraph.nodes.pose`: root LCAT plus one relative angle per
 joint) is fitted to the image directly, all parts jointly, so every part hangs from its
-parent's joint by construction and a part with weak evidence is carried by its
-neighbours.
+parent's joint and a part with weak evidence is carried by its neighbours.
 
-The objective at frame ``t``, over the internal pose ``q = [tx, ty, theta, s, theta_1..]``
-(:class:`~nodegraph.nodes.pose.TreeModel`), each part ``p`` weighted so it counts once
-whatever its pixel count (``1 / sum of its weights``)::
+The unknowns at frame ``t`` are TreeModel's internal pose ``q = [tx, ty, theta, s,
+theta_1 ..]`` plus a *joint slack* ``delta_j`` (2 numbers per joint: the joint's shift
+off where its parent puts it, carried by everything below it; :func:`slack_pose`).  A
+doll recovered from a first pass on real motion is approximate (shoulders shrug, the
+pelvis turns, its pivots wander 5-14 px RMS on the jumping jacks), so its joints are
+held softly.  Each part ``p`` counts once when fully visible, whatever its pixel count::
 
-    E(q) = sum_p [ sum_i R_pi rho((I_t(y_pi(q)) - g_p T_pi - c_p) / sigma_p)           (photometric)
-                 + lambda_sil sum_j S_pj ((F_t(z_pj(q)) - F_k(z_pj)) / 0.5)^2 ]     (silhouette)
+    E = sum_p 1/N_p [ sum_i R_pi (I_t(y_pi) - g_p T_pi - c_p)^2 / var(T_p)           (texture)
+                      + lambda_sil sum_j ((F_t(z_pj) - F_k(z_pj)) / 0.5)^2 ]       (silhouette)
+        + sum_j |delta_j|^2 / (joint_slack * size_j)^2                             (slack)
+        + hold * (pull towards the start, a small fraction of the mean curvature)
 
-* ``T_pi`` are the luma samples of part ``p``'s texture at its key frame (the nearest
-  key in the sweep's direction), taken by ``tracking.build_template`` with the key's
-  background-matching pixels and the pixels of nearer parts left out; ``y_pi(q)`` is
-  where the doll's forward kinematics puts them at frame ``t``; ``g_p, c_p`` the
-  closed-form gain and bias (exposure, shading); ``rho`` Tukey's biweight with the scale
-  ``sigma_p`` from the residuals (IRLS weights ``R_pi``); target pixels covered by a
-  nearer part (layer order, at the current estimate) have no vote.
-* ``F_t`` is the foreground at ``t``: ``tracking.background_weight`` of the frame against
-  the clean plate (given, or ``tracking.estimate_background`` from the first pass's
-  polygons), blurred at the pyramid level's scale.  A part's own key-frame pixels must
-  land on foreground: this pins plain dark shorts and thin forearms, whose interior
-  texture gives the photometric term almost nothing, against the background.
-* the first-pass term is weak (its scale is the part's size): it only decides what the
-  image leaves free.
+* ``T_pi``: luma of part ``p``'s texture at its key frame ``k`` (the last key met in the
+  sweep's direction), sampled by ``tracking.build_template`` without the key's
+  background-matching pixels and the pixels of nearer parts; ``y_pi`` where the doll
+  puts them at ``t``; ``g_p, c_p`` the closed-form gain and bias; ``R_pi`` Tukey
+  biweights (IRLS; their scale from the residuals decides only what is an outlier, the
+  term is in units of the template's own contrast so its pull does not fade with the
+  misfit); pixels covered by a nearer part at the current estimate have no vote; ``N_p``
+  is the template's full weight, so a half-hidden part counts half.
+* ``F``: the foreground, ``tracking.background_weight`` of a frame against the clean
+  plate (given, or ``tracking.estimate_background`` from the first pass's polygons),
+  blurred per pyramid level.  Every pixel of the key polygon, background ones included,
+  must show at ``t`` the foreground value it showed at the key (``z_pj``): the outline
+  of plain dark shorts or a thin forearm against the background pins the part where its
+  interior texture says little, and a rough roto's background stays off the subject.
+* Key texture points are carried into the doll's reference coordinates by the inverse
+  of each part's transform at the doll's pose fitted to that key's shapes
+  (:func:`fit_key_pose`), so at a key the doll gives back every key polygon exactly.
 
-It is minimised by Gauss-Newton with Levenberg damping and the analytic Jacobian
-(``dy/dtheta_j = Jrot (y - W_j)`` for the joints on a part's path, as in
-``TreeModel.jacobian``), coarse to fine on the luma pyramid of ``tracking.luma_pyramid``.
-Each frame starts from the first pass's pose (``pose.fit_poses`` of the first-pass tracks)
-and from the previous frame's refined pose (the next frame's in the backward sweep),
-and keeps the better by the image score.  Sweeps run forward and backward from every
-key frame (a frame where the whole tree is keyed restarts the sweep from the pose fitted
-to the key polygons); they are joined per part by ``tracking.blend_sweeps``, so the
-result passes exactly through every key polygon with no jump beside it.
+Minimisation: per frame, candidate starts (the first pass's pose from ``pose.fit_poses``,
+the previous refined pose, its constant-velocity extrapolation), each first improved by
+a swing search (:func:`swing_search`: each joint's angle turned by 10-30 degrees, parents
+first, kept if it scores clearly better) then by Gauss-Newton with Levenberg damping and
+the analytic Jacobian (``dy/dtheta_j = Jrot (y - W_j)`` on a part's path, as in
+``TreeModel.jacobian``; ``dy/ddelta_j = I``) coarse to fine on ``tracking.luma_pyramid``;
+the start whose result scores best (:func:`image_score`) wins.  Sweeps run forward and
+backward over the plate; a frame where the whole tree is keyed restarts a sweep at the
+keys' pose; ``tracking.blend_sweeps`` joins the two per part, so the result passes
+exactly through every key polygon with no jump beside it.
 
-Confidence of a part at a frame: the tracker's own score (the aligned template's
-normalised correlation, clipped at 0, times the share of it visible, saturating at one
-half), times the share of the part's key foreground that lands on foreground
-(saturating at one half).  A part is reported lost (NaN) only where it is truly not there to be seen: less than
-``min_visible`` of its template is visible (hidden behind nearer parts or out of frame);
-elsewhere the doll places it even where its own evidence is weak, and its confidence
-says so.
+Confidence of a part at a frame (:func:`part_score`): the aligned texture's normalised
+correlation (clipped at 0) times its visible share (saturating at one half) times the
+silhouette agreement.  A part is reported lost (NaN) only where less than ``min_visible``
+of its texture is visible (hidden behind nearer parts, out of frame); elsewhere the doll
+places it even where its own evidence is weak, and its confidence says so.
+
+Measured (benchmarks/track_refine_real.py, jumping jacks, two keys; the first pass from
+TrackFeatures on branch trackrefine): median / p90 / lost 13.0 / 66.3 px / 5% -> 11.2 /
+35.1 px / 2%; issue 19's target (6 / 15 px) is not reached: the shorts (thighs) and the
+shins stay 12-16 px median.
 """
 
 from __future__ import annotations
