@@ -211,9 +211,9 @@ def frame_data(display_rgb: np.ndarray, levels: int, foreground: np.ndarray | No
 
 @dataclass
 class PartTemplate:
-    """Part texture at one key frame and pyramid level, in the doll's reference
-    coordinates: ``ref_points`` (N, 2), luma ``values``, ``weights``; ``key_polygon`` is
-    the key shape carried to reference coordinates (what the output polygon is)."""
+    """A part's samples at one key frame and pyramid level, in the doll's reference
+    coordinates: ``ref_points`` (N, 2), their ``values`` (luma for the texture,
+    foreground for the silhouette) and ``weights``."""
 
     ref_points: np.ndarray
     values: np.ndarray
@@ -382,7 +382,10 @@ def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameDat
                  iterations: int, dilate: int, hold: float = 1e-3,
                  joint_slack: float = 0.25) -> np.ndarray:
     """Gauss-Newton (Levenberg-damped, IRLS with Tukey's biweight) on the objective of
-    the module docstring, coarse to fine, from ``q0``.  ``other_polys`` the current polygons of parts outside this tree (for occlusion)."""
+    the module docstring, coarse to fine, from ``q0``.  ``other_polys`` are the current
+    polygons of parts outside this tree (for occlusion); ``templates[f]`` is
+    :func:`key_templates`' triple, optionally with a fourth item, a list of another
+    key's ``(texture, silhouette)`` templates whose terms are added."""
     q = np.array(q0, np.float64)
     q_start = q.copy()
     n = len(q)
@@ -408,52 +411,65 @@ def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameDat
             for i, f in enumerate(model.order):
                 if f not in templates:
                     continue
-                tp = templates[f][0][lev]
-                if tp is not None:
-                    y, J = part_points_jacobian(model, q, i, tp.ref_points)
-                    yl = y / 2 ** lev
-                    v = _sample(fd.luma[lev], yl)
-                    gx = _sample(fd.grad[lev][0], yl)
-                    gy = _sample(fd.grad[lev][1], yl)
-                    w = tp.weights * np.isfinite(v) * np.isfinite(gx) * np.isfinite(gy) * occ[f]
-                    sw = w.sum()
-                    if sw > 8:
-                        v, gx, gy = np.nan_to_num(v), np.nan_to_num(gx), np.nan_to_num(gy)
-                        tm, im = (w * tp.values).sum() / sw, (w * v).sum() / sw
-                        vt = (w * (tp.values - tm) ** 2).sum()
-                        gain = (w * (tp.values - tm) * (v - im)).sum() / vt if vt > 1e-12 else 1.0
-                        gain = float(np.clip(gain, 0.3, 3.0))
-                        r = v - (gain * (tp.values - tm) + im)
-                        # Tukey's scale from the residuals decides only which pixels are
-                        # outliers; the term itself is in units of the template's own
-                        # contrast, a fixed scale (dividing by the adaptive scale would
-                        # weaken a part's pull the further off it is)
-                        sigma = max(1.2533 * (w * np.abs(r)).sum() / sw, 0.01)
-                        u = r / (4.685 * sigma)
-                        contrast = max(vt / sw, 1e-4)
-                        # a part counts once when fully seen, and by the share of it
-                        # seen when partly hidden (its few visible pixels say less)
-                        rw = w * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0) / (
-                            tp.weights.sum() * contrast)
-                        Jr = np.einsum("nk,nkp->np", np.stack([gx, gy], -1) / 2 ** lev, J)
-                        H += Jr.T @ (Jr * rw[:, None])
-                        g += Jr.T @ (rw * r)
-                sp = templates[f][2][lev]
-                if sp is not None and fd.fg and silhouette_weight > 0:
-                    y, J = part_points_jacobian(model, q, i, sp.ref_points)
-                    yl = y / 2 ** lev
-                    fv = _sample(fd.fg[lev], yl)
-                    fx = _sample(fd.fg_grad[lev][0], yl)
-                    fy = _sample(fd.fg_grad[lev][1], yl)
-                    ws = sp.weights * np.isfinite(fv) * np.isfinite(fx) * np.isfinite(fy) * \
-                        occ_sil[f]
-                    sws = max(sp.weights.sum(), 1e-12)
-                    rs = np.nan_to_num(fv) - sp.values
-                    Js = np.einsum("nk,nkp->np",
-                                   np.nan_to_num(np.stack([fx, fy], -1)) / 2 ** lev, J)
-                    c = silhouette_weight * ws / (sws * 0.25)
-                    H += Js.T @ (Js * c[:, None])
-                    g += Js.T @ (c * rs)
+                # the part's own key's samples, then any other key's (both keys)
+                sets = [(templates[f][0], templates[f][2], occ.get(f), occ_sil.get(f))]
+                sets += [(tx, sx, None, None) for tx, sx in
+                         (templates[f][3] if len(templates[f]) > 3 else [])]
+                for tpl_l, sil_l, occ_t, occ_s in sets:
+                    tp, sp = tpl_l[lev], sil_l[lev]
+                    if tp is not None and occ_t is None:
+                        y, _ = part_points_jacobian(model, q, i, tp.ref_points)
+                        occ_t = _nearer_weights(y, polys_now, layers, f, dilate)
+                    if sp is not None and occ_s is None:
+                        y, _ = part_points_jacobian(model, q, i, sp.ref_points)
+                        occ_s = _nearer_weights(y, polys_now, layers, f, dilate)
+                    if tp is not None:
+                        y, J = part_points_jacobian(model, q, i, tp.ref_points)
+                        yl = y / 2 ** lev
+                        v = _sample(fd.luma[lev], yl)
+                        gx = _sample(fd.grad[lev][0], yl)
+                        gy = _sample(fd.grad[lev][1], yl)
+                        w = (tp.weights * np.isfinite(v) * np.isfinite(gx) * np.isfinite(gy)
+                             * occ_t)
+                        sw = w.sum()
+                        if sw > 8:
+                            v, gx, gy = np.nan_to_num(v), np.nan_to_num(gx), np.nan_to_num(gy)
+                            tm, im = (w * tp.values).sum() / sw, (w * v).sum() / sw
+                            vt = (w * (tp.values - tm) ** 2).sum()
+                            gain = ((w * (tp.values - tm) * (v - im)).sum() / vt
+                                    if vt > 1e-12 else 1.0)
+                            gain = float(np.clip(gain, 0.3, 3.0))
+                            r = v - (gain * (tp.values - tm) + im)
+                            # Tukey's scale from the residuals decides only which pixels are
+                            # outliers; the term itself is in units of the template's own
+                            # contrast, a fixed scale (dividing by the adaptive scale would
+                            # weaken a part's pull the further off it is)
+                            sigma = max(1.2533 * (w * np.abs(r)).sum() / sw, 0.01)
+                            u = r / (4.685 * sigma)
+                            contrast = max(vt / sw, 1e-4)
+                            # a part counts once when fully seen, and by the share of it
+                            # seen when partly hidden (its few visible pixels say less)
+                            rw = w * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0) / (
+                                tp.weights.sum() * contrast)
+                            Jr = np.einsum("nk,nkp->np", np.stack([gx, gy], -1) / 2 ** lev,
+                                           J)
+                            H += Jr.T @ (Jr * rw[:, None])
+                            g += Jr.T @ (rw * r)
+                    if sp is not None and fd.fg and silhouette_weight > 0:
+                        y, J = part_points_jacobian(model, q, i, sp.ref_points)
+                        yl = y / 2 ** lev
+                        fv = _sample(fd.fg[lev], yl)
+                        fx = _sample(fd.fg_grad[lev][0], yl)
+                        fy = _sample(fd.fg_grad[lev][1], yl)
+                        ws = sp.weights * np.isfinite(fv) * np.isfinite(fx) * np.isfinite(fy) * \
+                            occ_s
+                        sws = max(sp.weights.sum(), 1e-12)
+                        rs = np.nan_to_num(fv) - sp.values
+                        Js = np.einsum("nk,nkp->np",
+                                       np.nan_to_num(np.stack([fx, fy], -1)) / 2 ** lev, J)
+                        c = silhouette_weight * ws / (sws * 0.25)
+                        H += Js.T @ (Js * c[:, None])
+                        g += Js.T @ (c * rs)
             if not np.any(H):
                 break
             # a pull towards the start, a small fraction of the typical curvature per
@@ -490,7 +506,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                   background=None, levels: int = 3, max_points: int = 800,
                   silhouette_weight: float = 1.0,
                   iterations: int = 8, min_visible: float = 0.15, swing: bool = True,
-                  joint_slack: float = 0.25,
+                  joint_slack: float = 0.25, swing_level: int = 1, both_keys: bool = False,
                   occlusion_dilate: int = 2, progress=None) -> RefineResult:
     """RefineTracks' algorithm (module docstring) over a sequence.
 
@@ -498,7 +514,10 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
     of ``first``), ``first`` the first-pass tracks (with confidence), ``keys[f]`` a dict
     ``frame index -> (V, 2)`` of each feature's key polygons, ``background`` a
     display-referred clean plate or None (estimated from ``first``).  Features of
-    ``first`` outside the skeleton are passed through.
+    ``first`` outside the skeleton are passed through.  ``swing_level`` is the pyramid
+    level :func:`swing_search` scores at; ``both_keys`` adds the texture of the next key
+    ahead to each part's own (measured on the jumping jacks: 10.9 / 35.6 px against
+    10.6 / 32.6 px with the own key alone, so it is off by default).
     """
     T = len(frames_rgb)
     wrap = progress or (lambda it: it)
@@ -539,6 +558,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
         tree_keys = sorted(set.intersection(*[set(keys[f]) for f in feats]))
         restart = tree_keys or sorted(set().union(*[set(keys[f]) for f in feats]))
         template_cache, key_poses = {}, {}
+        swing_level = min(swing_level, levels - 1)
 
         def key_pose(k):
             # the doll fitted to the key shapes drawn at frame k (parts not keyed
@@ -571,6 +591,14 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                 tpls = {}
                 for f, k in ref.items():
                     tpls.update(templates_at(k, [f]))
+                    ahead = [k2 for k2 in keys[f] if (k2 > t if order[0] < order[-1] else k2 < t)]
+                    if both_keys and ahead and f in tpls:
+                        # the key ahead too: its texture agrees with the part's look
+                        # nearer it (thesis's tracking: both keys are references)
+                        k2 = min(ahead) if order[0] < order[-1] else max(ahead)
+                        other_key = templates_at(k2, [f]).get(f)
+                        if other_key is not None:
+                            tpls[f] = tpls[f][:3] + ([(other_key[0], other_key[2])],)
                 if t in restart:
                     kpolys = {f: keys[f][t] for f in feats if t in keys[f]}
                     if len(kpolys) == len(feats):
@@ -590,7 +618,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                 for q0 in starts:
                     if swing:
                         q0 = swing_search(model, q0, tpls, fds[t], layers, other,
-                                          occlusion_dilate, min(1, levels - 1))
+                                          occlusion_dilate, swing_level)
                     q = refine_frame(model, q0, tpls, fds[t], layers, other,
                                      silhouette_weight, levels, iterations,
                                      occlusion_dilate, joint_slack=joint_slack)
