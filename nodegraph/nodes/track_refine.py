@@ -58,9 +58,9 @@ of its texture is visible (hidden behind nearer parts, out of frame); elsewhere 
 places it even where its own evidence is weak, and its confidence says so.
 
 Measured (benchmarks/track_refine_real.py, jumping jacks, two keys; the first pass from
-TrackFeatures on branch trackrefine): median / p90 / lost 13.0 / 66.3 px / 5% -> 11.2 /
-35.1 px / 2%; issue 19's target (6 / 15 px) is not reached: the shorts (thighs) and the
-shins stay 12-16 px median.
+TrackFeatures on branch trackrefine): median / p90 / lost 13.0 / 66.3 px / 5% -> 10.9 /
+34.7 px / 3%; issue 19's target (6 / 15 px) is not reached: the shorts (thighs) stay
+15-16 px median, the shins and forearms 11-14.
 """
 
 from __future__ import annotations
