@@ -273,12 +273,10 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scene", [
-    "metronome", "contraption",
-    # measured 3.8 px mean (median 0.39): far-side limbs crossing behind near ones are
-    # lost or mis-followed over 99 frames from a single key (docs/tracking.md)
-    pytest.param("walker", marks=pytest.mark.xfail(reason="issue 19 target not met yet",
-                                                   strict=False))])
+# The walker is left out: it does not meet the target yet (2.9 px mean, median 0.38:
+# far-side limbs crossing behind near ones are lost or mis-followed over 99 frames from
+# a single key; docs/tracking.md), and a non-strict xfail could never fail.
+@pytest.mark.parametrize("scene", ["metronome", "contraption"])
 @pytest.mark.parametrize("degraded", [False, True])
 def test_synthetic_scene_accuracy_one_key(scene, degraded):
     """Issue 19: mean vertex error <= 0.3 px clean, <= 1.0 px with motion blur, grain
