@@ -63,6 +63,14 @@ def hash_values(*values: Any) -> str:
     return h.hexdigest()
 
 
+def _frame_index(frames: np.ndarray, frame: int) -> int:
+    """The row of ``frame`` in the sorted frame numbers ``frames``; KeyError if absent."""
+    idx = np.searchsorted(frames, frame)
+    if idx >= len(frames) or frames[idx] != frame:
+        raise KeyError(frame)
+    return int(idx)
+
+
 def _frozen_array(a, dtype=np.float64) -> np.ndarray:
     arr = np.array(a, dtype=dtype, copy=True)
     arr.setflags(write=False)
@@ -131,10 +139,7 @@ class Tracks:
         return len(self.frames)
 
     def index_of(self, frame: int) -> int:
-        idx = np.searchsorted(self.frames, frame)
-        if idx >= len(self.frames) or self.frames[idx] != frame:
-            raise KeyError(frame)
-        return int(idx)
+        return _frame_index(self.frames, frame)
 
     def visible(self, name: str) -> np.ndarray:
         """(frames,) bool: the feature has at least one finite vertex."""
@@ -733,10 +738,7 @@ class Camera:
         return len(self.frames)
 
     def index_of(self, frame: int) -> int:
-        idx = np.searchsorted(self.frames, frame)
-        if idx >= len(self.frames) or self.frames[idx] != frame:
-            raise KeyError(frame)
-        return int(idx)
+        return _frame_index(self.frames, frame)
 
     def registered(self) -> np.ndarray:
         """(frames,) bool: the frame has a homography (is not null)."""

@@ -74,9 +74,9 @@ from ..errors import InputDataError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .pose import TreeModel, _rot, fit_poses
-from .tracking import (NearerMask, _crop, _sample, background_tolerance, background_weight,
-                       blend_sweeps, build_template, downsample_mask, estimate_background,
-                       fill_polygons, frame_display_rgb, luma_pyramid, weighted_zncc)
+from .tracking import (NearerMask, _crop, _sample, background_weight, blend_sweeps,
+                       build_template, downsample_mask, frame_display_rgb,
+                       luma_pyramid, plate_background, weighted_zncc)
 
 _JROT = np.array([[0.0, -1.0], [1.0, 0.0]])
 
@@ -525,19 +525,8 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
     layers = {f: float(np.nanmedian(first.layers[f])) for f in first.polygons}
     conf_first = {f: np.nan_to_num(np.asarray(first.confidence.get(
         f, np.ones(T)), np.float64), nan=0.0) for f in first.polygons}
-    if background is None:
-        dilate = max(3, int(round(0.008 * max(H, W))))
-        background, clear, pick = estimate_background(
-            frames_rgb, lambda i: [p[i] for p in first.polygons.values()], dilate)
-        sampled = [frames_rgb[i] for i in pick]
-    else:
-        background = np.asarray(background, np.float32)
-        from .retexture import spaced_indices
-        pick = spaced_indices(T, 10)
-        clear = [fill_polygons([p[i] for p in first.polygons.values()], (H, W)) == 0
-                 for i in pick]
-        sampled = [frames_rgb[i] for i in pick]
-    tol = background_tolerance(sampled, background, clear)
+    background, tol = plate_background(
+        frames_rgb, lambda i: [p[i] for p in first.polygons.values()], background)
     fds = []
     for t in wrap(range(T)):
         fg = background_weight(frames_rgb[t], background, tol)

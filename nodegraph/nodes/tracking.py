@@ -944,23 +944,35 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
             polys[f], conf[f] = blend_sweeps((fw[0][f], cf), (bw[0][f], cb), key_idx[f], T)
         return TrackResult(polys, conf)
 
-    H, W = frames_rgb[0].shape[:2]
     if background is None:
         first = one_pass(None)
-        dilate = max(3, int(round(0.008 * max(H, W))))
-        background, clear, pick = estimate_background(
-            frames_rgb, lambda i: [p[i] for p in first.polygons.values()], dilate)
-        sampled = [frames_rgb[i] for i in pick]
+        background, tol = plate_background(
+            frames_rgb, lambda i: [p[i] for p in first.polygons.values()])
     else:
-        background = np.asarray(background, np.float32)
-        clear = []
-        for i in spaced_indices(T, 10):
-            m = fill_polygons([k[i] for k in keys.values() if i in k], (H, W))
-            clear.append(m == 0)
-        sampled = [frames_rgb[i] for i in spaced_indices(T, 10)]
-    tol = background_tolerance(sampled, background, clear)
+        background, tol = plate_background(
+            frames_rgb, lambda i: [k[i] for k in keys.values() if i in k], background)
     return one_pass(lambda t, x0, y0, x1, y1: background_weight(
         _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol))
+
+
+def plate_background(frames_rgb, polygons_at, background=None):
+    """The clean plate and the colour distance under which a pixel matches it.
+
+    ``polygons_at(i)`` lists the subject's polygons at frame index ``i`` (the first
+    pass's, or the keys'): the clean plate is estimated outside them (dilated) when not
+    given, and its tolerance is measured on sampled frames where they do not reach.
+    Returns ``(background (H, W, 3) float32, tolerance)``."""
+    T = len(frames_rgb)
+    H, W = frames_rgb[0].shape[:2]
+    if background is None:
+        dilate = max(3, int(round(0.008 * max(H, W))))
+        background, clear, pick = estimate_background(frames_rgb, polygons_at, dilate)
+    else:
+        background = np.asarray(background, np.float32)
+        pick = spaced_indices(T, 10)
+        clear = [fill_polygons(polygons_at(i), (H, W)) == 0 for i in pick]
+    sampled = [frames_rgb[i] for i in pick]
+    return background, background_tolerance(sampled, background, clear)
 
 
 # ----------------------------------------------------------------------------- node
