@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -26,11 +25,7 @@ import numpy as np
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
-DATA = os.path.join(ROOT, "data", "jumping_jacks")
-CLIP = os.path.join(DATA, "jumping_jacks.mp4")
-KEYS = os.path.join(DATA, "jumping_jacks.keys.tracks.json")
-MARKS = os.path.join(DATA, "jumping_jacks.landmarks.json")
-SCORE = os.path.join(DATA, "score_tracks.py")
+from real_shot import CLIP, KEYS, score  # noqa: E402
 
 
 def run_tracker(out_path, model):
@@ -108,12 +103,6 @@ def baseline(out_path):
         out["features"][name] = {"polygons": polys, "layer": feat.get("layer", 0)}
     json.dump(out, open(out_path, "w"))
 
-
-def score(path):
-    r = subprocess.run([sys.executable, SCORE, path, KEYS, MARKS, "--json"],
-                       capture_output=True, text=True, check=True)
-    lines = r.stdout.strip().splitlines()
-    return json.loads(lines[-2]), lines
 
 
 def main():

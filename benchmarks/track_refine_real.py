@@ -16,26 +16,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
-import subprocess
 import sys
 import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
-DATA = os.path.join(ROOT, "data", "jumping_jacks")
-CLIP = os.path.join(DATA, "jumping_jacks.mp4")
-KEYS = os.path.join(DATA, "jumping_jacks.keys.tracks.json")
-MARKS = os.path.join(DATA, "jumping_jacks.landmarks.json")
-SCORE = os.path.join(DATA, "score_tracks.py")
+from real_shot import CLIP, KEYS, score  # noqa: E402
 
-
-def score(path):
-    out = subprocess.run([sys.executable, SCORE, path, KEYS, MARKS], capture_output=True,
-                         text=True, check=True).stdout
-    m = re.search(r"median ([\d.]+) px, 90th percentile ([\d.]+) px .*; (\d+)% reported lost",
-                  out)
-    return out, tuple(float(x) for x in m.groups())
 
 
 def main():
@@ -84,8 +71,11 @@ def main():
     for tree in doll.trees:
         print(f"doll: root {tree.root}, joints " +
               ", ".join(f"{j.parent}-{j.child}" for j in tree.joints))
-    text0, s0 = score(first_path)
-    text1, s1 = score(refined_path)
+    s0, lines0 = score(first_path)
+    s1, lines1 = score(refined_path)
+    text0, text1 = "\n".join(lines0), "\n".join(lines1)
+    s0 = (s0["median"], s0["p90"], 100 * s0["lost"])
+    s1 = (s1["median"], s1["p90"], 100 * s1["lost"])
     print("first pass (TrackFeatures)" + (f", {t_first:.0f} s" if t_first else ", read") +
           ":\n" + text0)
     print(f"refined (RefineTracks, {t_refine:.0f} s with the doll):\n" + text1)

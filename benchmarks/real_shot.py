@@ -1,0 +1,24 @@
+"""The real test shot's files and its scoring, shared by the benchmarks that use it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+DATA = os.path.join(ROOT, "data", "jumping_jacks")
+CLIP = os.path.join(DATA, "jumping_jacks.mp4")
+KEYS = os.path.join(DATA, "jumping_jacks.keys.tracks.json")
+MARKS = os.path.join(DATA, "jumping_jacks.landmarks.json")
+SCORE = os.path.join(DATA, "score_tracks.py")
+
+
+def score(path: str) -> tuple[dict, list[str]]:
+    """``score_tracks.py``'s figures for a tracks file against the landmarks: the summary
+    (``median``, ``p90`` px, ``lost`` share, ``parts``) and its printed lines."""
+    r = subprocess.run([sys.executable, SCORE, path, KEYS, MARKS, "--json"],
+                       capture_output=True, text=True, check=True)
+    lines = r.stdout.strip().splitlines()
+    return json.loads(lines[-2]), [line for i, line in enumerate(lines) if i != len(lines) - 2]
