@@ -75,8 +75,9 @@ from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .pose import TreeModel, _rot, fit_poses
 from .tracking import (NearerMask, _crop, _sample, background_weight, blend_sweeps,
-                       build_template, downsample_mask, frame_display_rgb,
-                       luma_pyramid, plate_background, weighted_zncc)
+                       build_template, downsample_mask,
+                       luma_pyramid, plate_background, read_display_frames,
+                       weighted_zncc)
 
 _JROT = np.array([[0.0, -1.0], [1.0, 0.0]])
 
@@ -729,15 +730,7 @@ class RefineTracks(Node):
         if nokey:
             raise ctx.error(f"features {', '.join(nokey)} have no key frame (give the "
                             f"keys input, or tracks from TrackFeatures)")
-        frames = [frame_display_rgb(plate.frame(n))
-                  for n in ctx.progress(plate.frame_numbers, desc=f"{ctx.node_id} read")]
-        bg = None
-        if background is not None:
-            if background.shape != frames[0].shape[:2]:
-                raise ctx.error(f"the background is {background.shape[1]}x"
-                                f"{background.shape[0]}, the plate {plate.width}x"
-                                f"{plate.height}")
-            bg = frame_display_rgb(background)
+        frames, bg = read_display_frames(ctx, plate, background)
         try:
             res = refine_tracks(frames, tracks, skeleton, k, bg, p["levels"], p["max_points"],
                                 p["silhouette_weight"], p["iterations"],

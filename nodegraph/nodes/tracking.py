@@ -975,6 +975,20 @@ def plate_background(frames_rgb, polygons_at, background=None):
     return background, background_tolerance(sampled, background, clear)
 
 
+def read_display_frames(ctx, plate: Frames, background: Image | None):
+    """Every plate frame and the clean plate (if given), display-referred, for a
+    tracking node: ``(frames, background or None)``; a clean plate of another size is
+    the node's error."""
+    frames = [frame_display_rgb(plate.frame(n))
+              for n in ctx.progress(plate.frame_numbers, desc=f"{ctx.node_id} read")]
+    if background is None:
+        return frames, None
+    if background.shape != frames[0].shape[:2]:
+        raise ctx.error(f"the background is {background.shape[1]}x{background.shape[0]}, "
+                        f"the plate {plate.width}x{plate.height}")
+    return frames, frame_display_rgb(background)
+
+
 # ----------------------------------------------------------------------------- node
 
 
@@ -1058,14 +1072,7 @@ class TrackFeatures(Node):
             shapes, layers = key_shapes(keys, plate.frame_numbers, size)
         except ValueError as e:
             raise ctx.error(str(e)) from None
-        frames = [frame_display_rgb(plate.frame(n))
-                  for n in ctx.progress(plate.frame_numbers, desc=f"{ctx.node_id} read")]
-        bg = None
-        if background is not None:
-            if background.shape != frames[0].shape[:2]:
-                raise ctx.error(f"the background is {background.shape[1]}x"
-                                f"{background.shape[0]}, the plate {size[0]}x{size[1]}")
-            bg = frame_display_rgb(background)
+        frames, bg = read_display_frames(ctx, plate, background)
         result = track_features(frames, shapes, layers, p["model"], bg, p["levels"],
                                 p["min_confidence"], p["max_points"],
                                 p["occlusion_dilate"],
