@@ -372,6 +372,17 @@ def feather_weight(region: np.ndarray, feather: float) -> np.ndarray:
     return (x * x * (3.0 - 2.0 * x)).astype(np.float32)
 
 
+def hidden_by_nearer(box: BBox, nearer) -> np.ndarray:
+    """``box.shape`` bool: the pixels of ``box`` fully covered (>= 0.9999) by any of
+    ``nearer``, a list of ``(box, coverage)`` of the features painted later."""
+    hidden = np.zeros(box.shape, bool)
+    for g_box, g_cov in nearer:
+        gi = _intersect(g_box, box)
+        if not gi.empty:
+            hidden[_sub(box, gi)] |= g_cov[_sub(g_box, gi)] >= 0.9999
+    return hidden
+
+
 def _intersect(a: BBox, b: BBox) -> BBox:
     return BBox(max(a.x0, b.x0), max(a.y0, b.y0), min(a.x1, b.x1), min(a.y1, b.y1))
 
@@ -795,11 +806,8 @@ class Retexturer:
                 # texture only the part of the feature inside the rebuilt region
                 inter = _intersect(box, region_box)
                 cov = cov[_sub(box, inter)]
-                hidden = np.zeros(inter.shape, bool)
-                for g in order[i + 1:]:          # painted later: nearer the camera
-                    gi = _intersect(cover[g][0], inter)
-                    if not gi.empty:
-                        hidden[_sub(inter, gi)] |= cover[g][1][_sub(cover[g][0], gi)] >= 0.9999
+                # painted later: nearer the camera
+                hidden = hidden_by_nearer(inter, [cover[g] for g in order[i + 1:]])
                 tex, finfo = self.feature_texture(f, k, inter, cov, read, hidden)
                 info["features"][f] = finfo
                 if tex is None:
@@ -947,7 +955,7 @@ class Retexturer:
         got = self.row_matte(row, read(base_n))
         if got is None:
             return None
-        box, alpha, polys = got["box"], got["alpha"], got["polygons"]
+        box, alpha = got["box"], got["alpha"]
         clean = self.background[box.slices]
         premult = np.where(alpha[..., None] > 0, got["plate"] - (1.0 - alpha[..., None]) * clean,
                            0.0)
@@ -1103,12 +1111,8 @@ class Retexturer:
             if f not in covs:
                 continue
             inter, cov = covs[f]
-            hidden = np.zeros(inter.shape, bool)
-            for g in back_to_front[i + 1:]:
-                if g in covs:
-                    gi = _intersect(covs[g][0], inter)
-                    if not gi.empty:
-                        hidden[_sub(inter, gi)] |= covs[g][1][_sub(covs[g][0], gi)] >= 0.9999
+            hidden = hidden_by_nearer(inter, [covs[g] for g in back_to_front[i + 1:]
+                                              if g in covs])
             tex, finfo = self.feature_texture(f, k, inter, cov, read, hidden)
             info["features"][f] = finfo
             if tex is None:
