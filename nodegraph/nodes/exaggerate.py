@@ -344,7 +344,7 @@ def override_values(frames: np.ndarray, values=None, keys=None,
         try:
             arr = np.asarray(values, dtype=np.float64)
         except (TypeError, ValueError):
-            raise ParamError(f"values must be a number or a list of numbers") from None
+            raise ParamError("values must be a number or a list of numbers") from None
         if arr.ndim != 1 or len(arr) != len(frames):
             raise ParamError(f"values has {arr.size} entries for {len(frames)} frames")
         return arr

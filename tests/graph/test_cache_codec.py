@@ -225,7 +225,6 @@ class _RunsCode:
 
 
 def _header_blob(key: str, value_tree, arrays: bytes, count: int) -> bytes:
-    import io
     import struct
     header = json.dumps({"format": cachecodec.FORMAT, "layout": cachecodec.types_layout(),
                          "key": key, "arrays": count, "value": value_tree}).encode()

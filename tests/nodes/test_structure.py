@@ -18,7 +18,7 @@ from nodegraph.graph.types import PivotPair, Pivots, Tracks
 from nodegraph.nodes import pose as P
 from nodegraph.nodes import structure as S
 
-from .test_pose import box, figure_poses, figure_skeleton, rms_vertex_error, tracks_of
+from .test_pose import figure_poses, figure_skeleton, tracks_of
 
 
 def hand_pivots(skeleton, extra=(), error=0.2, seed=0):

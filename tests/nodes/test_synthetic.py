@@ -7,7 +7,7 @@ import networkx as nx
 import numpy as np
 import pytest
 import shapely
-from shapely.geometry import LineString, Point, Polygon, box as shapely_box
+from shapely.geometry import Point, Polygon, box as shapely_box
 
 import nodegraph as ng
 from nodegraph.graph.types import Poses, Skeleton, Tree
