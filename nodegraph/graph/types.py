@@ -239,7 +239,6 @@ class Pivots:
 ROOT_COMPONENTS = ("phi", "r", "theta", "s")
 
 
-
 @dataclass(frozen=True, eq=False)
 class Joint:
     """A joint between ``parent`` and ``child``.
@@ -733,10 +732,6 @@ class Camera:
         object.__setattr__(self, "reference", int(self.reference))
         object.__setattr__(self, "image_size", (int(self.image_size[0]), int(self.image_size[1])))
 
-    @property
-    def n_frames(self) -> int:
-        return len(self.frames)
-
     def index_of(self, frame: int) -> int:
         return _frame_index(self.frames, frame)
 
@@ -752,12 +747,6 @@ class Camera:
     def content_hash(self) -> str:
         return hash_values("Camera", self.frames, self.reference, self.model,
                            list(self.image_size), self.homographies)
-
-    def replace(self, **changes) -> "Camera":
-        kw = dict(frames=self.frames, reference=self.reference, model=self.model,
-                  image_size=self.image_size, homographies=self.homographies)
-        kw.update(changes)
-        return Camera(**kw)
 
 
 #: every port type by name, as used in node declarations and error messages
