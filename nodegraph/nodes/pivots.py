@@ -645,15 +645,22 @@ def _fit_about_pivot(z: np.ndarray, weights: np.ndarray | None, scaled: bool,
     else:
         al = np.asarray(start, complex)
     wc = wt * cent
-    p = None
-    history = []
-    for it in range(iterations):
+
+    def pivot_given(al):
+        # p and Σ|α|² given the frame factors (None when they do not turn)
         a_ = wt @ al
         a2 = float(wt @ (al.real ** 2 + al.imag ** 2))
         den = a2 - abs(a_) ** 2
         if den < 1e-14 * a2:
+            return None, a2
+        return (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den, a2
+
+    p = None
+    history = []
+    for _ in range(iterations):
+        p_new, a2 = pivot_given(al)
+        if p_new is None:
             return None, al, None
-        p_new = (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den
         history.append(p_new)
         if len(history) == 3:
             # the alternation converges linearly (slowly when the turn is small): one
@@ -668,12 +675,9 @@ def _fit_about_pivot(z: np.ndarray, weights: np.ndarray | None, scaled: bool,
         p = p_new
         if done:
             break
-    a_ = wt @ al
-    a2 = float(wt @ (al.real ** 2 + al.imag ** 2))
-    den = a2 - abs(a_) ** 2
-    if den < 1e-14 * a2:
+    p, a2 = pivot_given(al)
+    if p is None:
         return None, al, None
-    p = (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den
     w = (wt * np.conj(al)) @ (z - p) / a2
     return p, al, w
 
