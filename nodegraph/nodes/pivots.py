@@ -823,7 +823,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
     weights = np.ones(n_frames)
     none = np.zeros(n_frames, bool)
 
-    def pack(p, alpha, w, weights, outliers):
+    def pack(p, alpha, weights, outliers):
         theta, spread = _angles_and_spread(alpha, weights)
         if p is None:
             return None, theta, spread, weights, outliers, np.abs(alpha)
@@ -832,7 +832,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
 
     if loss == "linear" or n_frames < 4:
         p, alpha, w = _fit_about_pivot(z, None, scaled)
-        return pack(p, alpha, w, weights, none)
+        return pack(p, alpha, weights, none)
     # start without the frames where A' jumps away from its neighbours and back (a
     # glitch): a poorly conditioned pivot (a small turn) would otherwise follow the
     # glitches so far that no frame's residual stands out
@@ -843,7 +843,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
         spikes = none
         p, alpha, w = _fit_about_pivot(z, None, scaled)
     if p is None:
-        return pack(p, alpha, w, weights, none)
+        return pack(p, alpha, weights, none)
     # frames that fit was not made to explain and does not: out for good
     r = _frame_rms(z, p, alpha, w)
     med = float(np.median(r[~spikes])) if (~spikes).any() else 0.0
@@ -871,7 +871,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
     p_new, a_new, w_new = _fit_about_pivot(z, weights, scaled, start=alpha)
     if p_new is not None:
         p, alpha, w = p_new, a_new, w_new
-    return pack(p, alpha, w, weights, outliers)
+    return pack(p, alpha, weights, outliers)
 
 
 def refine_frame1_pose(b1: np.ndarray, a1: np.ndarray, b_shape: np.ndarray,
