@@ -615,8 +615,8 @@ def test_a_foreshortening_limb_keeps_its_pivot_with_the_similarity_motion():
     a, b = hinged_pair()
     a = a + np.random.default_rng(1).normal(0, 0.5, a.shape)
     assert not P.foreshortens(P.relative_motion(a, P.feature_frame_transforms(b, "similarity"))[0])
-    np.testing.assert_allclose(P.estimate_pivot(a, b).pivot,
-                               P.estimate_pivot(a, b, motion="rigid").pivot)
+    np.testing.assert_array_equal(P.estimate_pivot(a, b).pivot,
+                                  P.estimate_pivot(a, b, motion="rigid").pivot)
 
 
 def test_articulation_test_accepts_joints_rejects_sliding_and_ignores_the_scale():
