@@ -20,17 +20,14 @@ Run:  python benchmarks/structure_accuracy.py [--seeds 50] [--scene-seeds 1]
 from __future__ import annotations
 
 import argparse
-import json
+import functools
 import os
-import subprocess
 import sys
 import tempfile
 import time
 import warnings
 
 import numpy as np
-
-from nodegraph.io.datafiles import read_tracks
 
 from nodegraph.nodes.pivots import estimate_all_pivots
 from nodegraph.nodes.pose import fit_poses, poses_to_tracks
@@ -99,23 +96,17 @@ def main() -> None:
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tests", "nodes"))
 LEGACY_PIVOTS = dict(max_gap=0.0, loss="linear", motion="rigid")
 LEGACY_STRUCTURE = dict(decision="quality", attach="none")
 
 
+@functools.lru_cache(maxsize=None)
 def landmark_tracks():
-    """The jumping-jacks landmark tracks and their truth joints {frozenset: pivot}."""
-    jj = os.path.join(ROOT, "data", "jumping_jacks")
-    out = tempfile.mkdtemp(prefix="structure_accuracy_")
-    subprocess.run([sys.executable, os.path.join(jj, "landmark_tracks.py"),
-                    os.path.join(jj, "jumping_jacks.keys.tracks.json"),
-                    os.path.join(jj, "jumping_jacks.landmarks.json"),
-                    os.path.join(out, "lm.tracks.json"), "--truth",
-                    os.path.join(out, "lm.truth.json")], check=True)
-    with open(os.path.join(out, "lm.truth.json")) as f:
-        truth = json.load(f)
-    return read_tracks(os.path.join(out, "lm.tracks.json")), {
-        frozenset((j["parent"], j["child"])): np.array(j["pivot"]) for j in truth["joints"]}
+    """The jumping-jacks landmark tracks and their truth joints {frozenset: pivot}
+    (tests/nodes/human_motion.py; made once per run)."""
+    from human_motion import landmark_tracks as read_landmark_tracks
+    return read_landmark_tracks(tempfile.mkdtemp(prefix="structure_accuracy_"))
 
 
 def scaled(tracks, factor):
@@ -149,7 +140,6 @@ def real_motion() -> None:
               f"joints, {len(set(got) - set(truth))} wrong, roots "
               f"{[t.root for t in sk.trees]}, {sum(n.startswith('joined') for n in notes)} "
               "joined with a warning")
-    sys.path.insert(0, os.path.join(ROOT, "tests", "nodes"))
     from human_motion import walk_tracks
     print("\nhuman-like walk (tests/nodes/human_motion.py, 7 parts, 6 joints), seeds 0-4:")
     for legacy in (True, False):

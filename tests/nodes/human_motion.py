@@ -12,14 +12,39 @@ are, frame by frame) plus a little vertex noise.  What makes it hard, as on real
 * the head polygon does not touch the torso's (a roto artist leaves the neck out).
 
 :func:`walk_tracks` returns the Tracks and the joints a doll of these parts should have,
-at frame 1 (world pixels), as ``{(parent, child): pivot}``.
+at frame 1 (world pixels), as ``{(parent, child): pivot}``.  :func:`landmark_tracks`
+gives the real motion next to it: the jumping-jacks landmark tracks and their joints.
 """
 
 from __future__ import annotations
 
+import json
+import pathlib
+import subprocess
+import sys
+
 import numpy as np
 
+from nodegraph.io.datafiles import read_tracks
+
 from nodegraph.graph.types import Tracks
+
+JJ = pathlib.Path(__file__).resolve().parents[2] / "data" / "jumping_jacks"
+
+
+def landmark_tracks(out_dir):
+    """The jumping-jacks roto carried by the detector's landmarks (ideal LCAT tracks of
+    real motion, data/jumping_jacks/landmark_tracks.py, written into ``out_dir``) and
+    the joints the doll should have (data/jumping_jacks/README.md), as
+    ``(tracks, {frozenset((parent, child)): pivot})``."""
+    out = pathlib.Path(out_dir)
+    subprocess.run([sys.executable, str(JJ / "landmark_tracks.py"),
+                    str(JJ / "jumping_jacks.keys.tracks.json"),
+                    str(JJ / "jumping_jacks.landmarks.json"), str(out / "lm.tracks.json"),
+                    "--truth", str(out / "lm.truth.json")], check=True)
+    truth = json.loads((out / "lm.truth.json").read_text())
+    return read_tracks(str(out / "lm.tracks.json")), {
+        frozenset((j["parent"], j["child"])): np.array(j["pivot"]) for j in truth["joints"]}
 
 
 def _rot(angle):

@@ -308,32 +308,17 @@ def test_closed_loop_gives_a_tree_and_a_warning_or_the_thesis_error(tmp_path):
 # ----------------------------------------------------------------- real human motion
 
 import dataclasses  # noqa: E402
-import json  # noqa: E402
 import logging  # noqa: E402
-import pathlib  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 
-from nodegraph.io.datafiles import read_tracks  # noqa: E402
 from nodegraph.nodes.pivots import estimate_all_pivots  # noqa: E402
 
-from .human_motion import walk_tracks  # noqa: E402
-
-JJ = pathlib.Path(__file__).resolve().parents[2] / "data" / "jumping_jacks"
+from .human_motion import landmark_tracks as read_landmark_tracks, walk_tracks  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def landmark_tracks(tmp_path_factory):
-    """The jumping-jacks roto carried by the detector's landmarks (ideal LCAT tracks of
-    real motion) and the joints the doll should have (data/jumping_jacks/README.md)."""
-    out = tmp_path_factory.mktemp("jj")
-    subprocess.run([sys.executable, str(JJ / "landmark_tracks.py"),
-                    str(JJ / "jumping_jacks.keys.tracks.json"),
-                    str(JJ / "jumping_jacks.landmarks.json"), str(out / "lm.tracks.json"),
-                    "--truth", str(out / "lm.truth.json")], check=True)
-    truth = json.loads((out / "lm.truth.json").read_text())
-    return read_tracks(str(out / "lm.tracks.json")), {
-        frozenset((j["parent"], j["child"])): np.array(j["pivot"]) for j in truth["joints"]}
+    """The jumping-jacks landmark tracks and their truth joints (human_motion.py)."""
+    return read_landmark_tracks(tmp_path_factory.mktemp("jj"))
 
 
 def scaled_tracks(tracks, factor):
