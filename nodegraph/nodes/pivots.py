@@ -1584,13 +1584,14 @@ def articulation_test(a_prime: np.ndarray, valid: np.ndarray, pivot: np.ndarray,
     zc = z - z.mean(axis=1, keepdims=True)
     sv_free = np.linalg.svd(zc, compute_uv=False)
     rss_free = float(np.sum(sv_free[1:] ** 2))
-    u, sv_joint, vh = np.linalg.svd(z - complex(pivot[0], pivot[1]), full_matrices=False)
+    about = z - complex(pivot[0], pivot[1])                 # A' about the joint
+    u, sv_joint, vh = np.linalg.svd(about, full_matrices=False)
     rss_joint = float(np.sum(sv_joint[1:] ** 2))
     extra = max(rss_joint - rss_free, 0.0)
     dof_free = max(2 * n * T - (4 * T + 2 * n - 4), 1)
     # the joint model's residual per frame and vertex: a tracker's jitter makes it
     # change from frame to frame, a joint that is not there makes it drift smoothly
-    residual = (z - complex(pivot[0], pivot[1])) - sv_joint[0] * np.outer(u[:, 0], vh[0])
+    residual = about - sv_joint[0] * np.outer(u[:, 0], vh[0])
     runs = np.flatnonzero(use)
     consecutive = np.split(np.arange(len(runs)), np.flatnonzero(np.diff(runs) > 1) + 1)
     jitter = [track_noise(residual[c]) for c in consecutive if len(c) >= 3]
