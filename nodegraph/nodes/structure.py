@@ -144,10 +144,10 @@ def decide_pairs(pivots: Pivots, features: Iterable[str], k: float | None = DEFA
                 f"score {score:.2f} > max_score {max_score:g}: "
                 + (worst.note or f"{worst.feature} about {worst.about}"))
         else:
-            accepted = min(qs) >= min_quality
-            worst = min(directions.values(), key=lambda p: pair_quality(p, k))
+            worst, q_worst = min(zip(directions.values(), qs), key=lambda pq: pq[1])
+            accepted = q_worst >= min_quality
             reason = "" if accepted else (
-                f"quality Q = {min(qs):.3f} < min_quality {min_quality:g} "
+                f"quality Q = {q_worst:.3f} < min_quality {min_quality:g} "
                 f"({worst.feature} about {worst.about})")
         est = {about: np.asarray(p.pivot, dtype=np.float64) for about, p in directions.items()}
         rank = float(np.exp(-score)) if by_test else quality
