@@ -645,15 +645,22 @@ def _fit_about_pivot(z: np.ndarray, weights: np.ndarray | None, scaled: bool,
     else:
         al = np.asarray(start, complex)
     wc = wt * cent
-    p = None
-    history = []
-    for it in range(iterations):
+
+    def pivot_given(al):
+        # p and Σ|α|² given the frame factors (None when they do not turn)
         a_ = wt @ al
         a2 = float(wt @ (al.real ** 2 + al.imag ** 2))
         den = a2 - abs(a_) ** 2
         if den < 1e-14 * a2:
+            return None, a2
+        return (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den, a2
+
+    p = None
+    history = []
+    for _ in range(iterations):
+        p_new, a2 = pivot_given(al)
+        if p_new is None:
             return None, al, None
-        p_new = (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den
         history.append(p_new)
         if len(history) == 3:
             # the alternation converges linearly (slowly when the turn is small): one
@@ -668,12 +675,9 @@ def _fit_about_pivot(z: np.ndarray, weights: np.ndarray | None, scaled: bool,
         p = p_new
         if done:
             break
-    a_ = wt @ al
-    a2 = float(wt @ (al.real ** 2 + al.imag ** 2))
-    den = a2 - abs(a_) ** 2
-    if den < 1e-14 * a2:
+    p, a2 = pivot_given(al)
+    if p is None:
         return None, al, None
-    p = (a2 * wc.sum() - a_ * (np.conj(al) @ wc)) / den
     w = (wt * np.conj(al)) @ (z - p) / a2
     return p, al, w
 
@@ -819,7 +823,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
     weights = np.ones(n_frames)
     none = np.zeros(n_frames, bool)
 
-    def pack(p, alpha, w, weights, outliers):
+    def pack(p, alpha, weights, outliers):
         theta, spread = _angles_and_spread(alpha, weights)
         if p is None:
             return None, theta, spread, weights, outliers, np.abs(alpha)
@@ -828,7 +832,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
 
     if loss == "linear" or n_frames < 4:
         p, alpha, w = _fit_about_pivot(z, None, scaled)
-        return pack(p, alpha, w, weights, none)
+        return pack(p, alpha, weights, none)
     # start without the frames where A' jumps away from its neighbours and back (a
     # glitch): a poorly conditioned pivot (a small turn) would otherwise follow the
     # glitches so far that no frame's residual stands out
@@ -839,7 +843,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
         spikes = none
         p, alpha, w = _fit_about_pivot(z, None, scaled)
     if p is None:
-        return pack(p, alpha, w, weights, none)
+        return pack(p, alpha, weights, none)
     # frames that fit was not made to explain and does not: out for good
     r = _frame_rms(z, p, alpha, w)
     med = float(np.median(r[~spikes])) if (~spikes).any() else 0.0
@@ -867,7 +871,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
     p_new, a_new, w_new = _fit_about_pivot(z, weights, scaled, start=alpha)
     if p_new is not None:
         p, alpha, w = p_new, a_new, w_new
-    return pack(p, alpha, w, weights, outliers)
+    return pack(p, alpha, weights, outliers)
 
 
 def refine_frame1_pose(b1: np.ndarray, a1: np.ndarray, b_shape: np.ndarray,
@@ -1580,13 +1584,14 @@ def articulation_test(a_prime: np.ndarray, valid: np.ndarray, pivot: np.ndarray,
     zc = z - z.mean(axis=1, keepdims=True)
     sv_free = np.linalg.svd(zc, compute_uv=False)
     rss_free = float(np.sum(sv_free[1:] ** 2))
-    u, sv_joint, vh = np.linalg.svd(z - complex(pivot[0], pivot[1]), full_matrices=False)
+    about = z - complex(pivot[0], pivot[1])                 # A' about the joint
+    u, sv_joint, vh = np.linalg.svd(about, full_matrices=False)
     rss_joint = float(np.sum(sv_joint[1:] ** 2))
     extra = max(rss_joint - rss_free, 0.0)
     dof_free = max(2 * n * T - (4 * T + 2 * n - 4), 1)
     # the joint model's residual per frame and vertex: a tracker's jitter makes it
     # change from frame to frame, a joint that is not there makes it drift smoothly
-    residual = (z - complex(pivot[0], pivot[1])) - sv_joint[0] * np.outer(u[:, 0], vh[0])
+    residual = about - sv_joint[0] * np.outer(u[:, 0], vh[0])
     runs = np.flatnonzero(use)
     consecutive = np.split(np.arange(len(runs)), np.flatnonzero(np.diff(runs) > 1) + 1)
     jitter = [track_noise(residual[c]) for c in consecutive if len(c) >= 3]
