@@ -1405,22 +1405,6 @@ def pair_intersections(geoms_a: np.ndarray, geoms_b: np.ndarray) -> np.ndarray:
     return out
 
 
-def overlap_fraction(intersections: np.ndarray) -> tuple[float, int]:
-    """Fraction of co-visible frames in which two polygons intersect (docs/thesis.md item 8).
-
-    ``intersections`` from :func:`pair_intersections`.  Returns ``(fraction,
-    co-visible frames)``; the fraction is 0 when they are never seen together.
-    """
-    import shapely
-
-    both = np.array([g is not None for g in intersections], dtype=bool)
-    n = int(both.sum())
-    if n == 0:
-        return 0.0, 0
-    hit = ~shapely.is_empty(intersections[both].astype(object))
-    return float(hit.sum()) / n, n
-
-
 def rotation_residual(a_prime: np.ndarray, valid: np.ndarray, pivot: np.ndarray) -> float:
     """r1 (eq. 7.22): mean residual of a best-fit rotation about the static pivot.
 

@@ -305,14 +305,15 @@ def test_quality_of_sliding_features_is_low():
     assert terms.r1 > 0.5 and terms.quality < 0.5
 
 
-def test_overlap_fraction():
+def test_near_fraction_counts_co_visible_frames_only():
     sq = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
     a = np.broadcast_to(sq, (4, 4, 2)).copy()
     b = a + np.array([5.0, 0])
     b[2:] += 100                                          # apart in the last two frames
     b[3] = np.nan
-    inter = P.pair_intersections(P.polygon_geometries(a), P.polygon_geometries(b))
-    assert P.overlap_fraction(inter) == (pytest.approx(2 / 3), 3)
+    ga, gb = P.polygon_geometries(a), P.polygon_geometries(b)
+    assert P.near_fraction(ga, gb, 0.0) == (pytest.approx(2 / 3), 3)
+    assert P.near_fraction(ga, gb, 200.0) == (1.0, 3)   # apart by ~95 px: within 200
 
 
 # ----------------------------------------------------------------------------- all pairs
