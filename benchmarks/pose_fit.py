@@ -22,14 +22,19 @@ Run:  python benchmarks/pose_fit.py [--frames 300] [--long 800] [--noise 1.0]
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 import warnings
 
 import numpy as np
 
-import nodegraph as ng
-from nodegraph.nodes.pose import fit_poses, poses_to_tracks
-from nodegraph.recipes import add_doll_analysis
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import nodegraph as ng  # noqa: E402
+from nodegraph.nodes.pose import fit_poses, poses_to_tracks  # noqa: E402
+from nodegraph.recipes import add_doll_analysis  # noqa: E402
+from tests.nodes.test_pose import glitch_tracks  # noqa: E402
 
 
 def rms(a, b, features):
@@ -88,16 +93,6 @@ def compare_methods(frames: int, noise: float) -> None:
     print(f"  input RMS vs clean truth: {rms(tracks, clean, feats):.4f} px")
 
 
-def glitch(tracks, feature, fraction, rng, low=20.0, high=40.0):
-    polys = {f: np.array(p) for f, p in tracks.polygons.items()}
-    rows = np.sort(rng.choice(tracks.n_frames, max(1, round(fraction * tracks.n_frames)),
-                              replace=False))
-    a = rng.uniform(0, 2 * np.pi, len(rows))
-    d = rng.uniform(low, high, len(rows))
-    polys[feature][rows] += (d[:, None] * np.stack([np.cos(a), np.sin(a)], -1))[:, None]
-    return tracks.replace(polygons=polys), rows
-
-
 def robustness(noise: float = 0.5, seed: int = 1) -> None:
     g = ng.Graph()
     g.add("SyntheticScene", id="scene", scene="walker", noise=noise, seed=seed)
@@ -119,13 +114,13 @@ def robustness(noise: float = 0.5, seed: int = 1) -> None:
           f"{times['plain']:.3f} s, ratio {times['robust'] / times['plain']:.2f}")
     base = rms(poses_to_tracks(fit_poses(noisy, sk)), clean, feats)
     for feature in ("forearm_r", "shin_l", "upper_arm_l", "head", "torso"):
-        bad, rows = glitch(noisy, feature, 0.05, np.random.default_rng(7))
+        bad, frames = glitch_tracks(noisy, feature, 0.05, np.random.default_rng(7))
         poses = fit_poses(bad, sk)
         robust = rms(poses_to_tracks(poses), clean, feats)
         plain = rms(poses_to_tracks(fit_poses(bad, sk, outlier_threshold=0)), clean, feats)
         flagged = poses.annotations["fit"]["outliers"]
-        exact = flagged == {feature: [int(n) for n in bad.frames[rows]]}
-        print(f"  {feature:12s} glitched in {len(rows)} frames: RMS error / clean fit's "
+        exact = flagged == {feature: frames}
+        print(f"  {feature:12s} glitched in {len(frames)} frames: RMS error / clean fit's "
               f"{base:.3f} px: robust {robust / base:.3f}, plain {plain / base:.3f}; "
               f"flagged {'exactly the glitched frames' if exact else flagged}")
     polys = {f: np.array(p) for f, p in clean.polygons.items()}
