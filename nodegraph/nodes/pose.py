@@ -1019,10 +1019,7 @@ def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progres
         blocks.append(vals)
         if info.get("noise_scale") is not None:
             notes["noise_scale"][tree.root] = float(info["noise_scale"])
-        for i, f in enumerate(model.order):
-            w = info.get("weights", np.ones((len(vals), 1)))[:, i] if "weights" in info else None
-            if w is None:
-                continue
+        for f, w in zip(model.order, info.get("weights", np.ones((len(vals), 0))).T):
             if (w == 0).any():
                 notes["outliers"][f] = [int(n) for n in frame_numbers[w == 0]]
             part = (w > 0) & (w < 1)
