@@ -28,7 +28,7 @@ import copy
 import numpy as np
 
 from ..errors import InputDataError
-from ..graph.types import ROOT_COMPONENTS, Poses, Skeleton, Tracks, Tree  # noqa: F401
+from ..graph.types import Poses, Skeleton, Tracks, Tree
 from .affine import affine_points, matmul2, matvec2
 
 
