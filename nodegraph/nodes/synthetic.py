@@ -1269,7 +1269,15 @@ def scene_tracks(model: SceneModel, values: np.ndarray | None = None, frames=Non
     noise has its own seeded stream, so changing ``noise`` does not change the motion.
     """
     values = model.values if values is None else np.asarray(values, dtype=np.float64)
-    frames = model.frames if frames is None else np.asarray(frames)
+    polys = add_vertex_noise(scene_polygons(model, values, roto_error, plate_to_ref),
+                             noise, seed)
+    return _scene_tracks_of(model, polys, frames, layers)
+
+
+def scene_polygons(model: SceneModel, values: np.ndarray, roto_error: float = 0.0,
+                   plate_to_ref: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The noise-free polygons of :func:`scene_tracks` (forward kinematics, into the
+    plate, offset by ``roto_error``), in forward-kinematics order."""
     polys = forward_kinematics(model.skeleton, values, model.labels)
     if plate_to_ref is not None:
         to_plate = np.linalg.inv(np.asarray(plate_to_ref, dtype=np.float64))
@@ -1277,9 +1285,23 @@ def scene_tracks(model: SceneModel, values: np.ndarray | None = None, frames=Non
                  for f, p in polys.items()}
     if roto_error != 0.0:
         polys = {f: offset_polygons(p, roto_error) for f, p in polys.items()}
+    return polys
+
+
+def add_vertex_noise(polys: dict[str, np.ndarray], noise: float,
+                     seed: int) -> dict[str, np.ndarray]:
+    """``polys`` plus Gaussian noise of std ``noise`` px on every vertex coordinate,
+    drawn from the seeded vertex-noise stream in ``polys``' order (unchanged if
+    ``noise`` is 0)."""
     if noise > 0:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), NOISE_STREAM]))
         polys = {f: p + rng.normal(0.0, float(noise), p.shape) for f, p in polys.items()}
+    return polys
+
+
+def _scene_tracks_of(model: SceneModel, polys: dict[str, np.ndarray], frames=None,
+                     layers=None) -> Tracks:
+    frames = model.frames if frames is None else np.asarray(frames)
     if layers is None:
         layers = model.constant_layers(len(frames))
     return Tracks(frames, model.image_size, {f: polys[f] for f in model.features}, layers)
@@ -1922,10 +1944,11 @@ def synthetic_scene(scene: str = "metronome", length: int = 100, first_frame: in
         to_plate = None
     else:
         H = to_plate = shake.homographies(truth.frames)
-    tracks = scene_tracks(model, truth.values, truth.frames, noise, seed, truth.layers,
-                          roto_error, to_plate)
-    exact = tracks if noise == 0 else scene_tracks(model, truth.values, truth.frames, 0.0,
-                                                   seed, truth.layers, roto_error, to_plate)
+    # the polygons once: ``keys`` are the noise-free ones, ``tracks`` those plus noise
+    polys = scene_polygons(model, truth.values, roto_error, to_plate)
+    exact = _scene_tracks_of(model, polys, truth.frames, truth.layers)
+    tracks = exact if noise == 0 else _scene_tracks_of(
+        model, add_vertex_noise(polys, noise, seed), truth.frames, truth.layers)
     realism = Realism(float(motion_blur), float(grain), bool(quantise), int(seed), shake)
     frames = scene_frames(model, truth.values, truth.frames, truth.layers, realism)
     camera = Camera(truth.frames, int(first_frame), "similarity", model.image_size, H)
