@@ -763,8 +763,9 @@ def test_camera_shake_and_the_realism_params_change_the_node_hash():
     from nodegraph.graph.evaluate import Evaluator
     hashes = set()
     for extra in ({}, {"camera_shake": SHAKE}, {"camera_shake": {**SHAKE, "seed": 1}},
-                  {"motion_blur": 0.5}, {"roto_error": -3.0}, {"key_frames": "1001,1005"}):
+                  {"motion_blur": 0.5}, {"grain": 0.02}, {"quantise": True},
+                  {"roto_error": -3.0}, {"key_frames": "1001,1005"}):
         g = ng.Graph()
         g.add("SyntheticScene", id="s", length=10, **extra)
         hashes.add(Evaluator(g).node_hash("s"))
-    assert len(hashes) == 6
+    assert len(hashes) == 8
