@@ -1673,9 +1673,9 @@ class _RenderAtPoses:
             return render_frame(self.model, frame_transforms(self.model, self.values[i]), lay)
         if real.motion_blur > 0.0 and len(self.frames) > 1:
             curve = self.curve()
-            probe = curve(shutter_times(n, real.motion_blur, 9))
-            m = blur_samples(self.model, probe, real.motion_blur, real.camera,
-                             shutter_times(n, real.motion_blur, 9))
+            probe_times = shutter_times(n, real.motion_blur, 9)
+            m = blur_samples(self.model, curve(probe_times), real.motion_blur, real.camera,
+                             probe_times)
             times = shutter_times(n, real.motion_blur, m)
             rows = curve(times)
         else:
