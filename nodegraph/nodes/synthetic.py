@@ -1897,7 +1897,8 @@ def resolve_key_frames(key_frames, frames) -> list[int]:
         return frames[:1]
     keys = parse_frame_list(key_frames) if isinstance(key_frames, str) else \
         [int(k) for k in key_frames]
-    outside = [k for k in keys if k not in set(frames)]
+    have = set(frames)
+    outside = [k for k in keys if k not in have]
     if outside:
         raise ValueError(f"key_frames {outside} are outside the scene's frames "
                          f"{frames[0]}-{frames[-1]}")
