@@ -623,15 +623,23 @@ def feature_residuals(model: TreeModel, obs: np.ndarray, Q: np.ndarray):
         return rms, np.zeros(0)
     y, _, _ = model.world_batch(Q[ok])
     r = y - obs[ok]
-    sq = np.sum(r ** 2, -1)                                          # (T, V), NaN hidden
-    sub = np.full((int(ok.sum()), n), np.nan)
+    total, cnt = _feature_sums(model, np.sum(r ** 2, -1))          # NaN hidden
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms[ok] = np.where(cnt > 0, np.sqrt(total / (2 * cnt)), np.nan)
+    return rms, r[np.isfinite(r)]
+
+
+def _feature_sums(model: TreeModel, sq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and feature, the sum of ``sq`` ``(T, V)`` over the feature's vertices
+    and how many of them are finite (NaN ones left out): two ``(T, n)`` arrays."""
+    n = len(model.order)
+    total = np.empty((len(sq), n))
+    cnt = np.empty((len(sq), n), np.int64)
     for i in range(n):
         seg = sq[:, model.offsets[i]:model.offsets[i + 1]]
-        cnt = np.isfinite(seg).sum(1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sub[:, i] = np.where(cnt > 0, np.sqrt(np.nansum(seg, 1) / (2 * cnt)), np.nan)
-    rms[ok] = sub
-    return rms, r[np.isfinite(r)]
+        cnt[:, i] = np.isfinite(seg).sum(1)
+        total[:, i] = np.nansum(seg, 1)
+    return total, cnt
 
 
 def robust_noise_scale(coords: np.ndarray) -> float:
@@ -669,12 +677,8 @@ def track_jumps(model: TreeModel, obs: np.ndarray) -> np.ndarray:
     if F < 3:
         return out
     d = obs[1:-1] - 0.5 * (obs[:-2] + obs[2:])                      # (F-2, V, 2)
-    sq = np.sum(d ** 2, -1)
-    for i in range(n):
-        seg = sq[:, model.offsets[i]:model.offsets[i + 1]]
-        cnt = np.isfinite(seg).sum(1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[1:-1, i] = np.where(cnt > 0, np.sqrt(np.nansum(seg, 1) / np.maximum(cnt, 1)), 0.0)
+    total, cnt = _feature_sums(model, np.sum(d ** 2, -1))
+    out[1:-1] = np.where(cnt > 0, np.sqrt(total / np.maximum(cnt, 1)), 0.0)
     return out
 
 
