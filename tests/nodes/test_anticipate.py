@@ -413,14 +413,16 @@ def test_a_crowded_window_recoils_earlier_rather_than_overlapping_the_next():
         assert a["landmarks"][4][0] <= b["tau"]
     assert len(done) == 13 and all(w["join"] <= 0.05 for w in done)
     assert all(w.get("time_scale", 1.0) < 1.0 for w in done)
+    # and shallower, so the edit stays under max_snap (3x the original's top speed)
+    assert all(w.get("recoil_scale", 1.0) < 1.0 and w["snap"] <= 3.0 * (1 + 1e-9)
+               for w in done)
     # the last turning point has the data's end 7 frames on: no catch-up fits without
     # a pop, so it is left alone rather than popped
     last = [w for w in rec["windows"] if w["tau"] == 112]
     assert len(last) == 1 and "no room for a catch-up" in last[0]["skipped"]
     np.testing.assert_array_equal(out[112:], p[112:])
-    earlier = done
     # the landmarks moved towards tau keep their order and their proportions
-    for w in earlier:
+    for w in done:
         L = np.array(w["landmarks"])
         assert (np.diff(L[:, 0]) >= 0).all()
         assert (L[3, 0] - L[0, 0]) == pytest.approx(0.85 * w["time_scale"]
