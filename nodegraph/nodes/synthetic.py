@@ -495,16 +495,9 @@ class SceneModel:
         return {f: np.full(n, self.layers[f]) for f in self.features}
 
     def background_image(self) -> np.ndarray:
-        """The rendered background (cached), float32 ``(h, w, 4)`` RGBA, alpha 1."""
-        with self._lock:
-            bg = self._cache.get("background")
-            if bg is None:
-                w, h = self.image_size
-                bg = np.ones((h, w, 4), np.float32)
-                bg[..., :3] = background_rgb(self.background, w, h)
-                bg.setflags(write=False)
-                self._cache["background"] = bg
-            return bg
+        """The rendered background (cached), float32 ``(h, w, 4)`` RGBA, alpha 1: the
+        canvas of :meth:`background_canvas` with no margin."""
+        return self.background_canvas(0)
 
     def background_canvas(self, margin: int) -> np.ndarray:
         """The background over the image grown by ``margin`` pixels on every side
