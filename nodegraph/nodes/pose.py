@@ -447,6 +447,10 @@ def _fit_frame_nelder_mead(model: TreeModel, obs: np.ndarray, rows: np.ndarray,
     return q0 + res.x / scale
 
 
+#: the per-frame fit of each of :data:`FIT_METHODS`
+FRAME_FITS = {"least_squares": _fit_frame_least_squares, "nelder_mead": _fit_frame_nelder_mead}
+
+
 def _fill_unobserved(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     """Linear interpolation over time of each column where it was not observed;
     the nearest observed value before the first / after the last observation."""
@@ -704,7 +708,7 @@ def _robust_refit(model: TreeModel, obs: np.ndarray, Q: np.ndarray, known: np.nd
     ``known`` updated (a feature at zero weight constrains nothing), the final
     per-feature-frame weights ``(F, n)`` and the noise scale.
     """
-    fit = _fit_frame_least_squares if method == "least_squares" else _fit_frame_nelder_mead
+    fit = FRAME_FITS[method]
     rms, coords = feature_residuals(model, obs, Q)
     sigma = robust_noise_scale(coords)
     target = np.where(np.isfinite(rms), outlier_weights(rms / sigma, threshold), 1.0)
@@ -785,7 +789,7 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
     """
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; one of {', '.join(FIT_METHODS)}")
-    fit = _fit_frame_least_squares if method == "least_squares" else _fit_frame_nelder_mead
+    fit = FRAME_FITS[method]
     n_frames = next(iter(polys.values())).shape[0]
     s_all, a_all, d_all = _initial_estimates(model, polys)
     Q = np.full((n_frames, model.n_params), np.nan)
