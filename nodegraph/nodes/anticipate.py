@@ -468,10 +468,10 @@ def fit_catch_up(piece: np.ndarray, marks: np.ndarray, tau: int, last: int, limi
                 fast = sampled_snap(curve[:upto + 1] if upto >= 1 else curve[:1],
                                     piece[tau:end + 1], 0, max(upto, 0))
                 if fast > max_snap and np.isfinite(fast):
+                    # shallower from here on: every later L5 starts from this L3
                     recoil_scale = max_snap / fast
-            if recoil_scale < 1.0:
-                M[2, 1] = base + recoil_scale * (L[2, 1] - base)
-                curve = anticipation_curve(M, v5, frames, spline)
+                    L[2, 1] = M[2, 1] = base + recoil_scale * (L[2, 1] - base)
+                    curve = anticipation_curve(M, v5, frames, spline)
             edited = piece.copy()
             edited[tau + 1:end] = curve[1:-1]
             join = sampled_join(edited, piece, end) if end - tau >= 2 else 0.0
