@@ -28,7 +28,7 @@ import copy
 import numpy as np
 
 from ..errors import InputDataError
-from ..graph.types import ROOT_COMPONENTS, Poses, Skeleton, Tracks, Tree  # noqa: F401
+from ..graph.types import Poses, Skeleton, Tracks, Tree
 from .affine import affine_points, matmul2, matvec2
 
 
@@ -447,6 +447,10 @@ def _fit_frame_nelder_mead(model: TreeModel, obs: np.ndarray, rows: np.ndarray,
     return q0 + res.x / scale
 
 
+#: the per-frame fit of each of :data:`FIT_METHODS`
+FRAME_FITS = {"least_squares": _fit_frame_least_squares, "nelder_mead": _fit_frame_nelder_mead}
+
+
 def _fill_unobserved(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     """Linear interpolation over time of each column where it was not observed;
     the nearest observed value before the first / after the last observation."""
@@ -623,15 +627,23 @@ def feature_residuals(model: TreeModel, obs: np.ndarray, Q: np.ndarray):
         return rms, np.zeros(0)
     y, _, _ = model.world_batch(Q[ok])
     r = y - obs[ok]
-    sq = np.sum(r ** 2, -1)                                          # (T, V), NaN hidden
-    sub = np.full((int(ok.sum()), n), np.nan)
+    total, cnt = _feature_sums(model, np.sum(r ** 2, -1))          # NaN hidden
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms[ok] = np.where(cnt > 0, np.sqrt(total / (2 * cnt)), np.nan)
+    return rms, r[np.isfinite(r)]
+
+
+def _feature_sums(model: TreeModel, sq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and feature, the sum of ``sq`` ``(T, V)`` over the feature's vertices
+    and how many of them are finite (NaN ones left out): two ``(T, n)`` arrays."""
+    n = len(model.order)
+    total = np.empty((len(sq), n))
+    cnt = np.empty((len(sq), n), np.int64)
     for i in range(n):
         seg = sq[:, model.offsets[i]:model.offsets[i + 1]]
-        cnt = np.isfinite(seg).sum(1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sub[:, i] = np.where(cnt > 0, np.sqrt(np.nansum(seg, 1) / (2 * cnt)), np.nan)
-    rms[ok] = sub
-    return rms, r[np.isfinite(r)]
+        cnt[:, i] = np.isfinite(seg).sum(1)
+        total[:, i] = np.nansum(seg, 1)
+    return total, cnt
 
 
 def robust_noise_scale(coords: np.ndarray) -> float:
@@ -669,12 +681,8 @@ def track_jumps(model: TreeModel, obs: np.ndarray) -> np.ndarray:
     if F < 3:
         return out
     d = obs[1:-1] - 0.5 * (obs[:-2] + obs[2:])                      # (F-2, V, 2)
-    sq = np.sum(d ** 2, -1)
-    for i in range(n):
-        seg = sq[:, model.offsets[i]:model.offsets[i + 1]]
-        cnt = np.isfinite(seg).sum(1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[1:-1, i] = np.where(cnt > 0, np.sqrt(np.nansum(seg, 1) / np.maximum(cnt, 1)), 0.0)
+    total, cnt = _feature_sums(model, np.sum(d ** 2, -1))
+    out[1:-1] = np.where(cnt > 0, np.sqrt(total / np.maximum(cnt, 1)), 0.0)
     return out
 
 
@@ -700,7 +708,7 @@ def _robust_refit(model: TreeModel, obs: np.ndarray, Q: np.ndarray, known: np.nd
     ``known`` updated (a feature at zero weight constrains nothing), the final
     per-feature-frame weights ``(F, n)`` and the noise scale.
     """
-    fit = _fit_frame_least_squares if method == "least_squares" else _fit_frame_nelder_mead
+    fit = FRAME_FITS[method]
     rms, coords = feature_residuals(model, obs, Q)
     sigma = robust_noise_scale(coords)
     target = np.where(np.isfinite(rms), outlier_weights(rms / sigma, threshold), 1.0)
@@ -781,7 +789,7 @@ def _fit_sequence(model: TreeModel, polys: dict[str, np.ndarray], method: str = 
     """
     if method not in FIT_METHODS:
         raise ValueError(f"unknown fit method {method!r}; one of {', '.join(FIT_METHODS)}")
-    fit = _fit_frame_least_squares if method == "least_squares" else _fit_frame_nelder_mead
+    fit = FRAME_FITS[method]
     n_frames = next(iter(polys.values())).shape[0]
     s_all, a_all, d_all = _initial_estimates(model, polys)
     Q = np.full((n_frames, model.n_params), np.nan)
@@ -1019,10 +1027,7 @@ def fit_poses(tracks, skeleton: Skeleton, method: str = "least_squares", progres
         blocks.append(vals)
         if info.get("noise_scale") is not None:
             notes["noise_scale"][tree.root] = float(info["noise_scale"])
-        for i, f in enumerate(model.order):
-            w = info.get("weights", np.ones((len(vals), 1)))[:, i] if "weights" in info else None
-            if w is None:
-                continue
+        for f, w in zip(model.order, info.get("weights", np.ones((len(vals), 0))).T):
             if (w == 0).any():
                 notes["outliers"][f] = [int(n) for n in frame_numbers[w == 0]]
             part = (w > 0) & (w < 1)
