@@ -6,6 +6,7 @@ User errors print one line on stderr and exit with status 2; a traceback means a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -168,27 +169,30 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _verbose(run, argv) -> int:
-    """``run(argv)`` with the nodes' INFO lines on stderr (``--verbose``); warnings
-    keep their one path (showwarning), errors theirs."""
-    argv = [a for a in (sys.argv[1:] if argv is None else argv) if a not in ("--verbose", "-v")]
-    lg = logging.getLogger("nodegraph")
+@contextlib.contextmanager
+def _verbose():
+    """The nodes' INFO lines and the native libraries' words (``nodegraph.native``,
+    kept out of the terminal by :mod:`nodegraph.io.native_log`) on stderr, for
+    ``--verbose``; warnings keep their one path (showwarning), errors theirs."""
+    lg, native = logging.getLogger("nodegraph"), logging.getLogger("nodegraph.native")
     info = logging.StreamHandler(sys.stderr)
     info.setFormatter(logging.Formatter("nodegraph: %(message)s"))
     info.addFilter(lambda r: r.levelno < logging.WARNING)
     only_errors = logging.Filter()
     only_errors.filter = lambda r: r.levelno >= logging.ERROR
     roots = list(logging.getLogger().handlers)
-    level = lg.level
+    levels = lg.level, native.level
     for h in roots:
         h.addFilter(only_errors)
     lg.addHandler(info)
     lg.setLevel(logging.INFO)
+    native.setLevel(logging.DEBUG)
     try:
-        return run(argv)
+        yield
     finally:
         lg.removeHandler(info)
-        lg.setLevel(level)
+        lg.setLevel(levels[0])
+        native.setLevel(levels[1])
         for h in roots:
             h.removeFilter(only_errors)
 
@@ -197,10 +201,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format="nodegraph: %(message)s")
-    if getattr(args, "verbose", False):
-        # the libraries' own words, kept out of the terminal by nodegraph.io.native_log
-        logging.getLogger("nodegraph.native").setLevel(logging.DEBUG)
-        return _verbose(main, argv)
     # Dask's own chatter (cluster start-up, connections) is not the user's business;
     # its warnings (a worker died and was restarted) are.  Read by dask.config when
     # distributed is first imported, here and in the workers it starts.
@@ -211,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
 
     warnings.showwarning = show_warning
     try:
-        return args.func(args)
+        with _verbose() if getattr(args, "verbose", False) else contextlib.nullcontext():
+            return args.func(args)
     except NodegraphError as e:
         msg = " ".join(str(e).split())
         print(f"nodegraph: error: {msg}", file=sys.stderr)

@@ -139,7 +139,7 @@ def test_every_damaged_file_gives_one_line_naming_file_and_frame(tmp_path):
         graph, clip = _video_case(tmp_path, name, data)
         cases.append((name, ["run", graph, "--quiet", "--jobs", "1"]))
         files[name] = clip
-    # last: --verbose keeps its logger level for the rest of the process
+    # and one run with --verbose
     (tmp_path / "v").mkdir()
     loud, _ = _exr_case(tmp_path / "v", DAMAGED[8])       # damaged-09
     cases.append(("verbose", ["run", loud, "--quiet", "--jobs", "1", "--verbose"]))
