@@ -56,12 +56,20 @@ def analysis(g, scene, length=100):
     return sc, fit, bg
 
 
-def retexture(g, name, sc, poses, bg, tracks=None):
+def add_retexture(g, plate, tracks, poses, bg):
+    """A Retexture of ``plate``'s frames with ``tracks``' tracks, the edited ``poses``
+    and the clean plate ``bg``."""
     rt = g.add("Retexture", id="retexture")
-    g.connect(sc, "frames", rt, "plate")
-    g.connect(*(tracks or (sc, "tracks")), rt, "tracks")
+    g.connect(plate, "frames", rt, "plate")
+    g.connect(tracks, "tracks", rt, "tracks")
     g.connect(poses, "poses", rt, "poses")
     g.connect(bg, "image", rt, "background")
+    return rt
+
+
+def retexture(g, name, sc, poses, bg, tracks=None):
+    """add_retexture (tracks: ``sc``'s unless given) written out, with an overlay."""
+    rt = add_retexture(g, sc, tracks or sc, poses, bg)
     w = g.add("WriteImages", id="write", path=f"out/{name}/{name}.####.exr", compression="zip",
               preview=f"out/{name}/preview/{name}.####.png")
     g.connect(rt, "frames", w, "frames")
@@ -139,11 +147,7 @@ def walker_handheld():
     sc, cam, st, tt, fit, bg = handheld(g)
     ex = g.add("Exaggerate", id="exaggerate", factor=2.0, holds=walker_holds())
     g.connect(fit, "poses", ex, "poses")
-    rt = g.add("Retexture", id="retexture")
-    g.connect(st, "frames", rt, "plate")
-    g.connect(tt, "tracks", rt, "tracks")
-    g.connect(ex, "poses", rt, "poses")
-    g.connect(bg, "image", rt, "background")
+    rt = add_retexture(g, st, tt, ex, bg)
     back = g.add("Stabilise", id="unstabilise", invert=True)
     g.connect(rt, "frames", back, "frames")
     g.connect(cam, "camera", back, "camera")
@@ -298,7 +302,7 @@ def jumping_jacks():
     bg = g.add("BackgroundPlate", id="background")
     g.connect(v, "frames", bg, "plate")
     g.connect(t, "tracks", bg, "tracks")
-    retexture(g, name, v, ex, bg, tracks=(t, "tracks"))
+    retexture(g, name, v, ex, bg, tracks=t)
     return g
 
 
