@@ -47,8 +47,10 @@ def walker_holds(speed=0.5):
     return holds
 
 
-def analysis(g, scene, length=100):
-    sc = g.add("SyntheticScene", id="scene", scene=scene, length=length)
+def analysis(g, scene, length=100, **params):
+    """The synthetic ``scene`` (more SyntheticScene ``params`` if given), its doll
+    analysis and clean plate."""
+    sc = g.add("SyntheticScene", id="scene", scene=scene, length=length, **params)
     fit = add_doll_analysis(g, sc)["fit"]
     bg = g.add("BackgroundPlate", id="background")
     g.connect(sc, "frames", bg, "plate")

@@ -85,23 +85,20 @@ def test_edited_polygons_do_not_depend_on_blas_threads():
 
 def walker_render_graph(folder):
     """The issue's case: a 1920x1080 walker (24 frames, tracker noise 0.5 px),
-    analysed, exaggerated and re-textured to EXR."""
-    from nodegraph.recipes import add_doll_analysis
+    analysed, exaggerated and re-textured to EXR, wired as graphs/build_examples.py
+    wires walker_exaggerate."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "build_examples", os.path.join(os.path.dirname(__file__), "..", "graphs",
+                                       "build_examples.py"))
+    builder = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(builder)
     os.makedirs(folder, exist_ok=True)
     g = ng.Graph()
-    sc = g.add("SyntheticScene", id="scene", scene="walker", length=24, width=1920,
-               height=1080, noise=0.5)
-    fit = add_doll_analysis(g, sc)["fit"]
-    bg = g.add("BackgroundPlate", id="background")
-    g.connect(sc, "frames", bg, "plate")
-    g.connect(sc, "tracks", bg, "tracks")
+    sc, fit, bg = builder.analysis(g, "walker", length=24, width=1920, height=1080, noise=0.5)
     ex = g.add("Exaggerate", id="exaggerate", factor=2.0)
     g.connect(fit, "poses", ex, "poses")
-    rt = g.add("Retexture", id="retexture")
-    g.connect(sc, "frames", rt, "plate")
-    g.connect(sc, "tracks", rt, "tracks")
-    g.connect(ex, "poses", rt, "poses")
-    g.connect(bg, "image", rt, "background")
+    rt = builder.add_retexture(g, sc, sc, ex, bg)
     w = g.add("WriteImages", id="write", path="out/w.####.exr", compression="zip")
     g.connect(rt, "frames", w, "frames")
     return g.save(os.path.join(folder, "graph.json"))
