@@ -615,23 +615,13 @@ class Evaluator:
             self.stats.nodes[node_id].computed += 1
             self.stats.nodes[node_id].seconds += time.perf_counter() - t0
 
-    def frame_tasks(self, node_id: str, warn: bool = True) -> list[int]:
-        """The frames of frame sink ``node_id`` this run writes (its own, selected)."""
-        return self.frame_tasks_of(node_id, warn)[1]
-
-    def frame_tasks_of(self, node_id: str, warn: bool = True) -> tuple[list[int], list[int]]:
-        """Every frame of frame sink ``node_id``, and those ``--frames`` selects."""
+    def frame_tasks_of(self, node_id: str) -> tuple[list[int], list[int]]:
+        """Every frame of frame sink ``node_id``, and those ``--frames`` selects
+        (:func:`_check_selection` judges an empty selection)."""
         cls = self.graph.node_type(node_id)
-        inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
-        every = cls().frames_to_write(ctx, **inputs)
-        frames = ctx.select_frames(every)
-        if warn and every and not frames:
-            # one sink's frames outside --frames while another's are inside
-            warnings.warn(f"node '{node_id}': none of its frames "
-                          f"({format_frame_list(every)}) is among --frames "
-                          f"{format_frame_list(self.frame_selection)}; nothing to write")
-        return list(every), frames
+        every = cls().frames_to_write(ctx, **self.inputs_of(node_id))
+        return list(every), ctx.select_frames(every)
 
     def _write_frame(self, node, ctx, node_id, n, inputs) -> str:
         # timed like a lazy frame, so the sink's own time excludes its inputs' frames
@@ -712,7 +702,7 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
         # writes anything
         shot = {}
         for node_id in frame_sinks:
-            shot[node_id], selected = ev.frame_tasks_of(node_id, warn=False)
+            shot[node_id], selected = ev.frame_tasks_of(node_id)
             frame_work.append((node_id, selected))
         _check_selection(ev, shot, frame_work)
         for node_id in order:
