@@ -42,11 +42,6 @@ log = logging.getLogger("nodegraph")
 # ------------------------------------------------------------------------ disk cache
 
 
-def _types_layout() -> str:
-    """The port types' layout digest (see :func:`.cachecodec.types_layout`)."""
-    return cachecodec.types_layout()
-
-
 class _CacheWriteError(NodegraphError):
     """atomic_write's failure, re-worded for the cache folder by DiskCache.put."""
 
@@ -71,7 +66,7 @@ class DiskCache:
     def path(self, key: str) -> str:
         # the file name also carries the port types' layout: code whose Tracks, Poses...
         # gained or lost a field never reads entries written by other code
-        name = hash_values(_types_layout(), key)
+        name = hash_values(cachecodec.types_layout(), key)
         return os.path.join(self.root, name[:2], name + ".ngc")
 
     def get(self, key: str, label: str = "") -> Any | None:
