@@ -561,8 +561,8 @@ class Evaluator:
             self.cache.put(key, self.memo[key])
         self._on_disk.add((self.cache.root, key))
 
-    def _check_result(self, node_id: str, cls: type[Node], result, inputs: dict | None = None,
-                      ctx: Context | None = None) -> dict:
+    def _check_result(self, node_id: str, cls: type[Node], result, inputs: dict,
+                      ctx: Context) -> dict:
         if not isinstance(result, dict):
             raise TypeError(f"{cls.type_name}.compute must return a dict of outputs")
         for out in cls.outputs:
@@ -584,9 +584,7 @@ class Evaluator:
                 value._frame_hashes.clear()
                 value.frame_key = None
                 if cls.has_frame_signature():
-                    value.frame_key = _FrameKey(cls(), ctx or self.context(node_id),
-                                                inputs if inputs is not None
-                                                else self.inputs_of(node_id), out.name)
+                    value.frame_key = _FrameKey(cls(), ctx, inputs, out.name)
         return result
 
     # -- sinks --------------------------------------------------------------------
