@@ -291,6 +291,7 @@ class Graph:
         param of a node that is not a sink names a file, or a sequence pattern with at
         least one frame (``validate`` and ``run`` check this before any work)."""
         from glob import glob
+        from .evaluate import glob_escape
         from .framelist import FRAME_TOKEN
         base = self.base_dir
         for n in sorted(self.nodes if node_ids is None else node_ids):
@@ -309,7 +310,7 @@ class Graph:
                 fix = ("fix the path (a relative one is read from the graph file's "
                        f"folder {base}) or --set {n}.{p.name}=PATH")
                 if FRAME_TOKEN.search(os.path.basename(full)):
-                    pattern = FRAME_TOKEN.sub("*", re.sub(r"([\[\]*?])", r"[\1]", full))
+                    pattern = FRAME_TOKEN.sub("*", glob_escape(full))
                     if glob(pattern):
                         continue
                     raise ValidationError(f"{where}: no frame of the sequence is on disk "
