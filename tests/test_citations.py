@@ -43,7 +43,7 @@ def test_no_citation_points_outside_the_repository():
 
 
 def test_every_cited_repository_path_exists():
-    missing = []
+    missing, checked = [], 0
     for p in _tracked_files():
         if p.relative_to(ROOT).parts[0] == "tests":   # tests build paths in temp folders
             continue
@@ -52,6 +52,8 @@ def test_every_cited_repository_path_exists():
             cited = m.group(1).rstrip(".")
             if "*" in cited or "#" in cited or "<" in cited:
                 continue
+            checked += 1
             if not (ROOT / cited).exists():
                 missing.append(f"{p.relative_to(ROOT)}: {cited}")
+    assert checked, "no citation found: the file list or the pattern is broken"
     assert not missing, "cited paths that do not exist:\n" + "\n".join(sorted(set(missing)))
