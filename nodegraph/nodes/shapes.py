@@ -505,7 +505,5 @@ class ReadShapesSVG(Node):
             kf = parse_frame_list(p["key_frames"]) if p.get("key_frames") else None
             fr = parse_frame_list(p["frames"]) if p.get("frames") else None
             return {"tracks": read_key_shapes(p["path"], p.get("frame"), kf, fr)}
-        except ValueError as e:
-            raise ctx.error(str(e)) from None
-        except NodegraphError as e:
+        except (ValueError, NodegraphError) as e:
             raise ctx.error(str(e)) from None
