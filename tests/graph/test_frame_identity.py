@@ -79,6 +79,7 @@ def test_an_edit_of_k_pose_rows_rewrites_k_frames_and_an_analysis_change_all(
     for n in (1002, 1008, 1020):
         a = read_exr(str(tmp_path / "out" / f"rt.{n}.exr"))
         b = read_exr(str(fresh / "out" / f"rt.{n}.exr"))
+        assert a.pixels and set(a.pixels) == set(b.pixels), n
         for c in a.pixels:
             np.testing.assert_array_equal(a.pixels[c], b.pixels[c], err_msg=f"{n} {c}")
     # an analysis change that moves every pose row (another pivot method: the pivot
