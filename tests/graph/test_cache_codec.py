@@ -100,10 +100,14 @@ def test_plain_data_round_trips_and_anything_else_is_refused():
             cachecodec.encode_entry("k", {"x": [bad]})
 
 
-def test_an_entry_for_another_key_or_layout_is_refused():
+def test_an_entry_for_another_key_or_layout_is_refused(monkeypatch):
     blob = cachecodec.encode_entry("one", TimeMap([1], [1.0]))
     with pytest.raises(cachecodec.CacheFormatError, match="another node hash"):
         cachecodec.decode_entry(blob, "two")
+    # code whose port types have other fields (another layout digest)
+    monkeypatch.setattr(cachecodec, "_LAYOUT", ["another layout"])
+    with pytest.raises(cachecodec.CacheFormatError, match="other port type fields"):
+        cachecodec.decode_entry(blob, "one")
 
 
 # ---------------------------------------------------- every registered node's values
