@@ -52,10 +52,11 @@ class DiskCache:
     Reading an entry parses JSON and plain ``.npy`` arrays and builds port type values
     from them, so an entry (whoever wrote it) can hold wrong data but never run code;
     a checksum catches corruption.  Entries of the old pickled format (``*.pkl``) are
-    never opened: their nodes are recomputed.  A write goes to a temporary file in the same folder and is renamed into place,
-    so two processes computing the same node at once both succeed and one wins
-    cleanly, and a killed process never leaves a partial entry.  An entry whose
-    checksum fails is reported, removed and recomputed, never trusted.
+    never opened: their nodes are recomputed.  A write goes to a temporary file in the
+    same folder and is renamed into place, so two processes computing the same node at
+    once both succeed and one wins cleanly, and a killed process never leaves a partial
+    entry.  An entry whose checksum fails is reported, removed and recomputed, never
+    trusted.
     """
 
     MAGIC = cachecodec.MAGIC
@@ -399,7 +400,8 @@ def _file_signature(base_dir: str, value: str) -> list:
     if os.path.isfile(full):
         files = [full]
     else:
-        files = sorted(glob(FRAME_TOKEN.sub("*", glob_escape(full)))) if FRAME_TOKEN.search(full) else []
+        files = (sorted(glob(FRAME_TOKEN.sub("*", glob_escape(full))))
+                 if FRAME_TOKEN.search(full) else [])
     sig = []
     for f in files:
         try:
