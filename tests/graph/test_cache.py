@@ -122,7 +122,7 @@ def test_temporary_files_of_killed_writers_are_swept(tmp_path):
     path = chain(tmp_path)
     ng.run(path, progress=False)
     entry = next((tmp_path / ".nodegraph-cache").rglob("*.ngc"))
-    # the hidden temporary names nodegraph.io.atomic writes entries under
+    # the hidden temporary names nodegraph.graph.atomic writes entries under
     old = entry.parent / f".{entry.name}.killedlongago.tmp"
     fresh = entry.parent / f".{entry.name}.stillwriting.tmp"
     old.write_bytes(b"partial")
