@@ -42,11 +42,6 @@ log = logging.getLogger("nodegraph")
 # ------------------------------------------------------------------------ disk cache
 
 
-def _types_layout() -> str:
-    """The port types' layout digest (see :func:`.cachecodec.types_layout`)."""
-    return cachecodec.types_layout()
-
-
 class _CacheWriteError(NodegraphError):
     """atomic_write's failure, re-worded for the cache folder by DiskCache.put."""
 
@@ -57,10 +52,11 @@ class DiskCache:
     Reading an entry parses JSON and plain ``.npy`` arrays and builds port type values
     from them, so an entry (whoever wrote it) can hold wrong data but never run code;
     a checksum catches corruption.  Entries of the old pickled format (``*.pkl``) are
-    never opened: their nodes are recomputed.  A write goes to a temporary file in the same folder and is renamed into place,
-    so two processes computing the same node at once both succeed and one wins
-    cleanly, and a killed process never leaves a partial entry.  An entry whose
-    checksum fails is reported, removed and recomputed, never trusted.
+    never opened: their nodes are recomputed.  A write goes to a temporary file in the
+    same folder and is renamed into place, so two processes computing the same node at
+    once both succeed and one wins cleanly, and a killed process never leaves a partial
+    entry.  An entry whose checksum fails is reported, removed and recomputed, never
+    trusted.
     """
 
     MAGIC = cachecodec.MAGIC
@@ -71,7 +67,7 @@ class DiskCache:
     def path(self, key: str) -> str:
         # the file name also carries the port types' layout: code whose Tracks, Poses...
         # gained or lost a field never reads entries written by other code
-        name = hash_values(_types_layout(), key)
+        name = hash_values(cachecodec.types_layout(), key)
         return os.path.join(self.root, name[:2], name + ".ngc")
 
     def get(self, key: str, label: str = "") -> Any | None:
@@ -404,7 +400,8 @@ def _file_signature(base_dir: str, value: str) -> list:
     if os.path.isfile(full):
         files = [full]
     else:
-        files = sorted(glob(FRAME_TOKEN.sub("*", glob_escape(full)))) if FRAME_TOKEN.search(full) else []
+        files = (sorted(glob(FRAME_TOKEN.sub("*", glob_escape(full))))
+                 if FRAME_TOKEN.search(full) else [])
     sig = []
     for f in files:
         try:
@@ -566,8 +563,8 @@ class Evaluator:
             self.cache.put(key, self.memo[key])
         self._on_disk.add((self.cache.root, key))
 
-    def _check_result(self, node_id: str, cls: type[Node], result, inputs: dict | None = None,
-                      ctx: Context | None = None) -> dict:
+    def _check_result(self, node_id: str, cls: type[Node], result, inputs: dict,
+                      ctx: Context) -> dict:
         if not isinstance(result, dict):
             raise TypeError(f"{cls.type_name}.compute must return a dict of outputs")
         for out in cls.outputs:
@@ -589,9 +586,7 @@ class Evaluator:
                 value._frame_hashes.clear()
                 value.frame_key = None
                 if cls.has_frame_signature():
-                    value.frame_key = _FrameKey(cls(), ctx or self.context(node_id),
-                                                inputs if inputs is not None
-                                                else self.inputs_of(node_id), out.name)
+                    value.frame_key = _FrameKey(cls(), ctx, inputs, out.name)
         return result
 
     # -- sinks --------------------------------------------------------------------
@@ -615,23 +610,13 @@ class Evaluator:
             self.stats.nodes[node_id].computed += 1
             self.stats.nodes[node_id].seconds += time.perf_counter() - t0
 
-    def frame_tasks(self, node_id: str, warn: bool = True) -> list[int]:
-        """The frames of frame sink ``node_id`` this run writes (its own, selected)."""
-        return self.frame_tasks_of(node_id, warn)[1]
-
-    def frame_tasks_of(self, node_id: str, warn: bool = True) -> tuple[list[int], list[int]]:
-        """Every frame of frame sink ``node_id``, and those ``--frames`` selects."""
+    def frame_tasks_of(self, node_id: str) -> tuple[list[int], list[int]]:
+        """Every frame of frame sink ``node_id``, and those ``--frames`` selects
+        (:func:`_check_selection` judges an empty selection)."""
         cls = self.graph.node_type(node_id)
-        inputs = self.inputs_of(node_id)
         ctx = self.context(node_id)
-        every = cls().frames_to_write(ctx, **inputs)
-        frames = ctx.select_frames(every)
-        if warn and every and not frames:
-            # one sink's frames outside --frames while another's are inside
-            warnings.warn(f"node '{node_id}': none of its frames "
-                          f"({format_frame_list(every)}) is among --frames "
-                          f"{format_frame_list(self.frame_selection)}; nothing to write")
-        return list(every), frames
+        every = cls().frames_to_write(ctx, **self.inputs_of(node_id))
+        return list(every), ctx.select_frames(every)
 
     def _write_frame(self, node, ctx, node_id, n, inputs) -> str:
         # timed like a lazy frame, so the sink's own time excludes its inputs' frames
@@ -712,7 +697,7 @@ def run_graph(graph, frames: str | None = None, outputs: Iterable[str] | None = 
         # writes anything
         shot = {}
         for node_id in frame_sinks:
-            shot[node_id], selected = ev.frame_tasks_of(node_id, warn=False)
+            shot[node_id], selected = ev.frame_tasks_of(node_id)
             frame_work.append((node_id, selected))
         _check_selection(ev, shot, frame_work)
         for node_id in order:
