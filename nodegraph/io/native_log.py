@@ -92,10 +92,11 @@ def warn_once(path: str, messages, frame: int | None = None) -> None:
     message for the whole run, however many frames (and worker processes) repeat it.
     The messages themselves are logged by the captures, for ``--verbose``.
 
-    In the main process it is a Python warning (the CLI prints it as one
-    ``nodegraph: warning:`` line); a worker process, which has no such formatting,
-    writes that line itself.  Workers see which warnings were given through marker
-    files in a folder named by the main process (:data:`WARNED_DIR_VAR`).
+    It is a Python warning, in a worker too: the engine hands a worker's warnings back
+    to the main process (nodegraph.graph.parallel), which prints each as one
+    ``nodegraph: warning:`` line, so a Dask worker's warning reaches the user's
+    terminal rather than the worker's log.  Workers see which warnings were given
+    through marker files in a folder named by the main process (:data:`WARNED_DIR_VAR`).
     """
     if not messages:
         return
@@ -108,15 +109,7 @@ def warn_once(path: str, messages, frame: int | None = None) -> None:
         _WARNED.add(key)
     if not _first_in_run(key):
         return
-    import multiprocessing
-    if multiprocessing.parent_process() is None:
-        warnings.warn(f"{where}: {msg}", stacklevel=3)
-    else:
-        try:
-            sys.stderr.write(f"nodegraph: warning: {' '.join(f'{where}: {msg}'.split())}\n")
-            sys.stderr.flush()
-        except Exception:
-            pass
+    warnings.warn(f"{where}: {msg}", stacklevel=3)
 
 
 #: environment variable naming the folder of a run's given-warning markers
