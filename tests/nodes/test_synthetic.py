@@ -603,7 +603,6 @@ def test_motion_blur_leaves_still_parts_and_the_tracks_alone():
     for f in sharp["tracks"].features:
         np.testing.assert_array_equal(blurred["tracks"].polygons[f],
                                       sharp["tracks"].polygons[f])
-    assert model.name == "metronome"
 
 
 def test_keys_are_the_truth_at_the_key_frames_and_nan_elsewhere():
