@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
-from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks
+from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks, hash_values
 from .affine import affine_points
 from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
                     offset_for_area, offset_polygon, polygon_distance,
@@ -1296,16 +1296,26 @@ class Retexture(Node):
 
     def frame_signature(self, ctx, frame, inputs):
         """What output frame ``frame`` uses (see Node.frame_signature): its pose row
-        (values, source time, layers) and the skeleton, the tracks, the background,
-        and every plate frame (eq. 7.32 may take texture from any); params are in
-        the frame's hash already.  An edit of k pose rows re-renders k frames."""
+        (values, source time, layers) and the skeleton, and what every frame uses
+        alike (:meth:`sequence_signature`); params are in the frame's hash already.  An
+        edit of k pose rows re-renders k frames."""
         from ..graph.node import poses_row
-        plate = inputs["plate"]
-        matte = inputs.get("matte")
-        return [poses_row(inputs["poses"], frame), ctx.input_hash("tracks"),
-                ctx.input_hash("background"),
+        return [poses_row(inputs["poses"], frame), self.sequence_signature(ctx, inputs)]
+
+    def sequence_signature(self, ctx, inputs) -> str:
+        """The hash of what every output frame uses: the tracks, the background, and
+        every plate (and matte) frame (eq. 7.32 may take texture from any).  Computed
+        once per set of inputs, not once per output frame: it hashes every plate
+        frame's hash, so per frame a sequence's signatures would cost frames^2."""
+        plate, matte = inputs["plate"], inputs.get("matte")
+        got = getattr(self, "_sequence_signature", None)
+        if got is None or got[0] is not ctx or got[1] is not plate or got[2] is not matte:
+            sig = hash_values(
+                ctx.input_hash("tracks"), ctx.input_hash("background"),
                 [plate.frame_hash(n) for n in plate.frame_numbers],
-                None if matte is None else [matte.frame_hash(n) for n in matte.frame_numbers]]
+                None if matte is None else [matte.frame_hash(n) for n in matte.frame_numbers])
+            got = self._sequence_signature = (ctx, plate, matte, sig)
+        return got[3]
 
 
 class RenderFrame:
