@@ -758,13 +758,11 @@ class Retexturer:
         base = read(base_n)
 
         base_row = self._track_rows.get(base_n)
-        after, before, cover = {}, {}, {}
+        after, before = {}, {}
         for f in self.features:
             p = self.edited_polygon(f, k)
-            box = polygon_bbox(p, self.shape, pad=1)
-            if box is not None:
+            if polygon_bbox(p, self.shape, pad=1) is not None:
                 after[f] = p
-                cover[f] = (box, coverage_in_box(p, box))
             if base_row is not None and f in self.tracks.polygons:
                 q = self.tracks.polygons[f][base_row]
                 if np.isfinite(q).all():
@@ -785,6 +783,11 @@ class Retexturer:
         if self.mode == "matte":
             return self._render_matte(k, read, base_n, base_row, after, before, changed,
                                       return_info)
+        # (mode="matte" takes its coverages over its own region, so only here)
+        cover = {}
+        for f, p in after.items():
+            box = polygon_bbox(p, self.shape, pad=1)
+            cover[f] = (box, coverage_in_box(p, box))
         matte = np.zeros((H, W), np.float32)
         for f, (box, cov) in cover.items():
             sub = matte[box.slices]
