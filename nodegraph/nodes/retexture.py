@@ -456,7 +456,7 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, matte_frames=None, roto_widths: dict | None = None):
+                 grow: float = 0.0, matte_frames=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         if mode not in RENDER_MODES:
@@ -499,7 +499,7 @@ class Retexturer:
         self.src = source_transforms(sk, tracks, transform)
         self._given_refs = dict(self.refs)
         self._grown = None
-        self._widths = None if roto_widths is None else dict(roto_widths)
+        self._widths = None        # given by use_roto_widths
         self.src_polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
                           for f, (A, b, _) in self.src.items()}
         self.edit = edited_transforms(poses)
@@ -857,7 +857,7 @@ class Retexturer:
         spaced rows, at most 5, offset by :func:`.matte.offset_polygon`); then the
         polygon-exact layers take the whole limb and no background, and a nearer limb's
         rim is not left on the part behind it.  Without ``fit_roto`` every part grows
-        by ``grow``; ``roto_widths`` given to the constructor (sequence-level work the
+        by ``grow``; widths given to :meth:`use_roto_widths` (sequence-level work the
         node caches) are used as they are.  Returns ``{feature: px}``."""
         with self._lock:
             if self._grown is not None:
@@ -909,6 +909,14 @@ class Retexturer:
                 self._crops.clear()
                 self._grown = widths
         return self._grown
+
+    def use_roto_widths(self, widths: dict) -> None:
+        """Grow the parts by ``widths`` (``{feature: px}``, a :meth:`fit_roto` of the
+        same inputs, e.g. from the node's cache) instead of estimating them; nothing
+        to do if they are grown already."""
+        with self._lock:
+            if self._grown is None:
+                self._widths = dict(widths)
 
     def row_matte(self, row: int, image) -> dict | None:
         """The subject's matte in the plate frame of tracks row ``row`` (``image``):
@@ -1289,9 +1297,7 @@ class Retexture(Node):
                            **ctx.params)
             if ctx.params["mode"] == "matte":
                 # sequence-level work: the roto widths once, shared by farm workers
-                r = Retexturer(plate, tracks, poses, background, matte_frames=matte,
-                               roto_widths=ctx.cached("roto_widths", r.fit_roto),
-                               **ctx.params)
+                r.use_roto_widths(ctx.cached("roto_widths", r.fit_roto))
         except ValueError as e:
             raise ctx.error(str(e)) from None
         return {"frames": plate.derive(RenderFrame(r), frame_numbers=poses.frames,
