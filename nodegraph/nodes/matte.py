@@ -250,13 +250,23 @@ def refine_matte(alpha, guide, radius: int = 2, eps: float = 1e-3) -> np.ndarray
     return np.clip(q, 0.0, 1.0).astype(np.float32)
 
 
-def grow_colour(colour, have, iterations: int) -> np.ndarray:
+def grow_colour(colour, have, iterations: int):
     """``colour`` (h, w, C) spread from the pixels in ``have`` into their neighbours,
-    one pixel a pass (each new pixel the mean of its known 3x3 neighbours)."""
+    one ring a pass (each new pixel the mean of its known 3x3 neighbours: normalised
+    convolution with a 3x3 box).  Returns ``(colour, have)``, ``have`` the pixels that
+    now have one.
+
+    Retexture's anti-aliased edge texels, which no source frame shows unmixed with
+    what lay behind, so take the colour of the feature just inside them (an edge
+    composited with its coverage blends feature and background as the plate did);
+    the keyer's foreground at the edge band, from the nearest sure-subject pixels.
+    """
     c = np.where(have[..., None], colour, 0.0).astype(np.float32)
     w = have.astype(np.float32)
     C = c.shape[2]
     for _ in range(int(iterations)):
+        if w.all():
+            break
         cb = cv2.boxFilter(c, -1, (3, 3), normalize=False,
                            borderType=cv2.BORDER_CONSTANT).reshape(c.shape)
         wb = cv2.boxFilter(w, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
@@ -265,7 +275,7 @@ def grow_colour(colour, have, iterations: int) -> np.ndarray:
             break
         c[grow] = cb[grow] / wb[grow][:, None]
         w[grow] = 1.0
-    return c.reshape(*c.shape[:2], C)
+    return c.reshape(*c.shape[:2], C), w > 0
 
 
 def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
@@ -285,7 +295,7 @@ def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
     out = cv2.dilate(hard, disk) == 0
     P = np.asarray(plate, np.float32)
     B = np.asarray(clean, np.float32)
-    F = grow_colour(P, sure, 2 * radius + 1)
+    F, _ = grow_colour(P, sure, 2 * radius + 1)
     d = F - B
     den = (d * d).sum(-1)
     num = ((P - B) * d).sum(-1)

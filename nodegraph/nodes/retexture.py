@@ -15,7 +15,7 @@ from ..graph.node import Input, Node, Output, Param
 from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks, hash_values
 from .affine import affine_points
 from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
-                    offset_for_area, offset_polygon, polygon_distance,
+                    grow_colour, offset_for_area, offset_polygon, polygon_distance,
                     polygon_perimeter, rim_widths, skinning_weights, subject_matte)
 from .raster import BBox, coverage_in_box, over, polygon_bbox
 
@@ -323,31 +323,6 @@ def cv2_inverse_map(M, m, out_origin, src_origin) -> np.ndarray:
     return np.hstack([M, (M @ o + m - s)[:, None]])
 
 
-def extend_texture(colour: np.ndarray, have: np.ndarray, iterations: int = 4):
-    """Grow ``colour`` (h, w, C) from the texels in ``have`` into their neighbours.
-
-    Normalised convolution with a 3x3 box, one ring per iteration: it gives the
-    anti-aliased edge texels, which no source frame shows unmixed with what lay behind,
-    the colour of the feature just inside them, so an edge composited with its coverage
-    blends feature and background as the plate did.  Returns ``(colour, have)``.
-    """
-    h, w, C = colour.shape
-    c = np.where(have[..., None], colour, 0.0).astype(np.float32)
-    wgt = have.astype(np.float32)
-    for _ in range(int(iterations)):
-        if wgt.all():
-            break
-        cb = cv2.boxFilter(c, -1, (3, 3), normalize=False,
-                           borderType=cv2.BORDER_CONSTANT).reshape(h, w, C)
-        wb = cv2.boxFilter(wgt, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        grow = (wb > 0) & (wgt == 0)
-        if not grow.any():
-            break
-        c[grow] = cb[grow] / wb[grow][:, None]
-        wgt[grow] = 1.0
-    return c, wgt > 0
-
-
 def remap_points(image: np.ndarray, x, y, row: int = 4096) -> np.ndarray:
     """``image`` sampled bilinearly at the points ``(x, y)`` (N,) (cv2 pixel convention),
     0 outside: (N,) or (N, C).  cv2.remap over a (N / row, row) map (its maps must be
@@ -438,7 +413,7 @@ class Retexturer:
     (cv2.warpAffine), edge pixels over the background unpremultiplied against the clean
     plate; texels occluded there by a nearer feature (or outside the image) taken from
     t-1, t+1, t-2, ... up to ``hole_search`` rows; slivers still missing grown from
-    their neighbours (:func:`extend_texture`, ``hole_extend`` px), then the mean colour
+    their neighbours (:func:`.matte.grow_colour`, ``hole_extend`` px), then the mean colour
     of the recovered texture.  Features are composited back to front by layer with
     their exact anti-aliased coverage over the background, inside the region covered by
     the subject before or after the edit (dilated, then feathered); elsewhere the plate
@@ -732,7 +707,7 @@ class Retexturer:
             self.background[box.slices][need].mean(axis=0)
         # slivers no frame shows unmixed (edges against a nearer or farther feature,
         # the seam around a joint) take their neighbours' colour, up to hole_extend px
-        colour, have = extend_texture(colour, have, self.hole_extend)
+        colour, have = grow_colour(colour, have, self.hole_extend)
         left = need & ~have
         if left.any():
             # holes no nearby frame shows: the mean colour of the recovered texture
