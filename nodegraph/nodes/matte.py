@@ -135,17 +135,6 @@ def blended_source_points(weights, M, m, x, y):
     return np.where(none, x, sx / safe), np.where(none, y, sy / safe)
 
 
-def blended_source_map(weights, M, m, box: BBox):
-    """:func:`blended_source_points` of every pixel of ``box`` (``weights`` (P, h, w)),
-    as cv2.remap maps (float32, cv2's pixel convention: centres at integers)."""
-    h, w = box.shape
-    x = (np.arange(w, dtype=np.float64) + box.x0 + 0.5)[None, :]
-    y = (np.arange(h, dtype=np.float64) + box.y0 + 0.5)[:, None]
-    sx, sy = blended_source_points(weights, M, m, np.broadcast_to(x, (h, w)),
-                                   np.broadcast_to(y, (h, w)))
-    return (sx - 0.5).astype(np.float32), (sy - 0.5).astype(np.float32)
-
-
 def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     """How far the matte reaches beyond each part's polygon, as (area, outline) sums:
     the width of the rim the roto missed is ``area / outline`` px.

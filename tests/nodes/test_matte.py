@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from nodegraph.nodes.matte import (blended_source_map, corner_coefficient, offset_for_area,
-                                   offset_polygon, polygon_distance, projection_matte,
+from nodegraph.nodes.matte import (blended_source_points, corner_coefficient,
+                                   offset_for_area, offset_polygon, polygon_distance, projection_matte,
                                    rim_widths, skinning_weights)
 from nodegraph.nodes.raster import BBox, coverage_in_box
 
@@ -45,7 +45,18 @@ def test_skinning_weights_depth_inside_softmax_outside_zero_beyond_reach():
     assert w2[0, 10, 20] == 1.0 and w2[0, 10, 26] == 1.0 and w2[1, 10, 28] == 1.0
 
 
-def test_blended_source_map_averages_the_parts_maps():
+def blended_source_map(weights, M, m, box: BBox):
+    """:func:`blended_source_points` of every pixel centre of ``box``, in cv2's pixel
+    convention (centres at integers), as cv2.remap would take it."""
+    h, w = box.shape
+    x = (np.arange(w, dtype=np.float64) + box.x0 + 0.5)[None, :]
+    y = (np.arange(h, dtype=np.float64) + box.y0 + 0.5)[:, None]
+    sx, sy = blended_source_points(weights, M, m, np.broadcast_to(x, (h, w)),
+                                   np.broadcast_to(y, (h, w)))
+    return sx - 0.5, sy - 0.5
+
+
+def test_blended_source_points_average_the_parts_maps():
     box = BBox(3, 4, 11, 10)                       # 8 x 6 pixels
     I = np.eye(2)
     w = np.zeros((2, 6, 8), np.float32)
