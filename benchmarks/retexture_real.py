@@ -37,8 +37,7 @@ from nodegraph.nodes.exaggerate import exaggerate_poses  # noqa: E402
 from nodegraph.nodes.pose import fit_poses  # noqa: E402
 from nodegraph.nodes.retexture import Retexturer, background_plate  # noqa: E402
 from nodegraph.nodes.synthetic import linear_to_srgb, srgb_to_linear  # noqa: E402
-
-CLIP = os.path.join(ROOT, "data", "jumping_jacks", "jumping_jacks.mp4")
+from real_shot import CLIP  # noqa: E402
 
 
 class DecodedClip:
