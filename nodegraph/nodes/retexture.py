@@ -393,7 +393,7 @@ def background_dilate(mode: str, dilate: int, reach: float) -> int:
 
 def given_matte_channel(channel_names) -> str:
     """The channel of a separate matte input used when none is named: A, else Y, else
-    the first."""
+    matte, else the first."""
     for name in ("A", "Y", "matte"):
         if name in channel_names:
             return name
