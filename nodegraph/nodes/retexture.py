@@ -12,10 +12,10 @@ import cv2
 import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
-from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks
+from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks, hash_values
 from .affine import affine_points
 from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
-                    offset_for_area, offset_polygon, polygon_distance,
+                    grow_colour, offset_for_area, offset_polygon, polygon_distance,
                     polygon_perimeter, rim_widths, skinning_weights, subject_matte)
 from .raster import BBox, coverage_in_box, over, polygon_bbox
 
@@ -323,31 +323,6 @@ def cv2_inverse_map(M, m, out_origin, src_origin) -> np.ndarray:
     return np.hstack([M, (M @ o + m - s)[:, None]])
 
 
-def extend_texture(colour: np.ndarray, have: np.ndarray, iterations: int = 4):
-    """Grow ``colour`` (h, w, C) from the texels in ``have`` into their neighbours.
-
-    Normalised convolution with a 3x3 box, one ring per iteration: it gives the
-    anti-aliased edge texels, which no source frame shows unmixed with what lay behind,
-    the colour of the feature just inside them, so an edge composited with its coverage
-    blends feature and background as the plate did.  Returns ``(colour, have)``.
-    """
-    h, w, C = colour.shape
-    c = np.where(have[..., None], colour, 0.0).astype(np.float32)
-    wgt = have.astype(np.float32)
-    for _ in range(int(iterations)):
-        if wgt.all():
-            break
-        cb = cv2.boxFilter(c, -1, (3, 3), normalize=False,
-                           borderType=cv2.BORDER_CONSTANT).reshape(h, w, C)
-        wb = cv2.boxFilter(wgt, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        grow = (wb > 0) & (wgt == 0)
-        if not grow.any():
-            break
-        c[grow] = cb[grow] / wb[grow][:, None]
-        wgt[grow] = 1.0
-    return c, wgt > 0
-
-
 def remap_points(image: np.ndarray, x, y, row: int = 4096) -> np.ndarray:
     """``image`` sampled bilinearly at the points ``(x, y)`` (N,) (cv2 pixel convention),
     0 outside: (N,) or (N, C).  cv2.remap over a (N / row, row) map (its maps must be
@@ -418,7 +393,7 @@ def background_dilate(mode: str, dilate: int, reach: float) -> int:
 
 def given_matte_channel(channel_names) -> str:
     """The channel of a separate matte input used when none is named: A, else Y, else
-    the first."""
+    matte, else the first."""
     for name in ("A", "Y", "matte"):
         if name in channel_names:
             return name
@@ -438,7 +413,7 @@ class Retexturer:
     (cv2.warpAffine), edge pixels over the background unpremultiplied against the clean
     plate; texels occluded there by a nearer feature (or outside the image) taken from
     t-1, t+1, t-2, ... up to ``hole_search`` rows; slivers still missing grown from
-    their neighbours (:func:`extend_texture`, ``hole_extend`` px), then the mean colour
+    their neighbours (:func:`.matte.grow_colour`, ``hole_extend`` px), then the mean colour
     of the recovered texture.  Features are composited back to front by layer with
     their exact anti-aliased coverage over the background, inside the region covered by
     the subject before or after the edit (dilated, then feathered); elsewhere the plate
@@ -456,7 +431,7 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, matte_frames=None, roto_widths: dict | None = None):
+                 grow: float = 0.0, matte_frames=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         if mode not in RENDER_MODES:
@@ -499,7 +474,7 @@ class Retexturer:
         self.src = source_transforms(sk, tracks, transform)
         self._given_refs = dict(self.refs)
         self._grown = None
-        self._widths = None if roto_widths is None else dict(roto_widths)
+        self._widths = None        # given by use_roto_widths
         self.src_polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
                           for f, (A, b, _) in self.src.items()}
         self.edit = edited_transforms(poses)
@@ -732,7 +707,7 @@ class Retexturer:
             self.background[box.slices][need].mean(axis=0)
         # slivers no frame shows unmixed (edges against a nearer or farther feature,
         # the seam around a joint) take their neighbours' colour, up to hole_extend px
-        colour, have = extend_texture(colour, have, self.hole_extend)
+        colour, have = grow_colour(colour, have, self.hole_extend)
         left = need & ~have
         if left.any():
             # holes no nearby frame shows: the mean colour of the recovered texture
@@ -758,13 +733,11 @@ class Retexturer:
         base = read(base_n)
 
         base_row = self._track_rows.get(base_n)
-        after, before, cover = {}, {}, {}
+        after, before = {}, {}
         for f in self.features:
             p = self.edited_polygon(f, k)
-            box = polygon_bbox(p, self.shape, pad=1)
-            if box is not None:
+            if polygon_bbox(p, self.shape, pad=1) is not None:
                 after[f] = p
-                cover[f] = (box, coverage_in_box(p, box))
             if base_row is not None and f in self.tracks.polygons:
                 q = self.tracks.polygons[f][base_row]
                 if np.isfinite(q).all():
@@ -785,6 +758,11 @@ class Retexturer:
         if self.mode == "matte":
             return self._render_matte(k, read, base_n, base_row, after, before, changed,
                                       return_info)
+        # (mode="matte" takes its coverages over its own region, so only here)
+        cover = {}
+        for f, p in after.items():
+            box = polygon_bbox(p, self.shape, pad=1)
+            cover[f] = (box, coverage_in_box(p, box))
         matte = np.zeros((H, W), np.float32)
         for f, (box, cov) in cover.items():
             sub = matte[box.slices]
@@ -854,7 +832,7 @@ class Retexturer:
         spaced rows, at most 5, offset by :func:`.matte.offset_polygon`); then the
         polygon-exact layers take the whole limb and no background, and a nearer limb's
         rim is not left on the part behind it.  Without ``fit_roto`` every part grows
-        by ``grow``; ``roto_widths`` given to the constructor (sequence-level work the
+        by ``grow``; widths given to :meth:`use_roto_widths` (sequence-level work the
         node caches) are used as they are.  Returns ``{feature: px}``."""
         with self._lock:
             if self._grown is not None:
@@ -906,6 +884,14 @@ class Retexturer:
                 self._crops.clear()
                 self._grown = widths
         return self._grown
+
+    def use_roto_widths(self, widths: dict) -> None:
+        """Grow the parts by ``widths`` (``{feature: px}``, a :meth:`fit_roto` of the
+        same inputs, e.g. from the node's cache) instead of estimating them; nothing
+        to do if they are grown already."""
+        with self._lock:
+            if self._grown is None:
+                self._widths = dict(widths)
 
     def row_matte(self, row: int, image) -> dict | None:
         """The subject's matte in the plate frame of tracks row ``row`` (``image``):
@@ -1286,9 +1272,7 @@ class Retexture(Node):
                            **ctx.params)
             if ctx.params["mode"] == "matte":
                 # sequence-level work: the roto widths once, shared by farm workers
-                r = Retexturer(plate, tracks, poses, background, matte_frames=matte,
-                               roto_widths=ctx.cached("roto_widths", r.fit_roto),
-                               **ctx.params)
+                r.use_roto_widths(ctx.cached("roto_widths", r.fit_roto))
         except ValueError as e:
             raise ctx.error(str(e)) from None
         return {"frames": plate.derive(RenderFrame(r), frame_numbers=poses.frames,
@@ -1296,16 +1280,26 @@ class Retexture(Node):
 
     def frame_signature(self, ctx, frame, inputs):
         """What output frame ``frame`` uses (see Node.frame_signature): its pose row
-        (values, source time, layers) and the skeleton, the tracks, the background,
-        and every plate frame (eq. 7.32 may take texture from any); params are in
-        the frame's hash already.  An edit of k pose rows re-renders k frames."""
+        (values, source time, layers) and the skeleton, and what every frame uses
+        alike (:meth:`sequence_signature`); params are in the frame's hash already.  An
+        edit of k pose rows re-renders k frames."""
         from ..graph.node import poses_row
-        plate = inputs["plate"]
-        matte = inputs.get("matte")
-        return [poses_row(inputs["poses"], frame), ctx.input_hash("tracks"),
-                ctx.input_hash("background"),
+        return [poses_row(inputs["poses"], frame), self.sequence_signature(ctx, inputs)]
+
+    def sequence_signature(self, ctx, inputs) -> str:
+        """The hash of what every output frame uses: the tracks, the background, and
+        every plate (and matte) frame (eq. 7.32 may take texture from any).  Computed
+        once per set of inputs, not once per output frame: it hashes every plate
+        frame's hash, so per frame a sequence's signatures would cost frames^2."""
+        plate, matte = inputs["plate"], inputs.get("matte")
+        got = getattr(self, "_sequence_signature", None)
+        if got is None or got[0] is not ctx or got[1] is not plate or got[2] is not matte:
+            sig = hash_values(
+                ctx.input_hash("tracks"), ctx.input_hash("background"),
                 [plate.frame_hash(n) for n in plate.frame_numbers],
-                None if matte is None else [matte.frame_hash(n) for n in matte.frame_numbers]]
+                None if matte is None else [matte.frame_hash(n) for n in matte.frame_numbers])
+            got = self._sequence_signature = (ctx, plate, matte, sig)
+        return got[3]
 
 
 class RenderFrame:
