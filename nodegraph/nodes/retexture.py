@@ -1197,8 +1197,8 @@ class Retexture(Node):
               Input("poses", Poses, "edited poses (their times are the source times)"),
               Input("background", Image, "clean plate (default: BackgroundPlate of the "
                     "plate)", optional=True),
-              Input("matte", Frames, "the subject's matte per plate frame (channel "
-                    "`matte`, else A, Y or the first)", optional=True))
+              Input("matte", Frames, "the subject's matte per plate frame (the `matte` "
+                    "param's channel, else A, Y, `matte` or the first)", optional=True))
     outputs = (Output("frames", Frames, "the re-synthesised frames, one per pose row"),)
     params = (
         Param("alpha", "float", 1.0, "eq. 7.32 weight of pose distance (per pixel)", min=0.0),
