@@ -932,11 +932,11 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     key_idx = {f: set(k) for f, k in keys.items()}
 
     def one_pass(bg_weight):
+        # one tracker for both sweeps: a sweep keeps no state across calls but the key
+        # templates, which the backward sweep and both_keys_scores would build again
         tr = _Tracker(pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
                       min_confidence, max_points, occlusion_dilate)
         fw = tr.sweep(range(T), wrap)
-        tr = _Tracker(pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
-                      min_confidence, max_points, occlusion_dilate)
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
         polys, conf = {}, {}
         for f in keys:
