@@ -680,18 +680,19 @@ class _Tracker:
         coarse = max((l for l, tp in enumerate(ktpl) if tp is not None), default=None)
         if coarse is None:
             return []
+        Ty = np.array([[1, 0, y[0]], [0, 1, y[1]], [0, 0, 1.0]])
+        Ty_inv = np.linalg.inv(Ty)
+        tpls = [tp if l == coarse else None for l, tp in enumerate(ktpl)]
         cands = []
         for deg in (-40, -30, -20, -10, 0, 10, 20, 30, 40):
             a = np.radians(deg)
             R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-            Ty = np.array([[1, 0, y[0]], [0, 1, y[1]], [0, 0, 1.0]])
-            Hc = Ty @ R @ np.linalg.inv(Ty) @ Hb
-            tpls = [tp if l == coarse else None for l, tp in enumerate(ktpl)]
+            Hc = Ty @ R @ Ty_inv @ Hb
             sc = self.score(align_template(tpls, self.pyr[t], Hc, self.model, occ,
                                            iterations=0))
-            cands.append((sc, deg, Hc))
+            cands.append((sc, Hc))
         cands.sort(key=lambda c: -c[0])
-        return [c[2] for c in cands[:keep]]
+        return [c[1] for c in cands[:keep]]
 
     def _joined(self, t, state, polys, conf, polys_t):
         """Second round at frame ``t``: every feature re-aligned to its key with its
