@@ -75,7 +75,7 @@ from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .pose import TreeModel, _rot, fit_poses
 from .tracking import (NearerMask, _crop, _sample, background_weight, blend_sweeps,
-                       build_template, downsample_mask,
+                       build_template, downsample_mask, level_weight_map,
                        luma_pyramid, plate_background, read_display_frames,
                        weighted_zncc)
 
@@ -247,16 +247,8 @@ def key_templates(fd: FrameData, polygons: dict, layers: dict, model: TreeModel,
         to_ref = lambda p, Ainv=Ainv, b=b: (p - b) @ Ainv.T
         tpls, sils = [], []
         for lev in range(min(levels, len(fd.luma))):
-            def wm(x0, y0, w, h, lev=lev):
-                m = np.ones((h, w), np.float32)
-                sl = 2 ** lev
-                box = (x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl)
-                if bg_weight is not None:
-                    m *= downsample_mask(bg_weight(*box), lev)[:h, :w]
-                if nearer is not None:
-                    m *= 1 - downsample_mask(nearer.crop(*box), lev)[:h, :w]
-                return m
-            t = build_template(fd.luma[lev], P, lev, "similarity", wm, max_points)
+            t = build_template(fd.luma[lev], P, lev, "similarity",
+                               level_weight_map(lev, bg_weight, nearer), max_points)
             tpls.append(None if t is None else
                         PartTemplate(to_ref(t.points * 2 ** lev), t.values, t.weights))
             # the silhouette: every pixel of the key polygon (background-matching ones
@@ -264,14 +256,8 @@ def key_templates(fd: FrameData, polygons: dict, layers: dict, model: TreeModel,
             # foreground value at the key; only nearer parts' pixels are left out
             t = None
             if fd.fg:
-                def wn(x0, y0, w, h, lev=lev):
-                    m = np.ones((h, w), np.float32)
-                    if nearer is not None:
-                        sl = 2 ** lev
-                        m *= 1 - downsample_mask(nearer.crop(x0 * sl, y0 * sl, (x0 + w) * sl,
-                                                             (y0 + h) * sl), lev)[:h, :w]
-                    return m
-                t = build_template(fd.fg[lev], P, lev, "similarity", wn, max_points)
+                t = build_template(fd.fg[lev], P, lev, "similarity",
+                                   level_weight_map(lev, None, nearer), max_points)
             sils.append(None if t is None else
                         PartTemplate(to_ref(t.points * 2 ** lev), t.values, t.weights))
         out[f] = (tpls, to_ref(P), sils)

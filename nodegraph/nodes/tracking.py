@@ -116,6 +116,23 @@ def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndar
     return m
 
 
+def level_weight_map(level: int, bg_weight=None, nearer=None):
+    """The ``weight_map(x0, y0, w, h)`` of :func:`build_template` at pyramid ``level``:
+    ``bg_weight(X0, Y0, X1, Y1)`` (a full-resolution crop's weights, or None) times one
+    minus the ``nearer`` :class:`NearerMask` (or None), each box-downsampled to the
+    level."""
+    def fn(x0, y0, w, h):
+        out = np.ones((h, w), np.float32)
+        sl = 2 ** level
+        box = (x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl)
+        if bg_weight is not None:
+            out *= downsample_mask(bg_weight(*box), level)[:h, :w]
+        if nearer is not None:
+            out *= 1 - downsample_mask(nearer.crop(*box), level)[:h, :w]
+        return out
+    return fn
+
+
 # ----------------------------------------------------------------------------- warps
 
 
@@ -509,27 +526,13 @@ class _Tracker:
         near = [p for g, p in polys_t.items() if self.layers[g] > lay and p is not None]
         return NearerMask(near, self.occlusion_dilate) if near else None
 
-    def weight_map(self, t, nearer):
-        bgw = self.bg_weight
-
-        def fn(level, x0, y0, w, h):
-            out = np.ones((h, w), np.float32)
-            sl = 2 ** level
-            if bgw is not None or nearer is not None:
-                X0, Y0, X1, Y1 = x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl
-                if bgw is not None:
-                    out *= downsample_mask(bgw(t, X0, Y0, X1, Y1), level)[:h, :w]
-                if nearer is not None:
-                    out *= 1 - downsample_mask(nearer.crop(X0, Y0, X1, Y1), level)[:h, :w]
-            return out
-        return fn
-
     def templates(self, t, polygon, nearer):
-        wm = self.weight_map(t, nearer)
+        bgw = self.bg_weight
+        bg_t = None if bgw is None else (lambda *box: bgw(t, *box))
         out = []
         for level in range(min(self.levels, len(self.pyr[t]))):
             out.append(build_template(self.pyr[t][level], polygon, level, self.model,
-                                      lambda x0, y0, w, h, l=level: wm(l, x0, y0, w, h),
+                                      level_weight_map(level, bg_t, nearer),
                                       self.max_points))
         # a level whose template is tiny gives no reliable step: keep the finest ones
         return out
