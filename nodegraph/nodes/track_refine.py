@@ -273,11 +273,7 @@ def _nearer_weights(points, polys_now: dict, layers: dict, f: str, dilate: int):
             and p is not None and np.isfinite(p).all()]
     if not near or len(points) == 0:
         return np.ones(len(points))
-    xy = np.floor(points).astype(np.int64)
-    X0, Y0 = xy.min(0)
-    X1, Y1 = xy.max(0) + 1
-    m = NearerMask(near, dilate).crop(X0, Y0, X1, Y1)
-    return 1.0 - m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
+    return 1.0 - NearerMask(near, dilate).at(points)
 
 
 def part_scores(model, q, templates, fd: FrameData, polys_now, layers, dilate, level=0,

@@ -541,13 +541,7 @@ class _Tracker:
         if nearer is None:
             return None
 
-        def fn(level, q):
-            xy = np.floor(q * 2 ** level).astype(np.int64)
-            X0, Y0 = xy.min(0)
-            X1, Y1 = xy.max(0) + 1
-            m = nearer.crop(X0, Y0, X1, Y1)
-            return m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
-        return fn
+        return lambda level, q: nearer.at(q * 2 ** level)
 
     def score(self, a: Alignment) -> float:
         return float(np.clip(a.zncc, 0, 1) * min(1.0, a.visible / 0.5))
@@ -787,6 +781,14 @@ class NearerMask:
             m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
             m = m[d:m.shape[0] - d, d:m.shape[1] - d]
         return m
+
+    def at(self, points) -> np.ndarray:
+        """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
+        xy = np.floor(points).astype(np.int64)
+        X0, Y0 = xy.min(0)
+        X1, Y1 = xy.max(0) + 1
+        m = self.crop(X0, Y0, X1, Y1)
+        return m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
 
 
 def feature_joints(keys, neighbours, reach: float = 0.3) -> dict:
