@@ -30,6 +30,7 @@ import numpy as np
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Tracks
 from .retexture import colour_channels, inpaint_holes, masked_temporal_median, spaced_indices
+from .synthetic import linear_to_srgb
 
 MODELS = ("similarity", "affine", "perspective")
 
@@ -43,8 +44,9 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 # ----------------------------------------------------------------------------- images
 
 
-def linear_to_display(rgb: np.ndarray) -> np.ndarray:
-    """Scene-linear RGB -> display-referred (sRGB transfer curve), clipped to [0, 1].
+def frame_display_rgb(image: Image) -> np.ndarray:
+    """An Image's colour as display-referred ``(H, W, 3)`` float32 in [0, 1] (grey: Y):
+    the sRGB transfer curve, clipped.
 
     Tracking works on display-referred values: a camera's noise and compression errors
     are roughly uniform in encoded values, while linear light squeezes the shadows
@@ -52,19 +54,13 @@ def linear_to_display(rgb: np.ndarray) -> np.ndarray:
     This only undoes the read's decoding for the tracker; it makes no colour decision
     for the plate (the plate is not changed).
     """
-    x = np.clip(np.asarray(rgb, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def frame_display_rgb(image: Image) -> np.ndarray:
-    """An Image's colour as display-referred ``(H, W, 3)`` float32 in [0, 1] (grey: Y)."""
     names = colour_channels(image.channels)
     rgb = np.stack([np.asarray(image.pixels[n], np.float32) for n in names], axis=-1)
     if rgb.shape[-1] == 1:
         rgb = np.repeat(rgb, 3, axis=-1)
     elif rgb.shape[-1] == 2:
         rgb = np.concatenate([rgb, rgb[..., 1:]], axis=-1)
-    return linear_to_display(rgb)
+    return linear_to_srgb(rgb)
 
 
 def luma_pyramid(display_rgb: np.ndarray, levels: int, sigma: float = 1.0) -> list[np.ndarray]:
