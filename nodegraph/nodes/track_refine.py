@@ -74,8 +74,8 @@ from ..errors import InputDataError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .pose import TreeModel, _rot, fit_poses
-from .tracking import (NearerMask, _crop, _sample, background_weight, blend_sweeps,
-                       build_template, downsample_mask, level_weight_map,
+from .tracking import (NearerMask, _crop, _radius, _sample, background_weight,
+                       blend_sweeps, build_template, downsample_mask, level_weight_map,
                        luma_pyramid, plate_background, read_display_frames,
                        weighted_zncc)
 
@@ -142,12 +142,6 @@ def part_points_jacobian(model: TreeModel, q: np.ndarray, i: int, x: np.ndarray)
             J[:, 0, c] = 1.0
             J[:, 1, c + 1] = 1.0
     return y, J
-
-
-def _size(polygon) -> float:
-    """RMS distance of a polygon's vertices from their mean."""
-    p = np.asarray(polygon, np.float64)
-    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
 
 
 def fit_key_pose(model: TreeModel, polygons: dict, q0: np.ndarray, iterations: int = 20):
@@ -372,7 +366,7 @@ def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameDat
     q = np.array(q0, np.float64)
     q_start = q.copy()
     n = len(q)
-    sizes = np.array([max(_size(templates[f][1]), 1.0) if f in templates else model.size
+    sizes = np.array([max(_radius(templates[f][1]), 1.0) if f in templates else model.size
                       for f in model.order[1:]])
     for lev in range(min(levels, len(fd.luma)) - 1, -1, -1):
         polys_now = dict(other_polys)
