@@ -490,20 +490,19 @@ def _velocity_prediction(history):
 
 
 class _Tracker:
-    """One direction's sweep state shared by the features (see track_features)."""
+    """The sweeps over a sequence, shared by the features and both directions (see
+    track_features); it keeps the key templates between sweeps."""
 
-    def __init__(self, pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
+    def __init__(self, pyramids, keys, layers, model, levels, bg_weight,
                  min_confidence, max_points, occlusion_dilate, drift_tolerance=0.5):
         self.drift_tolerance = drift_tolerance
         self.key_coarsest = 1
-        self.pyr, self.rgb = pyramids, frames_rgb
+        self.pyr = pyramids
         self.keys, self.layers, self.model = keys, layers, model
         self.levels, self.bg_weight = levels, bg_weight
         self.min_confidence, self.max_points = min_confidence, max_points
         self.occlusion_dilate = occlusion_dilate
         self.T = len(pyramids)
-        # nearer first (their pixels are masked out of farther features), then bigger
-        # first (a big part's motion is the better guess for its small neighbours)
         # bigger parts first: a big part is followed most reliably, and its motion and
         # joints then guide its small neighbours (nearer parts not yet tracked at a
         # frame mask with their predicted polygons)
@@ -936,7 +935,7 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     def one_pass(bg_weight):
         # one tracker for both sweeps: a sweep keeps no state across calls but the key
         # templates, which the backward sweep and both_keys_scores would build again
-        tr = _Tracker(pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
+        tr = _Tracker(pyramids, keys, layers, model, levels, bg_weight,
                       min_confidence, max_points, occlusion_dilate)
         fw = tr.sweep(range(T), wrap)
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
