@@ -352,6 +352,7 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         N = np.array([[1 / tpl.radius, 0, -tpl.centre[0] / tpl.radius],
                       [0, 1 / tpl.radius, -tpl.centre[1] / tpl.radius], [0, 0, 1]])
         Ninv = np.linalg.inv(N)
+        probe = tpl.points[:: max(1, tpl.size // 50)]   # the convergence test's points
         occ_w = None
         for it in range(iterations):
             q = apply_warp(Hl, tpl.points)
@@ -398,8 +399,7 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             D = Ninv @ _delta_matrix(dp, model) @ N
             Hl = Hl @ np.linalg.inv(D)
             Hl /= Hl[2, 2]
-            step = np.abs(apply_warp(D, tpl.points[:: max(1, tpl.size // 50)]) -
-                          tpl.points[:: max(1, tpl.size // 50)]).max()
+            step = np.abs(apply_warp(D, probe) - probe).max()
             if step < eps:
                 converged = True
                 break
