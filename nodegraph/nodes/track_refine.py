@@ -74,8 +74,8 @@ from ..errors import InputDataError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .pose import TreeModel, _rot, fit_poses
-from .tracking import (NearerMask, _crop, _sample, background_weight, blend_sweeps,
-                       build_template, downsample_mask,
+from .tracking import (NearerMask, _crop, _radius, _sample, background_weight,
+                       blend_sweeps, build_template, downsample_mask, level_weight_map,
                        luma_pyramid, plate_background, read_display_frames,
                        weighted_zncc)
 
@@ -142,12 +142,6 @@ def part_points_jacobian(model: TreeModel, q: np.ndarray, i: int, x: np.ndarray)
             J[:, 0, c] = 1.0
             J[:, 1, c + 1] = 1.0
     return y, J
-
-
-def _size(polygon) -> float:
-    """RMS distance of a polygon's vertices from their mean."""
-    p = np.asarray(polygon, np.float64)
-    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
 
 
 def fit_key_pose(model: TreeModel, polygons: dict, q0: np.ndarray, iterations: int = 20):
@@ -247,16 +241,8 @@ def key_templates(fd: FrameData, polygons: dict, layers: dict, model: TreeModel,
         to_ref = lambda p, Ainv=Ainv, b=b: (p - b) @ Ainv.T
         tpls, sils = [], []
         for lev in range(min(levels, len(fd.luma))):
-            def wm(x0, y0, w, h, lev=lev):
-                m = np.ones((h, w), np.float32)
-                sl = 2 ** lev
-                box = (x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl)
-                if bg_weight is not None:
-                    m *= downsample_mask(bg_weight(*box), lev)[:h, :w]
-                if nearer is not None:
-                    m *= 1 - downsample_mask(nearer.crop(*box), lev)[:h, :w]
-                return m
-            t = build_template(fd.luma[lev], P, lev, "similarity", wm, max_points)
+            t = build_template(fd.luma[lev], P, lev, "similarity",
+                               level_weight_map(lev, bg_weight, nearer), max_points)
             tpls.append(None if t is None else
                         PartTemplate(to_ref(t.points * 2 ** lev), t.values, t.weights))
             # the silhouette: every pixel of the key polygon (background-matching ones
@@ -264,14 +250,8 @@ def key_templates(fd: FrameData, polygons: dict, layers: dict, model: TreeModel,
             # foreground value at the key; only nearer parts' pixels are left out
             t = None
             if fd.fg:
-                def wn(x0, y0, w, h, lev=lev):
-                    m = np.ones((h, w), np.float32)
-                    if nearer is not None:
-                        sl = 2 ** lev
-                        m *= 1 - downsample_mask(nearer.crop(x0 * sl, y0 * sl, (x0 + w) * sl,
-                                                             (y0 + h) * sl), lev)[:h, :w]
-                    return m
-                t = build_template(fd.fg[lev], P, lev, "similarity", wn, max_points)
+                t = build_template(fd.fg[lev], P, lev, "similarity",
+                                   level_weight_map(lev, None, nearer), max_points)
             sils.append(None if t is None else
                         PartTemplate(to_ref(t.points * 2 ** lev), t.values, t.weights))
         out[f] = (tpls, to_ref(P), sils)
@@ -287,11 +267,7 @@ def _nearer_weights(points, polys_now: dict, layers: dict, f: str, dilate: int):
             and p is not None and np.isfinite(p).all()]
     if not near or len(points) == 0:
         return np.ones(len(points))
-    xy = np.floor(points).astype(np.int64)
-    X0, Y0 = xy.min(0)
-    X1, Y1 = xy.max(0) + 1
-    m = NearerMask(near, dilate).crop(X0, Y0, X1, Y1)
-    return 1.0 - m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
+    return 1.0 - NearerMask(near, dilate).at(points)
 
 
 def part_scores(model, q, templates, fd: FrameData, polys_now, layers, dilate, level=0,
@@ -390,7 +366,7 @@ def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameDat
     q = np.array(q0, np.float64)
     q_start = q.copy()
     n = len(q)
-    sizes = np.array([max(_size(templates[f][1]), 1.0) if f in templates else model.size
+    sizes = np.array([max(_radius(templates[f][1]), 1.0) if f in templates else model.size
                       for f in model.order[1:]])
     for lev in range(min(levels, len(fd.luma)) - 1, -1, -1):
         polys_now = dict(other_polys)

@@ -30,6 +30,7 @@ import numpy as np
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Tracks
 from .retexture import colour_channels, inpaint_holes, masked_temporal_median, spaced_indices
+from .synthetic import linear_to_srgb
 
 MODELS = ("similarity", "affine", "perspective")
 
@@ -43,8 +44,9 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 # ----------------------------------------------------------------------------- images
 
 
-def linear_to_display(rgb: np.ndarray) -> np.ndarray:
-    """Scene-linear RGB -> display-referred (sRGB transfer curve), clipped to [0, 1].
+def frame_display_rgb(image: Image) -> np.ndarray:
+    """An Image's colour as display-referred ``(H, W, 3)`` float32 in [0, 1] (grey: Y):
+    the sRGB transfer curve, clipped.
 
     Tracking works on display-referred values: a camera's noise and compression errors
     are roughly uniform in encoded values, while linear light squeezes the shadows
@@ -52,19 +54,13 @@ def linear_to_display(rgb: np.ndarray) -> np.ndarray:
     This only undoes the read's decoding for the tracker; it makes no colour decision
     for the plate (the plate is not changed).
     """
-    x = np.clip(np.asarray(rgb, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def frame_display_rgb(image: Image) -> np.ndarray:
-    """An Image's colour as display-referred ``(H, W, 3)`` float32 in [0, 1] (grey: Y)."""
     names = colour_channels(image.channels)
     rgb = np.stack([np.asarray(image.pixels[n], np.float32) for n in names], axis=-1)
     if rgb.shape[-1] == 1:
         rgb = np.repeat(rgb, 3, axis=-1)
     elif rgb.shape[-1] == 2:
         rgb = np.concatenate([rgb, rgb[..., 1:]], axis=-1)
-    return linear_to_display(rgb)
+    return linear_to_srgb(rgb)
 
 
 def luma_pyramid(display_rgb: np.ndarray, levels: int, sigma: float = 1.0) -> list[np.ndarray]:
@@ -114,6 +110,23 @@ def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndar
     if pts:
         cv2.fillPoly(m, pts, 1, lineType=cv2.LINE_8, shift=4)
     return m
+
+
+def level_weight_map(level: int, bg_weight=None, nearer=None):
+    """The ``weight_map(x0, y0, w, h)`` of :func:`build_template` at pyramid ``level``:
+    ``bg_weight(X0, Y0, X1, Y1)`` (a full-resolution crop's weights, or None) times one
+    minus the ``nearer`` :class:`NearerMask` (or None), each box-downsampled to the
+    level."""
+    def fn(x0, y0, w, h):
+        out = np.ones((h, w), np.float32)
+        sl = 2 ** level
+        box = (x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl)
+        if bg_weight is not None:
+            out *= downsample_mask(bg_weight(*box), level)[:h, :w]
+        if nearer is not None:
+            out *= 1 - downsample_mask(nearer.crop(*box), level)[:h, :w]
+        return out
+    return fn
 
 
 # ----------------------------------------------------------------------------- warps
@@ -339,6 +352,7 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         N = np.array([[1 / tpl.radius, 0, -tpl.centre[0] / tpl.radius],
                       [0, 1 / tpl.radius, -tpl.centre[1] / tpl.radius], [0, 0, 1]])
         Ninv = np.linalg.inv(N)
+        probe = tpl.points[:: max(1, tpl.size // 50)]   # the convergence test's points
         occ_w = None
         for it in range(iterations):
             q = apply_warp(Hl, tpl.points)
@@ -385,8 +399,7 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             D = Ninv @ _delta_matrix(dp, model) @ N
             Hl = Hl @ np.linalg.inv(D)
             Hl /= Hl[2, 2]
-            step = np.abs(apply_warp(D, tpl.points[:: max(1, tpl.size // 50)]) -
-                          tpl.points[:: max(1, tpl.size // 50)]).max()
+            step = np.abs(apply_warp(D, probe) - probe).max()
             if step < eps:
                 converged = True
                 break
@@ -477,20 +490,19 @@ def _velocity_prediction(history):
 
 
 class _Tracker:
-    """One direction's sweep state shared by the features (see track_features)."""
+    """The sweeps over a sequence, shared by the features and both directions (see
+    track_features); it keeps the key templates between sweeps."""
 
-    def __init__(self, pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
+    def __init__(self, pyramids, keys, layers, model, levels, bg_weight,
                  min_confidence, max_points, occlusion_dilate, drift_tolerance=0.5):
         self.drift_tolerance = drift_tolerance
         self.key_coarsest = 1
-        self.pyr, self.rgb = pyramids, frames_rgb
+        self.pyr = pyramids
         self.keys, self.layers, self.model = keys, layers, model
         self.levels, self.bg_weight = levels, bg_weight
         self.min_confidence, self.max_points = min_confidence, max_points
         self.occlusion_dilate = occlusion_dilate
         self.T = len(pyramids)
-        # nearer first (their pixels are masked out of farther features), then bigger
-        # first (a big part's motion is the better guess for its small neighbours)
         # bigger parts first: a big part is followed most reliably, and its motion and
         # joints then guide its small neighbours (nearer parts not yet tracked at a
         # frame mask with their predicted polygons)
@@ -509,27 +521,13 @@ class _Tracker:
         near = [p for g, p in polys_t.items() if self.layers[g] > lay and p is not None]
         return NearerMask(near, self.occlusion_dilate) if near else None
 
-    def weight_map(self, t, nearer):
-        bgw = self.bg_weight
-
-        def fn(level, x0, y0, w, h):
-            out = np.ones((h, w), np.float32)
-            sl = 2 ** level
-            if bgw is not None or nearer is not None:
-                X0, Y0, X1, Y1 = x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl
-                if bgw is not None:
-                    out *= downsample_mask(bgw(t, X0, Y0, X1, Y1), level)[:h, :w]
-                if nearer is not None:
-                    out *= 1 - downsample_mask(nearer.crop(X0, Y0, X1, Y1), level)[:h, :w]
-            return out
-        return fn
-
     def templates(self, t, polygon, nearer):
-        wm = self.weight_map(t, nearer)
+        bgw = self.bg_weight
+        bg_t = None if bgw is None else (lambda *box: bgw(t, *box))
         out = []
         for level in range(min(self.levels, len(self.pyr[t]))):
             out.append(build_template(self.pyr[t][level], polygon, level, self.model,
-                                      lambda x0, y0, w, h, l=level: wm(l, x0, y0, w, h),
+                                      level_weight_map(level, bg_t, nearer),
                                       self.max_points))
         # a level whose template is tiny gives no reliable step: keep the finest ones
         return out
@@ -538,13 +536,7 @@ class _Tracker:
         if nearer is None:
             return None
 
-        def fn(level, q):
-            xy = np.floor(q * 2 ** level).astype(np.int64)
-            X0, Y0 = xy.min(0)
-            X1, Y1 = xy.max(0) + 1
-            m = nearer.crop(X0, Y0, X1, Y1)
-            return m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
-        return fn
+        return lambda level, q: nearer.at(q * 2 ** level)
 
     def score(self, a: Alignment) -> float:
         return float(np.clip(a.zncc, 0, 1) * min(1.0, a.visible / 0.5))
@@ -680,18 +672,19 @@ class _Tracker:
         coarse = max((l for l, tp in enumerate(ktpl) if tp is not None), default=None)
         if coarse is None:
             return []
+        Ty = np.array([[1, 0, y[0]], [0, 1, y[1]], [0, 0, 1.0]])
+        Ty_inv = np.linalg.inv(Ty)
+        tpls = [tp if l == coarse else None for l, tp in enumerate(ktpl)]
         cands = []
         for deg in (-40, -30, -20, -10, 0, 10, 20, 30, 40):
             a = np.radians(deg)
             R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-            Ty = np.array([[1, 0, y[0]], [0, 1, y[1]], [0, 0, 1.0]])
-            Hc = Ty @ R @ np.linalg.inv(Ty) @ Hb
-            tpls = [tp if l == coarse else None for l, tp in enumerate(ktpl)]
+            Hc = Ty @ R @ Ty_inv @ Hb
             sc = self.score(align_template(tpls, self.pyr[t], Hc, self.model, occ,
                                            iterations=0))
-            cands.append((sc, deg, Hc))
+            cands.append((sc, Hc))
         cands.sort(key=lambda c: -c[0])
-        return [c[2] for c in cands[:keep]]
+        return [c[1] for c in cands[:keep]]
 
     def _joined(self, t, state, polys, conf, polys_t):
         """Second round at frame ``t``: every feature re-aligned to its key with its
@@ -783,6 +776,14 @@ class NearerMask:
             m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
             m = m[d:m.shape[0] - d, d:m.shape[1] - d]
         return m
+
+    def at(self, points) -> np.ndarray:
+        """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
+        xy = np.floor(points).astype(np.int64)
+        X0, Y0 = xy.min(0)
+        X1, Y1 = xy.max(0) + 1
+        m = self.crop(X0, Y0, X1, Y1)
+        return m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
 
 
 def feature_joints(keys, neighbours, reach: float = 0.3) -> dict:
@@ -932,11 +933,11 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     key_idx = {f: set(k) for f, k in keys.items()}
 
     def one_pass(bg_weight):
-        tr = _Tracker(pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
+        # one tracker for both sweeps: a sweep keeps no state across calls but the key
+        # templates, which the backward sweep and both_keys_scores would build again
+        tr = _Tracker(pyramids, keys, layers, model, levels, bg_weight,
                       min_confidence, max_points, occlusion_dilate)
         fw = tr.sweep(range(T), wrap)
-        tr = _Tracker(pyramids, frames_rgb, keys, layers, model, levels, bg_weight,
-                      min_confidence, max_points, occlusion_dilate)
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
         polys, conf = {}, {}
         for f in keys:
