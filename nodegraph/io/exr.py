@@ -562,11 +562,6 @@ def _channel_runs(types: Sequence[str]) -> list[tuple[int, int, str]]:
     return runs
 
 
-def _crop_or_pad(arr: np.ndarray, data: tuple, display: tuple) -> np.ndarray:
-    """``arr`` (data window, (h, w)) placed into the display window; 0 elsewhere."""
-    return crop_or_pad(arr, data, display)
-
-
 def _decode_with_openexr(path: str, header: ExrHeader, wanted,
                          native: list | None = None) -> dict | None:
     """The wanted channels as native arrays of the data window, decoded by the
@@ -674,8 +669,8 @@ def read_exr(path: str, frame: int | None = None,
         pixels = {}
         for name in wanted:
             # contiguous per channel: cv2 and .view() need it
-            ch = data[name] if keep else _crop_or_pad(data[name], header.data_window,
-                                                      header.display_window)
+            ch = data[name] if keep else crop_or_pad(data[name], header.data_window,
+                                                     header.display_window)
             ch = np.ascontiguousarray(ch)
             ch.setflags(write=False)
             pixels[name] = ch
