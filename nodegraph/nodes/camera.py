@@ -769,7 +769,8 @@ def stabilise(frames: Frames, camera: Camera, invert: bool = False,
     source pixel (overscan); inverted, the output is the display window, and where the
     frames reach no further than their display window (an edit that kept no overscan)
     ``fill`` (the original plate) gives the pixels they do not cover."""
-    missing = [int(f) for f in frames.frame_numbers if f not in set(camera.frames.tolist())]
+    have = set(camera.frames.tolist())
+    missing = [int(f) for f in frames.frame_numbers if f not in have]
     if missing:
         raise InputDataError(
             f"node '{node}' (Stabilise): the camera has no frame {missing[0]} (camera "
