@@ -395,10 +395,9 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
 
 
 def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.ndarray,
-                  model: str, robust: bool, finest: int = 0):
+                  model: str, robust: bool):
     """:func:`direct_align` coarse to fine over a Gaussian pyramid (a basin of several
-    pixels at the top level, full accuracy at the bottom); ``finest`` > 0 stops that
-    many levels above the bottom (a first pass that a refinement follows)."""
+    pixels at the top level, full accuracy at the bottom)."""
     levels = 1
     while min(gray.shape) / 2 ** levels >= 60 and levels < 4:
         levels += 1
@@ -410,9 +409,7 @@ def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.n
                              interpolation=cv2.INTER_NEAREST) > 0)
         iv.append(cv2.resize(iv[-1].astype(np.uint8), ig[-1].shape[::-1],
                              interpolation=cv2.INTER_NEAREST) > 0)
-    score = 0.0
-    finest = min(finest, levels - 1)
-    for lev in range(levels - 1, finest - 1, -1):
+    for lev in range(levels - 1, -1, -1):
         f = 2.0 ** lev
         # cv2 coordinates at a level: x_l = (x + 0.5) / f - 0.5
         L = _translation(-0.5, -0.5) @ _scaling(1.0 / f) @ _translation(0.5, 0.5)
@@ -438,7 +435,7 @@ def _overlap(footprint_a: np.ndarray, footprint_b: np.ndarray) -> float:
 
 def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.ndarray,
                    model: str, robust: bool, min_correlation: float,
-                   refine_only: bool = False, finest: int = 0):
+                   refine_only: bool = False):
     """Register one frame against a key frame: ``(T, score)``, ``T`` frame -> key (cv2)
     or None.
 
@@ -465,7 +462,7 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
         costs = [_background_cost(key, gray, valid, T) for T in starts]
         starts = [starts[int(np.argmin(costs))]]
     T1 = starts[0]
-    T2, score = pyramid_align(key, gray, valid, T1, model, robust, finest)
+    T2, score = pyramid_align(key, gray, valid, T1, model, robust)
     if T2 is None:
         return None, 0.0
     c = image_corners((w, h)) - 0.5
@@ -566,7 +563,7 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
 
 
 def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlation,
-                       max_features, initial, on_frame, finest=0):
+                       max_features, initial, on_frame):
     """One registration pass over the sequence outward from ``ref`` (cv2 matrices by
     frame index, and correlations); ``initial`` (a previous pass) seeds each frame."""
     h, w = g0.shape
@@ -593,7 +590,7 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
         T0 = np.linalg.inv(key.H) @ H0
         T, r = register_frame(key, gray, valid, T0 / T0[2, 2], model, robust,
                               min_correlation, refine_only=initial is not None
-                              and i in initial, finest=finest)
+                              and i in initial)
         if T is not None:
             Hi = key.H @ T
             Hi = Hi / Hi[2, 2]
