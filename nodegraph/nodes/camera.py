@@ -412,7 +412,7 @@ def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.n
     for lev in range(levels - 1, -1, -1):
         f = 2.0 ** lev
         # cv2 coordinates at a level: x_l = (x + 0.5) / f - 0.5
-        L = _translation(-0.5, -0.5) @ _scaling(1.0 / f) @ _translation(0.5, 0.5)
+        L = to_cv(_scaling(1.0 / f))
         Tl = L @ T @ np.linalg.inv(L)
         Tl, score = direct_align(kg[lev], kv[lev], ig[lev], iv[lev], Tl, model, robust,
                                  iterations=12 if lev else 15,
