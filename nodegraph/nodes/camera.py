@@ -738,11 +738,10 @@ def fill_uncovered(px: dict, fill: Image, src: Image, M: np.ndarray, origin,
     data: ``px + (1 - coverage) * fill``, the coverage being the source's data window
     warped the same way (bilinear, so the seam is a pixel wide).  Channels ``fill``
     lacks, and uint channels, are left as they are."""
-    ones = Image({"c": np.ones(np.asarray(next(iter(src.pixels.values()))).shape,
-                               np.float32)})
+    ones = np.ones(np.shape(next(iter(src.pixels.values())))[:2], np.float32)
     ox, oy, ow, oh = window
     Mw = to_cv(_translation(-ox, -oy) @ M @ _translation(origin[0], origin[1]))
-    cover = cv2.warpPerspective(ones.pixels["c"], Mw / Mw[2, 2], (ow, oh),
+    cover = cv2.warpPerspective(ones, Mw / Mw[2, 2], (ow, oh),
                                 flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=0)
     gap = 1.0 - np.clip(cover, 0.0, 1.0)
