@@ -457,11 +457,10 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
     p_img, p_key = match_features(key, u8, valid, T0)
     thr = max(1.0, math.hypot(w, h) / 1000.0)
     T_feat, _ = robust_fit(p_img, p_key, model, thr)
-    starts = [T0] if T_feat is None else [T0, T_feat]
-    if len(starts) > 1:
-        costs = [_background_cost(key, gray, valid, T) for T in starts]
-        starts = [starts[int(np.argmin(costs))]]
-    T1 = starts[0]
+    T1 = T0
+    if T_feat is not None:
+        costs = [_background_cost(key, gray, valid, T) for T in (T0, T_feat)]
+        T1 = (T0, T_feat)[int(np.argmin(costs))]
     T2, score = pyramid_align(key, gray, valid, T1, model, robust)
     if T2 is None:
         return None, 0.0
