@@ -25,6 +25,7 @@ from ..errors import InputDataError, NodegraphError
 from ..graph.framelist import format_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import CAMERA_MODELS, Camera, Frames, Image, Tracks
+from .retexture import dilate_mask
 
 # ============================================================================ matrices
 
@@ -123,11 +124,7 @@ def polygon_mask(tracks: Tracks, frame: int, shape: tuple[int, int],
         # cv2's vertices are at pixel centres: continuous (x, y) is (x - 0.5, y - 0.5)
         pts = np.round((p - 0.5) * (1 << shift)).astype(np.int32)
         cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
-    r = int(math.ceil(dilate))
-    if r > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        mask = cv2.dilate(mask, k)
-    return mask.astype(bool)
+    return dilate_mask(mask, int(math.ceil(dilate))).astype(bool)
 
 
 def analysis_gray(img: Image) -> np.ndarray:
@@ -880,11 +877,7 @@ class EstimateCamera(Node):
                 fg |= polygon_mask(tracks, f, (h, w), p["dilate"])
             if mask is not None:
                 m = np.asarray(mask.frame(f).pixels[chan], np.float32) > 0.5
-                r = int(math.ceil(p["dilate"]))
-                if r > 0:
-                    m = cv2.dilate(m.astype(np.uint8), cv2.getStructuringElement(
-                        cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
-                fg |= m
+                fg |= dilate_mask(m, int(math.ceil(p["dilate"]))) > 0
             return fg
 
         use_fg = tracks is not None or mask is not None
