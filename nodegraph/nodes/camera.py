@@ -159,9 +159,14 @@ class _KeyFrame:
         self.valid = valid
         self.H = H
         h, w = gray.shape
-        self.u8 = np.clip(gray * 255.0, 0, 255).astype(np.uint8)
+        self.u8 = gray_u8(gray)
         self.points = detect_features(self.u8, valid, max_features)
         self.footprint = apply_homography(H, image_corners((w, h)) - 0.5)
+
+
+def gray_u8(gray: np.ndarray) -> np.ndarray:
+    """An analysis grey image as the 8 bits cv2's corner detector and LK tracker take."""
+    return np.clip(gray * 255.0, 0, 255).astype(np.uint8)
 
 
 def detect_features(u8: np.ndarray, valid: np.ndarray, max_features: int) -> np.ndarray:
@@ -450,8 +455,7 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
         if T2 is None or score < min_correlation:
             return None, score
         return T2, score
-    u8 = np.clip(gray * 255.0, 0, 255).astype(np.uint8)
-    p_img, p_key = match_features(key, u8, valid, T0)
+    p_img, p_key = match_features(key, gray_u8(gray), valid, T0)
     thr = max(1.0, math.hypot(w, h) / 1000.0)
     T_feat, _ = robust_fit(p_img, p_key, model, thr)
     T1 = T0
