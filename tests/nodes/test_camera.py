@@ -202,10 +202,12 @@ def test_sample_plate_with_overscan_round_trips_its_data_window(tmp_path, name):
 
 def test_read_images_keeps_overscan_for_writers_and_crops_for_everyone_else(tmp_path):
     rng = np.random.default_rng(0)
+    written = {}
     for f in (1, 2):
         img = Image({"R": rng.random((12, 16)).astype(np.float32)},
                     {"displayWindow": [0, 0, 10, 8]}, data_window=(-3, -2, 16, 12))
         exr.write_exr(exr.frame_path(str(tmp_path / "p.####.exr"), f), img)
+        written[f] = img.pixels["R"]
     g = ng.Graph()
     r = g.add("ReadImages", path=str(tmp_path / "p.####.exr"))
     w = g.add("WriteImages", path=str(tmp_path / "out" / "c.####.exr"))
@@ -216,6 +218,10 @@ def test_read_images_keeps_overscan_for_writers_and_crops_for_everyone_else(tmp_
     g.run(progress=False)
     head = exr.read_exr_header(str(tmp_path / "out" / "c.0002.exr"))
     assert head.data_window == (-3, -2, 16, 12) and head.display_window == (0, 0, 10, 8)
+    # the overscan pixels themselves, as WriteImages' default half colour
+    out = exr.read_exr(str(tmp_path / "out" / "c.0002.exr"), data_window=True)
+    assert np.array_equal(out.pixels["R"], written[2].astype(np.float16))
+    assert np.array_equal(frames.frame(2).pixels["R"], written[2][2:10, 3:13])
 
 
 # --------------------------------------------------------------------- Stabilise
@@ -423,6 +429,7 @@ def test_unregistrable_frames_are_null_with_one_warning():
     cam = EstimateCamera().compute(ctx, plate)["camera"]
     assert list(cam.registered()) == [True, True, True, False, True]
     assert len(ctx.warnings) == 1 and "4" in ctx.warnings[0]
+    assert ctx.warnings[0].endswith("(null in the camera): 4"), ctx.warnings[0]
     assert _errors(cam.homographies[[0, 1, 2, 4]], H[[0, 1, 2, 4]], size).max() < 0.05
 
 
