@@ -868,6 +868,11 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
     atomic_write(path, _write, error=ImageIOError, what=frame_label(frame), fsync=fsync)
 
 
+#: preview file extensions and the OpenImageIO format each is written in
+PREVIEW_FORMATS = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}
+PREVIEW_EXTENSIONS = tuple(PREVIEW_FORMATS)
+
+
 def write_preview(path: str, image: Image, frame: int | None = None,
                   fsync: bool = True, hash: str | None = None) -> None:
     """Write an 8-bit PNG or JPEG preview of ``image`` through the sRGB view.
@@ -879,7 +884,7 @@ def write_preview(path: str, image: Image, frame: int | None = None,
     ``nodegraph:hash`` text attribute (:func:`read_output_hash` reads it back).
     """
     ext = os.path.splitext(path)[1].lower()
-    fmt = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}.get(ext)
+    fmt = PREVIEW_FORMATS.get(ext)
     if fmt is None:
         raise _err(path, frame, "previews are .png, .jpg or .jpeg")
     rgba = image.rgba()   # float32; a Y-only image is grey, missing alpha is 1
@@ -910,7 +915,7 @@ def write_image(path: str, image: Image, frame: int | None = None, **kw) -> None
     ext = os.path.splitext(path)[1].lower()
     if ext == ".exr":
         write_exr(path, image, frame=frame, **kw)
-    elif ext in (".png", ".jpg", ".jpeg"):
+    elif ext in PREVIEW_FORMATS:
         write_preview(path, image, frame=frame, fsync=kw.get("fsync", True))
     else:
         raise _err(path, frame, f"cannot write {ext or 'files without extension'}: "

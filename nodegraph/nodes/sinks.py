@@ -16,8 +16,8 @@ import numpy as np
 from ..graph.node import FrameSink, Input, Node, Param
 from ..graph.types import Camera, Frames, Image, Pivots, Poses, Skeleton, Tracks, hash_values
 from ..io import datafiles
-from ..io.exr import (COMPRESSIONS, frame_path, has_frame_token, read_output_hash,
-                      write_exr, write_image, write_preview)
+from ..io.exr import (COMPRESSIONS, PREVIEW_EXTENSIONS, frame_path, has_frame_token,
+                      read_output_hash, write_exr, write_image, write_preview)
 
 
 def _frame_pattern(value: str) -> None:
@@ -29,13 +29,13 @@ def _frame_pattern(value: str) -> None:
 def _preview_pattern(value: str) -> None:
     """Param check: a preview pattern has a frame token and a .png/.jpg extension."""
     _frame_pattern(value)
-    if os.path.splitext(value)[1].lower() not in (".png", ".jpg", ".jpeg"):
+    if os.path.splitext(value)[1].lower() not in PREVIEW_EXTENSIONS:
         raise ValueError(f"{value!r}: previews are .png, .jpg or .jpeg")
 
 
 def _still_path(value: str) -> None:
     """Param check: a still's path ends in .exr, .png, .jpg or .jpeg."""
-    if os.path.splitext(value)[1].lower() not in (".exr", ".png", ".jpg", ".jpeg"):
+    if os.path.splitext(value)[1].lower() not in (".exr",) + PREVIEW_EXTENSIONS:
         raise ValueError(f"{value!r}: a still is written as .exr, .png, .jpg or .jpeg")
 
 
@@ -47,7 +47,6 @@ def _sequence_path(value: str) -> None:
         raise ValueError(f"{value!r}: write .exr frames, or .png/.jpg previews only")
 
 
-PREVIEW_EXTENSIONS = (".png", ".jpg", ".jpeg")
 #: WriteImages' choice of pixel type for colour and mattes
 OUTPUT_PIXEL_TYPES = ("half", "float")
 #: OpenEXR's standard colour and alpha channel names (a layer's are ``layer.R``...)
