@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 import nodegraph as ng
-from nodegraph.nodes.camera import (analysis_gray, corner_error, estimate_camera,
-                                    from_cv, polygon_mask)
+from nodegraph.nodes.camera import (analysis_factor, analysis_gray, corner_error,
+                                    estimate_camera, from_cv, polygon_mask)
 
 
 def main(argv=None):
@@ -51,7 +51,7 @@ def main(argv=None):
         print(f"  EstimateCamera foreground={label:6s} {per[label]:.3f} s/frame, "
               f"mean corner error {err:.3f} px")
     # the baseline at EstimateCamera's analysis resolution (half, for 1920 wide)
-    f = 2 if w > 1024 else 1
+    f = analysis_factor(w, 1024)
     small = [cv2.resize(a, (w // f, h // f), interpolation=cv2.INTER_AREA) for a in grays]
     S, Si = np.diag([f, f, 1.0]), np.diag([1.0 / f, 1.0 / f, 1.0])
     t0 = time.perf_counter()

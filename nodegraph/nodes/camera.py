@@ -513,15 +513,22 @@ def estimate_camera(images, foreground=None, model: str = "homography",
                      min_correlation, max_features, analysis_width, on_frame)
 
 
+def analysis_factor(width: int, analysis_width: int) -> int:
+    """The power of two a ``width``-wide plate is reduced by for registration: the
+    smallest that brings it to ``analysis_width`` or less."""
+    factor = 1
+    while width / factor > analysis_width:
+        factor *= 2
+    return factor
+
+
 def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
               min_correlation: float, max_features: int, analysis_width: int, on_frame):
     if model not in CAMERA_MODELS:
         raise ValueError(f"unknown camera model {model!r}")
     first = get(ref)
     full_h, full_w = first.shape
-    factor = 1
-    while full_w / factor > analysis_width:
-        factor *= 2
+    factor = analysis_factor(full_w, analysis_width)
 
     def prepare(i, gray):
         if factor > 1:
