@@ -341,8 +341,10 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
     Wn = N @ np.linalg.inv(T) @ Ninv
     p = _params_of(Wn / Wn[2, 2], model)
     a, b = 1.0, 0.0
-    score = 0.0
-    for it in range(iterations):
+    # the image corners (normalised), where each step is measured in pixels
+    corners = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * (
+        np.array([w, h]) * s / 2)
+    for _ in range(iterations):
         Wn = _matrix_of(p, model)
         D = Wn[2, 0] * xn + Wn[2, 1] * yn + Wn[2, 2]
         xw_n = (Wn[0, 0] * xn + Wn[0, 1] * yn + Wn[0, 2]) / D
@@ -370,9 +372,6 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
             return None, 0.0
         p = p + dp[:-2]
         a, b = a + dp[-2], b + dp[-1]
-        # the step in pixels at the image corners
-        corners = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * (
-            np.array([w, h]) * s / 2)
         W_new = _matrix_of(p, model)
         W_old = _matrix_of(p - dp[:-2], model)
         move = np.abs(apply_homography(W_new, corners) - apply_homography(W_old, corners)).max() / s
