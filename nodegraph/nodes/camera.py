@@ -112,9 +112,10 @@ def polygon_mask(tracks: Tracks, frame: int, shape: tuple[int, int],
     ``dilate`` pixels: the foreground that must not steer the camera estimate."""
     h, w = shape
     mask = np.zeros((h, w), np.uint8)
-    if frame not in set(tracks.frames.tolist()):
+    try:
+        i = tracks.index_of(frame)
+    except KeyError:        # a frame the tracks do not cover: no foreground
         return mask.astype(bool)
-    i = tracks.index_of(frame)
     shift = 4
     for name in tracks.features:
         p = tracks.polygons[name][i]
