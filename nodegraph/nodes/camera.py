@@ -804,13 +804,10 @@ def transform_tracks(tracks: Tracks, camera: Camera, invert: bool = False) -> tu
     from it back to the plate).  Frames the camera did not register lose their polygons
     (NaN); they are returned as the second value."""
     lost = []
-    polys = {}
-    index = {int(f): i for i, f in enumerate(camera.frames)}
-    for name in tracks.features:
-        polys[name] = np.array(tracks.polygons[name], copy=True)
+    polys = {name: np.array(tracks.polygons[name], copy=True) for name in tracks.features}
     for i, f in enumerate(tracks.frames):
-        H = camera.homographies[index[int(f)]]
-        if not np.isfinite(H).all():
+        H = camera.matrix(int(f))
+        if H is None:
             lost.append(int(f))
             for name in polys:
                 polys[name][i] = np.nan
