@@ -489,8 +489,8 @@ def estimate_camera(images, foreground=None, model: str = "homography",
     """The camera's image motion of a sequence: per frame the plate -> reference 3x3
     (project coordinates), NaN where a frame cannot be registered.
 
-    ``images`` is a sequence of float32 grey frames ``(h, w)`` (or a callable
-    ``i -> frame``, read lazily in processing order), ``foreground`` None or a callable
+    ``images`` is a sequence of float32 grey frames ``(h, w)`` (EstimateCamera reads
+    its plate lazily through :func:`_estimate`), ``foreground`` None or a callable
     ``i -> bool (h, w)`` mask of pixels that must not steer the estimate (the subject).
     Frames are registered outward from ``reference_index``, each one directly against
     a key frame (the reference, or, once the camera has moved away from it, a later key
@@ -505,12 +505,10 @@ def estimate_camera(images, foreground=None, model: str = "homography",
     matrix.  Frames wider than ``analysis_width`` are analysed at half (quarter...)
     resolution.  Returns ``(homographies (n, 3, 3), correlations)``.
     """
-    get = images if callable(images) else (lambda i: images[i])
-    n = len(images) if not callable(images) else None
-    if n is None:
-        raise ValueError("estimate_camera: pass a list, or a callable with n_frames")
-    return _estimate(get, n, foreground, model, reference_index, dilate,
-                     min_correlation, max_features, analysis_width, on_frame)
+    if callable(images):
+        raise ValueError("estimate_camera: pass a sequence of frames, not a callable")
+    return _estimate(lambda i: images[i], len(images), foreground, model, reference_index,
+                     dilate, min_correlation, max_features, analysis_width, on_frame)
 
 
 def analysis_factor(width: int, analysis_width: int) -> int:
