@@ -474,7 +474,7 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
 
 def _background_cost(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T) -> float:
     """Median absolute difference of the key frame's background and the frame aligned by
-    ``T`` at quarter resolution: which of two starting points is nearer the truth."""
+    ``T`` (at the analysis resolution): which of two starting points is nearer the truth."""
     warped, cover = _warp_to_key(gray, T, key.gray.shape)
     use = cover & key.valid
     if use.sum() < 50:
@@ -667,9 +667,9 @@ def warped_window(H: np.ndarray, size) -> tuple[int, int, int, int]:
     return int(x0), int(y0), int(x1 - x0), int(y1 - y0)
 
 
-def warp_image(img: Image, H: np.ndarray, src_origin, out_window) -> Image:
-    """Resample ``img`` through ``H`` (source -> output, project coordinates) into
-    ``out_window`` ``(x, y, w, h)``.
+def warp_image(img: Image, H: np.ndarray, src_origin, out_window) -> dict:
+    """The channels of ``img`` resampled through ``H`` (source -> output, project
+    coordinates) into ``out_window`` ``(x, y, w, h)``, by name.
 
     ``src_origin`` is where the source pixels start (project coordinates: its data
     window's corner relative to the display window).  Every channel is resampled with
