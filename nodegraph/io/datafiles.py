@@ -741,12 +741,9 @@ _REFERENCE_TOLERANCE = 1e-9
 
 def camera_to_json(camera: Camera) -> dict:
     """The JSON document of ``camera`` (docs/formats.md "Camera")."""
-    rows = []
-    for i, H in enumerate(camera.homographies):
-        if not np.isfinite(H).all():
-            rows.append(None)
-        else:
-            rows.append([float(v) for v in np.asarray(H, np.float64).reshape(9)])
+    # Camera holds float64 matrices, NaN where a frame was not registered
+    rows = [[float(v) for v in H.reshape(9)] if np.isfinite(H).all() else None
+            for H in camera.homographies]
     return {"format": CAMERA_FORMAT, "version": FORMAT_VERSION, "model": camera.model,
             "reference": int(camera.reference),
             "image_size": [int(camera.image_size[0]), int(camera.image_size[1])],
