@@ -149,6 +149,12 @@ def analysis_gray(img: Image) -> np.ndarray:
 MIN_FEATURES = 12
 
 
+def footprint(H: np.ndarray, size) -> np.ndarray:
+    """The corners ``(4, 2)`` of a ``size`` frame mapped by the cv2 matrix ``H`` (its
+    outline in the key frame's or reference's space)."""
+    return apply_homography(H, image_corners(size) - 0.5)
+
+
 class _KeyFrame:
     """A frame others register against: its grey image, valid (background) mask,
     features, and its own plate -> reference matrix (cv2 coordinates)."""
@@ -162,7 +168,7 @@ class _KeyFrame:
         h, w = gray.shape
         self.u8 = gray_u8(gray)
         self.points = detect_features(self.u8, valid, max_features)
-        self.footprint = apply_homography(H, image_corners((w, h)) - 0.5)
+        self.footprint = footprint(H, (w, h))
 
 
 def gray_u8(gray: np.ndarray) -> np.ndarray:
@@ -587,7 +593,7 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
                 j = j - 1 if i > ref else j + 1
             H0 = Hcv.get(j, np.eye(3))
         gray, valid = prepare(i, get(i))
-        foot = apply_homography(H0, image_corners((w, h)) - 0.5)
+        foot = footprint(H0, (w, h))
         overlaps = [_overlap(foot, k.footprint) for k in keys]
         # the earliest key frame overlapping well (the reference first), else the best
         good = [k for k, o in zip(keys, overlaps) if o >= 0.5]
@@ -601,7 +607,7 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
             Hi = Hi / Hi[2, 2]
             Hcv[i] = Hi
             rho[i] = r
-            foot = apply_homography(Hi, image_corners((w, h)) - 0.5)
+            foot = footprint(Hi, (w, h))
             if max(_overlap(foot, k.footprint) for k in keys) < 0.7:
                 keys.append(_KeyFrame(i, gray, valid, Hi, max_features))
         if on_frame is not None:
