@@ -562,11 +562,6 @@ def _channel_runs(types: Sequence[str]) -> list[tuple[int, int, str]]:
     return runs
 
 
-def _crop_or_pad(arr: np.ndarray, data: tuple, display: tuple) -> np.ndarray:
-    """``arr`` (data window, (h, w)) placed into the display window; 0 elsewhere."""
-    return crop_or_pad(arr, data, display)
-
-
 def _decode_with_openexr(path: str, header: ExrHeader, wanted,
                          native: list | None = None) -> dict | None:
     """The wanted channels as native arrays of the data window, decoded by the
@@ -674,8 +669,8 @@ def read_exr(path: str, frame: int | None = None,
         pixels = {}
         for name in wanted:
             # contiguous per channel: cv2 and .view() need it
-            ch = data[name] if keep else _crop_or_pad(data[name], header.data_window,
-                                                      header.display_window)
+            ch = data[name] if keep else crop_or_pad(data[name], header.data_window,
+                                                     header.display_window)
             ch = np.ascontiguousarray(ch)
             ch.setflags(write=False)
             pixels[name] = ch
@@ -873,6 +868,11 @@ def write_exr(path: str, image: Image, display_window=None, compression: str = "
     atomic_write(path, _write, error=ImageIOError, what=frame_label(frame), fsync=fsync)
 
 
+#: preview file extensions and the OpenImageIO format each is written in
+PREVIEW_FORMATS = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}
+PREVIEW_EXTENSIONS = tuple(PREVIEW_FORMATS)
+
+
 def write_preview(path: str, image: Image, frame: int | None = None,
                   fsync: bool = True, hash: str | None = None) -> None:
     """Write an 8-bit PNG or JPEG preview of ``image`` through the sRGB view.
@@ -884,7 +884,7 @@ def write_preview(path: str, image: Image, frame: int | None = None,
     ``nodegraph:hash`` text attribute (:func:`read_output_hash` reads it back).
     """
     ext = os.path.splitext(path)[1].lower()
-    fmt = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}.get(ext)
+    fmt = PREVIEW_FORMATS.get(ext)
     if fmt is None:
         raise _err(path, frame, "previews are .png, .jpg or .jpeg")
     rgba = image.rgba()   # float32; a Y-only image is grey, missing alpha is 1
@@ -915,7 +915,7 @@ def write_image(path: str, image: Image, frame: int | None = None, **kw) -> None
     ext = os.path.splitext(path)[1].lower()
     if ext == ".exr":
         write_exr(path, image, frame=frame, **kw)
-    elif ext in (".png", ".jpg", ".jpeg"):
+    elif ext in PREVIEW_FORMATS:
         write_preview(path, image, frame=frame, fsync=kw.get("fsync", True))
     else:
         raise _err(path, frame, f"cannot write {ext or 'files without extension'}: "

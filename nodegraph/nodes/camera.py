@@ -25,6 +25,7 @@ from ..errors import InputDataError, NodegraphError
 from ..graph.framelist import format_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import CAMERA_MODELS, Camera, Frames, Image, Tracks
+from .retexture import dilate_mask
 
 # ============================================================================ matrices
 
@@ -111,9 +112,10 @@ def polygon_mask(tracks: Tracks, frame: int, shape: tuple[int, int],
     ``dilate`` pixels: the foreground that must not steer the camera estimate."""
     h, w = shape
     mask = np.zeros((h, w), np.uint8)
-    if frame not in set(tracks.frames.tolist()):
+    try:
+        i = tracks.index_of(frame)
+    except KeyError:        # a frame the tracks do not cover: no foreground
         return mask.astype(bool)
-    i = tracks.index_of(frame)
     shift = 4
     for name in tracks.features:
         p = tracks.polygons[name][i]
@@ -123,11 +125,7 @@ def polygon_mask(tracks: Tracks, frame: int, shape: tuple[int, int],
         # cv2's vertices are at pixel centres: continuous (x, y) is (x - 0.5, y - 0.5)
         pts = np.round((p - 0.5) * (1 << shift)).astype(np.int32)
         cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
-    r = int(math.ceil(dilate))
-    if r > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        mask = cv2.dilate(mask, k)
-    return mask.astype(bool)
+    return dilate_mask(mask, int(math.ceil(dilate))).astype(bool)
 
 
 def analysis_gray(img: Image) -> np.ndarray:
@@ -151,6 +149,12 @@ def analysis_gray(img: Image) -> np.ndarray:
 MIN_FEATURES = 12
 
 
+def footprint(H: np.ndarray, size) -> np.ndarray:
+    """The corners ``(4, 2)`` of a ``size`` frame mapped by the cv2 matrix ``H`` (its
+    outline in the key frame's or reference's space)."""
+    return apply_homography(H, image_corners(size) - 0.5)
+
+
 class _KeyFrame:
     """A frame others register against: its grey image, valid (background) mask,
     features, and its own plate -> reference matrix (cv2 coordinates)."""
@@ -162,9 +166,14 @@ class _KeyFrame:
         self.valid = valid
         self.H = H
         h, w = gray.shape
-        self.u8 = np.clip(gray * 255.0, 0, 255).astype(np.uint8)
+        self.u8 = gray_u8(gray)
         self.points = detect_features(self.u8, valid, max_features)
-        self.footprint = apply_homography(H, image_corners((w, h)) - 0.5)
+        self.footprint = footprint(H, (w, h))
+
+
+def gray_u8(gray: np.ndarray) -> np.ndarray:
+    """An analysis grey image as the 8 bits cv2's corner detector and LK tracker take."""
+    return np.clip(gray * 255.0, 0, 255).astype(np.uint8)
 
 
 def detect_features(u8: np.ndarray, valid: np.ndarray, max_features: int) -> np.ndarray:
@@ -339,8 +348,10 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
     Wn = N @ np.linalg.inv(T) @ Ninv
     p = _params_of(Wn / Wn[2, 2], model)
     a, b = 1.0, 0.0
-    score = 0.0
-    for it in range(iterations):
+    # the image corners (normalised), where each step is measured in pixels
+    corners = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * (
+        np.array([w, h]) * s / 2)
+    for _ in range(iterations):
         Wn = _matrix_of(p, model)
         D = Wn[2, 0] * xn + Wn[2, 1] * yn + Wn[2, 2]
         xw_n = (Wn[0, 0] * xn + Wn[0, 1] * yn + Wn[0, 2]) / D
@@ -368,9 +379,6 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
             return None, 0.0
         p = p + dp[:-2]
         a, b = a + dp[-2], b + dp[-1]
-        # the step in pixels at the image corners
-        corners = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * (
-            np.array([w, h]) * s / 2)
         W_new = _matrix_of(p, model)
         W_old = _matrix_of(p - dp[:-2], model)
         move = np.abs(apply_homography(W_new, corners) - apply_homography(W_old, corners)).max() / s
@@ -395,10 +403,9 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
 
 
 def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.ndarray,
-                  model: str, robust: bool, finest: int = 0):
+                  model: str, robust: bool):
     """:func:`direct_align` coarse to fine over a Gaussian pyramid (a basin of several
-    pixels at the top level, full accuracy at the bottom); ``finest`` > 0 stops that
-    many levels above the bottom (a first pass that a refinement follows)."""
+    pixels at the top level, full accuracy at the bottom)."""
     levels = 1
     while min(gray.shape) / 2 ** levels >= 60 and levels < 4:
         levels += 1
@@ -410,12 +417,10 @@ def pyramid_align(key: "_KeyFrame", gray: np.ndarray, valid: np.ndarray, T: np.n
                              interpolation=cv2.INTER_NEAREST) > 0)
         iv.append(cv2.resize(iv[-1].astype(np.uint8), ig[-1].shape[::-1],
                              interpolation=cv2.INTER_NEAREST) > 0)
-    score = 0.0
-    finest = min(finest, levels - 1)
-    for lev in range(levels - 1, finest - 1, -1):
+    for lev in range(levels - 1, -1, -1):
         f = 2.0 ** lev
         # cv2 coordinates at a level: x_l = (x + 0.5) / f - 0.5
-        L = _translation(-0.5, -0.5) @ _scaling(1.0 / f) @ _translation(0.5, 0.5)
+        L = to_cv(_scaling(1.0 / f))
         Tl = L @ T @ np.linalg.inv(L)
         Tl, score = direct_align(kg[lev], kv[lev], ig[lev], iv[lev], Tl, model, robust,
                                  iterations=12 if lev else 15,
@@ -438,7 +443,7 @@ def _overlap(footprint_a: np.ndarray, footprint_b: np.ndarray) -> float:
 
 def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.ndarray,
                    model: str, robust: bool, min_correlation: float,
-                   refine_only: bool = False, finest: int = 0):
+                   refine_only: bool = False):
     """Register one frame against a key frame: ``(T, score)``, ``T`` frame -> key (cv2)
     or None.
 
@@ -456,16 +461,14 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
         if T2 is None or score < min_correlation:
             return None, score
         return T2, score
-    u8 = np.clip(gray * 255.0, 0, 255).astype(np.uint8)
-    p_img, p_key = match_features(key, u8, valid, T0)
+    p_img, p_key = match_features(key, gray_u8(gray), valid, T0)
     thr = max(1.0, math.hypot(w, h) / 1000.0)
     T_feat, _ = robust_fit(p_img, p_key, model, thr)
-    starts = [T0] if T_feat is None else [T0, T_feat]
-    if len(starts) > 1:
-        costs = [_background_cost(key, gray, valid, T) for T in starts]
-        starts = [starts[int(np.argmin(costs))]]
-    T1 = starts[0]
-    T2, score = pyramid_align(key, gray, valid, T1, model, robust, finest)
+    T1 = T0
+    if T_feat is not None:
+        costs = [_background_cost(key, gray, valid, T) for T in (T0, T_feat)]
+        T1 = (T0, T_feat)[int(np.argmin(costs))]
+    T2, score = pyramid_align(key, gray, valid, T1, model, robust)
     if T2 is None:
         return None, 0.0
     c = image_corners((w, h)) - 0.5
@@ -477,7 +480,7 @@ def register_frame(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T0: np.n
 
 def _background_cost(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T) -> float:
     """Median absolute difference of the key frame's background and the frame aligned by
-    ``T`` at quarter resolution: which of two starting points is nearer the truth."""
+    ``T`` (at the analysis resolution): which of two starting points is nearer the truth."""
     warped, cover = _warp_to_key(gray, T, key.gray.shape)
     use = cover & key.valid
     if use.sum() < 50:
@@ -492,8 +495,8 @@ def estimate_camera(images, foreground=None, model: str = "homography",
     """The camera's image motion of a sequence: per frame the plate -> reference 3x3
     (project coordinates), NaN where a frame cannot be registered.
 
-    ``images`` is a sequence of float32 grey frames ``(h, w)`` (or a callable
-    ``i -> frame``, read lazily in processing order), ``foreground`` None or a callable
+    ``images`` is a sequence of float32 grey frames ``(h, w)`` (EstimateCamera reads
+    its plate lazily through :func:`_estimate`), ``foreground`` None or a callable
     ``i -> bool (h, w)`` mask of pixels that must not steer the estimate (the subject).
     Frames are registered outward from ``reference_index``, each one directly against
     a key frame (the reference, or, once the camera has moved away from it, a later key
@@ -508,12 +511,19 @@ def estimate_camera(images, foreground=None, model: str = "homography",
     matrix.  Frames wider than ``analysis_width`` are analysed at half (quarter...)
     resolution.  Returns ``(homographies (n, 3, 3), correlations)``.
     """
-    get = images if callable(images) else (lambda i: images[i])
-    n = len(images) if not callable(images) else None
-    if n is None:
-        raise ValueError("estimate_camera: pass a list, or a callable with n_frames")
-    return _estimate(get, n, foreground, model, reference_index, dilate,
-                     min_correlation, max_features, analysis_width, on_frame)
+    if callable(images):
+        raise ValueError("estimate_camera: pass a sequence of frames, not a callable")
+    return _estimate(lambda i: images[i], len(images), foreground, model, reference_index,
+                     dilate, min_correlation, max_features, analysis_width, on_frame)
+
+
+def analysis_factor(width: int, analysis_width: int) -> int:
+    """The power of two a ``width``-wide plate is reduced by for registration: the
+    smallest that brings it to ``analysis_width`` or less."""
+    factor = 1
+    while width / factor > analysis_width:
+        factor *= 2
+    return factor
 
 
 def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
@@ -522,9 +532,7 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
         raise ValueError(f"unknown camera model {model!r}")
     first = get(ref)
     full_h, full_w = first.shape
-    factor = 1
-    while full_w / factor > analysis_width:
-        factor *= 2
+    factor = analysis_factor(full_w, analysis_width)
 
     def prepare(i, gray):
         if factor > 1:
@@ -566,7 +574,7 @@ def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
 
 
 def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlation,
-                       max_features, initial, on_frame, finest=0):
+                       max_features, initial, on_frame):
     """One registration pass over the sequence outward from ``ref`` (cv2 matrices by
     frame index, and correlations); ``initial`` (a previous pass) seeds each frame."""
     h, w = g0.shape
@@ -585,7 +593,7 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
                 j = j - 1 if i > ref else j + 1
             H0 = Hcv.get(j, np.eye(3))
         gray, valid = prepare(i, get(i))
-        foot = apply_homography(H0, image_corners((w, h)) - 0.5)
+        foot = footprint(H0, (w, h))
         overlaps = [_overlap(foot, k.footprint) for k in keys]
         # the earliest key frame overlapping well (the reference first), else the best
         good = [k for k, o in zip(keys, overlaps) if o >= 0.5]
@@ -593,13 +601,13 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
         T0 = np.linalg.inv(key.H) @ H0
         T, r = register_frame(key, gray, valid, T0 / T0[2, 2], model, robust,
                               min_correlation, refine_only=initial is not None
-                              and i in initial, finest=finest)
+                              and i in initial)
         if T is not None:
             Hi = key.H @ T
             Hi = Hi / Hi[2, 2]
             Hcv[i] = Hi
             rho[i] = r
-            foot = apply_homography(Hi, image_corners((w, h)) - 0.5)
+            foot = footprint(Hi, (w, h))
             if max(_overlap(foot, k.footprint) for k in keys) < 0.7:
                 keys.append(_KeyFrame(i, gray, valid, Hi, max_features))
         if on_frame is not None:
@@ -665,9 +673,9 @@ def warped_window(H: np.ndarray, size) -> tuple[int, int, int, int]:
     return int(x0), int(y0), int(x1 - x0), int(y1 - y0)
 
 
-def warp_image(img: Image, H: np.ndarray, src_origin, out_window) -> Image:
-    """Resample ``img`` through ``H`` (source -> output, project coordinates) into
-    ``out_window`` ``(x, y, w, h)``.
+def warp_image(img: Image, H: np.ndarray, src_origin, out_window) -> dict:
+    """The channels of ``img`` resampled through ``H`` (source -> output, project
+    coordinates) into ``out_window`` ``(x, y, w, h)``, by name.
 
     ``src_origin`` is where the source pixels start (project coordinates: its data
     window's corner relative to the display window).  Every channel is resampled with
@@ -741,11 +749,10 @@ def fill_uncovered(px: dict, fill: Image, src: Image, M: np.ndarray, origin,
     data: ``px + (1 - coverage) * fill``, the coverage being the source's data window
     warped the same way (bilinear, so the seam is a pixel wide).  Channels ``fill``
     lacks, and uint channels, are left as they are."""
-    ones = Image({"c": np.ones(np.asarray(next(iter(src.pixels.values()))).shape,
-                               np.float32)})
+    ones = np.ones(np.shape(next(iter(src.pixels.values())))[:2], np.float32)
     ox, oy, ow, oh = window
     Mw = to_cv(_translation(-ox, -oy) @ M @ _translation(origin[0], origin[1]))
-    cover = cv2.warpPerspective(ones.pixels["c"], Mw / Mw[2, 2], (ow, oh),
+    cover = cv2.warpPerspective(ones, Mw / Mw[2, 2], (ow, oh),
                                 flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=0)
     gap = 1.0 - np.clip(cover, 0.0, 1.0)
@@ -769,7 +776,8 @@ def stabilise(frames: Frames, camera: Camera, invert: bool = False,
     source pixel (overscan); inverted, the output is the display window, and where the
     frames reach no further than their display window (an edit that kept no overscan)
     ``fill`` (the original plate) gives the pixels they do not cover."""
-    missing = [int(f) for f in frames.frame_numbers if f not in set(camera.frames.tolist())]
+    have = set(camera.frames.tolist())
+    missing = [int(f) for f in frames.frame_numbers if f not in have]
     if missing:
         raise InputDataError(
             f"node '{node}' (Stabilise): the camera has no frame {missing[0]} (camera "
@@ -800,13 +808,10 @@ def transform_tracks(tracks: Tracks, camera: Camera, invert: bool = False) -> tu
     from it back to the plate).  Frames the camera did not register lose their polygons
     (NaN); they are returned as the second value."""
     lost = []
-    polys = {}
-    index = {int(f): i for i, f in enumerate(camera.frames)}
-    for name in tracks.features:
-        polys[name] = np.array(tracks.polygons[name], copy=True)
+    polys = {name: np.array(tracks.polygons[name], copy=True) for name in tracks.features}
     for i, f in enumerate(tracks.frames):
-        H = camera.homographies[index[int(f)]]
-        if not np.isfinite(H).all():
+        H = camera.matrix(int(f))
+        if H is None:
             lost.append(int(f))
             for name in polys:
                 polys[name][i] = np.nan
@@ -884,11 +889,7 @@ class EstimateCamera(Node):
                 fg |= polygon_mask(tracks, f, (h, w), p["dilate"])
             if mask is not None:
                 m = np.asarray(mask.frame(f).pixels[chan], np.float32) > 0.5
-                r = int(math.ceil(p["dilate"]))
-                if r > 0:
-                    m = cv2.dilate(m.astype(np.uint8), cv2.getStructuringElement(
-                        cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
-                fg |= m
+                fg |= dilate_mask(m, int(math.ceil(p["dilate"]))) > 0
             return fg
 
         use_fg = tracks is not None or mask is not None
