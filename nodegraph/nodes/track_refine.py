@@ -651,7 +651,7 @@ class RefineTracks(Node):
     docstring of nodegraph/nodes/track_refine.py.
     """
 
-    version = 2
+    version = 1
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "first-pass tracks (TrackFeatures), with confidence"),
               Input("skeleton", Skeleton, "the doll recovered from the first pass "

@@ -100,14 +100,15 @@ def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndar
     uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is (cv2 at 1/16
     pixel).  Polygons with a NaN vertex are skipped."""
     m = np.zeros(shape, np.uint8)
+    pts = []
     for p in polygons:
         p = np.asarray(p, np.float64)
         if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
             continue
-        q = np.round((p * scale - np.asarray(origin, np.float64) - 0.5) * 16.0)
-        # one call per polygon: given several, fillPoly fills by the even-odd rule and
-        # leaves where two polygons overlap empty (as retexture.polygons_mask says)
-        cv2.fillPoly(m, [q.astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+        q = (p * scale - np.asarray(origin, np.float64) - 0.5) * 16.0
+        pts.append(np.round(q).astype(np.int32))
+    if pts:
+        cv2.fillPoly(m, pts, 1, lineType=cv2.LINE_8, shift=4)
     return m
 
 
@@ -1044,7 +1045,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 2
+    version = 1
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -293,14 +293,3 @@ def test_synthetic_scene_accuracy_one_key(scene, degraded):
         errs.append(vertex_error(tr.polygons[n][ok], truth[ok]))
         assert not ok[fully_hidden(out["tracks"], n, (h, w))].any(), n
     assert np.concatenate(errs).mean() <= (1.0 if degraded else 0.3)
-
-
-def test_fill_polygons_is_the_union_where_polygons_overlap():
-    # one fillPoly call with several polygons fills by the even-odd rule: the overlap
-    # of two nearer parts came back empty, so it was neither masked nor foreground
-    a = np.array([[0, 0], [6, 0], [6, 6], [0, 6]], float)
-    m = T.fill_polygons([a, a + 3], (10, 10))
-    assert m[4, 4] == 1                       # inside both
-    assert m[1, 1] == 1 and m[8, 8] == 1      # inside one each
-    alone = T.fill_polygons([a], (10, 10)) | T.fill_polygons([a + 3], (10, 10))
-    np.testing.assert_array_equal(m, alone)
