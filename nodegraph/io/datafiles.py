@@ -44,7 +44,7 @@ import numpy as np
 from ..errors import DataFileError
 from ..graph.types import (CAMERA_MODELS, Camera, FeatureRef, Joint, PivotPair, Pivots,
                            Poses, Skeleton, Tracks, Tree)
-from .atomic import atomic_write_text
+from ..graph.atomic import atomic_write_text
 
 FORMAT_VERSION = 1
 TRACKS_FORMAT = "nodegraph.tracks"

@@ -77,7 +77,7 @@ from ..errors import ImageIOError, frame_label
 from ..graph.framelist import FRAME_TOKEN
 from ..graph.types import PIXEL_TYPES, Image, crop_or_pad, window_union
 from . import native_log
-from .atomic import atomic_write
+from ..graph.atomic import atomic_write
 
 try:  # imported lazily by callers that only parse patterns; both are hard deps
     import OpenImageIO as oiio

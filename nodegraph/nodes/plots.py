@@ -16,7 +16,7 @@ from ..errors import InputDataError, NodegraphError, ParamError
 from ..graph.framelist import parse_frame_list
 from ..graph.node import Input, Node, Param
 from ..graph.types import Poses
-from ..io.atomic import atomic_write
+from ..graph.atomic import atomic_write
 
 
 PLOT_EXTENSIONS = (".png", ".svg", ".pdf")
@@ -34,7 +34,7 @@ PLOT_PATH_PARAM = Param("path", "path", None, "output image (.png or .svg)", req
 
 
 def save_figure(fig, path: str) -> None:
-    """Save a matplotlib figure atomically (:func:`~nodegraph.io.atomic.atomic_write`);
+    """Save a matplotlib figure atomically (:func:`~nodegraph.graph.atomic.atomic_write`);
     the format follows the extension.  The figure is closed either way."""
     import matplotlib.pyplot as plt
 

@@ -14,7 +14,8 @@ import pytest
 
 from nodegraph.errors import ImageIOError
 from nodegraph.graph.types import PIXEL_TYPES, Image
-from nodegraph.io import atomic, exr
+from nodegraph.graph import atomic
+from nodegraph.io import exr
 
 # copies of files from the openexr-images collection, with its licence (README.md there)
 SAMPLES = Path(__file__).resolve().parents[1] / "data" / "exr"
