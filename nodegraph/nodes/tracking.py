@@ -914,7 +914,8 @@ def blend_sweeps(forward, backward, key_indices, T):
 
 def track_features(frames_rgb, keys, layers, model: str = "similarity", background=None,
                    levels: int = 4, min_confidence: float = 0.5, max_points: int = 2000,
-                   occlusion_dilate: int = 2, progress=None) -> TrackResult:
+                   occlusion_dilate: int = 2, progress=None, articulate: bool = True
+                   ) -> TrackResult:
     """Track every feature over a sequence from its key polygons (issue 19).
 
     ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 frames (index
@@ -923,7 +924,11 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     plate or None (then estimated from a first pass: each pass tracks every feature
     forward and backward from its keys, :func:`blend_sweeps` joins them; the second pass
     drops the pixels that match the clean plate the first pass's polygons give).
-    ``progress(iterable)`` wraps the frame loops.  Returns a :class:`TrackResult`.
+    ``progress(iterable)`` wraps the frame loops.  With ``articulate`` the parts'
+    tracks are then solved together under the joints their key shapes imply
+    (nodegraph/nodes/track_articulate.py), so a part followed confidently but wrongly
+    is put back between its neighbours; moved frames are re-scored against the
+    nearer key's texture.  Returns a :class:`TrackResult`.
     """
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}")
@@ -943,6 +948,7 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         for f in keys:
             cf, cb = both_keys_scores(tr, f, fw[0][f], bw[0][f], fw[1][f], bw[1][f])
             polys[f], conf[f] = blend_sweeps((fw[0][f], cf), (bw[0][f], cb), key_idx[f], T)
+        one_pass.tracker = tr
         return TrackResult(polys, conf)
 
     if background is None:
@@ -952,8 +958,42 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     else:
         background, tol = plate_background(
             frames_rgb, lambda i: [k[i] for k in keys.values() if i in k], background)
-    return one_pass(lambda t, x0, y0, x1, y1: background_weight(
+    result = one_pass(lambda t, x0, y0, x1, y1: background_weight(
         _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol))
+    if articulate and len(keys) > 1:
+        result = articulated_result(one_pass.tracker, result)
+    return result
+
+
+def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> TrackResult:
+    """``result`` after the articulated consensus (track_articulate.articulate_tracks).
+
+    A part-frame moved by more than ``moved`` times the part's size gets as confidence
+    its texture's score there against the nearer key (the sweeps' score, without
+    iterating).  It keeps the polygon even where that score is under min_confidence:
+    the part was followed (its own alignment, confidently), only to the wrong place,
+    and its joints now say where it is; frames the sweeps lost stay lost."""
+    from .track_articulate import articulate_tracks
+    keys = tracker.keys
+    polys, _, _ = articulate_tracks(result.polygons, keys, tracker.neighbours,
+                                    tracker.joints)
+    conf = {f: c.copy() for f, c in result.confidence.items()}
+    for f, P in polys.items():
+        size = max(_radius(keys[f][min(keys[f])]), 1.0)
+        kf = sorted(keys[f])
+        for t in range(len(P)):
+            if t in keys[f] or not np.isfinite(P[t]).all():
+                continue
+            if np.linalg.norm(P[t] - result.polygons[f][t], axis=1).mean() <= moved * size:
+                continue
+            k = min(kf, key=lambda k: abs(k - t))
+            Hm = fit_warp(keys[f][k], P[t], tracker.model)
+            occ = tracker.occluder(tracker.nearer_mask({g: polys[g][t] if np.isfinite(
+                polys[g][t]).all() else None for g in polys}, f))
+            c = tracker.score(align_template(tracker._key_template(f, k), tracker.pyr[t], Hm,
+                                             tracker.model, occ, iterations=0))
+            conf[f][t] = c
+    return TrackResult(polys, conf)
 
 
 def plate_background(frames_rgb, polygons_at, background=None):
@@ -1045,7 +1085,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),
@@ -1064,6 +1104,9 @@ class TrackFeatures(Node):
               min=50, max=200000),
         Param("occlusion_dilate", "int", 2, "pixels a nearer feature's polygon grows by "
               "before its pixels are masked out", min=0, max=64),
+        Param("articulate", "bool", True, "solve the parts' tracks together under the "
+              "joints their key shapes imply, so a part followed confidently but wrongly "
+              "is put back between its neighbours (docs/tracking.md)"),
     )
 
     def compute(self, ctx, plate, keys, background=None):
@@ -1077,7 +1120,8 @@ class TrackFeatures(Node):
         result = track_features(frames, shapes, layers, p["model"], bg, p["levels"],
                                 p["min_confidence"], p["max_points"],
                                 p["occlusion_dilate"],
-                                progress=lambda it: ctx.progress(it, desc=ctx.node_id))
+                                progress=lambda it: ctx.progress(it, desc=ctx.node_id),
+                                articulate=p["articulate"])
         T = len(frames)
         for name, poly in result.polygons.items():
             lost = ~np.isfinite(poly).all(axis=(1, 2))
