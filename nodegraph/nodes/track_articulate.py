@@ -25,7 +25,7 @@ Three steps, each a plain function below:
    residual relative to the parts' size): a part hangs from one neighbour per joint,
    and two thighs that touch at the crotch, both hanging from the pelvis, are not
    joined to each other as well.
-3. :func:`articulated_consensus`: at every frame, all parts' similarities are solved
+3. :class:`ArticulatedSolver`: at every frame, all parts' similarities are solved
    together -- each part's tracked polygon is a measurement, each joint of the forest a
    (nearly hard) constraint ``S_f(x) = S_g(x)`` -- by iteratively reweighted least
    squares with Cauchy weights on each part's residual, the scale estimated from all
@@ -190,128 +190,135 @@ def joint_tree(pivots: dict, residuals: dict, sizes: dict, key_frames: dict) -> 
     return kept
 
 
-def articulated_consensus(polygons: dict, references: dict, key_frames: dict,
-                          joints: list, pivots: dict, iterations: int = 12):
-    """Every frame's part similarities solved together under the joints (module doc).
+class ArticulatedSolver:
+    """One frame's part similarities solved together under the joints (module doc).
 
-    ``polygons[f]`` ``(T, V, 2)`` tracked (NaN where lost), ``references[f]`` the
-    reference polygon the similarities start from, ``key_frames[f]`` its key frames,
-    ``joints`` the forest's pairs, ``pivots[(f, g)]`` ``(x_f, x_g)``: the joint in
-    each part's reference coordinates.  Returns ``(new polygons, weights)``: the
-    corrected tracks (lost frames stay NaN, key frames unchanged) and each part's final
-    robust weight per frame (1: agreed with its joints; near 0: overruled).
-
-    Each part's similarity acts on its reference polygon's own normalised coordinates
-    ``u = (x - centre) / size``, so the normal equations of parts far from the image
-    origin stay well conditioned; parts at a key frame are constants, not unknowns.
+    ``references[f]`` is the reference polygon part ``f``'s similarities start from,
+    ``joints`` the forest's pairs, ``pivots[(f, g)]`` ``(x_f, x_g)``: the joint in each
+    part's reference coordinates.  Each part's similarity acts on its reference
+    polygon's own normalised coordinates ``u = (x - centre) / size``, so the normal
+    equations of parts far from the image origin stay well conditioned; parts that are
+    fixed (at a key frame) are constants, not unknowns.  ``scale`` is the Cauchy scale
+    of the residuals (px; :meth:`plain` gives what to estimate it from).
     """
-    names = list(polygons)
-    T = len(next(iter(polygons.values())))
-    centre = {n: references[n].mean(0) for n in names}
-    size = {n: max(_size(references[n]), 1e-9) for n in names}
 
-    def norm(n, x):
-        return (np.asarray(x, np.float64) - centre[n]) / size[n]
+    def __init__(self, references: dict, joints: list, pivots: dict, scale: float = 1.0,
+                 iterations: int = 12):
+        self.names = list(references)
+        self.references = references
+        self.joints = list(joints)
+        self.scale, self.iterations = scale, iterations
+        self.centre = {n: references[n].mean(0) for n in self.names}
+        self.size = {n: max(_size(references[n]), 1e-9) for n in self.names}
+        self.unit = {n: self.norm(n, references[n]) for n in self.names}
+        # in normalised coordinates (centred, unit RMS radius) the vertices' mean
+        # squared residual from a similarity q is |q - q_meas|^2: JtJ is the identity
+        self.jointJ = {(f, g): (similarity_rows(self.norm(f, pivots[(f, g)][0]))[0],
+                                similarity_rows(self.norm(g, pivots[(f, g)][1]))[0])
+                       for f, g in self.joints}
 
-    # similarity of the normalised coordinates: S(x) = J(u) q
-    q_meas = {}
-    for n in names:
-        q = np.full((T, 4), np.nan)
-        for t in range(T):
-            q[t] = similarity_params(norm(n, references[n]), polygons[n][t])
-        q_meas[n] = q
-    refJ = {n: similarity_rows(norm(n, references[n])) for n in names}
-    JtJ = {n: np.einsum("vji,vjk->ik", refJ[n], refJ[n]) / len(references[n]) for n in names}
-    jointJ = {(f, g): (similarity_rows(norm(f, pivots[(f, g)][0]))[0],
-                       similarity_rows(norm(g, pivots[(f, g)][1]))[0]) for f, g in joints}
+    def norm(self, n, x):
+        return (np.asarray(x, np.float64) - self.centre[n]) / self.size[n]
 
-    # In each part's normalised coordinates (centred, unit RMS radius) the vertices'
-    # mean squared residual is |q - q_meas|^2 (JtJ is the identity), and it splits
-    # into the turn-and-scale part (a, b) and the position part (tx, ty).  Each gets
-    # its own robust weight: a forearm gone astray along its elbow keeps its own turn
-    # (only its position is overruled: it is moved back onto the elbow, not swung there
-    # about its far end), a thigh shrunk and turned off the limb loses both, and its
-    # hip and knee place it.
-    def split(d):
-        return float(np.hypot(d[0], d[1])), float(np.hypot(d[2], d[3]))
+    def measure(self, polys_t: dict) -> dict:
+        """``{f: q}``: each measured polygon's similarity of the normalised reference."""
+        out = {}
+        for n in self.names:
+            p = polys_t.get(n)
+            if p is not None and np.isfinite(p).all():
+                out[n] = similarity_params(self.unit[n], p)
+        return out
 
-    def solve(t, weights):
-        have = [n for n in names if np.isfinite(q_meas[n][t]).all()]
-        free = [n for n in have if t not in key_frames[n]]
+    def _solve(self, q_meas, fixed, weights):
+        """The weighted least-squares solution: ``{f: (q, (turn residual, position
+        residual))}`` for the free measured parts.
+
+        The residual splits into the turn-and-scale part (a, b) and the position part
+        (tx, ty), each with its own robust weight: a forearm gone astray along its
+        elbow keeps its own turn (only its position is overruled: it is moved back
+        onto the elbow, not swung there about its far end), a thigh shrunk and turned
+        off the limb loses both, and its hip and knee place it."""
+        free = [n for n in q_meas if n not in fixed]
         index = {n: i for i, n in enumerate(free)}
         N = 4 * len(free)
+        if not N:
+            return {}
         H = np.zeros((N, N))
         h = np.zeros(N)
         for n in free:
             i = 4 * index[n]
-            # the measurement: the tracked polygon's vertices, whose squared residual
-            # from a similarity q is (q - q_meas)^T JtJ (q - q_meas) per vertex
-            W = np.diag(np.repeat(weights[n], 2)) @ JtJ[n]
+            W = np.diag(np.repeat(weights.get(n, (1.0, 1.0)), 2))
             H[i:i + 4, i:i + 4] += W
-            h[i:i + 4] += W @ q_meas[n][t]
-        for pair in joints:
+            h[i:i + 4] += W @ q_meas[n]
+        for pair in self.joints:
             f, g = pair
-            if f not in have or g not in have:
+            if f not in q_meas or g not in q_meas:
                 continue
-            Jf, Jg = jointJ[pair]
             # JOINT_WEIGHT |Jf q_f - Jg q_g|^2 (px^2, like the measurements)
+            Jf, Jg = self.jointJ[pair]
             for a, Ja, b, Jb in ((f, Jf, g, Jg), (g, Jg, f, Jf)):
                 if a not in index:
                     continue
-                sa = JOINT_WEIGHT
                 i = 4 * index[a]
-                H[i:i + 4, i:i + 4] += sa * Ja.T @ Ja
+                H[i:i + 4, i:i + 4] += JOINT_WEIGHT * Ja.T @ Ja
                 if b in index:
                     j = 4 * index[b]
-                    H[i:i + 4, j:j + 4] -= sa * Ja.T @ Jb
+                    H[i:i + 4, j:j + 4] -= JOINT_WEIGHT * Ja.T @ Jb
                 else:
-                    h[i:i + 4] += sa * Ja.T @ (Jb @ q_meas[b][t])
+                    h[i:i + 4] += JOINT_WEIGHT * Ja.T @ (Jb @ q_meas[b])
+        sol = np.linalg.lstsq(H, h, rcond=1e-12)[0]
         out = {}
-        if N:
-            sol = np.linalg.lstsq(H, h, rcond=1e-12)[0]
-            for n in free:
-                q = sol[4 * index[n]: 4 * index[n] + 4]
-                d = q - q_meas[n][t]
-                out[n] = (q, split(d))
+        for n in free:
+            q = sol[4 * index[n]: 4 * index[n] + 4]
+            d = q - q_meas[n]
+            out[n] = (q, (float(np.hypot(d[0], d[1])), float(np.hypot(d[2], d[3]))))
         return out
 
-    # the residual scale from a plain (unweighted) solve of every frame
-    plain = [solve(t, {n: (1.0, 1.0) for n in names}) for t in range(T)]
-    res = [r for fr in plain for _, rr in fr.values() for r in rr]
-    floor = 0.005 * float(np.median(list(size.values())))
-    c = max(2.385 * 1.4826 * float(np.median(res)) if res else 0.0, floor)
-    out = {n: polygons[n].copy() for n in names}
-    weights = {n: np.ones(T) for n in names}
-    for t in range(T):
-        sol = plain[t]
+    def plain(self, polys_t: dict, fixed=()) -> list:
+        """The residuals of the unweighted solve (what the scale is estimated from)."""
+        return [r for _, rr in self._solve(self.measure(polys_t), set(fixed), {}).values()
+                for r in rr]
+
+    def frame(self, polys_t: dict, fixed=()) -> dict:
+        """``{f: (corrected polygon, weight)}`` for the free measured parts of one frame
+        (``polys_t[f]`` a polygon or None; ``fixed`` the parts not to move).  The
+        correction is a similarity applied to the tracked polygon, so an affine or
+        perspective track keeps its own shape; the weight is the part's final robust
+        weight (1: agreed with its joints; near 0: overruled)."""
+        q_meas = self.measure(polys_t)
+        fixed = set(fixed)
+        sol = self._solve(q_meas, fixed, {})
+        c = self.scale
         # graduated: the plain solve spreads one part's error over its neighbours, so
         # the Cauchy scale starts at the frame's largest residual and halves down to
         # c; weights from c at once would distrust every part of a bad frame alike
         ck = max([r for _, rr in sol.values() for r in rr] + [c])
-        for _ in range(iterations):
+        for it in range(self.iterations + 3):
             ck = max(0.5 * ck, c)
-            w = {n: tuple(cauchy(r, ck) for r in sol[n][1]) if n in sol else (1.0, 1.0)
-                 for n in names}
-            sol = solve(t, w)
-        for _ in range(3):
-            w = {n: tuple(cauchy(r, c) for r in sol[n][1]) if n in sol else (1.0, 1.0)
-                 for n in names}
-            sol = solve(t, w)
-        for n, (q, r) in sol.items():
-            weights[n][t] = min(cauchy(x, c) for x in r)
-            # the correction as a similarity applied to the tracked polygon (it keeps
-            # an affine or perspective track's own shape)
-            D = similarity_matrix(q) @ np.linalg.inv(similarity_matrix(q_meas[n][t]))
-            out[n][t] = polygons[n][t] @ D[:2, :2].T + D[:2, 2]
-    return out, weights
+            w = {n: tuple(cauchy(r, ck) for r in rr) for n, (_, rr) in sol.items()}
+            sol = self._solve(q_meas, fixed, w)
+        out = {}
+        for n, (q, rr) in sol.items():
+            D = similarity_matrix(q) @ np.linalg.inv(similarity_matrix(q_meas[n]))
+            p = np.asarray(polys_t[n], np.float64)
+            out[n] = (p @ D[:2, :2].T + D[:2, 2], min(cauchy(r, c) for r in rr))
+        return out
 
 
-def articulate_tracks(polygons: dict, keys: dict, neighbours: dict, meeting_points: dict):
-    """The whole post-pass: pivots, forest, consensus (module docstring).
+def residual_scale(residuals, sizes) -> float:
+    """The Cauchy scale (95% efficiency, 2.385 sigma) of plain-solve residuals, sigma
+    from their median absolute value, floored at 0.5% of the parts' median size."""
+    floor = 0.005 * float(np.median(list(sizes)))
+    return max(2.385 * 1.4826 * float(np.median(residuals)) if len(residuals) else 0.0, floor)
+
+
+def articulation(polygons: dict, keys: dict, neighbours: dict, meeting_points: dict):
+    """The joints of a set of tracks: pivots, forest and a solver (module docstring).
 
     ``polygons[f]`` ``(T, V, 2)``; ``keys[f]`` ``{frame index: polygon}``;
     ``neighbours`` and ``meeting_points`` as tracking.feature_neighbours and
-    tracking.feature_joints give them.  Returns ``(polygons, weights, joints)`` with
+    tracking.feature_joints give them.  Returns ``(solver, joints)``: an
+    :class:`ArticulatedSolver` with the scale estimated from these tracks, and
     ``joints`` ``[(f, g, pivot, key frame, source)]``, the pivot in that key's image.
     """
     names = list(polygons)
@@ -347,5 +354,25 @@ def articulate_tracks(polygons: dict, keys: dict, neighbours: dict, meeting_poin
         yh = np.r_[y, 1.0]
         in_refs[(f, g)] = (np.linalg.solve(matrices[f][k], yh)[:2],
                            np.linalg.solve(matrices[g][k], yh)[:2])
-    new, weights = articulated_consensus(polygons, references, key_frames, joints, in_refs)
-    return new, weights, [(f, g) + pivots[(f, g)] for f, g in joints]
+    solver = ArticulatedSolver(references, joints, in_refs)
+    plain = [r for t in range(T) for r in solver.plain(
+        {n: polygons[n][t] for n in names}, {n for n in names if t in keys[n]})]
+    solver.scale = residual_scale(plain, sizes.values())
+    return solver, [(f, g) + pivots[(f, g)] for f, g in joints]
+
+
+def articulate_tracks(polygons: dict, keys: dict, neighbours: dict, meeting_points: dict):
+    """The whole post-pass: :func:`articulation` of the tracks, then every frame
+    through its solver (key frames fixed, lost frames left NaN).  Returns
+    ``(polygons, weights, joints)``; ``weights[f]`` ``(T,)`` each part's final robust
+    weight (1: agreed with its joints; near 0: overruled)."""
+    solver, joints = articulation(polygons, keys, neighbours, meeting_points)
+    names = list(polygons)
+    T = len(next(iter(polygons.values())))
+    out = {n: polygons[n].copy() for n in names}
+    weights = {n: np.ones(T) for n in names}
+    for t in range(T):
+        polys_t = {n: polygons[n][t] for n in names}
+        for n, (p, w) in solver.frame(polys_t, {n for n in names if t in keys[n]}).items():
+            out[n][t], weights[n][t] = p, w
+    return out, weights, joints
