@@ -431,7 +431,7 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, matte_frames=None):
+                 grow: float = 0.0, matte_frames=None, unseen=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         if mode not in RENDER_MODES:
@@ -485,7 +485,12 @@ class Retexturer:
         in_plate = np.isin(self.source_frames, self.plate_frames)
         self.usable = {f: ok & in_plate for f, (_, _, ok) in self.src.items()}
         self._background = None
-        self._unseen = None        # pixels the clean plate never saw (inpainted), if known
+        # pixels the clean plate never saw (inpainted), if known: given with the
+        # background (the third result of background_plate), or found building it
+        self._unseen = None if unseen is None else np.asarray(unseen, bool)
+        if self._unseen is not None and self._unseen.shape != self.shape:
+            raise ValueError(f"the unseen mask is {self._unseen.shape[::-1]}, the plate "
+                             f"{self.shape[::-1]} (w x h)")
         if background is not None:
             missing = [c for c in self.names if c not in background.pixels]
             if missing:
@@ -1191,7 +1196,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 2
+    version = 3
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1263,13 +1268,17 @@ class Retexture(Node):
             # sequence-level work: through ctx.cached, farm workers share one clean plate
             # instead of each building its own
             p = ctx.params
-            rgb, names, _ = ctx.cached("background", lambda: background_plate(
+            rgb, names, unseen = ctx.cached("background", lambda: background_plate(
                 plate, tracks, p["background_samples"],
                 background_dilate(p["mode"], p["dilate"], p["reach"])))
             background = Image({n: rgb[..., i] for i, n in enumerate(names)})
+        else:
+            unseen = None             # a connected clean plate: what it saw is not known
         try:
+            # the unseen mask too, so the node renders what a Retexturer left to build
+            # its own clean plate renders (the key is not trusted where it is inpainted)
             r = Retexturer(plate, tracks, poses, background, matte_frames=matte,
-                           **ctx.params)
+                           unseen=unseen, **ctx.params)
             if ctx.params["mode"] == "matte":
                 # sequence-level work: the roto widths once, shared by farm workers
                 r.use_roto_widths(ctx.cached("roto_widths", r.fit_roto))

@@ -403,3 +403,41 @@ def test_a_given_matte_is_used_as_it_is():
     assert abs(keyed["box"]) < 0.2
     with pytest.raises(ValueError, match="matte channel 'nope'"):
         Retexturer(s.plate, s.tracks, s.poses, matte="nope")
+
+
+def test_the_node_renders_what_a_direct_call_renders_with_its_unseen_mask():
+    """Retexture without a background builds the clean plate as a Retexturer left to
+    build its own does, and passes on which pixels no frame showed clear (the key is
+    not trusted there): node and direct call agree bit for bit.  The box slides 1 px a
+    frame, so its masks (grown by dilate + reach) all cover a 26 px strip, inpainted in
+    the clean plate, and there the key against it finds subject that is not."""
+    from nodegraph.nodes.retexture import Retexture
+    n, h, w = 12, 64, 96
+    sk = Skeleton([Tree("box")], {"box": FeatureRef(rect(10, 20, 16, 14), 1.0)}, 1001, (w, h))
+    vals = np.stack([np.zeros(n), 1.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
+    s = Scene(h, w, sk, ("box.phi", "box.r", "box.theta", "box.s"), vals)
+    poses = s.poses.__class__(s.values + np.array([0.3, 6.0, 0.0, 0.0]), s.labels,
+                              s.skeleton, s.frames)
+
+    class Ctx:
+        params = Retexture.defaults()
+
+        def error(self, msg):
+            return ValueError(msg)
+
+        def cached(self, name, compute):
+            return compute()
+    node = Retexture().compute(Ctx(), plate=s.plate, tracks=s.tracks, poses=poses)["frames"]
+    direct = Retexturer(s.plate, s.tracks, poses)
+    bg = direct.background
+    assert direct._unseen.sum() > 500
+    blind = Retexturer(s.plate, s.tracks, poses, Image({c: bg[..., i]
+                                                        for i, c in enumerate("RGB")}))
+    for k in (0, 6, 11):
+        want = direct.render(k)
+        got = node.frame(int(s.frames[k]))
+        for c in ("R", "G", "B", "subject.matte"):
+            np.testing.assert_array_equal(got.pixels[c], want.pixels[c])
+        # without the mask (the node before): background keyed as subject and moved
+        assert np.abs(blind.render(k).pixels["subject.matte"]
+                      - want.pixels["subject.matte"]).max() > 0.5
