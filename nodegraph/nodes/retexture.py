@@ -413,7 +413,8 @@ class Retexturer:
     (cv2.warpAffine), edge pixels over the background unpremultiplied against the clean
     plate; texels occluded there by a nearer feature (or outside the image) taken from
     t-1, t+1, t-2, ... up to ``hole_search`` rows; slivers still missing grown from
-    their neighbours (:func:`.matte.grow_colour`, ``hole_extend`` px), then the mean colour
+    their neighbours (:func:`.matte.grow_colour`, across the band a nearer feature's
+    occlusion mask takes off every frame, then ``hole_extend`` px), then the mean colour
     of the recovered texture.  Features are composited back to front by layer with
     their exact anti-aliased coverage over the background, inside the region covered by
     the subject before or after the edit (dilated, then feathered); elsewhere the plate
@@ -463,6 +464,8 @@ class Retexturer:
         self.alpha, self.beta = float(alpha), float(beta)
         self.hole_search, self.dilate, self.feather = int(hole_search), int(dilate), float(feather)
         self.occlusion_dilate = int(occlusion_dilate)
+        # px next to a nearer feature that no source frame shows as clean texture
+        self.occlusion_band = max(self.occlusion_dilate, 1) + 1
         self.hole_extend, self.edge_coverage = int(hole_extend), float(edge_coverage)
         self.rebuild, self.change_tolerance = rebuild, float(change_tolerance)
         self.background_samples = int(background_samples)
@@ -711,8 +714,14 @@ class Retexturer:
         recovered = colour[have].mean(axis=0) if have.any() else \
             self.background[box.slices][need].mean(axis=0)
         # slivers no frame shows unmixed (edges against a nearer or farther feature,
-        # the seam around a joint) take their neighbours' colour, up to hole_extend px
-        colour, have = grow_colour(colour, have, self.hole_extend)
+        # the seam around a joint) take their neighbours' colour: across the band the
+        # occlusion mask takes off every source frame alike (the nearer feature's
+        # mask grown by occlusion_dilate, at least 1 px, and its anti-aliased edge
+        # pixel), since the same joint hides the same texels in every frame, then
+        # hole_extend px more.  (Grown only hole_extend px, that band was left to the
+        # mean colour: on the walker with exact roto, Exaggerate 1.5, 39.7 dB over
+        # the edited pixels; grown across it 41.9.)
+        colour, have = grow_colour(colour, have, self.hole_extend + self.occlusion_band)
         left = need & ~have
         if left.any():
             # holes no nearby frame shows: the mean colour of the recovered texture
@@ -1196,7 +1205,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 3
+    version = 4
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1224,8 +1233,9 @@ class Retexture(Node):
               "(reference -> tracked polygon)", choices=TRANSFORM_KINDS),
         Param("background_samples", "int", 15, "frames sampled for the background when "
               "none is connected", min=1),
-        Param("hole_extend", "int", 1, "pixels recovered texture grows into holes before "
-              "the mean colour fills the rest", min=0, max=64),
+        Param("hole_extend", "int", 1, "pixels recovered texture grows into holes (beyond "
+              "the band next to nearer features that no frame shows clean) before the "
+              "mean colour fills the rest", min=0, max=64),
         Param("texture_cache", "int", 64, "source rows whose feature textures stay in "
               "memory between output frames", min=1, max=100000),
         Param("edge_coverage", "float", 0.2, "least own coverage at which an edge pixel "

@@ -441,3 +441,29 @@ def test_the_node_renders_what_a_direct_call_renders_with_its_unseen_mask():
         # without the mask (the node before): background keyed as subject and moved
         assert np.abs(blind.render(k).pixels["subject.matte"]
                       - want.pixels["subject.matte"]).max() > 0.5
+
+
+def test_the_band_an_occluder_hides_in_every_frame_is_grown_not_mean_filled():
+    """A near box over a far one, static in every frame, moved 1.5 px right: the far
+    box's texels just left of the near box's old edge (its mask grown by
+    occlusion_dilate, and the anti-aliased edge pixel) are clean in no frame; they take
+    their neighbours' colour across that band, not the mean colour (which is off by
+    the texture's amplitude, 0.25: 21.4 dB over the strip; grown, 26.3 dB)."""
+    n, h, w = 6, 64, 96
+    sk = Skeleton([Tree("far"), Tree("near")], {"far": FeatureRef(rect(10, 10, 60, 40), 1.0),
+                  "near": FeatureRef(rect(30, 20, 12, 16), 2.0)}, 1001, (w, h))
+    labels = ("far.phi", "far.r", "far.theta", "far.s",
+              "near.phi", "near.r", "near.theta", "near.s")
+    vals = np.tile([0, 0, 0, 1.0, 0, 0, 0, 1.0], (n, 1))
+    s = Scene(h, w, sk, labels, vals)
+    moved = vals.copy()
+    moved[:, 5] = 1.5
+    poses = s.poses.__class__(moved, labels, sk, s.frames)
+    truth = s.truth(moved)[2]
+    r = Retexturer(s.plate, s.tracks, poses, mode="polygons")
+    out, info = r.render(2, return_info=True)
+    assert info["features"]["far"]["mean_filled"] == 0.0
+    strip = np.zeros((h, w), bool)
+    strip[20:36, 29:35] = True
+    assert np.abs(out.stack("RGB") - truth)[strip].max() < 0.16
+    assert psnr(out.stack("RGB"), truth, strip) > 25.0
