@@ -3,7 +3,8 @@
 A compositor does not trust roto to the pixel: the subject is separated from its
 background by a matte (here: the plate against the clean plate, refined to the image's
 edges by a guided filter), and every matte pixel is carried by the parts near it with
-smooth weights, as linear blend skinning carries a mesh's vertices with its bones.  The
+smooth weights, as linear blend skinning carries a mesh's vertices with its bones; what
+the matte attaches to the subject beyond its roto (hands, feet, hair) goes along.  The
 functions here are plain numpy/cv2 on one crop; :class:`.retexture.Retexturer` uses them.
 
 Everything is elementwise numpy or cv2 per-pixel filtering (distance transforms, box
@@ -292,10 +293,30 @@ def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
     return np.where(sure, 1.0, np.where(out, 0.0, a)).astype(np.float32)
 
 
+def attached_to_subject(alpha, distance, reach: float, attached: float) -> np.ndarray:
+    """The pixels (h, w) bool that belong to the subject by the matte: within ``reach``
+    px of its polygons, and beyond that, up to ``attached`` px farther, the matte's
+    solid regions (alpha >= 0.5) connected (8-neighbours) to its solid part within
+    ``reach``, with a pixel of their soft edge: a hand, a foot, hair or a loose sleeve
+    outside every polygon is the subject, moving with its limb, while matte beyond
+    ``reach`` touching nothing of the subject (a background change) is not."""
+    near = distance <= reach
+    if attached <= 0:
+        return near
+    solid = (np.asarray(alpha) >= 0.5) & (distance <= reach + attached)
+    count, label = cv2.connectedComponents(solid.astype(np.uint8), connectivity=8)
+    keep = np.zeros(count, bool)
+    keep[np.unique(label[solid & near])] = True
+    keep[0] = False
+    grown = keep[label]
+    grown = cv2.dilate(grown.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    return near | (grown & (distance <= reach + attached + 1.5))
+
+
 def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
                   radius: int = 2, eps: float = 1e-3, reach: float = 8.0,
                   core: float = 4.0, given=None, floor: float = 0.02,
-                  refine: str = "projection") -> np.ndarray:
+                  refine: str = "projection", attached: float = 0.0) -> np.ndarray:
     """The subject's alpha over a crop (h, w) float32.
 
     ``plate``, ``clean`` (h, w, C) the crop of the frame and of the clean plate,
@@ -304,9 +325,11 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
     more than ``core`` px from their outline counted as subject (a part whose colour
     matches the background there is still the subject), refined by
     :func:`projection_matte` (``refine="projection"``) or :func:`refine_matte`
-    (``"guided"``).  Either way the matte is cut to ``reach`` px of the polygons
-    (the subject is near its roto: elsewhere the plate stays as it is) and values under
-    ``floor`` are set to 0 (there the plate is kept exactly).
+    (``"guided"``).  Either way the matte is cut to the subject (the subject is near
+    its roto: elsewhere the plate stays as it is): ``reach`` px of the polygons and what
+    the matte attaches to that up to ``attached`` px farther
+    (:func:`attached_to_subject`), and values under ``floor`` are set to 0 (there the
+    plate is kept exactly).
     """
     if given is None:
         a = difference_matte(plate, clean, low, high)
@@ -320,5 +343,5 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
             a = refine_matte(a, plate, radius, eps)
     else:
         a = np.clip(np.asarray(given, np.float32), 0.0, 1.0)
-    a = np.where((distance <= reach) & (a >= floor), a, 0.0)
+    a = np.where(attached_to_subject(a, distance, reach, attached) & (a >= floor), a, 0.0)
     return a.astype(np.float32)

@@ -432,7 +432,8 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, matte_frames=None, unseen=None):
+                 grow: float = 0.0, attached: float = 24.0, matte_frames=None,
+                 unseen=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         if mode not in RENDER_MODES:
@@ -441,6 +442,10 @@ class Retexturer:
         self.matte_low, self.matte_high = float(matte_low), float(matte_high)
         self.matte_radius, self.matte_eps = int(matte_radius), float(matte_eps)
         self.reach, self.core = float(reach), float(core)
+        # how far beyond its polygons the subject may reach: ``reach``, and farther
+        # where its matte attaches more (hands, feet, hair outside every polygon)
+        self.attached = float(attached)
+        self.extent = self.reach + self.attached
         self.claim, self.blend = float(claim), float(blend)
         if matte_refine not in MATTE_REFINEMENTS:
             raise ValueError(f"unknown matte refinement {matte_refine!r}")
@@ -505,6 +510,7 @@ class Retexturer:
         self.texture_cache = max(1, int(texture_cache))
         self._crops: OrderedDict = OrderedDict()
         self._geometry: OrderedDict = OrderedDict()
+        self._mattes: OrderedDict = OrderedDict()     # row -> row_matte, a few recent
         self._lock = Lock()
 
     def __getstate__(self):            # picklable, for frame tasks in worker processes
@@ -512,6 +518,7 @@ class Retexturer:
         del state["_lock"]
         state["_crops"] = OrderedDict()
         state["_geometry"] = OrderedDict()
+        state["_mattes"] = OrderedDict()
         return state
 
     def __setstate__(self, state):
@@ -532,12 +539,22 @@ class Retexturer:
         if crops is not None:
             return crops.get(f)
         image = read(int(self.source_frames[row]))
+        # mode="matte": an edge pixel's mix is the subject's matte, not the polygon's
+        # coverage (rough roto's edge lies inside the limb, with the limb behind it)
+        subject = self.row_matte(row, image) if self.mode == "matte" else None
         crops = {}
         for g in self.features:
             if self.usable[g][row]:
                 sbox, a, _, edge = self.source_geometry(g, row)
                 if sbox is not None:
-                    crops[g] = self.source_colour(image, sbox, a, edge)
+                    matte = None
+                    if subject is not None:
+                        matte = np.zeros(sbox.shape, np.float32)
+                        inter = _intersect(sbox, subject["box"])
+                        if not inter.empty:
+                            matte[_sub(sbox, inter)] = subject["alpha"][_sub(subject["box"],
+                                                                             inter)]
+                    crops[g] = self.source_colour(image, sbox, a, edge, matte)
         self._lru_put(self._crops, row, crops, self.texture_cache)
         return crops.get(f)
 
@@ -641,16 +658,28 @@ class Retexturer:
         ``edge`` pixels: there the plate is ``a F + (1 - a) B`` (own coverage ``a``,
         clean plate ``B``), so ``F = (P - (1 - a) B) / a``, and an edge re-composited
         with its new coverage blends like the plate did.  Given the subject's ``matte``
-        there (mode="matte") ``a`` is the matte's: a polygon's edge inside the limb
-        (rough roto) has the limb behind it, not the background."""
+        there (mode="matte") ``a`` is the matte's, on every pixel under the polygon:
+        a polygon's edge inside the limb (rough roto) has the limb behind it, not the
+        background, and roto wider than the limb takes background in; then the crop
+        has one more channel, the texel's alpha ``min(1, matte / coverage)``, so the
+        layer takes only the subject along (h, w, C + 1)."""
         ys, xs = sbox.slices
         crop = np.stack([np.asarray(image.pixels[c][ys, xs], np.float32) for c in self.names],
                         -1)
+        if matte is not None:
+            # every pixel under the polygon the matte calls partly background (the
+            # polygon's edge, and rough roto grown wider than the limb here) is
+            # unpremultiplied against the clean plate; the texel's alpha, the share of
+            # the polygon's coverage that is subject, goes with it
+            mixed = (coverage > 0) & (matte < 0.999) & (matte >= self.edge_coverage)
+            w = matte[mixed][:, None]
+            crop[mixed] = (crop[mixed] - (1.0 - w) * self.background[ys, xs][mixed]) / w
+            alpha = np.where(coverage > 0, np.clip(matte / np.maximum(coverage, 1e-6),
+                                                   0.0, 1.0), 1.0)
+            return np.concatenate([crop, alpha[..., None].astype(np.float32)], -1)
         if edge.any():
             bg = self.background[ys, xs][edge]
             w = coverage[edge][:, None]
-            if matte is not None:
-                w = np.clip(matte[edge][:, None], self.edge_coverage, 1.0)
             crop[edge] = (crop[edge] - (1.0 - w) * bg) / w
         return crop
 
@@ -664,7 +693,7 @@ class Retexturer:
         frames.  Returns ``(texture, info)`` with the rows used and the fraction of
         visible interior texels left to the mean colour.
         """
-        C = len(self.names)
+        C = len(self.names) + (1 if self.mode == "matte" else 0)   # + alpha in matte
         need = cov > 0
         if hidden is not None:
             need &= ~hidden
@@ -711,8 +740,12 @@ class Retexturer:
             deep = deep_holes()
             if not deep.any():
                 break
-        recovered = colour[have].mean(axis=0) if have.any() else \
-            self.background[box.slices][need].mean(axis=0)
+        if have.any():
+            recovered = colour[have].mean(axis=0)
+        else:
+            recovered = self.background[box.slices][need].mean(axis=0)
+            if C > len(self.names):
+                recovered = np.append(recovered, 1.0)
         # slivers no frame shows unmixed (edges against a nearer or farther feature,
         # the seam around a joint) take their neighbours' colour: across the band the
         # occlusion mask takes off every source frame alike (the nearer feature's
@@ -820,9 +853,10 @@ class Retexturer:
     # -- mode="matte" -------------------------------------------------------------
     def _part_distances(self, polygons: dict, order: list, box: BBox):
         """Distance maps (P, h, w) over ``box`` to each of ``polygons[f]``, f in
-        ``order``, inf beyond ``reach`` + 3 px of a part (computed on its own box), and
-        the polygons' union coverage (h, w) (each coverage is computed once, for both)."""
-        pad = int(np.ceil(self.reach)) + 3
+        ``order``, inf beyond ``reach + attached`` + 3 px of a part (computed on its own
+        box), and the polygons' union coverage (h, w) (each coverage is computed once,
+        for both)."""
+        pad = int(np.ceil(self.extent)) + 3
         d = np.full((len(order), *box.shape), np.inf, np.float32)
         cover = np.zeros(box.shape, np.float32)
         for j, f in enumerate(order):
@@ -895,6 +929,7 @@ class Retexturer:
                         self.src_polys[f] = np.einsum("tij,vj->tvi", A, self.refs[f]) \
                             + b[:, None]
                 self._geometry.clear()
+                self._mattes.clear()
                 self._crops.clear()
                 self._grown = widths
         return self._grown
@@ -909,13 +944,22 @@ class Retexturer:
 
     def row_matte(self, row: int, image) -> dict | None:
         """The subject's matte in the plate frame of tracks row ``row`` (``image``):
-        over the box ``reach`` px around the parts' fitted polygons, the given matte or
+        over the box ``reach + attached`` px around the parts' fitted polygons, the given matte or
         :func:`.matte.subject_matte` against the clean plate.  Returns ``{"box",
         "alpha", "polygons", "order" (nearest layer first), "distances" (P, h, w)}``,
         or None if no part is tracked there."""
+        # the base frame's and a texture row's are often the same row: computed once
+        key = int(row)
+        got = self._lru_get(self._mattes, key)
+        if got is None:
+            got = self._row_matte(key, image)
+            self._lru_put(self._mattes, key, got, 4)
+        return got
+
+    def _row_matte(self, row: int, image) -> dict | None:
         polys = {f: self.src_polys[f][row] for f in self.features
                  if self.usable[f][row] and np.isfinite(self.src_polys[f][row]).all()}
-        pad = int(np.ceil(self.reach)) + self.matte_radius + 3
+        pad = int(np.ceil(self.extent)) + self.matte_radius + 3
         box = _union_box([polygon_bbox(p, self.shape, pad=pad) for p in polys.values()])
         if box is None:
             return None
@@ -935,12 +979,22 @@ class Retexturer:
         alpha = subject_matte(plate, clean, dist.min(axis=0),
                               self.matte_low, self.matte_high, self.matte_radius,
                               self.matte_eps, self.reach, self.core, given,
-                              refine=self.matte_refine)
+                              refine=self.matte_refine, attached=self.attached)
         if given is None and self._unseen is not None and self._unseen[ys, xs].any():
-            # the clean plate is inpainted there: a key against it means nothing, the
-            # roto is all there is
+            # the clean plate is inpainted there: a key against it means little, and
+            # the roto is all there is, but for the gap of a joint: within reach of
+            # two parts at once (``d1 + d2 <= reach``) the key against the inpainting
+            # is kept too, where it finds subject (the neck between head and
+            # shoulders, the waist between torso and thighs: with the roto alone they
+            # stayed behind when the parts moved apart, and the inpainting showed
+            # through; a small gap of background inpaints well, and keys as such)
             unseen = self._unseen[ys, xs]
-            alpha[unseen] = cover[unseen]
+            joint = np.zeros(unseen.shape, bool)
+            if len(dist) >= 2:
+                two = np.partition(dist, 1, axis=0)[:2]
+                joint = two[0] + two[1] <= self.reach
+            alpha[unseen] = np.where(joint[unseen], np.maximum(alpha[unseen], cover[unseen]),
+                                     cover[unseen])
         return {"box": box, "alpha": alpha, "polygons": polys, "order": order,
                 "distances": dist, "plate": plate, "cover": cover}
 
@@ -975,7 +1029,7 @@ class Retexturer:
         if where.any():
             ys, xs = np.nonzero(where)
             weights[:, ys, xs] = skinning_weights(got["distances"][:, ys, xs], self.claim,
-                                                  self.blend, self.reach)
+                                                  self.blend, self.extent)
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
                 "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
                 "order": got["order"], "weights": weights}
@@ -993,16 +1047,32 @@ class Retexturer:
         polys = [after[f] for f in changed if f in after] + \
                 [before[f] for f in changed if f in before]
         grow = int(np.ceil(self.reach)) + self.dilate
-        margin = grow + int(np.ceil(self.feather)) + 2
+        far = int(np.ceil(self.extent)) + self.dilate
+        margin = far + int(np.ceil(self.feather)) + 2
         region_box = _union_box([polygon_bbox(p, self.shape, pad=margin) for p in polys])
         if region_box is not None:
-            region = polygons_mask(polys, region_box, grow)
-            weight = feather_weight(region, self.feather)
             plate = np.stack([np.asarray(base.pixels[c][region_box.slices], np.float32)
                               for c in self.names], -1)
             colour, alpha, warped = self._matte_region(k, read, region_box, base_row, src,
                                                        after, plate, info)
             info["warped"] = warped
+            # rebuilt: round the changed parts, and farther (up to ``attached``) where
+            # the subject is before or after, so a hand left or reached is included
+            # while the plate elsewhere stays as it is, grain and all
+            region = polygons_mask(polys, region_box, grow)
+            subject = dilate_mask((alpha > 0) | (matte[region_box.slices] > 0), self.dilate)
+            # (only the subject nearer a changed part than any other: an unchanged part
+            # is the plate's own pixels)
+            others = [after[f] for f in after if f not in changed] + \
+                     [before[f] for f in before if f not in changed]
+            if others:
+                def away(shapes):
+                    m = polygons_mask(shapes, region_box, 0)
+                    return cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2,
+                                                 cv2.DIST_MASK_5)
+                subject &= away(polys) <= away(others)
+            region |= subject & polygons_mask(polys, region_box, far)
+            weight = feather_weight(region, self.feather)
             for c, name in enumerate(self.names):
                 plate_px = pixels[name][region_box.slices]
                 blend = plate_px.astype(np.float32)
@@ -1043,7 +1113,7 @@ class Retexturer:
         # eased into the plate as it is farther out (grain, what is not the subject)
         near = feather_weight(dilate_mask(under > 0, 2), 2.0)[..., None]
         backdrop = plate + near * (clean - plate)
-        pad = int(np.ceil(self.reach)) + 3
+        pad = int(np.ceil(self.extent)) + 3
         present = [f for f in after
                    if not _intersect(polygon_bbox(after[f], self.shape, pad=pad), box).empty]
         order = sorted(present, key=lambda f: (self.edited_layer(f, k),
@@ -1052,9 +1122,9 @@ class Retexturer:
             return backdrop, np.zeros((h, w), np.float32), 1.0
         # the polygons take their interiors exactly (each part's own texture, eq.
         # 7.32); the warp is needed only where they leave something uncovered
-        layers, cover = self._polygon_layers(k, read, box, order, after, info)
+        layers, cover, solid = self._polygon_layers(k, read, box, order, after, info)
         dist, _ = self._part_distances(after, order, box)
-        band = (dist.min(axis=0) <= self.reach) & (cover < 0.9999)
+        band = (dist.min(axis=0) <= self.extent) & (cover < 0.9999)
         movable = [j for j, f in enumerate(order)
                    if src is not None and f in src["order"] and self.usable[f][row]]
         rest = np.zeros((h, w), np.float32)
@@ -1062,7 +1132,7 @@ class Retexturer:
         if movable and band.any():
             # per band pixel (flattened): weights, source point, what is read there
             ys, xs = np.nonzero(band)
-            weights = skinning_weights(dist[:, ys, xs], self.claim, self.blend, self.reach)
+            weights = skinning_weights(dist[:, ys, xs], self.claim, self.blend, self.extent)
             support = weights.sum(axis=0)
             maps = [texel_map(self.edit[order[j]][0][k], self.edit[order[j]][1][k],
                               self.src[order[j]][0][row], self.src[order[j]][1][row])
@@ -1088,39 +1158,50 @@ class Retexturer:
         for inter, cov, tex in layers:
             dst = canvas[_sub(box, inter)]
             over(dst, tex, cov, out=dst)
-        total = cover + (1.0 - cover) * rest
+        total = solid + (1.0 - solid) * rest
         s = float(total.sum())
-        warped = float(((1.0 - cover) * rest).sum()) / s if s > 0 else 0.0
+        warped = float(((1.0 - solid) * rest).sum()) / s if s > 0 else 0.0
         return canvas, total, warped
 
     def _polygon_layers(self, k, read, box: BBox, order, after, info):
-        """mode="polygons"' layers over ``box``: each edited feature's texture from its
-        eq. 7.32 frame (and hole search) with its exact coverage, back to front.
-        Returns ([(sub-box, coverage, texture)], union coverage (h, w))."""
+        """The polygon-exact layers over ``box``: each edited feature's texture from its
+        eq. 7.32 frame (and hole search) with its exact coverage.  mode="matte" also
+        carries each texel's alpha (the source matte's share of the polygon): the
+        layer's coverage is ``coverage * alpha``, so roto wider than the limb leaves
+        the background it took in.  Textures are made front to back (a texel a nearer
+        layer covers wholly needs none) and listed back to front.  Returns ([(sub-box,
+        coverage, texture)], the polygons' union coverage (h, w), the layers' union
+        coverage (h, w))."""
         cover = np.zeros(box.shape, np.float32)
-        back_to_front = order[::-1]
+        solid = np.zeros(box.shape, np.float32)
         covs = {}
-        for f in back_to_front:
+        for f in order:
             pbox = polygon_bbox(after[f], self.shape, pad=1)
             inter = None if pbox is None else _intersect(pbox, box)
             if inter is None or inter.empty:
                 continue
             covs[f] = (inter, coverage_in_box(after[f], inter))
-        layers = []
-        for i, f in enumerate(back_to_front):
+        C = len(self.names)
+        layers, made = [], []
+        for f in order:                               # nearest first
             if f not in covs:
                 continue
             inter, cov = covs[f]
-            hidden = hidden_by_nearer(inter, [covs[g] for g in back_to_front[i + 1:]
-                                              if g in covs])
+            hidden = hidden_by_nearer(inter, made)
             tex, finfo = self.feature_texture(f, k, inter, cov, read, hidden)
             info["features"][f] = finfo
-            if tex is None:
-                continue
-            layers.append((inter, cov, tex))
             c = cover[_sub(box, inter)]
             c += cov * (1.0 - c)
-        return layers, cover
+            if tex is None:
+                continue
+            if tex.shape[-1] > C:
+                cov = cov * np.clip(tex[..., C], 0.0, 1.0)
+                tex = np.ascontiguousarray(tex[..., :C])
+            made.append((inter, cov))
+            layers.append((inter, cov, tex))
+            c = solid[_sub(box, inter)]
+            c += cov * (1.0 - c)
+        return layers[::-1], cover, solid
 
     def channels(self):
         """Output channel declarations: the plate's colour channels' types, A, matte."""
@@ -1188,11 +1269,20 @@ class Retexture(Node):
     covers.  The subject's matte comes from the plate against the clean plate (a
     difference key whose edge band is solved in closed form, ``matte_refine``), or from
     a ``matte`` channel of the plate or of the ``matte`` input, and is cut to ``reach``
-    px around the polygons (a pixel far from every part stays).  Each part's polygon
+    px around the polygons, and up to ``attached`` px farther where the matte is
+    connected to that (hands, feet, hair outside every polygon: they move with their
+    limb); a pixel far from every part, or matte touching nothing of the subject,
+    stays.  Where the clean plate is inpainted (no sampled frame showed the pixel
+    clear) the key is not trusted: the roto stands, but in the gap of a joint
+    (within ``reach`` of two parts at once) where the key still finds subject (a
+    neck, a waist).  Each part's polygon
     first grows by how far the matte reaches beyond it (``fit_roto``: estimated per
     part over a few frames), so the polygon-exact layers above take the whole limb
     and a nearer limb's rim is not left on the part behind it (roto drawn outside the
-    part shrinks by as much, so it takes in no background).  What the matte still
+    part shrinks by as much, so it takes in no background).  Every texel carries the
+    source matte's share of its polygon as alpha (and is unpremultiplied against the
+    clean plate where the matte is partial), so roto uneven round a part takes no
+    background along and its edge inside a limb leaves no dark seam.  What the matte still
     holds beyond the polygons (hair, clothing, uneven roto) is warped by backward
     linear blend skinning: per output pixel, weights from its distance to each edited
     polygon (nearer layer wins inside polygons, a softmax of distances over ``blend``
@@ -1205,7 +1295,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 4
+    version = 5
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1256,7 +1346,8 @@ class Retexture(Node):
               "(guided filter: its radius)", min=0, max=32),
         Param("matte_eps", "float", 1e-3, "guided filter regulariser", min=1e-8),
         Param("reach", "float", 8.0, "pixels beyond its polygons the subject may reach; "
-              "farther matte is not the subject", min=0.0, max=256.0),
+              "farther matte is the subject only where connected to it (attached)",
+              min=0.0, max=256.0),
         Param("core", "float", 4.0, "pixels inside the polygons beyond which the subject "
               "is keyed as subject whatever its colour", min=0.0),
         Param("fit_roto", "bool", True, "grow (or shrink) each part's polygon by how "
@@ -1268,6 +1359,9 @@ class Retexture(Node):
               "part owns the matte over the parts behind", min=0.0, max=64.0),
         Param("blend", "float", 3.0, "pixels over which the parts' weights blend "
               "outside the polygons (joints)", min=0.0, max=64.0),
+        Param("attached", "float", 24.0, "pixels beyond reach that matte connected to the "
+              "subject still belongs to it (hands, feet, hair outside every polygon)",
+              min=0.0, max=256.0),
     )
 
     def compute(self, ctx, plate, tracks, poses, background=None, matte=None):

@@ -408,13 +408,13 @@ def test_a_given_matte_is_used_as_it_is():
 def test_the_node_renders_what_a_direct_call_renders_with_its_unseen_mask():
     """Retexture without a background builds the clean plate as a Retexturer left to
     build its own does, and passes on which pixels no frame showed clear (the key is
-    not trusted there): node and direct call agree bit for bit.  The box slides 1 px a
-    frame, so its masks (grown by dilate + reach) all cover a 26 px strip, inpainted in
-    the clean plate, and there the key against it finds subject that is not."""
+    not trusted there): node and direct call agree bit for bit.  The box never moves
+    in the plate, so no frame shows what is behind it: the clean plate is inpainted
+    there, and the key against the inpainting misses some of the box."""
     from nodegraph.nodes.retexture import Retexture
     n, h, w = 12, 64, 96
-    sk = Skeleton([Tree("box")], {"box": FeatureRef(rect(10, 20, 16, 14), 1.0)}, 1001, (w, h))
-    vals = np.stack([np.zeros(n), 1.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
+    sk = Skeleton([Tree("box")], {"box": FeatureRef(rect(20, 20, 24, 18), 1.0)}, 1001, (w, h))
+    vals = np.stack([np.zeros(n), np.zeros(n), np.zeros(n), np.ones(n)], 1)
     s = Scene(h, w, sk, ("box.phi", "box.r", "box.theta", "box.s"), vals)
     poses = s.poses.__class__(s.values + np.array([0.3, 6.0, 0.0, 0.0]), s.labels,
                               s.skeleton, s.frames)
@@ -430,7 +430,7 @@ def test_the_node_renders_what_a_direct_call_renders_with_its_unseen_mask():
     node = Retexture().compute(Ctx(), plate=s.plate, tracks=s.tracks, poses=poses)["frames"]
     direct = Retexturer(s.plate, s.tracks, poses)
     bg = direct.background
-    assert direct._unseen.sum() > 500
+    assert direct._unseen.sum() >= 24 * 18
     blind = Retexturer(s.plate, s.tracks, poses, Image({c: bg[..., i]
                                                         for i, c in enumerate("RGB")}))
     for k in (0, 6, 11):
@@ -467,3 +467,74 @@ def test_the_band_an_occluder_hides_in_every_frame_is_grown_not_mean_filled():
     strip[20:36, 29:35] = True
     assert np.abs(out.stack("RGB") - truth)[strip].max() < 0.16
     assert psnr(out.stack("RGB"), truth, strip) > 25.0
+
+
+def _limb_with_hand_scene(n=8, h=72, w=120, hand=True):
+    """A bar (the limb, the only tracked part) sliding right 6 px a frame, and, glued to
+    its right end, a square "hand" 10 px wide in no polygon: the plate shows both, the
+    tracks only the bar.  The truth at any pose moves the hand with the bar."""
+    bar = rect(20, 30, 30, 10)
+    sk = Skeleton([Tree("bar")], {"bar": FeatureRef(bar, 1.0)}, 1001, (w, h))
+    vals = np.stack([np.zeros(n), 6.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
+    whole = Skeleton([Tree("bar")], {"bar": FeatureRef(rect(20, 28, 42, 14), 1.0)}, 1001,
+                     (w, h))
+    labels = ("bar.phi", "bar.r", "bar.theta", "bar.s")
+    drawn = Scene(h, w, whole, labels, vals)          # bar and hand, one rigid texture
+    tracked = Scene(h, w, sk, labels, vals)           # the roto: the bar only
+    return drawn, tracked, labels
+
+
+def test_a_hand_outside_every_polygon_moves_with_its_limb():
+    """The hand (12 px beyond the bar's polygon, past ``reach``) is the subject because
+    its matte is connected to the bar's (``attached``): moved 20 px back with the bar,
+    it goes with it, and where it was shows the background; with ``attached=0`` it is
+    left behind there, and the moved bar has no hand."""
+    drawn, tracked, labels = _limb_with_hand_scene()
+    moved = drawn.values.copy()
+    moved[:, 1] -= 20.0                               # bar.r: 20 px back, frame 4: x 24-66
+    poses = tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames)
+    truth = drawn.truth(moved)[4]
+    got = {}
+    for attached in (24.0, 0.0):
+        r = Retexturer(drawn.plate, tracked.tracks, poses, attached=attached, reach=4.0)
+        got[attached] = r.render(4).stack("RGB")
+    old_hand = np.zeros(truth.shape[:2], bool)          # the plate's hand: x 74-86
+    old_hand[31:39, 76:84] = True
+    new_hand = np.zeros(truth.shape[:2], bool)          # the moved hand: x 54-66
+    new_hand[31:39, 56:64] = True
+    print({a: (round(psnr(g, truth, old_hand), 1), round(psnr(g, truth, new_hand), 1))
+           for a, g in got.items()})
+    assert psnr(got[24.0], truth, old_hand) > 35.0
+    assert psnr(got[24.0], truth, new_hand) > 35.0
+    assert psnr(got[0.0], truth, old_hand) < 25.0 and psnr(got[0.0], truth, new_hand) < 25.0
+
+
+def test_roto_wider_than_the_part_on_one_side_leaves_the_background_it_took_in():
+    """The box's roto takes in 6 px of background on its right only (uneven: the fitted
+    width, one number per part, cannot undo it).  Each texel carries the source
+    matte's share of the polygon (its alpha), so the moved box does not drag that
+    strip of background along; mode="polygons" does (and so did mode="matte" when its
+    layers took the whole polygon)."""
+    n, h, w = 8, 64, 110
+    labels = ("box.phi", "box.r", "box.theta", "box.s")
+    vals = np.stack([np.zeros(n), 6.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
+    drawn = Scene(h, w, Skeleton([Tree("box")], {"box": FeatureRef(rect(20, 20, 20, 16), 1.0)},
+                                 1001, (w, h)), labels, vals)
+    wide = Scene(h, w, Skeleton([Tree("box")], {"box": FeatureRef(rect(20, 20, 26, 16), 1.0)},
+                                1001, (w, h)), labels, vals)
+    moved = vals.copy()
+    moved[:, 1] -= 16.0
+    poses = wide.poses.__class__(moved, labels, wide.skeleton, wide.frames)
+    truth = drawn.truth(moved)[4]                 # box at x 28-48 (was 44-64)
+    strip = np.zeros((h, w), bool)                # right of the moved box: background
+    strip[22:34, 49:54] = True
+    box = np.zeros((h, w), bool)
+    box[22:34, 30:46] = True
+    got = {m: Retexturer(drawn.plate, wide.tracks, poses, mode=m).render(4).stack("RGB")
+           for m in ("matte", "polygons")}
+    print({m: (round(psnr(g, truth, strip), 1), round(psnr(g, truth, box), 1))
+           for m, g in got.items()})
+    assert psnr(got["matte"], truth, strip) > 35.0 and psnr(got["matte"], truth, box) > 35.0
+    # (the background here is smooth, so the dragged strip is only a little off:
+    # measured 39.1 dB there against 47.3)
+    assert psnr(got["matte"], truth, strip) > psnr(got["polygons"], truth, strip) + 5.0
