@@ -296,7 +296,8 @@ def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
 def attached_to_subject(alpha, distance, reach: float, attached: float) -> np.ndarray:
     """The pixels (h, w) bool that belong to the subject by the matte: within ``reach``
     px of its polygons, and beyond that, up to ``attached`` px farther, the matte's
-    solid regions (alpha >= 0.5) connected (8-neighbours) to its solid part within
+    solid regions (alpha >= 0.5, opened by a 3x3 square so that lines and specks of
+    key noise do not count) connected (8-neighbours) to its solid part within
     ``reach``, with a pixel of their soft edge: a hand, a foot, hair or a loose sleeve
     outside every polygon is the subject, moving with its limb, while matte beyond
     ``reach`` touching nothing of the subject (a background change) is not."""
@@ -304,6 +305,11 @@ def attached_to_subject(alpha, distance, reach: float, attached: float) -> np.nd
     if attached <= 0:
         return near
     solid = (np.asarray(alpha) >= 0.5) & (distance <= reach + attached)
+    # opened (3x3): a hand or a foot is a solid blob, while key noise (resampled
+    # texture edges, grain, compression) is lines and specks a pixel or two wide that
+    # would otherwise join background to the subject
+    solid = cv2.morphologyEx(solid.astype(np.uint8), cv2.MORPH_OPEN,
+                             np.ones((3, 3), np.uint8)) > 0
     count, label = cv2.connectedComponents(solid.astype(np.uint8), connectivity=8)
     keep = np.zeros(count, bool)
     keep[np.unique(label[solid & near])] = True
@@ -316,7 +322,8 @@ def attached_to_subject(alpha, distance, reach: float, attached: float) -> np.nd
 def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
                   radius: int = 2, eps: float = 1e-3, reach: float = 8.0,
                   core: float = 4.0, given=None, floor: float = 0.02,
-                  refine: str = "projection", attached: float = 0.0) -> np.ndarray:
+                  refine: str = "projection", attached: float = 0.0,
+                  valid=None) -> np.ndarray:
     """The subject's alpha over a crop (h, w) float32.
 
     ``plate``, ``clean`` (h, w, C) the crop of the frame and of the clean plate,
@@ -329,7 +336,9 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
     its roto: elsewhere the plate stays as it is): ``reach`` px of the polygons and what
     the matte attaches to that up to ``attached`` px farther
     (:func:`attached_to_subject`), and values under ``floor`` are set to 0 (there the
-    plate is kept exactly).
+    plate is kept exactly).  ``valid`` (h, w), if given, is the share of each pixel the
+    plate has a picture of (its alpha: 0 beyond a stabilised plate's edge), which
+    bounds the matte.
     """
     if given is None:
         a = difference_matte(plate, clean, low, high)
@@ -343,5 +352,9 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
             a = refine_matte(a, plate, radius, eps)
     else:
         a = np.clip(np.asarray(given, np.float32), 0.0, 1.0)
+    if valid is not None:
+        # where the plate has no picture (a stabilised plate's border, alpha 0) the
+        # subject is not, whatever a key against the clean plate says there
+        a = a * np.clip(np.asarray(valid, np.float32), 0.0, 1.0)
     a = np.where(attached_to_subject(a, distance, reach, attached) & (a >= floor), a, 0.0)
     return a.astype(np.float32)

@@ -274,7 +274,8 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
     ``plate`` is a :class:`Frames`, ``tracks`` its :class:`Tracks`; ``samples`` frames
     evenly spaced over the frames both share are used (for speed), each feature's
     polygon dilated by ``dilate`` pixels (tracks are a little off, and edges are
-    anti-aliased blends).  Returns ``(rgb (H, W, C) float32, channel names,
+    anti-aliased blends), and, if the plate has an alpha channel, only where it is 1
+    (a stabilised plate has no picture beyond its edge).  Returns ``(rgb (H, W, C) float32, channel names,
     never_clear (H, W) bool)``.
     """
     names = colour_channels(plate.channel_names)
@@ -294,6 +295,10 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
         row = tracks.index_of(n)
         clear[s] = polygons_mask([p[row] for p in tracks.polygons.values()], full,
                                  dilate) == 0
+        if "A" in img.pixels:
+            # where the frame has no picture (a stabilised plate's border: alpha 0)
+            # it shows nothing of the background either
+            clear[s] &= np.asarray(img.pixels["A"]) >= 0.999
     med, seen = masked_temporal_median(stack, clear)
     return inpaint_holes(med, ~seen, inpaint_radius), names, ~seen
 
@@ -976,10 +981,15 @@ class Retexturer:
             src = image if self.matte_frames is None else self.matte_frames.frame(n)
             given = np.asarray(src.pixels[self.matte_channel][ys, xs], np.float32)
         clean = self.background[ys, xs]
+        # a plate's alpha (0 where a stabilised plate has no picture) bounds the key
+        valid = None
+        if given is None and "A" in image.pixels:
+            valid = np.asarray(image.pixels["A"][ys, xs], np.float32)
         alpha = subject_matte(plate, clean, dist.min(axis=0),
                               self.matte_low, self.matte_high, self.matte_radius,
                               self.matte_eps, self.reach, self.core, given,
-                              refine=self.matte_refine, attached=self.attached)
+                              refine=self.matte_refine, attached=self.attached,
+                              valid=valid)
         if given is None and self._unseen is not None and self._unseen[ys, xs].any():
             # the clean plate is inpainted there: a key against it means little, and
             # the roto is all there is, but for the gap of a joint: within reach of
@@ -1059,19 +1069,22 @@ class Retexturer:
             # rebuilt: round the changed parts, and farther (up to ``attached``) where
             # the subject is before or after, so a hand left or reached is included
             # while the plate elsewhere stays as it is, grain and all
-            region = polygons_mask(polys, region_box, grow)
-            subject = dilate_mask((alpha > 0) | (matte[region_box.slices] > 0), self.dilate)
+            def away(shapes):                 # px from the shapes (0 on them)
+                m = polygons_mask(shapes, region_box, 0)
+                return cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2,
+                                             cv2.DIST_MASK_5)
+            # (distances, not dilations by discs of up to reach + attached px: faster)
+            from_changed = away(polys)
+            region = (from_changed <= grow - 1).astype(np.uint8)
+            subject = dilate_mask((alpha > 0) | (matte[region_box.slices] > 0),
+                                  self.dilate) > 0
             # (only the subject nearer a changed part than any other: an unchanged part
             # is the plate's own pixels)
             others = [after[f] for f in after if f not in changed] + \
                      [before[f] for f in before if f not in changed]
             if others:
-                def away(shapes):
-                    m = polygons_mask(shapes, region_box, 0)
-                    return cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2,
-                                                 cv2.DIST_MASK_5)
-                subject &= away(polys) <= away(others)
-            region |= subject & polygons_mask(polys, region_box, far)
+                subject &= from_changed <= away(others)
+            region |= (subject & (from_changed <= far - 1)).astype(np.uint8)
             weight = feather_weight(region, self.feather)
             for c, name in enumerate(self.names):
                 plate_px = pixels[name][region_box.slices]
@@ -1220,7 +1233,7 @@ class BackgroundPlate(Node):
     shows clear.  A ``clean_plate`` given as input is passed through instead.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the subject's tracked polygons (masked out)"),
               Input("clean_plate", Image, "a clean plate to use instead", optional=True))
