@@ -27,6 +27,10 @@ CPU); ratio 2.1-2.5 wall, 2.1-2.3 CPU; 28 source rows textured from per output f
 Measured 2026-12-15 (load 8.6, --frames 8 --repeats 3), Retexture version 2: polygons
 1.01 s/frame wall (0.39 CPU), matte 1.61 wall (0.63 CPU); matte / polygons 1.60 wall,
 1.63 CPU (goal <= 2, issue 15).
+
+Measured 2026-12-16 (load 5.7, --frames 6 --repeats 2), Retexture version 5 (texel
+alpha, attached matte, the key for every texture row): polygons 0.47 s/frame wall (0.42
+CPU), matte 0.83 wall (0.78 CPU); matte / polygons 1.76 wall, 1.84 CPU.
 """
 
 from __future__ import annotations

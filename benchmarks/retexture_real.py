@@ -9,6 +9,14 @@ chosen frame is written as ``plate | mode="polygons" | mode="matte"`` (sRGB PNG)
 crop of the subject at twice the size.  Printed: the roto widths mode="matte" estimated
 per part and seconds per frame of each mode.
 
+Looked at 2026-12-16 (Retexture version 5, frames 11, 21, 25, 40, 55, 61, 70): raised
+hands and the feet move with their forearms and shins (version 2 left fragments of the
+hands behind at 11, 21, 61), the shoulders and the shirt's sides are continuous (no dark
+seam along the torso polygon), no sky dragged in with the grown limb polygons.  Still
+wrong: the inpainted clean plate shows where the head leaves the neck (11, 21, 55: no
+frame sees behind the neck), a faint seam at the waist and knees, and the poses
+themselves at 40 and 70 (the fitted torso turns 51 degrees at 70, 74 exaggerated).
+
     python data/jumping_jacks/landmark_tracks.py data/jumping_jacks/jumping_jacks.keys.tracks.json \\
         data/jumping_jacks/jumping_jacks.landmarks.json /tmp/retexture/lm.tracks.json \\
         --truth /tmp/retexture/lm.truth.json

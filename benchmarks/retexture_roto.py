@@ -6,12 +6,15 @@ For each roto error (default -3, 0, +3 px: inside, exact, outside) and mode, pri
 PSNR over the pixels the edit touches (the subject's true outline before or after the
 edit, grown by 2 px), pooled over the frames (one MSE over all their pixels) and the
 worst frame; the goals: >= 36 dB at -3, >= 34 dB at +3, >= 40 dB exact (the issue's
-40.6 was measured over the subject only; over these pixels mode="polygons" itself gets
-39.7 with exact roto).
+40.6 was measured over the subject only; over these pixels mode="polygons" itself got
+39.7 with exact roto, 41.9 since holes along occluders are grown, not mean-filled).
 
 Measured 2026-12-15 (defaults, 10 frames): polygons -3/0/+3 px 19.6/39.7/28.4 dB,
 matte 37.8/39.6/35.8 dB (worst frames 36.6/38.4/34.5); estimated widths +2.93/0.00/-3.16
-px; matte edge error 0.018 (closed form) against 0.212 (guided filter).  Also the
+px; matte edge error 0.018 (closed form) against 0.212 (guided filter).
+Measured 2026-12-16, Retexture version 5 (recovered texture grown across the band a
+nearer part's occlusion mask takes off every frame, texel alpha from the matte):
+polygons 19.7/41.9/28.8 dB, matte 39.0/41.7/36.9 dB (worst frames 37.2/39.9/35.0).  Also the
 per-part roto widths mode="matte" estimates (the truth is -roto_error) and the subject
 matte's accuracy on one frame: mean alpha error over the edge pixels for the
 closed-form refinement and the guided filter.

@@ -338,7 +338,9 @@ def test_rough_roto_the_matte_moves_the_whole_limb():
     as large a share of the limbs, so the polygon-exact renderer with exact roto itself
     reaches only ~32.6 dB (40 at 960x540): the floors are the issue's margins below
     it (36 and 34 against 40 dB: 4 dB inside, 6 outside), measured in the same run.
-    Measured: polygons -1/0/+1 px 20.4/32.6/24.0 dB, matte 30.5/31.9/30.6."""
+    Measured: polygons -1/0/+1 px 20.4/32.6/24.0 dB, matte 30.5/31.9/30.6; with version 5
+    (holes along occluders grown, texel alpha): polygons 20.4/32.1/24.1, matte
+    31.5/31.9/30.3."""
     from .render_scenes import RoughRotoWalker
     rows = [4, 11]
     got = {}
@@ -364,7 +366,8 @@ def test_rough_roto_at_the_issues_size():
     """Issue 15's case: walker 960x540, 40 frames, Exaggerate 1.5, every polygon 3 px
     inside / outside its part: >= 36 / >= 34 dB over the pixels the edit touches;
     exact polygons within 0.5 dB of mode="polygons" (40.0 dB on these rows; the issue
-    measured 40.6 over the subject only).  Measured: 37.9 / 35.9, exact 40.0 (40.0)."""
+    measured 40.6 over the subject only).  Measured: 37.9 / 35.9, exact 40.0 (40.0);
+    version 5: 39.3 / 37.0, exact 42.2 (42.4)."""
     from .render_scenes import RoughRotoWalker
     rows = [1, 9, 17, 25, 33]
     inside, _ = _pooled_psnr(RoughRotoWalker(40, 960, 540, -3.0), rows)
