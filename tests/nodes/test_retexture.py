@@ -541,3 +541,36 @@ def test_roto_wider_than_the_part_on_one_side_leaves_the_background_it_took_in()
     # (the background here is smooth, so the dragged strip is only a little off:
     # measured 39.1 dB there against 47.3)
     assert psnr(got["matte"], truth, strip) > psnr(got["polygons"], truth, strip) + 5.0
+
+
+def test_a_neck_no_frame_sees_behind_moves_with_head_and_torso():
+    """A torso and a head, tracked, and a neck between them in no polygon; the subject
+    never moves in the plate, so nothing behind the neck is ever seen (the clean plate
+    is inpainted there) and the key against it is not trusted alone.  In the gap of a
+    joint (within reach of both parts) the key's subject is kept: with the head raised
+    5 px the neck is still the subject, the neck's own colour, not the inpainting
+    (with the roto alone it was matte 0 there, and the inpainting showed)."""
+    n, h, w = 8, 72, 96
+    labels = ("torso.phi", "torso.r", "torso.theta", "torso.s",
+              "head.phi", "head.r", "head.theta", "head.s")
+    feats = {"torso": FeatureRef(rect(30, 34, 30, 26), 1.0),
+             "head": FeatureRef(rect(35, 10, 20, 16), 1.0)}
+    drawn = Scene(h, w, Skeleton([Tree("torso"), Tree("head"), Tree("neck")],
+                                 dict(feats, neck=FeatureRef(rect(40, 24, 10, 12), 0.5)),
+                                 1001, (w, h)),
+                  labels + ("neck.phi", "neck.r", "neck.theta", "neck.s"),
+                  np.tile([0, 0, 0, 1.0] * 3, (n, 1)))
+    vals = np.tile([0, 0, 0, 1.0] * 2, (n, 1))
+    tracked = Scene(h, w, Skeleton([Tree("torso"), Tree("head")], feats, 1001, (w, h)),
+                    labels, vals)
+    moved = vals.copy()
+    moved[:, 4], moved[:, 5] = -np.pi / 2, 5.0          # the head 5 px up
+    r = Retexturer(drawn.plate, tracked.tracks,
+                   tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames))
+    out = r.render(3)
+    neck = (slice(28, 34), slice(42, 48))               # its lower part, by the torso
+    assert r.background is not None and r._unseen[neck].all()
+    assert out.pixels["subject.matte"][neck].min() >= 0.75
+    plate = drawn.plate.frame(1004).stack("RGB")
+    assert np.abs(out.stack("RGB") - plate)[neck].max() < 0.12
+    assert np.abs(r.background - plate).max(-1)[neck].min() > 0.15   # not the inpainting
