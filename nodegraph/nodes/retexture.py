@@ -274,7 +274,8 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
     ``plate`` is a :class:`Frames`, ``tracks`` its :class:`Tracks`; ``samples`` frames
     evenly spaced over the frames both share are used (for speed), each feature's
     polygon dilated by ``dilate`` pixels (tracks are a little off, and edges are
-    anti-aliased blends).  Returns ``(rgb (H, W, C) float32, channel names,
+    anti-aliased blends), and, if the plate has an alpha channel, only where it is 1
+    (a stabilised plate has no picture beyond its edge).  Returns ``(rgb (H, W, C) float32, channel names,
     never_clear (H, W) bool)``.
     """
     names = colour_channels(plate.channel_names)
@@ -294,6 +295,10 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
         row = tracks.index_of(n)
         clear[s] = polygons_mask([p[row] for p in tracks.polygons.values()], full,
                                  dilate) == 0
+        if "A" in img.pixels:
+            # where the frame has no picture (a stabilised plate's border: alpha 0)
+            # it shows nothing of the background either
+            clear[s] &= np.asarray(img.pixels["A"]) >= 0.999
     med, seen = masked_temporal_median(stack, clear)
     return inpaint_holes(med, ~seen, inpaint_radius), names, ~seen
 
@@ -413,7 +418,8 @@ class Retexturer:
     (cv2.warpAffine), edge pixels over the background unpremultiplied against the clean
     plate; texels occluded there by a nearer feature (or outside the image) taken from
     t-1, t+1, t-2, ... up to ``hole_search`` rows; slivers still missing grown from
-    their neighbours (:func:`.matte.grow_colour`, ``hole_extend`` px), then the mean colour
+    their neighbours (:func:`.matte.grow_colour`, across the band a nearer feature's
+    occlusion mask takes off every frame, then ``hole_extend`` px), then the mean colour
     of the recovered texture.  Features are composited back to front by layer with
     their exact anti-aliased coverage over the background, inside the region covered by
     the subject before or after the edit (dilated, then feathered); elsewhere the plate
@@ -431,7 +437,8 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, matte_frames=None):
+                 grow: float = 0.0, attached: float = 24.0, matte_frames=None,
+                 unseen=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
         if mode not in RENDER_MODES:
@@ -440,6 +447,10 @@ class Retexturer:
         self.matte_low, self.matte_high = float(matte_low), float(matte_high)
         self.matte_radius, self.matte_eps = int(matte_radius), float(matte_eps)
         self.reach, self.core = float(reach), float(core)
+        # how far beyond its polygons the subject may reach: ``reach``, and farther
+        # where its matte attaches more (hands, feet, hair outside every polygon)
+        self.attached = float(attached)
+        self.extent = self.reach + self.attached
         self.claim, self.blend = float(claim), float(blend)
         if matte_refine not in MATTE_REFINEMENTS:
             raise ValueError(f"unknown matte refinement {matte_refine!r}")
@@ -463,6 +474,8 @@ class Retexturer:
         self.alpha, self.beta = float(alpha), float(beta)
         self.hole_search, self.dilate, self.feather = int(hole_search), int(dilate), float(feather)
         self.occlusion_dilate = int(occlusion_dilate)
+        # px next to a nearer feature that no source frame shows as clean texture
+        self.occlusion_band = max(self.occlusion_dilate, 1) + 1
         self.hole_extend, self.edge_coverage = int(hole_extend), float(edge_coverage)
         self.rebuild, self.change_tolerance = rebuild, float(change_tolerance)
         self.background_samples = int(background_samples)
@@ -485,7 +498,12 @@ class Retexturer:
         in_plate = np.isin(self.source_frames, self.plate_frames)
         self.usable = {f: ok & in_plate for f, (_, _, ok) in self.src.items()}
         self._background = None
-        self._unseen = None        # pixels the clean plate never saw (inpainted), if known
+        # pixels the clean plate never saw (inpainted), if known: given with the
+        # background (the third result of background_plate), or found building it
+        self._unseen = None if unseen is None else np.asarray(unseen, bool)
+        if self._unseen is not None and self._unseen.shape != self.shape:
+            raise ValueError(f"the unseen mask is {self._unseen.shape[::-1]}, the plate "
+                             f"{self.shape[::-1]} (w x h)")
         if background is not None:
             missing = [c for c in self.names if c not in background.pixels]
             if missing:
@@ -497,6 +515,7 @@ class Retexturer:
         self.texture_cache = max(1, int(texture_cache))
         self._crops: OrderedDict = OrderedDict()
         self._geometry: OrderedDict = OrderedDict()
+        self._mattes: OrderedDict = OrderedDict()     # row -> row_matte, a few recent
         self._lock = Lock()
 
     def __getstate__(self):            # picklable, for frame tasks in worker processes
@@ -504,6 +523,7 @@ class Retexturer:
         del state["_lock"]
         state["_crops"] = OrderedDict()
         state["_geometry"] = OrderedDict()
+        state["_mattes"] = OrderedDict()
         return state
 
     def __setstate__(self, state):
@@ -524,12 +544,22 @@ class Retexturer:
         if crops is not None:
             return crops.get(f)
         image = read(int(self.source_frames[row]))
+        # mode="matte": an edge pixel's mix is the subject's matte, not the polygon's
+        # coverage (rough roto's edge lies inside the limb, with the limb behind it)
+        subject = self.row_matte(row, image) if self.mode == "matte" else None
         crops = {}
         for g in self.features:
             if self.usable[g][row]:
                 sbox, a, _, edge = self.source_geometry(g, row)
                 if sbox is not None:
-                    crops[g] = self.source_colour(image, sbox, a, edge)
+                    matte = None
+                    if subject is not None:
+                        matte = np.zeros(sbox.shape, np.float32)
+                        inter = _intersect(sbox, subject["box"])
+                        if not inter.empty:
+                            matte[_sub(sbox, inter)] = subject["alpha"][_sub(subject["box"],
+                                                                             inter)]
+                    crops[g] = self.source_colour(image, sbox, a, edge, matte)
         self._lru_put(self._crops, row, crops, self.texture_cache)
         return crops.get(f)
 
@@ -633,16 +663,28 @@ class Retexturer:
         ``edge`` pixels: there the plate is ``a F + (1 - a) B`` (own coverage ``a``,
         clean plate ``B``), so ``F = (P - (1 - a) B) / a``, and an edge re-composited
         with its new coverage blends like the plate did.  Given the subject's ``matte``
-        there (mode="matte") ``a`` is the matte's: a polygon's edge inside the limb
-        (rough roto) has the limb behind it, not the background."""
+        there (mode="matte") ``a`` is the matte's, on every pixel under the polygon:
+        a polygon's edge inside the limb (rough roto) has the limb behind it, not the
+        background, and roto wider than the limb takes background in; then the crop
+        has one more channel, the texel's alpha ``min(1, matte / coverage)``, so the
+        layer takes only the subject along (h, w, C + 1)."""
         ys, xs = sbox.slices
         crop = np.stack([np.asarray(image.pixels[c][ys, xs], np.float32) for c in self.names],
                         -1)
+        if matte is not None:
+            # every pixel under the polygon the matte calls partly background (the
+            # polygon's edge, and rough roto grown wider than the limb here) is
+            # unpremultiplied against the clean plate; the texel's alpha, the share of
+            # the polygon's coverage that is subject, goes with it
+            mixed = (coverage > 0) & (matte < 0.999) & (matte >= self.edge_coverage)
+            w = matte[mixed][:, None]
+            crop[mixed] = (crop[mixed] - (1.0 - w) * self.background[ys, xs][mixed]) / w
+            alpha = np.where(coverage > 0, np.clip(matte / np.maximum(coverage, 1e-6),
+                                                   0.0, 1.0), 1.0)
+            return np.concatenate([crop, alpha[..., None].astype(np.float32)], -1)
         if edge.any():
             bg = self.background[ys, xs][edge]
             w = coverage[edge][:, None]
-            if matte is not None:
-                w = np.clip(matte[edge][:, None], self.edge_coverage, 1.0)
             crop[edge] = (crop[edge] - (1.0 - w) * bg) / w
         return crop
 
@@ -656,7 +698,7 @@ class Retexturer:
         frames.  Returns ``(texture, info)`` with the rows used and the fraction of
         visible interior texels left to the mean colour.
         """
-        C = len(self.names)
+        C = len(self.names) + (1 if self.mode == "matte" else 0)   # + alpha in matte
         need = cov > 0
         if hidden is not None:
             need &= ~hidden
@@ -703,11 +745,21 @@ class Retexturer:
             deep = deep_holes()
             if not deep.any():
                 break
-        recovered = colour[have].mean(axis=0) if have.any() else \
-            self.background[box.slices][need].mean(axis=0)
+        if have.any():
+            recovered = colour[have].mean(axis=0)
+        else:
+            recovered = self.background[box.slices][need].mean(axis=0)
+            if C > len(self.names):
+                recovered = np.append(recovered, 1.0)
         # slivers no frame shows unmixed (edges against a nearer or farther feature,
-        # the seam around a joint) take their neighbours' colour, up to hole_extend px
-        colour, have = grow_colour(colour, have, self.hole_extend)
+        # the seam around a joint) take their neighbours' colour: across the band the
+        # occlusion mask takes off every source frame alike (the nearer feature's
+        # mask grown by occlusion_dilate, at least 1 px, and its anti-aliased edge
+        # pixel), since the same joint hides the same texels in every frame, then
+        # hole_extend px more.  (Grown only hole_extend px, that band was left to the
+        # mean colour: on the walker with exact roto, Exaggerate 1.5, 39.7 dB over
+        # the edited pixels; grown across it 41.9.)
+        colour, have = grow_colour(colour, have, self.hole_extend + self.occlusion_band)
         left = need & ~have
         if left.any():
             # holes no nearby frame shows: the mean colour of the recovered texture
@@ -806,9 +858,10 @@ class Retexturer:
     # -- mode="matte" -------------------------------------------------------------
     def _part_distances(self, polygons: dict, order: list, box: BBox):
         """Distance maps (P, h, w) over ``box`` to each of ``polygons[f]``, f in
-        ``order``, inf beyond ``reach`` + 3 px of a part (computed on its own box), and
-        the polygons' union coverage (h, w) (each coverage is computed once, for both)."""
-        pad = int(np.ceil(self.reach)) + 3
+        ``order``, inf beyond ``reach + attached`` + 3 px of a part (computed on its own
+        box), and the polygons' union coverage (h, w) (each coverage is computed once,
+        for both)."""
+        pad = int(np.ceil(self.extent)) + 3
         d = np.full((len(order), *box.shape), np.inf, np.float32)
         cover = np.zeros(box.shape, np.float32)
         for j, f in enumerate(order):
@@ -881,6 +934,7 @@ class Retexturer:
                         self.src_polys[f] = np.einsum("tij,vj->tvi", A, self.refs[f]) \
                             + b[:, None]
                 self._geometry.clear()
+                self._mattes.clear()
                 self._crops.clear()
                 self._grown = widths
         return self._grown
@@ -895,13 +949,22 @@ class Retexturer:
 
     def row_matte(self, row: int, image) -> dict | None:
         """The subject's matte in the plate frame of tracks row ``row`` (``image``):
-        over the box ``reach`` px around the parts' fitted polygons, the given matte or
+        over the box ``reach + attached`` px around the parts' fitted polygons, the given matte or
         :func:`.matte.subject_matte` against the clean plate.  Returns ``{"box",
         "alpha", "polygons", "order" (nearest layer first), "distances" (P, h, w)}``,
         or None if no part is tracked there."""
+        # the base frame's and a texture row's are often the same row: computed once
+        key = int(row)
+        got = self._lru_get(self._mattes, key)
+        if got is None:
+            got = self._row_matte(key, image)
+            self._lru_put(self._mattes, key, got, 4)
+        return got
+
+    def _row_matte(self, row: int, image) -> dict | None:
         polys = {f: self.src_polys[f][row] for f in self.features
                  if self.usable[f][row] and np.isfinite(self.src_polys[f][row]).all()}
-        pad = int(np.ceil(self.reach)) + self.matte_radius + 3
+        pad = int(np.ceil(self.extent)) + self.matte_radius + 3
         box = _union_box([polygon_bbox(p, self.shape, pad=pad) for p in polys.values()])
         if box is None:
             return None
@@ -918,15 +981,30 @@ class Retexturer:
             src = image if self.matte_frames is None else self.matte_frames.frame(n)
             given = np.asarray(src.pixels[self.matte_channel][ys, xs], np.float32)
         clean = self.background[ys, xs]
+        # a plate's alpha (0 where a stabilised plate has no picture) bounds the key
+        valid = None
+        if given is None and "A" in image.pixels:
+            valid = np.asarray(image.pixels["A"][ys, xs], np.float32)
         alpha = subject_matte(plate, clean, dist.min(axis=0),
                               self.matte_low, self.matte_high, self.matte_radius,
                               self.matte_eps, self.reach, self.core, given,
-                              refine=self.matte_refine)
+                              refine=self.matte_refine, attached=self.attached,
+                              valid=valid)
         if given is None and self._unseen is not None and self._unseen[ys, xs].any():
-            # the clean plate is inpainted there: a key against it means nothing, the
-            # roto is all there is
+            # the clean plate is inpainted there: a key against it means little, and
+            # the roto is all there is, but for the gap of a joint: within reach of
+            # two parts at once (``d1 + d2 <= reach``) the key against the inpainting
+            # is kept too, where it finds subject (the neck between head and
+            # shoulders, the waist between torso and thighs: with the roto alone they
+            # stayed behind when the parts moved apart, and the inpainting showed
+            # through; a small gap of background inpaints well, and keys as such)
             unseen = self._unseen[ys, xs]
-            alpha[unseen] = cover[unseen]
+            joint = np.zeros(unseen.shape, bool)
+            if len(dist) >= 2:
+                two = np.partition(dist, 1, axis=0)[:2]
+                joint = two[0] + two[1] <= self.reach
+            alpha[unseen] = np.where(joint[unseen], np.maximum(alpha[unseen], cover[unseen]),
+                                     cover[unseen])
         return {"box": box, "alpha": alpha, "polygons": polys, "order": order,
                 "distances": dist, "plate": plate, "cover": cover}
 
@@ -961,7 +1039,7 @@ class Retexturer:
         if where.any():
             ys, xs = np.nonzero(where)
             weights[:, ys, xs] = skinning_weights(got["distances"][:, ys, xs], self.claim,
-                                                  self.blend, self.reach)
+                                                  self.blend, self.extent)
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
                 "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
                 "order": got["order"], "weights": weights}
@@ -979,16 +1057,35 @@ class Retexturer:
         polys = [after[f] for f in changed if f in after] + \
                 [before[f] for f in changed if f in before]
         grow = int(np.ceil(self.reach)) + self.dilate
-        margin = grow + int(np.ceil(self.feather)) + 2
+        far = int(np.ceil(self.extent)) + self.dilate
+        margin = far + int(np.ceil(self.feather)) + 2
         region_box = _union_box([polygon_bbox(p, self.shape, pad=margin) for p in polys])
         if region_box is not None:
-            region = polygons_mask(polys, region_box, grow)
-            weight = feather_weight(region, self.feather)
             plate = np.stack([np.asarray(base.pixels[c][region_box.slices], np.float32)
                               for c in self.names], -1)
             colour, alpha, warped = self._matte_region(k, read, region_box, base_row, src,
                                                        after, plate, info)
             info["warped"] = warped
+            # rebuilt: round the changed parts, and farther (up to ``attached``) where
+            # the subject is before or after, so a hand left or reached is included
+            # while the plate elsewhere stays as it is, grain and all
+            def away(shapes):                 # px from the shapes (0 on them)
+                m = polygons_mask(shapes, region_box, 0)
+                return cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2,
+                                             cv2.DIST_MASK_5)
+            # (distances, not dilations by discs of up to reach + attached px: faster)
+            from_changed = away(polys)
+            region = (from_changed <= grow - 1).astype(np.uint8)
+            subject = dilate_mask((alpha > 0) | (matte[region_box.slices] > 0),
+                                  self.dilate) > 0
+            # (only the subject nearer a changed part than any other: an unchanged part
+            # is the plate's own pixels)
+            others = [after[f] for f in after if f not in changed] + \
+                     [before[f] for f in before if f not in changed]
+            if others:
+                subject &= from_changed <= away(others)
+            region |= (subject & (from_changed <= far - 1)).astype(np.uint8)
+            weight = feather_weight(region, self.feather)
             for c, name in enumerate(self.names):
                 plate_px = pixels[name][region_box.slices]
                 blend = plate_px.astype(np.float32)
@@ -1029,7 +1126,7 @@ class Retexturer:
         # eased into the plate as it is farther out (grain, what is not the subject)
         near = feather_weight(dilate_mask(under > 0, 2), 2.0)[..., None]
         backdrop = plate + near * (clean - plate)
-        pad = int(np.ceil(self.reach)) + 3
+        pad = int(np.ceil(self.extent)) + 3
         present = [f for f in after
                    if not _intersect(polygon_bbox(after[f], self.shape, pad=pad), box).empty]
         order = sorted(present, key=lambda f: (self.edited_layer(f, k),
@@ -1038,9 +1135,9 @@ class Retexturer:
             return backdrop, np.zeros((h, w), np.float32), 1.0
         # the polygons take their interiors exactly (each part's own texture, eq.
         # 7.32); the warp is needed only where they leave something uncovered
-        layers, cover = self._polygon_layers(k, read, box, order, after, info)
+        layers, cover, solid = self._polygon_layers(k, read, box, order, after, info)
         dist, _ = self._part_distances(after, order, box)
-        band = (dist.min(axis=0) <= self.reach) & (cover < 0.9999)
+        band = (dist.min(axis=0) <= self.extent) & (cover < 0.9999)
         movable = [j for j, f in enumerate(order)
                    if src is not None and f in src["order"] and self.usable[f][row]]
         rest = np.zeros((h, w), np.float32)
@@ -1048,7 +1145,7 @@ class Retexturer:
         if movable and band.any():
             # per band pixel (flattened): weights, source point, what is read there
             ys, xs = np.nonzero(band)
-            weights = skinning_weights(dist[:, ys, xs], self.claim, self.blend, self.reach)
+            weights = skinning_weights(dist[:, ys, xs], self.claim, self.blend, self.extent)
             support = weights.sum(axis=0)
             maps = [texel_map(self.edit[order[j]][0][k], self.edit[order[j]][1][k],
                               self.src[order[j]][0][row], self.src[order[j]][1][row])
@@ -1074,39 +1171,50 @@ class Retexturer:
         for inter, cov, tex in layers:
             dst = canvas[_sub(box, inter)]
             over(dst, tex, cov, out=dst)
-        total = cover + (1.0 - cover) * rest
+        total = solid + (1.0 - solid) * rest
         s = float(total.sum())
-        warped = float(((1.0 - cover) * rest).sum()) / s if s > 0 else 0.0
+        warped = float(((1.0 - solid) * rest).sum()) / s if s > 0 else 0.0
         return canvas, total, warped
 
     def _polygon_layers(self, k, read, box: BBox, order, after, info):
-        """mode="polygons"' layers over ``box``: each edited feature's texture from its
-        eq. 7.32 frame (and hole search) with its exact coverage, back to front.
-        Returns ([(sub-box, coverage, texture)], union coverage (h, w))."""
+        """The polygon-exact layers over ``box``: each edited feature's texture from its
+        eq. 7.32 frame (and hole search) with its exact coverage.  mode="matte" also
+        carries each texel's alpha (the source matte's share of the polygon): the
+        layer's coverage is ``coverage * alpha``, so roto wider than the limb leaves
+        the background it took in.  Textures are made front to back (a texel a nearer
+        layer covers wholly needs none) and listed back to front.  Returns ([(sub-box,
+        coverage, texture)], the polygons' union coverage (h, w), the layers' union
+        coverage (h, w))."""
         cover = np.zeros(box.shape, np.float32)
-        back_to_front = order[::-1]
+        solid = np.zeros(box.shape, np.float32)
         covs = {}
-        for f in back_to_front:
+        for f in order:
             pbox = polygon_bbox(after[f], self.shape, pad=1)
             inter = None if pbox is None else _intersect(pbox, box)
             if inter is None or inter.empty:
                 continue
             covs[f] = (inter, coverage_in_box(after[f], inter))
-        layers = []
-        for i, f in enumerate(back_to_front):
+        C = len(self.names)
+        layers, made = [], []
+        for f in order:                               # nearest first
             if f not in covs:
                 continue
             inter, cov = covs[f]
-            hidden = hidden_by_nearer(inter, [covs[g] for g in back_to_front[i + 1:]
-                                              if g in covs])
+            hidden = hidden_by_nearer(inter, made)
             tex, finfo = self.feature_texture(f, k, inter, cov, read, hidden)
             info["features"][f] = finfo
-            if tex is None:
-                continue
-            layers.append((inter, cov, tex))
             c = cover[_sub(box, inter)]
             c += cov * (1.0 - c)
-        return layers, cover
+            if tex is None:
+                continue
+            if tex.shape[-1] > C:
+                cov = cov * np.clip(tex[..., C], 0.0, 1.0)
+                tex = np.ascontiguousarray(tex[..., :C])
+            made.append((inter, cov))
+            layers.append((inter, cov, tex))
+            c = solid[_sub(box, inter)]
+            c += cov * (1.0 - c)
+        return layers[::-1], cover, solid
 
     def channels(self):
         """Output channel declarations: the plate's colour channels' types, A, matte."""
@@ -1125,7 +1233,7 @@ class BackgroundPlate(Node):
     shows clear.  A ``clean_plate`` given as input is passed through instead.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the subject's tracked polygons (masked out)"),
               Input("clean_plate", Image, "a clean plate to use instead", optional=True))
@@ -1174,11 +1282,20 @@ class Retexture(Node):
     covers.  The subject's matte comes from the plate against the clean plate (a
     difference key whose edge band is solved in closed form, ``matte_refine``), or from
     a ``matte`` channel of the plate or of the ``matte`` input, and is cut to ``reach``
-    px around the polygons (a pixel far from every part stays).  Each part's polygon
+    px around the polygons, and up to ``attached`` px farther where the matte is
+    connected to that (hands, feet, hair outside every polygon: they move with their
+    limb); a pixel far from every part, or matte touching nothing of the subject,
+    stays.  Where the clean plate is inpainted (no sampled frame showed the pixel
+    clear) the key is not trusted: the roto stands, but in the gap of a joint
+    (within ``reach`` of two parts at once) where the key still finds subject (a
+    neck, a waist).  Each part's polygon
     first grows by how far the matte reaches beyond it (``fit_roto``: estimated per
     part over a few frames), so the polygon-exact layers above take the whole limb
     and a nearer limb's rim is not left on the part behind it (roto drawn outside the
-    part shrinks by as much, so it takes in no background).  What the matte still
+    part shrinks by as much, so it takes in no background).  Every texel carries the
+    source matte's share of its polygon as alpha (and is unpremultiplied against the
+    clean plate where the matte is partial), so roto uneven round a part takes no
+    background along and its edge inside a limb leaves no dark seam.  What the matte still
     holds beyond the polygons (hair, clothing, uneven roto) is warped by backward
     linear blend skinning: per output pixel, weights from its distance to each edited
     polygon (nearer layer wins inside polygons, a softmax of distances over ``blend``
@@ -1191,7 +1308,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 2
+    version = 5
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1219,8 +1336,9 @@ class Retexture(Node):
               "(reference -> tracked polygon)", choices=TRANSFORM_KINDS),
         Param("background_samples", "int", 15, "frames sampled for the background when "
               "none is connected", min=1),
-        Param("hole_extend", "int", 1, "pixels recovered texture grows into holes before "
-              "the mean colour fills the rest", min=0, max=64),
+        Param("hole_extend", "int", 1, "pixels recovered texture grows into holes (beyond "
+              "the band next to nearer features that no frame shows clean) before the "
+              "mean colour fills the rest", min=0, max=64),
         Param("texture_cache", "int", 64, "source rows whose feature textures stay in "
               "memory between output frames", min=1, max=100000),
         Param("edge_coverage", "float", 0.2, "least own coverage at which an edge pixel "
@@ -1241,7 +1359,8 @@ class Retexture(Node):
               "(guided filter: its radius)", min=0, max=32),
         Param("matte_eps", "float", 1e-3, "guided filter regulariser", min=1e-8),
         Param("reach", "float", 8.0, "pixels beyond its polygons the subject may reach; "
-              "farther matte is not the subject", min=0.0, max=256.0),
+              "farther matte is the subject only where connected to it (attached)",
+              min=0.0, max=256.0),
         Param("core", "float", 4.0, "pixels inside the polygons beyond which the subject "
               "is keyed as subject whatever its colour", min=0.0),
         Param("fit_roto", "bool", True, "grow (or shrink) each part's polygon by how "
@@ -1253,6 +1372,9 @@ class Retexture(Node):
               "part owns the matte over the parts behind", min=0.0, max=64.0),
         Param("blend", "float", 3.0, "pixels over which the parts' weights blend "
               "outside the polygons (joints)", min=0.0, max=64.0),
+        Param("attached", "float", 24.0, "pixels beyond reach that matte connected to the "
+              "subject still belongs to it (hands, feet, hair outside every polygon)",
+              min=0.0, max=256.0),
     )
 
     def compute(self, ctx, plate, tracks, poses, background=None, matte=None):
@@ -1263,13 +1385,17 @@ class Retexture(Node):
             # sequence-level work: through ctx.cached, farm workers share one clean plate
             # instead of each building its own
             p = ctx.params
-            rgb, names, _ = ctx.cached("background", lambda: background_plate(
+            rgb, names, unseen = ctx.cached("background", lambda: background_plate(
                 plate, tracks, p["background_samples"],
                 background_dilate(p["mode"], p["dilate"], p["reach"])))
             background = Image({n: rgb[..., i] for i, n in enumerate(names)})
+        else:
+            unseen = None             # a connected clean plate: what it saw is not known
         try:
+            # the unseen mask too, so the node renders what a Retexturer left to build
+            # its own clean plate renders (the key is not trusted where it is inpainted)
             r = Retexturer(plate, tracks, poses, background, matte_frames=matte,
-                           **ctx.params)
+                           unseen=unseen, **ctx.params)
             if ctx.params["mode"] == "matte":
                 # sequence-level work: the roto widths once, shared by farm workers
                 r.use_roto_widths(ctx.cached("roto_widths", r.fit_roto))

@@ -338,7 +338,9 @@ def test_rough_roto_the_matte_moves_the_whole_limb():
     as large a share of the limbs, so the polygon-exact renderer with exact roto itself
     reaches only ~32.6 dB (40 at 960x540): the floors are the issue's margins below
     it (36 and 34 against 40 dB: 4 dB inside, 6 outside), measured in the same run.
-    Measured: polygons -1/0/+1 px 20.4/32.6/24.0 dB, matte 30.5/31.9/30.6."""
+    Measured: polygons -1/0/+1 px 20.4/32.6/24.0 dB, matte 30.5/31.9/30.6; with version 5
+    (holes along occluders grown, texel alpha): polygons 20.4/32.1/24.1, matte
+    31.5/31.9/30.3."""
     from .render_scenes import RoughRotoWalker
     rows = [4, 11]
     got = {}
@@ -364,7 +366,8 @@ def test_rough_roto_at_the_issues_size():
     """Issue 15's case: walker 960x540, 40 frames, Exaggerate 1.5, every polygon 3 px
     inside / outside its part: >= 36 / >= 34 dB over the pixels the edit touches;
     exact polygons within 0.5 dB of mode="polygons" (40.0 dB on these rows; the issue
-    measured 40.6 over the subject only).  Measured: 37.9 / 35.9, exact 40.0 (40.0)."""
+    measured 40.6 over the subject only).  Measured: 37.9 / 35.9, exact 40.0 (40.0);
+    version 5: 39.3 / 37.0, exact 42.2 (42.4)."""
     from .render_scenes import RoughRotoWalker
     rows = [1, 9, 17, 25, 33]
     inside, _ = _pooled_psnr(RoughRotoWalker(40, 960, 540, -3.0), rows)
@@ -403,3 +406,171 @@ def test_a_given_matte_is_used_as_it_is():
     assert abs(keyed["box"]) < 0.2
     with pytest.raises(ValueError, match="matte channel 'nope'"):
         Retexturer(s.plate, s.tracks, s.poses, matte="nope")
+
+
+def test_the_node_renders_what_a_direct_call_renders_with_its_unseen_mask():
+    """Retexture without a background builds the clean plate as a Retexturer left to
+    build its own does, and passes on which pixels no frame showed clear (the key is
+    not trusted there): node and direct call agree bit for bit.  The box never moves
+    in the plate, so no frame shows what is behind it: the clean plate is inpainted
+    there, and the key against the inpainting misses some of the box."""
+    from nodegraph.nodes.retexture import Retexture
+    n, h, w = 12, 64, 96
+    sk = Skeleton([Tree("box")], {"box": FeatureRef(rect(20, 20, 24, 18), 1.0)}, 1001, (w, h))
+    vals = np.stack([np.zeros(n), np.zeros(n), np.zeros(n), np.ones(n)], 1)
+    s = Scene(h, w, sk, ("box.phi", "box.r", "box.theta", "box.s"), vals)
+    poses = s.poses.__class__(s.values + np.array([0.3, 6.0, 0.0, 0.0]), s.labels,
+                              s.skeleton, s.frames)
+
+    class Ctx:
+        params = Retexture.defaults()
+
+        def error(self, msg):
+            return ValueError(msg)
+
+        def cached(self, name, compute):
+            return compute()
+    node = Retexture().compute(Ctx(), plate=s.plate, tracks=s.tracks, poses=poses)["frames"]
+    direct = Retexturer(s.plate, s.tracks, poses)
+    bg = direct.background
+    assert direct._unseen.sum() >= 24 * 18
+    blind = Retexturer(s.plate, s.tracks, poses, Image({c: bg[..., i]
+                                                        for i, c in enumerate("RGB")}))
+    for k in (0, 6, 11):
+        want = direct.render(k)
+        got = node.frame(int(s.frames[k]))
+        for c in ("R", "G", "B", "subject.matte"):
+            np.testing.assert_array_equal(got.pixels[c], want.pixels[c])
+        # without the mask (the node before): background keyed as subject and moved
+        assert np.abs(blind.render(k).pixels["subject.matte"]
+                      - want.pixels["subject.matte"]).max() > 0.5
+
+
+def test_the_band_an_occluder_hides_in_every_frame_is_grown_not_mean_filled():
+    """A near box over a far one, static in every frame, moved 1.5 px right: the far
+    box's texels just left of the near box's old edge (its mask grown by
+    occlusion_dilate, and the anti-aliased edge pixel) are clean in no frame; they take
+    their neighbours' colour across that band, not the mean colour (which is off by
+    the texture's amplitude, 0.25: 21.4 dB over the strip; grown, 26.3 dB)."""
+    n, h, w = 6, 64, 96
+    sk = Skeleton([Tree("far"), Tree("near")], {"far": FeatureRef(rect(10, 10, 60, 40), 1.0),
+                  "near": FeatureRef(rect(30, 20, 12, 16), 2.0)}, 1001, (w, h))
+    labels = ("far.phi", "far.r", "far.theta", "far.s",
+              "near.phi", "near.r", "near.theta", "near.s")
+    vals = np.tile([0, 0, 0, 1.0, 0, 0, 0, 1.0], (n, 1))
+    s = Scene(h, w, sk, labels, vals)
+    moved = vals.copy()
+    moved[:, 5] = 1.5
+    poses = s.poses.__class__(moved, labels, sk, s.frames)
+    truth = s.truth(moved)[2]
+    r = Retexturer(s.plate, s.tracks, poses, mode="polygons")
+    out, info = r.render(2, return_info=True)
+    assert info["features"]["far"]["mean_filled"] == 0.0
+    strip = np.zeros((h, w), bool)
+    strip[20:36, 29:35] = True
+    assert np.abs(out.stack("RGB") - truth)[strip].max() < 0.16
+    assert psnr(out.stack("RGB"), truth, strip) > 25.0
+
+
+def _limb_with_hand_scene(n=8, h=72, w=120, hand=True):
+    """A bar (the limb, the only tracked part) sliding right 6 px a frame, and, glued to
+    its right end, a square "hand" 10 px wide in no polygon: the plate shows both, the
+    tracks only the bar.  The truth at any pose moves the hand with the bar."""
+    bar = rect(20, 30, 30, 10)
+    sk = Skeleton([Tree("bar")], {"bar": FeatureRef(bar, 1.0)}, 1001, (w, h))
+    vals = np.stack([np.zeros(n), 6.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
+    whole = Skeleton([Tree("bar")], {"bar": FeatureRef(rect(20, 28, 42, 14), 1.0)}, 1001,
+                     (w, h))
+    labels = ("bar.phi", "bar.r", "bar.theta", "bar.s")
+    drawn = Scene(h, w, whole, labels, vals)          # bar and hand, one rigid texture
+    tracked = Scene(h, w, sk, labels, vals)           # the roto: the bar only
+    return drawn, tracked, labels
+
+
+def test_a_hand_outside_every_polygon_moves_with_its_limb():
+    """The hand (12 px beyond the bar's polygon, past ``reach``) is the subject because
+    its matte is connected to the bar's (``attached``): moved 20 px back with the bar,
+    it goes with it, and where it was shows the background; with ``attached=0`` it is
+    left behind there, and the moved bar has no hand."""
+    drawn, tracked, labels = _limb_with_hand_scene()
+    moved = drawn.values.copy()
+    moved[:, 1] -= 20.0                               # bar.r: 20 px back, frame 4: x 24-66
+    poses = tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames)
+    truth = drawn.truth(moved)[4]
+    got = {}
+    for attached in (24.0, 0.0):
+        r = Retexturer(drawn.plate, tracked.tracks, poses, attached=attached, reach=4.0)
+        got[attached] = r.render(4).stack("RGB")
+    old_hand = np.zeros(truth.shape[:2], bool)          # the plate's hand: x 74-86
+    old_hand[31:39, 76:84] = True
+    new_hand = np.zeros(truth.shape[:2], bool)          # the moved hand: x 54-66
+    new_hand[31:39, 56:64] = True
+    print({a: (round(psnr(g, truth, old_hand), 1), round(psnr(g, truth, new_hand), 1))
+           for a, g in got.items()})
+    assert psnr(got[24.0], truth, old_hand) > 35.0
+    assert psnr(got[24.0], truth, new_hand) > 35.0
+    assert psnr(got[0.0], truth, old_hand) < 25.0 and psnr(got[0.0], truth, new_hand) < 25.0
+
+
+def test_roto_wider_than_the_part_on_one_side_leaves_the_background_it_took_in():
+    """The box's roto takes in 6 px of background on its right only (uneven: the fitted
+    width, one number per part, cannot undo it).  Each texel carries the source
+    matte's share of the polygon (its alpha), so the moved box does not drag that
+    strip of background along; mode="polygons" does (and so did mode="matte" when its
+    layers took the whole polygon)."""
+    n, h, w = 8, 64, 110
+    labels = ("box.phi", "box.r", "box.theta", "box.s")
+    vals = np.stack([np.zeros(n), 6.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
+    drawn = Scene(h, w, Skeleton([Tree("box")], {"box": FeatureRef(rect(20, 20, 20, 16), 1.0)},
+                                 1001, (w, h)), labels, vals)
+    wide = Scene(h, w, Skeleton([Tree("box")], {"box": FeatureRef(rect(20, 20, 26, 16), 1.0)},
+                                1001, (w, h)), labels, vals)
+    moved = vals.copy()
+    moved[:, 1] -= 16.0
+    poses = wide.poses.__class__(moved, labels, wide.skeleton, wide.frames)
+    truth = drawn.truth(moved)[4]                 # box at x 28-48 (was 44-64)
+    strip = np.zeros((h, w), bool)                # right of the moved box: background
+    strip[22:34, 49:54] = True
+    box = np.zeros((h, w), bool)
+    box[22:34, 30:46] = True
+    got = {m: Retexturer(drawn.plate, wide.tracks, poses, mode=m).render(4).stack("RGB")
+           for m in ("matte", "polygons")}
+    print({m: (round(psnr(g, truth, strip), 1), round(psnr(g, truth, box), 1))
+           for m, g in got.items()})
+    assert psnr(got["matte"], truth, strip) > 35.0 and psnr(got["matte"], truth, box) > 35.0
+    # (the background here is smooth, so the dragged strip is only a little off:
+    # measured 39.1 dB there against 47.3)
+    assert psnr(got["matte"], truth, strip) > psnr(got["polygons"], truth, strip) + 5.0
+
+
+def test_a_neck_no_frame_sees_behind_moves_with_head_and_torso():
+    """A torso and a head, tracked, and a neck between them in no polygon; the subject
+    never moves in the plate, so nothing behind the neck is ever seen (the clean plate
+    is inpainted there) and the key against it is not trusted alone.  In the gap of a
+    joint (within reach of both parts) the key's subject is kept: with the head raised
+    5 px the neck is still the subject, the neck's own colour, not the inpainting
+    (with the roto alone it was matte 0 there, and the inpainting showed)."""
+    n, h, w = 8, 72, 96
+    labels = ("torso.phi", "torso.r", "torso.theta", "torso.s",
+              "head.phi", "head.r", "head.theta", "head.s")
+    feats = {"torso": FeatureRef(rect(30, 34, 30, 26), 1.0),
+             "head": FeatureRef(rect(35, 10, 20, 16), 1.0)}
+    drawn = Scene(h, w, Skeleton([Tree("torso"), Tree("head"), Tree("neck")],
+                                 dict(feats, neck=FeatureRef(rect(40, 24, 10, 12), 0.5)),
+                                 1001, (w, h)),
+                  labels + ("neck.phi", "neck.r", "neck.theta", "neck.s"),
+                  np.tile([0, 0, 0, 1.0] * 3, (n, 1)))
+    vals = np.tile([0, 0, 0, 1.0] * 2, (n, 1))
+    tracked = Scene(h, w, Skeleton([Tree("torso"), Tree("head")], feats, 1001, (w, h)),
+                    labels, vals)
+    moved = vals.copy()
+    moved[:, 4], moved[:, 5] = -np.pi / 2, 5.0          # the head 5 px up
+    r = Retexturer(drawn.plate, tracked.tracks,
+                   tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames))
+    out = r.render(3)
+    neck = (slice(28, 34), slice(42, 48))               # its lower part, by the torso
+    assert r.background is not None and r._unseen[neck].all()
+    assert out.pixels["subject.matte"][neck].min() >= 0.75
+    plate = drawn.plate.frame(1004).stack("RGB")
+    assert np.abs(out.stack("RGB") - plate)[neck].max() < 0.12
+    assert np.abs(r.background - plate).max(-1)[neck].min() > 0.15   # not the inpainting
