@@ -37,6 +37,8 @@ MODELS = ("similarity", "affine", "perspective")
 #: parameters of each motion model's incremental warp (inverse-compositional LK)
 _N_PARAMS = {"similarity": 4, "affine": 6, "perspective": 8}
 
+_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+
 # Rec.709 luma weights, applied to display-referred (sRGB-encoded) values
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
@@ -213,6 +215,15 @@ class Template:
     steepest: np.ndarray
     centre: np.ndarray
     radius: float
+    #: per point, the weight without the safety margin around nearer features (the
+    #: part's own pixels seen, for the visible share; None: ``weights``)
+    cover: np.ndarray | None = None
+    #: the weight the kept points would have if no nearer feature hid any of the part
+    #: (on the kept points' scale): the share of the part the template sees is
+    #: ``cover.sum() / full_weight``
+    full_weight: float = 0.0
+    #: per point, whether it is in the polygon's core (not on its rim; None: all)
+    core: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -220,15 +231,22 @@ class Template:
 
 
 def build_template(image: np.ndarray, polygon: np.ndarray, level: int, model: str,
-                   weight_map=None, max_points: int = 4000) -> Template | None:
+                   weight_map=None, max_points: int = 4000, cover_map=None,
+                   unhidden_map=None, keep_hidden: bool = False) -> Template | None:
     """Sample the pixels of ``image`` (one pyramid level of a frame) inside ``polygon``
     (full-resolution continuous coordinates) into a :class:`Template`.
 
     ``weight_map(x0, y0, w, h)`` returns the (h, w) per-pixel weight of the level crop
     starting at pixel ``(x0, y0)`` (1 = the feature's own pixel, 0 = background or a
-    nearer feature).  At most ``max_points`` points are kept (a regular subsample:
-    LK's precision grows only as the square root of the count, its cost linearly).
-    Returns None when fewer than 12 usable pixels remain.
+    nearer feature, grown by a safety margin).  ``cover_map`` (same form) is that
+    weight without the margin (the template's ``cover``; default ``weight_map``), and
+    ``unhidden_map`` the weight with no nearer feature at all (its ``full_weight``;
+    default the cover's).  With ``keep_hidden`` the points a nearer feature hides are
+    kept too, with weight and cover 0, to be filled in from later frames where they
+    show (:meth:`_Tracker._grow`), and the normalisation is the whole part's, so it does
+    not change as they are.  At most ``max_points`` seen points are kept (a regular
+    subsample: LK's precision grows only as the square root of the count, its cost
+    linearly).  Returns None when fewer than 12 usable pixels remain.
     """
     s = 0.5 ** level
     H, W = image.shape
@@ -243,27 +261,66 @@ def build_template(image: np.ndarray, polygon: np.ndarray, level: int, model: st
     y1 = min(int(np.ceil(poly[:, 1].max())) + 2, H - 1)
     if x1 - x0 < 2 or y1 - y0 < 2:
         return None
-    mask = fill_polygons([poly], (y1 - y0, x1 - x0), 1.0, (x0, y0)).astype(np.float32)
-    if weight_map is not None:
-        mask *= weight_map(x0, y0, x1 - x0, y1 - y0)
-    ys, xs = np.nonzero(mask > 0.05)
-    if len(xs) < 12:
+    box = (x0, y0, x1 - x0, y1 - y0)
+    inside = fill_polygons([poly], (y1 - y0, x1 - x0), 1.0, (x0, y0))
+    # the polygon's core (less its rim) is what the score counts: a pixel on the
+    # outline (a 4-neighbour outside) is a blend, through the anti-aliasing and the
+    # pyramid's smoothing, with whatever is behind the part, which changes as it moves
+    # (a limb over the background at the key, over the body later), so it would vote
+    # against the right place; the alignment keeps it (over an unchanging background
+    # the outline is what fixes a plain part)
+    core = cv2.erode(inside, _CROSS)
+    if core.sum() < 12:
+        core = inside
+    inside, core = inside.astype(np.float32), core.astype(np.float32)
+    mask = inside * weight_map(*box) if weight_map is not None else inside
+    cover = core * (cover_map(*box) if cover_map is not None else mask)
+    unhidden = inside * unhidden_map(*box) if unhidden_map is not None else inside * cover
+    ys, xs = np.nonzero((unhidden if keep_hidden else mask) > 0.05)
+    n_seen = int((mask[ys, xs] > 0.05).sum())
+    if n_seen < 12:
         return None
-    if len(xs) > max_points:
-        keep = np.linspace(0, len(xs) - 1, max_points).round().astype(int)
+    # the share of the part's core the template sees (before subsampling)
+    cover_sum = float(cover[cover > 0.05].sum())
+    core_unhidden = core * unhidden
+    seen_share = cover_sum / max(float(core_unhidden[core_unhidden > 0.05].sum()),
+                                 cover_sum, 1e-12)
+    # at most ``max_points`` seen points (hidden ones kept at the same density)
+    limit = max_points if not keep_hidden else int(np.ceil(max_points * len(xs) / n_seen))
+    if len(xs) > limit:
+        keep = np.linspace(0, len(xs) - 1, limit).round().astype(int)
         ys, xs = ys[keep], xs[keep]
     crop = image[y0 - 1:y1 + 1, x0 - 1:x1 + 1]
     gx = cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[1:-1, 1:-1]
     gy = cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[1:-1, 1:-1]
     pts = np.stack([xs + x0 + 0.5, ys + y0 + 0.5], -1).astype(np.float64)
     w = mask[ys, xs].astype(np.float64)
-    centre = (pts * w[:, None]).sum(0) / w.sum()
-    radius = float(np.sqrt((w * ((pts - centre) ** 2).sum(1)).sum() / w.sum())) + 1e-6
+    w[w <= 0.05] = 0.0
+    c = cover[ys, xs].astype(np.float64)
+    c[c <= 0.05] = 0.0
+    is_core = core[ys, xs] > 0
+    wn = unhidden[ys, xs].astype(np.float64) if keep_hidden else w
+    centre = (pts * wn[:, None]).sum(0) / wn.sum()
+    radius = float(np.sqrt((wn * ((pts - centre) ** 2).sum(1)).sum() / wn.sum())) + 1e-6
     v = (pts - centre) / radius
     grad = np.stack([gx[ys, xs], gy[ys, xs]], -1).astype(np.float64) * radius
     steepest = np.einsum("nk,nkp->np", grad, _warp_jacobian(v, model))
+    full = (wn * is_core).sum() if keep_hidden else c.sum() / max(seen_share, 1e-12)
     return Template(pts, image[ys + y0, xs + x0].astype(np.float64), w, steepest,
-                    centre, radius)
+                    centre, radius, c, float(full), is_core)
+
+
+def seen_part(tpl: Template | None) -> Template | None:
+    """The points of a ``keep_hidden`` template seen so far: the template
+    :func:`align_template` uses; None under 12 points with weight."""
+    if tpl is None:
+        return None
+    ok = (tpl.weights > 0.05) | (tpl.cover > 0.05)
+    if (tpl.weights > 0.05).sum() < 12:
+        return None
+    return Template(tpl.points[ok], tpl.values[ok], tpl.weights[ok], tpl.steepest[ok],
+                    tpl.centre, tpl.radius, tpl.cover[ok], tpl.full_weight,
+                    None if tpl.core is None else tpl.core[ok])
 
 
 def _homography_jacobian(H, u) -> np.ndarray:
@@ -415,8 +472,16 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         w = tpl.weights * np.isfinite(vals)
         if occluder is not None:
             w = w * (1.0 - occluder(level, q))
-        result_vis = float(w.sum() / max(tpl.weights.sum(), 1e-12))
-        result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals), w)
+        # the share of the part seen and matched: a template that lost most of the
+        # part to nearer features at the key is not trusted for what it cannot see
+        cover = tpl.cover if tpl.cover is not None else tpl.weights
+        wc = cover * np.isfinite(vals)
+        exact = getattr(occluder, "exact", occluder)
+        if exact is not None:
+            wc = wc * (1.0 - exact(level, q))
+        result_vis = float(wc.sum() / max(cover.sum(), tpl.full_weight, 1e-12))
+        result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals),
+                                    w if tpl.core is None else w * tpl.core)
         if iterations > 0 and not anchors and (result_zncc * min(1, result_vis / 0.5) <
                                start.zncc * min(1, start.visible / 0.5)):
             return start
@@ -511,7 +576,10 @@ class _Tracker:
         self.neighbours = feature_neighbours(keys)
         self.joints = feature_joints(keys, self.neighbours)
         self.joint_slack = 0.1
-        self._key_templates = {}
+        self._key_templates = {}   # (feature, key) -> per level the template used
+        self._whole = {}           # (feature, key) -> per level all the part's points
+        self._bg_maps = {}         # frame -> its background weight map
+        self.grow_confidence = 0.5 * (1 + min_confidence)
 
     # -- masks (computed on crops: a full-resolution raster per feature and frame
     #    would cost more than the alignment itself at 1920x1080)
@@ -521,22 +589,34 @@ class _Tracker:
         near = [p for g, p in polys_t.items() if self.layers[g] > lay and p is not None]
         return NearerMask(near, self.occlusion_dilate) if near else None
 
-    def templates(self, t, polygon, nearer):
-        bgw = self.bg_weight
-        bg_t = None if bgw is None else (lambda *box: bgw(t, *box))
+    def _bg_at(self, t):
+        """Frame ``t``'s background weight as ``fn(x0, y0, x1, y1)`` (a crop), from the
+        whole frame's map, computed once per frame (the last few kept)."""
+        if self.bg_weight is None:
+            return None
+        if t not in self._bg_maps:
+            H, W = self.pyr[t][0].shape
+            if len(self._bg_maps) >= 3:
+                self._bg_maps.pop(next(iter(self._bg_maps)))
+            self._bg_maps[t] = self.bg_weight(t, 0, 0, W, H)
+        full = self._bg_maps[t]
+        return lambda x0, y0, x1, y1: _crop(full, x0, y0, x1, y1)
+
+    def templates(self, t, polygon, nearer, keep_hidden=False):
+        bg_t = self._bg_at(t)
         out = []
         for level in range(min(self.levels, len(self.pyr[t]))):
             out.append(build_template(self.pyr[t][level], polygon, level, self.model,
                                       level_weight_map(level, bg_t, nearer),
-                                      self.max_points))
+                                      self.max_points,
+                                      level_weight_map(level, bg_t, _exact(nearer)),
+                                      level_weight_map(level, bg_t), keep_hidden))
         # a level whose template is tiny gives no reliable step: keep the finest ones
         return out
 
-    def occluder(self, nearer):
-        if nearer is None:
-            return None
-
-        return lambda level, q: nearer.at(q * 2 ** level)
+    def occluder(self, nearer, t=None):
+        bg_t = None if t is None else self._bg_at(t)
+        return None if nearer is None and bg_t is None else _Occluder(nearer, bg_t)
 
     def score(self, a: Alignment) -> float:
         return float(np.clip(a.zncc, 0, 1) * min(1.0, a.visible / 0.5))
@@ -570,7 +650,7 @@ class _Tracker:
                     continue
                 P = self.keys[f][st["ref"]]
                 nearer_t = self.nearer_mask({**predicted, **polys_t}, f)
-                occ = self.occluder(nearer_t)
+                occ = self.occluder(nearer_t, t)
                 if not st["lost"]:
                     Hp = st["hist"][-1]
                     Hstart = _velocity_prediction(st["hist"])
@@ -642,6 +722,15 @@ class _Tracker:
                     st["hist"] = [st["good"]]
                     polys_t[f] = None
             self._joined(t, state, polys, conf, polys_t)
+            for f in self.order:
+                st = state[f]
+                # grown only where everything nearer is accounted for: a nearer part
+                # that is lost could be anywhere, its pixels taken for this one's
+                nearer_known = all(polys_t.get(g) is not None for g in self.keys
+                                   if self.layers[g] > self.layers[f])
+                if (st is not None and t not in self.keys[f] and polys_t.get(f) is not None
+                        and nearer_known and conf[f][t] >= self.grow_confidence):
+                    self._grow(f, st["ref"], t, st["good"], self.nearer_mask(polys_t, f))
             self._prev_polys = polys_t
             prev_t = t
         return polys, conf
@@ -698,7 +787,7 @@ class _Tracker:
             if not anchors:
                 continue
             P = self.keys[f][st["ref"]]
-            occ = self.occluder(self.nearer_mask(polys_t, f))
+            occ = self.occluder(self.nearer_mask(polys_t, f), t)
             ktpl = self._key_template(f, st["ref"])
             lost = polys_t.get(f) is None
             H0 = st["good"]
@@ -722,6 +811,12 @@ class _Tracker:
                     a, c = r, self.score(r)
             if a is None:
                 continue
+            # the joints pick the basin, the part's own pixels then fix where in it:
+            # the key-overlap joints are rough (not the doll's pivots), so held at
+            # them a well-textured part sits a fraction of a pixel off its match
+            polished = align_template(ktpl, self.pyr[t], a.warp, self.model, occ, coarsest=0)
+            if _plausible(polished.warp, P, None) and self.score(polished) >= c:
+                a, c = polished, self.score(polished)
             if (lost and c >= self.min_confidence) or (not lost and c >= max(
                     self.min_confidence, conf[f][t] - self.joint_slack)):
                 poly = apply_warp(a.warp, P)
@@ -736,8 +831,79 @@ class _Tracker:
         if k not in self._key_templates:
             polys_ref = {g: self.keys[g].get(ref) for g in self.keys}
             nearer = self.nearer_mask(polys_ref, f)
-            self._key_templates[k] = self.templates(ref, self.keys[f][ref], nearer)
+            self._whole[k] = self.templates(ref, self.keys[f][ref], nearer, keep_hidden=True)
+            self._key_templates[k] = [seen_part(tp) for tp in self._whole[k]]
         return self._key_templates[k]
+
+    def _grow(self, f, ref, t, H, nearer):
+        """Fill in the key template's points that a nearer feature hid at the key with
+        what frame ``t`` shows there, through the part's warp ``H`` at ``t`` (a frame
+        where it was followed confidently), where nothing nearer covers them now and
+        (with a clean plate) they do not match the background.
+
+        With one key and a part half under a swinging arm, the key's pixels alone are
+        soon mostly hidden too, while the pixels the arm has uncovered are the part's
+        own: the template grows to the whole part (template update with the key's own
+        pixels kept fixed, so the drift stays bounded: Matthews, Ishikawa & Baker
+        2004).  Values are put back through the gain and bias that relate ``t`` to
+        the key; gradients through the warp's linear part."""
+        whole = self._whole.get((f, ref))
+        if whole is None:
+            return
+        changed = False
+        for level, tp in enumerate(whole):
+            if tp is None or level >= len(self.pyr[t]):
+                continue
+            new = tp.weights <= 0.05
+            if not new.any():
+                continue
+            img = self.pyr[t][level]
+            S = np.diag([0.5 ** level, 0.5 ** level, 1.0])
+            Hl = S @ H @ np.linalg.inv(S)
+            q = apply_warp(Hl, tp.points)
+            vals = _sample(img, q)
+            ok = np.isfinite(vals)
+            if ok.sum() < 12:
+                continue
+            xy = np.floor(q[ok]).astype(np.int64)
+            X0, Y0 = xy.min(0) - 1
+            X1, Y1 = xy.max(0) + 2
+            box = (X0, Y0, X1 - X0, Y1 - Y0)
+            rows, cols = xy[:, 1] - Y0, xy[:, 0] - X0
+            w_t, c_t = np.zeros(tp.size), np.zeros(tp.size)
+            w_t[ok] = level_weight_map(level, self._bg_at(t), nearer)(*box)[rows, cols]
+            c_t[ok] = level_weight_map(level, self._bg_at(t), _exact(nearer))(*box)[rows, cols]
+            # photometry: frame t = gain * template + bias, from the points seen in both
+            both = (~new) & (w_t > 0.5)
+            if both.sum() < 12:
+                continue
+            a, b = tp.values[both], vals[both]
+            va = ((a - a.mean()) ** 2).mean()
+            gain = float(np.clip(((a - a.mean()) * (b - b.mean())).mean() / va, 0.3, 3.0)) \
+                if va > 1e-12 else 1.0
+            bias = b.mean() - gain * a.mean()
+            add = new & (w_t > 0.05)
+            if not add.any():
+                continue
+            qa = q[add]
+            x0, y0 = np.floor(qa.min(0)).astype(int) - 2
+            x1, y1 = np.ceil(qa.max(0)).astype(int) + 3
+            crop = _crop(img, x0, y0, x1, y1)
+            gx = cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+            gy = cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+            local = qa - (x0, y0)
+            gxy = np.stack([_sample(gx, local), _sample(gy, local)], -1)
+            # grad of the template = (dW/dx)^T grad I / gain
+            A = np.array([_homography_jacobian(Hl, u) for u in tp.points[add]])
+            grad = np.einsum("nki,nk->ni", A, np.nan_to_num(gxy)) / gain * tp.radius
+            v = (tp.points[add] - tp.centre) / tp.radius
+            tp.steepest[add] = np.einsum("nk,nkp->np", grad, _warp_jacobian(v, self.model))
+            tp.values[add] = (vals[add] - bias) / gain
+            tp.weights[add] = w_t[add]
+            tp.cover[add] = np.maximum(tp.cover[add], c_t[add]) * tp.core[add]
+            changed = True
+        if changed:
+            self._key_templates[(f, ref)] = [seen_part(tp) for tp in whole]
 
 
 def feature_neighbours(keys, reach: float = 0.5) -> dict:
@@ -759,6 +925,43 @@ def feature_neighbours(keys, reach: float = 0.5) -> dict:
     for f in out:
         out[f].sort(key=lambda g: -abs(_area(keys[g][min(keys[g])])))
     return out
+
+
+def _exact(nearer):
+    """A :class:`NearerMask`'s polygons without the safety margin (None stays None)."""
+    return None if nearer is None else NearerMask(nearer.polygons, 0)
+
+
+class _Occluder:
+    """``occluder(level, points)`` of :func:`align_template`: 1 where level points fall
+    under the nearer features' :class:`NearerMask` (or None: nothing nearer).
+    ``exact`` is what the visible share counts as not the part's own: the nearer
+    features without the mask's safety margin and, with a clean plate (``bg_at(x0, y0,
+    x1, y1)``: 0 where the frame's crop matches it), the pixels that show the static
+    background.  A part aligned onto bare background is not there, however well its
+    texture correlates with the background's (stripes, grain): the frame shows the
+    background at those pixels, not the part (the tracker's "never left stuck on the
+    background")."""
+
+    def __init__(self, nearer, bg_at=None):
+        self.nearer, self.bg_at = nearer, bg_at
+        self._exact = None if nearer is None else \
+            _exact(nearer) if nearer.dilate > 0 else nearer
+
+    def __call__(self, level, q):
+        if self.nearer is None:
+            return np.zeros(len(q))
+        return self.nearer.at(q * 2 ** level)
+
+    def exact(self, level, q):
+        p = q * 2 ** level
+        shown = np.ones(len(q)) if self._exact is None else 1.0 - self._exact.at(p)
+        if self.bg_at is not None:
+            xy = np.floor(p).astype(np.int64)
+            X0, Y0 = xy.min(0)
+            X1, Y1 = xy.max(0) + 1
+            shown = shown * self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
+        return 1.0 - shown
 
 
 class NearerMask:
