@@ -474,14 +474,18 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             w = w * (1.0 - occluder(level, q))
         # the share of the part seen and matched: a template that lost most of the
         # part to nearer features at the key is not trusted for what it cannot see
-        cover = tpl.cover if tpl.cover is not None else tpl.weights
-        wc = cover * np.isfinite(vals)
-        exact = getattr(occluder, "exact", occluder)
-        if exact is not None:
-            wc = wc * (1.0 - exact(level, q))
-        result_vis = float(wc.sum() / max(cover.sum(), tpl.full_weight, 1e-12))
+        cover = (tpl.cover if tpl.cover is not None else tpl.weights) * np.isfinite(vals)
+        if hasattr(occluder, "shown"):
+            shown, shown_clear = occluder.shown(level, q)
+        elif occluder is not None:
+            shown = shown_clear = 1.0 - occluder(level, q)
+        else:
+            shown = shown_clear = 1.0
+        result_vis = float((cover * shown).sum() / max(cover.sum(), tpl.full_weight, 1e-12))
+        # correlated over the points that show, clear of the nearer parts' blended
+        # outlines (the few points the safety margin leaves would mean nothing)
         result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals),
-                                    w if tpl.core is None else w * tpl.core)
+                                    w if tpl.cover is None else cover * shown_clear)
         if iterations > 0 and not anchors and (result_zncc * min(1, result_vis / 0.5) <
                                start.zncc * min(1, start.visible / 0.5)):
             return start
@@ -579,6 +583,7 @@ class _Tracker:
         self._key_templates = {}   # (feature, key) -> per level the template used
         self._whole = {}           # (feature, key) -> per level all the part's points
         self._bg_maps = {}         # frame -> its background weight map
+        self._match = {}           # feature -> the correlation of its result at this frame
         self.grow_confidence = 0.5 * (1 + min_confidence)
 
     # -- masks (computed on crops: a full-resolution raster per feature and frame
@@ -703,6 +708,7 @@ class _Tracker:
                     poly = apply_warp(best.warp, P)
                     polys[f][t] = poly
                     conf[f][t] = c
+                    self._match[f] = best.zncc
                     if not st["lost"]:
                         motion[f] = best.warp @ np.linalg.inv(st["hist"][-1])
                         st["vel"] = motion[f]
@@ -728,11 +734,15 @@ class _Tracker:
                 # that is lost could be anywhere, its pixels taken for this one's
                 nearer_known = all(polys_t.get(g) is not None for g in self.keys
                                    if self.layers[g] > self.layers[f])
+                # grown from a frame where the part is reported and its shown pixels
+                # match the key closely (its visible share may be small: the point)
                 if (st is not None and t not in self.keys[f] and polys_t.get(f) is not None
-                        and nearer_known and conf[f][t] >= self.grow_confidence):
+                        and nearer_known and conf[f][t] >= self.min_confidence
+                        and self._match.get(f, 0.0) >= self.grow_confidence):
                     self._grow(f, st["ref"], t, st["good"], self.nearer_mask(polys_t, f))
             self._prev_polys = polys_t
             prev_t = t
+            self._match = {}
         return polys, conf
 
     def _anchors(self, f, t, state, polys_t):
@@ -821,6 +831,7 @@ class _Tracker:
                     self.min_confidence, conf[f][t] - self.joint_slack)):
                 poly = apply_warp(a.warp, P)
                 polys[f][t], conf[f][t], polys_t[f] = poly, c, poly
+                self._match[f] = a.zncc
                 st["good"] = a.warp
                 st["hist"] = (st["hist"][:-1] if not lost else st["hist"][-1:]) + [a.warp]
                 st["hist"] = st["hist"][-2:]
@@ -927,41 +938,44 @@ def feature_neighbours(keys, reach: float = 0.5) -> dict:
     return out
 
 
-def _exact(nearer):
-    """A :class:`NearerMask`'s polygons without the safety margin (None stays None)."""
-    return None if nearer is None else NearerMask(nearer.polygons, 0)
+def _exact(nearer, margin: int = 1):
+    """A :class:`NearerMask`'s polygons with at most ``margin`` pixels' margin (1: the
+    rim the anti-aliasing and smoothing blend; None stays None)."""
+    return None if nearer is None else NearerMask(nearer.polygons, min(nearer.dilate, margin))
 
 
 class _Occluder:
     """``occluder(level, points)`` of :func:`align_template`: 1 where level points fall
     under the nearer features' :class:`NearerMask` (or None: nothing nearer).
-    ``exact`` is what the visible share counts as not the part's own: the nearer
-    features without the mask's safety margin and, with a clean plate (``bg_at(x0, y0,
-    x1, y1)``: 0 where the frame's crop matches it), the pixels that show the static
-    background.  A part aligned onto bare background is not there, however well its
-    texture correlates with the background's (stripes, grain): the frame shows the
-    background at those pixels, not the part (the tracker's "never left stuck on the
-    background")."""
+
+    ``shown(level, points)`` is what the score counts as the part's own: 1 off the
+    nearer features (first without any margin: the visible share; then clear of their
+    one-pixel blended outline: the points correlated) and, with a clean plate
+    (``bg_at(x0, y0, x1, y1)``: 0 where the frame's crop matches it), off the pixels
+    that show the static background.  A part aligned onto bare background is not
+    there, however well its texture correlates with the background's (stripes,
+    grain): the frame shows the background at those pixels, not the part."""
 
     def __init__(self, nearer, bg_at=None):
         self.nearer, self.bg_at = nearer, bg_at
-        self._exact = None if nearer is None else \
-            _exact(nearer) if nearer.dilate > 0 else nearer
+        self._masks = None if nearer is None else (_exact(nearer, 0), _exact(nearer, 1))
 
     def __call__(self, level, q):
         if self.nearer is None:
             return np.zeros(len(q))
         return self.nearer.at(q * 2 ** level)
 
-    def exact(self, level, q):
+    def shown(self, level, q):
         p = q * 2 ** level
-        shown = np.ones(len(q)) if self._exact is None else 1.0 - self._exact.at(p)
+        bg = 1.0
         if self.bg_at is not None:
             xy = np.floor(p).astype(np.int64)
             X0, Y0 = xy.min(0)
             X1, Y1 = xy.max(0) + 1
-            shown = shown * self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
-        return 1.0 - shown
+            bg = self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
+        if self._masks is None:
+            return bg, bg
+        return tuple(bg * (1.0 - m.at(p)) for m in self._masks)
 
 
 class NearerMask:
