@@ -484,8 +484,8 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         result_vis = float((cover * shown).sum() / max(cover.sum(), tpl.full_weight, 1e-12))
         # correlated over the points that show, clear of the nearer parts' blended
         # outlines (the few points the safety margin leaves would mean nothing)
-        result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals),
-                                    w if tpl.cover is None else cover * shown_clear)
+        wz = w if tpl.cover is None else cover * shown_clear
+        result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals), wz)
         if iterations > 0 and not anchors and (result_zncc * min(1, result_vis / 0.5) <
                                start.zncc * min(1, start.visible / 0.5)):
             return start
@@ -683,7 +683,13 @@ class _Tracker:
                 ktpl = self._key_template(f, st["ref"])
                 starts += self._hinged_starts(f, t, st, state, polys_t, starts[0], ktpl, occ)
                 best = None
-                for H0 in starts:
+                # the chain and the constant-velocity guess both tried when they
+                # disagree: the chain's coarse levels can slide a striped or plain part
+                # along itself by a period, and the key then matches there almost as well
+                n_first = 2 if (len(starts) > 1 and np.linalg.norm(
+                    apply_warp(starts[0], P) - apply_warp(starts[1], P), axis=1).mean() > 1.0) \
+                    else 1
+                for i_start, H0 in enumerate(starts):
                     if not _plausible(H0, P, st["good"]):
                         continue
                     a = align_template(ktpl, self.pyr[t], H0, self.model, occ,
@@ -701,7 +707,7 @@ class _Tracker:
                         a = at0
                     if best is None or self.score(a) > self.score(best):
                         best = a
-                    if self.score(best) > 0.9:
+                    if self.score(best) > 0.9 and i_start + 1 >= n_first:
                         break
                 c = self.score(best) if best is not None else 0.0
                 if c >= self.min_confidence:
@@ -825,7 +831,8 @@ class _Tracker:
             # the key-overlap joints are rough (not the doll's pivots), so held at
             # them a well-textured part sits a fraction of a pixel off its match
             polished = align_template(ktpl, self.pyr[t], a.warp, self.model, occ, coarsest=0)
-            if _plausible(polished.warp, P, None) and self.score(polished) >= c:
+            if (_plausible(polished.warp, P, None)
+                    and self.score(polished) >= c):
                 a, c = polished, self.score(polished)
             if (lost and c >= self.min_confidence) or (not lost and c >= max(
                     self.min_confidence, conf[f][t] - self.joint_slack)):
