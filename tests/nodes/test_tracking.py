@@ -273,11 +273,13 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker is left out: it does not meet the target yet (2.9 px mean, median 0.38:
-# far-side limbs crossing behind near ones are lost or mis-followed over 99 frames from
-# a single key; docs/tracking.md), and a non-strict xfail could never fail.
-@pytest.mark.parametrize("scene", ["metronome", "contraption"])
-@pytest.mark.parametrize("degraded", [False, True])
+# The walker clean is left out: it does not meet the 0.3 px target yet (0.34 px, median
+# 0.19: the near forearm is turned 90 degrees at its fastest swing; docs/tracking.md),
+# and a non-strict xfail could never fail.  Degraded it meets its 1.0 px target
+# (0.995 px), only just.
+@pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
+                                            ("contraption", False), ("contraption", True),
+                                            ("walker", True)])
 def test_synthetic_scene_accuracy_one_key(scene, degraded):
     """Issue 19: mean vertex error <= 0.3 px clean, <= 1.0 px with motion blur, grain
     and 8-bit quantisation; fully hidden parts are null."""
