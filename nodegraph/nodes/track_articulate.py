@@ -167,13 +167,18 @@ def joint_residuals(matrices: dict, pivots: dict) -> dict:
 def joint_tree(pivots: dict, residuals: dict, sizes: dict, key_frames: dict) -> list:
     """The candidate joints reduced to a forest: Kruskal's algorithm on each pair's
     median residual over its non-key frames relative to the smaller part's size, so of
-    three parts that all touch, the two best-fitting joints are kept."""
+    three parts that all touch, the two best-fitting joints are kept.  A pair never
+    both tracked outside the keys is left out."""
     cost = {}
     for pair, res in residuals.items():
         f, g = pair
         keys = set(key_frames[f]) | set(key_frames[g])
         vals = [v for t, v in enumerate(res) if t not in keys and np.isfinite(v)]
-        cost[pair] = (np.median(vals) if vals else 0.0) / max(min(sizes[f], sizes[g]), 1e-9)
+        if not vals:
+            # never both tracked outside the keys: nothing says they are joined (and
+            # the joint could never be used), so it must not take a real joint's place
+            continue
+        cost[pair] = np.median(vals) / max(min(sizes[f], sizes[g]), 1e-9)
     root = {}
 
     def find(a):

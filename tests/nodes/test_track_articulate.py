@@ -174,3 +174,20 @@ def test_one_key_frame_takes_the_pivots_from_the_tracks():
     assert {src for *_, src in joints} == {"tracks"}
     for t in (7, 8, 9):
         assert vertex_err(new["thigh"][t], truth["thigh"][t]) < 0.05
+
+
+def test_a_part_never_tracked_takes_no_real_joints_place():
+    truth = chain()
+    polys = dict(truth)
+    # a fourth part touching the body and the thigh at the keys, lost everywhere else
+    # (a far limb hidden behind the near one): no evidence of a joint
+    lost = np.full_like(truth["thigh"], np.nan)
+    lost[[0, 6]] = truth["thigh"][[0, 6]] + (6.0, 0.0)
+    polys["far"] = lost
+    bad = {f: p.copy() for f, p in polys.items()}
+    for t in range(8, 20):
+        bad["thigh"][t] = bad["thigh"][t] + (12.0, -5.0)
+    new, _, joints = run(bad)
+    assert {frozenset(j[:2]) for j in joints} == {frozenset(("body", "thigh")),
+                                                  frozenset(("thigh", "shin"))}
+    assert vertex_err(new["thigh"][8:20], truth["thigh"][8:20]).max() < 0.05
