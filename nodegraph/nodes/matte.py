@@ -136,6 +136,133 @@ def blended_source_points(weights, M, m, x, y):
     return np.where(none, x, sx / safe), np.where(none, y, sy / safe)
 
 
+def joint_skinning_weights(distances, joints, pivot_distances,
+                           blend: float = 3.0) -> np.ndarray:
+    """Forward linear blend skinning weights (P, ...) float32 in the *source* frame,
+    from each part's distance map (P, ...) (0 inside its polygon), parts nearest the
+    camera first; ``joints`` (J, 2) the part indices each joint links, and
+    ``pivot_distances`` (J, ...) every pixel's distance to each joint's pivot.
+
+    A pixel inside a polygon moves rigidly with the nearest part it is in (the layers'
+    depth).  A pixel outside every polygon (a rim, a hand, the neck between a head and
+    a torso drawn apart) belongs to its nearest part n and, of n's joints, the one whose
+    pivot is nearest: the other part q of it shares it by the ramp
+    ``w_q = d_n / (d_n + d_q)``, ``w_n = 1 - w_q``: 0 on n's outline, 1 on q's, half way
+    across the gap, so when the parts move apart the gap stretches evenly between them
+    (forward skinning, inverted by :func:`inverse_skinning`: the neck under a raised
+    head is the neck stretched, not what lies behind it) while a rim far from every
+    other part moves with its own.  Choosing the joint by its pivot keeps a neck with
+    the head and torso when the arms' polygons are nearer.  A part with no joint takes
+    its pixels wholly.  Weights sum to 1 wherever some part's distance is finite.
+    """
+    d = np.asarray(distances, dtype=np.float32)
+    P = d.shape[0]
+    w = np.zeros(d.shape, np.float32)
+    if P == 0:
+        return w
+    inside = d <= 0
+    count = inside.sum(axis=0)
+    nearest = np.where(count >= 1, np.argmax(inside, axis=0), np.argmin(d, axis=0))
+    finite = np.isfinite(d.min(axis=0))
+    joints = np.asarray(joints, np.int64).reshape(-1, 2)
+    pd = np.asarray(pivot_distances, np.float32).reshape(len(joints), *d.shape[1:])
+    # of the nearest part's joints, the nearest pivot; its other part
+    best = np.full(d.shape[1:], np.inf, np.float32)
+    other = np.full(d.shape[1:], -1, np.int64)
+    for k, (a, b) in enumerate(joints):
+        for n, q in ((a, b), (b, a)):
+            take = (nearest == n) & (pd[k] < best)
+            best = np.where(take, pd[k], best)
+            other = np.where(take, q, other)
+    dn = np.take_along_axis(d, nearest[None], 0)[0]
+    dq = np.take_along_axis(d, np.maximum(other, 0)[None], 0)[0]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        wq = np.where((other >= 0) & (count == 0) & np.isfinite(dq),
+                      1.0 / (1.0 + np.exp(np.minimum((dq - dn) / blend, 60.0))),
+                      0.0).astype(np.float32)
+    idx = np.arange(P).reshape(-1, *[1] * nearest.ndim)
+    w += (idx == nearest[None]) * (1.0 - wq)[None]
+    w += (idx == other[None]) * wq[None]
+    w *= finite[None]
+    return w
+
+
+def inverse_skinning(weights_at, forward, x, y, sx, sy, iterations: int = 20,
+                     step: float = 0.5, tolerance: float = 0.05):
+    """Backward mapping through forward linear blend skinning: for output points
+    ``(x, y)`` the source points ``x_s`` with ``x = x_s + sum_k w_k(x_s) (T_k x_s - x_s)``,
+    solved by Newton's method from the start ``(sx, sy)`` (the backward blend,
+    :func:`blended_source_points`), the Jacobian by central differences of ``step`` px,
+    steps of at most 8 px, halved (up to 4 times) where they make the residual worse
+    (a full step can jump over a gap narrower than itself; bilinear weights are
+    piecewise linear: at their kinks Newton can end a little off, ~0.1 px).
+    (The plain fixed-point iteration ``x_s <- x - sum_k w_k(x_s) (T_k x_s - x_s)``
+    diverges where a joint's gap stretches more than twice, the case it is for.)
+
+    ``weights_at(sx, sy)`` gives the source-frame weights (P, N) at source points
+    (:func:`joint_skinning_weights` sampled bilinearly), ``forward`` each part's map
+    source -> output ``(F (2, 2), f (2,))``.  Weights evaluated where the pixel came
+    from, not where it lands, make the mapping the inverse of a continuous forward
+    warp: a joint's gap is filled by the pixels that blend both parts (the skin
+    stretches, no tear), a pixel owned by one part moves rigidly with it (no smear of
+    it beside the other).  Points within ``tolerance`` px stop iterating.  Returns
+    ``(sx, sy, residual)``: the residual is the forward map's distance from ``(x, y)``
+    (px), large where Newton did not converge (a fold of the warp).
+    """
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    sx = np.asarray(sx, np.float64).copy()
+    sy = np.asarray(sy, np.float64).copy()
+
+    def mapped(px, py):                 # the forward map F(p) = p + D(p)
+        wts = weights_at(px, py)
+        fx, fy = px.copy(), py.copy()
+        for j, (F, f) in enumerate(forward):
+            wj = np.asarray(wts[j], np.float64)
+            fx += wj * (F[0, 0] * px + F[0, 1] * py + f[0] - px)
+            fy += wj * (F[1, 0] * px + F[1, 1] * py + f[1] - py)
+        return fx, fy
+
+    fx, fy = mapped(sx, sy)
+    rx, ry = fx - x, fy - y
+    active = np.nonzero(np.hypot(rx, ry) > tolerance)[0]
+    for _ in range(int(iterations)):
+        if not len(active):
+            break
+        px, py = sx[active], sy[active]
+        ax, ay = mapped(px + step, py)
+        bx, by = mapped(px - step, py)
+        cx, cy = mapped(px, py + step)
+        dx, dy = mapped(px, py - step)
+        j00, j10 = (ax - bx) / (2 * step), (ay - by) / (2 * step)
+        j01, j11 = (cx - dx) / (2 * step), (cy - dy) / (2 * step)
+        det = j00 * j11 - j01 * j10
+        ok = np.abs(det) > 1e-6
+        det = np.where(ok, det, 1.0)
+        ex, ey = rx[active], ry[active]
+        ux = np.where(ok, (j11 * ex - j01 * ey) / det, ex)
+        uy = np.where(ok, (-j10 * ex + j00 * ey) / det, ey)
+        n = np.hypot(ux, uy)
+        scale = np.where(n > 8.0, 8.0 / np.maximum(n, 1e-12), 1.0)   # a step at a time
+        before = np.hypot(ex, ey)
+        tx, ty = px - ux * scale, py - uy * scale
+        fx, fy = mapped(tx, ty)
+        gx, gy = fx - x[active], fy - y[active]
+        for _ in range(4):                  # halved where it made the residual worse
+            worse = np.nonzero(np.hypot(gx, gy) > before + 1e-9)[0]
+            if not len(worse):
+                break
+            scale[worse] *= 0.5
+            tx[worse] = px[worse] - ux[worse] * scale[worse]
+            ty[worse] = py[worse] - uy[worse] * scale[worse]
+            hx, hy = mapped(tx[worse], ty[worse])
+            gx[worse], gy[worse] = hx - x[active][worse], hy - y[active][worse]
+        sx[active], sy[active] = tx, ty
+        rx[active], ry[active] = gx, gy
+        active = active[np.hypot(gx, gy) > tolerance]
+    return sx, sy, np.hypot(rx, ry)
+
+
 def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     """How far the matte reaches beyond each part's polygon, as (area, outline) sums:
     the width of the rim the roto missed is ``area / outline`` px.

@@ -16,7 +16,8 @@ from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks, hash_values
 from .affine import affine_points
 from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
                     grow_colour, offset_for_area, offset_polygon, polygon_distance,
-                    polygon_perimeter, rim_widths, skinning_weights, subject_matte)
+                    inverse_skinning, joint_skinning_weights, polygon_perimeter,
+                    rim_widths, skinning_weights, subject_matte)
 from .raster import BBox, coverage_in_box, over, polygon_bbox
 
 TRANSFORM_KINDS = ("similarity", "affine")
@@ -385,6 +386,9 @@ REBUILD_MODES = ("changed", "subject")
 RENDER_MODES = ("matte", "polygons")
 #: least alpha the matte must have beyond the polygons to count as a rim to warp
 RIM_FLOOR = 0.15
+# the backward blend tore at a pixel: it found less than this share of the subject the
+# inverse of forward skinning finds there
+TEAR_SHARE = 0.25
 #: least estimated roto width (px) the polygons are grown or shrunk by
 MIN_ROTO_WIDTH = 0.25
 
@@ -483,6 +487,10 @@ class Retexturer:
         self.shape = (plate.height, plate.width)
         sk = poses.skeleton
         self.features = [f for f in sk.features]
+        # parts that share a joint: their skin blends inside a polygon too
+        self.joints = [(j.parent, j.child, np.asarray(j.pivot, np.float64))
+                       for t in sk.trees for j in t.joints]
+        self.jointed = {frozenset((a, b)) for a, b, _ in self.joints}
         self.refs = {f: np.asarray(sk.features[f].reference, np.float64) for f in self.features}
         self.src = source_transforms(sk, tracks, transform)
         self._given_refs = dict(self.refs)
@@ -1040,9 +1048,29 @@ class Retexturer:
             ys, xs = np.nonzero(where)
             weights[:, ys, xs] = skinning_weights(got["distances"][:, ys, xs], self.claim,
                                                   self.blend, self.extent)
+        # forward skinning weights where the subject is (and a pixel round it)
+        order = got["order"]
+        joints, pivots = [], []
+        for parent, child, pivot in self.joints:
+            if parent in order and child in order and self.usable[parent][row]:
+                joints.append((order.index(parent), order.index(child)))
+                A, b, _ = self.src[parent]
+                pivots.append(apply_transform(A[row], b[row], pivot))
+        skin = np.zeros((*box.shape, len(order)), np.float32)
+        # (everywhere near a part, the subject's background too: a forward map cut off
+        # at the matte's edge would leave the inversion no root across the cut)
+        where = np.isfinite(got["distances"].min(axis=0))
+        if where.any():
+            ys, xs = np.nonzero(where)
+            px, py = xs + box.x0 + 0.5, ys + box.y0 + 0.5
+            pivot_d = np.array([np.hypot(px - x, py - y) for x, y in pivots],
+                               np.float32).reshape(len(pivots), len(ys))
+            skin[ys, xs] = joint_skinning_weights(got["distances"][:, ys, xs], joints,
+                                                  pivot_d,
+                                                  max(self.blend, 1e-3)).T
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
                 "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
-                "order": got["order"], "weights": weights}
+                "order": order, "weights": weights, "skin": skin}
 
     def _render_matte(self, k, read, base_n, base_row, after, before, changed, return_info):
         """Output frame ``k`` in ``mode="matte"`` (see :class:`Retexture`)."""
@@ -1109,8 +1137,14 @@ class Retexturer:
         its subject removed (the clean plate under the source matte, the plate itself
         elsewhere).  Where the source point belongs to another part in the base frame
         (texture hidden there, or a nearer part's rim), the polygon-exact texture of
-        the nearer-in-pose frames fills in by that share.  Returns also the fraction of
-        the subject's alpha taken from the warp.
+        the nearer-in-pose frames fills in by that share.  From that start, the inverse
+        of forward skinning with the base frame's weights (:func:`.matte.
+        joint_skinning_weights`, :func:`.matte.inverse_skinning`): where it converges
+        (the forward map of the source point within 0.5 px) and the weights there blend
+        one part or a jointed pair, its sample replaces the backward blend's, so a
+        joint's gap that opens far (a neck under a head turned away) is the skin there
+        stretched, not what lies behind it.  Returns also the fraction of the subject's
+        alpha taken from the warp.
         """
         h, w = box.shape
         clean = self.background[box.slices]
@@ -1165,8 +1199,53 @@ class Retexturer:
                 owner = remap_points(src["weights"][src["order"].index(order[j])], mx, my)
                 agree += np.minimum(weights[j], owner)
             agree = np.where(support > 0, np.minimum(agree, 1.0), 1.0)
-            rest[ys, xs] = alpha * agree
-            colour[ys, xs] = fore_w * (support * agree)[:, None]
+            alpha = alpha * agree
+            fore_w = fore_w * (support * agree)[:, None]
+            # the inverse of forward skinning with the base frame's weights (where the
+            # pixel came from), from the backward blend: a joint's gap is the skin that
+            # blends both parts, stretched (the neck under a raised head); where it
+            # does not converge (a fold) the backward blend above stays
+            forward = []
+            moving = np.zeros(len(src["order"]), bool)
+            for i, f in enumerate(src["order"]):
+                if f in order and order.index(f) in movable:
+                    M, m = maps[movable.index(order.index(f))]
+                    F = np.linalg.inv(M)
+                    forward.append((F, -F @ m))
+                    moving[i] = True
+                else:
+                    forward.append((np.eye(2), np.zeros(2)))
+            skin = src["skin"]
+
+            def weights_at(px, py):
+                return remap_points(skin, px - 0.5 - sbox.x0, py - 0.5 - sbox.y0).T
+
+            ox, oy = xs + box.x0 + 0.5, ys + box.y0 + 0.5
+            ix, iy, residual = inverse_skinning(weights_at, forward, ox, oy,
+                                                mx + 0.5 + sbox.x0, my + 0.5 + sbox.y0)
+            ix, iy = ix - 0.5 - sbox.x0, iy - 0.5 - sbox.y0
+            w_src = weights_at(ix + 0.5 + sbox.x0, iy + 0.5 + sbox.y0)
+            share = np.clip(w_src[moving].sum(axis=0), 0.0, 1.0)
+            # (the rim: a source point inside a polygon moves rigidly with its part,
+            # into that part's edited polygon, whose layer shows it)
+            inv_alpha = remap_points(src["rim"], ix, iy) * share
+            inv_fore = remap_points(src["rim_premult"], ix, iy) * share[:, None]
+            # (only where the backward blend tore: it found no subject there)
+            # (only where the backward blend tore: it found less than TEAR_SHARE of
+            # the subject the inverse finds)
+            # (and where the weights there blend a jointed pair, or one part: a blend of
+            # parts not jointed is bilinear sampling across the cut between their
+            # pairs, a tear of the forward warp, not skin to stretch)
+            ok = residual <= 0.5
+            if len(w_src) >= 2:
+                top = np.argsort(-w_src, axis=0)[:2]
+                second = np.take_along_axis(w_src, top[1:2], 0)[0]
+                src_order = src["order"]
+                pair = np.array([[a == b or frozenset((a, b)) in self.jointed
+                                  for b in src_order] for a in src_order], bool)
+                ok &= (second < 0.02) | pair[top[0], top[1]]
+            rest[ys, xs] = np.where(ok, inv_alpha, alpha)
+            colour[ys, xs] = np.where(ok[:, None], inv_fore, fore_w)
         canvas = colour + (1.0 - rest)[..., None] * backdrop
         for inter, cov, tex in layers:
             dst = canvas[_sub(box, inter)]
@@ -1302,13 +1381,20 @@ class Retexture(Node):
     px outside them, so the gap at a bent knee moves half with thigh and half with
     shin and does not tear), the source point the weighted blend of the parts' maps
     output -> source of the base frame.  Weights in the output frame make the mapping
-    backward in one pass (no fixed-point inversion of forward skinning), so every
-    output pixel gets a value: no holes.  A warped sample whose source point another
-    part owns in the base frame is dropped.  Vacated pixels show the clean plate.
+    backward in one pass, so every output pixel gets a value: no holes; a warped
+    sample whose source point another part owns in the base frame is dropped.  Where a
+    joint's gap opens far that tears (a neck under a head turned away: its pixels,
+    nearer the arms' polygons, went partly with the arms), so from that start forward
+    skinning is inverted by Newton's method, its weights evaluated where the pixel came
+    from (in the base frame: rigid inside a polygon, outside them shared between the
+    nearest part and the part across its nearest joint's pivot, a softmax of distances
+    over ``blend`` px): the gap is the skin stretched between the two parts; the
+    backward blend stays where the inversion finds no root.  Vacated pixels show the
+    clean plate.
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 5
+    version = 6
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),

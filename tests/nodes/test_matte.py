@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
-from nodegraph.nodes.matte import (blended_source_points, corner_coefficient,
+from nodegraph.nodes.matte import (blended_source_points, inverse_skinning, joint_skinning_weights,
+                                   corner_coefficient,
                                    offset_for_area, offset_polygon, polygon_distance, projection_matte,
                                    rim_widths, skinning_weights)
 from nodegraph.nodes.raster import BBox, coverage_in_box
+from nodegraph.nodes.retexture import remap_points
 
 from .render_scenes import rect
 
@@ -100,3 +102,52 @@ def test_rim_widths_measure_how_far_the_roto_is_off(error):
     assert corner_coefficient(rect(0, 0, 5, 3)) == pytest.approx(4.0)
     width = offset_for_area(area[0] / outline[0], perimeter, corner_coefficient(roto))
     assert width == pytest.approx(error, abs=0.1)
+
+
+def test_joint_weights_stretch_the_gap_and_keep_each_part_rigid():
+    """joint_skinning_weights: inside a polygon a pixel is its part's alone; in the gap
+    between two jointed parts the share moves from one to the other (half way: half);
+    a pixel nearest a part shares with that part's joint nearest it only."""
+    box = BBox(0, 0, 40, 60)
+    polys = [rect(10, 0, 20, 20), rect(10, 30, 20, 30), rect(0, 22, 8, 6)]   # head, torso, arm
+    d = np.stack([polygon_distance(p, box) for p in polys])
+    ys, xs = np.mgrid[0:60, 0:40] + 0.5
+    pivots = [(20.0, 25.0), (8.0, 32.0)]                 # neck (head-torso), shoulder (arm-torso)
+    pd = np.stack([np.hypot(xs - x, ys - y) for x, y in pivots])
+    w = joint_skinning_weights(d, [(1, 0), (1, 2)], pd, blend=3.0)
+    assert np.allclose(w.sum(0), 1.0)
+    assert w[0, 5, 20] == 1.0 and w[1, 45, 20] == 1.0 and w[2, 25, 4] == 1.0
+    column = w[0, 20:30, 20]                             # head's share down the neck
+    assert np.all(np.diff(column) <= 1e-6) and column[0] > 0.9 and column[-1] < 0.1
+    assert (w[0, 24, 20] + w[0, 25, 20]) / 2 == pytest.approx(0.5, abs=0.02)   # y = 25
+    # beside the neck, nearer the arm's polygon than the head's: arm and torso (its
+    # joint), never the head it is not jointed to
+    assert d[2, 24, 11] < d[0, 24, 11] and w[0, 24, 11] == 0.0
+    assert w[2, 24, 11] + w[1, 24, 11] == pytest.approx(1.0)
+
+
+def test_inverse_skinning_stretches_a_gap_far_without_a_tear():
+    """A child part moved 30 px away from its parent with a 6 px ramp of weights between
+    them: forward skinning stretches the ramp five times.  Every output point across
+    the stretched gap finds its source point (the forward map of it lands back within
+    0.2 px; Retexture takes 0.5), the source points run monotonically through the ramp (no fold, no tear),
+    and points on either part map rigidly with it.  (The plain fixed-point iteration
+    diverges here: the displacement's slope is 5.)"""
+    h, w = 100, 8
+    yy = np.mgrid[0:h, 0:w][0].astype(np.float32) + 0.5
+    child = np.clip((60.0 - yy) / 6.0, 0.0, 1.0)          # 1 above y=54, 0 below y=60
+    weights = np.stack([child, 1.0 - child], -1).astype(np.float32)
+    forward = [(np.eye(2), np.array([0.0, -30.0])), (np.eye(2), np.zeros(2))]
+
+    def weights_at(px, py):
+        return remap_points(weights, px - 0.5, py - 0.5).T
+
+    oy = np.arange(12.0, 66.0, 0.5)                       # from the moved child down to the parent
+    ox = np.full_like(oy, 4.0)
+    sx, sy, residual = inverse_skinning(weights_at, forward, ox, oy, ox, oy)
+    assert residual.max() < 0.2
+    assert np.all(np.diff(sy) > 0)
+    assert np.allclose(sy[oy <= 23.0], oy[oy <= 23.0] + 30.0, atol=0.05)
+    assert np.allclose(sy[oy >= 60.5], oy[oy >= 60.5], atol=0.05)
+    gap = (oy > 30.0) & (oy < 54.0)                       # the stretched ramp
+    assert np.all((sy[gap] > 54.0) & (sy[gap] < 60.0))

@@ -574,3 +574,44 @@ def test_a_neck_no_frame_sees_behind_moves_with_head_and_torso():
     plate = drawn.plate.frame(1004).stack("RGB")
     assert np.abs(out.stack("RGB") - plate)[neck].max() < 0.12
     assert np.abs(r.background - plate).max(-1)[neck].min() > 0.15   # not the inpainting
+
+
+def test_a_neck_stretches_with_a_head_turned_far_between_arms_raised():
+    """A torso with a head and two arms jointed to it, a neck between head and torso in
+    no polygon, and nothing behind the neck ever seen (the subject never moves in the
+    plate).  The edit turns the head 57 degrees about the neck and raises both arms:
+    the neck's pixels (nearer the arms' polygons than the torso's) moved, in the backward
+    blend, partly with the arms, and their source points fell outside the subject (the
+    old region of the neck showed the inpainting: mean matte 0.84 over the neck's
+    columns); forward skinning's weights where the pixel came from, inverted, stretch
+    the neck between head and torso (0.96)."""
+    from nodegraph.graph.types import Joint, Poses
+    from nodegraph.nodes.raster import BBox, coverage_in_box
+    n, h, w = 8, 80, 120
+    feats = {"torso": FeatureRef(rect(40, 34, 40, 34), 1.0),
+             "head": FeatureRef(rect(50, 10, 20, 16), 1.0),
+             "arm_l": FeatureRef(rect(20, 26, 24, 8), 2.0),
+             "arm_r": FeatureRef(rect(76, 26, 24, 8), 2.0)}
+    joints = (Joint("torso", "head", np.array([60.0, 30.0])),
+              Joint("torso", "arm_l", np.array([44.0, 30.0])),
+              Joint("torso", "arm_r", np.array([76.0, 30.0])))
+    labels = ("torso.phi", "torso.r", "torso.theta", "torso.s", "head.theta",
+              "arm_l.theta", "arm_r.theta")
+    sk = Skeleton([Tree("torso", joints)], feats, 1001, (w, h))
+    drawn = Scene(h, w, Skeleton([Tree("torso", joints), Tree("neck")],
+                                 dict(feats, neck=FeatureRef(rect(54, 25, 12, 10), 0.5)),
+                                 1001, (w, h)),
+                  labels + ("neck.phi", "neck.r", "neck.theta", "neck.s"),
+                  np.tile([0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 1.0], (n, 1)))
+    vals = np.tile([0, 0, 0, 1.0, 0, 0, 0], (n, 1))
+    tracked = Scene(h, w, sk, labels, vals)
+    moved = vals.copy()
+    moved[:, 4], moved[:, 5], moved[:, 6] = 1.0, 0.9, -0.9
+    r = Retexturer(drawn.plate, tracked.tracks, Poses(moved, labels, sk, tracked.frames))
+    out = r.render(3)
+    neck = np.zeros((h, w), bool)
+    neck[22:34, 54:66] = True                           # the neck's columns, above the torso
+    for f in feats:
+        neck &= coverage_in_box(r.edited_polygon(f, 3), BBox(0, 0, w, h)) < 0.01
+    assert neck.sum() > 50 and r._unseen[neck].all()
+    assert out.pixels["subject.matte"][neck].mean() > 0.93
