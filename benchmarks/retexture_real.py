@@ -16,12 +16,17 @@ seam along the torso polygon), no sky dragged in with the grown limb polygons.  
 wrong: the inpainted clean plate shows where the head leaves the neck (11, 21, 55: no
 frame sees behind the neck), a faint seam at the waist and knees, and the poses
 themselves at 40 and 70 (the fitted torso turns 51 degrees at 70, 74 exaggerated).
+Version 6 with --stretch-joints (2026-12-16): at 55, where the head is moved ~40 px up
+and right, a neck of the subject's skin now joins chin and shoulders (stretched
+diagonally); the sky still shows beside it where the old neck was, left of the new one,
+and at 11 the neck (inside the torso's polygon, so rigid with it) is unchanged.
 
     python data/jumping_jacks/landmark_tracks.py data/jumping_jacks/jumping_jacks.keys.tracks.json \\
         data/jumping_jacks/jumping_jacks.landmarks.json /tmp/retexture/lm.tracks.json \\
         --truth /tmp/retexture/lm.truth.json
     python benchmarks/retexture_real.py /tmp/retexture/lm.tracks.json /tmp/retexture/lm.truth.json \\
-        --out /tmp/retexture/real [--frames 11,25,40,55,70] [--reach 16] [--bg-dilate 4]
+        --out /tmp/retexture/real [--frames 11,25,40,55,70] [--reach 16] [--bg-dilate 4] \\
+        [--stretch-joints]
 """
 
 from __future__ import annotations
@@ -103,6 +108,8 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", default="11,25,40,55,70")
     ap.add_argument("--reach", type=float, default=16.0)
     ap.add_argument("--factor", type=float, default=1.5)
+    ap.add_argument("--stretch-joints", action="store_true",
+                    help="mode=matte with stretch_joints (the neck stretches under a turned head)")
     ap.add_argument("--bg-dilate", type=int, default=-1, help="BackgroundPlate dilate over "
                     "all frames (default: each Retexture builds its own)")
     args = ap.parse_args(argv)
@@ -120,7 +127,8 @@ def main(argv=None) -> None:
         background = Image({n: rgb[..., i] for i, n in enumerate(names)})
         print(f"clean plate: {int(unseen.sum())} pixels never clear (inpainted)")
     renderers = {"polygons": Retexturer(plate, tracks, edited, background, mode="polygons"),
-                 "matte": Retexturer(plate, tracks, edited, background, reach=args.reach)}
+                 "matte": Retexturer(plate, tracks, edited, background, reach=args.reach,
+                                     stretch_joints=args.stretch_joints)}
     widths = renderers["matte"].fit_roto()
     print("estimated roto widths (px, + = the matte reaches beyond the polygon):",
           ", ".join(f"{f} {v:+.1f}" for f, v in widths.items()))

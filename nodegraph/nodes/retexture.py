@@ -441,7 +441,8 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, attached: float = 24.0, matte_frames=None,
+                 grow: float = 0.0, attached: float = 24.0, stretch_joints: bool = False,
+                 matte_frames=None,
                  unseen=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
@@ -460,6 +461,7 @@ class Retexturer:
             raise ValueError(f"unknown matte refinement {matte_refine!r}")
         self.matte_refine = matte_refine
         self.fit_roto_widths, self.grow = bool(fit_roto), float(grow)
+        self.stretch_joints = bool(stretch_joints)
         if self.matte_channel and matte_frames is None \
                 and self.matte_channel not in plate.channel_names:
             raise ValueError(f"matte channel {self.matte_channel!r} is not in the plate "
@@ -1056,11 +1058,13 @@ class Retexturer:
                 joints.append((order.index(parent), order.index(child)))
                 A, b, _ = self.src[parent]
                 pivots.append(apply_transform(A[row], b[row], pivot))
-        skin = np.zeros((*box.shape, len(order)), np.float32)
-        # (everywhere near a part, the subject's background too: a forward map cut off
-        # at the matte's edge would leave the inversion no root across the cut)
-        where = np.isfinite(got["distances"].min(axis=0))
-        if where.any():
+        # (only with stretch_joints: everywhere near a part, the subject's background
+        # too: a forward map cut off at the matte's edge would leave the inversion no
+        # root across the cut)
+        skin = np.zeros((*box.shape, len(order)) if self.stretch_joints else (1, 1, 0),
+                        np.float32)
+        where = np.isfinite(got["distances"].min(axis=0)) if self.stretch_joints else None
+        if where is not None and where.any():
             ys, xs = np.nonzero(where)
             px, py = xs + box.x0 + 0.5, ys + box.y0 + 0.5
             pivot_d = np.array([np.hypot(px - x, py - y) for x, y in pivots],
@@ -1137,8 +1141,8 @@ class Retexturer:
         its subject removed (the clean plate under the source matte, the plate itself
         elsewhere).  Where the source point belongs to another part in the base frame
         (texture hidden there, or a nearer part's rim), the polygon-exact texture of
-        the nearer-in-pose frames fills in by that share.  From that start, the inverse
-        of forward skinning with the base frame's weights (:func:`.matte.
+        the nearer-in-pose frames fills in by that share.  With ``stretch_joints``,
+        from that start, the inverse of forward skinning with the base frame's weights (:func:`.matte.
         joint_skinning_weights`, :func:`.matte.inverse_skinning`): where it converges
         (the forward map of the source point within 0.5 px) and the weights there blend
         one part or a jointed pair, its sample replaces the backward blend's, so a
@@ -1205,6 +1209,7 @@ class Retexturer:
             # pixel came from), from the backward blend: a joint's gap is the skin that
             # blends both parts, stretched (the neck under a raised head); where it
             # does not converge (a fold) the backward blend above stays
+        if movable and band.any() and self.stretch_joints:
             forward = []
             moving = np.zeros(len(src["order"]), bool)
             for i, f in enumerate(src["order"]):
@@ -1220,9 +1225,13 @@ class Retexturer:
             def weights_at(px, py):
                 return remap_points(skin, px - 0.5 - sbox.x0, py - 0.5 - sbox.y0).T
 
-            ox, oy = xs + box.x0 + 0.5, ys + box.y0 + 0.5
+            # (only where the backward blend is not one part's rigid map agreeing with
+            # the base frame: elsewhere the inverse is the same point)
+            blended = np.nonzero((weights.max(axis=0) < 0.98) | (agree < 0.98))[0]
+            ox, oy = xs[blended] + box.x0 + 0.5, ys[blended] + box.y0 + 0.5
             ix, iy, residual = inverse_skinning(weights_at, forward, ox, oy,
-                                                mx + 0.5 + sbox.x0, my + 0.5 + sbox.y0)
+                                                mx[blended] + 0.5 + sbox.x0,
+                                                my[blended] + 0.5 + sbox.y0)
             ix, iy = ix - 0.5 - sbox.x0, iy - 0.5 - sbox.y0
             w_src = weights_at(ix + 0.5 + sbox.x0, iy + 0.5 + sbox.y0)
             share = np.clip(w_src[moving].sum(axis=0), 0.0, 1.0)
@@ -1244,8 +1253,11 @@ class Retexturer:
                 pair = np.array([[a == b or frozenset((a, b)) in self.jointed
                                   for b in src_order] for a in src_order], bool)
                 ok &= (second < 0.02) | pair[top[0], top[1]]
-            rest[ys, xs] = np.where(ok, inv_alpha, alpha)
-            colour[ys, xs] = np.where(ok[:, None], inv_fore, fore_w)
+            alpha[blended] = np.where(ok, inv_alpha, alpha[blended])
+            fore_w[blended] = np.where(ok[:, None], inv_fore, fore_w[blended])
+        if movable and band.any():
+            rest[ys, xs] = alpha
+            colour[ys, xs] = fore_w
         canvas = colour + (1.0 - rest)[..., None] * backdrop
         for inter, cov, tex in layers:
             dst = canvas[_sub(box, inter)]
@@ -1382,8 +1394,9 @@ class Retexture(Node):
     shin and does not tear), the source point the weighted blend of the parts' maps
     output -> source of the base frame.  Weights in the output frame make the mapping
     backward in one pass, so every output pixel gets a value: no holes; a warped
-    sample whose source point another part owns in the base frame is dropped.  Where a
-    joint's gap opens far that tears (a neck under a head turned away: its pixels,
+    sample whose source point another part owns in the base frame is dropped.  With
+    ``stretch_joints`` (off by default: it about doubles mode="matte"'s time at
+    1920x1080), where a joint's gap opens far, that tears (a neck under a head turned away: its pixels,
     nearer the arms' polygons, went partly with the arms), so from that start forward
     skinning is inverted by Newton's method, its weights evaluated where the pixel came
     from (in the base frame: rigid inside a polygon, outside them shared between the
@@ -1461,6 +1474,9 @@ class Retexture(Node):
         Param("attached", "float", 24.0, "pixels beyond reach that matte connected to the "
               "subject still belongs to it (hands, feet, hair outside every polygon)",
               min=0.0, max=256.0),
+        Param("stretch_joints", "bool", False, "where a joint's gap opens far, invert "
+              "forward skinning so the skin there stretches between the parts (the neck "
+              "under a head turned away); about twice mode=matte's time"),
     )
 
     def compute(self, ctx, plate, tracks, poses, background=None, matte=None):

@@ -583,8 +583,9 @@ def test_a_neck_stretches_with_a_head_turned_far_between_arms_raised():
     the neck's pixels (nearer the arms' polygons than the torso's) moved, in the backward
     blend, partly with the arms, and their source points fell outside the subject (the
     old region of the neck showed the inpainting: mean matte 0.84 over the neck's
-    columns); forward skinning's weights where the pixel came from, inverted, stretch
-    the neck between head and torso (0.96)."""
+    columns, as it still is without ``stretch_joints``); forward skinning's weights
+    where the pixel came from, inverted, stretch the neck between head and torso
+    (0.96)."""
     from nodegraph.graph.types import Joint, Poses
     from nodegraph.nodes.raster import BBox, coverage_in_box
     n, h, w = 8, 80, 120
@@ -607,11 +608,14 @@ def test_a_neck_stretches_with_a_head_turned_far_between_arms_raised():
     tracked = Scene(h, w, sk, labels, vals)
     moved = vals.copy()
     moved[:, 4], moved[:, 5], moved[:, 6] = 1.0, 0.9, -0.9
-    r = Retexturer(drawn.plate, tracked.tracks, Poses(moved, labels, sk, tracked.frames))
+    poses = Poses(moved, labels, sk, tracked.frames)
+    plain = Retexturer(drawn.plate, tracked.tracks, poses).render(3)
+    r = Retexturer(drawn.plate, tracked.tracks, poses, stretch_joints=True)
     out = r.render(3)
     neck = np.zeros((h, w), bool)
     neck[22:34, 54:66] = True                           # the neck's columns, above the torso
     for f in feats:
         neck &= coverage_in_box(r.edited_polygon(f, 3), BBox(0, 0, w, h)) < 0.01
     assert neck.sum() > 50 and r._unseen[neck].all()
+    assert plain.pixels["subject.matte"][neck].mean() < 0.9
     assert out.pixels["subject.matte"][neck].mean() > 0.93
