@@ -31,6 +31,9 @@ Measured 2026-12-15 (load 8.6, --frames 8 --repeats 3), Retexture version 2: pol
 Measured 2026-12-16 (load 5.7, --frames 6 --repeats 2), Retexture version 5 (texel
 alpha, attached matte, the key for every texture row): polygons 0.47 s/frame wall (0.42
 CPU), matte 0.83 wall (0.78 CPU); matte / polygons 1.76 wall, 1.84 CPU.
+Measured 2026-12-16 (same options), Retexture version 6: at defaults matte / polygons
+1.98 CPU (0.845 / 0.427 s/frame; 2.33 wall under load; version 5 in the same session
+1.91 CPU); with stretch_joints on (then always on) 3.51 CPU (1.59 s/frame matte).
 """
 
 from __future__ import annotations

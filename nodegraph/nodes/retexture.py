@@ -1053,7 +1053,7 @@ class Retexturer:
         # forward skinning weights where the subject is (and a pixel round it)
         order = got["order"]
         joints, pivots = [], []
-        for parent, child, pivot in self.joints:
+        for parent, child, pivot in (self.joints if self.stretch_joints else ()):
             if parent in order and child in order and self.usable[parent][row]:
                 joints.append((order.index(parent), order.index(child)))
                 A, b, _ = self.src[parent]
