@@ -15,7 +15,10 @@ px; matte edge error 0.018 (closed form) against 0.212 (guided filter).
 Measured 2026-12-16, Retexture version 5 (recovered texture grown across the band a
 nearer part's occlusion mask takes off every frame, texel alpha from the matte):
 polygons 19.7/41.9/28.8 dB, matte 39.0/41.7/36.9 dB (worst frames 37.2/39.9/35.0).
-Version 6 (2026-12-16): the same at defaults; with stretch_joints 38.8/41.5/36.7 dB.  Also the
+Version 6 (2026-12-16): the same at defaults; with stretch_joints 38.8/41.5/36.7 dB.
+A short plate is harder: ``--length 10`` (3 frames scored, the clean plate from 10)
+gives matte 30.2/40.9/35.3 dB: the -3 px case misses its goal, as more of the
+background behind the subject is never seen.  Also the
 per-part roto widths mode="matte" estimates (the truth is -roto_error) and the subject
 matte's accuracy on one frame: mean alpha error over the edge pixels for the
 closed-form refinement and the guided filter.
