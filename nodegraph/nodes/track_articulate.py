@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .tracking import _radius, fit_warp
+
 #: the relative weight of a joint against one part's mean squared vertex residual: the
 #: joints are the doll's, so they are all but hard; a finite weight keeps the normal
 #: equations well conditioned
@@ -59,18 +61,11 @@ def cauchy(r: float, c: float) -> float:
 
 def similarity_params(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """The least-squares similarity ``(a, b, tx, ty)``, ``Q ~ [[a, -b], [b, a]] P + t``,
-    over the rows where both are finite; NaN if fewer than two."""
-    ok = np.isfinite(P).all(1) & np.isfinite(Q).all(1)
-    if ok.sum() < 2:
+    over the rows where both are finite (tracking.fit_warp's); NaN if fewer than two."""
+    if (np.isfinite(P).all(1) & np.isfinite(Q).all(1)).sum() < 2:
         return np.full(4, np.nan)
-    P, Q = np.asarray(P, np.float64)[ok], np.asarray(Q, np.float64)[ok]
-    pc, qc = P.mean(0), Q.mean(0)
-    A, B = P - pc, Q - qc
-    n = max((A ** 2).sum(), 1e-12)
-    a = (A * B).sum() / n
-    b = (A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0]).sum() / n
-    t = qc - np.array([a * pc[0] - b * pc[1], b * pc[0] + a * pc[1]])
-    return np.array([a, b, t[0], t[1]])
+    H = fit_warp(P, Q, "similarity")
+    return np.array([H[0, 0], H[1, 0], H[0, 2], H[1, 2]])
 
 
 def similarity_matrix(p) -> np.ndarray:
@@ -85,12 +80,6 @@ def similarity_rows(x: np.ndarray) -> np.ndarray:
     o, z = np.ones(len(x)), np.zeros(len(x))
     return np.stack([np.stack([x[:, 0], -x[:, 1], o, z], -1),
                      np.stack([x[:, 1], x[:, 0], z, o], -1)], 1)
-
-
-def _size(p: np.ndarray) -> float:
-    """RMS distance of a polygon's vertices from their mean."""
-    p = p[np.isfinite(p).all(1)]
-    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean())) if len(p) else 0.0
 
 
 def _relative(Mf, Mg):
@@ -164,7 +153,7 @@ def joint_residuals(matrices: dict, pivots: dict) -> dict:
     return out
 
 
-def joint_tree(pivots: dict, residuals: dict, sizes: dict, key_frames: dict) -> list:
+def joint_tree(residuals: dict, sizes: dict, key_frames: dict) -> list:
     """The candidate joints reduced to a forest: Kruskal's algorithm on each pair's
     median residual over its non-key frames relative to the smaller part's size, so of
     three parts that all touch, the two best-fitting joints are kept.  A pair never
@@ -210,11 +199,10 @@ class ArticulatedSolver:
     def __init__(self, references: dict, joints: list, pivots: dict, scale: float = 1.0,
                  iterations: int = 12):
         self.names = list(references)
-        self.references = references
         self.joints = list(joints)
         self.scale, self.iterations = scale, iterations
         self.centre = {n: references[n].mean(0) for n in self.names}
-        self.size = {n: max(_size(references[n]), 1e-9) for n in self.names}
+        self.size = {n: max(_radius(references[n]), 1e-9) for n in self.names}
         self.unit = {n: self.norm(n, references[n]) for n in self.names}
         # in normalised coordinates (centred, unit RMS radius) the vertices' mean
         # squared residual from a similarity q is |q - q_meas|^2: JtJ is the identity
@@ -298,7 +286,7 @@ class ArticulatedSolver:
         # the Cauchy scale starts at the frame's largest residual and halves down to
         # c; weights from c at once would distrust every part of a bad frame alike
         ck = max([r for _, rr in sol.values() for r in rr] + [c])
-        for it in range(self.iterations + 3):
+        for _ in range(self.iterations + 3):
             ck = max(0.5 * ck, c)
             w = {n: tuple(cauchy(r, ck) for r in rr) for n, (_, rr) in sol.items()}
             sol = self._solve(q_meas, fixed, w)
@@ -339,7 +327,7 @@ def articulation(polygons: dict, keys: dict, neighbours: dict, meeting_points: d
             if np.isfinite(p).all():
                 M[t] = similarity_matrix(p)
         matrices[n] = M
-    sizes = {n: _size(references[n]) for n in names}
+    sizes = {n: _radius(references[n]) for n in names}
     pairs = {}
     for f in names:
         for g in neighbours.get(f, ()):
@@ -352,7 +340,7 @@ def articulation(polygons: dict, keys: dict, neighbours: dict, meeting_points: d
                     break
     pivots = joint_pivots(matrices, key_frames, pairs, sizes)
     residuals = joint_residuals(matrices, pivots)
-    joints = joint_tree(pivots, residuals, sizes, key_frames)
+    joints = joint_tree(residuals, sizes, key_frames)
     in_refs = {}
     for f, g in joints:
         y, k, _ = pivots[(f, g)]

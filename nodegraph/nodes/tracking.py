@@ -1197,26 +1197,26 @@ def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> Tra
     iterating).  It keeps the polygon even where that score is under min_confidence:
     the part was followed (its own alignment, confidently), only to the wrong place,
     and its joints now say where it is; frames the sweeps lost stay lost."""
+    # imported here: track_articulate builds on this module's warps
     from .track_articulate import articulate_tracks
     keys = tracker.keys
     polys, _, _ = articulate_tracks(result.polygons, keys, tracker.neighbours,
                                     tracker.joints)
     conf = {f: c.copy() for f, c in result.confidence.items()}
-    for f, P in polys.items():
-        size = max(_radius(keys[f][min(keys[f])]), 1.0)
-        kf = sorted(keys[f])
-        for t in range(len(P)):
-            if t in keys[f] or not np.isfinite(P[t]).all():
+    size = {f: max(_radius(keys[f][min(keys[f])]), 1.0) for f in polys}
+    for t in range(tracker.T):
+        polys_t = {g: P[t] if np.isfinite(P[t]).all() else None for g, P in polys.items()}
+        for f, P in polys.items():
+            if t in keys[f] or polys_t[f] is None:
                 continue
-            if np.linalg.norm(P[t] - result.polygons[f][t], axis=1).mean() <= moved * size:
+            if np.linalg.norm(P[t] - result.polygons[f][t], axis=1).mean() <= moved * size[f]:
                 continue
-            k = min(kf, key=lambda k: abs(k - t))
+            k = min(sorted(keys[f]), key=lambda k: abs(k - t))
             Hm = fit_warp(keys[f][k], P[t], tracker.model)
-            occ = tracker.occluder(tracker.nearer_mask({g: polys[g][t] if np.isfinite(
-                polys[g][t]).all() else None for g in polys}, f))
-            c = tracker.score(align_template(tracker._key_template(f, k), tracker.pyr[t], Hm,
-                                             tracker.model, occ, iterations=0))
-            conf[f][t] = c
+            occ = tracker.occluder(tracker.nearer_mask(polys_t, f))
+            conf[f][t] = tracker.score(align_template(
+                tracker._key_template(f, k), tracker.pyr[t], Hm, tracker.model, occ,
+                iterations=0))
     return TrackResult(polys, conf)
 
 
