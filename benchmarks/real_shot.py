@@ -22,3 +22,19 @@ def score(path: str) -> tuple[dict, list[str]]:
                        capture_output=True, text=True, check=True)
     lines = r.stdout.strip().splitlines()
     return json.loads(lines[-2]), [line for i, line in enumerate(lines) if i != len(lines) - 2]
+
+
+def track_graph(out_path: str, **params):
+    """The real shot's tracking graph: ReadVideo and the key shapes (ReadTracks) into
+    TrackFeatures (``params`` its params), written by WriteTracks to ``out_path``.
+    Returns the graph and the node ids ``(plate, keys, track, write)``."""
+    import nodegraph as ng
+    g = ng.Graph()
+    v = g.add("ReadVideo", id="plate", path=CLIP)
+    k = g.add("ReadTracks", id="keys", path=KEYS)
+    t = g.add("TrackFeatures", id="track", **params)
+    w = g.add("WriteTracks", id="write_tracks", path=out_path)
+    g.connect(v, "frames", t, "plate")
+    g.connect(k, "tracks", t, "keys")
+    g.connect(t, "tracks", w, "tracks")
+    return g, (v, k, t, w)

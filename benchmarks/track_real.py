@@ -25,19 +25,11 @@ import numpy as np
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
-from real_shot import CLIP, KEYS, score  # noqa: E402
+from real_shot import CLIP, KEYS, score, track_graph  # noqa: E402
 
 
 def run_tracker(out_path, model):
-    import nodegraph as ng
-    g = ng.Graph()
-    v = g.add("ReadVideo", id="plate", path=CLIP)
-    k = g.add("ReadTracks", id="keys", path=KEYS)
-    t = g.add("TrackFeatures", id="track", model=model)
-    w = g.add("WriteTracks", id="out", path=out_path)
-    g.connect(v, "frames", t, "plate")
-    g.connect(k, "tracks", t, "keys")
-    g.connect(t, "tracks", w, "tracks")
+    g, _ = track_graph(out_path, model=model)
     t0 = time.perf_counter()
     g.run(progress=False)
     return time.perf_counter() - t0

@@ -21,7 +21,7 @@ import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
-from real_shot import CLIP, KEYS, score  # noqa: E402
+from real_shot import score, track_graph  # noqa: E402
 
 
 
@@ -33,24 +33,17 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     import warnings
 
-    import nodegraph as ng
     warnings.simplefilter("ignore")
     first_path = args.first or os.path.join(args.out, "first.tracks.json")
     refined_path = os.path.join(args.out, "refined.tracks.json")
-    g = ng.Graph()
-    v = g.add("ReadVideo", id="plate", path=CLIP)
-    k = g.add("ReadTracks", id="keys", path=KEYS)
+    g, (v, k, t, w) = track_graph(first_path)
     if args.first:
+        # the graph evaluates lazily: the TrackFeatures branch is never run
         t = g.add("ReadTracks", id="first", path=os.path.abspath(args.first))
         t_first = 0.0
     else:
-        t = g.add("TrackFeatures", id="first")
-        g.connect(v, "frames", t, "plate")
-        g.connect(k, "tracks", t, "keys")
-        w = g.add("WriteTracks", id="write_first", path=first_path)
-        g.connect(t, "tracks", w, "tracks")
         t0 = time.perf_counter()
-        g.run(outputs=["write_first"], progress=False)
+        g.run(outputs=[w], progress=False)
         t_first = time.perf_counter() - t0
     p = g.add("EstimatePivots", id="pivots")
     s = g.add("RecoverStructure", id="doll")
