@@ -651,7 +651,7 @@ class RefineTracks(Node):
     docstring of nodegraph/nodes/track_refine.py.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "first-pass tracks (TrackFeatures), with confidence"),
               Input("skeleton", Skeleton, "the doll recovered from the first pass "
@@ -708,10 +708,12 @@ class RefineTracks(Node):
                             f"keys input, or tracks from TrackFeatures)")
         frames, bg = read_display_frames(ctx, plate, background)
         try:
-            res = refine_tracks(frames, tracks, skeleton, k, bg, p["levels"], p["max_points"],
-                                p["silhouette_weight"], p["iterations"],
-                                p["min_visible"], p["swing"], p["joint_slack"],
-                                p["occlusion_dilate"],
+            res = refine_tracks(frames, tracks, skeleton, k, bg, levels=p["levels"],
+                                max_points=p["max_points"],
+                                silhouette_weight=p["silhouette_weight"],
+                                iterations=p["iterations"], min_visible=p["min_visible"],
+                                swing=p["swing"], joint_slack=p["joint_slack"],
+                                occlusion_dilate=p["occlusion_dilate"],
                                 progress=lambda it: ctx.progress(it, desc=ctx.node_id))
         except InputDataError as e:
             raise ctx.error(str(e)) from None
