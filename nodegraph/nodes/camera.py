@@ -25,7 +25,7 @@ from ..errors import InputDataError, NodegraphError
 from ..graph.framelist import format_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import CAMERA_MODELS, Camera, Frames, Image, Tracks
-from .retexture import dilate_mask
+from .retexture import dilate_mask, remap_points
 
 # ============================================================================ matrices
 
@@ -47,11 +47,6 @@ def from_cv(M: np.ndarray) -> np.ndarray:
     """A cv2 matrix (pixel centres at 0) in project coordinates (centres at +0.5)."""
     M3 = np.vstack([M, [0.0, 0.0, 1.0]]) if M.shape == (2, 3) else M
     return _translation(0.5, 0.5) @ M3 @ _translation(-0.5, -0.5)
-
-
-def normalise(H: np.ndarray) -> np.ndarray:
-    """``H`` scaled so that ``H[2, 2] == 1`` (homographies are defined up to scale)."""
-    return H / H[2, 2]
 
 
 def apply_homography(H: np.ndarray, points) -> np.ndarray:
@@ -159,9 +154,8 @@ class _KeyFrame:
     """A frame others register against: its grey image, valid (background) mask,
     features, and its own plate -> reference matrix (cv2 coordinates)."""
 
-    def __init__(self, index: int, gray: np.ndarray, valid: np.ndarray, H: np.ndarray,
+    def __init__(self, gray: np.ndarray, valid: np.ndarray, H: np.ndarray,
                  max_features: int):
-        self.index = index
         self.gray = gray
         self.valid = valid
         self.H = H
@@ -305,19 +299,6 @@ def _jacobian(x, y, xw, yw, D, gx, gy, Iw, model: str) -> np.ndarray:
     return J
 
 
-def _sample(stack: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples ``(N, channels)`` of ``stack`` at cv2 points (0 outside); the
-    points go to cv2.remap as rows of 1024 (its maps must be under 32767 wide)."""
-    n = len(x)
-    rows = -(-n // 1024)
-    mx = np.full(rows * 1024, -10.0, np.float32)
-    my = np.full(rows * 1024, -10.0, np.float32)
-    mx[:n], my[:n] = x, y
-    out = cv2.remap(stack, mx.reshape(rows, 1024), my.reshape(rows, 1024), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return out.reshape(rows * 1024, -1)[:n].astype(np.float64)
-
-
 def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
                  valid: np.ndarray, T: np.ndarray, model: str, robust: bool,
                  iterations: int = 40, max_points: int = 12000, tolerance: float = 1e-3):
@@ -357,7 +338,7 @@ def direct_align(key_gray: np.ndarray, key_valid: np.ndarray, gray: np.ndarray,
         xw_n = (Wn[0, 0] * xn + Wn[0, 1] * yn + Wn[0, 2]) / D
         yw_n = (Wn[1, 0] * xn + Wn[1, 1] * yn + Wn[1, 2]) / D
         xw, yw = (xw_n + s * w / 2) / s, (yw_n + s * h / 2) / s
-        samp = _sample(stack, xw, yw)
+        samp = remap_points(stack, xw, yw).astype(np.float64)
         ok = samp[:, 3] > 0.999
         if ok.sum() < 50:
             return None, 0.0
@@ -489,7 +470,7 @@ def _background_cost(key: _KeyFrame, gray: np.ndarray, valid: np.ndarray, T) -> 
 
 
 def estimate_camera(images, foreground=None, model: str = "homography",
-                    reference_index: int = 0, dilate: float = 8.0,
+                    reference_index: int = 0,
                     min_correlation: float = 0.8, max_features: int = 800,
                     analysis_width: int = 1024, on_frame=None) -> tuple[np.ndarray, list]:
     """The camera's image motion of a sequence: per frame the plate -> reference 3x3
@@ -514,7 +495,7 @@ def estimate_camera(images, foreground=None, model: str = "homography",
     if callable(images):
         raise ValueError("estimate_camera: pass a sequence of frames, not a callable")
     return _estimate(lambda i: images[i], len(images), foreground, model, reference_index,
-                     dilate, min_correlation, max_features, analysis_width, on_frame)
+                     min_correlation, max_features, analysis_width, on_frame)
 
 
 def analysis_factor(width: int, analysis_width: int) -> int:
@@ -526,7 +507,7 @@ def analysis_factor(width: int, analysis_width: int) -> int:
     return factor
 
 
-def _estimate(get, n: int, foreground, model: str, ref: int, dilate: float,
+def _estimate(get, n: int, foreground, model: str, ref: int,
               min_correlation: float, max_features: int, analysis_width: int, on_frame):
     if model not in CAMERA_MODELS:
         raise ValueError(f"unknown camera model {model!r}")
@@ -580,7 +561,7 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
     h, w = g0.shape
     rho = [float("nan")] * n
     rho[ref] = 1.0
-    keys = [_KeyFrame(ref, g0, v0, np.eye(3), max_features)]
+    keys = [_KeyFrame(g0, v0, np.eye(3), max_features)]
     Hcv = {ref: np.eye(3)}
     order = list(range(ref + 1, n)) + list(range(ref - 1, -1, -1))
     for i in order:
@@ -609,7 +590,7 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
             rho[i] = r
             foot = footprint(Hi, (w, h))
             if max(_overlap(foot, k.footprint) for k in keys) < 0.7:
-                keys.append(_KeyFrame(i, gray, valid, Hi, max_features))
+                keys.append(_KeyFrame(gray, valid, Hi, max_features))
         if on_frame is not None:
             on_frame(i)
     return Hcv, rho
@@ -895,7 +876,7 @@ class EstimateCamera(Node):
         use_fg = tracks is not None or mask is not None
         H, _ = _estimate(lambda i: analysis_gray(plate.frame(frames[i])), len(frames),
                          foreground if use_fg else None, p["model"], frames.index(ref),
-                         p["dilate"], p["min_correlation"], 800, p["analysis_width"], None)
+                         p["min_correlation"], 800, p["analysis_width"], None)
         bad = [f for f, Hi in zip(frames, H) if not np.isfinite(Hi).all()]
         if bad:
             ctx.warn(f"{len(bad)} frame(s) could not be registered (null in the camera): "

@@ -386,9 +386,6 @@ REBUILD_MODES = ("changed", "subject")
 RENDER_MODES = ("matte", "polygons")
 #: least alpha the matte must have beyond the polygons to count as a rim to warp
 RIM_FLOOR = 0.15
-# the backward blend tore at a pixel: it found less than this share of the subject the
-# inverse of forward skinning finds there
-TEAR_SHARE = 0.25
 #: least estimated roto width (px) the polygons are grown or shrunk by
 MIN_ROTO_WIDTH = 0.25
 
@@ -1240,8 +1237,6 @@ class Retexturer:
             inv_alpha = remap_points(src["rim"], ix, iy) * share
             inv_fore = remap_points(src["rim_premult"], ix, iy) * share[:, None]
             # (only where the backward blend tore: it found no subject there)
-            # (only where the backward blend tore: it found less than TEAR_SHARE of
-            # the subject the inverse finds)
             # (and where the weights there blend a jointed pair, or one part: a blend of
             # parts not jointed is bilinear sampling across the cut between their
             # pairs, a tear of the forward warp, not skin to stretch)

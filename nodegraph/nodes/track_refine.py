@@ -74,7 +74,7 @@ from ..errors import InputDataError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .pose import TreeModel, _rot, fit_poses
-from .tracking import (NearerMask, _crop, _radius, _sample, background_weight,
+from .tracking import (NearerMask, TrackResult, _crop, _radius, _sample, background_weight,
                        blend_sweeps, build_template, downsample_mask, level_weight_map,
                        luma_pyramid, plate_background, read_display_frames,
                        weighted_zncc)
@@ -473,18 +473,12 @@ def refine_frame(model: TreeModel, q0: np.ndarray, templates: dict, fd: FrameDat
 # ----------------------------------------------------------------------------- sequence
 
 
-@dataclass
-class RefineResult:
-    polygons: dict     # name -> (T, V, 2)
-    confidence: dict   # name -> (T,)
-
-
 def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                   background=None, levels: int = 3, max_points: int = 800,
                   silhouette_weight: float = 1.0,
                   iterations: int = 8, min_visible: float = 0.15, swing: bool = True,
                   joint_slack: float = 0.25, swing_level: int = 1, both_keys: bool = False,
-                  occlusion_dilate: int = 2, progress=None) -> RefineResult:
+                  occlusion_dilate: int = 2, progress=None) -> TrackResult:
     """RefineTracks' algorithm (module docstring) over a sequence.
 
     ``frames_rgb`` are display-referred ``(H, W, 3)`` frames (index 0..T-1, the frames
@@ -612,7 +606,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
         for f in feats:
             p, c = blend_sweeps((fw[0][f], fw[1][f]), (bw[0][f], bw[1][f]), set(keys[f]), T)
             out_polys[f], out_conf[f] = p, c
-    return RefineResult(out_polys, out_conf)
+    return TrackResult(out_polys, out_conf)
 
 
 def tracks_keys(tracks: Tracks, keys: Tracks | None) -> dict:
