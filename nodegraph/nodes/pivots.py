@@ -621,9 +621,28 @@ MOTIONS = ("auto", "rigid", "similarity")
 def _fit_about_pivot(z: np.ndarray, weights: np.ndarray | None, scaled: bool,
                      iterations: int = 500, tol: float = 1e-10,
                      start: np.ndarray | None = None):
-    """``z_t,i = p + α_t w_i`` by alternating exact steps (complex ``z`` ``(V, n)``);
-    ``|α_t| = 1`` unless ``scaled``.  ``start``: initial α (a warm start, e.g. the
-    previous IRLS round's).  Returns ``(p or None, alpha (V,), w (n,))``."""
+    """Fit ``A'_t,i = p + R(θ_t) w_i`` to all frames at once: the rigid-rotation model,
+    (``z`` ``(V, n)`` complex: frames x vertices, complete frames only).  Unknowns:
+    the static pivot p, A's shape w about it and one rotation per frame; the fit
+    minimises the summed squared vertex residuals (the maximum-likelihood fit under
+    isotropic Gaussian vertex noise), each frame's weighted by ``weights`` (``(V,)``,
+    default 1; the robust fit, :func:`robust_rotation_fit`, passes its IRLS weights),
+    by alternating two exact steps, in complex arithmetic:
+
+    * given the rotations u_t = e^{iθ_t}, p and w are linear; eliminating w gives
+      ``p = (mean_t c_t - ū mean_t(conj(u_t) c_t)) / (1 - |ū|^2)``, c_t the centroid
+      of A'_t, ū the mean of u_t and the means weighted (the centroid's circle fit
+      with known angles);
+    * given p and w, each u_t is the phase of Σ_i conj(w_i) (A'_t,i - p) (2-D
+      Procrustes about the fixed pivot).
+
+    ``scaled``: the similarity model ``A'_t,i = p + α_t w_i`` with a complex α_t (a
+    turn and a scale per frame: a part that foreshortens as it turns out of the image
+    plane keeps its joint fixed): the same steps with ``p = (Σ|α|² C - Σα D) /
+    (Σ|α|² - |Σα|²)`` (C = Σ c_t, D = Σ conj(α_t) c_t, weighted means) and α_t the
+    least-squares factor.  The rotations start from a Procrustes alignment of the
+    frames, or from ``start`` (initial α: a warm start, e.g. the previous IRLS
+    round's).  Returns ``(p or None, alpha (V,), w (n,))``."""
     wt = np.ones(len(z)) if weights is None else np.asarray(weights, float)
     wt = wt / max(wt.sum(), 1e-300)
     cent = z.mean(axis=1)
@@ -687,42 +706,6 @@ def _angles_and_spread(alpha: np.ndarray, weights: np.ndarray | None = None):
     wt = wt / max(wt.sum(), 1e-300)
     u = alpha / np.maximum(np.abs(alpha), 1e-300)
     return np.unwrap(np.angle(u / u[0])), float(1 - abs(np.sum(wt * u)) ** 2)
-
-
-def fit_rotation_about_static_pivot(a_prime: np.ndarray, iterations: int = 500,
-                                    tol: float = 1e-10, weights: np.ndarray | None = None,
-                                    scaled: bool = False):
-    """Fit ``A'_t,i = p + R(θ_t) w_i`` to all frames at once: the rigid-rotation model.
-
-    ``a_prime`` is ``(V, n, 2)``, complete frames only.  Unknowns: the static pivot p,
-    A's shape w about it and one rotation per frame; the fit minimises the summed
-    squared vertex residuals (the maximum-likelihood fit under isotropic Gaussian
-    vertex noise), each frame's weighted by ``weights`` (``(V,)``, default 1; the
-    robust fit, :func:`robust_rotation_fit`, passes its IRLS weights), by alternating
-    two exact steps, in complex arithmetic:
-
-    * given the rotations u_t = e^{iθ_t}, p and w are linear; eliminating w gives
-      ``p = (mean_t c_t - ū mean_t(conj(u_t) c_t)) / (1 - |ū|^2)``, c_t the centroid
-      of A'_t, ū the mean of u_t and the means weighted (the centroid's circle fit
-      with known angles);
-    * given p and w, each u_t is the phase of Σ_i conj(w_i) (A'_t,i - p) (2-D
-      Procrustes about the fixed pivot).
-
-    ``scaled``: the similarity model ``A'_t,i = p + α_t w_i`` with a complex α_t (a
-    turn and a scale per frame: a part that foreshortens as it turns out of the image
-    plane keeps its joint fixed): the same steps with ``p = (Σ|α|² C - Σα D) /
-    (Σ|α|² - |Σα|²)`` (C = Σ c_t, D = Σ conj(α_t) c_t, weighted means) and α_t the
-    least-squares factor.  The rotations start from a Procrustes alignment of the
-    frames.  Returns ``(pivot (2,), theta (V,), spread)``: θ_t unwrapped and relative
-    to the first frame, and spread = 1 - |ū|^2 of the unit rotations (0 for no
-    rotation: then p is undefined and returned as None).
-    """
-    z = _as_complex(a_prime)
-    p, alpha, _ = _fit_about_pivot(z, weights, scaled, iterations, tol)
-    theta, spread = _angles_and_spread(alpha, weights)
-    if p is None or spread < 1e-14:
-        return None, theta, spread
-    return np.array([p.real, p.imag]), theta, spread
 
 
 #: robust losses of the joint fit (scipy.optimize.least_squares' names), "linear" = none
@@ -789,7 +772,7 @@ def foreshortens(a_prime: np.ndarray) -> bool:
 
 def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: int = 4,
                         motion: str = "rigid"):
-    """:func:`fit_rotation_about_static_pivot` under a robust loss, by iteratively
+    """:func:`_fit_about_pivot` (the joint model's least-squares fit) under a robust loss, by iteratively
     re-weighted least squares over frames (issue 12 item 3: tracker glitches).
 
     A real tracker jumps: in a few frames a feature is tens of pixels off.  Under the
@@ -804,7 +787,7 @@ def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: 
     (:func:`_spikes`), so that a glitch cannot drag a poorly conditioned pivot (a small
     turn) far enough to hide among the residuals; the later rounds weigh every frame.
     ``loss="linear"`` is the plain fit.  ``motion``: ``"rigid"``, ``"similarity"``
-    (``scaled`` in :func:`fit_rotation_about_static_pivot`) or ``"auto"``: the
+    (``scaled`` in :func:`_fit_about_pivot`) or ``"auto"``: the
     similarity model when A's size in B's frame varies (:func:`foreshortens`).
 
     Returns ``(pivot, theta, spread, weights (V,), outliers (V,) bool, scales (V,))``:
@@ -918,7 +901,7 @@ def windowed_static_pivots(a_prime: np.ndarray, valid: np.ndarray, theta: np.nda
 
     Uses the joint fit's rotations θ_t (one per valid frame, ``theta``) and, for each
     window [t, t+Δ], the closed-form pivot given the rotations (see
-    :func:`fit_rotation_about_static_pivot`), from running sums.  Returns
+    :func:`_fit_about_pivot`), from running sums.  Returns
     ``(starts, estimates (K, 2), weights (K,), spans (K,))``: the weight is the
     window's circular spread 1 - |ū|^2 (the pivot's information is proportional to
     it) and the span its rotation range max θ - min θ.

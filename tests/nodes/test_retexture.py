@@ -569,7 +569,8 @@ def test_a_neck_no_frame_sees_behind_moves_with_head_and_torso():
                    tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames))
     out = r.render(3)
     neck = (slice(28, 34), slice(42, 48))               # its lower part, by the torso
-    assert r.background is not None and r._unseen[neck].all()
+    r.background                 # builds the clean plate and its never-seen mask
+    assert r._unseen[neck].all()
     assert out.pixels["subject.matte"][neck].min() >= 0.75
     plate = drawn.plate.frame(1004).stack("RGB")
     assert np.abs(out.stack("RGB") - plate)[neck].max() < 0.12

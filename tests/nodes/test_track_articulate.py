@@ -137,6 +137,8 @@ def test_keys_and_lost_frames_are_untouched():
     assert np.isnan(new["shin"][8]).all()
     # with the shin lost at 8 the thigh there has only its hip: it stays as measured
     assert vertex_err(new["thigh"][8], truth["thigh"][8]) < 0.05
+    # at 9 both joints are there again: the thigh moved 30 px off is put back
+    assert vertex_err(new["thigh"][9], truth["thigh"][9]) < 0.05
 
 
 def test_an_affine_track_keeps_its_own_shape():

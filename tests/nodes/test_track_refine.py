@@ -124,7 +124,7 @@ def test_keys_are_passed_exactly_with_confidence(scene, refined):
             assert out.confidence[f][row] == 1.0
         c = out.confidence[f]
         assert np.isfinite(c).all() and ((c >= 0) & (c <= 1)).all()
-    # the turned part is scored better where the refinement put it back
+    # the turned part keeps a real score where the refinement put it back
     assert np.nanmean(out.confidence["pink"][list(TURNED)]) > 0.5
 
 

@@ -224,6 +224,12 @@ def test_blend_sweeps_weights_go_to_one_at_each_key():
     assert np.array_equal(out[0], fw[0]) and np.array_equal(out[10], bw[10])
     assert np.allclose(out[5], 0.5) and (np.diff(out[:, 0, 0]) >= 0).all()
     assert np.diff(out[:, 0, 0]).max() < 0.2
+    # smoothstep, flat at the keys (no jump beside them): 0.028 one frame in, where a
+    # linear blend would give 0.1
+    assert out[1, 0, 0] == pytest.approx(3 * 0.1 ** 2 - 2 * 0.1 ** 3)
+    # confidence to the 4th: a sweep at half confidence counts 1/16
+    out_c, _ = T.blend_sweeps((fw, np.full(n, 0.5)), (bw, c), {0, 10}, n)
+    assert out_c[5, 0, 0] == pytest.approx(1 / (1 + 0.5 ** 4))
 
 
 def test_user_errors_name_the_node_and_the_feature():
