@@ -111,7 +111,7 @@ def main():
     base_secs = time.perf_counter() - t0
     so, lines_o = score(ours)
     sb, lines_b = score(base)
-    print(f"TrackFeatures (model {a.model}), {secs:.0f} s for 81 frames:")
+    print(f"TrackFeatures (model {a.model}), {secs:.0f} s for the clip:")
     print("\n".join("  " + l for l in lines_o[:-2] + lines_o[-1:]))
     print(f"baseline DIS flow + RANSAC similarity, {base_secs:.0f} s:")
     print("\n".join("  " + l for l in lines_b[:-2] + lines_b[-1:]))

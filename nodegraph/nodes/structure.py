@@ -169,11 +169,9 @@ def _edge_attributes(d: PairDecision) -> dict:
                 pivot=np.mean(list(d.estimates.values()), axis=0), estimates=d.estimates)
 
 
-def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = DEFAULT_K,
-                     min_quality: float = DEFAULT_MIN_QUALITY, decision: str = "quality",
-                     max_score: float = DEFAULT_MAX_SCORE,
-                     decisions: list[PairDecision] | None = None) -> nx.Graph:
-    """The undirected graph of kept pairs (docs/thesis.md items 9-10; :func:`decide_pairs`).
+def candidate_joints(features: Iterable[str], decisions: list[PairDecision]) -> nx.Graph:
+    """The undirected graph of the pairs :func:`decide_pairs` kept (docs/thesis.md items
+    9-10).
 
     Each edge carries ``quality`` (the geometric mean of the two Qs, i.e. eq. 7.24
     with r1 averaged over the two directions), ``rank`` (what cycles are broken by:
@@ -181,9 +179,6 @@ def candidate_joints(pivots: Pivots, features: Iterable[str], k: float | None = 
     the two estimates, frame-1 world coordinates) and ``estimates`` {about-feature:
     pivot of the other about it}.
     """
-    features = list(features)
-    if decisions is None:
-        decisions = decide_pairs(pivots, features, k, min_quality, decision, max_score)
     g = nx.Graph()
     g.add_nodes_from(features)
     for d in decisions:
@@ -371,7 +366,7 @@ def _prefer_reaching_joints(scores: dict, best: frozenset, g: nx.Graph) -> froze
         return best
 
     def key(edges):
-        return (round(sum(g.edges[tuple(e)].get("reach", 0.0) for e in edges), 3), scores[edges])
+        return (round(sum(g.edges[tuple(e)]["reach"] for e in edges), 3), scores[edges])
 
     return min(ties, key=key)
 
@@ -423,7 +418,7 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
         sub.add_nodes_from(sorted(block, key=order.get))
         for a, b in g.subgraph(block).edges:
             e = g.edges[a, b]
-            sub.add_edge(a, b, weight=float(np.log(max(e.get("rank", e["quality"]), 1e-300))))
+            sub.add_edge(a, b, weight=float(np.log(max(e["rank"], 1e-300))))
         in_block.update(frozenset(e) for e in sub.edges)
         if on_cycle == "max_quality" or tracks is None:
             best = nx.maximum_spanning_tree(sub, weight="weight", algorithm="kruskal")
@@ -433,9 +428,9 @@ def break_cycles(g: nx.Graph, on_cycle: str = "spanning_tree",
         forest.add_edges_from(best.edges)
         dropped = sorted(((a, b, g.edges[a, b]) for a, b in sub.edges
                           if not best.has_edge(a, b)),
-                         key=lambda e: -e[2].get("rank", e[2]["quality"]))
+                         key=lambda e: -e[2]["rank"])
         notes.append(", ".join(
-            f"{a}-{b} (" + (f"score={e['score']:.2f}, " if np.isfinite(e.get("score", np.nan))
+            f"{a}-{b} (" + (f"score={e['score']:.2f}, " if np.isfinite(e["score"])
                             else "") + f"Q={e['quality']:.3f})" for a, b, e in dropped))
     for a, b in g.edges:            # bridges: every joint outside a cyclic block stays
         if frozenset((a, b)) not in in_block:
@@ -730,7 +725,7 @@ def recover_structure(tracks: Tracks, pivots: Pivots, k: float | None = DEFAULT_
     for d in decisions:
         if not d.accepted:
             log.info("RecoverStructure: pair %s-%s rejected: %s", d.a, d.b, d.reason)
-    g = candidate_joints(pivots, features, decisions=decisions)
+    g = candidate_joints(features, decisions)
     means = feature_means(tracks, features)
     g = break_cycles(g, on_cycle=on_cycle, warn=warn, tracks=tracks, means=means)
     g = attach_to_dolls(g, decisions, attach=attach, warn=warn)
