@@ -365,8 +365,8 @@ class Alignment:
 
 def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                    occluder=None, iterations: int = 20, eps: float = 0.02,
-                   coarsest: int | None = None, anchors=(), stiffness: float = 0.3
-                   ) -> Alignment:
+                   coarsest: int | None = None, anchors=(), stiffness: float = 0.3,
+                   start: Alignment | None = None) -> Alignment:
     """Inverse-compositional Lucas-Kanade of a template pyramid onto a target pyramid.
 
     ``templates[l]`` is the :class:`Template` at level ``l`` (None: skip the level),
@@ -395,11 +395,13 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
     with little texture (a forearm, black shorts) is held at its joint instead of
     rotating freely (thesis 7.3: the doll's physical constraints refine the tracks).
     With anchors the start guard is off (the anchor cost is part of the objective).
+    ``start``: the start's score (this function with ``iterations=0`` and the same
+    arguments), when the caller has it already.
     """
     H = np.asarray(H0, np.float64).copy()
     levels = [l for l in range(len(templates)) if templates[l] is not None and l < len(target)
               and (coarsest is None or l <= coarsest)]
-    if iterations > 0 and levels and not anchors:
+    if iterations > 0 and levels and not anchors and start is None:
         start = align_template(templates, target, H0, model, occluder, 0, eps, coarsest)
     result_vis, result_zncc, converged = 0.0, 0.0, False
     for level in sorted(levels, reverse=True):
@@ -692,14 +694,17 @@ class _Tracker:
                 for i_start, H0 in enumerate(starts):
                     if not _plausible(H0, P, st["good"]):
                         continue
+                    at0 = align_template(ktpl, self.pyr[t], H0, self.model, occ,
+                                         iterations=0, coarsest=self.key_coarsest)
+                    # (not lost: at0 is the very score the alignment guards its start
+                    # with, so it is not computed twice)
                     a = align_template(ktpl, self.pyr[t], H0, self.model, occ,
-                                       coarsest=None if st["lost"] else self.key_coarsest)
+                                       coarsest=None if st["lost"] else self.key_coarsest,
+                                       start=None if st["lost"] else at0)
                     # drift correction (after Matthews, Ishikawa & Baker 2004): the
                     # key's alignment replaces the start only if it matches the key
                     # at least as well and stays near (else it wandered off into
                     # another basin: a big change of appearance, blur)
-                    at0 = align_template(ktpl, self.pyr[t], H0, self.model, occ,
-                                         iterations=0, coarsest=self.key_coarsest)
                     d = np.linalg.norm(apply_warp(a.warp, P) - apply_warp(H0, P), axis=1).mean()
                     if not ((st["lost"] or d <= self.drift_tolerance * max(1.0, _radius(P))) and
                             self.score(a) >= self.score(at0) - 0.02 and
