@@ -496,16 +496,17 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
     layers = {f: float(np.nanmedian(first.layers[f])) for f in first.polygons}
     conf_first = {f: np.nan_to_num(np.asarray(first.confidence.get(
         f, np.ones(T)), np.float64), nan=0.0) for f in first.polygons}
-    background, tol = plate_background(
+    background, tol, untrusted = plate_background(
         frames_rgb, lambda i: [p[i] for p in first.polygons.values()], background)
     fds = []
     for t in wrap(range(T)):
-        fg = background_weight(frames_rgb[t], background, tol)
+        fg = background_weight(frames_rgb[t], background, tol, untrusted)
         fds.append(frame_data(frames_rgb[t], levels, fg))
 
     def bg_weight_of(t):
         return lambda x0, y0, x1, y1: background_weight(
-            _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol)
+            _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol,
+            None if untrusted is None else _crop(untrusted, x0, y0, x1, y1))
 
     poses = fit_poses(first, skeleton)
     out_polys = {f: np.array(first.polygons[f], np.float64) for f in first.polygons}
@@ -645,7 +646,7 @@ class RefineTracks(Node):
     docstring of nodegraph/nodes/track_refine.py.
     """
 
-    version = 2
+    version = 3
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "first-pass tracks (TrackFeatures), with confidence"),
               Input("skeleton", Skeleton, "the doll recovered from the first pass "

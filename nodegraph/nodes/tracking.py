@@ -502,7 +502,8 @@ def smoothstep(x):
     return x * x * (3 - 2 * x)
 
 
-def background_weight(display_rgb: np.ndarray, background: np.ndarray, tolerance: float):
+def background_weight(display_rgb: np.ndarray, background: np.ndarray, tolerance: float,
+                      untrusted: np.ndarray | None = None):
     """Per-pixel weight (H, W) float32: 0 where the frame matches the static background
     (colour distance under ``2 tolerance``), 1 from ``4 tolerance``, smooth between.
 
@@ -510,9 +511,15 @@ def background_weight(display_rgb: np.ndarray, background: np.ndarray, tolerance
     where the background is (TRACKING_NOTES: thin limbs left behind), so they get no
     vote.  ``tolerance`` is the typical colour difference of background pixels from the
     clean plate (noise, grain, compression): see :func:`background_tolerance`.
+    ``untrusted`` (same crop, 0..1; None: nowhere) is where the clean plate itself is
+    not to be believed (:func:`plate_background`): there no pixel is taken for
+    background.
     """
     d = np.sqrt(((np.asarray(display_rgb, np.float32) - background) ** 2).sum(-1))
-    return smoothstep((d - 2 * tolerance) / (2 * tolerance)).astype(np.float32)
+    w = smoothstep((d - 2 * tolerance) / (2 * tolerance)).astype(np.float32)
+    if untrusted is not None:
+        w = w + untrusted * (1.0 - w)
+    return w
 
 
 def background_tolerance(frames_rgb, background, clear_masks) -> float:
@@ -1182,13 +1189,14 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
 
     if background is None:
         first = one_pass(None)
-        background, tol = plate_background(
+        background, tol, untrusted = plate_background(
             frames_rgb, lambda i: [p[i] for p in first.polygons.values()])
     else:
-        background, tol = plate_background(
+        background, tol, untrusted = plate_background(
             frames_rgb, lambda i: [k[i] for k in keys.values() if i in k], background)
     result = one_pass(lambda t, x0, y0, x1, y1: background_weight(
-        _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol))
+        _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol,
+        None if untrusted is None else _crop(untrusted, x0, y0, x1, y1)))
     if articulate and len(keys) > 1:
         result = articulated_result(one_pass.tracker, result)
     return result
@@ -1225,24 +1233,38 @@ def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> Tra
     return TrackResult(polys, conf)
 
 
+#: the share of the sampled frames in which a pixel must be clear of the tracked
+#: polygons for the estimated clean plate to be trusted there (see plate_background)
+MIN_CLEAR_SHARE = 0.2
+
+
 def plate_background(frames_rgb, polygons_at, background=None):
-    """The clean plate and the colour distance under which a pixel matches it.
+    """The clean plate, the colour distance under which a pixel matches it, and where
+    the plate can be trusted.
 
     ``polygons_at(i)`` lists the subject's polygons at frame index ``i`` (the first
     pass's, or the keys'): the clean plate is estimated outside them (dilated) when not
     given, and its tolerance is measured on sampled frames where they do not reach.
-    Returns ``(background (H, W, 3) float32, tolerance)``."""
+    An estimated plate is trusted only where at least ``MIN_CLEAR_SHARE`` of the
+    sampled frames were clear: where the subject nearly always is (a torso, arms held
+    by the sides), the few frames the polygons leave clear are mostly the subject's own
+    rim the rough polygons missed, so their median is a ghost of the subject, and a
+    background test against it would throw the subject's own pixels away.  A given
+    plate is trusted everywhere.  Returns ``(background (H, W, 3) float32, tolerance,
+    untrusted (H, W) float32, 1 where it is not trusted, or None)``."""
     T = len(frames_rgb)
     H, W = frames_rgb[0].shape[:2]
+    untrusted = None
     if background is None:
         dilate = max(3, int(round(0.008 * max(H, W))))
         background, clear, pick = estimate_background(frames_rgb, polygons_at, dilate)
+        untrusted = (clear.sum(axis=0) < MIN_CLEAR_SHARE * len(pick)).astype(np.float32)
     else:
         background = np.asarray(background, np.float32)
         pick = spaced_indices(T, 10)
         clear = [fill_polygons(polygons_at(i), (H, W)) == 0 for i in pick]
     sampled = [frames_rgb[i] for i in pick]
-    return background, background_tolerance(sampled, background, clear)
+    return background, background_tolerance(sampled, background, clear), untrusted
 
 
 def read_display_frames(ctx, plate: Frames, background: Image | None):
@@ -1314,7 +1336,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 4
+    version = 5
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -166,6 +166,36 @@ def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
         assert np.nanmax(err) < 1.0, (background is None, err)
 
 
+def test_a_clean_plate_ghost_where_the_subject_nearly_always_is_is_not_trusted():
+    # a block that never moves; its tracked polygon is right in 22 of 25 frames and
+    # wrongly far away in 3 (a tracking failure): the only "clear" samples of the
+    # block's pixels show the block itself, so the estimated clean plate has its ghost
+    bg = texture(5)
+    block_tex = texture(6, scale=1.5) * 0.5 + 0.45
+    block = np.array([[60, 40], [100, 40], [100, 80], [60, 80.0]])
+    frame = compose(bg, [(block_tex, block, np.eye(3))])
+    frames = [np.repeat(frame[..., None], 3, -1)] * 25
+    away = block + (-45, 0)
+
+    def polygons_at(i):
+        return [away if i in (3, 11, 19) else block]
+    plate, tol, untrusted = T.plate_background(frames, polygons_at)
+    inside = T.fill_polygons([block + [(2, 2), (-2, 2), (-2, -2), (2, -2)]], (H, W)) > 0
+    assert np.abs(plate[inside] - frames[0][inside]).max() < 1e-3    # the ghost
+    naive = T.background_weight(frames[0], plate, tol)
+    assert naive[inside].max() == 0.0        # the block taken for background
+    # clear in 3 of 25 samples (under MIN_CLEAR_SHARE): the plate is not believed there
+    assert untrusted[inside].min() == 1.0
+    assert T.background_weight(frames[0], plate, tol, untrusted)[inside].min() == 1.0
+    # clear in every frame but the 3: believed, and matches
+    far = np.zeros((H, W), bool)
+    far[:, 140:] = True
+    assert untrusted[far].max() == 0.0
+    assert T.background_weight(frames[0], plate, tol, untrusted)[far].max() == 0.0
+    # a given clean plate is believed everywhere
+    assert T.plate_background(frames, polygons_at, bg[..., None].repeat(3, -1))[2] is None
+
+
 def test_a_nearer_part_crossing_does_not_pull_a_farther_one():
     bg = texture(7)
     far_tex, near_tex = texture(8, scale=2.0), texture(9, scale=2.0)
