@@ -138,8 +138,35 @@ def apply_warp(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Points ``(N, 2)`` through the 3x3 warp ``H`` (homogeneous, column vectors)."""
     p = np.asarray(points, np.float64)
     q = p @ H[:2, :2].T + H[:2, 2]
+    if H[2, 0] == 0.0 and H[2, 1] == 0.0 and H[2, 2] == 1.0:
+        return q                      # affine (similarity tracks): no division
     w = p @ H[2, :2] + H[2, 2]
     return q / w[:, None]
+
+
+def invert_warp(H: np.ndarray) -> np.ndarray:
+    """The inverse of a 3x3 warp; an affine one in closed form (the tracker inverts a
+    few hundred thousand small warps per shot: np.linalg.inv's overhead is most of
+    their cost)."""
+    if H[2, 0] == 0.0 and H[2, 1] == 0.0 and H[2, 2] == 1.0:
+        a, b, c, d = H[0, 0], H[0, 1], H[1, 0], H[1, 1]
+        det = a * d - b * c
+        if det != 0.0:
+            ia, ib, ic, id_ = d / det, -b / det, -c / det, a / det
+            tx, ty = H[0, 2], H[1, 2]
+            return np.array([[ia, ib, -(ia * tx + ib * ty)],
+                             [ic, id_, -(ic * tx + id_ * ty)], [0.0, 0.0, 1.0]])
+    return np.linalg.inv(H)
+
+
+def level_warp(H: np.ndarray, level: int) -> np.ndarray:
+    """``S H S^-1`` with ``S = diag(2^-level, 2^-level, 1)``: a full-resolution warp
+    as it acts on pyramid level ``level``'s coordinates (negative: back up)."""
+    s = 0.5 ** level
+    out = np.array(H, np.float64)
+    out[:2, 2] *= s
+    out[2, :2] /= s
+    return out
 
 
 def fit_warp(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarray:
@@ -406,24 +433,25 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
     result_vis, result_zncc, converged = 0.0, 0.0, False
     for level in sorted(levels, reverse=True):
         tpl, img = templates[level], target[level]
-        S = np.diag([0.5 ** level, 0.5 ** level, 1.0])
-        Hl = S @ H @ np.linalg.inv(S)
+        Hl = level_warp(H, level)
         N = np.array([[1 / tpl.radius, 0, -tpl.centre[0] / tpl.radius],
                       [0, 1 / tpl.radius, -tpl.centre[1] / tpl.radius], [0, 0, 1]])
-        Ninv = np.linalg.inv(N)
+        Ninv = np.array([[tpl.radius, 0, tpl.centre[0]], [0, tpl.radius, tpl.centre[1]],
+                         [0, 0, 1.0]])
         probe = tpl.points[:: max(1, tpl.size // 50)]   # the convergence test's points
         occ_w = None
         for it in range(iterations):
             q = apply_warp(Hl, tpl.points)
             vals = _sample(img, q)
-            w = tpl.weights * np.isfinite(vals)
+            finite = np.isfinite(vals)
+            w = tpl.weights * finite
             if occluder is not None and (it == 0 or it % 5 == 0):
                 occ_w = 1.0 - occluder(level, q)
             if occ_w is not None:
                 w = w * occ_w
             if w.sum() < 0.2 * tpl.weights.sum() or w.sum() < 8:
                 break
-            vals = np.nan_to_num(vals)
+            vals = np.where(finite, vals, 0.0)
             sw = w.sum()
             tm, im = (w * tpl.values).sum() / sw, (w * vals).sum() / sw
             vt = (w * (tpl.values - tm) ** 2).sum()
@@ -456,20 +484,19 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             except np.linalg.LinAlgError:
                 break
             D = Ninv @ _delta_matrix(dp, model) @ N
-            Hl = Hl @ np.linalg.inv(D)
+            Hl = Hl @ invert_warp(D)
             Hl /= Hl[2, 2]
             step = np.abs(apply_warp(D, probe) - probe).max()
             if step < eps:
                 converged = True
                 break
-        H = np.linalg.inv(S) @ Hl @ S
+        H = level_warp(Hl, -level)
         H /= H[2, 2]
     # the score, at the finest level used
     if levels:
         level = min(levels)
         tpl, img = templates[level], target[level]
-        S = np.diag([0.5 ** level, 0.5 ** level, 1.0])
-        q = apply_warp(S @ H @ np.linalg.inv(S), tpl.points)
+        q = apply_warp(level_warp(H, level), tpl.points)
         vals = _sample(img, q)
         w = tpl.weights * np.isfinite(vals)
         if occluder is not None:
@@ -562,7 +589,7 @@ class TrackResult:
 def _velocity_prediction(history):
     """Constant-velocity guess of the next warp from the last two (similarity-ish)."""
     if len(history) >= 2 and history[-2] is not None and history[-1] is not None:
-        G = history[-1] @ np.linalg.inv(history[-2])
+        G = history[-1] @ invert_warp(history[-2])
         return G @ history[-1]
     return history[-1]
 
@@ -673,7 +700,7 @@ class _Tracker:
                     prev_poly = apply_warp(Hp, P)
                     prev_near = self.nearer_mask(self._prev_polys, f) if prev_t is not None else None
                     ptpl = self.templates(prev_t, prev_poly, prev_near)
-                    G0 = Hstart @ np.linalg.inv(Hp)
+                    G0 = Hstart @ invert_warp(Hp)
                     chain = align_template(ptpl, self.pyr[t], G0, self.model, occ)
                     Hc = chain.warp @ Hp
                     starts = [Hc, Hstart]
@@ -728,7 +755,7 @@ class _Tracker:
                     conf[f][t] = c
                     self._match[f] = best.zncc
                     if not st["lost"]:
-                        motion[f] = best.warp @ np.linalg.inv(st["hist"][-1])
+                        motion[f] = best.warp @ invert_warp(st["hist"][-1])
                         st["vel"] = motion[f]
                     st.pop("drift", None)
                     st["hist"] = (st["hist"] + [best.warp])[-2:]
@@ -888,8 +915,7 @@ class _Tracker:
             if not new.any():
                 continue
             img = self.pyr[t][level]
-            S = np.diag([0.5 ** level, 0.5 ** level, 1.0])
-            Hl = S @ H @ np.linalg.inv(S)
+            Hl = level_warp(H, level)
             q = apply_warp(Hl, tp.points)
             vals = _sample(img, q)
             ok = np.isfinite(vals)

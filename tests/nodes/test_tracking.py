@@ -147,6 +147,23 @@ def test_keys_pass_through_exactly_and_no_jump_beside_them():
     assert (step - true_step).max() < 0.6
 
 
+def test_warp_inverse_and_level_change_match_the_matrix_algebra():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        A = np.eye(3)
+        A[:2] = rng.normal(size=(2, 3))             # affine: the closed form
+        P = rng.normal(size=(3, 3))
+        P[2, 2] = 1.0                               # perspective: the general inverse
+        for Hm in (A, P):
+            assert np.allclose(T.invert_warp(Hm) @ Hm, np.eye(3))
+            pts = rng.normal(size=(5, 2)) * 50
+            for level in (1, 3):
+                S = np.diag([0.5 ** level, 0.5 ** level, 1.0])
+                assert np.allclose(T.level_warp(Hm, level), S @ Hm @ np.linalg.inv(S))
+                assert np.allclose(T.apply_warp(T.level_warp(Hm, level), pts * 0.5 ** level),
+                                   T.apply_warp(Hm, pts) * 0.5 ** level)
+
+
 def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
     # a thin bar slides over a textured static background; its key polygon is three
     # times as wide as the bar: two thirds of it is background that stays put
