@@ -622,16 +622,13 @@ class _Tracker:
         self._match = {}           # feature -> the correlation of its result at this frame
         self.grow_confidence = 0.5 * (1 + min_confidence)
 
-    # -- masks (rasterised over the polygons' own boxes: a full-frame raster per
-    #    feature and frame would cost more than the alignment itself at 1920x1080)
+    # -- masks (computed on crops: a full-resolution raster per feature and frame
+    #    would cost more than the alignment itself at 1920x1080)
     def nearer_mask(self, polys_t, feature):
         """The features nearer than ``feature`` at a frame, as a :class:`NearerMask`."""
         lay = self.layers[feature]
         near = [p for g, p in polys_t.items() if self.layers[g] > lay and p is not None]
-        if not near:
-            return None
-        H, W = self.pyr[0][0].shape
-        return NearerMask(near, self.occlusion_dilate, (W, H))
+        return NearerMask(near, self.occlusion_dilate) if near else None
 
     def _bg_at(self, t):
         """Frame ``t``'s background weight as ``fn(x0, y0, x1, y1)`` (a crop), from the
@@ -989,8 +986,7 @@ def feature_neighbours(keys, reach: float = 0.5) -> dict:
 def _exact(nearer, margin: int = 1):
     """A :class:`NearerMask`'s polygons with at most ``margin`` pixels' margin (1: the
     rim the anti-aliasing and smoothing blend; None stays None)."""
-    return None if nearer is None else NearerMask(nearer.polygons, min(nearer.dilate, margin),
-                                                  nearer.bounds)
+    return None if nearer is None else NearerMask(nearer.polygons, min(nearer.dilate, margin))
 
 
 class _Occluder:
@@ -1028,20 +1024,13 @@ class _Occluder:
 
 
 class NearerMask:
-    """The union of nearer features' polygons, grown by ``dilate`` pixels (full-
-    resolution pixels).  Rasterised once, on first use, over the polygons' own box
-    (within ``bounds`` = (width, height) of the frame and a margin, if given): an
-    alignment asks for it at every few iterations and every score, and a raster per
-    request cost more than the alignment's arithmetic.  A box too big to hold (a wild
-    polygon, no bounds) is rasterised per request instead."""
+    """The union of nearer features' polygons, grown by ``dilate`` pixels, rasterised
+    on demand over a box (full-resolution pixels)."""
 
-    MAX_PIXELS = 1 << 24
+    def __init__(self, polygons, dilate: int):
+        self.polygons, self.dilate = polygons, int(dilate)
 
-    def __init__(self, polygons, dilate: int, bounds=None):
-        self.polygons, self.dilate, self.bounds = polygons, int(dilate), bounds
-        self._raster = None
-
-    def _rasterise(self, x0, y0, x1, y1) -> np.ndarray:
+    def crop(self, x0, y0, x1, y1) -> np.ndarray:
         d = self.dilate
         m = fill_polygons(self.polygons, (int(y1 - y0) + 2 * d, int(x1 - x0) + 2 * d),
                           1.0, (x0 - d, y0 - d))
@@ -1050,58 +1039,13 @@ class NearerMask:
             m = m[d:m.shape[0] - d, d:m.shape[1] - d]
         return m
 
-    def raster(self):
-        """``(x0, y0, mask)``: the mask over a box that holds all of it (within the
-        bounds), or None where that box is too big to hold."""
-        if self._raster is None:
-            pts = [np.asarray(p, np.float64) for p in self.polygons]
-            pts = [p for p in pts if p.ndim == 2 and len(p) >= 3 and np.isfinite(p).all()]
-            if not pts:
-                self._raster = (0, 0, np.zeros((0, 0), np.uint8))
-                return self._raster
-            allp = np.concatenate(pts)
-            # a pixel is in when its centre is: its index is within a pixel of the
-            # polygons' extent, then the dilation's
-            x0, y0 = np.floor(allp.min(0)).astype(np.int64) - self.dilate - 1
-            x1, y1 = np.ceil(allp.max(0)).astype(np.int64) + self.dilate + 2
-            if self.bounds is not None:
-                pad = 64 + self.dilate
-                x0, y0 = max(x0, -pad), max(y0, -pad)
-                x1, y1 = min(x1, self.bounds[0] + pad), min(y1, self.bounds[1] + pad)
-                x1, y1 = max(x1, x0), max(y1, y0)
-            if (x1 - x0) * (y1 - y0) > self.MAX_PIXELS:
-                self._raster = False
-            else:
-                self._raster = (int(x0), int(y0), self._rasterise(x0, y0, x1, y1))
-        return self._raster or None
-
-    def crop(self, x0, y0, x1, y1) -> np.ndarray:
-        got = self.raster()
-        if got is None:
-            return self._rasterise(x0, y0, x1, y1)
-        X0, Y0, m = got
-        out = np.zeros((int(y1 - y0), int(x1 - x0)), np.uint8)
-        sx0, sy0 = max(x0, X0), max(y0, Y0)
-        sx1, sy1 = min(x1, X0 + m.shape[1]), min(y1, Y0 + m.shape[0])
-        if sx1 > sx0 and sy1 > sy0:
-            out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = m[sy0 - Y0:sy1 - Y0, sx0 - X0:sx1 - X0]
-        return out
-
     def at(self, points) -> np.ndarray:
         """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
         xy = np.floor(points).astype(np.int64)
-        got = self.raster()
-        if got is None:
-            X0, Y0 = xy.min(0)
-            m = self._rasterise(X0, Y0, *(xy.max(0) + 1))
-        else:
-            X0, Y0, m = got
-        xy = xy - (X0, Y0)
-        inside = ((xy[:, 0] >= 0) & (xy[:, 1] >= 0) &
-                  (xy[:, 0] < m.shape[1]) & (xy[:, 1] < m.shape[0]))
-        out = np.zeros(len(xy))
-        out[inside] = m[xy[inside, 1], xy[inside, 0]]
-        return out
+        X0, Y0 = xy.min(0)
+        X1, Y1 = xy.max(0) + 1
+        m = self.crop(X0, Y0, X1, Y1)
+        return m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
 
 
 def feature_joints(keys, neighbours, reach: float = 0.3) -> dict:

@@ -164,26 +164,6 @@ def test_warp_inverse_and_level_change_match_the_matrix_algebra():
                                    T.apply_warp(Hm, pts) * 0.5 ** level)
 
 
-def test_nearer_mask_raster_held_once_answers_like_a_raster_per_request():
-    rng = np.random.default_rng(4)
-    for trial in range(100):
-        polys = [rng.uniform(10, 150, (int(rng.integers(3, 7)), 2))
-                 for _ in range(int(rng.integers(1, 4)))]
-        polys.append(np.full((4, 2), np.nan))                  # skipped, as before
-        d = int(rng.integers(0, 4))
-        held = T.NearerMask(polys, d, (W, H))
-        pts = rng.uniform(-30, 190, (400, 2))
-        # a crop that holds all of the mask: the per-request raster, unclipped
-        whole = held._rasterise(-20, -20, 200, 200)
-        xy = np.floor(pts).astype(int) + 20
-        assert (held.at(pts) == whole[xy[:, 1], xy[:, 0]]).all(), trial
-        assert (held.crop(-20, -20, 200, 200) == whole).all(), trial
-        assert (held.crop(30, 40, 90, 70) == whole[60:90, 50:110]).all(), trial
-    # a box too big to hold falls back to a raster per request
-    wild = T.NearerMask([np.array([[0, 0], [1e7, 0], [1e7, 1e7]])], 2)
-    assert wild.raster() is None and wild.at(np.array([[5.0, 1.0]]))[0] == 1.0
-
-
 def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
     # a thin bar slides over a textured static background; its key polygon is three
     # times as wide as the bar: two thirds of it is background that stays put
