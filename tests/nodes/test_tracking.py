@@ -326,10 +326,12 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker clean is left out: it does not meet the 0.3 px target yet (0.34 px, median
-# 0.19: the near forearm is turned 90 degrees at its fastest swing; docs/tracking.md),
-# and a non-strict xfail could never fail.  Degraded it meets its 1.0 px target
-# (0.995 px), only just.
+# The walker clean is left out: it does not meet the 0.3 px target yet (0.330 px, median
+# 0.16: the near forearm, lost for a frame at its fastest swing, is picked up again
+# turned 40-60 degrees off; docs/tracking.md), and a non-strict xfail could never fail.
+# Degraded it meets its 1.0 px target (0.832 px), but that figure turns on the same
+# forearm: with the keys moved by 1e-6 px it is 0.54-0.58 px, and one change of the
+# masks' rasterisation alone gave 1.06 px.
 @pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
                                             ("contraption", False), ("contraption", True),
                                             ("walker", True)])
