@@ -2,7 +2,7 @@
 """The README's jumping-jacks figure from a run of graphs/jumping_jacks.json.
 
     nodegraph run graphs/jumping_jacks.json
-    python docs/jumping_jacks_image.py [--frames 21,35,75] [--out docs/images/jumping_jacks.jpg]
+    python docs/jumping_jacks_image.py [--frames 21,35,66] [--out docs/images/jumping_jacks.jpg]
 
 Top row: the tracked parts and the recovered doll over the plate (the graph's
 OverlayTracks PNGs); bottom row: the motion exaggerated x1.5 and re-textured (its
@@ -24,7 +24,7 @@ OUT = os.path.join(HERE, "..", "graphs", "out", "jumping_jacks")
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", default="21,35,75")
+    ap.add_argument("--frames", default="21,35,66")
     ap.add_argument("--out", default=os.path.join(HERE, "images", "jumping_jacks.jpg"))
     ap.add_argument("--crop", default="240,720", help="x range of the subject, px")
     a = ap.parse_args(argv)
