@@ -326,12 +326,12 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker clean is left out: it does not meet the 0.3 px target yet (0.330 px, median
-# 0.16: the near forearm, lost for a frame at its fastest swing, is picked up again
-# turned 40-60 degrees off; docs/tracking.md), and a non-strict xfail could never fail.
-# Degraded it meets its 1.0 px target (0.832 px), but that figure turns on the same
-# forearm: with the keys moved by 1e-6 px it is 0.54-0.58 px, and one change of the
-# masks' rasterisation alone gave 1.06 px.
+# The walker clean is left out: it does not meet the 0.3 px target (0.330 px here,
+# median 0.16, and 0.52-0.56 px with the keys moved by 1e-6 px: the near forearm, lost
+# for a frame at its fastest swing, is picked up again on the far forearm, the same
+# texture in luma; docs/tracking.md), and a non-strict xfail could never fail.
+# Degraded it meets its 1.0 px target here (0.832 px), but that figure turns on the
+# same forearm: with the keys moved by 1e-6 px it is 0.54, 0.58 and 1.00 px.
 @pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
                                             ("contraption", False), ("contraption", True),
                                             ("walker", True)])
