@@ -717,7 +717,15 @@ class _Tracker:
                     if g in motion:
                         starts.append(motion[g] @ base)
                 ktpl = self._key_template(f, st["ref"])
-                starts += self._hinged_starts(f, t, st, state, polys_t, starts[0], ktpl, occ)
+                if st["lost"] and self._anchors(f, t, state, polys_t):
+                    # a lost part that a tracked neighbour holds by its joint is looked
+                    # for again only hung from that joint (_joined, below): searched
+                    # freely, a fast limb lost for a frame was picked up on the other
+                    # limb, the same skin or stripes (the walker's forearms)
+                    starts = []
+                else:
+                    starts += self._hinged_starts(f, t, st, state, polys_t, starts[0], ktpl,
+                                                  occ)
                 best = None
                 # the chain and the constant-velocity guess both tried when they
                 # disagree: the chain's coarse levels can slide a striped or plain part
@@ -1362,7 +1370,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 5
+    version = 6
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

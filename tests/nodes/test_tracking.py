@@ -326,12 +326,10 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker clean is left out: it does not meet the 0.3 px target (0.330 px here,
-# median 0.16, and 0.52-0.56 px with the keys moved by 1e-6 px: the near forearm, lost
-# for a frame at its fastest swing, is picked up again on the far forearm, the same
-# texture in luma; docs/tracking.md), and a non-strict xfail could never fail.
-# Degraded it meets its 1.0 px target here (0.832 px), but that figure turns on the
-# same forearm: with the keys moved by 1e-6 px it is 0.54, 0.58 and 1.00 px.
+# The walker clean is left out: it does not meet the 0.3 px target (0.531 px, median
+# 0.15; 0.54-0.55 px with the keys moved by 1e-6 px: the near forearm at its fastest
+# swing; docs/tracking.md), and a non-strict xfail could never fail.  Degraded it meets
+# its 1.0 px target (0.616 px; 0.62-0.77 px with the keys moved, three seeds).
 @pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
                                             ("contraption", False), ("contraption", True),
                                             ("walker", True)])
