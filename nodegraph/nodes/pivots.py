@@ -772,8 +772,8 @@ def foreshortens(a_prime: np.ndarray) -> bool:
 
 def robust_rotation_fit(a_prime: np.ndarray, loss: str = "soft_l1", iterations: int = 4,
                         motion: str = "rigid"):
-    """:func:`_fit_about_pivot` (the joint model's least-squares fit) under a robust loss, by iteratively
-    re-weighted least squares over frames (issue 12 item 3: tracker glitches).
+    """:func:`_fit_about_pivot` (the joint model's least-squares fit) under a robust
+    loss, by iteratively re-weighted least squares over frames (issue 12 item 3: tracker glitches).
 
     A real tracker jumps: in a few frames a feature is tens of pixels off.  Under the
     squared loss such a frame drags the pivot; the robust loss ρ of

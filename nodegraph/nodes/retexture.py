@@ -1139,8 +1139,9 @@ class Retexturer:
         elsewhere).  Where the source point belongs to another part in the base frame
         (texture hidden there, or a nearer part's rim), the polygon-exact texture of
         the nearer-in-pose frames fills in by that share.  With ``stretch_joints``,
-        from that start, the inverse of forward skinning with the base frame's weights (:func:`.matte.
-        joint_skinning_weights`, :func:`.matte.inverse_skinning`): where it converges
+        from that start, the inverse of forward skinning with the base frame's weights
+        (:func:`.matte.joint_skinning_weights`, :func:`.matte.inverse_skinning`): where
+        it converges
         (the forward map of the source point within 0.5 px) and the weights there blend
         one part or a jointed pair, its sample replaces the backward blend's, so a
         joint's gap that opens far (a neck under a head turned away) is the skin there
@@ -1391,8 +1392,9 @@ class Retexture(Node):
     backward in one pass, so every output pixel gets a value: no holes; a warped
     sample whose source point another part owns in the base frame is dropped.  With
     ``stretch_joints`` (off by default: it about doubles mode="matte"'s time at
-    1920x1080), where a joint's gap opens far, that tears (a neck under a head turned away: its pixels,
-    nearer the arms' polygons, went partly with the arms), so from that start forward
+    1920x1080), where a joint's gap opens far, that tears (a neck under a head turned
+    away: its pixels, nearer the arms' polygons, went partly with the arms), so from
+    that start forward
     skinning is inverted by Newton's method, its weights evaluated where the pixel came
     from (in the base frame: rigid inside a polygon, outside them shared between the
     nearest part and the part across its nearest joint's pivot, a softmax of distances

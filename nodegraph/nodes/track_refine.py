@@ -65,6 +65,7 @@ TrackFeatures on branch trackrefine): median / p90 / lost 13.0 / 66.3 px / 5% ->
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -74,10 +75,10 @@ from ..errors import InputDataError
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import Frames, Image, Skeleton, Tracks
 from .pose import TreeModel, _rot, fit_poses
-from .tracking import (NearerMask, TrackResult, _crop, _radius, _sample, background_weight,
-                       blend_sweeps, build_template, downsample_mask, level_weight_map,
-                       luma_pyramid, plate_background, read_display_frames,
-                       weighted_zncc)
+from .tracking import (NearerMask, TrackResult, _radius, _sample, background_weight,
+                       background_weight_of, blend_sweeps, build_template, downsample_mask,
+                       level_weight_map, luma_pyramid, plate_background,
+                       read_display_frames, weighted_zncc)
 
 _JROT = np.array([[0.0, -1.0], [1.0, 0.0]])
 
@@ -503,10 +504,7 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
         fg = background_weight(frames_rgb[t], background, tol, untrusted)
         fds.append(frame_data(frames_rgb[t], levels, fg))
 
-    def bg_weight_of(t):
-        return lambda x0, y0, x1, y1: background_weight(
-            _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol,
-            None if untrusted is None else _crop(untrusted, x0, y0, x1, y1))
+    bg_weight = background_weight_of(frames_rgb, background, tol, untrusted)
 
     poses = fit_poses(first, skeleton)
     out_polys = {f: np.array(first.polygons[f], np.float64) for f in first.polygons}
@@ -534,7 +532,8 @@ def refine_tracks(frames_rgb, first: Tracks, skeleton: Skeleton, keys: dict,
                 polys = {g: keys[g][k] for g in first.polygons if g in keys and k in keys[g]}
                 lay = {g: layers[g] for g in polys}
                 template_cache[k] = key_templates(fds[k], polys, lay, model, key_pose(k),
-                                                  bg_weight_of(k), levels, max_points,
+                                                  functools.partial(bg_weight, k),
+                                                  levels, max_points,
                                                   occlusion_dilate)
             return {f: template_cache[k][f] for f in fs if f in template_cache[k]}
 

@@ -549,6 +549,18 @@ def background_weight(display_rgb: np.ndarray, background: np.ndarray, tolerance
     return w
 
 
+def background_weight_of(frames_rgb, background, tolerance: float, untrusted=None):
+    """``fn(t, x0, y0, x1, y1)``: :func:`background_weight` of frame ``t`` over a
+    full-resolution crop (zero outside the frame), what the trackers' ``bg_weight``
+    takes; ``background``, ``tolerance`` and ``untrusted`` as
+    :func:`plate_background` returns them."""
+    def fn(t, x0, y0, x1, y1):
+        return background_weight(
+            _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1),
+            tolerance, None if untrusted is None else _crop(untrusted, x0, y0, x1, y1))
+    return fn
+
+
 def background_tolerance(frames_rgb, background, clear_masks) -> float:
     """Median colour distance of the frames' clear (background) pixels from the clean
     plate: the noise floor the background test scales with (at least 1/255)."""
@@ -717,15 +729,15 @@ class _Tracker:
                     if g in motion:
                         starts.append(motion[g] @ base)
                 ktpl = self._key_template(f, st["ref"])
-                if st["lost"] and self._anchors(f, t, state, polys_t):
+                if not st["lost"]:
+                    starts += self._hinged_starts(f, t, st, state, polys_t, starts[0], ktpl,
+                                                  occ)
+                elif self._anchors(f, t, state, polys_t):
                     # a lost part that a tracked neighbour holds by its joint is looked
                     # for again only hung from that joint (_joined, below): searched
                     # freely, a fast limb lost for a frame was picked up on the other
                     # limb, the same skin or stripes (the walker's forearms)
                     starts = []
-                else:
-                    starts += self._hinged_starts(f, t, st, state, polys_t, starts[0], ktpl,
-                                                  occ)
                 best = None
                 # the chain and the constant-velocity guess both tried when they
                 # disagree: the chain's coarse levels can slide a striped or plain part
@@ -1228,9 +1240,7 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     else:
         background, tol, untrusted = plate_background(
             frames_rgb, lambda i: [k[i] for k in keys.values() if i in k], background)
-    result = one_pass(lambda t, x0, y0, x1, y1: background_weight(
-        _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1), tol,
-        None if untrusted is None else _crop(untrusted, x0, y0, x1, y1)))
+    result = one_pass(background_weight_of(frames_rgb, background, tol, untrusted))
     if articulate and len(keys) > 1:
         result = articulated_result(one_pass.tracker, result)
     return result

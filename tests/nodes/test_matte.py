@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from nodegraph.nodes.matte import (blended_source_points, inverse_skinning, joint_skinning_weights,
-                                   corner_coefficient,
-                                   offset_for_area, offset_polygon, polygon_distance, projection_matte,
+from nodegraph.nodes.matte import (blended_source_points, corner_coefficient,
+                                   inverse_skinning, joint_skinning_weights, offset_for_area,
+                                   offset_polygon, polygon_distance, projection_matte,
                                    rim_widths, skinning_weights)
 from nodegraph.nodes.raster import BBox, coverage_in_box
 from nodegraph.nodes.retexture import remap_points
@@ -130,9 +130,9 @@ def test_inverse_skinning_stretches_a_gap_far_without_a_tear():
     """A child part moved 30 px away from its parent with a 6 px ramp of weights between
     them: forward skinning stretches the ramp five times.  Every output point across
     the stretched gap finds its source point (the forward map of it lands back within
-    0.2 px; Retexture takes 0.5), the source points run monotonically through the ramp (no fold, no tear),
-    and points on either part map rigidly with it.  (The plain fixed-point iteration
-    diverges here: the displacement's slope is 5.)"""
+    0.2 px; Retexture takes 0.5), the source points run monotonically through the ramp
+    (no fold, no tear), and points on either part map rigidly with it.  (The plain
+    fixed-point iteration diverges here: the displacement's slope is 5.)"""
     h, w = 100, 8
     yy = np.mgrid[0:h, 0:w][0].astype(np.float32) + 0.5
     child = np.clip((60.0 - yy) / 6.0, 0.0, 1.0)          # 1 above y=54, 0 below y=60
