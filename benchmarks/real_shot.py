@@ -24,14 +24,14 @@ def score(path: str) -> tuple[dict, list[str]]:
     return json.loads(lines[-2]), [line for i, line in enumerate(lines) if i != len(lines) - 2]
 
 
-def track_graph(out_path: str, **params):
-    """The real shot's tracking graph: ReadVideo and the key shapes (ReadTracks) into
-    TrackFeatures (``params`` its params), written by WriteTracks to ``out_path``.
-    Returns the graph and the node ids ``(plate, keys, track, write)``."""
+def track_graph(out_path: str, keys: str = KEYS, **params):
+    """The real shot's tracking graph: ReadVideo and the key shapes (ReadTracks of
+    ``keys``) into TrackFeatures (``params`` its params), written by WriteTracks to
+    ``out_path``.  Returns the graph and the node ids ``(plate, keys, track, write)``."""
     import nodegraph as ng
     g = ng.Graph()
     v = g.add("ReadVideo", id="plate", path=CLIP)
-    k = g.add("ReadTracks", id="keys", path=KEYS)
+    k = g.add("ReadTracks", id="keys", path=keys)
     t = g.add("TrackFeatures", id="track", **params)
     w = g.add("WriteTracks", id="write_tracks", path=out_path)
     g.connect(v, "frames", t, "plate")

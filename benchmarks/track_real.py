@@ -3,6 +3,7 @@
 plain DIS-flow + RANSAC-similarity tracker computed in the same run.
 
 usage: python benchmarks/track_real.py [--out DIR] [--model similarity|affine|perspective]
+                                      [--perturb N]
 
 The tracker runs as a graph (ReadVideo -> TrackFeatures <- ReadTracks, WriteTracks) on
 data/jumping_jacks/ with its two key frames; the baseline is TRACKING_NOTES' plain
@@ -10,7 +11,10 @@ tracker: DIS optical flow (MEDIUM) frame to frame, a RANSAC similarity per part 
 the flow vectors inside its polygon, forward and backward from each key, blended
 linearly between keys.  Both are scored by data/jumping_jacks/score_tracks.py (per
 part and overall median / 90th percentile in px, share of part-frames lost); the
-landmarks are read by the scoring script only.
+landmarks are read by the scoring script only.  ``--perturb N`` then tracks N more
+times with every key vertex moved by Gaussian noise of 1e-6 px (seeds 1..N) and prints
+each run's figures and their range: how much one run's figure means (the tracker's
+discrete choices can flip on last bits; docs/tracking.md).
 """
 from __future__ import annotations
 
@@ -28,8 +32,8 @@ sys.path.insert(0, ROOT)
 from real_shot import CLIP, KEYS, score, track_graph  # noqa: E402
 
 
-def run_tracker(out_path, model):
-    g, _ = track_graph(out_path, model=model)
+def run_tracker(out_path, model, keys=KEYS):
+    g, _ = track_graph(out_path, keys, model=model)
     t0 = time.perf_counter()
     g.run(progress=False)
     return time.perf_counter() - t0
@@ -101,6 +105,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="/tmp/track_real")
     ap.add_argument("--model", default="similarity")
+    ap.add_argument("--perturb", type=int, default=0,
+                    help="runs with the keys moved by 1e-6 px, to show the spread")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     ours = os.path.join(a.out, "tracked.tracks.json")
@@ -112,12 +118,33 @@ def main():
     so, lines_o = score(ours)
     sb, lines_b = score(base)
     print(f"TrackFeatures (model {a.model}), {secs:.0f} s for the clip:")
-    print("\n".join("  " + l for l in lines_o[:-2] + lines_o[-1:]))
+    print("\n".join("  " + l for l in lines_o))
     print(f"baseline DIS flow + RANSAC similarity, {base_secs:.0f} s:")
-    print("\n".join("  " + l for l in lines_b[:-2] + lines_b[-1:]))
+    print("\n".join("  " + l for l in lines_b))
     print(f"ratio TrackFeatures / baseline: median {so['median'] / sb['median']:.2f}, "
           f"90th percentile {so['p90'] / sb['p90']:.2f}; lost {so['lost']:.0%} vs "
           f"{sb['lost']:.0%}  (targets: median <= 6 px, p90 <= 15 px, lost <= 10%)")
+    runs = [so]
+    for seed in range(1, a.perturb + 1):
+        keys = json.load(open(KEYS))
+        rng = np.random.default_rng(seed)
+        for feat in keys["features"].values():
+            feat["polygons"] = [None if p is None else
+                                (np.array(p, float) + rng.normal(0, 1e-6, (len(p), 2))).tolist()
+                                for p in feat["polygons"]]
+        moved = os.path.join(a.out, f"keys_moved_{seed}.tracks.json")
+        json.dump(keys, open(moved, "w"))
+        path = os.path.join(a.out, f"tracked_moved_{seed}.tracks.json")
+        run_tracker(path, a.model, moved)
+        s, _ = score(path)      # against the unmoved keys (1e-6 px apart)
+        runs.append(s)
+        print(f"keys moved by 1e-6 px, seed {seed}: median {s['median']:.1f} px, "
+              f"90th percentile {s['p90']:.1f} px, {s['lost']:.0%} lost")
+    if a.perturb:
+        print("range over the {} runs: median {:.1f}-{:.1f} px, 90th percentile {:.1f}-{:.1f} "
+              "px, lost {:.0%}-{:.0%}".format(
+                  len(runs), *(f(r[k] for r in runs) for k in ("median", "p90", "lost")
+                               for f in (min, max))))
 
 
 if __name__ == "__main__":
