@@ -669,7 +669,8 @@ class _Tracker:
 
     def occluder(self, nearer, t=None):
         bg_t = None if t is None else self._bg_at(t)
-        return None if nearer is None and bg_t is None else _Occluder(nearer, bg_t)
+        return None if nearer is None and bg_t is None else \
+            _Occluder(nearer, bg_t, self.pyr[t if t is not None else 0][0].shape[:2])
 
     def score(self, a: Alignment) -> float:
         return float(np.clip(a.zncc, 0, 1) * min(1.0, a.visible / 0.5))
@@ -1021,8 +1022,8 @@ class _Occluder:
     there, however well its texture correlates with the background's (stripes,
     grain): the frame shows the background at those pixels, not the part."""
 
-    def __init__(self, nearer, bg_at=None):
-        self.nearer, self.bg_at = nearer, bg_at
+    def __init__(self, nearer, bg_at=None, shape=None):
+        self.nearer, self.bg_at, self.shape = nearer, bg_at, shape
         self._masks = None if nearer is None else (_exact(nearer, 0), _exact(nearer, 1))
 
     def __call__(self, level, q):
@@ -1035,6 +1036,10 @@ class _Occluder:
         bg = 1.0
         if self.bg_at is not None:
             xy = np.floor(p).astype(np.int64)
+            if self.shape is not None:
+                # (a point off the frame samples nothing, so its value is not used; a
+                # diverged warp's points would otherwise ask for a crop of terapixels)
+                xy = np.clip(xy, 0, np.array(self.shape[::-1]) - 1)
             X0, Y0 = xy.min(0)
             X1, Y1 = xy.max(0) + 1
             bg = self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
@@ -1049,6 +1054,13 @@ class NearerMask:
 
     def __init__(self, polygons, dilate: int):
         self.polygons, self.dilate = polygons, int(dilate)
+        ok = [np.asarray(q, np.float64) for q in polygons]
+        ok = [q for q in ok if q.ndim == 2 and len(q) >= 3 and np.isfinite(q).all()]
+        # the mask's extent: a point beyond it is outside, however far (a diverged
+        # warp's points must not ask for a raster of their whole spread)
+        self._extent = None if not ok else (
+            np.floor(np.vstack(ok).min(0)).astype(np.int64) - self.dilate - 1,
+            np.floor(np.vstack(ok).max(0)).astype(np.int64) + self.dilate + 2)
 
     def crop(self, x0, y0, x1, y1) -> np.ndarray:
         d = self.dilate
@@ -1061,11 +1073,20 @@ class NearerMask:
 
     def at(self, points) -> np.ndarray:
         """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
+        out = np.zeros(len(points))
+        if self._extent is None or not len(points):
+            return out
         xy = np.floor(points).astype(np.int64)
+        lo, hi = self._extent
+        inside = (xy >= lo).all(1) & (xy < hi).all(1)
+        if not inside.any():
+            return out
+        xy = xy[inside]
         X0, Y0 = xy.min(0)
         X1, Y1 = xy.max(0) + 1
         m = self.crop(X0, Y0, X1, Y1)
-        return m[xy[:, 1] - Y0, xy[:, 0] - X0].astype(np.float64)
+        out[inside] = m[xy[:, 1] - Y0, xy[:, 0] - X0]
+        return out
 
 
 def feature_joints(keys, neighbours, reach: float = 0.3) -> dict:

@@ -164,6 +164,27 @@ def test_warp_inverse_and_level_change_match_the_matrix_algebra():
                                    T.apply_warp(Hm, pts) * 0.5 ** level)
 
 
+def test_mask_lookups_of_a_diverged_warp_stay_bounded():
+    # an affine alignment that diverges puts its points millions of pixels apart (the
+    # real shot with model="affine" asked for a 36 TiB raster); the lookups must answer
+    # from what the masks cover, exactly as for points near them
+    square = np.array([[40.0, 30.0], [60.0, 30.0], [60.0, 50.0], [40.0, 50.0]])
+    mask = T.NearerMask([square], 1)
+    near = np.array([[50.0, 40.0], [39.5, 40.0], [38.2, 40.0], [70.0, 40.0]])
+    far = np.vstack([near, [[-3.8e6, 2.0e6], [1.0e7, -5.0e5]]])
+    assert mask.at(near).tolist() == [1.0, 1.0, 0.0, 0.0]
+    assert mask.at(far).tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+    full = mask.crop(30, 20, 80, 60)
+    ys, xs = np.mgrid[20:60, 30:80]
+    pts = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], -1)
+    assert np.array_equal(mask.at(pts), full.ravel().astype(float))
+    frame = np.zeros((H, W, 3), np.float32)
+    bg_at = T.background_weight_of([frame], frame + 0.5, 0.01)
+    occ = T._Occluder(mask, lambda *box: bg_at(0, *box), (H, W))
+    shown, _ = occ.shown(0, far)
+    assert shown.shape == (len(far),) and np.isfinite(shown).all()
+
+
 def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
     # a thin bar slides over a textured static background; its key polygon is three
     # times as wide as the bar: two thirds of it is background that stays put
