@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
+from ..graph.threads import thread_map
 from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks, hash_values
 from .affine import affine_points
 from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
@@ -221,7 +222,8 @@ def masked_temporal_median(stack: np.ndarray, clear: np.ndarray, rows: int = 64)
     S, H, W, C = stack.shape
     med = np.zeros((H, W, C), np.float32)
     count = clear.sum(axis=0)
-    for y0 in range(0, H, rows):
+
+    def band_median(y0):
         y1 = min(H, y0 + rows)
         x = stack[:, y0:y1].astype(np.float32)
         x[~clear[:, y0:y1]] = np.inf
@@ -232,6 +234,9 @@ def masked_temporal_median(stack: np.ndarray, clear: np.ndarray, rows: int = 64)
         band = 0.5 * (lo + hi)
         band[~np.isfinite(band)] = 0.0
         med[y0:y1] = band
+
+    # (bands are independent, and numpy's sort lets go of the GIL)
+    thread_map(band_median, range(0, H, rows))
     return med, count > 0
 
 
@@ -256,9 +261,10 @@ def inpaint_holes(image: np.ndarray, holes: np.ndarray, radius: int = 5) -> np.n
         # nothing to inpaint from: a plate that is all subject; grey keeps it visible
         out[y0:y1, x0:x1] = 0.18
         return out
-    for c in range(out.shape[2]):
+    def channel(c):
         band = np.ascontiguousarray(out[y0:y1, x0:x1, c])
         out[y0:y1, x0:x1, c] = cv2.inpaint(band, mask, float(radius), cv2.INPAINT_NS)
+    thread_map(channel, range(out.shape[2]))
     return out
 
 

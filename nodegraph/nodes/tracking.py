@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
+from ..graph.threads import thread_map
 from ..graph.types import Frames, Image, Tracks
 from .retexture import colour_channels, inpaint_holes, masked_temporal_median, spaced_indices
 from .synthetic import linear_to_srgb
@@ -583,10 +584,12 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
     stack = np.empty((len(pick), Hh, Ww, 3), np.float16)
     clear = np.empty((len(pick), Hh, Ww), bool)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate + 1, 2 * dilate + 1))
-    for s, i in enumerate(pick):
-        stack[s] = frames_rgb[i]
-        m = fill_polygons(polygons_per_frame(i), (Hh, Ww))
+    def sample(s):
+        stack[s] = frames_rgb[pick[s]]
+        m = fill_polygons(polygons_per_frame(pick[s]), (Hh, Ww))
         clear[s] = cv2.dilate(m, kernel) == 0
+    # (the float16 cast is most of the time, and numpy lets go of the GIL for it)
+    thread_map(sample, range(len(pick)))
     med, seen = masked_temporal_median(stack, clear)
     bg = inpaint_holes(med, ~seen, 5)
     return bg, clear, pick
@@ -644,16 +647,33 @@ class _Tracker:
 
     def _bg_at(self, t):
         """Frame ``t``'s background weight as ``fn(x0, y0, x1, y1)`` (a crop), from the
-        whole frame's map, computed once per frame (the last few kept)."""
+        frame's map, computed tile by tile where a crop first asks (the last few frames
+        kept): the parts cover a few percent of a frame, and the whole map cost a
+        tenth of the tracker's time at 1920x1080."""
         if self.bg_weight is None:
             return None
+        H, W = self.pyr[t][0].shape
+        n = BG_TILE
         if t not in self._bg_maps:
-            H, W = self.pyr[t][0].shape
             if len(self._bg_maps) >= 3:
                 self._bg_maps.pop(next(iter(self._bg_maps)))
-            self._bg_maps[t] = self.bg_weight(t, 0, 0, W, H)
-        full = self._bg_maps[t]
-        return lambda x0, y0, x1, y1: _crop(full, x0, y0, x1, y1)
+            self._bg_maps[t] = (np.zeros((H, W), np.float32),
+                                np.zeros((-(-H // n), -(-W // n)), bool))
+        full, done = self._bg_maps[t]
+
+        def crop(x0, y0, x1, y1):
+            cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+            if cx1 > cx0 and cy1 > cy0:
+                tx0, ty0, tx1, ty1 = cx0 // n, cy0 // n, (cx1 - 1) // n + 1, (cy1 - 1) // n + 1
+                for r in range(ty0, ty1):
+                    todo = np.nonzero(~done[r, tx0:tx1])[0]
+                    if len(todo):
+                        a, b = tx0 + todo[0], tx0 + todo[-1] + 1
+                        X0, Y0, X1, Y1 = a * n, r * n, min(W, b * n), min(H, (r + 1) * n)
+                        full[Y0:Y1, X0:X1] = self.bg_weight(t, X0, Y0, X1, Y1)
+                        done[r, a:b] = True
+            return _crop(full, x0, y0, x1, y1)
+        return crop
 
     def templates(self, t, polygon, nearer, keep_hidden=False):
         bg_t = self._bg_at(t)
@@ -1297,6 +1317,9 @@ def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> Tra
                 iterations=0))
     return TrackResult(polys, conf)
 
+
+#: the side of the tiles in which a frame's background weight is computed as needed
+BG_TILE = 64
 
 #: the share of the sampled frames in which a pixel must be clear of the tracked
 #: polygons for the estimated clean plate to be trusted there (see plate_background)
