@@ -9,6 +9,7 @@ from collections import OrderedDict
 from threading import Lock
 
 import cv2
+import networkx as nx
 import numpy as np
 
 from ..graph.node import Input, Node, Output, Param
@@ -109,6 +110,64 @@ def source_transforms(skeleton, tracks, kind: str = "similarity"):
             out[name] = (np.full((T, 2, 2), np.nan), np.full((T, 2), np.nan),
                          np.zeros(T, bool))
     return out
+
+
+def _turn(A):
+    """The rotation angle of 2x2 maps ``A`` (..., 2, 2): of their closest rotation."""
+    return np.arctan2(A[..., 1, 0] - A[..., 0, 1], A[..., 0, 0] + A[..., 1, 1])
+
+
+def _rotation(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def hold_lost_on_parents(src: dict, parents: dict, order) -> tuple[dict, dict]:
+    """Source transforms for the rows where a part's track is lost but its parent's
+    place is known: the part's transform relative to its parent (``P^-1 F``),
+    interpolated in time between the nearest rows where both are known and held
+    beyond them, composed with the parent's.  A lost forearm then still has a place in
+    the base frame, where its hand and its rim are moved from (a part lost at a frame
+    is not gone from it); its texture still comes only from rows where it was tracked.
+
+    The relative map is interpolated about the joint's pivot ``c`` (frame 1): a turn
+    (unwrapped angle), the rotation-free rest ``R(-theta) A`` (the scale, for a
+    similarity) entry by entry, and where it carries the pivot, ``R(c) - c`` (zero for
+    a perfect hinge), so a part turning steadily on its joint is placed exactly.
+    ``src`` is :func:`source_transforms`'s ``{f: (A, b, ok)}``, ``parents`` ``{child:
+    (parent, pivot (2,))}``, ``order`` the features parents first.  Returns ``(src with
+    A, b filled there and ok unchanged, {f: placed (T,) bool})``.
+    """
+    out = {f: (np.array(A, np.float64), np.array(b, np.float64), ok)
+           for f, (A, b, ok) in src.items()}
+    placed = {f: np.asarray(ok, bool).copy() for f, (_, _, ok) in src.items()}
+    for f in order:
+        if f not in parents or f not in out or parents[f][0] not in out:
+            continue
+        p, c = parents[f][0], np.asarray(parents[f][1], np.float64)
+        A, b, ok = out[f]
+        Ap, bp, _ = out[p]
+        known = np.asarray(ok, bool) & placed[p]
+        lost = ~np.asarray(ok, bool) & placed[p]
+        if not known.any() or not lost.any():
+            continue
+        rows, want = np.nonzero(known)[0], np.nonzero(lost)[0]
+        inv = np.linalg.inv(Ap[rows])
+        Ar = inv @ A[rows]
+        br = np.einsum("tij,tj->ti", inv, b[rows] - bp[rows])
+        slip = Ar @ c + br - c                 # where the relative map takes the pivot
+        theta = np.unwrap(_turn(Ar))
+        rest = _rotation(-theta) @ Ar
+        th = np.interp(want, rows, theta)
+        rest_t = np.stack([np.stack([np.interp(want, rows, rest[:, i, j]) for j in range(2)],
+                                    -1) for i in range(2)], -2)
+        slip_t = np.stack([np.interp(want, rows, slip[:, i]) for i in range(2)], -1)
+        Ar_t = _rotation(th) @ rest_t
+        br_t = c + slip_t - Ar_t @ c
+        A[want] = Ap[want] @ Ar_t
+        b[want] = np.einsum("tij,tj->ti", Ap[want], br_t) + bp[want]
+        placed[f][want] = True
+    return out, placed
 
 
 def edited_transforms(poses) -> dict:
@@ -497,7 +556,13 @@ class Retexturer:
                        for t in sk.trees for j in t.joints]
         self.jointed = {frozenset((a, b)) for a, b, _ in self.joints}
         self.refs = {f: np.asarray(sk.features[f].reference, np.float64) for f in self.features}
-        self.src = source_transforms(sk, tracks, transform)
+        parents = {c: (p, pivot) for p, c, pivot in self.joints}
+        # where a part is lost but its parent is not, it is held on its parent: its
+        # pixels in that frame still move with it (``placed``); texture comes only
+        # from frames where it was tracked (``usable``)
+        self.src, placed = hold_lost_on_parents(
+            source_transforms(sk, tracks, transform), parents,
+            list(nx.topological_sort(sk.graph())))
         self._given_refs = dict(self.refs)
         self._grown = None
         self._widths = None        # given by use_roto_widths
@@ -510,6 +575,7 @@ class Retexturer:
         # rows whose frame the plate holds: texture can only come from those
         in_plate = np.isin(self.source_frames, self.plate_frames)
         self.usable = {f: ok & in_plate for f, (_, _, ok) in self.src.items()}
+        self.placed = {f: placed[f] & in_plate for f in self.src}
         self._background = None
         # pixels the clean plate never saw (inpainted), if known: given with the
         # background (the third result of background_plate), or found building it
@@ -656,8 +722,9 @@ class Retexturer:
             my_layer = layers[f][row] if f in layers else 0.0
             # mode="matte": the parts as grown to their matte (fit_roto), not the roto
             shapes = self.src_polys if self.mode == "matte" else self.tracks.polygons
+            # (only the parts tracked here: a lost part's held place is a guess)
             others = [(g, shapes[g][row]) for g in self.tracks.polygons
-                      if g != f and g in shapes]
+                      if g != f and g in shapes and self.usable[g][row]]
             nearer = [p for g, p in others if layers[g][row] > my_layer]
             farther = [p for g, p in others if layers[g][row] <= my_layer]
             clear = np.ones(sbox.shape, bool)
@@ -807,6 +874,9 @@ class Retexturer:
                 q = self.tracks.polygons[f][base_row]
                 if np.isfinite(q).all():
                     before[f] = q
+                elif self.placed[f][base_row]:      # lost, held on its parent
+                    A, b, _ = self.src[f]
+                    before[f] = affine_points(A[base_row], b[base_row], self._given_refs[f])
         changed = []
         for f in self.features:
             if f in after and self.mode == "matte":
@@ -922,8 +992,9 @@ class Retexturer:
                 a, l = rim_widths(got["alpha"], cover, got["distances"], perimeters,
                                   self.reach)
                 for j, f in enumerate(got["order"]):
-                    area[f] += a[j]
-                    length[f] += l[j]
+                    if self.usable[f][row]:         # not a lost part's held place
+                        area[f] += a[j]
+                        length[f] += l[j]
             # partial pooling (empirical Bayes): a part seen mostly over other parts
             # (little outline against the background) leans on the whole subject's
             # width, with the weight of a quarter of its own perimeter of outline
@@ -975,8 +1046,10 @@ class Retexturer:
         return got
 
     def _row_matte(self, row: int, image) -> dict | None:
+        # (a part lost here but held on its parent is there too: its pixels are the
+        # subject's, and move with it)
         polys = {f: self.src_polys[f][row] for f in self.features
-                 if self.usable[f][row] and np.isfinite(self.src_polys[f][row]).all()}
+                 if self.placed[f][row] and np.isfinite(self.src_polys[f][row]).all()}
         pad = int(np.ceil(self.extent)) + self.matte_radius + 3
         box = _union_box([polygon_bbox(p, self.shape, pad=pad) for p in polys.values()])
         if box is None:
@@ -1057,7 +1130,7 @@ class Retexturer:
         order = got["order"]
         joints, pivots = [], []
         for parent, child, pivot in (self.joints if self.stretch_joints else ()):
-            if parent in order and child in order and self.usable[parent][row]:
+            if parent in order and child in order and self.placed[parent][row]:
                 joints.append((order.index(parent), order.index(child)))
                 A, b, _ = self.src[parent]
                 pivots.append(apply_transform(A[row], b[row], pivot))
@@ -1181,7 +1254,7 @@ class Retexturer:
         dist, _ = self._part_distances(after, order, box)
         band = (dist.min(axis=0) <= self.extent) & (cover < 0.9999)
         movable = [j for j, f in enumerate(order)
-                   if src is not None and f in src["order"] and self.usable[f][row]]
+                   if src is not None and f in src["order"] and self.placed[f][row]]
         rest = np.zeros((h, w), np.float32)
         colour = np.zeros((h, w, len(self.names)), np.float32)
         if movable and band.any():
@@ -1366,6 +1439,12 @@ class Retexture(Node):
     of the plate, grain included, is kept.  Output: the plate's colour channels, A = 1
     and ``subject.matte`` (the edited subject's coverage).
 
+    A part whose track is lost (null) at a frame while its parent's is not is held on
+    its parent there (:func:`hold_lost_on_parents`: its motion relative to the parent
+    interpolated between the nearest frames that show both), so its pixels in that
+    frame, its hand or its rim, still move with it; its texture comes only from frames
+    where it was tracked.
+
     Connect a BackgroundPlate node's image as ``background`` to choose its params;
     without it one is built from the plate (``background_samples`` frames, polygons
     grown by ``dilate``, plus ``reach`` in mode="matte") and cached like sequence-level
@@ -1410,7 +1489,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 6
+    version = 7
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),

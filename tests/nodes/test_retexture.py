@@ -620,3 +620,60 @@ def test_a_neck_stretches_with_a_head_turned_far_between_arms_raised():
     assert neck.sum() > 50 and r._unseen[neck].all()
     assert plain.pixels["subject.matte"][neck].mean() < 0.9
     assert out.pixels["subject.matte"][neck].mean() > 0.93
+
+
+def _arm_with_hand_scene(n=9, h=80, w=120):
+    """A static torso and an arm hinged on it at (70, 40), turning 0.06 rad a frame,
+    with a "hand" 12 px beyond the arm's polygon (drawn with the arm, in no polygon)."""
+    from nodegraph.graph.types import Joint
+    joints = (Joint("torso", "arm", np.array([70.0, 40.0])),)
+    labels = ("torso.phi", "torso.r", "torso.theta", "torso.s", "arm.theta")
+    vals = np.stack([np.zeros(n), np.zeros(n), np.zeros(n), np.ones(n),
+                     0.06 * np.arange(n)], 1)
+
+    def scene(arm):
+        feats = {"torso": FeatureRef(rect(50, 20, 20, 40), 1.0), "arm": FeatureRef(arm, 2.0)}
+        return Scene(h, w, Skeleton([Tree("torso", joints)], feats, 1001, (w, h)), labels, vals)
+    return scene(rect(70, 34, 36, 12)), scene(rect(70, 36, 24, 8)), labels
+
+
+def test_a_part_lost_in_its_frame_is_held_on_its_parent_and_its_hand_goes_with_it():
+    """The arm's track is lost at rows 3-5 (null), the torso's is not.  Its place there
+    is its motion relative to the torso, interpolated between rows 2 and 6: exact here,
+    where it turns steadily.  Turned 0.35 rad further, the arm's hand, outside every
+    polygon, goes with it at row 4 and the background shows where it was; without the
+    held place the row had no arm to move the hand with, and it stayed behind (the real
+    shot's floating hands)."""
+    from nodegraph.graph.types import Poses, Tracks
+    from nodegraph.nodes.retexture import hold_lost_on_parents, source_transforms
+    drawn, tracked, labels = _arm_with_hand_scene()
+    polys = {f: np.array(p) for f, p in tracked.tracks.polygons.items()}
+    polys["arm"][3:6] = np.nan
+    tracks = Tracks(tracked.frames, (tracked.w, tracked.h), polys, tracked.tracks.layers)
+    exact = source_transforms(tracked.skeleton, tracked.tracks)
+    src, placed = hold_lost_on_parents(source_transforms(tracked.skeleton, tracks),
+                                       {"arm": ("torso", (70.0, 40.0))},
+                                       ["torso", "arm"])
+    assert placed["arm"].all() and not src["arm"][2][3:6].any()
+    np.testing.assert_allclose(src["arm"][0], exact["arm"][0], atol=1e-9)
+    np.testing.assert_allclose(src["arm"][1], exact["arm"][1], atol=1e-7)
+    moved = drawn.values.copy()
+    moved[:, 4] += 0.35
+    poses = Poses(moved, labels, tracked.skeleton, tracked.frames)
+    truth = drawn.truth(moved)[4]
+    # (the clean plate given: the hand sweeps its pixels in most frames, and a median
+    # of them would be a ghost of it)
+    clean = background(drawn.h, drawn.w)
+    clean = Image({c: clean[..., i] for i, c in enumerate("RGB")})
+    out = Retexturer(drawn.plate, tracks, poses, clean, attached=24.0, reach=4.0).render(4)
+    out = out.stack("RGB")
+
+    def hand_at(theta):                    # the hand's middle, 6 px square, at a turn
+        c, s = np.cos(theta), np.sin(theta)
+        x, y = 70 + 30 * c, 40 + 30 * s
+        m = np.zeros(truth.shape[:2], bool)
+        m[int(y) - 3:int(y) + 3, int(x) - 3:int(x) + 3] = True
+        return m
+    old, new = hand_at(0.24), hand_at(0.59)
+    print(round(psnr(out, truth, old), 1), round(psnr(out, truth, new), 1))
+    assert psnr(out, truth, old) > 35.0 and psnr(out, truth, new) > 35.0
