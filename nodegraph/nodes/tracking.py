@@ -101,17 +101,38 @@ def downsample_mask(mask: np.ndarray, level: int) -> np.ndarray:
 def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndarray:
     """Union of polygons (continuous coordinates, times ``scale``, minus ``origin``) as a
     uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is (cv2 at 1/16
-    pixel).  Polygons with a NaN vertex are skipped."""
+    pixel).  Polygons with a NaN vertex are skipped.
+
+    Each polygon is rasterised on its own, in a box that depends on the polygon alone,
+    and copied in: cv2.fillPoly's edge pixels depend on where the raster's origin is
+    and on the other contours of the call (overlaps of contours filled together can
+    come out empty), so a pixel is in or out whatever crop it is asked in and
+    whatever else is drawn with it."""
     m = np.zeros(shape, np.uint8)
-    pts = []
+    ox, oy = (int(round(float(v))) for v in origin)
     for p in polygons:
         p = np.asarray(p, np.float64)
         if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
             continue
-        q = (p * scale - np.asarray(origin, np.float64) - 0.5) * 16.0
-        pts.append(np.round(q).astype(np.int32))
-    if pts:
-        cv2.fillPoly(m, pts, 1, lineType=cv2.LINE_8, shift=4)
+        q = np.round((p * scale - 0.5) * 16.0)                # 1/16 px, pixel centres
+        gx0, gy0 = (int(v) for v in np.floor(q.min(0) / 16.0) - 1)
+        gx1, gy1 = (int(v) for v in np.floor(q.max(0) / 16.0) + 2)
+        # the polygon's box within the output's
+        x0, y0 = max(gx0, ox), max(gy0, oy)
+        x1, y1 = min(gx1, ox + shape[1]), min(gy1, oy + shape[0])
+        if x1 <= x0 or y1 <= y0:
+            continue
+        if (gx1 - gx0) * (gy1 - gy0) > 4 * max(shape[0] * shape[1], 1 << 16):
+            # (a polygon far larger than what is asked, a diverged warp's: drawn where
+            # asked, so it costs no more than the output)
+            gx0, gy0, gx1, gy1 = x0, y0, x1, y1
+        own = np.zeros((gy1 - gy0, gx1 - gx0), np.uint8)
+        rel = np.clip(q - 16.0 * np.array([gx0, gy0]), -2.0 ** 28, 2.0 ** 28)  # int32
+        cv2.fillPoly(own, [rel.astype(np.int32)], 1,
+                     lineType=cv2.LINE_8, shift=4)
+        np.maximum(m[y0 - oy:y1 - oy, x0 - ox:x1 - ox],
+                   own[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0],
+                   out=m[y0 - oy:y1 - oy, x0 - ox:x1 - ox])
     return m
 
 
@@ -1056,13 +1077,18 @@ class _Occluder:
         bg = 1.0
         if self.bg_at is not None:
             xy = np.floor(p).astype(np.int64)
+            off = None
             if self.shape is not None:
-                # (a point off the frame samples nothing, so its value is not used; a
-                # diverged warp's points would otherwise ask for a crop of terapixels)
-                xy = np.clip(xy, 0, np.array(self.shape[::-1]) - 1)
+                # (a point off the frame has weight 0, as the crops pad; a diverged
+                # warp's points would otherwise ask for a crop of terapixels)
+                size = np.array(self.shape[::-1])
+                off = ((xy < 0) | (xy >= size)).any(1)
+                xy = np.clip(xy, 0, size - 1)
             X0, Y0 = xy.min(0)
             X1, Y1 = xy.max(0) + 1
             bg = self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
+            if off is not None and off.any():
+                bg = np.where(off, 0.0, bg)
         if self._masks is None:
             return bg, bg
         return tuple(bg * (1.0 - m.at(p)) for m in self._masks)
@@ -1424,7 +1450,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 6
+    version = 7
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -164,7 +164,7 @@ def test_warp_inverse_and_level_change_match_the_matrix_algebra():
                                    T.apply_warp(Hm, pts) * 0.5 ** level)
 
 
-def test_mask_lookups_of_a_diverged_warp_stay_bounded():
+def test_masks_are_bounded_unions_the_same_in_any_crop():
     # an affine alignment that diverges puts its points millions of pixels apart (the
     # real shot with model="affine" asked for a 36 TiB raster); the lookups must answer
     # from what the masks cover, exactly as for points near them
@@ -178,11 +178,26 @@ def test_mask_lookups_of_a_diverged_warp_stay_bounded():
     ys, xs = np.mgrid[20:60, 30:80]
     pts = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], -1)
     assert np.array_equal(mask.at(pts), full.ravel().astype(float))
+    # a pixel is in or out whatever crop it is rasterised in
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        poly = rng.uniform(0, 60, (6, 2)) + rng.uniform(0, 1, 2) / 3
+        whole = T.fill_polygons([poly], (80, 80))
+        x0, y0 = rng.integers(0, 30, 2)
+        assert np.array_equal(T.fill_polygons([poly], (50, 50), 1.0, (x0, y0)),
+                              whole[y0:y0 + 50, x0:x0 + 50])
+    # and the union of overlapping polygons is filled (cv2.fillPoly of several contours
+    # at once leaves their overlap empty: an arm across the torso was "clear")
+    a = np.array([[2.0, 2.0], [12.0, 2.0], [12.0, 12.0], [2.0, 12.0]])
+    both = T.fill_polygons([a, a + 4], (20, 20))
+    alone = T.fill_polygons([a], (20, 20)) | T.fill_polygons([a + 4], (20, 20))
+    assert both[8, 8] == 1 and np.array_equal(both, alone)
     frame = np.zeros((H, W, 3), np.float32)
     bg_at = T.background_weight_of([frame], frame + 0.5, 0.01)
     occ = T._Occluder(mask, lambda *box: bg_at(0, *box), (H, W))
     shown, _ = occ.shown(0, far)
     assert shown.shape == (len(far),) and np.isfinite(shown).all()
+    assert (shown[-2:] == 0).all()                 # off the frame: weight 0, as crops pad
 
 
 def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
@@ -347,10 +362,10 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker clean is left out: it does not meet the 0.3 px target (0.531 px, median
-# 0.15; 0.54-0.55 px with the keys moved by 1e-6 px: the near forearm at its fastest
+# The walker clean is left out: it does not meet the 0.3 px target (0.464 px, median
+# 0.16; 0.46-0.53 px with the keys moved by 1e-6 px: the near forearm at its fastest
 # swing; docs/tracking.md), and a non-strict xfail could never fail.  Degraded it meets
-# its 1.0 px target (0.616 px; 0.62-0.77 px with the keys moved, three seeds).
+# its 1.0 px target (0.775 px; 0.68-0.81 px with the keys moved, three seeds).
 @pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
                                             ("contraption", False), ("contraption", True),
                                             ("walker", True)])
