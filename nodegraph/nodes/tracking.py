@@ -865,10 +865,11 @@ class _Tracker:
             out.append((j, apply_warp(Hg, j[None])[0]))
         return out
 
-    def _hinged_starts(self, f, t, st, state, polys_t, H_guess, ktpl, occ, keep=2):
+    def _hinged_starts(self, f, t, st, state, polys_t, H_guess, ktpl, occ, keep=2,
+                       degrees=(-40, -30, -20, -10, 0, 10, 20, 30, 40)):
         """Starting warps for a part hinged on a tracked neighbour: the guess moved so
-        the joint meets the neighbour's, turned about it by -40..40 degrees; the
-        ``keep`` that match the key best at the coarsest level (fast limbs swing)."""
+        the joint meets the neighbour's, turned about it by each of ``degrees`` (-40..40:
+        fast limbs swing); the ``keep`` that match the key best at the coarsest level."""
         anchors = self._anchors(f, t, state, polys_t)
         if not anchors:
             return []
@@ -882,7 +883,7 @@ class _Tracker:
         Ty_inv = np.linalg.inv(Ty)
         tpls = [tp if l == coarse else None for l, tp in enumerate(ktpl)]
         cands = []
-        for deg in (-40, -30, -20, -10, 0, 10, 20, 30, 40):
+        for deg in degrees:
             a = np.radians(deg)
             R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
             Hc = Ty @ R @ Ty_inv @ Hb
@@ -913,6 +914,12 @@ class _Tracker:
                 shift = np.mean([y - apply_warp(H0, j[None])[0] for j, y in anchors], 0)
                 H0 = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ H0
             starts = [H0]
+            if lost:
+                # every turn about the joint: a limb lost for a few frames has swung on
+                # (a forearm lost with the hands clasped overhead comes back down at
+                # the sides), and its last turn is no guide to where it is now
+                starts += self._hinged_starts(f, t, st, state, polys_t, H0, ktpl, occ,
+                                              degrees=range(-165, 181, 15))
             if len(anchors) >= 2:
                 # held at two joints (a thigh between hip and knee): the similarity
                 # that puts both where the neighbours say is the better start when
@@ -1450,7 +1457,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 7
+    version = 8
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -362,10 +362,10 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker clean is left out: it does not meet the 0.3 px target (0.464 px, median
-# 0.16; 0.46-0.53 px with the keys moved by 1e-6 px: the near forearm at its fastest
+# The walker clean is left out: it does not meet the 0.3 px target (0.459 px, median
+# 0.16; 0.43-0.72 px with the keys moved by 1e-6 px: the near forearm at its fastest
 # swing; docs/tracking.md), and a non-strict xfail could never fail.  Degraded it meets
-# its 1.0 px target (0.775 px; 0.68-0.81 px with the keys moved, three seeds).
+# its 1.0 px target (0.748 px; 0.73-0.75 px with the keys moved, three seeds).
 @pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
                                             ("contraption", False), ("contraption", True),
                                             ("walker", True)])
