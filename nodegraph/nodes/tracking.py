@@ -1102,8 +1102,9 @@ class _Occluder:
 
 
 class NearerMask:
-    """The union of nearer features' polygons, grown by ``dilate`` pixels, rasterised
-    on demand over a box (full-resolution pixels)."""
+    """The union of nearer features' polygons, grown by ``dilate`` pixels (full-resolution
+    pixels), rasterised once over its own extent when first asked: :func:`fill_polygons`
+    draws a polygon the same in any crop, so every crop and lookup is a window of it."""
 
     def __init__(self, polygons, dilate: int):
         self.polygons, self.dilate = polygons, int(dilate)
@@ -1112,10 +1113,11 @@ class NearerMask:
         # the mask's extent: a point beyond it is outside, however far (a diverged
         # warp's points must not ask for a raster of their whole spread)
         self._extent = None if not ok else (
-            np.floor(np.vstack(ok).min(0)).astype(np.int64) - self.dilate - 1,
-            np.floor(np.vstack(ok).max(0)).astype(np.int64) + self.dilate + 2)
+            np.floor(np.vstack(ok).min(0)).astype(np.int64) - self.dilate - 3,
+            np.floor(np.vstack(ok).max(0)).astype(np.int64) + self.dilate + 4)
+        self._raster = None
 
-    def crop(self, x0, y0, x1, y1) -> np.ndarray:
+    def _draw(self, x0, y0, x1, y1) -> np.ndarray:
         d = self.dilate
         m = fill_polygons(self.polygons, (int(y1 - y0) + 2 * d, int(x1 - x0) + 2 * d),
                           1.0, (x0 - d, y0 - d))
@@ -1123,6 +1125,25 @@ class NearerMask:
             m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
             m = m[d:m.shape[0] - d, d:m.shape[1] - d]
         return m
+
+    def _full(self) -> np.ndarray:
+        if self._raster is None:
+            (x0, y0), (x1, y1) = self._extent
+            self._raster = self._draw(int(x0), int(y0), int(x1), int(y1))
+        return self._raster
+
+    def crop(self, x0, y0, x1, y1) -> np.ndarray:
+        out = np.zeros((int(y1 - y0), int(x1 - x0)), np.uint8)
+        if self._extent is None:
+            return out
+        full, (ex, ey) = self._full(), self._extent[0]
+        ex, ey = int(ex), int(ey)
+        sx0, sy0 = max(int(x0), ex), max(int(y0), ey)
+        sx1, sy1 = min(int(x1), ex + full.shape[1]), min(int(y1), ey + full.shape[0])
+        if sx1 > sx0 and sy1 > sy0:
+            out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = full[sy0 - ey:sy1 - ey,
+                                                             sx0 - ex:sx1 - ex]
+        return out
 
     def at(self, points) -> np.ndarray:
         """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
@@ -1134,11 +1155,8 @@ class NearerMask:
         inside = (xy >= lo).all(1) & (xy < hi).all(1)
         if not inside.any():
             return out
-        xy = xy[inside]
-        X0, Y0 = xy.min(0)
-        X1, Y1 = xy.max(0) + 1
-        m = self.crop(X0, Y0, X1, Y1)
-        out[inside] = m[xy[:, 1] - Y0, xy[:, 0] - X0]
+        xy = xy[inside] - lo
+        out[inside] = self._full()[xy[:, 1], xy[:, 0]]
         return out
 
 
