@@ -914,12 +914,6 @@ class _Tracker:
                 shift = np.mean([y - apply_warp(H0, j[None])[0] for j, y in anchors], 0)
                 H0 = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ H0
             starts = [H0]
-            if lost:
-                # every turn about the joint: a limb lost for a few frames has swung on
-                # (a forearm lost with the hands clasped overhead comes back down at
-                # the sides), and its last turn is no guide to where it is now
-                starts += self._hinged_starts(f, t, st, state, polys_t, H0, ktpl, occ,
-                                              degrees=range(-165, 181, 15))
             if len(anchors) >= 2:
                 # held at two joints (a thigh between hip and knee): the similarity
                 # that puts both where the neighbours say is the better start when
@@ -933,6 +927,22 @@ class _Tracker:
                                    coarsest=None if (lost or Hs is not H0) else self.key_coarsest)
                 if _plausible(r.warp, P, None) and self.score(r) > c:
                     a, c = r, self.score(r)
+            if lost and c < self.min_confidence:
+                # every turn about the joint: a limb lost for a few frames has swung on
+                # (a forearm lost with the hands clasped overhead comes back down at
+                # the sides), and its last turn is no guide to where it is now.  A
+                # search that wide finds something by chance (the arm's texture on the
+                # body it hangs from), so what it finds must match as well as a frame
+                # the key template is grown from
+                wide, cw = None, (1.0 + self.min_confidence) / 2
+                for Hs in self._hinged_starts(f, t, st, state, polys_t, H0, ktpl, occ,
+                                              degrees=range(-165, 181, 15)):
+                    r = align_template(ktpl, self.pyr[t], Hs, self.model, occ,
+                                       anchors=anchors)
+                    if _plausible(r.warp, P, None) and self.score(r) >= cw:
+                        wide, cw = r, self.score(r)
+                if wide is not None:
+                    a, c = wide, cw
             if a is None:
                 continue
             # the joints pick the basin, the part's own pixels then fix where in it:
@@ -1475,7 +1485,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 8
+    version = 9
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -297,6 +297,36 @@ def test_a_fully_hidden_part_is_null_with_low_confidence():
     assert seen[-3:].all()
 
 
+def test_a_limb_lost_while_it_swings_far_is_picked_up_at_its_new_turn():
+    """An arm hinged on a static body vanishes for three frames (a cut-away, a flash)
+    and comes back turned 70 degrees about its shoulder: looked for again hung from
+    the shoulder at every turn, not only at its last, it is picked up where it is
+    (searched at its last turn only, it stayed lost to the end)."""
+    bg = texture(20)
+    body_tex, arm_tex = texture(21, scale=2.0), texture(22, scale=2.0)
+    body = np.array([[40, 30], [82, 30], [82, 90], [40, 90.0]])
+    arm = np.array([[80, 55], [124, 55], [124, 65], [80, 65.0]])
+    n = 12
+    turns = [0.0] * 5 + [None] * 3 + [np.radians(70)] * 4
+    frames, truth = [], []
+    for a in turns:
+        Hm = similarity(0.0, 0.0, a or 0.0, centre=(81.0, 60.0))
+        layers = [(body_tex, body, np.eye(3))] + ([] if a is None else [(arm_tex, arm, Hm)])
+        frames.append(compose(bg, layers))
+        truth.append(T.apply_warp(Hm, arm))
+    truth = np.stack(truth)
+    keys = keys_of({"body": np.repeat(body[None], n, 0), "arm": truth}, [0], n,
+                   {"body": 1.0, "arm": 2.0})
+    clean = Image({c: plate_of([bg]).frame(1).pixels[c] for c in "RGB"})
+    tr = run_node(plate_of(frames), keys, background=clean)
+    P = tr.polygons["arm"]
+    # gone: lost, not left in place nor found by chance on the body (the wide search
+    # matched the arm's texture there at 0.67 before it asked for a grown-template match)
+    assert np.isnan(P[5:8]).all()
+    assert np.isfinite(P[8:]).all()
+    assert vertex_error(P[8:], truth[8:]).max() < 0.5
+
+
 def test_blend_sweeps_weights_go_to_one_at_each_key():
     n, V = 11, 4
     fw = np.zeros((n, V, 2))
@@ -362,10 +392,10 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker clean is left out: it does not meet the 0.3 px target (0.459 px, median
-# 0.16; 0.43-0.72 px with the keys moved by 1e-6 px: the near forearm at its fastest
+# The walker clean is left out: it does not meet the 0.3 px target (0.477 px, median
+# 0.16; 0.43-0.52 px with the keys moved by 1e-6 px: the near forearm at its fastest
 # swing; docs/tracking.md), and a non-strict xfail could never fail.  Degraded it meets
-# its 1.0 px target (0.748 px; 0.73-0.75 px with the keys moved, three seeds).
+# its 1.0 px target (0.882 px; 0.67-0.70 px with the keys moved, three seeds).
 @pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
                                             ("contraption", False), ("contraption", True),
                                             ("walker", True)])
