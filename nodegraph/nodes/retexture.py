@@ -20,6 +20,7 @@ from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient
                     grow_colour, offset_for_area, offset_polygon, polygon_distance,
                     inverse_skinning, joint_skinning_weights, polygon_perimeter,
                     rim_widths, skinning_weights, subject_matte)
+from .pose import _rot
 from .raster import BBox, coverage_in_box, over, polygon_bbox
 
 TRANSFORM_KINDS = ("similarity", "affine")
@@ -117,9 +118,12 @@ def _turn(A):
     return np.arctan2(A[..., 1, 0] - A[..., 0, 1], A[..., 0, 0] + A[..., 1, 1])
 
 
-def _rotation(theta):
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+def _interp_rows(want, rows, values):
+    """``values`` (len(rows), ...) linearly interpolated at ``want`` entry by entry (held
+    beyond the ends, as np.interp)."""
+    flat = values.reshape(len(rows), -1)
+    out = np.stack([np.interp(want, rows, flat[:, i]) for i in range(flat.shape[1])], -1)
+    return out.reshape((len(want),) + values.shape[1:])
 
 
 def hold_lost_on_parents(src: dict, parents: dict, order) -> tuple[dict, dict]:
@@ -157,12 +161,9 @@ def hold_lost_on_parents(src: dict, parents: dict, order) -> tuple[dict, dict]:
         br = np.einsum("tij,tj->ti", inv, b[rows] - bp[rows])
         slip = Ar @ c + br - c                 # where the relative map takes the pivot
         theta = np.unwrap(_turn(Ar))
-        rest = _rotation(-theta) @ Ar
-        th = np.interp(want, rows, theta)
-        rest_t = np.stack([np.stack([np.interp(want, rows, rest[:, i, j]) for j in range(2)],
-                                    -1) for i in range(2)], -2)
-        slip_t = np.stack([np.interp(want, rows, slip[:, i]) for i in range(2)], -1)
-        Ar_t = _rotation(th) @ rest_t
+        rest = _rot(-theta) @ Ar
+        Ar_t = _rot(np.interp(want, rows, theta)) @ _interp_rows(want, rows, rest)
+        slip_t = _interp_rows(want, rows, slip)
         br_t = c + slip_t - Ar_t @ c
         A[want] = Ap[want] @ Ar_t
         b[want] = np.einsum("tij,tj->ti", Ap[want], br_t) + bp[want]
