@@ -711,7 +711,7 @@ class _Tracker:
     def occluder(self, nearer, t=None):
         bg_t = None if t is None else self._bg_at(t)
         return None if nearer is None and bg_t is None else \
-            _Occluder(nearer, bg_t, self.pyr[t if t is not None else 0][0].shape[:2])
+            _Occluder(nearer, bg_t, self.pyr[0][0].shape)
 
     def score(self, a: Alignment) -> float:
         return float(np.clip(a.zncc, 0, 1) * min(1.0, a.visible / 0.5))
@@ -771,10 +771,10 @@ class _Tracker:
                     if g in motion:
                         starts.append(motion[g] @ base)
                 ktpl = self._key_template(f, st["ref"])
+                anchors = self._anchors(f, t, state, polys_t)
                 if not st["lost"]:
-                    starts += self._hinged_starts(f, t, st, state, polys_t, starts[0], ktpl,
-                                                  occ)
-                elif self._anchors(f, t, state, polys_t):
+                    starts += self._hinged_starts(t, anchors, starts[0], ktpl, occ)
+                elif anchors:
                     # a lost part that a tracked neighbour holds by its joint is looked
                     # for again only hung from that joint (_joined, below): searched
                     # freely, a fast limb lost for a frame was picked up on the other
@@ -865,12 +865,12 @@ class _Tracker:
             out.append((j, apply_warp(Hg, j[None])[0]))
         return out
 
-    def _hinged_starts(self, f, t, st, state, polys_t, H_guess, ktpl, occ, keep=2,
+    def _hinged_starts(self, t, anchors, H_guess, ktpl, occ, keep=2,
                        degrees=(-40, -30, -20, -10, 0, 10, 20, 30, 40)):
-        """Starting warps for a part hinged on a tracked neighbour: the guess moved so
-        the joint meets the neighbour's, turned about it by each of ``degrees`` (-40..40:
-        fast limbs swing); the ``keep`` that match the key best at the coarsest level."""
-        anchors = self._anchors(f, t, state, polys_t)
+        """Starting warps for a part hinged on a tracked neighbour (``anchors``, as
+        :meth:`_anchors` gives them): the guess moved so the first joint meets the
+        neighbour's, turned about it by each of ``degrees`` (-40..40: fast limbs swing);
+        the ``keep`` that match the key best at the coarsest level."""
         if not anchors:
             return []
         j, y = anchors[0]
@@ -935,7 +935,7 @@ class _Tracker:
                 # body it hangs from), so what it finds must match as well as a frame
                 # the key template is grown from
                 wide, cw = None, (1.0 + self.min_confidence) / 2
-                for Hs in self._hinged_starts(f, t, st, state, polys_t, H0, ktpl, occ,
+                for Hs in self._hinged_starts(t, anchors, H0, ktpl, occ,
                                               degrees=range(-165, 181, 15)):
                     r = align_template(ktpl, self.pyr[t], Hs, self.model, occ,
                                        anchors=anchors)
@@ -1127,33 +1127,25 @@ class NearerMask:
             np.floor(np.vstack(ok).max(0)).astype(np.int64) + self.dilate + 4)
         self._raster = None
 
-    def _draw(self, x0, y0, x1, y1) -> np.ndarray:
-        d = self.dilate
-        m = fill_polygons(self.polygons, (int(y1 - y0) + 2 * d, int(x1 - x0) + 2 * d),
-                          1.0, (x0 - d, y0 - d))
-        if d > 0:
-            m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
-            m = m[d:m.shape[0] - d, d:m.shape[1] - d]
-        return m
-
     def _full(self) -> np.ndarray:
+        """The mask over its extent (uint8 0/1), drawn on first use."""
         if self._raster is None:
             (x0, y0), (x1, y1) = self._extent
-            self._raster = self._draw(int(x0), int(y0), int(x1), int(y1))
+            d = self.dilate
+            m = fill_polygons(self.polygons, (int(y1 - y0) + 2 * d, int(x1 - x0) + 2 * d),
+                              1.0, (x0 - d, y0 - d))
+            if d > 0:
+                m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
+                m = m[d:m.shape[0] - d, d:m.shape[1] - d]
+            self._raster = m
         return self._raster
 
     def crop(self, x0, y0, x1, y1) -> np.ndarray:
-        out = np.zeros((int(y1 - y0), int(x1 - x0)), np.uint8)
         if self._extent is None:
-            return out
-        full, (ex, ey) = self._full(), self._extent[0]
-        ex, ey = int(ex), int(ey)
-        sx0, sy0 = max(int(x0), ex), max(int(y0), ey)
-        sx1, sy1 = min(int(x1), ex + full.shape[1]), min(int(y1), ey + full.shape[0])
-        if sx1 > sx0 and sy1 > sy0:
-            out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = full[sy0 - ey:sy1 - ey,
-                                                             sx0 - ex:sx1 - ex]
-        return out
+            return np.zeros((int(y1 - y0), int(x1 - x0)), np.uint8)
+        ex, ey = (int(v) for v in self._extent[0])
+        return _crop(self._full(), int(x0) - ex, int(y0) - ey, int(x1) - ex, int(y1) - ey,
+                     np.uint8)
 
     def at(self, points) -> np.ndarray:
         """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
@@ -1189,10 +1181,10 @@ def feature_joints(keys, neighbours, reach: float = 0.3) -> dict:
     return out
 
 
-def _crop(a, x0, y0, x1, y1):
+def _crop(a, x0, y0, x1, y1, dtype=np.float32):
     """``a[y0:y1, x0:x1]`` padded with zeros where the box leaves the array."""
     H, W = a.shape[:2]
-    out = np.zeros((y1 - y0, x1 - x0) + a.shape[2:], np.float32)
+    out = np.zeros((y1 - y0, x1 - x0) + a.shape[2:], dtype)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = a[sy0:sy1, sx0:sx1]
