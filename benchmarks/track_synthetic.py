@@ -32,10 +32,17 @@ W, H = 480, 270
 DEGRADED = dict(motion_blur=0.5, grain=0.02, quantise=True)
 
 
-def accuracy(scene: str, degraded: bool, seed: int | None):
-    """``(mean px, median px, lost share, seconds)`` of one run."""
+def render(scene: str, degraded: bool):
+    """The scene's outputs and its frames display-referred (rendered once per case:
+    the perturbed runs differ only in their keys)."""
     out = synthetic_scene(scene, 100, 1, W, H, 0.0, 0, 6, None,
                           **(DEGRADED if degraded else {}))
+    frames = out["frames"]
+    return out, [frame_display_rgb(frames.frame(n)) for n in frames.frame_numbers]
+
+
+def accuracy(out, rgb, seed: int | None):
+    """``(mean px, median px, lost share, seconds)`` of one run on a :func:`render`."""
     frames, key_tracks = out["frames"], out["keys"]
     if seed is not None:
         rng = np.random.default_rng(seed)
@@ -43,7 +50,6 @@ def accuracy(scene: str, degraded: bool, seed: int | None):
                             {n: np.where(np.isfinite(P), P + rng.normal(0, 1e-6, P.shape), P)
                              for n, P in key_tracks.polygons.items()}, key_tracks.layers)
     keys, layers = key_shapes(key_tracks, frames.frame_numbers, (W, H))
-    rgb = [frame_display_rgb(frames.frame(n)) for n in frames.frame_numbers]
     t0 = time.perf_counter()
     result = track_features(rgb, keys, layers)
     secs = time.perf_counter() - t0
@@ -71,8 +77,9 @@ def main(argv=None):
         for degraded in cases:
             name = f"{scene} {'degraded' if degraded else 'clean'}"
             means = []
+            out, rgb = render(scene, degraded)
             for seed in [None] + list(range(1, a.perturb + 1)):
-                mean, med, lost, secs = accuracy(scene, degraded, seed)
+                mean, med, lost, secs = accuracy(out, rgb, seed)
                 means.append(mean)
                 how = "keys as drawn" if seed is None else f"keys moved 1e-6 px, seed {seed}"
                 print(f"{name} ({how}): mean {mean:.3f} px, median {med:.3f} px, "
