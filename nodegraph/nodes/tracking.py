@@ -630,6 +630,11 @@ def _velocity_prediction(history):
     return history[-1]
 
 
+#: how far apart (times the smaller part's size) two parts may put a joint the roto
+#: does not confirm and still be hinged there in a sweep (_Tracker._hinge)
+HINGE_TOLERANCE = 0.25
+
+
 class _Tracker:
     """The sweeps over a sequence, shared by the features and both directions (see
     track_features); it keeps the key templates between sweeps."""
@@ -651,6 +656,12 @@ class _Tracker:
         self.order = sorted(keys, key=lambda f: -abs(_area(first[f])))
         self.neighbours = feature_neighbours(keys)
         self.joints = feature_joints(keys, self.neighbours)
+        # pairs the roto shows touching at two or more keys: joints (see _hinge)
+        self.confirmed = {frozenset((f, g)) for (f, g, k) in self.joints
+                          if sum((f, g, j) in self.joints for j in keys[f]) >= 2}
+        self._size = {f: max(_radius(first[f]), 1.0) for f in keys}
+        self._hinge_obs = {}       # (f, g, key) -> this sweep's [(warp of f, warp of g)]
+        self._hinge_fit = {}       # (f, g, key) -> (observations used, pivot, held)
         self.joint_slack = 0.1
         self._key_templates = {}   # (feature, key) -> per level the template used
         self._whole = {}           # (feature, key) -> per level all the part's points
@@ -726,6 +737,7 @@ class _Tracker:
         conf = {f: np.full(self.T, np.nan) for f in self.keys}
         state = {f: None for f in self.keys}   # dict(ref, H history, lost, last)
         prev_t = None
+        self._hinge_obs, self._hinge_fit = {}, {}
         for t in (progress(order) if progress else order):
             polys_t = {}
             motion = {}   # feature -> its image motion from the previous frame to t
@@ -829,11 +841,14 @@ class _Tracker:
                     st["lost"] = True
                     # a lost part is carried along by its biggest tracked neighbour,
                     # where it is looked for again next frame
-                    carried = [g for g in self.neighbours[f] if g in motion]
+                    carried = [g for g in self.neighbours[f] if g in motion
+                               and (f, g, st["ref"]) in self.joints
+                               and self._hinge(f, g, st["ref"])[1]]
                     if carried:
                         st["good"] = motion[carried[0]] @ st["good"]
                     st["hist"] = [st["good"]]
                     polys_t[f] = None
+            self._observe_hinges(t, state, polys_t)
             self._joined(t, state, polys, conf, polys_t)
             for f in self.order:
                 st = state[f]
@@ -853,17 +868,83 @@ class _Tracker:
         return polys, conf
 
     def _anchors(self, f, t, state, polys_t):
-        """(joint, where the tracked neighbour puts it at t) for f's neighbours."""
+        """(joint, where the tracked neighbour puts it at t) for f's neighbours whose
+        joint holds (:meth:`_hinge`)."""
         st = state[f]
         out = []
         for g in self.neighbours[f]:
             sg = state[g]
-            j = self.joints.get((f, g, st["ref"]))
-            if j is None or sg is None or polys_t.get(g) is None or sg["ref"] != st["ref"]:
+            if ((f, g, st["ref"]) not in self.joints or sg is None
+                    or polys_t.get(g) is None or sg["ref"] != st["ref"]):
                 continue
-            Hg = np.eye(3) if t == sg["ref"] else sg["good"]
-            out.append((j, apply_warp(Hg, j[None])[0]))
+            j, held = self._hinge(f, g, st["ref"])
+            if held:
+                Hg = np.eye(3) if t == sg["ref"] else sg["good"]
+                out.append((j, apply_warp(Hg, j[None])[0]))
         return out
+
+    def _observe_hinges(self, t, state, polys_t):
+        """Record, for every candidate joint whose two parts the main round followed at
+        ``t`` (from the same key, neither at a key), the two parts' warps: what
+        :meth:`_hinge` tests the joint on."""
+        for (f, g, k) in self.joints:
+            sf, sg = state[f], state[g]
+            if (sf is None or sg is None or sf["ref"] != k or sg["ref"] != k
+                    or polys_t.get(f) is None or polys_t.get(g) is None
+                    or t in self.keys[f] or t in self.keys[g]):
+                continue
+            self._hinge_obs.setdefault((f, g, k), []).append((sf["good"], sg["good"]))
+
+    def _hinge(self, f, g, k):
+        """``(pivot, held)``: the candidate joint of ``f`` and ``g`` from key ``k``,
+        and whether the sweep holds the two parts at it.
+
+        The candidates are where key polygons touch (feature_joints), and polygons
+        touch where parts overlap in the image too: the walker's near forearm, drawn
+        across the torso at its one key, "touches" the torso and both thighs, and hung
+        from those joints, lost for a few frames, it was looked for turned about the
+        torso and shifted to where the torso went (found 20 px off, on the torso's
+        checks).  A pair the roto shows touching at two or more keys (feature_joints
+        drops pairs that touch at some keys only) is a joint: their roto outweighs
+        anything the sweep's tracks say.  Any other pair is tested on the sweep's own
+        tracks, since a joint is what two parts' motions leave fixed: the pivot is the
+        point the two parts' warps so far put in the same place (the pivot condition of
+        thesis 7.2.1 as a robust least-squares problem, track_articulate.solve_pivot,
+        with the key-overlap point as a weak prior), and the joint holds while the two
+        parts put it within ``HINGE_TOLERANCE`` of the smaller part's size of each other
+        (the median of the last three frames both were followed; a joint not yet seen
+        holds).
+        """
+        j0 = self.joints[(f, g, k)]
+        obs = self._hinge_obs.get((f, g, k), [])
+        if not obs or frozenset((f, g)) in self.confirmed:
+            return j0, True
+        fit = self._hinge_fit.get((f, g, k))
+        if fit is not None and fit[0] == len(obs):
+            return fit[1], fit[2]
+        # imported here: track_articulate builds on this module's warps
+        from .track_articulate import _relative, solve_pivot
+        r = min(self._size[f], self._size[g])
+        Mf = np.array([o[0] / o[0][2, 2] for o in obs])
+        Mg = np.array([o[1] / o[1][2, 2] for o in obs])
+        R, tr = _relative(Mf, Mg)
+
+        def pivot(prior_sigma):
+            x = np.asarray(j0, np.float64)
+            for _ in range(3):
+                res = np.linalg.norm(np.einsum("tij,j->ti", R, x) + tr, axis=1)
+                s = max(1.4826 * float(np.median(res)), 0.005 * r)
+                w = 1.0 / (1.0 + (res / (2.385 * s)) ** 2) / s ** 2
+                x, _ = solve_pivot(Mf, Mg, w, j0, prior_sigma * r)
+            return x, np.linalg.norm(np.einsum("tij,j->ti", R, x) + tr, axis=1)
+
+        # tested with next to no prior: whether the tracks have a fixed point at all
+        # (a beater drawn over the body it swings on touches it far from its pivot)
+        _, res = pivot(10.0)
+        held = bool(np.median(res[-3:]) <= HINGE_TOLERANCE * r)
+        x, _ = pivot(0.5)
+        self._hinge_fit[(f, g, k)] = (len(obs), x, held)
+        return x, held
 
     def _hinged_starts(self, t, anchors, H_guess, ktpl, occ, keep=2,
                        degrees=(-40, -30, -20, -10, 0, 10, 20, 30, 40)):
@@ -1166,18 +1247,24 @@ def feature_joints(keys, neighbours, reach: float = 0.3) -> dict:
     """``{(f, g, key frame): point}``: where neighbours ``f`` and ``g`` meet at each
     key frame they share, the centroid of their polygons' overlap once each is grown
     by ``reach`` times the smaller one's size (a rough joint: the doll is not known
-    yet, but two rigid parts that touch at a key are hinged near where they touch)."""
+    yet, but two rigid parts that touch at a key are hinged near where they touch).
+    A pair drawn at several keys that does not touch at every one of them is not
+    joined (a joint touches in every pose: they only crossed in the image)."""
     from shapely.geometry import Polygon
     out = {}
     for f, gs in neighbours.items():
         for g in gs:
-            for k in set(keys[f]) & set(keys[g]):
+            found = {}
+            for k in sorted(set(keys[f]) & set(keys[g])):
                 grow = reach * min(_radius(keys[f][k]), _radius(keys[g][k]))
                 a = Polygon(keys[f][k]).buffer(grow)
                 b = Polygon(keys[g][k]).buffer(grow)
                 both = a.intersection(b)
-                if not both.is_empty and both.area > 0:
-                    out[(f, g, k)] = np.array(both.centroid.coords[0], np.float64)
+                if both.is_empty or both.area <= 0:
+                    found = {}
+                    break
+                found[(f, g, k)] = np.array(both.centroid.coords[0], np.float64)
+            out.update(found)
     return out
 
 
@@ -1477,7 +1564,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 9
+    version = 10
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -327,6 +327,60 @@ def test_a_limb_lost_while_it_swings_far_is_picked_up_at_its_new_turn():
     assert vertex_error(P[8:], truth[8:]).max() < 0.5
 
 
+def test_a_limb_drawn_across_the_body_is_hinged_on_its_post_not_on_the_body():
+    """An arm hinged at (100, 60) on a static post swings up 4 degrees a frame and back;
+    at its one key it lies across a body that slides down 3 px a frame, so their key polygons
+    touch (a joint candidate that is none).  The sweep sees the arm and the body come
+    apart and stops hanging the arm from the body (hung from it, as every pair that
+    touched at the key was, the walker's lost near forearm was looked for turned about
+    a point on the torso and found 20 px off); the post's joint holds, at the point
+    the two tracks leave fixed (1.5 px from where the key polygons meet)."""
+    n = 10
+    bg = texture(30)
+    body_tex, post_tex, arm_tex = (texture(s, scale=2.0) for s in (31, 32, 33))
+    body = np.array([[30, 20], [70, 20], [70, 100], [30, 100.0]])
+    post = np.array([[94, 48], [108, 48], [108, 72], [94, 72.0]])
+    arm = np.array([[50, 55], [103, 55], [103, 65], [50, 65.0]])
+    warps = {"body": [similarity(0.0, 3.0 * t) for t in range(n)],
+             "post": [np.eye(3)] * n,
+             "arm": [similarity(0.0, 0.0, np.radians(-4.0 * min(t, n - t)),
+                                centre=(100.0, 60.0)) for t in range(n)]}
+    shapes = {"body": body, "post": post, "arm": arm}
+    texs = {"body": body_tex, "post": post_tex, "arm": arm_tex}
+    frames = [compose(bg, [(texs[f], shapes[f], warps[f][t]) for f in ("body", "post", "arm")])
+              for t in range(n)]
+    keys = {f: {0: shapes[f]} for f in shapes}
+    layers = {"body": 1.0, "post": 2.0, "arm": 3.0}
+    rgb = [np.repeat(np.asarray(f, np.float32)[..., None], 3, -1) for f in frames]
+    tracker = T._Tracker([T.luma_pyramid(f, 4) for f in rgb], keys, layers, "similarity", 4,
+                         None, 0.5, 2000, 2)
+    assert "body" in tracker.neighbours["arm"] and "post" in tracker.neighbours["arm"]
+    polys, _ = tracker.sweep(range(n))
+    for f in shapes:
+        truth = np.stack([T.apply_warp(Hm, shapes[f]) for Hm in warps[f]])
+        assert vertex_error(polys[f], truth).max() < 0.5, f
+    assert not tracker._hinge("arm", "body", 0)[1]
+    pivot, held = tracker._hinge("arm", "post", 0)
+    assert held
+    assert np.linalg.norm(tracker.joints[("arm", "post", 0)] - (100, 60)) > 1.0
+    assert np.linalg.norm(pivot - (100, 60)) < 0.3
+
+
+def test_a_pair_that_touches_at_one_key_only_is_not_joined():
+    """feature_joints: two parts drawn touching at one key and apart at another only
+    crossed in the image; a pair touching at both keys is joined at both."""
+    a = np.array([[0, 0], [40, 0], [40, 10], [0, 10.0]])
+    b_touch = a + (38.0, 0.0)
+    b_apart = a + (38.0, 60.0)
+    keys = {"a": {0: a, 5: a}, "b": {0: b_touch, 5: b_apart}, "c": {0: a + (0, 9.0), 5: a + (0, 9.0)}}
+    nb = {"a": ["b", "c"], "b": ["a"], "c": ["a"]}
+    joints = T.feature_joints(keys, nb)
+    assert not any({f, g} == {"a", "b"} for f, g, _ in joints)
+    assert {(f, g, k) for f, g, k in joints} == {("a", "c", 0), ("a", "c", 5),
+                                                 ("c", "a", 0), ("c", "a", 5)}
+    np.testing.assert_allclose(joints[("a", "c", 0)], [20.0, 9.5], atol=0.5)
+
+
 def test_blend_sweeps_weights_go_to_one_at_each_key():
     n, V = 11, 4
     fw = np.zeros((n, V, 2))
@@ -392,13 +446,9 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
 
 
 @pytest.mark.slow
-# The walker clean is left out: it does not meet the 0.3 px target (0.477 px, median
-# 0.16; 0.43-0.52 px with the keys moved by 1e-6 px: the near forearm at its fastest
-# swing; docs/tracking.md), and a non-strict xfail could never fail.  Degraded it meets
-# its 1.0 px target (0.882 px; 0.67-0.70 px with the keys moved, three seeds).
 @pytest.mark.parametrize("scene,degraded", [("metronome", False), ("metronome", True),
                                             ("contraption", False), ("contraption", True),
-                                            ("walker", True)])
+                                            ("walker", False), ("walker", True)])
 def test_synthetic_scene_accuracy_one_key(scene, degraded):
     """Issue 19: mean vertex error <= 0.3 px clean, <= 1.0 px with motion blur, grain
     and 8-bit quantisation; fully hidden parts are null."""
