@@ -333,8 +333,31 @@ def spaced_indices(n: int, count: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n - 1, min(int(count), n)))).astype(int)
 
 
+def moving_pixels(display, neighbours, grow: int = 2) -> np.ndarray:
+    """The pixels (H, W) bool where frame ``display`` (H, W, C, display-referred)
+    differs from any of its ``neighbours`` (the frames beside it, the same) by more
+    than the plate's own frame-to-frame noise, grown by ``grow`` px: the subject
+    moving, wherever its roto does not reach (a shirt's side, hair, a hand).
+
+    Display-referred, since compression and sensor noise are roughly uniform there.
+    The difference is the largest over the channels; the noise level is the frame's
+    75th percentile of it (most of a frame is static background, even with the
+    subject large in frame; a compressed plate's median is exactly 0 where blocks
+    were copied), and a difference counts above three times that, and above four
+    8-bit steps (a compressed plate's flicker).  A uniformly coloured region that
+    moves changes only at its edges: the growth takes in the pixels just inside them."""
+    here = np.asarray(display, np.float32)
+    moving = np.zeros(here.shape[:2], bool)
+    for other in neighbours:
+        d = np.abs(here - np.asarray(other, np.float32)).max(axis=-1)
+        moving |= d > max(3.0 * float(np.percentile(d, 75)), 4.0 / 255)
+    if grow > 0 and moving.any():
+        moving = dilate_mask(moving, grow) > 0
+    return moving
+
+
 def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
-                     inpaint_radius: int = 5):
+                     inpaint_radius: int = 5, still: bool = False):
     """A clean plate: the per-pixel temporal median over frames where no feature covers
     the pixel, inpainted where no frame is clear (docs/thesis.md item 24).
 
@@ -342,8 +365,21 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
     evenly spaced over the frames both share are used (for speed), each feature's
     polygon dilated by ``dilate`` pixels (tracks are a little off, and edges are
     anti-aliased blends), and, if the plate has an alpha channel, only where it is 1
-    (a stabilised plate has no picture beyond its edge).  Returns ``(rgb (H, W, C) float32, channel names,
-    never_clear (H, W) bool)``.
+    (a stabilised plate has no picture beyond its edge).
+
+    With ``still``, a sample also counts only where the plate is still against the
+    frames beside it (:func:`moving_pixels`): a rough roto leaves the subject's rims,
+    hair and hands outside every polygon, and where the subject spends most of the shot
+    those make the median a ghost of the subject (the jumping-jacks man's shirt, head
+    and arms, pale in the clean plate).  The background is still (locked off, or
+    stabilised), the subject moves.  Where no sample is both (the subject is there,
+    moving, in every one), the background was never seen and is inpainted like any
+    pixel every polygon covers, and reported unseen.  Off by default: Retexture shows
+    what a clean plate holds wherever an edit uncovers it, and there the ghost is the
+    lesser evil (the jumping-jacks edit with a still-only plate: the neck of a head
+    moved away is the sky inpainted, a white patch, where the ghost was skin-coloured;
+    the edit otherwise unchanged to the eye).
+    Returns ``(rgb (H, W, C) float32, channel names, never_clear (H, W) bool)``.
     """
     names = colour_channels(plate.channel_names)
     shared = [f for f in plate.frame_numbers if f in set(int(v) for v in tracks.frames)]
@@ -354,11 +390,21 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
     full = BBox(0, 0, W, H)
     stack = np.empty((len(pick), H, W, len(names)), np.float16)
     clear = np.empty((len(pick), H, W), bool)
+    steady = np.empty((len(pick), H, W), bool) if still else None
+    frame_set = set(plate.frame_numbers)
+
+    def colour(img):
+        return np.stack([np.asarray(img.pixels[c], np.float32) for c in names], -1)
+
+    def display(rgb):
+        from .synthetic import linear_to_srgb
+        return linear_to_srgb(np.clip(rgb, 0.0, None))
+
     for s, k in enumerate(pick):
         n = shared[k]
         img = plate.frame(n)
-        for c, name in enumerate(names):
-            stack[s, ..., c] = img.pixels[name]
+        here = colour(img)
+        stack[s] = here
         row = tracks.index_of(n)
         clear[s] = polygons_mask([p[row] for p in tracks.polygons.values()], full,
                                  dilate) == 0
@@ -366,6 +412,12 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
             # where the frame has no picture (a stabilised plate's border: alpha 0)
             # it shows nothing of the background either
             clear[s] &= np.asarray(img.pixels["A"]) >= 0.999
+        if still:
+            beside = [display(colour(plate.frame(m))) for m in (n - 1, n + 1)
+                      if m in frame_set]
+            steady[s] = ~moving_pixels(display(here), beside) if beside else True
+    if still:
+        clear &= steady
     med, seen = masked_temporal_median(stack, clear)
     return inpaint_holes(med, ~seen, inpaint_radius), names, ~seen
 
@@ -1396,8 +1448,13 @@ class BackgroundPlate(Node):
     """A clean plate: the plate with the subject removed (docs/thesis.md item 24).
 
     The per-pixel temporal median over frames where no (dilated) feature polygon covers
-    the pixel, over ``samples`` evenly spaced frames; cv2.inpaint fills pixels no frame
-    shows clear.  A ``clean_plate`` given as input is passed through instead.
+    the pixel and, with ``still``, the plate does not change against the frames beside
+    it (a rough roto's rims, hair and hands are outside every polygon and make a plain
+    median a ghost of the subject where it spends most of the shot: see
+    :func:`background_plate`), over ``samples`` evenly spaced frames; cv2.inpaint fills
+    pixels no frame shows clear.  ``still`` needs a background that does not move: a
+    locked-off or stabilised plate.  A ``clean_plate`` given as input is passed through
+    instead.
     """
 
     version = 2
@@ -1409,7 +1466,10 @@ class BackgroundPlate(Node):
               Param("dilate", "int", 3, "pixels the polygons are grown by before masking",
                     min=0, max=64),
               Param("inpaint_radius", "int", 5, "cv2.inpaint radius for never-clear pixels",
-                    min=1, max=64))
+                    min=1, max=64),
+              Param("still", "bool", False, "count a frame's pixel only where the plate is "
+                    "still against the frames beside it: no ghost of a rough roto's rims "
+                    "(a locked-off or stabilised plate)"))
 
     def compute(self, ctx, plate, tracks, clean_plate=None):
         if clean_plate is not None:
@@ -1417,7 +1477,7 @@ class BackgroundPlate(Node):
         p = ctx.params
         try:
             rgb, names, holes = background_plate(plate, tracks, p["samples"], p["dilate"],
-                                                 p["inpaint_radius"])
+                                                 p["inpaint_radius"], p["still"])
         except ValueError as e:
             raise ctx.error(str(e)) from None
         if holes.any():

@@ -598,7 +598,9 @@ def background_tolerance(frames_rgb, background, clear_masks) -> float:
 def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: int = 25):
     """A clean plate (H, W, 3) display-referred: the temporal median over frames where
     no (dilated) tracked polygon covers the pixel, inpainted where none is clear (the
-    method of retexture.background_plate, on the tracker's own first-pass polygons).
+    method of retexture.background_plate, on the tracker's own first-pass polygons;
+    without its ``still`` test, which took the real shot from 8.0 / 15.8 px to
+    8.6 / 28.4 px with 8% lost, one run, docs/tracking.md).
     Also returns the clear masks of the sampled frames and their indices."""
     pick = spaced_indices(len(frames_rgb), samples)
     Hh, Ww = frames_rgb[0].shape[:2]

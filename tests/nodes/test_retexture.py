@@ -187,6 +187,39 @@ def test_background_plate_recovers_the_scene_background():
     assert np.isfinite(rgb).all()
 
 
+def test_a_rough_roto_s_rim_is_no_ghost_in_the_clean_plate():
+    """A textured subject jiggling about one place, its roto 6 px inside it: its rim is
+    outside every polygon, and the subject's, in most frames, so the plain median there
+    is the subject's own colour (a ghost); counted only where the plate is still
+    against the frames beside it, the rim is the background (seen in the frames where
+    the subject stays aside), never the subject."""
+    from nodegraph.graph.types import Frames, Tracks
+    h, w, n = 60, 80, 24
+    rng = np.random.default_rng(3)
+    bg = rng.uniform(0.05, 0.15, (h, w, 3)).astype(np.float32)      # dark, textured
+    tex = rng.uniform(0.6, 0.9, (h, w, 3)).astype(np.float32)       # bright, textured
+    shifts = [(0, 1, -1, 2, -2, 4, 4, 4)[t % 8] for t in range(n)]
+    x0, x1, y0, y1 = 30, 50, 15, 45
+
+    def frame(i):
+        img = bg.copy()
+        dx = shifts[i - 1]
+        img[y0:y1, x0 + dx:x1 + dx] = np.roll(tex, dx, axis=1)[y0:y1, x0 + dx:x1 + dx]
+        return Image({c: img[..., k] for k, c in enumerate("RGB")})
+
+    plate = Frames(list(range(1, n + 1)), [(c, "float") for c in "RGB"], (0, 0, w, h), frame)
+    roto = np.array([[x0 + 6, y0 + 6], [x1 - 6, y0 + 6], [x1 - 6, y1 - 6], [x0 + 6, y1 - 6]],
+                    float)
+    polys = np.stack([roto + (shifts[i], 0) for i in range(n)])
+    tracks = Tracks(np.arange(1, n + 1), (w, h), {"box": polys}, {"box": np.zeros(n)})
+    rim = (slice(y0 + 7, y1 - 7), slice(x0 + 2, x0 + 4))      # subject unless it is at +4
+    ghost, _, _ = background_plate(plate, tracks, samples=n, dilate=0)
+    assert np.abs(ghost[rim] - bg[rim]).min() > 0.3                   # the subject
+    clean, _, unseen = background_plate(plate, tracks, samples=n, dilate=0, still=True)
+    assert not unseen[rim].any()
+    np.testing.assert_allclose(clean[rim], bg[rim], atol=1e-3)
+
+
 def test_nodes_wire_the_functions():
     from nodegraph.nodes.retexture import BackgroundPlate, Retexture
     s = one_box_scene()
