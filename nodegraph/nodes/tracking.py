@@ -100,8 +100,10 @@ def downsample_mask(mask: np.ndarray, level: int) -> np.ndarray:
 
 def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndarray:
     """Union of polygons (continuous coordinates, times ``scale``, minus ``origin``) as a
-    uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is (cv2 at 1/16
-    pixel).  Polygons with a NaN vertex are skipped.
+    uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is inside or
+    on the outline as cv2.fillPoly draws it (8-connected edges at 1/16 pixel, so a
+    pixel whose centre is within about half a pixel outside an edge can be in too).
+    Polygons with a NaN vertex are skipped.
 
     Each polygon is rasterised on its own, in a box that depends on the polygon alone,
     and copied in: cv2.fillPoly's edge pixels depend on where the raster's origin is

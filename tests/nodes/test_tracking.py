@@ -200,6 +200,29 @@ def test_masks_are_bounded_unions_the_same_in_any_crop():
     assert (shown[-2:] == 0).all()                 # off the frame: weight 0, as crops pad
 
 
+def test_background_weights_computed_tile_by_tile_equal_the_whole_frame_s():
+    """_Tracker._bg_at fills a frame's weight map in BG_TILE tiles as crops first ask:
+    crops in any order, overlapping, reaching off the frame (zeros there), and a frame
+    whose size is no multiple of the tile, all read what the whole frame's map holds."""
+    rng = np.random.default_rng(5)
+    h, w = 150, 203
+    frames = [rng.uniform(0, 1, (h, w, 3)).astype(np.float32) for _ in range(2)]
+    clean = rng.uniform(0, 1, (h, w, 3)).astype(np.float32)
+    frames[1][40:90, 60:170] = clean[40:90, 60:170]          # background showing
+    bg_weight = T.background_weight_of(frames, clean, 0.02)
+    box = np.array([[10, 10], [40, 10], [40, 40], [10, 40.0]])
+    tracker = T._Tracker([T.luma_pyramid(f, 2) for f in frames], {"a": {0: box}},
+                         {"a": 0.0}, "similarity", 2, bg_weight, 0.5, 500, 2)
+    for t in (1, 0):
+        whole = T.background_weight(frames[t], clean, 0.02)
+        crop = tracker._bg_at(t)
+        for x0, y0, x1, y1 in [(100, 30, 180, 95), (-20, -7, 70, 64), (190, 140, 260, 170),
+                               (60, 40, 170, 90), (0, 0, w, h), (63, 63, 65, 65)]:
+            np.testing.assert_array_equal(crop(x0, y0, x1, y1),
+                                          T._crop(whole, x0, y0, x1, y1))
+    assert T.BG_TILE < min(h, w)
+
+
 def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
     # a thin bar slides over a textured static background; its key polygon is three
     # times as wide as the bar: two thirds of it is background that stays put
