@@ -1312,9 +1312,10 @@ def both_keys_scores(tracker, f, pf, pb, cf, cb, disagree: float = 0.2):
     ``disagree`` times the part's size, each is re-scored against *both* keys'
     textures (the mean of its scores): a track that went astray matches neither key,
     the right one matches both.  Elsewhere the sweeps' own confidences stand.
-    Returns the new ``(cf, cb)``."""
+    Returns the new ``(cf, cb)`` and ``apart`` (T,) bool: where they disagree."""
     keys = sorted(tracker.keys[f])
     cf, cb = cf.copy(), cb.copy()
+    apart = np.zeros(len(cf), bool)
     for a, b in zip(keys, keys[1:]):
         Pa, Pb = tracker.keys[f][a], tracker.keys[f][b]
         size = max(_radius(Pa), 1.0)
@@ -1325,6 +1326,7 @@ def both_keys_scores(tracker, f, pf, pb, cf, cb, disagree: float = 0.2):
                 continue
             if np.linalg.norm(pf[t] - pb[t], axis=1).mean() <= disagree * size:
                 continue
+            apart[t] = True
             scores = []
             for poly in (pf[t], pb[t]):
                 s = []
@@ -1334,10 +1336,10 @@ def both_keys_scores(tracker, f, pf, pb, cf, cb, disagree: float = 0.2):
                                                           tracker.model, iterations=0)))
                 scores.append(float(np.mean(s)))
             cf[t], cb[t] = min(cf[t], scores[0]), min(cb[t], scores[1])
-    return cf, cb
+    return cf, cb, apart
 
 
-def blend_sweeps(forward, backward, key_indices, T):
+def blend_sweeps(forward, backward, key_indices, T, apart=None):
     """Combine the forward and backward sweeps of one feature into one track.
 
     Between two consecutive keys ``a < b`` the forward sweep (from ``a``) gets weight
@@ -1345,7 +1347,11 @@ def blend_sweeps(forward, backward, key_indices, T):
     each times its confidence to the 4th power: at a key its own sweep has weight 1, so the result is
     the key polygon exactly and has no jump beside it.  Before the first key only the
     backward sweep exists, after the last only the forward.  Frames neither sweep
-    followed are NaN.  Returns ``(polygons (T, V, 2), confidence (T,))``.
+    followed are NaN.  Where ``apart`` ((T,) bool, both_keys_scores) says the two are in
+    different places, the one with the higher confidence is taken whole: two poses of
+    a limb far apart averaged are neither (the real shot's right forearm at 20: the
+    forward sweep's, picked up turned the wrong way, and the backward's, right, met in
+    a polygon that matched nothing).  Returns ``(polygons (T, V, 2), confidence (T,))``.
     """
     (pf, cf), (pb, cb) = forward, backward
     out = np.full_like(pf, np.nan)
@@ -1371,6 +1377,9 @@ def blend_sweeps(forward, backward, key_indices, T):
         if wf + wb <= 0:
             continue
         a = wf / (wf + wb)
+        if apart is not None and apart[t]:
+            a = 1.0 if cfn >= cbn else 0.0
+            conf[t] = max(cfn, cbn)
         out[t] = a * np.nan_to_num(pf[t]) + (1 - a) * np.nan_to_num(pb[t])
         if wf > 0 and wb == 0 and after and not okb:
             conf[t] = cfn
@@ -1413,8 +1422,9 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
         polys, conf = {}, {}
         for f in keys:
-            cf, cb = both_keys_scores(tr, f, fw[0][f], bw[0][f], fw[1][f], bw[1][f])
-            polys[f], conf[f] = blend_sweeps((fw[0][f], cf), (bw[0][f], cb), key_idx[f], T)
+            cf, cb, apart = both_keys_scores(tr, f, fw[0][f], bw[0][f], fw[1][f], bw[1][f])
+            polys[f], conf[f] = blend_sweeps((fw[0][f], cf), (bw[0][f], cb), key_idx[f], T,
+                                             apart)
         one_pass.tracker = tr
         return TrackResult(polys, conf)
 
@@ -1568,7 +1578,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 10
+    version = 11
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

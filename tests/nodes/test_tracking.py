@@ -422,6 +422,25 @@ def test_blend_sweeps_weights_go_to_one_at_each_key():
     assert out_c[5, 0, 0] == pytest.approx(1 / (1 + 0.5 ** 4))
 
 
+def test_blend_sweeps_takes_one_sweep_whole_where_they_are_apart():
+    """Where both_keys_scores finds the sweeps in different places, the more confident
+    one is the result, not a polygon between two poses; elsewhere the blend stands."""
+    n, V = 11, 4
+    fw = np.zeros((n, V, 2))
+    bw = np.zeros((n, V, 2))
+    bw[3:6] = 50.0                              # the backward sweep elsewhere at 3-5
+    cf, cb = np.full(n, 0.6), np.full(n, 0.6)
+    cb[4] = 0.9                                 # ... and more confident at 4
+    apart = np.zeros(n, bool)
+    apart[3:6] = True
+    out, conf = T.blend_sweeps((fw, cf), (bw, cb), {0, 10}, n, apart)
+    assert np.array_equal(out[3], fw[3]) and np.array_equal(out[5], fw[5])
+    assert np.array_equal(out[4], bw[4]) and conf[4] == pytest.approx(0.9)
+    blended, _ = T.blend_sweeps((fw, cf), (bw, cb), {0, 10}, n)
+    assert 0 < blended[4, 0, 0] < 50             # without: between the two
+    np.testing.assert_array_equal(out[6:], blended[6:])
+
+
 def test_user_errors_name_the_node_and_the_feature():
     frames, truth, _ = moving_box_scene(n=4)
     plate = plate_of(frames)
