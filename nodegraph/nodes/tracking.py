@@ -664,7 +664,7 @@ class _Tracker:
         self.confirmed = {frozenset((f, g)) for (f, g, k) in self.joints
                           if sum((f, g, j) in self.joints for j in keys[f]) >= 2}
         self._size = {f: max(_radius(first[f]), 1.0) for f in keys}
-        self._hinge_obs = {}       # (f, g, key) -> this sweep's [(warp of f, warp of g)]
+        self._hinge_obs = {}       # (f, g, key) -> [count, f's warps, g's warps] this sweep
         self._hinge_fit = {}       # (f, g, key) -> (observations used, pivot, held)
         self.joint_slack = 0.1
         self._key_templates = {}   # (feature, key) -> per level the template used
@@ -897,7 +897,15 @@ class _Tracker:
                     or polys_t.get(f) is None or polys_t.get(g) is None
                     or t in self.keys[f] or t in self.keys[g]):
                 continue
-            self._hinge_obs.setdefault((f, g, k), []).append((sf["good"], sg["good"]))
+            # (into arrays a sweep long: _hinge reads them every frame)
+            rec = self._hinge_obs.get((f, g, k))
+            if rec is None:
+                rec = self._hinge_obs[(f, g, k)] = [0, np.empty((self.T, 3, 3)),
+                                                    np.empty((self.T, 3, 3))]
+            n = rec[0]
+            rec[1][n] = sf["good"] / sf["good"][2, 2]
+            rec[2][n] = sg["good"] / sg["good"][2, 2]
+            rec[0] = n + 1
 
     def _hinge(self, f, g, k):
         """``(pivot, held)``: the candidate joint of ``f`` and ``g`` from key ``k``,
@@ -920,17 +928,16 @@ class _Tracker:
         holds).
         """
         j0 = self.joints[(f, g, k)]
-        obs = self._hinge_obs.get((f, g, k), [])
-        if not obs or frozenset((f, g)) in self.confirmed:
+        n, Mf, Mg = self._hinge_obs.get((f, g, k), (0, None, None))
+        if not n or frozenset((f, g)) in self.confirmed:
             return j0, True
         fit = self._hinge_fit.get((f, g, k))
-        if fit is not None and fit[0] == len(obs):
+        if fit is not None and fit[0] == n:
             return fit[1], fit[2]
         # imported here: track_articulate builds on this module's warps
         from .track_articulate import _relative, solve_pivot
         r = min(self._size[f], self._size[g])
-        Mf = np.array([o[0] / o[0][2, 2] for o in obs])
-        Mg = np.array([o[1] / o[1][2, 2] for o in obs])
+        Mf, Mg = Mf[:n], Mg[:n]
         R, tr = _relative(Mf, Mg)
 
         def pivot(prior_sigma):
@@ -947,7 +954,7 @@ class _Tracker:
         _, res = pivot(10.0)
         held = bool(np.median(res[-3:]) <= HINGE_TOLERANCE * r)
         x, _ = pivot(0.5)
-        self._hinge_fit[(f, g, k)] = (len(obs), x, held)
+        self._hinge_fit[(f, g, k)] = (n, x, held)
         return x, held
 
     def _hinged_starts(self, t, anchors, H_guess, ktpl, occ, keep=2,
