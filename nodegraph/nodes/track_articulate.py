@@ -103,6 +103,26 @@ def solve_pivot(Mf, Mg, weights, prior, prior_sigma):
     return x, info
 
 
+def pivot_residuals(R, t, x) -> np.ndarray:
+    """``|R_t x + t_t|`` (T,): how far apart two parts put the point ``x`` at each frame,
+    ``(R, t)`` their :func:`_relative` motion."""
+    return np.linalg.norm(np.einsum("tij,j->ti", R, x) + t, axis=1)
+
+
+def robust_pivot(Mf, Mg, x, prior, prior_sigma, size, iterations):
+    """:func:`solve_pivot` by iteratively reweighted least squares from ``x``: Cauchy
+    weights on each frame's residual, their scale from the residuals' median (at least
+    0.005 times the parts' ``size``), so frames where one of the two parts was lost or
+    wrong do not count.  Returns ``(pivot, residuals (T,) at it)``."""
+    R, t = _relative(Mf, Mg)
+    for _ in range(iterations):
+        res = pivot_residuals(R, t, x)
+        s = max(1.4826 * float(np.median(res)), 0.005 * size)
+        w = 1.0 / (1.0 + (res / (2.385 * s)) ** 2) / s ** 2
+        x, _ = solve_pivot(Mf, Mg, w, prior, prior_sigma)
+    return x, pivot_residuals(R, t, x)
+
+
 def _from_key(M, k):
     """Similarities ``M`` (T, 3, 3) re-based to start from key frame ``k``'s image."""
     return M @ np.linalg.inv(M[k])
@@ -133,12 +153,7 @@ def joint_pivots(matrices: dict, key_frames: dict, pairs: dict, sizes: dict,
         if info > 1 / sp ** 2 or len(rows) == 0:
             out[(f, g)] = (x, k, "keys")
             continue
-        R, t = _relative(Mf[rows], Mg[rows])
-        for _ in range(iterations):
-            res = np.linalg.norm(np.einsum("tij,j->ti", R, x) + t, axis=1)
-            s = max(1.4826 * np.median(res), 0.005 * r)
-            w = 1.0 / (1.0 + (res / (2.385 * s)) ** 2) / s ** 2
-            x, _ = solve_pivot(Mf[rows], Mg[rows], w, prior, sp)
+        x, _ = robust_pivot(Mf[rows], Mg[rows], x, prior, sp, r, iterations)
         out[(f, g)] = (x, k, "tracks")
     return out
 
@@ -149,7 +164,7 @@ def joint_residuals(matrices: dict, pivots: dict) -> dict:
     out = {}
     for (f, g), (x, k, _) in pivots.items():
         R, t = _relative(_from_key(matrices[f], k), _from_key(matrices[g], k))
-        out[(f, g)] = np.linalg.norm(np.einsum("tij,j->ti", R, x) + t, axis=1)
+        out[(f, g)] = pivot_residuals(R, t, x)
     return out
 
 

@@ -888,12 +888,13 @@ class _Tracker:
         return out
 
     def _observe_hinges(self, t, state, polys_t):
-        """Record, for every candidate joint whose two parts the main round followed at
-        ``t`` (from the same key, neither at a key), the two parts' warps: what
-        :meth:`_hinge` tests the joint on."""
+        """Record, for every candidate joint the roto does not confirm whose two parts
+        the main round followed at ``t`` (from the same key, neither at a key), the two
+        parts' warps: what :meth:`_hinge` tests the joint on."""
         for (f, g, k) in self.joints:
             sf, sg = state[f], state[g]
-            if (sf is None or sg is None or sf["ref"] != k or sg["ref"] != k
+            if (frozenset((f, g)) in self.confirmed
+                    or sf is None or sg is None or sf["ref"] != k or sg["ref"] != k
                     or polys_t.get(f) is None or polys_t.get(g) is None
                     or t in self.keys[f] or t in self.keys[g]):
                 continue
@@ -921,7 +922,7 @@ class _Tracker:
         anything the sweep's tracks say.  Any other pair is tested on the sweep's own
         tracks, since a joint is what two parts' motions leave fixed: the pivot is the
         point the two parts' warps so far put in the same place (the pivot condition of
-        thesis 7.2.1 as a robust least-squares problem, track_articulate.solve_pivot,
+        thesis 7.2.1 as a robust least-squares problem, track_articulate.robust_pivot,
         with the key-overlap point as a weak prior), and the joint holds while the two
         parts put it within ``HINGE_TOLERANCE`` of the smaller part's size of each other
         (the median of the last three frames both were followed; a joint not yet seen
@@ -929,31 +930,21 @@ class _Tracker:
         """
         j0 = self.joints[(f, g, k)]
         n, Mf, Mg = self._hinge_obs.get((f, g, k), (0, None, None))
-        if not n or frozenset((f, g)) in self.confirmed:
+        if not n:                    # (a confirmed joint is never observed)
             return j0, True
         fit = self._hinge_fit.get((f, g, k))
         if fit is not None and fit[0] == n:
             return fit[1], fit[2]
         # imported here: track_articulate builds on this module's warps
-        from .track_articulate import _relative, solve_pivot
+        from .track_articulate import robust_pivot
         r = min(self._size[f], self._size[g])
         Mf, Mg = Mf[:n], Mg[:n]
-        R, tr = _relative(Mf, Mg)
-
-        def pivot(prior_sigma):
-            x = np.asarray(j0, np.float64)
-            for _ in range(3):
-                res = np.linalg.norm(np.einsum("tij,j->ti", R, x) + tr, axis=1)
-                s = max(1.4826 * float(np.median(res)), 0.005 * r)
-                w = 1.0 / (1.0 + (res / (2.385 * s)) ** 2) / s ** 2
-                x, _ = solve_pivot(Mf, Mg, w, j0, prior_sigma * r)
-            return x, np.linalg.norm(np.einsum("tij,j->ti", R, x) + tr, axis=1)
-
+        j0 = np.asarray(j0, np.float64)
         # tested with next to no prior: whether the tracks have a fixed point at all
         # (a beater drawn over the body it swings on touches it far from its pivot)
-        _, res = pivot(10.0)
+        _, res = robust_pivot(Mf, Mg, j0, j0, 10.0 * r, r, 3)
         held = bool(np.median(res[-3:]) <= HINGE_TOLERANCE * r)
-        x, _ = pivot(0.5)
+        x, _ = robust_pivot(Mf, Mg, j0, j0, 0.5 * r, r, 3)
         self._hinge_fit[(f, g, k)] = (n, x, held)
         return x, held
 
@@ -1462,7 +1453,7 @@ def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> Tra
     polys, _, _ = articulate_tracks(result.polygons, keys, tracker.neighbours,
                                     tracker.joints)
     conf = {f: c.copy() for f, c in result.confidence.items()}
-    size = {f: max(_radius(keys[f][min(keys[f])]), 1.0) for f in polys}
+    size = tracker._size
     for t in range(tracker.T):
         polys_t = {g: P[t] if np.isfinite(P[t]).all() else None for g, P in polys.items()}
         for f, P in polys.items():
