@@ -22,6 +22,7 @@ from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient
                     rim_widths, skinning_weights, subject_matte)
 from .pose import _rot
 from .raster import BBox, coverage_in_box, over, polygon_bbox
+from .synthetic import linear_to_srgb
 
 TRANSFORM_KINDS = ("similarity", "affine")
 
@@ -390,14 +391,12 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
     full = BBox(0, 0, W, H)
     stack = np.empty((len(pick), H, W, len(names)), np.float16)
     clear = np.empty((len(pick), H, W), bool)
-    steady = np.empty((len(pick), H, W), bool) if still else None
     frame_set = set(plate.frame_numbers)
 
     def colour(img):
         return np.stack([np.asarray(img.pixels[c], np.float32) for c in names], -1)
 
     def display(rgb):
-        from .synthetic import linear_to_srgb
         return linear_to_srgb(np.clip(rgb, 0.0, None))
 
     for s, k in enumerate(pick):
@@ -415,9 +414,8 @@ def background_plate(plate, tracks, samples: int = 15, dilate: int = 3,
         if still:
             beside = [display(colour(plate.frame(m))) for m in (n - 1, n + 1)
                       if m in frame_set]
-            steady[s] = ~moving_pixels(display(here), beside) if beside else True
-    if still:
-        clear &= steady
+            if beside:
+                clear[s] &= ~moving_pixels(display(here), beside)
     med, seen = masked_temporal_median(stack, clear)
     return inpaint_holes(med, ~seen, inpaint_radius), names, ~seen
 
