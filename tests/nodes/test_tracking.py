@@ -387,6 +387,15 @@ def test_a_limb_drawn_across_the_body_is_hinged_on_its_post_not_on_the_body():
     assert held
     assert np.linalg.norm(tracker.joints[("arm", "post", 0)] - (100, 60)) > 1.0
     assert np.linalg.norm(pivot - (100, 60)) < 0.3
+    # what the arm is hung from at the last frame: the post's joint alone, where the
+    # (static) post puts it
+    t = n - 1
+    state = {f: dict(ref=0, good=T.fit_warp(shapes[f], polys[f][t], "similarity"))
+             for f in shapes}
+    anchors = tracker._anchors("arm", t, state, {f: polys[f][t] for f in shapes})
+    assert len(anchors) == 1
+    np.testing.assert_allclose(anchors[0][0], pivot)
+    assert np.linalg.norm(anchors[0][1] - (100, 60)) < 0.5
 
 
 def test_a_pair_that_touches_at_one_key_only_is_not_joined():
