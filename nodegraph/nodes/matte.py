@@ -420,18 +420,24 @@ def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
     return np.where(sure, 1.0, np.where(out, 0.0, a)).astype(np.float32)
 
 
-def attached_to_subject(alpha, distance, reach: float, attached: float) -> np.ndarray:
+def attached_to_subject(alpha, distance, reach: float, attached: float,
+                        beyond=None) -> np.ndarray:
     """The pixels (h, w) bool that belong to the subject by the matte: within ``reach``
     px of its polygons, and beyond that, up to ``attached`` px farther, the matte's
     solid regions (alpha >= 0.5, opened by a 3x3 square so that lines and specks of
     key noise do not count) connected (8-neighbours) to its solid part within
     ``reach``, with a pixel of their soft edge: a hand, a foot, hair or a loose sleeve
     outside every polygon is the subject, moving with its limb, while matte beyond
-    ``reach`` touching nothing of the subject (a background change) is not."""
+    ``reach`` touching nothing of the subject (a background change) is not.
+    ``beyond`` (h, w), if given, replaces the one allowance by one per part: how far
+    each pixel lies past ``reach`` + its parts' allowance (<= 0 within it; see
+    ``retexture.attach_allowances``)."""
     near = distance <= reach
-    if attached <= 0:
-        return near
-    solid = (np.asarray(alpha) >= 0.5) & (distance <= reach + attached)
+    if beyond is None:
+        if attached <= 0:
+            return near
+        beyond = distance - (reach + attached)
+    solid = (np.asarray(alpha) >= 0.5) & (beyond <= 0)
     # opened (3x3): a hand or a foot is a solid blob, while key noise (resampled
     # texture edges, grain, compression) is lines and specks a pixel or two wide that
     # would otherwise join background to the subject
@@ -443,14 +449,14 @@ def attached_to_subject(alpha, distance, reach: float, attached: float) -> np.nd
     keep[0] = False
     grown = keep[label]
     grown = cv2.dilate(grown.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    return near | (grown & (distance <= reach + attached + 1.5))
+    return near | (grown & (beyond <= 1.5))
 
 
 def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
                   radius: int = 2, eps: float = 1e-3, reach: float = 8.0,
                   core: float = 4.0, given=None, floor: float = 0.02,
                   refine: str = "projection", attached: float = 0.0,
-                  valid=None) -> np.ndarray:
+                  valid=None, beyond=None) -> np.ndarray:
     """The subject's alpha over a crop (h, w) float32.
 
     ``plate``, ``clean`` (h, w, C) the crop of the frame and of the clean plate,
@@ -465,7 +471,8 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
     (:func:`attached_to_subject`), and values under ``floor`` are set to 0 (there the
     plate is kept exactly).  ``valid`` (h, w), if given, is the share of each pixel the
     plate has a picture of (its alpha: 0 beyond a stabilised plate's edge), which
-    bounds the matte.
+    bounds the matte.  ``beyond`` (h, w), if given, is the per-part allowance in place
+    of ``attached`` (:func:`attached_to_subject`).
     """
     if given is None:
         a = difference_matte(plate, clean, low, high)
@@ -483,5 +490,6 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
         # where the plate has no picture (a stabilised plate's border, alpha 0) the
         # subject is not, whatever a key against the clean plate says there
         a = a * np.clip(np.asarray(valid, np.float32), 0.0, 1.0)
-    a = np.where(attached_to_subject(a, distance, reach, attached) & (a >= floor), a, 0.0)
+    a = np.where(attached_to_subject(a, distance, reach, attached, beyond) & (a >= floor),
+                 a, 0.0)
     return a.astype(np.float32)

@@ -127,6 +127,39 @@ def _interp_rows(want, rows, values):
     return out.reshape((len(want),) + values.shape[1:])
 
 
+def part_length(polygons: np.ndarray) -> float:
+    """A part's length in px: the median over the frames where it is placed of its
+    polygon's diameter (largest distance between two vertices); ``polygons`` (T, V, 2),
+    NaN where not placed.  0 if it is never placed."""
+    p = np.asarray(polygons, np.float64)
+    ok = np.isfinite(p).all(axis=(1, 2))
+    if not ok.any():
+        return 0.0
+    q = p[ok]
+    d = np.linalg.norm(q[:, :, None] - q[:, None, :], axis=3).max(axis=(1, 2))
+    return float(np.median(d))
+
+
+def attach_allowances(src_polys: dict, joints, attached: float, share: float) -> dict:
+    """How far beyond ``reach`` each part's matte may still be its subject where it is
+    connected to it (mode="matte"): ``attached`` px, and for a part at the end of a
+    chain (no child in the doll: a forearm, a shin, the head) at least ``share`` of its
+    length (:func:`part_length`).  What the roto leaves out is at the chain's free
+    ends: a hand beyond a forearm drawn to the wrist (an adult hand is about 0.7 of the
+    forearm's length), a foot beyond the ankle, hair; a fixed ``attached`` in px is
+    right at one resolution and one subject size only.  A part with a child has its
+    neighbour at its end, so it keeps ``attached``: matte touching the torso far from
+    it is more likely a background change than the subject.  ``{feature: px}``."""
+    parents = {p for p, _, _ in joints}
+    out = {}
+    for f, polys in src_polys.items():
+        allow = float(attached)
+        if f not in parents and share > 0:
+            allow = max(allow, float(share) * part_length(polys))
+        out[f] = allow
+    return out
+
+
 def hold_lost_on_parents(src: dict, parents: dict, order) -> tuple[dict, dict]:
     """Source transforms for the rows where a part's track is lost but its parent's
     place is known: the part's transform relative to its parent (``P^-1 F``),
@@ -554,7 +587,8 @@ class Retexturer:
                  matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
-                 grow: float = 0.0, attached: float = 24.0, stretch_joints: bool = False,
+                 grow: float = 0.0, attached: float = 24.0, attached_share: float = 0.75,
+                 stretch_joints: bool = False,
                  matte_frames=None,
                  unseen=None):
         if rebuild not in REBUILD_MODES:
@@ -566,9 +600,9 @@ class Retexturer:
         self.matte_radius, self.matte_eps = int(matte_radius), float(matte_eps)
         self.reach, self.core = float(reach), float(core)
         # how far beyond its polygons the subject may reach: ``reach``, and farther
-        # where its matte attaches more (hands, feet, hair outside every polygon)
-        self.attached = float(attached)
-        self.extent = self.reach + self.attached
+        # where its matte attaches more (hands, feet, hair outside every polygon);
+        # per part (``self.attach``) once the parts are known, below
+        self.attached, self.attached_share = float(attached), float(attached_share)
         self.claim, self.blend = float(claim), float(blend)
         if matte_refine not in MATTE_REFINEMENTS:
             raise ValueError(f"unknown matte refinement {matte_refine!r}")
@@ -619,6 +653,9 @@ class Retexturer:
         self._widths = None        # given by use_roto_widths
         self.src_polys = {f: np.einsum("tij,vj->tvi", A, self.refs[f]) + b[:, None]
                           for f, (A, b, _) in self.src.items()}
+        self.attach = attach_allowances(self.src_polys, self.joints, self.attached,
+                                        self.attached_share)
+        self.extent = self.reach + max(self.attach.values(), default=self.attached)
         self.edit = edited_transforms(poses)
         self.source_frames = np.asarray(tracks.frames, np.int64)
         self.plate_frames = np.asarray(sorted(plate.frame_numbers), np.int64)
@@ -992,13 +1029,13 @@ class Retexturer:
     # -- mode="matte" -------------------------------------------------------------
     def _part_distances(self, polygons: dict, order: list, box: BBox):
         """Distance maps (P, h, w) over ``box`` to each of ``polygons[f]``, f in
-        ``order``, inf beyond ``reach + attached`` + 3 px of a part (computed on its own
-        box), and the polygons' union coverage (h, w) (each coverage is computed once,
-        for both)."""
-        pad = int(np.ceil(self.extent)) + 3
+        ``order``, inf beyond ``reach`` + the part's ``attach`` + 3 px of it (computed on
+        its own box), and the polygons' union coverage (h, w) (each coverage is computed
+        once, for both)."""
         d = np.full((len(order), *box.shape), np.inf, np.float32)
         cover = np.zeros(box.shape, np.float32)
         for j, f in enumerate(order):
+            pad = int(np.ceil(self.reach + self.attach.get(f, self.attached))) + 3
             pbox = polygon_bbox(polygons[f], self.shape, pad=pad)
             if pbox is None:
                 continue
@@ -1011,6 +1048,22 @@ class Retexturer:
             c = cover[_sub(box, inter)]
             c += cov[_sub(pbox, inter)] * (1.0 - c)
         return d, cover
+
+    def _owned_distances(self, distances, order) -> np.ndarray:
+        """``distances`` (P, ...) with inf beyond each part's extent (``reach`` + its
+        ``attach``): a part owns no pixel beyond it (skinning weights, the band)."""
+        ext = np.array([self.reach + self.attach.get(f, self.attached) for f in order],
+                       np.float32).reshape((len(order),) + (1,) * (distances.ndim - 1))
+        return np.where(distances <= ext, distances, np.float32(np.inf))
+
+    def _beyond_allowance(self, distances, order) -> np.ndarray:
+        """(h, w) how far each pixel lies beyond what the nearest-allowing part lets its
+        matte reach (``d_j - reach - attach_j``, least over the parts; <= 0 within)."""
+        if len(order) == 0:
+            return np.full(distances.shape[1:], np.inf, np.float32)
+        att = np.array([self.attach.get(f, self.attached) for f in order],
+                       np.float32)[:, None, None]
+        return (distances - self.reach - att).min(axis=0)
 
     def fit_roto(self) -> dict:
         """mode="matte" with ``fit_roto``: how far each part's roto lies inside (or
@@ -1126,7 +1179,7 @@ class Retexturer:
                               self.matte_low, self.matte_high, self.matte_radius,
                               self.matte_eps, self.reach, self.core, given,
                               refine=self.matte_refine, attached=self.attached,
-                              valid=valid)
+                              valid=valid, beyond=self._beyond_allowance(dist, order))
         if given is None and self._unseen is not None and self._unseen[ys, xs].any():
             # the clean plate is inpainted there: a key against it means little, and
             # the roto is all there is, but for the gap of a joint: within reach of
@@ -1175,8 +1228,9 @@ class Retexturer:
         weights = np.zeros(got["distances"].shape, np.float32)
         if where.any():
             ys, xs = np.nonzero(where)
-            weights[:, ys, xs] = skinning_weights(got["distances"][:, ys, xs], self.claim,
-                                                  self.blend, self.extent)
+            weights[:, ys, xs] = skinning_weights(
+                self._owned_distances(got["distances"][:, ys, xs], got["order"]),
+                self.claim, self.blend, self.extent)
         # forward skinning weights where the subject is (and a pixel round it)
         order = got["order"]
         joints, pivots = [], []
@@ -1209,6 +1263,12 @@ class Retexturer:
         base = read(base_n)
         pixels = {name: np.array(base.pixels[name], copy=True) for name in self.names}
         info = {"base": base_n, "changed": changed, "features": {}, "warped": 1.0}
+        # the region rebuilt is measured from the polygons the source matte is cut by
+        # (grown by fit_roto), not from the tracks as drawn: measured from those, a
+        # hand at the end of what the matte attaches lay outside the region by the
+        # roto's growth and was left behind half faded by the feather
+        if base_row is not None:
+            before = {f: self.src_polys[f][base_row] for f in before}
         src = self.source_subject(base_n, base_row, read)
         matte = np.zeros((H, W), np.float32)
         if src is not None:
@@ -1303,6 +1363,7 @@ class Retexturer:
         # 7.32); the warp is needed only where they leave something uncovered
         layers, cover, solid = self._polygon_layers(k, read, box, order, after, info)
         dist, _ = self._part_distances(after, order, box)
+        dist = self._owned_distances(dist, order)
         band = (dist.min(axis=0) <= self.extent) & (cover < 0.9999)
         movable = [j for j, f in enumerate(order)
                    if src is not None and f in src["order"] and self.placed[f][row]]
@@ -1515,7 +1576,8 @@ class Retexture(Node):
     a ``matte`` channel of the plate or of the ``matte`` input, and is cut to ``reach``
     px around the polygons, and up to ``attached`` px farther where the matte is
     connected to that (hands, feet, hair outside every polygon: they move with their
-    limb); a pixel far from every part, or matte touching nothing of the subject,
+    limb; beyond a part at a chain's free end, a forearm, a shin, the head, at least
+    ``attached_share`` of its length, :func:`attach_allowances`); a pixel far from every part, or matte touching nothing of the subject,
     stays.  Where the clean plate is inpainted (no sampled frame showed the pixel
     clear) the key is not trusted: the roto stands, but in the gap of a joint
     (within ``reach`` of two parts at once) where the key still finds subject (a
@@ -1548,7 +1610,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 7
+    version = 8
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1615,6 +1677,10 @@ class Retexture(Node):
         Param("attached", "float", 24.0, "pixels beyond reach that matte connected to the "
               "subject still belongs to it (hands, feet, hair outside every polygon)",
               min=0.0, max=256.0),
+        Param("attached_share", "float", 0.75, "and for a part at a chain's free end (no "
+              "child in the doll: forearm, shin, head) at least this share of its length "
+              "(a hand beyond a forearm drawn to the wrist; 0: attached alone)",
+              min=0.0, max=4.0),
         Param("stretch_joints", "bool", False, "where a joint's gap opens far, invert "
               "forward skinning so the skin there stretches between the parts (the neck "
               "under a head turned away); about twice mode=matte's time"),

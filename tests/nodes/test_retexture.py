@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from nodegraph.graph.types import FeatureRef, Image, Skeleton, Tree
-from nodegraph.nodes.retexture import (Retexturer, background_plate, choose_source_frame,
-                                       masked_temporal_median, search_order)
+from nodegraph.nodes.retexture import (Retexturer, attach_allowances, background_plate,
+                                       choose_source_frame, masked_temporal_median,
+                                       search_order)
 
 from .render_scenes import Scene, background, one_box_scene, psnr, rect
 
@@ -505,15 +506,16 @@ def test_the_band_an_occluder_hides_in_every_frame_is_grown_not_mean_filled():
     assert psnr(out.stack("RGB"), truth, strip) > 25.0
 
 
-def _limb_with_hand_scene(n=8, h=72, w=120, hand=True):
-    """A bar (the limb, the only tracked part) sliding right 6 px a frame, and, glued to
-    its right end, a square "hand" 10 px wide in no polygon: the plate shows both, the
-    tracks only the bar.  The truth at any pose moves the hand with the bar."""
+def _limb_with_hand_scene(n=8, h=72, w=120, hand=12):
+    """A bar (the limb, the only tracked part, 30 px long) sliding right 6 px a frame,
+    and, glued to its right end, a "hand" ``hand`` px long and 14 px tall in no
+    polygon: the plate shows both, the tracks only the bar.  The truth at any pose
+    moves the hand with the bar."""
     bar = rect(20, 30, 30, 10)
     sk = Skeleton([Tree("bar")], {"bar": FeatureRef(bar, 1.0)}, 1001, (w, h))
     vals = np.stack([np.zeros(n), 6.0 * np.arange(n), np.zeros(n), np.ones(n)], 1)
-    whole = Skeleton([Tree("bar")], {"bar": FeatureRef(rect(20, 28, 42, 14), 1.0)}, 1001,
-                     (w, h))
+    whole = Skeleton([Tree("bar")], {"bar": FeatureRef(rect(20, 28, 30 + hand, 14), 1.0)},
+                     1001, (w, h))
     labels = ("bar.phi", "bar.r", "bar.theta", "bar.s")
     drawn = Scene(h, w, whole, labels, vals)          # bar and hand, one rigid texture
     tracked = Scene(h, w, sk, labels, vals)           # the roto: the bar only
@@ -523,8 +525,9 @@ def _limb_with_hand_scene(n=8, h=72, w=120, hand=True):
 def test_a_hand_outside_every_polygon_moves_with_its_limb():
     """The hand (12 px beyond the bar's polygon, past ``reach``) is the subject because
     its matte is connected to the bar's (``attached``): moved 20 px back with the bar,
-    it goes with it, and where it was shows the background; with ``attached=0`` it is
-    left behind there, and the moved bar has no hand."""
+    it goes with it, and where it was shows the background; with ``attached=0`` (and
+    no share of the bar's length, ``attached_share=0``) it is left behind there, and the
+    moved bar has no hand."""
     drawn, tracked, labels = _limb_with_hand_scene()
     moved = drawn.values.copy()
     moved[:, 1] -= 20.0                               # bar.r: 20 px back, frame 4: x 24-66
@@ -532,7 +535,8 @@ def test_a_hand_outside_every_polygon_moves_with_its_limb():
     truth = drawn.truth(moved)[4]
     got = {}
     for attached in (24.0, 0.0):
-        r = Retexturer(drawn.plate, tracked.tracks, poses, attached=attached, reach=4.0)
+        r = Retexturer(drawn.plate, tracked.tracks, poses, attached=attached, reach=4.0,
+                       attached_share=0.0)
         got[attached] = r.render(4).stack("RGB")
     old_hand = np.zeros(truth.shape[:2], bool)          # the plate's hand: x 74-86
     old_hand[31:39, 76:84] = True
@@ -543,6 +547,52 @@ def test_a_hand_outside_every_polygon_moves_with_its_limb():
     assert psnr(got[24.0], truth, old_hand) > 35.0
     assert psnr(got[24.0], truth, new_hand) > 35.0
     assert psnr(got[0.0], truth, old_hand) < 25.0 and psnr(got[0.0], truth, new_hand) < 25.0
+
+
+def test_a_hand_longer_than_attached_moves_with_the_limb_at_its_chains_end():
+    """A hand 20 px long beyond the bar, past ``reach`` (4) + ``attached`` (8): the bar
+    is the end of its chain (no child), so a share of its length (``attached_share``
+    0.75 of its 31.6 px diameter) is the hand's allowance, and the whole hand moves
+    with the bar (the jumping jacks' hands reach 40 px beyond forearms drawn to the
+    wrist).  With ``attached_share=0`` the matte is cut at 12 px:
+    the hand's far part is left behind where it was, and the moved hand lacks it."""
+    drawn, tracked, labels = _limb_with_hand_scene(hand=20)
+    moved = drawn.values.copy()
+    moved[:, 1] -= 20.0                               # frame 4: bar x 24-54, hand 54-74
+    poses = tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames)
+    truth = drawn.truth(moved)[4]
+    far_old = np.zeros(truth.shape[:2], bool)          # the plate's hand's far part
+    far_old[31:39, 88:92] = True                       # (hand x 74-94; cut at 86)
+    far_new = np.zeros(truth.shape[:2], bool)
+    far_new[31:39, 68:72] = True
+    got = {}
+    for share in (0.75, 0.0):
+        r = Retexturer(drawn.plate, tracked.tracks, poses, attached=8.0, reach=4.0,
+                       attached_share=share)
+        assert r.attach["bar"] == pytest.approx(max(8.0, share * np.hypot(30, 10)), abs=0.01)
+        got[share] = r.render(4).stack("RGB")
+    print({a: (round(psnr(g, truth, far_old), 1), round(psnr(g, truth, far_new), 1))
+           for a, g in got.items()})
+    assert psnr(got[0.75], truth, far_old) > 35.0
+    assert psnr(got[0.75], truth, far_new) > 35.0
+    assert psnr(got[0.0], truth, far_old) < 30.0 and psnr(got[0.0], truth, far_new) < 25.0
+
+
+def test_attach_allowances_give_a_share_of_its_length_to_a_chains_end_only():
+    """A parent (it has a child at its end) keeps ``attached``; its child, the chain's
+    free end, gets the larger of ``attached`` and ``share`` x its length (the median
+    diameter of its polygons over the frames it is placed; frames not placed skipped)."""
+    parent = np.array([rect(0, 0, 40, 10)] * 3, float)
+    child = np.array([rect(40, 0, 30, 8)] * 3, float)
+    child[1] = np.nan                                  # not placed in one frame
+    joints = [("upper", "fore", np.array([40.0, 5.0]))]
+    got = attach_allowances({"upper": parent, "fore": child}, joints, 10.0, 0.75)
+    assert got["upper"] == 10.0
+    assert got["fore"] == pytest.approx(0.75 * np.hypot(30, 8))
+    assert attach_allowances({"upper": parent, "fore": child}, joints, 30.0, 0.75)["fore"] \
+        == 30.0
+    assert attach_allowances({"fore": np.full((2, 4, 2), np.nan)}, [], 10.0, 0.75)["fore"] \
+        == 10.0
 
 
 def test_roto_wider_than_the_part_on_one_side_leaves_the_background_it_took_in():
