@@ -101,6 +101,15 @@ def fit_least_squares(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarra
 # ============================================================================ masks
 
 
+def tracks_place_something(tracks: Tracks, frame: int) -> bool:
+    """Whether ``tracks`` has a polygon (3 or more finite vertices) at ``frame``."""
+    try:
+        i = tracks.index_of(frame)
+    except KeyError:
+        return False
+    return any(np.isfinite(P[i]).all(axis=1).sum() >= 3 for P in tracks.polygons.values())
+
+
 def polygon_mask(tracks: Tracks, frame: int, shape: tuple[int, int],
                  dilate: float) -> np.ndarray:
     """Bool ``(h, w)`` mask of every polygon of ``tracks`` at ``frame`` grown by
@@ -155,7 +164,8 @@ class _KeyFrame:
     features, and its own plate -> reference matrix (cv2 coordinates)."""
 
     def __init__(self, gray: np.ndarray, valid: np.ndarray, H: np.ndarray,
-                 max_features: int):
+                 max_features: int, index: int = 0):
+        self.index = index                  # its frame's index in the sequence
         self.gray = gray
         self.valid = valid
         self.H = H
@@ -478,15 +488,17 @@ def estimate_camera(images, foreground=None, model: str = "homography",
 
     ``images`` is a sequence of float32 grey frames ``(h, w)`` (EstimateCamera reads
     its plate lazily through :func:`_estimate`), ``foreground`` None or a callable
-    ``i -> bool (h, w)`` mask of pixels that must not steer the estimate (the subject).
+    ``i -> bool (h, w)`` mask of pixels that must not steer the estimate (the subject),
+    or None for a frame whose subject is not known (key shapes drawn at a few frames).
     Frames are registered outward from ``reference_index``, each one directly against
     a key frame (the reference, or, once the camera has moved away from it, a later key
     frame overlapping it most), never through a chain of frame-to-frame steps, so no
     drift accumulates and a pan that returns comes back to the same matrices.  Each
     registration is background features followed by pyramidal Lucas-Kanade (Bouguet
     2000) and a robust fit (MAGSAC++, Barath et al. 2020), then direct alignment
-    (:func:`direct_align`, Gauss-Newton over the background pixels; Tukey-weighted when
-    no ``foreground`` is given, so what moves against the camera drops out).  A second
+    (:func:`direct_align`, Gauss-Newton over the background pixels; Tukey-weighted
+    unless the foreground is masked out of both frames, so what moves against the
+    camera drops out).  A second
     pass restricts the reference's background to what holds still in the stabilised
     space (:func:`stable_background`) and refines every frame from its first-pass
     matrix.  Frames wider than ``analysis_width`` are analysed at half (quarter...)
@@ -515,6 +527,8 @@ def _estimate(get, n: int, foreground, model: str, ref: int,
     full_h, full_w = first.shape
     factor = analysis_factor(full_w, analysis_width)
 
+    masked = set()               # frames whose foreground is known (masked out)
+
     def prepare(i, gray):
         if factor > 1:
             gray = cv2.resize(gray, (full_w // factor, full_h // factor),
@@ -528,9 +542,16 @@ def _estimate(get, n: int, foreground, model: str, ref: int,
                     fg = cv2.resize(fg.astype(np.uint8), (w, h),
                                     interpolation=cv2.INTER_NEAREST) > 0
                 valid &= ~fg
+                masked.add(i)
         return gray, valid
 
-    robust = foreground is None
+    def robust(i, key_index):
+        # robust weights unless the subject is masked out of both frames: a sparse
+        # foreground (key shapes at a few frames) leaves the subject in the others,
+        # where a plain fit follows it (the walker with its one key: 55 of 100
+        # frames not registered)
+        return not (i in masked and key_index in masked)
+
     g0, v0 = prepare(ref, first)
     # (a first pass stopping at half resolution halves its cost, but measured on the
     # real plate the refinement then ends 0.30 px from the identity instead of 0.25)
@@ -557,11 +578,13 @@ def _estimate(get, n: int, foreground, model: str, ref: int,
 def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlation,
                        max_features, initial, on_frame):
     """One registration pass over the sequence outward from ``ref`` (cv2 matrices by
-    frame index, and correlations); ``initial`` (a previous pass) seeds each frame."""
+    frame index, and correlations); ``initial`` (a previous pass) seeds each frame;
+    ``robust(i, key_index)`` whether frame ``i``'s registration against the key frame
+    at ``key_index`` needs robust weights."""
     h, w = g0.shape
     rho = [float("nan")] * n
     rho[ref] = 1.0
-    keys = [_KeyFrame(g0, v0, np.eye(3), max_features)]
+    keys = [_KeyFrame(g0, v0, np.eye(3), max_features, ref)]
     Hcv = {ref: np.eye(3)}
     order = list(range(ref + 1, n)) + list(range(ref - 1, -1, -1))
     for i in order:
@@ -580,8 +603,8 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
         good = [k for k, o in zip(keys, overlaps) if o >= 0.5]
         key = good[0] if good else keys[int(np.argmax(overlaps))]
         T0 = np.linalg.inv(key.H) @ H0
-        T, r = register_frame(key, gray, valid, T0 / T0[2, 2], model, robust,
-                              min_correlation, refine_only=initial is not None
+        T, r = register_frame(key, gray, valid, T0 / T0[2, 2], model,
+                              robust(i, key.index), min_correlation, refine_only=initial is not None
                               and i in initial)
         if T is not None:
             Hi = key.H @ T
@@ -590,7 +613,7 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
             rho[i] = r
             foot = footprint(Hi, (w, h))
             if max(_overlap(foot, k.footprint) for k in keys) < 0.7:
-                keys.append(_KeyFrame(gray, valid, Hi, max_features))
+                keys.append(_KeyFrame(gray, valid, Hi, max_features, i))
         if on_frame is not None:
             on_frame(i)
     return Hcv, rho
@@ -817,10 +840,12 @@ class EstimateCamera(Node):
     alignment of the background, then a second pass refines every frame against the
     part of the reference that holds still in the stabilised space.  The subject is
     kept out by ``tracks`` (polygons grown by ``dilate``), by a ``mask`` matte, or, with
-    neither, by robust (Tukey) weights.
+    neither, by robust (Tukey) weights; in a frame where the tracks have no polygon (key
+    shapes drawn at a few frames, before anything is tracked) by the robust weights
+    too.
     """
 
-    version = 1
+    version = 2
     inputs = (Input("plate", Frames, "the plate whose camera moves"),
               Input("tracks", Tracks, "optional tracked polygons of the subject: excluded as "
                     "foreground", optional=True),
@@ -864,14 +889,19 @@ class EstimateCamera(Node):
                 raise ctx.error(f"the mask has no frame {absent[0]}")
 
         def foreground(i):
+            # None where nothing says where the subject is: the tracks have no polygon
+            # at the frame (key shapes are drawn at a few frames only) and no mask
             f = frames[i]
             fg = np.zeros((h, w), bool)
-            if tracks is not None:
+            known = False
+            if tracks is not None and tracks_place_something(tracks, f):
                 fg |= polygon_mask(tracks, f, (h, w), p["dilate"])
+                known = True
             if mask is not None:
                 m = np.asarray(mask.frame(f).pixels[chan], np.float32) > 0.5
                 fg |= dilate_mask(m, int(math.ceil(p["dilate"]))) > 0
-            return fg
+                known = True
+            return fg if known else None
 
         use_fg = tracks is not None or mask is not None
         H, _ = _estimate(lambda i: analysis_gray(plate.frame(frames[i])), len(frames),

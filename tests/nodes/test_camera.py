@@ -330,7 +330,7 @@ def _estimate_scene(scene, n, use_tracks, width=320, height=180, **est):
     e = g.add("EstimateCamera", id="cam", **est)
     g.connect(s, "frames", e, "plate")
     if use_tracks:
-        g.connect(s, "tracks", e, "tracks")
+        g.connect(s, "keys" if use_tracks == "keys" else "tracks", e, "tracks")
     cam = g.evaluate(e, "camera")
     truth = g.evaluate(s, "truth_camera")
     return _errors(cam.homographies, truth.homographies, (width, height)), cam
@@ -342,6 +342,17 @@ def test_estimate_camera_on_a_short_shaken_walker(use_tracks, limit):
     err, cam = _estimate_scene("walker", 8, use_tracks)
     assert cam.registered().all() and err[0] == 0.0
     assert err.mean() <= limit, err
+
+
+def test_estimate_camera_with_key_shapes_at_one_frame_only():
+    """Key shapes (the subject drawn at its first frame only, what a user has before
+    tracking) mask it there; in the other frames nothing says where it is, and their
+    registration stays robust to it.  (Registered without robust weights wherever a
+    foreground was given, the walker's frames failed the correlation test from the
+    10th on: 55 of 100 not registered at 480x270.)"""
+    err, cam = _estimate_scene("walker", 30, "keys")
+    assert cam.registered().all(), np.nonzero(~cam.registered())[0]
+    assert err.mean() <= 0.2, err
 
 
 @pytest.mark.slow

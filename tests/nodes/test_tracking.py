@@ -515,3 +515,33 @@ def test_synthetic_scene_accuracy_one_key(scene, degraded):
         errs.append(vertex_error(tr.polygons[n][ok], truth[ok]))
         assert not ok[fully_hidden(out["tracks"], n, (h, w))].any(), n
     assert np.concatenate(errs).mean() <= (1.0 if degraded else 0.3)
+
+
+@pytest.mark.parametrize("shaken", [False, True], ids=["locked-off", "hand-held"])
+def test_a_hand_held_plate_is_tracked_in_the_stabilised_space(shaken):
+    """recipes.add_stabilised_tracking: the camera estimated with the key shapes
+    (drawn at the first frame only) masking the subject there, plate and keys
+    stabilised, TrackFeatures, the tracks put back on the plate.  On the shaken
+    metronome (20 px, 2 degrees, 3% zoom) the tracks land on the truth in plate
+    coordinates as well as on the same scene locked off: 0.18 px mean both ways (the
+    worst vertex 2.1 px both ways, the beater at its fastest at this size).  Before
+    EstimateCamera kept robust weights in the frames the key shapes say nothing about,
+    the one-key walker shaken at 480x270 had 55 of its 100 frames unregistered and 92%
+    of its part-frames lost this way."""
+    from nodegraph.recipes import add_stabilised_tracking
+    g = ng.Graph()
+    shake = {"amplitude": 20, "roll": 2, "zoom": 3, "seed": 0} if shaken else None
+    s = g.add("SyntheticScene", id="scene", scene="metronome", length=24, width=320,
+              height=180, camera_shake=shake)
+    ids = add_stabilised_tracking(g, s, s, keys_port="keys")
+    got, truth = g.evaluate(ids["tracks"], "tracks"), g.evaluate(s, "tracks")
+    assert g.evaluate(ids["camera"], "camera").registered().all()
+    errs = []
+    for n in truth.features:
+        ok = np.isfinite(got.polygons[n]).all(axis=(1, 2))
+        assert ok.mean() >= 0.9, n
+        errs.append(vertex_error(got.polygons[n][ok], truth.polygons[n][ok]))
+    e = np.concatenate(errs)
+    print(f"{'hand-held' if shaken else 'locked-off'}: mean {e.mean():.3f} px, "
+          f"max {e.max():.3f} px")
+    assert e.mean() <= 0.3 and e.max() <= 3.0
