@@ -1,0 +1,183 @@
+#!/usr/bin/env python3
+"""The real shot under a known camera move: tracked in the stabilised space
+(``recipes.add_stabilised_tracking``), scored against the independent landmarks moved
+the same way, next to the same crop locked off, computed in the same run.
+
+usage: python benchmarks/track_real_handheld.py [--out DIR] [--amplitude PX]
+                                                [--roll DEG] [--zoom PCT] [--seed N]
+
+The jumping-jacks clip (data/jumping_jacks/, locked off) is seen through a smooth random
+camera (each of x, y shift, roll and zoom a sum of three slow sines, 0 at the first
+frame; a homography per frame, plate -> the first frame's view) over a 40 px margin,
+so the hand-held plate is 880x460 EXRs; its key shapes and the detector's landmarks are
+carried into each frame's plate coordinates by the same homographies.  Hand-held:
+EstimateCamera (the keys masking the subject at their frames) -> Stabilise and
+TransformTracks of the keys -> TrackFeatures -> TransformTracks invert.  Locked off:
+the same crop with the identity camera, TrackFeatures on it directly.  Both scored by
+data/jumping_jacks/score_tracks.py; also the camera's mean corner error against the
+known move.  The ratio hand-held / locked off is the figure (machines and runs vary;
+the tracker's own spread on this shot is 7.4-7.6 / 14.4-15.1 px, docs/tracking.md).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import cv2
+import numpy as np
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from real_shot import CLIP, KEYS, MARKS, SCORE  # noqa: E402
+
+MARGIN = 40
+
+
+def smooth_camera(n, size, seed, amplitude, roll, zoom):
+    """Plate -> reference homographies (n, 3, 3) of a smooth random move about the
+    frame centre, the identity at the first frame."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n)
+
+    def smooth(a):
+        acc = sum(rng.normal() * np.sin(2 * np.pi * rng.uniform(1, 4) / 100 * t
+                                        + rng.uniform(0, 2 * np.pi)) for _ in range(3))
+        acc = acc - acc[0]
+        return a * acc / max(np.abs(acc).max(), 1e-9)
+
+    tx, ty, rr, zz = smooth(amplitude), smooth(amplitude), smooth(roll), smooth(zoom)
+    cx, cy = size[0] / 2.0, size[1] / 2.0
+    H = []
+    for i in range(n):
+        a, s = np.radians(rr[i]), 1.0 + zz[i] / 100.0
+        c, si = s * np.cos(a), s * np.sin(a)
+        M = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
+        M[:2, 2] = [cx + tx[i], cy + ty[i]] - M[:2, :2] @ [cx, cy]
+        H.append(M)
+    return np.array(H)
+
+
+def to_plate(points, M):
+    """World (clip) points (..., 2) into a frame's plate coordinates, ``M`` = the
+    frame's plate -> world map (continuous coordinates)."""
+    p = np.asarray(points, np.float64)
+    q = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], -1) @ np.linalg.inv(M).T
+    return q[..., :2] / q[..., 2:]
+
+
+def make_plate(out, H, frames_rgb, keys, marks, first):
+    """Write the shaken plate (EXR), its keys and landmarks; returns their paths."""
+    from nodegraph.graph.types import Image
+    from nodegraph.io.exr import write_exr
+    h, w = frames_rgb[0].shape[:2]
+    size = (w - 2 * MARGIN, h - 2 * MARGIN)
+    T = np.array([[1, 0, MARGIN], [0, 1, MARGIN], [0, 0, 1.0]])
+    os.makedirs(out, exist_ok=True)
+    # continuous plate -> world map of each frame; cv2 samples at pixel centres
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    maps = [T @ Hi for Hi in H]
+    for i, (rgb, M) in enumerate(zip(frames_rgb, maps)):
+        Mcv = np.linalg.inv(half) @ M @ half
+        img = cv2.warpPerspective(rgb, Mcv, size, flags=cv2.INTER_LANCZOS4
+                                  | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT)
+        write_exr(os.path.join(out, f"plate.{first + i:04d}.exr"),
+                  Image({c: np.ascontiguousarray(img[..., k]) for k, c in enumerate("RGB")}),
+                  fsync=False)
+    k = json.loads(json.dumps(keys))
+    k["image_size"] = list(size)
+    for feat in k["features"].values():
+        for j, (n, p) in enumerate(zip(k["frames"], feat["polygons"])):
+            if p is not None:
+                feat["polygons"][j] = to_plate(p, maps[n - first]).tolist()
+    m = json.loads(json.dumps(marks))
+    for n, pts in m["frames"].items():
+        a = np.array(pts, np.float64)
+        a[:, :2] = to_plate(a[:, :2], maps[int(n) - first])
+        m["frames"][n] = a.tolist()
+    kp, mp = os.path.join(out, "keys.tracks.json"), os.path.join(out, "landmarks.json")
+    json.dump(k, open(kp, "w"))
+    json.dump(m, open(mp, "w"))
+    return os.path.join(out, "plate.####.exr"), kp, mp, size
+
+
+def score(tracks, keys, marks):
+    import subprocess
+    r = subprocess.run([sys.executable, SCORE, tracks, keys, marks, "--json"],
+                       capture_output=True, text=True, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-2])
+
+
+def run(plate_path, keys_path, out_path, handheld):
+    import nodegraph as ng
+    from nodegraph.recipes import add_stabilised_tracking
+    g = ng.Graph()
+    p = g.add("ReadImages", id="plate", path=plate_path)
+    k = g.add("ReadTracks", id="keys", path=keys_path)
+    if handheld:
+        ids = add_stabilised_tracking(g, p, k)
+        src, cam = ids["tracks"], ids["camera"]
+    else:
+        src, cam = g.add("TrackFeatures", id="track"), None
+        g.connect(p, "frames", src, "plate")
+        g.connect(k, "tracks", src, "keys")
+    w = g.add("WriteTracks", id="write", path=out_path)
+    g.connect(src, "tracks", w, "tracks")
+    t0 = time.perf_counter()
+    g.run(progress=False)
+    return time.perf_counter() - t0, (g.evaluate(cam, "camera") if cam else None)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="/tmp/track_real_handheld")
+    ap.add_argument("--amplitude", type=float, default=20.0)
+    ap.add_argument("--roll", type=float, default=2.0)
+    ap.add_argument("--zoom", type=float, default=3.0)
+    ap.add_argument("--seed", type=int, default=8)
+    a = ap.parse_args(argv)
+    import warnings
+    import nodegraph as ng
+    warnings.filterwarnings("ignore")
+    g = ng.Graph()
+    v = g.add("ReadVideo", id="plate", path=CLIP)
+    clip = g.evaluate(v, "frames")
+    first = min(clip.frame_numbers)
+    rgb = [np.stack([np.asarray(clip.frame(n).pixels[c], np.float32) for c in "RGB"], -1)
+           for n in clip.frame_numbers]
+    keys, marks = json.load(open(KEYS)), json.load(open(MARKS))
+    h, w = rgb[0].shape[:2]
+    size = (w - 2 * MARGIN, h - 2 * MARGIN)
+    figures = {}
+    for name, H in (("locked off", np.repeat(np.eye(3)[None], len(rgb), 0)),
+                    ("hand-held", smooth_camera(len(rgb), size, a.seed, a.amplitude,
+                                                a.roll, a.zoom))):
+        d = os.path.join(a.out, name.replace(" ", "_").replace("-", "_"))
+        plate, kp, mp, _ = make_plate(d, H, rgb, keys, marks, first)
+        tracks = os.path.join(d, "tracked.tracks.json")
+        secs, cam = run(plate, kp, tracks, name == "hand-held")
+        s = score(tracks, kp, mp)
+        figures[name] = s
+        line = (f"{name}: median {s['median']:.1f} px, 90th percentile {s['p90']:.1f} px, "
+                f"{s['lost']:.0%} lost ({secs:.0f} s)")
+        if cam is not None:
+            C = np.array([[0, 0, 1], [size[0], 0, 1], [0, size[1], 1], [size[0], size[1], 1.0]])
+            errs = []
+            for Hc, Ht in zip(cam.homographies, H):
+                if not np.isfinite(Hc).all():
+                    continue
+                p, q = C @ Hc.T, C @ Ht.T
+                errs.append(np.linalg.norm(p[:, :2] / p[:, 2:] - q[:, :2] / q[:, 2:], axis=1).mean())
+            line += (f"; camera: {len(errs)}/{len(H)} frames registered, mean corner error "
+                     f"{np.mean(errs):.3f} px")
+        print(line, flush=True)
+    lo, hh = figures["locked off"], figures["hand-held"]
+    print(f"ratio hand-held / locked off: median {hh['median'] / lo['median']:.2f}, "
+          f"90th percentile {hh['p90'] / lo['p90']:.2f}; lost {hh['lost']:.0%} vs {lo['lost']:.0%}")
+
+
+if __name__ == "__main__":
+    main()
