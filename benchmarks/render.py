@@ -34,6 +34,12 @@ CPU), matte 0.83 wall (0.78 CPU); matte / polygons 1.76 wall, 1.84 CPU.
 Measured 2026-12-16 (same options), Retexture version 6: at defaults matte / polygons
 1.98 CPU (0.845 / 0.427 s/frame; 2.33 wall under load; version 5 in the same session
 1.91 CPU); with stretch_joints on (then always on) 3.51 CPU (1.59 s/frame matte).
+Measured 2026-12-16 (load 1.2), Retexture version 9 (a chain end's matte may reach a
+share of its length, taken only where its matte reaches the ``attached`` cut): matte /
+polygons 1.68 and 2.10 CPU over two runs (matte 0.92-0.95 s/frame) against 1.52 for
+version 7 in between (0.85 s/frame; polygons 0.45-0.56 s/frame over the three runs).
+Version 8, which made every chain end's matte that long (its box 180 px wider round a
+forearm at this size), was 2.67.
 """
 
 from __future__ import annotations

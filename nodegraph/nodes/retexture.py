@@ -1027,15 +1027,15 @@ class Retexturer:
         return (img, info) if return_info else img
 
     # -- mode="matte" -------------------------------------------------------------
-    def _part_distances(self, polygons: dict, order: list, box: BBox):
+    def _part_distances(self, polygons: dict, order: list, box: BBox, attach=None):
         """Distance maps (P, h, w) over ``box`` to each of ``polygons[f]``, f in
-        ``order``, inf beyond ``reach`` + the part's ``attach`` + 3 px of it (computed on
-        its own box), and the polygons' union coverage (h, w) (each coverage is computed
-        once, for both)."""
+        ``order``, inf beyond ``reach`` + the part's allowance (``attach[f]``, default
+        ``attached``) + 3 px of it (computed on its own box), and the polygons' union
+        coverage (h, w) (each coverage is computed once, for both)."""
         d = np.full((len(order), *box.shape), np.inf, np.float32)
         cover = np.zeros(box.shape, np.float32)
         for j, f in enumerate(order):
-            pad = int(np.ceil(self.reach + self.attach.get(f, self.attached))) + 3
+            pad = int(np.ceil(self.reach + self._allowance(attach, f))) + 3
             pbox = polygon_bbox(polygons[f], self.shape, pad=pad)
             if pbox is None:
                 continue
@@ -1049,19 +1049,23 @@ class Retexturer:
             c += cov[_sub(pbox, inter)] * (1.0 - c)
         return d, cover
 
-    def _owned_distances(self, distances, order) -> np.ndarray:
+    def _allowance(self, attach, f) -> float:
+        return self.attached if attach is None else attach.get(f, self.attached)
+
+    def _owned_distances(self, distances, order, attach=None) -> np.ndarray:
         """``distances`` (P, ...) with inf beyond each part's extent (``reach`` + its
-        ``attach``): a part owns no pixel beyond it (skinning weights, the band)."""
-        ext = np.array([self.reach + self.attach.get(f, self.attached) for f in order],
+        allowance, ``attach[f]``): a part owns no pixel beyond it (skinning weights,
+        the band)."""
+        ext = np.array([self.reach + self._allowance(attach, f) for f in order],
                        np.float32).reshape((len(order),) + (1,) * (distances.ndim - 1))
         return np.where(distances <= ext, distances, np.float32(np.inf))
 
-    def _beyond_allowance(self, distances, order) -> np.ndarray:
+    def _beyond_allowance(self, distances, order, attach=None) -> np.ndarray:
         """(h, w) how far each pixel lies beyond what the nearest-allowing part lets its
         matte reach (``d_j - reach - attach_j``, least over the parts; <= 0 within)."""
         if len(order) == 0:
             return np.full(distances.shape[1:], np.inf, np.float32)
-        att = np.array([self.attach.get(f, self.attached) for f in order],
+        att = np.array([self._allowance(attach, f) for f in order],
                        np.float32)[:, None, None]
         return (distances - self.reach - att).min(axis=0)
 
@@ -1154,14 +1158,40 @@ class Retexturer:
         # subject's, and move with it)
         polys = {f: self.src_polys[f][row] for f in self.features
                  if self.placed[f][row] and np.isfinite(self.src_polys[f][row]).all()}
-        pad = int(np.ceil(self.extent)) + self.matte_radius + 3
-        box = _union_box([polygon_bbox(p, self.shape, pad=pad) for p in polys.values()])
-        if box is None:
+        if not polys:
             return None
         layers = self.tracks.layers
         order = sorted(polys, key=lambda f: (float(layers[f][row]) if f in layers else 0.0,
                                              self.features.index(f)), reverse=True)
-        dist, cover = self._part_distances(polys, order, box)
+        # every part's matte is cut at ``attached`` first; a part at a chain's free end
+        # whose attached matte reaches that cut (a hand beyond a forearm drawn to the
+        # wrist) is given its larger allowance (``attach_allowances``) and the matte is
+        # made again: the box and the key stay as small as the subject is, at the
+        # price of a second key where a hand sticks out
+        got = self._row_matte_with(row, image, polys, order, None)
+        longer = [f for f in order if self.attach.get(f, self.attached) > self.attached]
+        if got is not None and longer:
+            # (solid matte within 2 px of the cut, and the part nearest it there)
+            d = got["distances"]
+            edge = (got["alpha"] >= 0.5) & (d.min(axis=0) > self.reach + self.attached - 2.0)
+            owner = np.argmin(d[:, edge], axis=0) if edge.any() else np.zeros(0, int)
+            out = {f for f in longer if (owner == order.index(f)).any()}
+            if out:
+                attach = {f: (self.attach[f] if f in out else self.attached) for f in order}
+                got = self._row_matte_with(row, image, polys, order, attach)
+        return got
+
+    def _row_matte_with(self, row, image, polys, order, attach):
+        """:meth:`row_matte` with each part's matte cut at ``reach`` + ``attach[f]``
+        (None: ``attached`` for all)."""
+        pad = self.matte_radius + 3
+        box = _union_box([polygon_bbox(polys[f], self.shape,
+                                       pad=pad + int(np.ceil(self.reach
+                                                             + self._allowance(attach, f))))
+                          for f in order])
+        if box is None:
+            return None
+        dist, cover = self._part_distances(polys, order, box, attach)
         ys, xs = box.slices
         plate = np.stack([np.asarray(image.pixels[c][ys, xs], np.float32)
                           for c in self.names], -1)
@@ -1179,7 +1209,8 @@ class Retexturer:
                               self.matte_low, self.matte_high, self.matte_radius,
                               self.matte_eps, self.reach, self.core, given,
                               refine=self.matte_refine, attached=self.attached,
-                              valid=valid, beyond=self._beyond_allowance(dist, order))
+                              valid=valid,
+                              beyond=self._beyond_allowance(dist, order, attach))
         if given is None and self._unseen is not None and self._unseen[ys, xs].any():
             # the clean plate is inpainted there: a key against it means little, and
             # the roto is all there is, but for the gap of a joint: within reach of
@@ -1195,8 +1226,10 @@ class Retexturer:
                 joint = two[0] + two[1] <= self.reach
             alpha[unseen] = np.where(joint[unseen], np.maximum(alpha[unseen], cover[unseen]),
                                      cover[unseen])
+        attach = {f: self._allowance(attach, f) for f in order}
         return {"box": box, "alpha": alpha, "polygons": polys, "order": order,
-                "distances": dist, "plate": plate, "cover": cover}
+                "distances": dist, "plate": plate, "cover": cover, "attach": attach,
+                "extent": self.reach + max(attach.values())}
 
     def source_subject(self, base_n: int, row, read):
         """The subject of the plate frame ``base_n`` (tracks row ``row``), what the
@@ -1229,8 +1262,9 @@ class Retexturer:
         if where.any():
             ys, xs = np.nonzero(where)
             weights[:, ys, xs] = skinning_weights(
-                self._owned_distances(got["distances"][:, ys, xs], got["order"]),
-                self.claim, self.blend, self.extent)
+                self._owned_distances(got["distances"][:, ys, xs], got["order"],
+                                      got["attach"]),
+                self.claim, self.blend, got["extent"])
         # forward skinning weights where the subject is (and a pixel round it)
         order = got["order"]
         joints, pivots = [], []
@@ -1255,7 +1289,8 @@ class Retexturer:
                                                   max(self.blend, 1e-3)).T
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
                 "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
-                "order": order, "weights": weights, "skin": skin}
+                "order": order, "weights": weights, "skin": skin,
+                "attach": got["attach"], "extent": got["extent"]}
 
     def _render_matte(self, k, read, base_n, base_row, after, before, changed, return_info):
         """Output frame ``k`` in ``mode="matte"`` (see :class:`Retexture`)."""
@@ -1276,7 +1311,10 @@ class Retexturer:
         polys = [after[f] for f in changed if f in after] + \
                 [before[f] for f in changed if f in before]
         grow = int(np.ceil(self.reach)) + self.dilate
-        far = int(np.ceil(self.extent)) + self.dilate
+        # (as far as the base frame's matte reaches: ``attached``, farther where a hand
+        # sticks out of a forearm's roto there)
+        extent = src["extent"] if src is not None else self.reach + self.attached
+        far = int(np.ceil(extent)) + self.dilate
         margin = far + int(np.ceil(self.feather)) + 2
         region_box = _union_box([polygon_bbox(p, self.shape, pad=margin) for p in polys])
         if region_box is not None:
@@ -1352,7 +1390,9 @@ class Retexturer:
         # eased into the plate as it is farther out (grain, what is not the subject)
         near = feather_weight(dilate_mask(under > 0, 2), 2.0)[..., None]
         backdrop = plate + near * (clean - plate)
-        pad = int(np.ceil(self.extent)) + 3
+        attach = src["attach"] if src is not None else None
+        extent = src["extent"] if src is not None else self.reach + self.attached
+        pad = int(np.ceil(extent)) + 3
         present = [f for f in after
                    if not _intersect(polygon_bbox(after[f], self.shape, pad=pad), box).empty]
         order = sorted(present, key=lambda f: (self.edited_layer(f, k),
@@ -1362,9 +1402,9 @@ class Retexturer:
         # the polygons take their interiors exactly (each part's own texture, eq.
         # 7.32); the warp is needed only where they leave something uncovered
         layers, cover, solid = self._polygon_layers(k, read, box, order, after, info)
-        dist, _ = self._part_distances(after, order, box)
-        dist = self._owned_distances(dist, order)
-        band = (dist.min(axis=0) <= self.extent) & (cover < 0.9999)
+        dist, _ = self._part_distances(after, order, box, attach)
+        dist = self._owned_distances(dist, order, attach)
+        band = (dist.min(axis=0) <= extent) & (cover < 0.9999)
         movable = [j for j, f in enumerate(order)
                    if src is not None and f in src["order"] and self.placed[f][row]]
         rest = np.zeros((h, w), np.float32)
@@ -1372,7 +1412,7 @@ class Retexturer:
         if movable and band.any():
             # per band pixel (flattened): weights, source point, what is read there
             ys, xs = np.nonzero(band)
-            weights = skinning_weights(dist[:, ys, xs], self.claim, self.blend, self.extent)
+            weights = skinning_weights(dist[:, ys, xs], self.claim, self.blend, extent)
             support = weights.sum(axis=0)
             maps = [texel_map(self.edit[order[j]][0][k], self.edit[order[j]][1][k],
                               self.src[order[j]][0][row], self.src[order[j]][1][row])
@@ -1610,7 +1650,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 8
+    version = 9
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),

@@ -578,6 +578,22 @@ def test_a_hand_longer_than_attached_moves_with_the_limb_at_its_chains_end():
     assert psnr(got[0.0], truth, far_old) < 30.0 and psnr(got[0.0], truth, far_new) < 25.0
 
 
+def test_the_longer_allowance_is_taken_only_where_the_matte_reaches_the_cut():
+    """A chain end's matte is cut at ``attached`` first and made again with its longer
+    allowance only where solid matte reaches that cut (a hand sticking out): a 6 px
+    hand stays within reach + attached and the row's matte keeps the small box; a
+    20 px one makes the bar's allowance its share of its length."""
+    got = {}
+    for hand in (6, 20):
+        drawn, tracked, labels = _limb_with_hand_scene(hand=hand)
+        r = Retexturer(drawn.plate, tracked.tracks, tracked.poses, attached=8.0, reach=4.0)
+        m = r.row_matte(4, drawn.plate.frame(int(r.source_frames[4])))
+        got[hand] = (m["attach"]["bar"], m["box"].shape)
+    assert got[6][0] == 8.0
+    assert got[20][0] == pytest.approx(0.75 * np.hypot(30, 10), abs=0.01)
+    assert got[6][1][1] < got[20][1][1]
+
+
 def test_attach_allowances_give_a_share_of_its_length_to_a_chains_end_only():
     """A parent (it has a child at its end) keeps ``attached``; its child, the chain's
     free end, gets the larger of ``attached`` and ``share`` x its length (the median
