@@ -545,3 +545,54 @@ def test_a_hand_held_plate_is_tracked_in_the_stabilised_space(shaken):
     print(f"{'hand-held' if shaken else 'locked-off'}: mean {e.mean():.3f} px, "
           f"max {e.max():.3f} px")
     assert e.mean() <= 0.3 and e.max() <= 3.0
+
+
+def _behind_a_post(frames, x0, width, seed=3):
+    """The plate's frames (display-referred RGB) with a striped post, in no key,
+    painted over columns ``x0 .. x0 + width``: an occluder nearer than the subject."""
+    rng = np.random.default_rng(seed)
+    h = frames.height
+    post = np.repeat((0.25 + 0.5 * rng.random((h // 6 + 1, width, 3))), 6, axis=0)[:h]
+    out = []
+    for n in frames.frame_numbers:
+        im = frames.frame(n)
+        a = np.stack([np.asarray(im.pixels[c], np.float32) for c in "RGB"], -1).copy()
+        a[:, x0:x0 + width] = post
+        out.append(T.frame_display_rgb(Image({c: a[..., k] for k, c in enumerate("RGB")})))
+    return out
+
+
+@pytest.mark.slow
+def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place():
+    """An occluder in no key (a striped post, 18 px wide) that the walker crosses
+    (frames 45-53): a part more than 3/4 behind it is never reported (40 such
+    part-frames), and the parts are found again after it.  Reported parts are 0.31 px
+    from the truth on average (0.22 without the post); one part-frame is picked up
+    wrongly just after it (the right forearm at 52, 37 px off at 0.56, its upper arm
+    lost too: docs/tracking.md), so the worst is not bounded here."""
+    from nodegraph.nodes.synthetic import synthetic_scene
+    w, h, x0, pw = 480, 270, 230, 18
+    out = synthetic_scene("walker", 100, 1, w, h, 0.0, 0, 6, None)
+    truth = out["tracks"]
+    keys, layers = T.key_shapes(out["keys"], out["frames"].frame_numbers, (w, h))
+    res = T.track_features(_behind_a_post(out["frames"], x0, pw), keys, layers)
+    post = np.zeros((h, w), bool)
+    post[:, x0:x0 + pw] = True
+    errs, behind = [], 0
+    for n in truth.features:
+        ok = np.isfinite(res.polygons[n]).all(axis=(1, 2))
+        for i in range(truth.n_frames):
+            own = T.fill_polygons([truth.polygons[n][i]], (h, w)).astype(bool)
+            near = T.fill_polygons([truth.polygons[g][i] for g in truth.features
+                                    if truth.layers[g][i] > truth.layers[n][i]],
+                                   (h, w)).astype(bool)
+            shown = own & ~near
+            if (shown & post).sum() > 0.75 * max(shown.sum(), 1):
+                behind += 1
+                assert not ok[i], (n, i)
+        errs.append(vertex_error(res.polygons[n][ok], truth.polygons[n][ok]))
+    e = np.concatenate(errs)
+    print(f"behind the post: {behind} part-frames; reported: mean {e.mean():.3f} px, "
+          f"max {e.max():.2f} px")
+    assert behind >= 20
+    assert e.mean() <= 0.4
