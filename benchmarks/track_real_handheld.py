@@ -4,11 +4,11 @@
 the same way, next to the same crop locked off, computed in the same run.
 
 usage: python benchmarks/track_real_handheld.py [--out DIR] [--amplitude PX]
-                                                [--roll DEG] [--zoom PCT] [--seed N]
+                                                [--roll DEG] [--zoom PCT] [--seeds 8,1,2]
 
-The jumping-jacks clip (data/jumping_jacks/, locked off) is seen through a smooth random
-camera (each of x, y shift, roll and zoom a sum of three slow sines, 0 at the first
-frame; a homography per frame, plate -> the first frame's view) over a 40 px margin,
+The jumping-jacks clip (data/jumping_jacks/, locked off) is seen through SyntheticScene's
+hand-held camera (``camera_shake``: smooth random shift, roll and zoom about the frame
+centre, the identity at the first frame; plate -> first frame's view) over a 40 px margin,
 so the hand-held plate is 880x460 EXRs; its key shapes and the detector's landmarks are
 carried into each frame's plate coordinates by the same homographies.  Hand-held:
 EstimateCamera (the keys masking the subject at their frames) -> Stabilise and
@@ -38,27 +38,12 @@ MARGIN = 40
 
 
 def smooth_camera(n, size, seed, amplitude, roll, zoom):
-    """Plate -> reference homographies (n, 3, 3) of a smooth random move about the
-    frame centre, the identity at the first frame."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n)
-
-    def smooth(a):
-        acc = sum(rng.normal() * np.sin(2 * np.pi * rng.uniform(1, 4) / 100 * t
-                                        + rng.uniform(0, 2 * np.pi)) for _ in range(3))
-        acc = acc - acc[0]
-        return a * acc / max(np.abs(acc).max(), 1e-9)
-
-    tx, ty, rr, zz = smooth(amplitude), smooth(amplitude), smooth(roll), smooth(zoom)
-    cx, cy = size[0] / 2.0, size[1] / 2.0
-    H = []
-    for i in range(n):
-        a, s = np.radians(rr[i]), 1.0 + zz[i] / 100.0
-        c, si = s * np.cos(a), s * np.sin(a)
-        M = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
-        M[:2, 2] = [cx + tx[i], cy + ty[i]] - M[:2, :2] @ [cx, cy]
-        H.append(M)
-    return np.array(H)
+    """Plate -> reference homographies (n, 3, 3) of SyntheticScene's hand-held camera
+    (:class:`nodegraph.nodes.synthetic.CameraShake`), the identity at the first frame."""
+    from nodegraph.nodes.synthetic import CameraShake
+    shake = CameraShake.from_param({"amplitude": amplitude, "roll": roll, "zoom": zoom,
+                                    "seed": seed}, seed, 0, size)
+    return shake.homographies(np.arange(n))
 
 
 def to_plate(points, M):
@@ -137,7 +122,8 @@ def main(argv=None):
     ap.add_argument("--amplitude", type=float, default=20.0)
     ap.add_argument("--roll", type=float, default=2.0)
     ap.add_argument("--zoom", type=float, default=3.0)
-    ap.add_argument("--seed", type=int, default=8)
+    ap.add_argument("--seeds", default="8,1,2",
+                    help="camera moves to run (one hand-held run per seed)")
     a = ap.parse_args(argv)
     import warnings
     import nodegraph as ng
@@ -151,14 +137,18 @@ def main(argv=None):
     keys, marks = json.load(open(KEYS)), json.load(open(MARKS))
     h, w = rgb[0].shape[:2]
     size = (w - 2 * MARGIN, h - 2 * MARGIN)
+    runs = [("locked off", np.repeat(np.eye(3)[None], len(rgb), 0))]
+    for seed in (int(v) for v in a.seeds.split(",")):
+        runs.append((f"hand-held (seed {seed})",
+                     smooth_camera(len(rgb), size, seed, a.amplitude, a.roll, a.zoom)))
     figures = {}
-    for name, H in (("locked off", np.repeat(np.eye(3)[None], len(rgb), 0)),
-                    ("hand-held", smooth_camera(len(rgb), size, a.seed, a.amplitude,
-                                                a.roll, a.zoom))):
-        d = os.path.join(a.out, name.replace(" ", "_").replace("-", "_"))
+    for name, H in runs:
+        d = os.path.join(a.out, name.replace(" ", "_").replace("-", "_").replace("(", "")
+                         .replace(")", ""))
         plate, kp, mp, _ = make_plate(d, H, rgb, keys, marks, first)
         tracks = os.path.join(d, "tracked.tracks.json")
-        secs, cam = run(plate, kp, tracks, name == "hand-held")
+        handheld = name != "locked off"
+        secs, cam = run(plate, kp, tracks, handheld)
         s = score(tracks, kp, mp)
         figures[name] = s
         line = (f"{name}: median {s['median']:.1f} px, 90th percentile {s['p90']:.1f} px, "
@@ -170,14 +160,17 @@ def main(argv=None):
                 if not np.isfinite(Hc).all():
                     continue
                 p, q = C @ Hc.T, C @ Ht.T
-                errs.append(np.linalg.norm(p[:, :2] / p[:, 2:] - q[:, :2] / q[:, 2:], axis=1).mean())
+                errs.append(np.linalg.norm(p[:, :2] / p[:, 2:] - q[:, :2] / q[:, 2:],
+                                           axis=1).mean())
             line += (f"; camera: {len(errs)}/{len(H)} frames registered, mean corner error "
                      f"{np.mean(errs):.3f} px")
         print(line, flush=True)
-    lo, hh = figures["locked off"], figures["hand-held"]
-    print(f"ratio hand-held / locked off: median {hh['median'] / lo['median']:.2f}, "
-          f"90th percentile {hh['p90'] / lo['p90']:.2f}; lost {hh['lost']:.0%} vs {lo['lost']:.0%}")
-
+    lo = figures["locked off"]
+    for name, hh in figures.items():
+        if name != "locked off":
+            print(f"ratio {name} / locked off: median {hh['median'] / lo['median']:.2f}, "
+                  f"90th percentile {hh['p90'] / lo['p90']:.2f}; lost {hh['lost']:.0%} vs "
+                  f"{lo['lost']:.0%}")
 
 if __name__ == "__main__":
     main()

@@ -522,31 +522,41 @@ def _limb_with_hand_scene(n=8, h=72, w=120, hand=12):
     return drawn, tracked, labels
 
 
+def _hand_moved_back(hand, runs, old_hand, new_hand):
+    """The bar with its hand (``_limb_with_hand_scene(hand=hand)``) moved 20 px back
+    at frame 4 (bar x 24-54, the hand right of it), rendered by a Retexturer with each
+    of ``runs`` (``{label: params}``, ``reach`` 4): ``{label: (PSNR over old_hand, PSNR
+    over new_hand)}`` against the truth at the moved pose, masks given as column
+    ranges of rows 31-39 (where the hand was, where it goes)."""
+    drawn, tracked, labels = _limb_with_hand_scene(hand=hand)
+    moved = drawn.values.copy()
+    moved[:, 1] -= 20.0
+    poses = tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames)
+    truth = drawn.truth(moved)[4]
+    masks = []
+    for x0, x1 in (old_hand, new_hand):
+        m = np.zeros(truth.shape[:2], bool)
+        m[31:39, x0:x1] = True
+        masks.append(m)
+    got = {}
+    for label, params in runs.items():
+        out = Retexturer(drawn.plate, tracked.tracks, poses, reach=4.0, **params).render(4)
+        got[label] = tuple(round(psnr(out.stack("RGB"), truth, m), 1) for m in masks)
+    print(got)
+    return got
+
+
 def test_a_hand_outside_every_polygon_moves_with_its_limb():
     """The hand (12 px beyond the bar's polygon, past ``reach``) is the subject because
     its matte is connected to the bar's (``attached``): moved 20 px back with the bar,
     it goes with it, and where it was shows the background; with ``attached=0`` (and
     no share of the bar's length, ``attached_share=0``) it is left behind there, and the
     moved bar has no hand."""
-    drawn, tracked, labels = _limb_with_hand_scene()
-    moved = drawn.values.copy()
-    moved[:, 1] -= 20.0                               # bar.r: 20 px back, frame 4: x 24-66
-    poses = tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames)
-    truth = drawn.truth(moved)[4]
-    got = {}
-    for attached in (24.0, 0.0):
-        r = Retexturer(drawn.plate, tracked.tracks, poses, attached=attached, reach=4.0,
-                       attached_share=0.0)
-        got[attached] = r.render(4).stack("RGB")
-    old_hand = np.zeros(truth.shape[:2], bool)          # the plate's hand: x 74-86
-    old_hand[31:39, 76:84] = True
-    new_hand = np.zeros(truth.shape[:2], bool)          # the moved hand: x 54-66
-    new_hand[31:39, 56:64] = True
-    print({a: (round(psnr(g, truth, old_hand), 1), round(psnr(g, truth, new_hand), 1))
-           for a, g in got.items()})
-    assert psnr(got[24.0], truth, old_hand) > 35.0
-    assert psnr(got[24.0], truth, new_hand) > 35.0
-    assert psnr(got[0.0], truth, old_hand) < 25.0 and psnr(got[0.0], truth, new_hand) < 25.0
+    got = _hand_moved_back(12, {"on": dict(attached=24.0, attached_share=0.0),
+                                "off": dict(attached=0.0, attached_share=0.0)},
+                           (76, 84), (56, 64))      # the plate's hand x 74-86, moved 54-66
+    assert min(got["on"]) > 35.0
+    assert max(got["off"]) < 25.0
 
 
 def test_a_hand_longer_than_attached_moves_with_the_limb_at_its_chains_end():
@@ -556,26 +566,17 @@ def test_a_hand_longer_than_attached_moves_with_the_limb_at_its_chains_end():
     with the bar (the jumping jacks' hands reach 40 px beyond forearms drawn to the
     wrist).  With ``attached_share=0`` the matte is cut at 12 px:
     the hand's far part is left behind where it was, and the moved hand lacks it."""
-    drawn, tracked, labels = _limb_with_hand_scene(hand=20)
-    moved = drawn.values.copy()
-    moved[:, 1] -= 20.0                               # frame 4: bar x 24-54, hand 54-74
-    poses = tracked.poses.__class__(moved, labels, tracked.skeleton, tracked.frames)
-    truth = drawn.truth(moved)[4]
-    far_old = np.zeros(truth.shape[:2], bool)          # the plate's hand's far part
-    far_old[31:39, 88:92] = True                       # (hand x 74-94; cut at 86)
-    far_new = np.zeros(truth.shape[:2], bool)
-    far_new[31:39, 68:72] = True
-    got = {}
+    drawn, tracked, _ = _limb_with_hand_scene(hand=20)
     for share in (0.75, 0.0):
-        r = Retexturer(drawn.plate, tracked.tracks, poses, attached=8.0, reach=4.0,
+        r = Retexturer(drawn.plate, tracked.tracks, tracked.poses, attached=8.0, reach=4.0,
                        attached_share=share)
         assert r.attach["bar"] == pytest.approx(max(8.0, share * np.hypot(30, 10)), abs=0.01)
-        got[share] = r.render(4).stack("RGB")
-    print({a: (round(psnr(g, truth, far_old), 1), round(psnr(g, truth, far_new), 1))
-           for a, g in got.items()})
-    assert psnr(got[0.75], truth, far_old) > 35.0
-    assert psnr(got[0.75], truth, far_new) > 35.0
-    assert psnr(got[0.0], truth, far_old) < 30.0 and psnr(got[0.0], truth, far_new) < 25.0
+    # the hand's far part: x 88-92 of the plate's (hand x 74-94, cut at 86), moved 68-72
+    got = _hand_moved_back(20, {0.75: dict(attached=8.0, attached_share=0.75),
+                                0.0: dict(attached=8.0, attached_share=0.0)},
+                           (88, 92), (68, 72))
+    assert min(got[0.75]) > 35.0
+    assert got[0.0][0] < 30.0 and got[0.0][1] < 25.0
 
 
 def test_the_longer_allowance_is_taken_only_where_the_matte_reaches_the_cut():
