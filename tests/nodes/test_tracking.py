@@ -547,14 +547,15 @@ def test_a_hand_held_plate_is_tracked_in_the_stabilised_space(shaken):
     assert e.mean() <= 0.3 and e.max() <= 3.0
 
 
-def _behind_a_post(frames, x0, width, seed=3):
-    """The plate's frames (display-referred RGB) with a striped post, in no key,
-    painted over columns ``x0 .. x0 + width``: an occluder nearer than the subject."""
+def _behind_a_post(frames, numbers, x0, width, seed=3):
+    """The plate's frames ``numbers`` (display-referred RGB) with a striped post, in no
+    key, painted over columns ``x0 .. x0 + width``: an occluder nearer than the
+    subject."""
     rng = np.random.default_rng(seed)
     h = frames.height
     post = np.repeat((0.25 + 0.5 * rng.random((h // 6 + 1, width, 3))), 6, axis=0)[:h]
     out = []
-    for n in frames.frame_numbers:
+    for n in numbers:
         im = frames.frame(n)
         a = np.stack([np.asarray(im.pixels[c], np.float32) for c in "RGB"], -1).copy()
         a[:, x0:x0 + width] = post
@@ -575,7 +576,8 @@ def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place
     out = synthetic_scene("walker", 100, 1, w, h, 0.0, 0, 6, None)
     truth = out["tracks"]
     keys, layers = T.key_shapes(out["keys"], out["frames"].frame_numbers, (w, h))
-    res = T.track_features(_behind_a_post(out["frames"], x0, pw), keys, layers)
+    res = T.track_features(_behind_a_post(out["frames"], out["frames"].frame_numbers,
+                                          x0, pw), keys, layers)
     post = np.zeros((h, w), bool)
     post[:, x0:x0 + pw] = True
     errs, behind = [], 0
