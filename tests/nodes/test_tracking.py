@@ -566,18 +566,26 @@ def _behind_a_post(frames, numbers, x0, width, seed=3):
 @pytest.mark.slow
 def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place():
     """An occluder in no key (a striped post, 18 px wide) that the walker crosses
-    (frames 45-53): a part more than 3/4 behind it is never reported (40 such
-    part-frames), and the parts are found again after it.  Reported parts are 0.31 px
-    from the truth on average (0.22 without the post); one part-frame is picked up
-    wrongly just after it (the right forearm at 52, 37 px off at 0.56, its upper arm
-    lost too: docs/tracking.md), so the worst is not bounded here."""
+    (frames 45-53 of its 100; tracked over 31-70 from a key at 31, to keep the test
+    short): a part more than 3/4 behind it is never reported (40 such part-frames),
+    and the parts are found again after it; reported parts 0.45 px from the truth on
+    average here.  Over the whole walk (key at 1) the same post gave 0.31 px (0.22
+    without it), one part-frame picked up wrongly just after it (the right forearm at
+    52, 37 px off at 0.56, its upper arm lost too: docs/tracking.md), so the worst is
+    not bounded here."""
     from nodegraph.nodes.synthetic import synthetic_scene
     w, h, x0, pw = 480, 270, 230, 18
     out = synthetic_scene("walker", 100, 1, w, h, 0.0, 0, 6, None)
-    truth = out["tracks"]
-    keys, layers = T.key_shapes(out["keys"], out["frames"].frame_numbers, (w, h))
-    res = T.track_features(_behind_a_post(out["frames"], out["frames"].frame_numbers,
-                                          x0, pw), keys, layers)
+    rows = slice(30, 70)
+    full = out["tracks"]
+    numbers = list(full.frames[rows])
+    truth = Tracks(numbers, full.image_size, {n: P[rows] for n, P in full.polygons.items()},
+                   {n: L[rows] for n, L in full.layers.items()})
+    key = {n: np.where(np.arange(len(numbers))[:, None, None] == 0, P, np.nan)
+           for n, P in truth.polygons.items()}
+    keys, layers = T.key_shapes(Tracks(numbers, full.image_size, key, truth.layers),
+                                numbers, (w, h))
+    res = T.track_features(_behind_a_post(out["frames"], numbers, x0, pw), keys, layers)
     post = np.zeros((h, w), bool)
     post[:, x0:x0 + pw] = True
     errs, behind = [], 0
@@ -597,4 +605,4 @@ def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place
     print(f"behind the post: {behind} part-frames; reported: mean {e.mean():.3f} px, "
           f"max {e.max():.2f} px")
     assert behind >= 20
-    assert e.mean() <= 0.4
+    assert e.mean() <= 0.5
