@@ -1718,8 +1718,9 @@ class Retexture(Node):
               "subject still belongs to it (hands, feet, hair outside every polygon)",
               min=0.0, max=256.0),
         Param("attached_share", "float", 0.75, "and for a part at a chain's free end (no "
-              "child in the doll: forearm, shin, head) at least this share of its length "
-              "(a hand beyond a forearm drawn to the wrist; 0: attached alone)",
+              "child in the doll: a forearm, the head, a foot or a shin without one) at "
+              "least this share of its length (a hand beyond a forearm drawn to the "
+              "wrist; 0: attached alone)",
               min=0.0, max=4.0),
         Param("stretch_joints", "bool", False, "where a joint's gap opens far, invert "
               "forward skinning so the skin there stretches between the parts (the neck "
