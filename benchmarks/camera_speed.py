@@ -23,7 +23,8 @@ import numpy as np
 
 import nodegraph as ng
 from nodegraph.nodes.camera import (analysis_factor, analysis_gray, corner_error,
-                                    estimate_camera, from_cv, polygon_mask)
+                                    estimate_camera, from_cv, polygon_mask,
+                                    polygons_at)
 
 
 def main(argv=None):
@@ -40,7 +41,8 @@ def main(argv=None):
     frames, tracks = g.evaluate(s, "frames"), g.evaluate(s, "tracks")
     truth = g.evaluate(s, "truth_camera").homographies
     grays = [analysis_gray(frames.frame(f)) for f in frames.frame_numbers]
-    masks = [polygon_mask(tracks, f, (h, w), 8.0) for f in frames.frame_numbers]
+    masks = [polygon_mask(polygons_at(tracks, f), (h, w), 8.0)
+             for f in frames.frame_numbers]
     print(f"{args.scene} {w}x{h}, {n} frames (first = reference)")
     per = {}
     for label, fg in (("tracks", lambda i: masks[i]), ("none", None)):

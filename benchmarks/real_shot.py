@@ -15,10 +15,11 @@ MARKS = os.path.join(DATA, "jumping_jacks.landmarks.json")
 SCORE = os.path.join(DATA, "score_tracks.py")
 
 
-def score(path: str) -> tuple[dict, list[str]]:
-    """``score_tracks.py``'s figures for a tracks file against the landmarks: the summary
-    (``median``, ``p90`` px, ``lost`` share, ``parts``) and its printed lines."""
-    r = subprocess.run([sys.executable, SCORE, path, KEYS, MARKS, "--json"],
+def score(path: str, keys: str = KEYS, marks: str = MARKS) -> tuple[dict, list[str]]:
+    """``score_tracks.py``'s figures for a tracks file against the landmarks (the
+    shot's, or ``keys`` and ``marks`` carried into another plate's coordinates): the
+    summary (``median``, ``p90`` px, ``lost`` share, ``parts``) and its printed lines."""
+    r = subprocess.run([sys.executable, SCORE, path, keys, marks, "--json"],
                        capture_output=True, text=True, check=True)
     lines = r.stdout.strip().splitlines()
     return json.loads(lines[-2]), [line for i, line in enumerate(lines) if i != len(lines) - 2]

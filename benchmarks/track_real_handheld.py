@@ -32,7 +32,7 @@ import numpy as np
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from real_shot import CLIP, KEYS, MARKS, SCORE  # noqa: E402
+from real_shot import CLIP, KEYS, MARKS, score  # noqa: E402
 
 MARGIN = 40
 
@@ -49,9 +49,8 @@ def smooth_camera(n, size, seed, amplitude, roll, zoom):
 def to_plate(points, M):
     """World (clip) points (..., 2) into a frame's plate coordinates, ``M`` = the
     frame's plate -> world map (continuous coordinates)."""
-    p = np.asarray(points, np.float64)
-    q = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], -1) @ np.linalg.inv(M).T
-    return q[..., :2] / q[..., 2:]
+    from nodegraph.nodes.camera import apply_homography
+    return apply_homography(np.linalg.inv(M), np.asarray(points, np.float64))
 
 
 def make_plate(out, H, frames_rgb, keys, marks, first):
@@ -87,13 +86,6 @@ def make_plate(out, H, frames_rgb, keys, marks, first):
     json.dump(k, open(kp, "w"))
     json.dump(m, open(mp, "w"))
     return os.path.join(out, "plate.####.exr"), kp, mp, size
-
-
-def score(tracks, keys, marks):
-    import subprocess
-    r = subprocess.run([sys.executable, SCORE, tracks, keys, marks, "--json"],
-                       capture_output=True, text=True, check=True)
-    return json.loads(r.stdout.strip().splitlines()[-2])
 
 
 def run(plate_path, keys_path, out_path, handheld):
@@ -149,21 +141,16 @@ def main(argv=None):
         tracks = os.path.join(d, "tracked.tracks.json")
         handheld = name != "locked off"
         secs, cam = run(plate, kp, tracks, handheld)
-        s = score(tracks, kp, mp)
+        s, _ = score(tracks, kp, mp)
         figures[name] = s
         line = (f"{name}: median {s['median']:.1f} px, 90th percentile {s['p90']:.1f} px, "
                 f"{s['lost']:.0%} lost ({secs:.0f} s)")
         if cam is not None:
-            C = np.array([[0, 0, 1], [size[0], 0, 1], [0, size[1], 1], [size[0], size[1], 1.0]])
-            errs = []
-            for Hc, Ht in zip(cam.homographies, H):
-                if not np.isfinite(Hc).all():
-                    continue
-                p, q = C @ Hc.T, C @ Ht.T
-                errs.append(np.linalg.norm(p[:, :2] / p[:, 2:] - q[:, :2] / q[:, 2:],
-                                           axis=1).mean())
-            line += (f"; camera: {len(errs)}/{len(H)} frames registered, mean corner error "
-                     f"{np.mean(errs):.3f} px")
+            from nodegraph.nodes.camera import corner_error
+            errs = np.array([corner_error(Hc, Ht, size) for Hc, Ht in zip(cam.homographies, H)])
+            ok = np.isfinite(errs)
+            line += (f"; camera: {ok.sum()}/{len(H)} frames registered, mean corner error "
+                     f"{errs[ok].mean():.3f} px")
         print(line, flush=True)
     lo = figures["locked off"]
     for name, hh in figures.items():
@@ -171,6 +158,7 @@ def main(argv=None):
             print(f"ratio {name} / locked off: median {hh['median'] / lo['median']:.2f}, "
                   f"90th percentile {hh['p90'] / lo['p90']:.2f}; lost {hh['lost']:.0%} vs "
                   f"{lo['lost']:.0%}")
+
 
 if __name__ == "__main__":
     main()

@@ -101,31 +101,29 @@ def fit_least_squares(src: np.ndarray, dst: np.ndarray, model: str) -> np.ndarra
 # ============================================================================ masks
 
 
-def tracks_place_something(tracks: Tracks, frame: int) -> bool:
-    """Whether ``tracks`` has a polygon (3 or more finite vertices) at ``frame``."""
+def polygons_at(tracks: Tracks, frame: int) -> list[np.ndarray]:
+    """The polygons of ``tracks`` at ``frame`` with their finite vertices, those with 3
+    or more of them; none at a frame the tracks do not cover."""
     try:
         i = tracks.index_of(frame)
     except KeyError:
-        return False
-    return any(np.isfinite(P[i]).all(axis=1).sum() >= 3 for P in tracks.polygons.values())
-
-
-def polygon_mask(tracks: Tracks, frame: int, shape: tuple[int, int],
-                 dilate: float) -> np.ndarray:
-    """Bool ``(h, w)`` mask of every polygon of ``tracks`` at ``frame`` grown by
-    ``dilate`` pixels: the foreground that must not steer the camera estimate."""
-    h, w = shape
-    mask = np.zeros((h, w), np.uint8)
-    try:
-        i = tracks.index_of(frame)
-    except KeyError:        # a frame the tracks do not cover: no foreground
-        return mask.astype(bool)
-    shift = 4
+        return []
+    out = []
     for name in tracks.features:
         p = tracks.polygons[name][i]
         p = p[np.isfinite(p).all(axis=1)]
-        if len(p) < 3:
-            continue
+        if len(p) >= 3:
+            out.append(p)
+    return out
+
+
+def polygon_mask(polygons, shape: tuple[int, int], dilate: float) -> np.ndarray:
+    """Bool ``(h, w)`` mask of ``polygons`` (:func:`polygons_at`) grown by ``dilate``
+    pixels: the foreground that must not steer the camera estimate."""
+    h, w = shape
+    mask = np.zeros((h, w), np.uint8)
+    shift = 4
+    for p in polygons:
         # cv2's vertices are at pixel centres: continuous (x, y) is (x - 0.5, y - 0.5)
         pts = np.round((p - 0.5) * (1 << shift)).astype(np.int32)
         cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
@@ -604,8 +602,8 @@ def _register_sequence(get, prepare, n, ref, g0, v0, model, robust, min_correlat
         key = good[0] if good else keys[int(np.argmax(overlaps))]
         T0 = np.linalg.inv(key.H) @ H0
         T, r = register_frame(key, gray, valid, T0 / T0[2, 2], model,
-                              robust(i, key.index), min_correlation, refine_only=initial is not None
-                              and i in initial)
+                              robust(i, key.index), min_correlation,
+                              refine_only=initial is not None and i in initial)
         if T is not None:
             Hi = key.H @ T
             Hi = Hi / Hi[2, 2]
@@ -894,8 +892,9 @@ class EstimateCamera(Node):
             f = frames[i]
             fg = np.zeros((h, w), bool)
             known = False
-            if tracks is not None and tracks_place_something(tracks, f):
-                fg |= polygon_mask(tracks, f, (h, w), p["dilate"])
+            drawn = polygons_at(tracks, f) if tracks is not None else []
+            if drawn:
+                fg |= polygon_mask(drawn, (h, w), p["dilate"])
                 known = True
             if mask is not None:
                 m = np.asarray(mask.frame(f).pixels[chan], np.float32) > 0.5
