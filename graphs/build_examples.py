@@ -17,7 +17,7 @@ import numpy as np
 import nodegraph as ng
 from nodegraph.graph.framelist import format_frame_list, parse_frame_list
 from nodegraph.nodes.pose import forward_kinematics
-from nodegraph.recipes import add_doll_analysis
+from nodegraph.recipes import add_doll_analysis, add_stabilisation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -126,15 +126,8 @@ def handheld(g, scene="walker", length=100, width=960, height=540, shake=HANDHEL
     the reference frame's space, where the doll analysis runs as on a locked-off plate."""
     sc = g.add("SyntheticScene", id="scene", scene=scene, length=length, width=width,
                height=height, camera_shake=shake)
-    cam = g.add("EstimateCamera", id="camera")
-    g.connect(sc, "frames", cam, "plate")
-    g.connect(sc, "tracks", cam, "tracks")
-    st = g.add("Stabilise", id="stabilise")
-    g.connect(sc, "frames", st, "frames")
-    g.connect(cam, "camera", st, "camera")
-    tt = g.add("TransformTracks", id="stabilised_tracks")
-    g.connect(sc, "tracks", tt, "tracks")
-    g.connect(cam, "camera", tt, "camera")
+    ids = add_stabilisation(g, sc, sc)
+    cam, st, tt = ids["camera"], ids["stabilise"], ids["tracks"]
     fit = add_doll_analysis(g, tt)["fit"]
     bg = g.add("BackgroundPlate", id="background")
     g.connect(st, "frames", bg, "plate")

@@ -40,16 +40,37 @@ def add_doll_analysis(graph, source: str, port: str = "tracks", pivots: str = "p
     return {"pivots": p, "structure": s, "fit": f}
 
 
+def add_stabilisation(graph, plate: str, tracks: str, plate_port: str = "frames",
+                      tracks_port: str = "tracks", camera: str = "camera",
+                      stabilise: str = "stabilise", stabilised: str = "stabilised_tracks",
+                      **params) -> dict[str, str]:
+    """Bring a hand-held plate and its polygons into the camera's stabilised space:
+    EstimateCamera of ``plate.plate_port`` with ``tracks.tracks_port`` masking the
+    subject (key shapes or tracks: robust weights in the frames they say nothing
+    about), Stabilise of the plate and TransformTracks of the polygons.  The nodes get
+    the ids ``camera``, ``stabilise`` and ``stabilised``; EstimateCamera's params go in
+    ``params_camera``.  Returns ``{"camera": id, "stabilise": id, "tracks": id}``."""
+    cam = graph.add("EstimateCamera", id=camera, **params.get("params_camera", {}))
+    graph.connect(plate, plate_port, cam, "plate")
+    graph.connect(tracks, tracks_port, cam, "tracks")
+    st = graph.add("Stabilise", id=stabilise)
+    graph.connect(plate, plate_port, st, "frames")
+    graph.connect(cam, "camera", st, "camera")
+    tt = graph.add("TransformTracks", id=stabilised)
+    graph.connect(tracks, tracks_port, tt, "tracks")
+    graph.connect(cam, "camera", tt, "camera")
+    return {"camera": cam, "stabilise": st, "tracks": tt}
+
+
 def add_stabilised_tracking(graph, plate: str, keys: str, plate_port: str = "frames",
                             keys_port: str = "tracks", prefix: str = "",
                             **params) -> dict[str, str]:
     """Track the parts of a hand-held plate in the camera's stabilised space.
 
     TrackFeatures assumes a still background (its clean plate is a temporal median, and
-    pixels matching it do not pull a part), so on a moving camera: EstimateCamera of
-    ``plate.plate_port`` with the key shapes ``keys.keys_port`` masking the subject at
-    their frames (robust weights elsewhere), Stabilise of the plate and TransformTracks
-    of the keys into the reference's space, TrackFeatures there, and TransformTracks
+    pixels matching it do not pull a part), so on a moving camera: the plate and the
+    key shapes ``keys.keys_port`` stabilised (:func:`add_stabilisation`, the keys
+    masking the subject at their frames), TrackFeatures there, and TransformTracks
     ``invert`` putting the tracks back on the plate.  Node ids: ``camera``,
     ``stabilise``, ``stabilised_keys``, ``track``, ``plate_tracks``, each after
     ``prefix``; params in ``params_camera`` and ``params_track``.  Returns those ids
@@ -57,19 +78,13 @@ def add_stabilised_tracking(graph, plate: str, keys: str, plate_port: str = "fra
     on the plate; ``track``'s own are in the stabilised space, where the doll
     analysis and Retexture run as on a locked-off plate, graphs/walker_handheld.json).
     """
-    cam = graph.add("EstimateCamera", id=prefix + "camera", **params.get("params_camera", {}))
-    graph.connect(plate, plate_port, cam, "plate")
-    graph.connect(keys, keys_port, cam, "tracks")
-    st = graph.add("Stabilise", id=prefix + "stabilise")
-    graph.connect(plate, plate_port, st, "frames")
-    graph.connect(cam, "camera", st, "camera")
-    sk = graph.add("TransformTracks", id=prefix + "stabilised_keys")
-    graph.connect(keys, keys_port, sk, "tracks")
-    graph.connect(cam, "camera", sk, "camera")
+    st = add_stabilisation(graph, plate, keys, plate_port, keys_port, prefix + "camera",
+                           prefix + "stabilise", prefix + "stabilised_keys", **params)
     tr = graph.add("TrackFeatures", id=prefix + "track", **params.get("params_track", {}))
-    graph.connect(st, "frames", tr, "plate")
-    graph.connect(sk, "tracks", tr, "keys")
+    graph.connect(st["stabilise"], "frames", tr, "plate")
+    graph.connect(st["tracks"], "tracks", tr, "keys")
     back = graph.add("TransformTracks", id=prefix + "plate_tracks", invert=True)
     graph.connect(tr, "tracks", back, "tracks")
-    graph.connect(cam, "camera", back, "camera")
-    return {"camera": cam, "stabilise": st, "keys": sk, "track": tr, "tracks": back}
+    graph.connect(st["camera"], "camera", back, "camera")
+    return {"camera": st["camera"], "stabilise": st["stabilise"], "keys": st["tracks"],
+            "track": tr, "tracks": back}

@@ -655,7 +655,6 @@ class Retexturer:
                           for f, (A, b, _) in self.src.items()}
         self.attach = attach_allowances(self.src_polys, self.joints, self.attached,
                                         self.attached_share)
-        self.extent = self.reach + max(self.attach.values(), default=self.attached)
         self.edit = edited_transforms(poses)
         self.source_frames = np.asarray(tracks.frames, np.int64)
         self.plate_frames = np.asarray(sorted(plate.frame_numbers), np.int64)
@@ -1052,6 +1051,14 @@ class Retexturer:
     def _allowance(self, attach, f) -> float:
         return self.attached if attach is None else attach.get(f, self.attached)
 
+    def _reach_of(self, src) -> tuple[dict | None, float]:
+        """The allowances a base frame's matte was cut with (:meth:`source_subject`'s
+        ``attach``, None: ``attached`` for all) and how far it reaches beyond its
+        polygons at most."""
+        if src is None:
+            return None, self.reach + self.attached
+        return src["attach"], src["extent"]
+
     def _owned_distances(self, distances, order, attach=None) -> np.ndarray:
         """``distances`` (P, ...) with inf beyond each part's extent (``reach`` + its
         allowance, ``attach[f]``): a part owns no pixel beyond it (skinning weights,
@@ -1143,8 +1150,10 @@ class Retexturer:
         """The subject's matte in the plate frame of tracks row ``row`` (``image``):
         over the box ``reach + attached`` px around the parts' fitted polygons, the given matte or
         :func:`.matte.subject_matte` against the clean plate.  Returns ``{"box",
-        "alpha", "polygons", "order" (nearest layer first), "distances" (P, h, w)}``,
-        or None if no part is tracked there."""
+        "alpha", "polygons", "order" (nearest layer first), "distances" (P, h, w),
+        "nearest" (their least), "attach" (each part's allowance its matte was cut
+        with), "extent" (reach + the largest), ...}``, or None if no part is tracked
+        there."""
         # the base frame's and a texture row's are often the same row: computed once
         key = int(row)
         got = self._lru_get(self._mattes, key)
@@ -1172,9 +1181,9 @@ class Retexturer:
         longer = [f for f in order if self.attach.get(f, self.attached) > self.attached]
         if got is not None and longer:
             # (solid matte within 2 px of the cut, and the part nearest it there)
-            d = got["distances"]
-            edge = (got["alpha"] >= 0.5) & (d.min(axis=0) > self.reach + self.attached - 2.0)
-            owner = np.argmin(d[:, edge], axis=0) if edge.any() else np.zeros(0, int)
+            edge = (got["alpha"] >= 0.5) & (got["nearest"] > self.reach + self.attached - 2.0)
+            owner = (np.argmin(got["distances"][:, edge], axis=0) if edge.any()
+                     else np.zeros(0, int))
             out = {f for f in longer if (owner == order.index(f)).any()}
             if out:
                 attach = {f: (self.attach[f] if f in out else self.attached) for f in order}
@@ -1205,7 +1214,8 @@ class Retexturer:
         valid = None
         if given is None and "A" in image.pixels:
             valid = np.asarray(image.pixels["A"][ys, xs], np.float32)
-        alpha = subject_matte(plate, clean, dist.min(axis=0),
+        nearest = dist.min(axis=0)
+        alpha = subject_matte(plate, clean, nearest,
                               self.matte_low, self.matte_high, self.matte_radius,
                               self.matte_eps, self.reach, self.core, given,
                               refine=self.matte_refine, attached=self.attached,
@@ -1228,7 +1238,8 @@ class Retexturer:
                                      cover[unseen])
         attach = {f: self._allowance(attach, f) for f in order}
         return {"box": box, "alpha": alpha, "polygons": polys, "order": order,
-                "distances": dist, "plate": plate, "cover": cover, "attach": attach,
+                "distances": dist, "nearest": nearest, "plate": plate, "cover": cover,
+                "attach": attach,
                 "extent": self.reach + max(attach.values())}
 
     def source_subject(self, base_n: int, row, read):
@@ -1313,7 +1324,7 @@ class Retexturer:
         grow = int(np.ceil(self.reach)) + self.dilate
         # (as far as the base frame's matte reaches: ``attached``, farther where a hand
         # sticks out of a forearm's roto there)
-        extent = src["extent"] if src is not None else self.reach + self.attached
+        _, extent = self._reach_of(src)
         far = int(np.ceil(extent)) + self.dilate
         margin = far + int(np.ceil(self.feather)) + 2
         region_box = _union_box([polygon_bbox(p, self.shape, pad=margin) for p in polys])
@@ -1390,8 +1401,7 @@ class Retexturer:
         # eased into the plate as it is farther out (grain, what is not the subject)
         near = feather_weight(dilate_mask(under > 0, 2), 2.0)[..., None]
         backdrop = plate + near * (clean - plate)
-        attach = src["attach"] if src is not None else None
-        extent = src["extent"] if src is not None else self.reach + self.attached
+        attach, extent = self._reach_of(src)
         pad = int(np.ceil(extent)) + 3
         present = [f for f in after
                    if not _intersect(polygon_bbox(after[f], self.shape, pad=pad), box).empty]
@@ -1617,8 +1627,9 @@ class Retexture(Node):
     px around the polygons, and up to ``attached`` px farther where the matte is
     connected to that (hands, feet, hair outside every polygon: they move with their
     limb; beyond a part at a chain's free end, a forearm, a shin, the head, at least
-    ``attached_share`` of its length, :func:`attach_allowances`); a pixel far from every part, or matte touching nothing of the subject,
-    stays.  Where the clean plate is inpainted (no sampled frame showed the pixel
+    ``attached_share`` of its length, :func:`attach_allowances`, where its matte
+    reaches that far); a pixel far from every part, or matte touching nothing of the
+    subject, stays.  Where the clean plate is inpainted (no sampled frame showed the pixel
     clear) the key is not trusted: the roto stands, but in the gap of a joint
     (within ``reach`` of two parts at once) where the key still finds subject (a
     neck, a waist).  Each part's polygon
