@@ -208,12 +208,16 @@ class ArticulatedSolver:
     polygon's own normalised coordinates ``u = (x - centre) / size``, so the normal
     equations of parts far from the image origin stay well conditioned; parts that are
     fixed (at a key frame) are constants, not unknowns.  ``scale`` is the Cauchy scale
-    of the residuals (px; :meth:`plain` gives what to estimate it from).
+    of the residuals (px; :meth:`plain` gives what to estimate it from).  ``held``
+    ``{f: weight}`` holds part ``f``'s measured scale with that weight (against the
+    joints' JOINT_WEIGHT; not robust: the tracker held it, tracking.trunk_of), so
+    the joints move its position and turn and its neighbours, not its size.
     """
 
     def __init__(self, references: dict, joints: list, pivots: dict, scale: float = 1.0,
-                 iterations: int = 12):
+                 iterations: int = 12, held: dict | None = None):
         self.names = list(references)
+        self.held = dict(held or {})
         self.joints = list(joints)
         self.scale, self.iterations = scale, iterations
         self.centre = {n: references[n].mean(0) for n in self.names}
@@ -258,6 +262,14 @@ class ArticulatedSolver:
             W = np.diag(np.repeat(weights.get(n, (1.0, 1.0)), 2))
             H[i:i + 4, i:i + 4] += W
             h[i:i + 4] += W @ q_meas[n]
+            if self.held.get(n, 0) > 0:
+                # (a, b) is the scale times the turn's (cos, sin): the scale is the
+                # component along the measured (a, b), the turn the one across it
+                ab = q_meas[n][:2]
+                u = ab / max(np.hypot(*ab), 1e-12)
+                Uh = self.held[n] * np.outer(u, u)
+                H[i:i + 2, i:i + 2] += Uh
+                h[i:i + 2] += Uh @ ab
         for pair in self.joints:
             f, g = pair
             if f not in q_meas or g not in q_meas:
@@ -320,12 +332,14 @@ def residual_scale(residuals, sizes) -> float:
     return max(2.385 * 1.4826 * float(np.median(residuals)) if len(residuals) else 0.0, floor)
 
 
-def articulation(polygons: dict, keys: dict, neighbours: dict, meeting_points: dict):
+def articulation(polygons: dict, keys: dict, neighbours: dict, meeting_points: dict,
+                 held: dict | None = None):
     """The joints of a set of tracks: pivots, forest and a solver (module docstring).
 
     ``polygons[f]`` ``(T, V, 2)``; ``keys[f]`` ``{frame index: polygon}``;
     ``neighbours`` and ``meeting_points`` as tracking.feature_neighbours and
-    tracking.feature_joints give them.  Returns ``(solver, joints)``: an
+    tracking.feature_joints give them, ``held`` the parts whose scale the solver holds
+    (:class:`ArticulatedSolver`).  Returns ``(solver, joints)``: an
     :class:`ArticulatedSolver` with the scale estimated from these tracks, and
     ``joints`` ``[(f, g, pivot, key frame, source)]``, the pivot in that key's image.
     """
@@ -362,19 +376,20 @@ def articulation(polygons: dict, keys: dict, neighbours: dict, meeting_points: d
         yh = np.r_[y, 1.0]
         in_refs[(f, g)] = (np.linalg.solve(matrices[f][k], yh)[:2],
                            np.linalg.solve(matrices[g][k], yh)[:2])
-    solver = ArticulatedSolver(references, joints, in_refs)
+    solver = ArticulatedSolver(references, joints, in_refs, held=held)
     plain = [r for t in range(T) for r in solver.plain(
         {n: polygons[n][t] for n in names}, {n for n in names if t in keys[n]})]
     solver.scale = residual_scale(plain, sizes.values())
     return solver, [(f, g) + pivots[(f, g)] for f, g in joints]
 
 
-def articulate_tracks(polygons: dict, keys: dict, neighbours: dict, meeting_points: dict):
+def articulate_tracks(polygons: dict, keys: dict, neighbours: dict, meeting_points: dict,
+                      held: dict | None = None):
     """The whole post-pass: :func:`articulation` of the tracks, then every frame
     through its solver (key frames fixed, lost frames left NaN).  Returns
     ``(polygons, weights, joints)``; ``weights[f]`` ``(T,)`` each part's final robust
     weight (1: agreed with its joints; near 0: overruled)."""
-    solver, joints = articulation(polygons, keys, neighbours, meeting_points)
+    solver, joints = articulation(polygons, keys, neighbours, meeting_points, held)
     names = list(polygons)
     T = len(next(iter(polygons.values())))
     out = {n: polygons[n].copy() for n in names}

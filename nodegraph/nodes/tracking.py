@@ -275,6 +275,9 @@ class Template:
     full_weight: float = 0.0
     #: per point, whether it is in the polygon's core (not on its rim; None: all)
     core: np.ndarray | None = None
+    #: weight of the prior holding the trunk's scale (_Tracker.trunk) to its key's,
+    #: relative to the image term; 0: none
+    scale_hold: float = 0.0
 
     @property
     def size(self) -> int:
@@ -371,7 +374,7 @@ def seen_part(tpl: Template | None) -> Template | None:
         return None
     return Template(tpl.points[ok], tpl.values[ok], tpl.weights[ok], tpl.steepest[ok],
                     tpl.centre, tpl.radius, tpl.cover[ok], tpl.full_weight,
-                    None if tpl.core is None else tpl.core[ok])
+                    None if tpl.core is None else tpl.core[ok], tpl.scale_hold)
 
 
 def _homography_jacobian(H, u) -> np.ndarray:
@@ -503,6 +506,8 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                 lam = stiffness * np.trace(A) / max(np.trace(JJ), 1e-12)
                 A = A + lam * JJ
                 b = b + lam * Ja.T @ (wa - ya)
+            if tpl.scale_hold > 0:
+                A, b = _hold_scale(A, b, Hl, model, tpl.scale_hold)
             try:
                 dp = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(len(b)), b)
             except np.linalg.LinAlgError:
@@ -543,6 +548,38 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                                start.zncc * min(1, start.visible / 0.5)):
             return start
     return Alignment(H, result_zncc, result_vis, converged)
+
+
+def _hold_scale(A, b, H, model: str, weight: float):
+    """The LK normal equations ``A dp = b`` with a prior holding the scale of the warp
+    ``H`` (key template -> target) to 1, the key's: the term
+    ``lambda (log s(H o D(dp)^-1))^2`` linearised as
+    ``log s(H o D^-1) ~ log s(H) - g.dp``, with ``s`` the square root of the linear
+    part's determinant and ``g`` the increment's scale direction (similarity: its
+    scale parameter; affine and perspective: half the diagonal's sum).  ``lambda`` is
+    ``weight`` times the image term's curvature (its trace) per unit of ``g``, the
+    anchors' convention (docs/tracking.md, step 8)."""
+    g = np.zeros(len(b))
+    if model == "similarity":
+        g[2] = 1.0
+    else:
+        g[0] = g[4] = 0.5
+    s = float(np.sqrt(abs(np.linalg.det(H[:2, :2])))) or 1.0
+    lam = weight * np.trace(A) / float(g @ g)
+    return A + lam * np.outer(g, g), b + lam * g * np.log(s)
+
+
+def at_key_scale(H: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """The warp ``H`` (key -> frame) with its scale set back to the key's, about where
+    it puts the ``polygon``'s centroid: a start for the trunk, whose own alignment is
+    held to that scale (:func:`_hold_scale`) and would otherwise lose to a start of
+    another scale on the texture's say alone."""
+    s = float(np.sqrt(abs(np.linalg.det(H[:2, :2]))))
+    if not np.isfinite(s) or s <= 0:
+        return H
+    c = apply_warp(H, polygon).mean(axis=0)
+    S = np.array([[1 / s, 0, c[0] * (1 - 1 / s)], [0, 1 / s, c[1] * (1 - 1 / s)], [0, 0, 1]])
+    return S @ H
 
 
 # ----------------------------------------------------------------------------- sequence
@@ -644,7 +681,8 @@ class _Tracker:
     track_features); it keeps the key templates between sweeps."""
 
     def __init__(self, pyramids, keys, layers, model, levels, bg_weight,
-                 min_confidence, max_points, occlusion_dilate, drift_tolerance=0.5):
+                 min_confidence, max_points, occlusion_dilate, drift_tolerance=0.5,
+                 trunk_scale: float = 0.0):
         self.drift_tolerance = drift_tolerance
         self.key_coarsest = 1
         self.pyr = pyramids
@@ -664,6 +702,8 @@ class _Tracker:
         self.confirmed = {frozenset((f, g)) for (f, g, k) in self.joints
                           if sum((f, g, j) in self.joints for j in keys[f]) >= 2}
         self._size = {f: max(_radius(first[f]), 1.0) for f in keys}
+        self.trunk = trunk_of(self.joints, self.order)
+        self.trunk_scale = trunk_scale
         self._hinge_obs = {}       # (f, g, key) -> [count, f's warps, g's warps] this sweep
         self._hinge_fit = {}       # (f, g, key) -> (observations used, pivot, held)
         self.joint_slack = 0.1
@@ -796,6 +836,8 @@ class _Tracker:
                     # freely, a fast limb lost for a frame was picked up on the other
                     # limb, the same skin or stripes (the walker's forearms)
                     starts = []
+                if f == self.trunk and self.trunk_scale > 0:
+                    starts = [at_key_scale(H0, P) for H0 in starts]
                 best = None
                 # the chain and the constant-velocity guess both tried when they
                 # disagree: the chain's coarse levels can slide a striped or plain part
@@ -1051,6 +1093,10 @@ class _Tracker:
             polys_ref = {g: self.keys[g].get(ref) for g in self.keys}
             nearer = self.nearer_mask(polys_ref, f)
             self._whole[k] = self.templates(ref, self.keys[f][ref], nearer, keep_hidden=True)
+            if f == self.trunk:
+                for tp in self._whole[k]:
+                    if tp is not None:
+                        tp.scale_hold = self.trunk_scale
             self._key_templates[k] = [seen_part(tp) for tp in self._whole[k]]
         return self._key_templates[k]
 
@@ -1122,6 +1168,27 @@ class _Tracker:
             changed = True
         if changed:
             self._key_templates[(f, ref)] = [seen_part(tp) for tp in whole]
+
+
+def trunk_of(joints, order) -> str | None:
+    """The part the others hang from: of the features in ``joints`` (feature_joints),
+    the one joined to the most others, at least three (a chain of two or three parts
+    has none); a tie goes to the first in ``order`` (bigger first).
+
+    With TrackFeatures' ``trunk_scale`` its scale is held to its key's: a trunk is
+    the biggest part, so its texture decides its scale, yet what that texture shows
+    changes with the limbs and the clothes too: on the real shot the torso's shirt
+    shrinks inwards with the shoulders as the arms go up and rides up over the hips,
+    and the arms and thighs, hung from its joints, slid along themselves with it
+    (docs/tracking.md, step 8)."""
+    partners = {}
+    for (f, g, _k) in joints:
+        partners.setdefault(f, set()).add(g)
+        partners.setdefault(g, set()).add(f)
+    best = max((len(partners.get(f, ())) for f in order), default=0)
+    if best < 3:
+        return None
+    return next(f for f in order if len(partners.get(f, ())) == best)
 
 
 def feature_neighbours(keys, reach: float = 0.5) -> dict:
@@ -1388,8 +1455,8 @@ def blend_sweeps(forward, backward, key_indices, T, apart=None):
 
 def track_features(frames_rgb, keys, layers, model: str = "similarity", background=None,
                    levels: int = 4, min_confidence: float = 0.5, max_points: int = 2000,
-                   occlusion_dilate: int = 2, progress=None, articulate: bool = True
-                   ) -> TrackResult:
+                   occlusion_dilate: int = 2, progress=None, articulate: bool = True,
+                   trunk_scale: float = 0.0) -> TrackResult:
     """Track every feature over a sequence from its key polygons (issue 19).
 
     ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 frames (index
@@ -1402,7 +1469,9 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     tracks are then solved together under the joints their key shapes imply
     (nodegraph/nodes/track_articulate.py), so a part followed confidently but wrongly
     is put back between its neighbours; moved frames are re-scored against the
-    nearer key's texture.  Returns a :class:`TrackResult`.
+    nearer key's texture.  ``trunk_scale`` is the weight of the prior holding the
+    trunk's scale (:func:`trunk_of`) to its key's in every alignment of its key texture
+    (:func:`_hold_scale`; 0: free).  Returns a :class:`TrackResult`.
     """
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}")
@@ -1415,7 +1484,8 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         # one tracker for both sweeps: a sweep keeps no state across calls but the key
         # templates, which the backward sweep and both_keys_scores would build again
         tr = _Tracker(pyramids, keys, layers, model, levels, bg_weight,
-                      min_confidence, max_points, occlusion_dilate)
+                      min_confidence, max_points, occlusion_dilate,
+                      trunk_scale=trunk_scale)
         fw = tr.sweep(range(T), wrap)
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
         polys, conf = {}, {}
@@ -1448,10 +1518,12 @@ def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> Tra
     the part was followed (its own alignment, confidently), only to the wrong place,
     and its joints now say where it is; frames the sweeps lost stay lost."""
     # imported here: track_articulate builds on this module's warps
-    from .track_articulate import articulate_tracks
+    from .track_articulate import JOINT_WEIGHT, articulate_tracks
     keys = tracker.keys
+    held = ({tracker.trunk: JOINT_WEIGHT * tracker.trunk_scale}
+            if tracker.trunk is not None and tracker.trunk_scale > 0 else None)
     polys, _, _ = articulate_tracks(result.polygons, keys, tracker.neighbours,
-                                    tracker.joints)
+                                    tracker.joints, held)
     conf = {f: c.copy() for f, c in result.confidence.items()}
     size = tracker._size
     for t in range(tracker.T):
@@ -1598,6 +1670,11 @@ class TrackFeatures(Node):
         Param("articulate", "bool", True, "solve the parts' tracks together under the "
               "joints their key shapes imply, so a part followed confidently but wrongly "
               "is put back between its neighbours (docs/tracking.md)"),
+        Param("trunk_scale", "float", 0.0, "how firmly the trunk (the part joined to the "
+              "most others at the keys, a torso) keeps its key's scale against what its "
+              "texture says, for a subject at a steady distance whose clothes change "
+              "shape (1: as firmly as the texture; 0: free, the default: "
+              "docs/tracking.md step 8)", min=0.0),
     )
 
     def compute(self, ctx, plate, keys, background=None):
@@ -1612,7 +1689,8 @@ class TrackFeatures(Node):
                                 p["min_confidence"], p["max_points"],
                                 p["occlusion_dilate"],
                                 progress=lambda it: ctx.progress(it, desc=ctx.node_id),
-                                articulate=p["articulate"])
+                                articulate=p["articulate"],
+                                trunk_scale=p["trunk_scale"])
         T = len(frames)
         for name, poly in result.polygons.items():
             lost = ~np.isfinite(poly).all(axis=(1, 2))

@@ -193,3 +193,38 @@ def test_a_part_never_tracked_takes_no_real_joints_place():
     assert {frozenset(j[:2]) for j in joints} == {frozenset(("body", "thigh")),
                                                   frozenset(("thigh", "shin"))}
     assert vertex_err(new["thigh"][8:20], truth["thigh"][8:20]).max() < 0.05
+
+
+def test_a_held_trunk_keeps_its_scale_when_every_neighbour_says_it_shrank():
+    """``held``: a body measured exactly, and an arm at its top and the leg at its
+    bottom all measured as if it had shrunk by 20% (the real shot's torso, its limbs
+    hung from a shirt pulled in at the shoulders and up at the hips): the plain
+    consensus overrules the body and shrinks it; held, the body keeps its measured
+    scale (and here its place) and the limbs are moved to meet it."""
+    truth = chain()
+    neck = np.array([100.0, 42.0])
+    truth["arm"] = np.array([T.apply_warp(
+        T.fit_warp(truth["body"][0], truth["body"][t], "similarity")
+        @ rot_about(neck, 0.4 * np.sin(t / 5)), strip(neck, neck + (0, -50), 14))
+        for t in range(len(truth["body"]))])
+    bad = {f: p.copy() for f, p in truth.items()}
+    for t in range(8, 20):
+        c = truth["body"][t].mean(0)
+        for f in ("arm", "thigh", "shin"):
+            bad[f][t] = (bad[f][t] - c) * 0.8 + c
+    keys = {f: {k: bad[f][k].copy() for k in (0, 6)} for f in bad}
+    nb = T.feature_neighbours(keys)
+    meet = T.feature_joints(keys, nb)
+
+    def body_scales(new):
+        return np.array([np.sqrt(abs(np.linalg.det(T.fit_warp(
+            truth["body"][t], new["body"][t], "similarity")[:2, :2]))) for t in range(8, 20)])
+
+    plain, _, _ = A.articulate_tracks(bad, keys, nb, meet)
+    assert np.abs(body_scales(plain) - 0.8).max() < 0.01
+    held, _, _ = A.articulate_tracks(bad, keys, nb, meet, {"body": A.JOINT_WEIGHT})
+    assert np.abs(body_scales(held) - 1.0).max() < 1e-3
+    assert vertex_err(held["body"][8:20], truth["body"][8:20]).max() < 0.05
+    # the arm is hung from the body as it is: nearer its truth than as measured
+    assert (vertex_err(held["arm"][8:20], truth["arm"][8:20]).max()
+            < vertex_err(bad["arm"][8:20], truth["arm"][8:20]).min())

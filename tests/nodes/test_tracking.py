@@ -413,6 +413,79 @@ def test_a_pair_that_touches_at_one_key_only_is_not_joined():
     np.testing.assert_allclose(joints[("a", "c", 0)], [20.0, 9.5], atol=0.5)
 
 
+def test_a_held_scale_stays_at_the_key_s_while_the_motion_is_still_found():
+    """_hold_scale: a key template aligned to the box moved, turned and grown by 8%
+    finds the growth when free, keeps its scale near the key's when held (the trunk's
+    texture is not trusted with the subject's distance), and either way the position
+    and turn."""
+    tex = texture(2, scale=2.0)
+    key = warp_texture(tex, np.eye(3))
+    truth = similarity(2.5, -1.5, 0.05, 1.08)
+    target = warp_texture(tex, truth)
+    found = {}
+    for hold in (0.0, 1.0):
+        tpls = [T.build_template(T.luma_pyramid(np.dstack([key] * 3), 1)[0], BOX, 0,
+                                 "similarity")]
+        tpls[0].scale_hold = hold
+        a = T.align_template(tpls, T.luma_pyramid(np.dstack([target] * 3), 1),
+                             similarity(2.0, -1.0), "similarity")
+        M = a.warp[:2, :2]
+        found[hold] = (np.sqrt(np.linalg.det(M)), np.arctan2(M[1, 0], M[0, 0]),
+                       T.apply_warp(a.warp, np.array([[80.0, 60.0]]))[0])
+    centre = T.apply_warp(truth, np.array([[80.0, 60.0]]))[0]
+    assert abs(found[0.0][0] - 1.08) < 0.003                     # free: the growth
+    assert found[1.0][0] < 1.04                                  # held: near the key's
+    for scale, turn, at in found.values():
+        assert abs(turn - 0.05) < 0.003 and np.linalg.norm(at - centre) < 0.3
+
+
+def test_the_trunk_is_the_part_joined_to_most_others():
+    """trunk_of: a body with three limbs touching it is the trunk; a chain of three
+    parts has none, so no part's scale is held."""
+    body = np.array([[0, 0], [40, 0], [40, 60], [0, 60.0]])
+    limb = np.array([[0, 0], [10, 0], [10, 30], [0, 30.0]])
+    keys = {"body": {0: body}, "left": {0: limb + (-8, 0)}, "right": {0: limb + (38, 0)},
+            "leg": {0: limb + (15, 58)}}
+    joints = T.feature_joints(keys, T.feature_neighbours(keys))
+    assert T.trunk_of(joints, ["body", "left", "right", "leg"]) == "body"
+    chain = {"a": {0: body}, "b": {0: limb + (15, 58)}, "c": {0: limb + (15, 86)}}
+    joints = T.feature_joints(chain, T.feature_neighbours(chain))
+    assert T.trunk_of(joints, ["a", "b", "c"]) is None
+
+
+def test_trunk_scale_holds_the_body_at_its_key_s_size_and_only_the_body():
+    """TrackFeatures' trunk_scale, end to end: a body with three limbs touching it (the
+    trunk) comes nearer, growing 1.2% a frame.  Free, every part follows the growth;
+    held, the body keeps near its key's size (what the param is for is a trunk whose
+    texture changes size while its distance does not; a subject coming nearer is why
+    it is off by default), and the limbs, not held, still grow."""
+    n = 10
+    body = np.array([[66, 40], [94, 40], [94, 80], [66, 80.0]])
+    limbs = {"left": np.array([[56, 42], [67, 42], [67, 70], [56, 70.0]]),
+             "right": np.array([[93, 42], [104, 42], [104, 70], [93, 70.0]]),
+             "leg": np.array([[72, 79], [88, 79], [88, 104], [72, 104.0]])}
+    parts = {"body": (body, texture(5, scale=2.0))}
+    parts.update({k: (p, texture(6 + i, scale=2.0)) for i, (k, p) in enumerate(limbs.items())})
+    warps = [similarity(0.5 * t, 0.2 * t, 0.0, 1.012 ** t) for t in range(n)]
+    bg = texture(1)
+    frames = [compose(bg, [(tex, poly, Hm) for poly, tex in parts.values()]) for Hm in warps]
+    truth = {k: np.stack([T.apply_warp(Hm, poly) for Hm in warps])
+             for k, (poly, _) in parts.items()}
+    keys = keys_of(truth, [0], n, {k: 1.0 for k in truth})
+
+    def scale_at_end(tracks, name):
+        Hm = T.fit_warp(truth[name][0], tracks.polygons[name][-1], "similarity")
+        return float(np.sqrt(np.linalg.det(Hm[:2, :2])))
+
+    clean = Image({c: plate_of([bg]).frame(1).pixels[c] for c in "RGB"})   # one pass
+    free = run_node(plate_of(frames), keys, clean)
+    held = run_node(plate_of(frames), keys, clean, trunk_scale=1.0)
+    grown = 1.012 ** (n - 1)
+    assert abs(scale_at_end(free, "body") - grown) < 0.01
+    assert scale_at_end(held, "body") < 1 + 0.5 * (grown - 1)
+    assert abs(scale_at_end(held, "leg") - grown) < 0.02
+
+
 def test_blend_sweeps_weights_go_to_one_at_each_key():
     n, V = 11, 4
     fw = np.zeros((n, V, 2))
