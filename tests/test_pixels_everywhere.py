@@ -109,7 +109,8 @@ def test_1920x1080_frames_are_bit_identical_across_backends(tmp_path):
     import warnings
     from nodegraph.io import exr
     pytest.importorskip("distributed")
-    frames = "1019-1022"
+    # two frames: jobs=2 gives each worker one, which is what can differ
+    frames = "1019-1020"
     cache = str(tmp_path / "cache")               # the analysis once, shared
     pixels = {}
     for name, kw in (("jobs1", dict(jobs=1)), ("jobs2", dict(jobs=2)),
@@ -125,5 +126,5 @@ def test_1920x1080_frames_are_bit_identical_across_backends(tmp_path):
                 img = exr.read_exr(str(out / f))
                 assert img.pixels["subject.matte"].shape == (1080, 1920)
                 pixels[name][f] = {k: np.asarray(v).tobytes() for k, v in img.pixels.items()}
-    assert len(pixels["jobs1"]) == 4
+    assert len(pixels["jobs1"]) == 2
     assert pixels["jobs1"] == pixels["jobs2"] == pixels["dask"]
