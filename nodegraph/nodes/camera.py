@@ -25,7 +25,8 @@ from ..errors import InputDataError, NodegraphError
 from ..graph.framelist import format_frame_list
 from ..graph.node import Input, Node, Output, Param
 from ..graph.types import CAMERA_MODELS, Camera, Frames, Image, Tracks
-from .retexture import dilate_mask, remap_points
+from .raster import dilate_mask, fill_polygons
+from .retexture import remap_points
 
 # ============================================================================ matrices
 
@@ -120,14 +121,7 @@ def polygons_at(tracks: Tracks, frame: int) -> list[np.ndarray]:
 def polygon_mask(polygons, shape: tuple[int, int], dilate: float) -> np.ndarray:
     """Bool ``(h, w)`` mask of ``polygons`` (:func:`polygons_at`) grown by ``dilate``
     pixels: the foreground that must not steer the camera estimate."""
-    h, w = shape
-    mask = np.zeros((h, w), np.uint8)
-    shift = 4
-    for p in polygons:
-        # cv2's vertices are at pixel centres: continuous (x, y) is (x - 0.5, y - 0.5)
-        pts = np.round((p - 0.5) * (1 << shift)).astype(np.int32)
-        cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
-    return dilate_mask(mask, int(math.ceil(dilate))).astype(bool)
+    return dilate_mask(fill_polygons(polygons, shape), int(math.ceil(dilate))).astype(bool)
 
 
 def analysis_gray(img: Image) -> np.ndarray:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 
 
@@ -184,3 +185,71 @@ def over(dst_rgb: np.ndarray, src_rgb: np.ndarray, alpha: np.ndarray,
         return (dst_rgb + diff).astype(np.float32, copy=False)
     np.add(dst_rgb, diff, out=out, casting="unsafe")
     return out
+
+
+# ----------------------------------------------------------------------------- masks
+#
+# Masks (what to leave out, what to rebuild) need no exact coverage: they are drawn
+# by cv2.fillPoly at 1/16 pixel, about 100x faster, and grown.
+
+
+def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndarray:
+    """Union of polygons (continuous coordinates, times ``scale``, minus ``origin``) as a
+    uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is inside or
+    on the outline as cv2.fillPoly draws it (8-connected edges at 1/16 pixel, so a
+    pixel whose centre is within about half a pixel outside an edge can be in too).
+    Polygons with a NaN vertex are skipped.
+
+    Each polygon is rasterised on its own, in a box that depends on the polygon alone,
+    and copied in: cv2.fillPoly's edge pixels depend on where the raster's origin is
+    and on the other contours of the call (overlaps of contours filled together can
+    come out empty), so a pixel is in or out whatever crop it is asked in and
+    whatever else is drawn with it."""
+    m = np.zeros(shape, np.uint8)
+    ox, oy = (int(round(float(v))) for v in origin)
+    for p in polygons:
+        p = np.asarray(p, np.float64)
+        if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
+            continue
+        q = np.round((p * scale - 0.5) * 16.0)                # 1/16 px, pixel centres
+        gx0, gy0 = (int(v) for v in np.floor(q.min(0) / 16.0) - 1)
+        gx1, gy1 = (int(v) for v in np.floor(q.max(0) / 16.0) + 2)
+        # the polygon's box within the output's
+        x0, y0 = max(gx0, ox), max(gy0, oy)
+        x1, y1 = min(gx1, ox + shape[1]), min(gy1, oy + shape[0])
+        if x1 <= x0 or y1 <= y0:
+            continue
+        if (gx1 - gx0) * (gy1 - gy0) > 4 * max(shape[0] * shape[1], 1 << 16):
+            # (a polygon far larger than what is asked, a diverged warp's: drawn where
+            # asked, so it costs no more than the output)
+            gx0, gy0, gx1, gy1 = x0, y0, x1, y1
+        own = np.zeros((gy1 - gy0, gx1 - gx0), np.uint8)
+        rel = np.clip(q - 16.0 * np.array([gx0, gy0]), -2.0 ** 28, 2.0 ** 28)  # int32
+        cv2.fillPoly(own, [rel.astype(np.int32)], 1,
+                     lineType=cv2.LINE_8, shift=4)
+        np.maximum(m[y0 - oy:y1 - oy, x0 - ox:x1 - ox],
+                   own[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0],
+                   out=m[y0 - oy:y1 - oy, x0 - ox:x1 - ox])
+    return m
+
+
+def disk(radius: int) -> np.ndarray:
+    """cv2's elliptic structuring element of ``radius`` pixels: a disc."""
+    r = int(radius)
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def dilate_mask(mask: np.ndarray, radius: int) -> np.ndarray:
+    """A boolean mask grown by ``radius`` pixels (a disc), as uint8 0/1."""
+    m = np.asarray(mask, dtype=np.uint8)
+    return cv2.dilate(m, disk(radius)) if radius > 0 else m
+
+
+def polygons_mask(polygons, box: BBox, dilate: int = 0) -> np.ndarray:
+    """Union of ``polygons`` over ``box``, grown by ``dilate`` pixels, and by at least
+    one: uint8 0/1.  :func:`fill_polygons` takes a pixel whose centre is inside; scan
+    conversion so misses pixels that a polygon covers but not at their centre
+    (measured on random polygons: 5% of the touched pixels, with up to 0.44
+    coverage), and what is rebuilt or masked must take them in."""
+    return dilate_mask(fill_polygons(polygons, box.shape, origin=(box.x0, box.y0)),
+                       max(int(dilate), 1))

@@ -21,7 +21,8 @@ from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient
                     inverse_skinning, joint_skinning_weights, polygon_perimeter,
                     rim_widths, skinning_weights, subject_matte)
 from .pose import _rot
-from .raster import BBox, coverage_in_box, over, polygon_bbox
+from .raster import (BBox, coverage_in_box, dilate_mask, disk, over, polygon_bbox,
+                     polygons_mask)
 from .synthetic import linear_to_srgb
 
 TRANSFORM_KINDS = ("similarity", "affine")
@@ -255,40 +256,6 @@ def search_order(start: int, n_rows: int, hole_search: int) -> list[int]:
 
 
 # ----------------------------------------------------------------------------- masks
-
-
-def _disk(radius: int):
-    r = int(radius)
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
-
-def dilate_mask(mask: np.ndarray, radius: int) -> np.ndarray:
-    """A boolean mask grown by ``radius`` pixels (a disc), as uint8 0/1."""
-    m = np.asarray(mask, dtype=np.uint8)
-    return cv2.dilate(m, _disk(radius)) if radius > 0 else m
-
-
-def polygons_mask(polygons, box: BBox, dilate: int = 0) -> np.ndarray:
-    """Union of ``polygons`` over ``box``, grown by ``dilate`` pixels: uint8 0/1.
-
-    Drawn with cv2.fillPoly at 1/16 pixel (about 100x faster than exact coverage, which
-    masks do not need), then grown by at least one pixel: scan conversion misses pixels
-    whose centre lies outside a polygon that still covers part of them (measured on
-    random polygons: 5% of the touched pixels, with up to 0.44 coverage).
-    """
-    m = np.zeros(box.shape, np.uint8)
-    for p in polygons:
-        p = np.asarray(p, dtype=np.float64)
-        if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
-            continue
-        if (p[:, 0].max() < box.x0 or p[:, 0].min() > box.x1 or p[:, 1].max() < box.y0
-                or p[:, 1].min() > box.y1):
-            continue
-        q = np.round((p - (box.x0 + 0.5, box.y0 + 0.5)) * 16).astype(np.int32)
-        # one call per polygon: given several, fillPoly fills by the even-odd rule and
-        # leaves where two polygons overlap empty
-        cv2.fillPoly(m, [q], 1, cv2.LINE_8, shift=4)
-    return dilate_mask(m, max(int(dilate), 1))
 
 
 # ----------------------------------------------------------------------------- background
@@ -869,7 +836,7 @@ class Retexturer:
         need = cov > 0
         if hidden is not None:
             need &= ~hidden
-        interior = (cv2.erode((cov >= 0.999).astype(np.uint8), _disk(1)) > 0) & need
+        interior = (cv2.erode((cov >= 0.999).astype(np.uint8), disk(1)) > 0) & need
         colour = np.zeros((*box.shape, C), np.float32)
         have = np.zeros(box.shape, bool)
         start = self.source_row(f, k)
@@ -882,7 +849,7 @@ class Retexturer:
         warp = dict(dsize=(box.shape[1], box.shape[0]),
                     flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        reach = _disk(1) if self.hole_extend > 0 else None
+        reach = disk(1) if self.hole_extend > 0 else None
 
         def deep_holes():
             # visible interior texels still missing, more than a pixel from recovered

@@ -30,6 +30,7 @@ import numpy as np
 from ..graph.node import Input, Node, Output, Param
 from ..graph.threads import thread_map
 from ..graph.types import Frames, Image, Tracks
+from .raster import fill_polygons
 from .retexture import colour_channels, inpaint_holes, masked_temporal_median, spaced_indices
 from .synthetic import linear_to_srgb
 
@@ -95,46 +96,6 @@ def downsample_mask(mask: np.ndarray, level: int) -> np.ndarray:
         h, w = m.shape
         m = cv2.resize(m[: h // 2 * 2, : w // 2 * 2], (w // 2, h // 2),
                        interpolation=cv2.INTER_AREA)
-    return m
-
-
-def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndarray:
-    """Union of polygons (continuous coordinates, times ``scale``, minus ``origin``) as a
-    uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is inside or
-    on the outline as cv2.fillPoly draws it (8-connected edges at 1/16 pixel, so a
-    pixel whose centre is within about half a pixel outside an edge can be in too).
-    Polygons with a NaN vertex are skipped.
-
-    Each polygon is rasterised on its own, in a box that depends on the polygon alone,
-    and copied in: cv2.fillPoly's edge pixels depend on where the raster's origin is
-    and on the other contours of the call (overlaps of contours filled together can
-    come out empty), so a pixel is in or out whatever crop it is asked in and
-    whatever else is drawn with it."""
-    m = np.zeros(shape, np.uint8)
-    ox, oy = (int(round(float(v))) for v in origin)
-    for p in polygons:
-        p = np.asarray(p, np.float64)
-        if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
-            continue
-        q = np.round((p * scale - 0.5) * 16.0)                # 1/16 px, pixel centres
-        gx0, gy0 = (int(v) for v in np.floor(q.min(0) / 16.0) - 1)
-        gx1, gy1 = (int(v) for v in np.floor(q.max(0) / 16.0) + 2)
-        # the polygon's box within the output's
-        x0, y0 = max(gx0, ox), max(gy0, oy)
-        x1, y1 = min(gx1, ox + shape[1]), min(gy1, oy + shape[0])
-        if x1 <= x0 or y1 <= y0:
-            continue
-        if (gx1 - gx0) * (gy1 - gy0) > 4 * max(shape[0] * shape[1], 1 << 16):
-            # (a polygon far larger than what is asked, a diverged warp's: drawn where
-            # asked, so it costs no more than the output)
-            gx0, gy0, gx1, gy1 = x0, y0, x1, y1
-        own = np.zeros((gy1 - gy0, gx1 - gx0), np.uint8)
-        rel = np.clip(q - 16.0 * np.array([gx0, gy0]), -2.0 ** 28, 2.0 ** 28)  # int32
-        cv2.fillPoly(own, [rel.astype(np.int32)], 1,
-                     lineType=cv2.LINE_8, shift=4)
-        np.maximum(m[y0 - oy:y1 - oy, x0 - ox:x1 - ox],
-                   own[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0],
-                   out=m[y0 - oy:y1 - oy, x0 - ox:x1 - ox])
     return m
 
 

@@ -143,7 +143,7 @@ class RoughRotoWalker:
         """Pixels the edit touches at row ``k``: covered by the subject's true outline
         before or after the edit, grown by ``grow`` px (bool)."""
         from nodegraph.nodes.raster import BBox
-        from nodegraph.nodes.retexture import polygons_mask
+        from nodegraph.nodes.raster import polygons_mask
         polys = [p[k] for p in self._before.values()] + [p[k] for p in self._after.values()]
         h, w = self.shape
         return polygons_mask(polys, BBox(0, 0, w, h), grow) > 0
