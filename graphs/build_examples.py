@@ -294,7 +294,13 @@ def jumping_jacks():
     g.connect(ot, "frames", wo, "frames")
     ex = g.add("Exaggerate", id="exaggerate", factor=1.5)
     g.connect(fit, "poses", ex, "poses")
-    bg = g.add("BackgroundPlate", id="background")
+    # rough roto: the subject's rims lie outside its polygons, within Retexture's reach
+    # of them; the clean plate leaves that band out, as Retexture's own plate would
+    # (a rim left in it is keyed as background: the head's ghost at 5 and 80)
+    from nodegraph.nodes.retexture import Retexture, background_dilate
+    rd = Retexture.defaults()
+    bg = g.add("BackgroundPlate", id="background",
+               dilate=background_dilate(rd["mode"], rd["dilate"], rd["reach"]))
     g.connect(v, "frames", bg, "plate")
     g.connect(t, "tracks", bg, "tracks")
     retexture(g, name, v, ex, bg, tracks=t)
