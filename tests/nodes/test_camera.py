@@ -549,7 +549,8 @@ def test_walker_handheld_graph_end_to_end(tmp_path):
                   camera_shake=_builder().HANDHELD)
     g.connect("exaggerate", "poses", truth, "poses")
     _check_handheld(g, "unstabilise", truth, [1010, 1050, 1090])
-    stats = ng.run(str(path), frames="1050", progress=False)
+    # the same cache: the run writes the frame from the analysis already done
+    stats = ng.run(str(path), frames="1050", progress=False, cache_dir=str(tmp_path / "cache"))
     assert ("write", 1050) in stats.written
     head = exr.read_exr_header(str(tmp_path / "out" / "walker_handheld" /
                                    "walker_handheld.1050.exr"))
