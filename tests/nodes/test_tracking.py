@@ -575,11 +575,15 @@ def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
                                             ("walker", False), ("walker", True)])
 def test_synthetic_scene_accuracy_one_key(scene, degraded):
     """Issue 19: mean vertex error <= 0.3 px clean, <= 1.0 px with motion blur, grain
-    and 8-bit quantisation; fully hidden parts are null."""
+    and 8-bit quantisation; fully hidden parts are null.  Over the first 60 of the
+    issue's 100 frames (the walker's far forearm is wholly behind the body in 14 of
+    them), to keep the default test run inside its budget: the 100 frames' figures are
+    benchmarks/track_synthetic.py's (60 frames: walker 0.149 / 0.331 px, metronome
+    0.132 / 0.284, contraption 0.099 / 0.115)."""
     from nodegraph.nodes.synthetic import synthetic_scene
     kw = dict(motion_blur=0.5, grain=0.02, quantise=True) if degraded else {}
     w, h = 480, 270
-    out = synthetic_scene(scene, 100, 1, w, h, 0.0, 0, 6, None, **kw)
+    out = synthetic_scene(scene, 60, 1, w, h, 0.0, 0, 6, None, **kw)
     tr = run_node(out["frames"], out["keys"])
     errs = []
     for n in out["tracks"].features:
@@ -587,6 +591,8 @@ def test_synthetic_scene_accuracy_one_key(scene, degraded):
         ok = np.isfinite(tr.polygons[n]).all(axis=(1, 2))
         errs.append(vertex_error(tr.polygons[n][ok], truth[ok]))
         assert not ok[fully_hidden(out["tracks"], n, (h, w))].any(), n
+    print(f"{scene} {'degraded' if degraded else 'clean'}: mean "
+          f"{np.concatenate(errs).mean():.3f} px")
     assert np.concatenate(errs).mean() <= (1.0 if degraded else 0.3)
 
 
