@@ -1018,13 +1018,13 @@ class Retexturer:
     def _allowance(self, attach, f) -> float:
         return self.attached if attach is None else attach.get(f, self.attached)
 
-    def _reach_of(self, src) -> tuple[dict | None, float]:
-        """The allowances a base frame's matte was cut with (:meth:`source_subject`'s
-        ``attach``, None: ``attached`` for all) and how far it reaches beyond its
-        polygons at most."""
-        if src is None:
+    def _reach_of(self, got) -> tuple[dict | None, float]:
+        """The allowances a matte was cut with (:meth:`row_matte`'s or
+        :meth:`source_subject`'s ``attach``; None: ``attached`` for all) and how far it
+        reaches beyond its polygons at most."""
+        if got is None:
             return None, self.reach + self.attached
-        return src["attach"], src["extent"]
+        return got["attach"], self.reach + max(got["attach"].values())
 
     def _owned_distances(self, distances, order, attach=None) -> np.ndarray:
         """``distances`` (P, ...) with inf beyond each part's extent (``reach`` + its
@@ -1119,8 +1119,7 @@ class Retexturer:
         :func:`.matte.subject_matte` against the clean plate.  Returns ``{"box",
         "alpha", "polygons", "order" (nearest layer first), "distances" (P, h, w),
         "nearest" (their least), "attach" (each part's allowance its matte was cut
-        with), "extent" (reach + the largest), ...}``, or None if no part is tracked
-        there."""
+        with; :meth:`_reach_of`), ...}``, or None if no part is tracked there."""
         # the base frame's and a texture row's are often the same row: computed once
         key = int(row)
         got = self._lru_get(self._mattes, key)
@@ -1206,8 +1205,7 @@ class Retexturer:
         attach = {f: self._allowance(attach, f) for f in order}
         return {"box": box, "alpha": alpha, "polygons": polys, "order": order,
                 "distances": dist, "nearest": nearest, "plate": plate, "cover": cover,
-                "attach": attach,
-                "extent": self.reach + max(attach.values())}
+                "attach": attach}
 
     def source_subject(self, base_n: int, row, read):
         """The subject of the plate frame ``base_n`` (tracks row ``row``), what the
@@ -1239,10 +1237,10 @@ class Retexturer:
         weights = np.zeros(got["distances"].shape, np.float32)
         if where.any():
             ys, xs = np.nonzero(where)
+            attach, extent = self._reach_of(got)
             weights[:, ys, xs] = skinning_weights(
-                self._owned_distances(got["distances"][:, ys, xs], got["order"],
-                                      got["attach"]),
-                self.claim, self.blend, got["extent"])
+                self._owned_distances(got["distances"][:, ys, xs], got["order"], attach),
+                self.claim, self.blend, extent)
         # forward skinning weights where the subject is (and a pixel round it)
         order = got["order"]
         joints, pivots = [], []
@@ -1268,7 +1266,7 @@ class Retexturer:
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
                 "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
                 "order": order, "weights": weights, "skin": skin,
-                "attach": got["attach"], "extent": got["extent"]}
+                "attach": got["attach"]}
 
     def _render_matte(self, k, read, base_n, base_row, after, before, changed, return_info):
         """Output frame ``k`` in ``mode="matte"`` (see :class:`Retexture`)."""
