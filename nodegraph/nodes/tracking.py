@@ -511,12 +511,18 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
     return Alignment(H, result_zncc, result_vis, converged)
 
 
+def warp_scale(H: np.ndarray) -> float:
+    """The scale of the warp ``H``'s linear part: the square root of its determinant's
+    magnitude (a similarity's uniform scale; an area ratio's root otherwise)."""
+    return float(np.sqrt(abs(np.linalg.det(np.asarray(H)[:2, :2]))))
+
+
 def _hold_scale(A, b, H, model: str, weight: float):
     """The LK normal equations ``A dp = b`` with a prior holding the scale of the warp
     ``H`` (key template -> target) to 1, the key's: the term
     ``lambda (log s(H o D(dp)^-1))^2`` linearised as
-    ``log s(H o D^-1) ~ log s(H) - g.dp``, with ``s`` the square root of the linear
-    part's determinant and ``g`` the increment's scale direction (similarity: its
+    ``log s(H o D^-1) ~ log s(H) - g.dp``, with ``s`` = :func:`warp_scale` and ``g``
+    the increment's scale direction (similarity: its
     scale parameter; affine and perspective: half the diagonal's sum).  ``lambda`` is
     ``weight`` times the image term's curvature (its trace) per unit of ``g``, the
     anchors' convention (docs/tracking.md, step 8)."""
@@ -525,7 +531,7 @@ def _hold_scale(A, b, H, model: str, weight: float):
         g[2] = 1.0
     else:
         g[0] = g[4] = 0.5
-    s = float(np.sqrt(abs(np.linalg.det(H[:2, :2])))) or 1.0
+    s = warp_scale(H) or 1.0
     lam = weight * np.trace(A) / float(g @ g)
     return A + lam * np.outer(g, g), b + lam * g * np.log(s)
 
@@ -535,7 +541,7 @@ def at_key_scale(H: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     it puts the ``polygon``'s centroid: a start for the trunk, whose own alignment is
     held to that scale (:func:`_hold_scale`) and would otherwise lose to a start of
     another scale on the texture's say alone."""
-    s = float(np.sqrt(abs(np.linalg.det(H[:2, :2]))))
+    s = warp_scale(H)
     if not np.isfinite(s) or s <= 0:
         return H
     c = apply_warp(H, polygon).mean(axis=0)

@@ -217,8 +217,8 @@ def test_a_held_trunk_keeps_its_scale_when_every_neighbour_says_it_shrank():
     meet = T.feature_joints(keys, nb)
 
     def body_scales(new):
-        return np.array([np.sqrt(abs(np.linalg.det(T.fit_warp(
-            truth["body"][t], new["body"][t], "similarity")[:2, :2]))) for t in range(8, 20)])
+        return np.array([T.warp_scale(T.fit_warp(truth["body"][t], new["body"][t],
+                                                 "similarity")) for t in range(8, 20)])
 
     plain, _, _ = A.articulate_tracks(bad, keys, nb, meet)
     assert np.abs(body_scales(plain) - 0.8).max() < 0.01
