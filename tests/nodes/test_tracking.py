@@ -430,7 +430,7 @@ def test_a_held_scale_stays_at_the_key_s_while_the_motion_is_still_found():
         a = T.align_template(tpls, T.luma_pyramid(np.dstack([target] * 3), 1),
                              similarity(2.0, -1.0), "similarity")
         M = a.warp[:2, :2]
-        found[hold] = (np.sqrt(np.linalg.det(M)), np.arctan2(M[1, 0], M[0, 0]),
+        found[hold] = (T.warp_scale(a.warp), np.arctan2(M[1, 0], M[0, 0]),
                        T.apply_warp(a.warp, np.array([[80.0, 60.0]]))[0])
     centre = T.apply_warp(truth, np.array([[80.0, 60.0]]))[0]
     assert abs(found[0.0][0] - 1.08) < 0.003                     # free: the growth
@@ -474,8 +474,8 @@ def test_trunk_scale_holds_the_body_at_its_key_s_size_and_only_the_body():
     keys = keys_of(truth, [0], n, {k: 1.0 for k in truth})
 
     def scale_at_end(tracks, name):
-        Hm = T.fit_warp(truth[name][0], tracks.polygons[name][-1], "similarity")
-        return float(np.sqrt(np.linalg.det(Hm[:2, :2])))
+        return T.warp_scale(T.fit_warp(truth[name][0], tracks.polygons[name][-1],
+                                       "similarity"))
 
     clean = Image({c: plate_of([bg]).frame(1).pixels[c] for c in "RGB"})   # one pass
     free = run_node(plate_of(frames), keys, clean)
@@ -484,6 +484,10 @@ def test_trunk_scale_holds_the_body_at_its_key_s_size_and_only_the_body():
     assert abs(scale_at_end(free, "body") - grown) < 0.01
     assert scale_at_end(held, "body") < 1 + 0.5 * (grown - 1)
     assert abs(scale_at_end(held, "leg") - grown) < 0.02
+    # only the body is held: every limb ends at the size it has when nothing is (the
+    # thin arms' own scale is loose either way: 1.14-1.15 against the truth's 1.11)
+    for limb in limbs:
+        assert abs(scale_at_end(held, limb) - scale_at_end(free, limb)) < 0.01, limb
 
 
 def test_blend_sweeps_weights_go_to_one_at_each_key():
@@ -558,15 +562,19 @@ def test_cli_prints_one_line_and_exits_2_for_keys_outside_the_plate(tmp_path, ca
 # ----------------------------------------------------------------------------- slow
 
 
+def shown_part(truth: Tracks, name: str, i: int, shape) -> np.ndarray:
+    """(h, w) bool: the pixels of part ``name`` at row ``i`` outside its nearer parts'
+    polygons."""
+    own = T.fill_polygons([truth.polygons[name][i]], shape).astype(bool)
+    near = T.fill_polygons([truth.polygons[g][i] for g in truth.features
+                            if truth.layers[g][i] > truth.layers[name][i]], shape)
+    return own & ~near.astype(bool)
+
+
 def fully_hidden(truth: Tracks, name: str, shape) -> np.ndarray:
     """(frames,) bool: no pixel of the part lies outside its nearer parts' polygons."""
-    out = np.zeros(truth.n_frames, bool)
-    for i in range(truth.n_frames):
-        own = T.fill_polygons([truth.polygons[name][i]], shape).astype(bool)
-        near = T.fill_polygons([truth.polygons[g][i] for g in truth.features
-                                if truth.layers[g][i] > truth.layers[name][i]], shape)
-        out[i] = not (own & ~near.astype(bool)).any()
-    return out
+    return np.array([not shown_part(truth, name, i, shape).any()
+                     for i in range(truth.n_frames)], bool)
 
 
 @pytest.mark.slow
@@ -671,11 +679,7 @@ def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place
     for n in truth.features:
         ok = np.isfinite(res.polygons[n]).all(axis=(1, 2))
         for i in range(truth.n_frames):
-            own = T.fill_polygons([truth.polygons[n][i]], (h, w)).astype(bool)
-            near = T.fill_polygons([truth.polygons[g][i] for g in truth.features
-                                    if truth.layers[g][i] > truth.layers[n][i]],
-                                   (h, w)).astype(bool)
-            shown = own & ~near
+            shown = shown_part(truth, n, i, (h, w))
             if (shown & post).sum() > 0.75 * max(shown.sum(), 1):
                 behind += 1
                 assert not ok[i], (n, i)
