@@ -7,13 +7,14 @@ usage: python benchmarks/track_synthetic.py [--scenes walker,metronome,contrapti
 The issue's setup, which the slow test
 (tests/nodes/test_tracking.py::test_synthetic_scene_accuracy_one_key) checks over its
 first 60 frames: one key frame, 100 frames at 480x270; clean, and degraded (motion_blur
-0.5, grain 0.02, quantise).  Prints per scene and case the mean vertex error over the frames a part is
-reported (px; targets 0.3 clean, 1.0 degraded), its median, the parts' share reported
-lost and the seconds.  ``--perturb N`` repeats each case N times with every key
-vertex moved by Gaussian noise of 1e-6 px (seeds 1..N): the walker's figures move far
-more than that (the tracker's discrete choices flip on last bits; docs/tracking.md),
-the metronome's and contraption's do not.  The tracker is called as TrackFeatures calls
-it (key_shapes, display-referred frames, track_features at the node's defaults).
+0.5, grain 0.02, quantise).  Prints per scene and case the mean vertex error over the
+frames a part is reported (px; targets 0.3 clean, 1.0 degraded), its median, the
+parts' share reported lost and the seconds.  ``--perturb N`` repeats each case N
+times with every key vertex moved by Gaussian noise of 1e-6 px (seeds 1..N): the
+walker's figures move far more than that (the tracker's discrete choices flip on last
+bits; docs/tracking.md), the metronome's and contraption's do not.  The tracker is
+called as TrackFeatures calls it (key_shapes, display-referred frames, track_features
+at the node's defaults).
 """
 from __future__ import annotations
 

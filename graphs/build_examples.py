@@ -17,6 +17,7 @@ import numpy as np
 import nodegraph as ng
 from nodegraph.graph.framelist import format_frame_list, parse_frame_list
 from nodegraph.nodes.pose import forward_kinematics
+from nodegraph.nodes.retexture import Retexture, background_dilate
 from nodegraph.recipes import add_doll_analysis, add_stabilisation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -297,7 +298,6 @@ def jumping_jacks():
     # rough roto: the subject's rims lie outside its polygons, within Retexture's reach
     # of them; the clean plate leaves that band out, as Retexture's own plate would
     # (a rim left in it is keyed as background: the head's ghost at 5 and 80)
-    from nodegraph.nodes.retexture import Retexture, background_dilate
     rd = Retexture.defaults()
     bg = g.add("BackgroundPlate", id="background",
                dilate=background_dilate(rd["mode"], rd["dilate"], rd["reach"]))
