@@ -3,7 +3,7 @@
 plain DIS-flow + RANSAC-similarity tracker computed in the same run.
 
 usage: python benchmarks/track_real.py [--out DIR] [--model similarity|affine|perspective]
-                                      [--trunk-scale W] [--perturb N]
+                                      [--trunk-scale W] [--silhouette W] [--perturb N]
 
 The tracker runs as a graph (ReadVideo -> TrackFeatures <- ReadTracks, WriteTracks) on
 data/jumping_jacks/ with its two key frames; the baseline is TRACKING_NOTES' plain
@@ -32,8 +32,9 @@ sys.path.insert(0, ROOT)
 from real_shot import CLIP, KEYS, score, track_graph  # noqa: E402
 
 
-def run_tracker(out_path, model, keys=KEYS, trunk_scale=0.0):
-    g, _ = track_graph(out_path, keys, model=model, trunk_scale=trunk_scale)
+def run_tracker(out_path, model, keys=KEYS, trunk_scale=0.0, silhouette=1.0):
+    g, _ = track_graph(out_path, keys, model=model, trunk_scale=trunk_scale,
+                       silhouette=silhouette)
     t0 = time.perf_counter()
     g.run(progress=False)
     return time.perf_counter() - t0
@@ -107,19 +108,22 @@ def main():
     ap.add_argument("--model", default="similarity")
     ap.add_argument("--trunk-scale", type=float, default=0.0,
                     help="TrackFeatures' trunk_scale (docs/tracking.md, step 8)")
+    ap.add_argument("--silhouette", type=float, default=1.0,
+                    help="TrackFeatures' silhouette (docs/tracking.md, step 5)")
     ap.add_argument("--perturb", type=int, default=0,
                     help="runs with the keys moved by 1e-6 px, to show the spread")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     ours = os.path.join(a.out, "tracked.tracks.json")
     base = os.path.join(a.out, "baseline.tracks.json")
-    secs = run_tracker(ours, a.model, trunk_scale=a.trunk_scale)
+    secs = run_tracker(ours, a.model, trunk_scale=a.trunk_scale, silhouette=a.silhouette)
     t0 = time.perf_counter()
     baseline(base)
     base_secs = time.perf_counter() - t0
     so, lines_o = score(ours)
     sb, lines_b = score(base)
-    print(f"TrackFeatures (model {a.model}, trunk_scale {a.trunk_scale:g}), "
+    print(f"TrackFeatures (model {a.model}, trunk_scale {a.trunk_scale:g}, "
+          f"silhouette {a.silhouette:g}), "
           f"{secs:.0f} s for the clip:")
     print("\n".join("  " + l for l in lines_o))
     print(f"baseline DIS flow + RANSAC similarity, {base_secs:.0f} s:")
@@ -138,7 +142,7 @@ def main():
         moved = os.path.join(a.out, f"keys_moved_{seed}.tracks.json")
         json.dump(keys, open(moved, "w"))
         path = os.path.join(a.out, f"tracked_moved_{seed}.tracks.json")
-        run_tracker(path, a.model, moved, a.trunk_scale)
+        run_tracker(path, a.model, moved, a.trunk_scale, a.silhouette)
         s, _ = score(path)      # against the unmoved keys (1e-6 px apart)
         runs.append(s)
         print(f"keys moved by 1e-6 px, seed {seed}: median {s['median']:.1f} px, "

@@ -376,6 +376,15 @@ class Alignment:
     zncc: float               # correlation of template and aligned target, -1..1
     visible: float            # share of the template's weight that landed usable
     converged: bool
+    #: share of the template's unhidden weight that landed on the frame's subject (not
+    #: on pixels matching the clean plate; 1 without one)
+    clear: float = 1.0
+
+    def score(self, silhouette: float = 0.0) -> float:
+        """The confidence: correlation times the visible share (full marks from one
+        half), times the share landed clear of the background to the ``silhouette``."""
+        return float(np.clip(self.zncc, 0, 1) * min(1.0, self.visible / 0.5)
+                     * self.clear ** silhouette)
 
 
 def align_template(templates: list, target: list, H0: np.ndarray, model: str,
@@ -411,14 +420,18 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
     rotating freely (thesis 7.3: the doll's physical constraints refine the tracks).
     With anchors the start guard is off (the anchor cost is part of the objective).
     ``start``: the start's score (this function with ``iterations=0`` and the same
-    arguments), when the caller has it already.
+    arguments), when the caller has it already.  With a clean plate the occluder's
+    ``silhouette`` power of the share landed clear of the background
+    (:attr:`Alignment.clear`) is part of the score the start is guarded with.
     """
     H = np.asarray(H0, np.float64).copy()
     levels = [l for l in range(len(templates)) if templates[l] is not None and l < len(target)
               and (coarsest is None or l <= coarsest)]
     if iterations > 0 and levels and not anchors and start is None:
         start = align_template(templates, target, H0, model, occluder, 0, eps, coarsest)
-    result_vis, result_zncc, converged = 0.0, 0.0, False
+    # the share landed clear of the background counts where the occluder knows it
+    sil = getattr(occluder, "silhouette", 0.0) if getattr(occluder, "bg_at", None) else 0.0
+    result_vis, result_zncc, result_clear, converged = 0.0, 0.0, 1.0, False
     for level in sorted(levels, reverse=True):
         tpl, img = templates[level], target[level]
         Hl = level_warp(H, level)
@@ -505,9 +518,12 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         # outlines (the few points the safety margin leaves would mean nothing)
         wz = w if tpl.cover is None else cover * shown_clear
         result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals), wz)
-        if iterations > 0 and not anchors and (result_zncc * min(1, result_vis / 0.5) <
-                               start.zncc * min(1, start.visible / 0.5)):
+        if sil > 0:
+            result_clear = occluder.clear_share(level, q, cover)
+        result = Alignment(H, result_zncc, result_vis, converged, result_clear)
+        if iterations > 0 and not anchors and result.score(sil) < start.score(sil):
             return start
+        return result
     return Alignment(H, result_zncc, result_vis, converged)
 
 
@@ -649,8 +665,9 @@ class _Tracker:
 
     def __init__(self, pyramids, keys, layers, model, levels, bg_weight,
                  min_confidence, max_points, occlusion_dilate, drift_tolerance=0.5,
-                 trunk_scale: float = 0.0):
+                 trunk_scale: float = 0.0, silhouette: float = 1.0):
         self.drift_tolerance = drift_tolerance
+        self.silhouette = silhouette
         self.key_coarsest = 1
         self.pyr = pyramids
         self.keys, self.layers, self.model = keys, layers, model
@@ -733,10 +750,16 @@ class _Tracker:
     def occluder(self, nearer, t=None):
         bg_t = None if t is None else self._bg_at(t)
         return None if nearer is None and bg_t is None else \
-            _Occluder(nearer, bg_t, self.pyr[0][0].shape)
+            _Occluder(nearer, bg_t, self.pyr[0][0].shape, self.silhouette)
 
     def score(self, a: Alignment) -> float:
-        return float(np.clip(a.zncc, 0, 1) * min(1.0, a.visible / 0.5))
+        """The confidence reported, and what the loss threshold applies to."""
+        return a.score()
+
+    def rank(self, a: Alignment) -> float:
+        """What candidate warps are chosen by: the score times the share of the
+        template landed clear of the background, to the ``silhouette`` power."""
+        return a.score(self.silhouette)
 
     # -- a sweep
     def sweep(self, order, progress=None):
@@ -828,10 +851,10 @@ class _Tracker:
                     # another basin: a big change of appearance, blur)
                     d = np.linalg.norm(apply_warp(a.warp, P) - apply_warp(H0, P), axis=1).mean()
                     if not ((st["lost"] or d <= self.drift_tolerance * max(1.0, _radius(P))) and
-                            self.score(a) >= self.score(at0) - 0.02 and
+                            self.rank(a) >= self.rank(at0) - 0.02 and
                             _plausible(a.warp, P, st["good"])):
                         a = at0
-                    if best is None or self.score(a) > self.score(best):
+                    if best is None or self.rank(a) > self.rank(best):
                         best = a
                     if self.score(best) > 0.9 and i_start + 1 >= n_first:
                         break
@@ -979,7 +1002,7 @@ class _Tracker:
             a = np.radians(deg)
             R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
             Hc = Ty @ R @ Ty_inv @ Hb
-            sc = self.score(align_template(tpls, self.pyr[t], Hc, self.model, occ,
+            sc = self.rank(align_template(tpls, self.pyr[t], Hc, self.model, occ,
                                            iterations=0))
             cands.append((sc, Hc))
         cands.sort(key=lambda c: -c[0])
@@ -1013,12 +1036,12 @@ class _Tracker:
                 J = np.array([a[0] for a in anchors])
                 Y = np.array([a[1] for a in anchors])
                 starts.append(fit_warp(J, Y, "similarity"))
-            a, c = None, -1.0
+            a, c, k = None, -1.0, -1.0
             for Hs in starts:
                 r = align_template(ktpl, self.pyr[t], Hs, self.model, occ, anchors=anchors,
                                    coarsest=None if (lost or Hs is not H0) else self.key_coarsest)
-                if _plausible(r.warp, P, None) and self.score(r) > c:
-                    a, c = r, self.score(r)
+                if _plausible(r.warp, P, None) and self.rank(r) > k:
+                    a, c, k = r, self.score(r), self.rank(r)
             if lost and c < self.min_confidence:
                 # every turn about the joint: a limb lost for a few frames has swung on
                 # (a forearm lost with the hands clasped overhead comes back down at
@@ -1026,15 +1049,16 @@ class _Tracker:
                 # search that wide finds something by chance (the arm's texture on the
                 # body it hangs from), so what it finds must match as well as a frame
                 # the key template is grown from
-                wide, cw = None, (1.0 + self.min_confidence) / 2
+                wide, cw, kw = None, (1.0 + self.min_confidence) / 2, -1.0
                 for Hs in self._hinged_starts(t, anchors, H0, ktpl, occ,
                                               degrees=range(-165, 181, 15)):
                     r = align_template(ktpl, self.pyr[t], Hs, self.model, occ,
                                        anchors=anchors)
-                    if _plausible(r.warp, P, None) and self.score(r) >= cw:
-                        wide, cw = r, self.score(r)
+                    if _plausible(r.warp, P, None) and self.score(r) >= cw \
+                            and self.rank(r) > kw:
+                        wide, kw = r, self.rank(r)
                 if wide is not None:
-                    a, c = wide, cw
+                    a, c, k = wide, self.score(wide), kw
             if a is None:
                 continue
             # the joints pick the basin, the part's own pixels then fix where in it:
@@ -1042,7 +1066,7 @@ class _Tracker:
             # them a well-textured part sits a fraction of a pixel off its match
             polished = align_template(ktpl, self.pyr[t], a.warp, self.model, occ, coarsest=0)
             if (_plausible(polished.warp, P, None)
-                    and self.score(polished) >= c):
+                    and self.rank(polished) >= k):
                 a, c = polished, self.score(polished)
             if (lost and c >= self.min_confidence) or (not lost and c >= max(
                     self.min_confidence, conf[f][t] - self.joint_slack)):
@@ -1195,10 +1219,13 @@ class _Occluder:
     (``bg_at(x0, y0, x1, y1)``: 0 where the frame's crop matches it), off the pixels
     that show the static background.  A part aligned onto bare background is not
     there, however well its texture correlates with the background's (stripes,
-    grain): the frame shows the background at those pixels, not the part."""
+    grain): the frame shows the background at those pixels, not the part.
+    ``silhouette`` is the power of :meth:`clear_share` in the score
+    :func:`align_template` guards its start with (:meth:`Alignment.score`)."""
 
-    def __init__(self, nearer, bg_at=None, shape=None):
+    def __init__(self, nearer, bg_at=None, shape=None, silhouette: float = 0.0):
         self.nearer, self.bg_at, self.shape = nearer, bg_at, shape
+        self.silhouette = silhouette
         self._masks = None if nearer is None else (_exact(nearer, 0), _exact(nearer, 1))
 
     def __call__(self, level, q):
@@ -1226,6 +1253,16 @@ class _Occluder:
         if self._masks is None:
             return bg, bg
         return tuple(bg * (1.0 - m.at(p)) for m in self._masks)
+
+    def clear_share(self, level, q, cover) -> float:
+        """Of the template's ``cover`` at level points ``q`` not under a nearer part,
+        the share that lands on the subject (off the pixels matching the clean plate)."""
+        unhidden = cover * (1.0 if self._masks is None else 1.0 - self._masks[0].at(q * 2 ** level))
+        total = float(np.sum(unhidden))
+        if total <= 1e-12:
+            return 1.0
+        fg, _ = _Occluder(None, self.bg_at, self.shape).shown(level, q)
+        return float(np.sum(unhidden * fg) / total)
 
 
 class NearerMask:
@@ -1423,7 +1460,7 @@ def blend_sweeps(forward, backward, key_indices, T, apart=None):
 def track_features(frames_rgb, keys, layers, model: str = "similarity", background=None,
                    levels: int = 4, min_confidence: float = 0.5, max_points: int = 2000,
                    occlusion_dilate: int = 2, progress=None, articulate: bool = True,
-                   trunk_scale: float = 0.0) -> TrackResult:
+                   trunk_scale: float = 0.0, silhouette: float = 1.0) -> TrackResult:
     """Track every feature over a sequence from its key polygons (issue 19).
 
     ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 frames (index
@@ -1438,7 +1475,10 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     is put back between its neighbours; moved frames are re-scored against the
     nearer key's texture.  ``trunk_scale`` is the weight of the prior holding the
     trunk's scale (:func:`trunk_of`) to its key's in every alignment of its key texture
-    (:func:`_hold_scale`; 0: free).  Returns a :class:`TrackResult`.
+    (:func:`_hold_scale`; 0: free).  ``silhouette`` is the power of the share of a
+    part's template landed clear of the background in the rank its candidate warps are
+    chosen by (:meth:`_Tracker.rank`; 0: the confidence alone).  Returns a
+    :class:`TrackResult`.
     """
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}")
@@ -1452,7 +1492,7 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         # templates, which the backward sweep and both_keys_scores would build again
         tr = _Tracker(pyramids, keys, layers, model, levels, bg_weight,
                       min_confidence, max_points, occlusion_dilate,
-                      trunk_scale=trunk_scale)
+                      trunk_scale=trunk_scale, silhouette=silhouette)
         fw = tr.sweep(range(T), wrap)
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
         polys, conf = {}, {}
@@ -1615,7 +1655,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 11
+    version = 12
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),
@@ -1642,6 +1682,10 @@ class TrackFeatures(Node):
               "texture says, for a subject at a steady distance whose clothes change "
               "shape (1: as firmly as the texture; 0: free, the default: "
               "docs/tracking.md step 8)", min=0.0),
+        Param("silhouette", "float", 1.0, "how much a candidate pose is marked down for "
+              "putting the part's pixels on the clean plate's background when the "
+              "candidates are compared (the power of the share landed on the subject; "
+              "0: by texture match alone; docs/tracking.md step 5)", min=0.0),
     )
 
     def compute(self, ctx, plate, keys, background=None):
@@ -1657,7 +1701,8 @@ class TrackFeatures(Node):
                                 p["occlusion_dilate"],
                                 progress=lambda it: ctx.progress(it, desc=ctx.node_id),
                                 articulate=p["articulate"],
-                                trunk_scale=p["trunk_scale"])
+                                trunk_scale=p["trunk_scale"],
+                                silhouette=p["silhouette"])
         T = len(frames)
         for name, poly in result.polygons.items():
             lost = ~np.isfinite(poly).all(axis=(1, 2))

@@ -242,6 +242,44 @@ def test_background_pixels_in_a_rough_roto_do_not_pull_a_thin_bar():
         assert np.nanmax(err) < 1.0, (background is None, err)
 
 
+def test_a_candidate_half_on_the_background_ranks_below_the_part_s_true_place():
+    """The confidence gives full marks from half the part visible (a part half under a
+    nearer one is still there), so a plain bar slid sideways by half its width onto
+    bare background, where its banded texture still matches over the half that shows,
+    scores as well as at its true place; the rank candidates are chosen by counts the
+    share landed on the background against it (``silhouette``, the share's power)."""
+    bg = texture(7)
+    rows = np.arange(H, dtype=np.float32)[:, None] * np.ones((1, W), np.float32)
+    bands = 0.5 + 0.3 * np.sin(rows / 3.0)              # varies along the bar only
+    bar = np.array([[70, 20], [82, 20], [82, 100], [70, 100.0]])
+    frame = compose(bg, [(bands, bar, np.eye(3))])
+    rgb = [np.repeat(frame[..., None], 3, -1)] * 2
+    bg_weight = T.background_weight_of(rgb, np.repeat(bg[..., None], 3, -1), 1 / 255)
+    pyr = [T.luma_pyramid(f, 3) for f in rgb]
+    slid = similarity(6.0, 0.0)
+    for silhouette in (1.0, 0.0):
+        tracker = T._Tracker(pyr, {"bar": {0: bar}}, {"bar": 1.0}, "similarity", 3,
+                             bg_weight, 0.5, 2000, 2, silhouette=silhouette)
+        tpls = tracker.templates(0, bar, None)
+        occ = tracker.occluder(None, 1)
+        here, off = (T.align_template(tpls, pyr[1], Hm, "similarity", occ, iterations=0)
+                     for Hm in (np.eye(3), slid))
+        assert tracker.score(here) > 0.95 and tracker.score(off) > 0.95
+        assert here.clear > 0.95
+        if silhouette:
+            assert 0.4 < off.clear < 0.6
+            assert tracker.rank(off) < 0.6 < 0.95 < tracker.rank(here)
+        else:
+            assert tracker.rank(off) == tracker.score(off)
+    # hidden by a nearer part is not on the background: those points are not counted
+    # (a part wholly hidden has nothing on the background: 1)
+    near = T.NearerMask([np.array([[0, 0], [82, 0], [82, 120], [0, 120.0]])], 0)
+    occ = T._Occluder(near, tracker._bg_at(1), frame.shape, 1.0)
+    tpl = tpls[0]
+    assert occ.clear_share(0, T.apply_warp(slid, tpl.points), tpl.cover) < 0.05
+    assert occ.clear_share(0, tpl.points, tpl.cover) == 1.0
+
+
 def test_a_clean_plate_ghost_where_the_subject_nearly_always_is_is_not_trusted():
     # a block that never moves; its tracked polygon is right in 22 of 25 frames and
     # wrongly far away in 3 (a tracking failure): the only "clear" samples of the
