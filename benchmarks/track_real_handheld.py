@@ -16,7 +16,7 @@ TransformTracks of the keys -> TrackFeatures -> TransformTracks invert.  Locked 
 the same crop with the identity camera, TrackFeatures on it directly.  Both scored by
 data/jumping_jacks/score_tracks.py; also the camera's mean corner error against the
 known move.  The ratio hand-held / locked off is the figure (machines and runs vary;
-the tracker's own spread on this shot is 7.4-7.6 / 14.4-15.1 px, docs/tracking.md).
+the tracker's own spread on this shot is 7.3-7.5 / 13.8-15.6 px, docs/tracking.md).
 """
 from __future__ import annotations
 
