@@ -507,8 +507,11 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         # the share of the part seen and matched: a template that lost most of the
         # part to nearer features at the key is not trusted for what it cannot see
         cover = (tpl.cover if tpl.cover is not None else tpl.weights) * np.isfinite(vals)
-        if hasattr(occluder, "shown"):
-            shown, shown_clear = occluder.shown(level, q)
+        if hasattr(occluder, "visibility"):
+            bg, unhidden, unhidden_clear = occluder.visibility(level, q)
+            shown, shown_clear = bg * unhidden, bg * unhidden_clear
+            if sil > 0:
+                result_clear = clear_share(cover, bg, unhidden)
         elif occluder is not None:
             shown = shown_clear = 1.0 - occluder(level, q)
         else:
@@ -518,8 +521,6 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         # outlines (the few points the safety margin leaves would mean nothing)
         wz = w if tpl.cover is None else cover * shown_clear
         result_zncc = weighted_zncc(tpl.values, np.nan_to_num(vals), wz)
-        if sil > 0:
-            result_clear = occluder.clear_share(level, q, cover)
         result = Alignment(H, result_zncc, result_vis, converged, result_clear)
         if iterations > 0 and not anchors and result.score(sil) < start.score(sil):
             return start
@@ -1233,7 +1234,11 @@ class _Occluder:
             return np.zeros(len(q))
         return self.nearer.at(q * 2 ** level)
 
-    def shown(self, level, q):
+    def visibility(self, level, q):
+        """``(bg, unhidden, unhidden_clear)`` at level points ``q``: the background
+        weight (0 where the frame matches the clean plate; 1 without one) and one minus
+        the nearer features' masks, without any margin and clear of their one-pixel
+        blended outline (1 with nothing nearer)."""
         p = q * 2 ** level
         bg = 1.0
         if self.bg_at is not None:
@@ -1251,18 +1256,29 @@ class _Occluder:
             if off is not None and off.any():
                 bg = np.where(off, 0.0, bg)
         if self._masks is None:
-            return bg, bg
-        return tuple(bg * (1.0 - m.at(p)) for m in self._masks)
+            return bg, 1.0, 1.0
+        return (bg,) + tuple(1.0 - m.at(p) for m in self._masks)
+
+    def shown(self, level, q):
+        """``(shown, shown_clear)``: :meth:`visibility`'s background weight times each
+        of its unhidden weights."""
+        bg, unhidden, unhidden_clear = self.visibility(level, q)
+        return bg * unhidden, bg * unhidden_clear
 
     def clear_share(self, level, q, cover) -> float:
         """Of the template's ``cover`` at level points ``q`` not under a nearer part,
         the share that lands on the subject (off the pixels matching the clean plate)."""
-        unhidden = cover * (1.0 if self._masks is None else 1.0 - self._masks[0].at(q * 2 ** level))
-        total = float(np.sum(unhidden))
-        if total <= 1e-12:
-            return 1.0
-        fg, _ = _Occluder(None, self.bg_at, self.shape).shown(level, q)
-        return float(np.sum(unhidden * fg) / total)
+        bg, unhidden, _ = self.visibility(level, q)
+        return clear_share(cover, bg, unhidden)
+
+
+def clear_share(cover, bg, unhidden) -> float:
+    """The share of ``cover`` (the template's points' weights) with ``unhidden`` (not
+    under a nearer part) that lands on the subject (``bg``: 0 on pixels matching the
+    clean plate); 1 where nothing of it is unhidden."""
+    unhidden = cover * unhidden
+    total = float(np.sum(unhidden))
+    return float(np.sum(unhidden * bg) / total) if total > 1e-12 else 1.0
 
 
 class NearerMask:
