@@ -1396,11 +1396,16 @@ def both_keys_scores(tracker, f, pf, pb, cf, cb, disagree: float = 0.2):
     """Between two keys, where the forward and backward tracks disagree by more than
     ``disagree`` times the part's size, each is re-scored against *both* keys'
     textures (the mean of its scores): a track that went astray matches neither key,
-    the right one matches both.  Elsewhere the sweeps' own confidences stand.
-    Returns the new ``(cf, cb)`` and ``apart`` (T,) bool: where they disagree."""
+    the right one matches both.  Elsewhere the sweeps' own confidences stand.  There
+    each also gets its rank (:meth:`_Tracker.rank`: the new confidence times the share
+    of the key templates landed clear of the background, to the ``silhouette``), what
+    :func:`blend_sweeps` chooses between them by.  Returns the new ``(cf, cb)``,
+    ``apart`` (T,) bool: where they disagree, and ``(rf, rb)`` the ranks there (NaN
+    elsewhere)."""
     keys = sorted(tracker.keys[f])
     cf, cb = cf.copy(), cb.copy()
     apart = np.zeros(len(cf), bool)
+    rf, rb = np.full(len(cf), np.nan), np.full(len(cf), np.nan)
     for a, b in zip(keys, keys[1:]):
         Pa, Pb = tracker.keys[f][a], tracker.keys[f][b]
         size = max(_radius(Pa), 1.0)
@@ -1412,19 +1417,25 @@ def both_keys_scores(tracker, f, pf, pb, cf, cb, disagree: float = 0.2):
             if np.linalg.norm(pf[t] - pb[t], axis=1).mean() <= disagree * size:
                 continue
             apart[t] = True
-            scores = []
+            occ = tracker.occluder(None, t)
+            scores, clear = [], []
             for poly in (pf[t], pb[t]):
-                s = []
+                s, c = [], []
                 for P, tpl in ((Pa, ta), (Pb, tb)):
                     Hm = fit_warp(P, poly, tracker.model)
                     s.append(tracker.score(align_template(tpl, tracker.pyr[t], Hm,
                                                           tracker.model, iterations=0)))
+                    c.append(1.0 if occ is None else align_template(
+                        tpl, tracker.pyr[t], Hm, tracker.model, occ, iterations=0).clear)
                 scores.append(float(np.mean(s)))
+                clear.append(float(np.mean(c)))
             cf[t], cb[t] = min(cf[t], scores[0]), min(cb[t], scores[1])
-    return cf, cb, apart
+            rf[t] = cf[t] * clear[0] ** tracker.silhouette
+            rb[t] = cb[t] * clear[1] ** tracker.silhouette
+    return cf, cb, apart, (rf, rb)
 
 
-def blend_sweeps(forward, backward, key_indices, T, apart=None):
+def blend_sweeps(forward, backward, key_indices, T, apart=None, ranks=None):
     """Combine the forward and backward sweeps of one feature into one track.
 
     Between two consecutive keys ``a < b`` the forward sweep (from ``a``) gets weight
@@ -1433,10 +1444,12 @@ def blend_sweeps(forward, backward, key_indices, T, apart=None):
     the key polygon exactly and has no jump beside it.  Before the first key only the
     backward sweep exists, after the last only the forward.  Frames neither sweep
     followed are NaN.  Where ``apart`` ((T,) bool, both_keys_scores) says the two are in
-    different places, the one with the higher confidence is taken whole: two poses of
-    a limb far apart averaged are neither (the real shot's right forearm at 20: the
-    forward sweep's, picked up turned the wrong way, and the backward's, right, met in
-    a polygon that matched nothing).  Returns ``(polygons (T, V, 2), confidence (T,))``.
+    different places, the one with the higher rank (``ranks``, both_keys_scores' (rf,
+    rb); without them, the higher confidence) is taken whole, with its confidence: two
+    poses of a limb far apart averaged are neither (the real shot's right forearm at 20:
+    the forward sweep's, picked up turned the wrong way, and the backward's, right, met
+    in a polygon that matched nothing).  Returns ``(polygons (T, V, 2), confidence
+    (T,))``.
     """
     (pf, cf), (pb, cb) = forward, backward
     out = np.full_like(pf, np.nan)
@@ -1463,8 +1476,9 @@ def blend_sweeps(forward, backward, key_indices, T, apart=None):
             continue
         a = wf / (wf + wb)
         if apart is not None and apart[t]:
-            a = 1.0 if cfn >= cbn else 0.0
-            conf[t] = max(cfn, cbn)
+            kf, kb = (cfn, cbn) if ranks is None else (ranks[0][t], ranks[1][t])
+            a = 1.0 if kf >= kb else 0.0
+            conf[t] = cfn if a else cbn
         out[t] = a * np.nan_to_num(pf[t]) + (1 - a) * np.nan_to_num(pb[t])
         if wf > 0 and wb == 0 and after and not okb:
             conf[t] = cfn
@@ -1513,9 +1527,10 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         bw = tr.sweep(range(T - 1, -1, -1), wrap)
         polys, conf = {}, {}
         for f in keys:
-            cf, cb, apart = both_keys_scores(tr, f, fw[0][f], bw[0][f], fw[1][f], bw[1][f])
+            cf, cb, apart, ranks = both_keys_scores(tr, f, fw[0][f], bw[0][f], fw[1][f],
+                                                    bw[1][f])
             polys[f], conf[f] = blend_sweeps((fw[0][f], cf), (bw[0][f], cb), key_idx[f], T,
-                                             apart)
+                                             apart, ranks)
         one_pass.tracker = tr
         return TrackResult(polys, conf)
 
@@ -1671,7 +1686,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 12
+    version = 13
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -247,7 +247,8 @@ def test_a_candidate_half_on_the_background_ranks_below_the_part_s_true_place():
     nearer one is still there), so a plain bar slid sideways by half its width onto
     bare background, where its banded texture still matches over the half that shows,
     scores as well as at its true place; the rank candidates are chosen by counts the
-    share landed on the background against it (``silhouette``, the share's power)."""
+    share landed on the background against it (``silhouette``, the share's power), and
+    so does the rank the two sweeps are chosen between by where they disagree."""
     bg = texture(7)
     rows = np.arange(H, dtype=np.float32)[:, None] * np.ones((1, W), np.float32)
     bands = 0.5 + 0.3 * np.sin(rows / 3.0)              # varies along the bar only
@@ -272,6 +273,21 @@ def test_a_candidate_half_on_the_background_ranks_below_the_part_s_true_place():
         else:
             assert tracker.rank(off) == tracker.score(off)
     # hidden by a nearer part is not on the background: those points are not counted
+    # where the two sweeps disagree, both_keys_scores ranks each by its confidence
+    # against both keys times its share clear of the background: the sweep slid half
+    # onto the background keeps about half its confidence as its rank
+    keyed = T._Tracker([pyr[0]] * 3, {"bar": {0: bar, 2: bar}}, {"bar": 1.0},
+                       "similarity", 3, T.background_weight_of(
+                           [rgb[0]] * 3, np.repeat(bg[..., None], 3, -1), 1 / 255),
+                       0.5, 2000, 2)
+    pf, pb = np.stack([bar] * 3), np.stack([bar] * 3)
+    pb[1] = T.apply_warp(slid, bar)
+    # (6 px is under the default fifth of the bar's 40 px radius)
+    cf, cb, apart, (rf, rb) = T.both_keys_scores(keyed, "bar", pf, pb, np.full(3, 0.9),
+                                                 np.full(3, 0.9), disagree=0.1)
+    assert apart[1] and not apart[0] and not apart[2]
+    assert rf[1] == pytest.approx(cf[1], abs=0.05) and cf[1] > 0.85
+    assert 0.4 * cb[1] < rb[1] < 0.6 * cb[1]
     # (a part wholly hidden has nothing on the background: 1)
     near = T.NearerMask([np.array([[0, 0], [82, 0], [82, 120], [0, 120.0]])], 0)
     occ = T._Occluder(near, tracker._bg_at(1), frame.shape, 1.0)
@@ -563,6 +579,13 @@ def test_blend_sweeps_takes_one_sweep_whole_where_they_are_apart():
     blended, _ = T.blend_sweeps((fw, cf), (bw, cb), {0, 10}, n)
     assert 0 < blended[4, 0, 0] < 50             # without: between the two
     np.testing.assert_array_equal(out[6:], blended[6:])
+    # with both_keys_scores' ranks (the share clear of the background counted) the
+    # higher rank is taken, with its own confidence, however confident the other
+    rf, rb = np.full(n, np.nan), np.full(n, np.nan)
+    rf[3:6], rb[3:6] = 0.6, 0.3                  # at 4 the backward sweep is on the background
+    ranked, conf_r = T.blend_sweeps((fw, cf), (bw, cb), {0, 10}, n, apart, (rf, rb))
+    assert np.array_equal(ranked[4], fw[4]) and conf_r[4] == pytest.approx(0.6)
+    np.testing.assert_array_equal(ranked[6:], blended[6:])
 
 
 def test_user_errors_name_the_node_and_the_feature():
