@@ -1214,14 +1214,14 @@ class _Occluder:
     """``occluder(level, points)`` of :func:`align_template`: 1 where level points fall
     under the nearer features' :class:`NearerMask` (or None: nothing nearer).
 
-    ``shown(level, points)`` is what the score counts as the part's own: 1 off the
-    nearer features (first without any margin: the visible share; then clear of their
+    :meth:`visibility` is what the score counts as the part's own: off the nearer
+    features (first without any margin: the visible share; then clear of their
     one-pixel blended outline: the points correlated) and, with a clean plate
     (``bg_at(x0, y0, x1, y1)``: 0 where the frame's crop matches it), off the pixels
     that show the static background.  A part aligned onto bare background is not
     there, however well its texture correlates with the background's (stripes,
     grain): the frame shows the background at those pixels, not the part.
-    ``silhouette`` is the power of :meth:`clear_share` in the score
+    ``silhouette`` is the power of :func:`clear_share` in the score
     :func:`align_template` guards its start with (:meth:`Alignment.score`)."""
 
     def __init__(self, nearer, bg_at=None, shape=None, silhouette: float = 0.0):
@@ -1258,18 +1258,6 @@ class _Occluder:
         if self._masks is None:
             return bg, 1.0, 1.0
         return (bg,) + tuple(1.0 - m.at(p) for m in self._masks)
-
-    def shown(self, level, q):
-        """``(shown, shown_clear)``: :meth:`visibility`'s background weight times each
-        of its unhidden weights."""
-        bg, unhidden, unhidden_clear = self.visibility(level, q)
-        return bg * unhidden, bg * unhidden_clear
-
-    def clear_share(self, level, q, cover) -> float:
-        """Of the template's ``cover`` at level points ``q`` not under a nearer part,
-        the share that lands on the subject (off the pixels matching the clean plate)."""
-        bg, unhidden, _ = self.visibility(level, q)
-        return clear_share(cover, bg, unhidden)
 
 
 def clear_share(cover, bg, unhidden) -> float:

@@ -195,9 +195,9 @@ def test_masks_are_bounded_unions_the_same_in_any_crop():
     frame = np.zeros((H, W, 3), np.float32)
     bg_at = T.background_weight_of([frame], frame + 0.5, 0.01)
     occ = T._Occluder(mask, lambda *box: bg_at(0, *box), (H, W))
-    shown, _ = occ.shown(0, far)
-    assert shown.shape == (len(far),) and np.isfinite(shown).all()
-    assert (shown[-2:] == 0).all()                 # off the frame: weight 0, as crops pad
+    bg_w, _, _ = occ.visibility(0, far)         # the background weight
+    assert bg_w.shape == (len(far),) and np.isfinite(bg_w).all()
+    assert (bg_w[-2:] == 0).all()                  # off the frame: weight 0, as crops pad
 
 
 def test_background_weights_computed_tile_by_tile_equal_the_whole_frame_s():
@@ -272,7 +272,6 @@ def test_a_candidate_half_on_the_background_ranks_below_the_part_s_true_place():
             assert tracker.rank(off) < 0.6 < 0.95 < tracker.rank(here)
         else:
             assert tracker.rank(off) == tracker.score(off)
-    # hidden by a nearer part is not on the background: those points are not counted
     # where the two sweeps disagree, both_keys_scores ranks each by its confidence
     # against both keys times its share clear of the background: the sweep slid half
     # onto the background keeps about half its confidence as its rank
@@ -288,12 +287,17 @@ def test_a_candidate_half_on_the_background_ranks_below_the_part_s_true_place():
     assert apart[1] and not apart[0] and not apart[2]
     assert rf[1] == pytest.approx(cf[1], abs=0.05) and cf[1] > 0.85
     assert 0.4 * cb[1] < rb[1] < 0.6 * cb[1]
+    # hidden by a nearer part is not on the background: those points are not counted
     # (a part wholly hidden has nothing on the background: 1)
     near = T.NearerMask([np.array([[0, 0], [82, 0], [82, 120], [0, 120.0]])], 0)
     occ = T._Occluder(near, tracker._bg_at(1), frame.shape, 1.0)
     tpl = tpls[0]
-    assert occ.clear_share(0, T.apply_warp(slid, tpl.points), tpl.cover) < 0.05
-    assert occ.clear_share(0, tpl.points, tpl.cover) == 1.0
+
+    def clear(points):
+        bg_w, unhidden, _ = occ.visibility(0, points)
+        return T.clear_share(tpl.cover, bg_w, unhidden)
+    assert clear(T.apply_warp(slid, tpl.points)) < 0.05
+    assert clear(tpl.points) == 1.0
 
 
 def test_a_clean_plate_ghost_where_the_subject_nearly_always_is_is_not_trusted():
