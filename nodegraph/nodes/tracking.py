@@ -340,6 +340,8 @@ def seen_part(tpl: Template | None) -> Template | None:
 
 def _homography_jacobian(H, u) -> np.ndarray:
     """d(H u)/du (2x2) of a 3x3 warp at the point ``u``."""
+    if H[2, 0] == 0.0 and H[2, 1] == 0.0 and H[2, 2] == 1.0:
+        return H[:2, :2]              # affine: the same, without the division
     x = np.array([u[0], u[1], 1.0])
     w = H[2] @ x
     q = (H[:2] @ x) / w
@@ -441,6 +443,16 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                          [0, 0, 1.0]])
         probe = tpl.points[:: max(1, tpl.size // 50)]   # the convergence test's points
         occ_w = None
+        # (what does not change with the iterations, once per level: the loop runs a
+        # few hundred thousand times a shot, and its arrays are small)
+        least = max(0.2 * tpl.weights.sum(), 8)     # weight under which it stops
+        ridge = np.eye(tpl.steepest.shape[1])
+        held = []
+        for point, goal in anchors:
+            ua = np.asarray(point, np.float64) * 0.5 ** level
+            ya = np.asarray(goal, np.float64) * 0.5 ** level
+            Jw = tpl.radius * _warp_jacobian(((ua - tpl.centre) / tpl.radius)[None], model)[0]
+            held.append((ua, ya, Jw))
         for it in range(iterations):
             q = apply_warp(Hl, tpl.points)
             vals = _sample(img, q)
@@ -450,15 +462,16 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                 occ_w = 1.0 - occluder(level, q)
             if occ_w is not None:
                 w = w * occ_w
-            if w.sum() < 0.2 * tpl.weights.sum() or w.sum() < 8:
+            sw = w.sum()
+            if sw < least:
                 break
             vals = np.where(finite, vals, 0.0)
-            sw = w.sum()
             tm, im = (w * tpl.values).sum() / sw, (w * vals).sum() / sw
-            vt = (w * (tpl.values - tm) ** 2).sum()
-            gain = (w * (tpl.values - tm) * (vals - im)).sum() / vt if vt > 1e-12 else 1.0
-            gain = float(np.clip(gain, 0.3, 3.0))
-            r = vals - (gain * (tpl.values - tm) + im)
+            dv = tpl.values - tm
+            vt = (w * dv ** 2).sum()
+            gain = float((w * dv * (vals - im)).sum() / vt) if vt > 1e-12 else 1.0
+            gain = min(max(gain, 0.3), 3.0)
+            r = vals - (gain * dv + im)
             sel = w > 0
             # scale of the inliers' residuals: the mean absolute residual (1.25 sigma for
             # Gaussian noise) is as good a start for Tukey's weights as the MAD, and
@@ -469,13 +482,10 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             Sd = tpl.steepest * gain
             A = Sd.T @ (Sd * rw[:, None])
             b = Sd.T @ (rw * r)
-            for point, goal in anchors:
-                ua = np.asarray(point, np.float64) * 0.5 ** level
-                ya = np.asarray(goal, np.float64) * 0.5 ** level
+            for ua, ya, Jw in held:
                 wa = apply_warp(Hl, ua[None])[0]
                 # d W(u_new)/d dp at the anchor: W o Ninv o D^-1 o N, D^-1 ~ 1 - J dp
-                Ja = _homography_jacobian(Hl, ua) @ (tpl.radius * _warp_jacobian(
-                    ((ua - tpl.centre) / tpl.radius)[None], model)[0])
+                Ja = _homography_jacobian(Hl, ua) @ Jw
                 JJ = Ja.T @ Ja
                 lam = stiffness * np.trace(A) / max(np.trace(JJ), 1e-12)
                 A = A + lam * JJ
@@ -483,7 +493,7 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             if tpl.scale_hold > 0:
                 A, b = _hold_scale(A, b, Hl, model, tpl.scale_hold)
             try:
-                dp = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(len(b)), b)
+                dp = np.linalg.solve(A + 1e-9 * np.trace(A) * ridge, b)
             except np.linalg.LinAlgError:
                 break
             D = Ninv @ _delta_matrix(dp, model) @ N
