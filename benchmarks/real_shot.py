@@ -25,13 +25,14 @@ def score(path: str, keys: str = KEYS, marks: str = MARKS) -> tuple[dict, list[s
     return json.loads(lines[-2]), [line for i, line in enumerate(lines) if i != len(lines) - 2]
 
 
-def track_graph(out_path: str, keys: str = KEYS, **params):
-    """The real shot's tracking graph: ReadVideo and the key shapes (ReadTracks of
-    ``keys``) into TrackFeatures (``params`` its params), written by WriteTracks to
-    ``out_path``.  Returns the graph and the node ids ``(plate, keys, track, write)``."""
+def track_graph(out_path: str, keys: str = KEYS, clip: str = CLIP, **params):
+    """The real shot's tracking graph: ReadVideo of ``clip`` (the shot, or a clip made
+    from it) and the key shapes (ReadTracks of ``keys``) into TrackFeatures (``params``
+    its params), written by WriteTracks to ``out_path``.  Returns the graph and the
+    node ids ``(plate, keys, track, write)``."""
     import nodegraph as ng
     g = ng.Graph()
-    v = g.add("ReadVideo", id="plate", path=CLIP)
+    v = g.add("ReadVideo", id="plate", path=clip)
     k = g.add("ReadTracks", id="keys", path=keys)
     t = g.add("TrackFeatures", id="track", **params)
     w = g.add("WriteTracks", id="write_tracks", path=out_path)

@@ -22,6 +22,7 @@ Plain numpy/cv2 functions first, the ``TrackFeatures`` node last.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import cv2
@@ -671,8 +672,8 @@ HINGE_TOLERANCE = 0.25
 
 
 class _Tracker:
-    """The sweeps over a sequence, shared by the features and both directions (see
-    track_features); it keeps the key templates between sweeps."""
+    """A sweep over a sequence, all features at once (see track_features), and the
+    key templates it grows; the sweep the other way runs on a :meth:`fork`."""
 
     def __init__(self, pyramids, keys, layers, model, levels, bg_weight,
                  min_confidence, max_points, occlusion_dilate, drift_tolerance=0.5,
@@ -1088,6 +1089,36 @@ class _Tracker:
                 st["hist"] = (st["hist"][:-1] if not lost else st["hist"][-1:]) + [a.warp]
                 st["hist"] = st["hist"][-2:]
                 st["lost"] = False
+
+    def fork(self) -> "_Tracker":
+        """A tracker for another sweep: the same frames, keys, joints and background,
+        with key templates and caches of its own (a sweep grows its templates)."""
+        other = copy.copy(self)
+        other._key_templates, other._whole, other._bg_maps, other._match = {}, {}, {}, {}
+        other._hinge_obs, other._hinge_fit = {}, {}
+        return other
+
+    def adopt_grown(self, other: "_Tracker") -> None:
+        """Take into this tracker's key templates the points ``other`` (a
+        :meth:`fork`) grew that this one did not (:meth:`_grow`); a point both grew
+        keeps this one's."""
+        for k, theirs in other._whole.items():
+            mine = self._whole.get(k)
+            if mine is None:
+                self._whole[k] = theirs
+                self._key_templates[k] = other._key_templates[k]
+                continue
+            changed = False
+            for a, b in zip(mine, theirs):
+                if a is None or b is None:
+                    continue
+                new = (a.weights <= 0.05) & (b.weights > 0.05)
+                if new.any():
+                    a.steepest[new], a.values[new] = b.steepest[new], b.values[new]
+                    a.weights[new], a.cover[new] = b.weights[new], b.cover[new]
+                    changed = True
+            if changed:
+                self._key_templates[k] = [seen_part(tp) for tp in mine]
 
     def _key_template(self, f, ref):
         k = (f, ref)
@@ -1516,13 +1547,18 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     key_idx = {f: set(k) for f, k in keys.items()}
 
     def one_pass(bg_weight):
-        # one tracker for both sweeps: a sweep keeps no state across calls but the key
-        # templates, which the backward sweep and both_keys_scores would build again
         tr = _Tracker(pyramids, keys, layers, model, levels, bg_weight,
                       min_confidence, max_points, occlusion_dilate,
                       trunk_scale=trunk_scale, silhouette=silhouette)
+        # each sweep grows key templates of its own, so neither direction sees what
+        # the other grew and the result does not depend on which runs first: with one
+        # set shared, the real shot played backwards tracked to 8.1 / 19.3 px against
+        # 7.3 / 13.5 forwards (docs/tracking.md, "Time reversed and mirrored")
+        back = tr.fork()
         fw = tr.sweep(range(T), wrap)
-        bw = tr.sweep(range(T - 1, -1, -1), wrap)
+        bw = back.sweep(range(T - 1, -1, -1), wrap)
+        # what both grew scores them (both_keys_scores) and the consensus's moves
+        tr.adopt_grown(back)
         polys, conf = {}, {}
         for f in keys:
             cf, cb, apart, ranks = both_keys_scores(tr, f, fw[0][f], bw[0][f], fw[1][f],
@@ -1684,7 +1720,7 @@ class TrackFeatures(Node):
     and measurements: docs/tracking.md.
     """
 
-    version = 13
+    version = 14
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -349,6 +349,53 @@ def test_a_nearer_part_crossing_does_not_pull_a_farther_one():
     assert np.nanmax(err_near) < 0.5
 
 
+def test_each_sweep_grows_key_templates_of_its_own_and_both_score_the_result():
+    """A part half under a nearer one at its key (the middle frame), uncovered as the
+    nearer one slides away both ways in time: each sweep grows the key's hidden half
+    from the frames it meets.  The backward sweep runs on a fork of the tracker, so it
+    gives the same tracks whether or not the forward sweep ran first; adopt_grown
+    then gives the tracker the points either sweep grew."""
+    n, k = 9, 4
+    bg = texture(21)
+    far_tex, near_tex = texture(22, scale=2.0), texture(23, scale=2.0)
+    near = np.array([[40, 40], [80, 40], [80, 80], [40, 80.0]])    # over BOX's left half
+    near_warps = [similarity(-7.0 * abs(t - k), 0.0) for t in range(n)]
+    far_warps = [similarity(0.5 * t, 0.3 * t) for t in range(n)]
+    frames = [compose(bg, [(far_tex, BOX, Hf), (near_tex, near, Hn)])
+              for Hf, Hn in zip(far_warps, near_warps)]
+    keys = {"far": {k: T.apply_warp(far_warps[k], BOX)}, "near": {k: near}}
+    layers = {"far": 1.0, "near": 2.0}
+    pyr = [T.luma_pyramid(np.repeat(np.asarray(f, np.float32)[..., None], 3, -1), 4)
+           for f in frames]
+
+    def tracker():
+        return T._Tracker(pyr, keys, layers, "similarity", 4, None, 0.5, 2000, 2)
+
+    tr = tracker()
+    back = tr.fork()
+    fw = tr.sweep(range(n))
+    bw = back.sweep(range(n - 1, -1, -1))
+    alone = tracker().sweep(range(n - 1, -1, -1))
+    for f in keys:
+        np.testing.assert_array_equal(bw[0][f], alone[0][f])
+    truth = np.stack([T.apply_warp(Hm, BOX) for Hm in far_warps])
+    assert vertex_error(fw[0]["far"][k:], truth[k:]).max() < 0.5
+    assert vertex_error(bw[0]["far"][:k + 1], truth[:k + 1]).max() < 0.5
+    hidden = tracker()
+    hidden._key_template("far", k)
+    unseen = hidden._whole[("far", k)][0].weights <= 0.05
+    assert unseen.mean() > 0.3                      # half the part is hidden at the key
+    grown_f = tr._whole[("far", k)][0].weights > 0.05
+    grown_b = back._whole[("far", k)][0].weights > 0.05
+    assert (grown_f & unseen).any() and (grown_b & unseen).any()
+    tr.adopt_grown(back)
+    merged = tr._whole[("far", k)][0].weights > 0.05
+    np.testing.assert_array_equal(merged, grown_f | grown_b)
+    # (the template aligned with is the points seen: seen_part of the merged whole)
+    assert tr._key_templates[("far", k)][0].size == \
+        T.seen_part(tr._whole[("far", k)][0]).size
+
+
 def test_a_fully_hidden_part_is_null_with_low_confidence():
     bg = texture(10)
     far_tex, near_tex = texture(11, scale=2.0), texture(12, scale=2.0)
