@@ -1555,8 +1555,7 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         # set shared, the real shot played backwards tracked to 8.1 / 19.3 px against
         # 7.3 / 13.5 forwards (docs/tracking.md, "Time reversed and mirrored")
         back = tr.fork()
-        fw = tr.sweep(range(T), wrap)
-        bw = back.sweep(range(T - 1, -1, -1), wrap)
+        fw, bw = both_sweeps(tr, back, T, wrap)
         # what both grew scores them (both_keys_scores) and the consensus's moves
         tr.adopt_grown(back)
         polys, conf = {}, {}
@@ -1579,6 +1578,81 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     if articulate and len(keys) > 1:
         result = articulated_result(one_pass.tracker, result)
     return result
+
+
+def _sweep_in_child(tracker, order, conn) -> None:
+    """The body of :func:`both_sweeps`' forked process: the sweep, and the templates it
+    grew, sent back through ``conn``."""
+    try:
+        out = tracker.sweep(order)
+        conn.send(("ok", out, tracker._whole, tracker._key_templates))
+    except BaseException as e:           # the parent then runs the sweep itself
+        conn.send(("error", repr(e)))
+    finally:
+        conn.close()
+
+
+def both_sweeps(forward: "_Tracker", backward: "_Tracker", T: int, progress=None,
+                patience: float = 60.0):
+    """The forward sweep on ``forward`` and the backward one on ``backward`` (its
+    :meth:`_Tracker.fork`): ``(forward's result, backward's result)``.
+
+    The two are independent (each grows its own templates), so with two cores or more
+    (:func:`.threads.library_threads`) the backward one runs in a forked process
+    while this one runs the forward one, and the result is the same byte for byte as
+    one after the other (threads do not help: the alignment's small arrays hold the
+    GIL).  Where a process cannot be forked (not Linux, a daemonic farm worker), or
+    the child fails or is not done ``patience`` seconds (or twice the forward sweep's
+    time, if longer) after the forward sweep, the backward sweep runs here."""
+    import multiprocessing as mp
+    import time
+    import warnings
+    from ..graph.threads import library_threads
+    order_b = range(T - 1, -1, -1)
+    proc = None
+    if (library_threads() >= 2 and T > 1 and "fork" in mp.get_all_start_methods()
+            and not mp.current_process().daemon):
+        ctx = mp.get_context("fork")
+        receive, send = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_sweep_in_child, args=(backward, order_b, send),
+                           daemon=True)
+        # OpenCV's thread pool does not survive a fork (the child's first change of
+        # it waits for threads it no longer has): none is running across it
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            with warnings.catch_warnings():
+                # (Python 3.12 warns of any fork with threads about; the child uses
+                # no lock another thread could hold, and a hung one is given up on)
+                warnings.filterwarnings("ignore", "This process .* is multi-threaded",
+                                        DeprecationWarning)
+                proc.start()
+        except (OSError, AssertionError):    # e.g. a daemonic process's child
+            proc = None
+        finally:
+            cv2.setNumThreads(threads)
+        send.close()
+    t0 = time.perf_counter()
+    fw = forward.sweep(range(T), progress)
+    got = None
+    if proc is not None:
+        wait = max(patience, 2.0 * (time.perf_counter() - t0))
+        try:
+            if receive.poll(wait):
+                got = receive.recv()
+        except (EOFError, OSError):
+            got = None
+        receive.close()
+        proc.join(5.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+    if got is not None and got[0] == "ok":
+        bw = got[1]
+        backward._whole, backward._key_templates = got[2], got[3]
+    else:
+        bw = backward.sweep(order_b, progress)
+    return fw, bw
 
 
 def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> TrackResult:
@@ -1716,8 +1790,10 @@ class TrackFeatures(Node):
     passes through every key exactly.  Pixels matching the static background (the
     ``background`` clean plate, else one estimated from a first pass) and pixels of
     nearer features (layer order) do not pull it.  Frames where it cannot be followed
-    (hidden, out of frame, lost: confidence under ``min_confidence``) are NaN.  Method
-    and measurements: docs/tracking.md.
+    (hidden, out of frame, lost: confidence under ``min_confidence``) are NaN.  The
+    forward and backward sweeps are independent and, on Linux with two cores or more
+    (``NODEGRAPH_THREADS``), run in two processes, with the same result.  Method and
+    measurements: docs/tracking.md.
     """
 
     version = 14

@@ -349,13 +349,10 @@ def test_a_nearer_part_crossing_does_not_pull_a_farther_one():
     assert np.nanmax(err_near) < 0.5
 
 
-def test_each_sweep_grows_key_templates_of_its_own_and_both_score_the_result():
-    """A part half under a nearer one at its key (the middle frame), uncovered as the
-    nearer one slides away both ways in time: each sweep grows the key's hidden half
-    from the frames it meets.  The backward sweep runs on a fork of the tracker, so it
-    gives the same tracks whether or not the forward sweep ran first; adopt_grown
-    then gives the tracker the points either sweep grew."""
-    n, k = 9, 4
+def half_hidden_scene(n=9, k=4):
+    """A part (BOX) half under a nearer one at its key (frame ``k``, the middle),
+    uncovered as the nearer one slides away both ways in time.  Returns a function
+    making a fresh tracker over it, the far part's warps and ``(n, k)``."""
     bg = texture(21)
     far_tex, near_tex = texture(22, scale=2.0), texture(23, scale=2.0)
     near = np.array([[40, 40], [80, 40], [80, 80], [40, 80.0]])    # over BOX's left half
@@ -370,7 +367,16 @@ def test_each_sweep_grows_key_templates_of_its_own_and_both_score_the_result():
 
     def tracker():
         return T._Tracker(pyr, keys, layers, "similarity", 4, None, 0.5, 2000, 2)
+    return tracker, far_warps, (n, k)
 
+
+def test_each_sweep_grows_key_templates_of_its_own_and_both_score_the_result():
+    """Each sweep grows the key's hidden half from the frames it meets.  The backward
+    sweep runs on a fork of the tracker, so it gives the same tracks whether or not
+    the forward sweep ran first; adopt_grown then gives the tracker the points either
+    sweep grew."""
+    tracker, far_warps, (n, k) = half_hidden_scene()
+    keys = tracker().keys
     tr = tracker()
     back = tr.fork()
     fw = tr.sweep(range(n))
@@ -394,6 +400,55 @@ def test_each_sweep_grows_key_templates_of_its_own_and_both_score_the_result():
     # (the template aligned with is the points seen: seen_part of the merged whole)
     assert tr._key_templates[("far", k)][0].size == \
         T.seen_part(tr._whole[("far", k)][0]).size
+
+
+def _failing_child(tracker, order, conn):
+    raise RuntimeError("a child that fails")
+
+
+def _hung_child(tracker, order, conn):
+    import time
+    time.sleep(600)
+
+
+@pytest.mark.parametrize("child", [None, _failing_child, _hung_child],
+                         ids=["forked", "child fails", "child hangs"])
+def test_the_sweeps_in_two_processes_give_what_they_give_one_after_the_other(
+        monkeypatch, child):
+    """both_sweeps runs the backward sweep in a forked process where it can: the
+    tracks and the backward sweep's grown templates are those of one sweep after the
+    other, byte for byte; a child that fails or hangs is given up on and the sweep
+    run here, with the same result."""
+    import multiprocessing as mp
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("no fork on this platform: both_sweeps runs them one after the other")
+    import nodegraph.graph.threads as threads
+    tracker, _, (n, _k) = half_hidden_scene()
+    monkeypatch.setattr(threads, "library_threads", lambda: 1)
+    tr = tracker()
+    back = tr.fork()
+    one = T.both_sweeps(tr, back, n)
+    monkeypatch.setattr(threads, "library_threads", lambda: 2)
+    if child is not None:
+        monkeypatch.setattr(T, "_sweep_in_child", child)
+    here = []                                  # the sweeps run in this process
+    sweep = T._Tracker.sweep
+    monkeypatch.setattr(T._Tracker, "sweep",
+                        lambda self, *a, **k: here.append(1) or sweep(self, *a, **k))
+    tr2 = tracker()
+    back2 = tr2.fork()
+    two = T.both_sweeps(tr2, back2, n, patience=2.0)
+    assert len(here) == (1 if child is None else 2)
+    for a, b in zip(one, two):
+        for f in a[0]:
+            np.testing.assert_array_equal(a[0][f], b[0][f])
+            np.testing.assert_array_equal(a[1][f], b[1][f])
+    for key, whole in back._whole.items():
+        for x, y in zip(whole, back2._whole[key]):
+            if x is not None:
+                np.testing.assert_array_equal(x.values, y.values)
+                np.testing.assert_array_equal(x.weights, y.weights)
+    assert not mp.active_children()            # the child is gone, hung or not
 
 
 def test_a_fully_hidden_part_is_null_with_low_confidence():
