@@ -1629,24 +1629,29 @@ def both_sweeps(forward: "_Tracker", backward: "_Tracker", T: int, progress=None
                 proc.start()
         except (OSError, AssertionError):    # e.g. a daemonic process's child
             proc = None
+            receive.close()
         finally:
             cv2.setNumThreads(threads)
         send.close()
     t0 = time.perf_counter()
-    fw = forward.sweep(range(T), progress)
     got = None
-    if proc is not None:
-        wait = max(patience, 2.0 * (time.perf_counter() - t0))
-        try:
-            if receive.poll(wait):
-                got = receive.recv()
-        except (EOFError, OSError):
-            got = None
-        receive.close()
-        proc.join(5.0)
-        if proc.is_alive():
-            proc.kill()
-            proc.join()
+    try:
+        fw = forward.sweep(range(T), progress)
+        if proc is not None:
+            wait = max(patience, 2.0 * (time.perf_counter() - t0))
+            try:
+                if receive.poll(wait):
+                    got = receive.recv()
+            except (EOFError, OSError):
+                got = None
+    finally:
+        # (also when the forward sweep is interrupted: no child is left running)
+        if proc is not None:
+            receive.close()
+            proc.join(5.0 if got is not None else 0.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
     if got is not None and got[0] == "ok":
         bw = got[1]
         backward._whole, backward._key_templates = got[2], got[3]
