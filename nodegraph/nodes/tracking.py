@@ -700,14 +700,19 @@ class _Tracker:
         self._size = {f: max(_radius(first[f]), 1.0) for f in keys}
         self.trunk = trunk_of(self.joints, self.order)
         self.trunk_scale = trunk_scale
+        self.joint_slack = 0.1
+        self.grow_confidence = 0.5 * (1 + min_confidence)
+        self._own_state()
+
+    def _own_state(self):
+        """What a sweep grows and caches, empty: each tracker (and :meth:`fork`) has
+        its own."""
         self._hinge_obs = {}       # (f, g, key) -> [count, f's warps, g's warps] this sweep
         self._hinge_fit = {}       # (f, g, key) -> (observations used, pivot, held)
-        self.joint_slack = 0.1
         self._key_templates = {}   # (feature, key) -> per level the template used
         self._whole = {}           # (feature, key) -> per level all the part's points
         self._bg_maps = {}         # frame -> its background weight map
         self._match = {}           # feature -> the correlation of its result at this frame
-        self.grow_confidence = 0.5 * (1 + min_confidence)
 
     # -- masks (computed on crops: a full-resolution raster per feature and frame
     #    would cost more than the alignment itself at 1920x1080)
@@ -1094,9 +1099,14 @@ class _Tracker:
         """A tracker for another sweep: the same frames, keys, joints and background,
         with key templates and caches of its own (a sweep grows its templates)."""
         other = copy.copy(self)
-        other._key_templates, other._whole, other._bg_maps, other._match = {}, {}, {}, {}
-        other._hinge_obs, other._hinge_fit = {}, {}
+        other._own_state()
         return other
+
+    def _set_whole(self, k, whole) -> None:
+        """``whole`` (per level, all the part's points) as key ``k``'s template, and
+        the template aligned with, its points seen so far (:func:`seen_part`)."""
+        self._whole[k] = whole
+        self._key_templates[k] = [seen_part(tp) for tp in whole]
 
     def adopt_grown(self, other: "_Tracker") -> None:
         """Take into this tracker's key templates the points ``other`` (a
@@ -1105,8 +1115,7 @@ class _Tracker:
         for k, theirs in other._whole.items():
             mine = self._whole.get(k)
             if mine is None:
-                self._whole[k] = theirs
-                self._key_templates[k] = other._key_templates[k]
+                self._set_whole(k, theirs)
                 continue
             changed = False
             for a, b in zip(mine, theirs):
@@ -1118,19 +1127,19 @@ class _Tracker:
                     a.weights[new], a.cover[new] = b.weights[new], b.cover[new]
                     changed = True
             if changed:
-                self._key_templates[k] = [seen_part(tp) for tp in mine]
+                self._set_whole(k, mine)
 
     def _key_template(self, f, ref):
         k = (f, ref)
         if k not in self._key_templates:
             polys_ref = {g: self.keys[g].get(ref) for g in self.keys}
             nearer = self.nearer_mask(polys_ref, f)
-            self._whole[k] = self.templates(ref, self.keys[f][ref], nearer, keep_hidden=True)
+            whole = self.templates(ref, self.keys[f][ref], nearer, keep_hidden=True)
             if f == self.trunk:
-                for tp in self._whole[k]:
+                for tp in whole:
                     if tp is not None:
                         tp.scale_hold = self.trunk_scale
-            self._key_templates[k] = [seen_part(tp) for tp in self._whole[k]]
+            self._set_whole(k, whole)
         return self._key_templates[k]
 
     def _grow(self, f, ref, t, H, nearer):
@@ -1200,7 +1209,7 @@ class _Tracker:
             tp.cover[add] = np.maximum(tp.cover[add], c_t[add]) * tp.core[add]
             changed = True
         if changed:
-            self._key_templates[(f, ref)] = [seen_part(tp) for tp in whole]
+            self._set_whole((f, ref), whole)
 
 
 def trunk_of(joints, order) -> str | None:
@@ -1585,7 +1594,7 @@ def _sweep_in_child(tracker, order, conn) -> None:
     grew, sent back through ``conn``."""
     try:
         out = tracker.sweep(order)
-        conn.send(("ok", out, tracker._whole, tracker._key_templates))
+        conn.send(("ok", out, tracker._whole))
     except BaseException as e:           # the parent then runs the sweep itself
         conn.send(("error", repr(e)))
     finally:
@@ -1654,7 +1663,8 @@ def both_sweeps(forward: "_Tracker", backward: "_Tracker", T: int, progress=None
                 proc.join()
     if got is not None and got[0] == "ok":
         bw = got[1]
-        backward._whole, backward._key_templates = got[2], got[3]
+        for k, whole in got[2].items():       # (what it aligned with follows from them)
+            backward._set_whole(k, whole)
     else:
         bw = backward.sweep(order_b, progress)
     return fw, bw

@@ -411,14 +411,15 @@ def _hung_child(tracker, order, conn):
     time.sleep(600)
 
 
-@pytest.mark.parametrize("child", [None, _failing_child, _hung_child],
-                         ids=["forked", "child fails", "child hangs"])
+@pytest.mark.parametrize("child", [None, "sweep fails", _failing_child, _hung_child],
+                         ids=["forked", "child's sweep fails", "child dies", "child hangs"])
 def test_the_sweeps_in_two_processes_give_what_they_give_one_after_the_other(
         monkeypatch, child):
     """both_sweeps runs the backward sweep in a forked process where it can: the
     tracks and the backward sweep's grown templates are those of one sweep after the
-    other, byte for byte; a child that fails or hangs is given up on and the sweep
-    run here, with the same result."""
+    other, byte for byte; a child whose sweep fails (it says so), that dies or that
+    hangs is given up on and the sweep run here, with the same result."""
+    import os
     import multiprocessing as mp
     if "fork" not in mp.get_all_start_methods():
         pytest.skip("no fork on this platform: both_sweeps runs them one after the other")
@@ -429,12 +430,17 @@ def test_the_sweeps_in_two_processes_give_what_they_give_one_after_the_other(
     back = tr.fork()
     one = T.both_sweeps(tr, back, n)
     monkeypatch.setattr(threads, "library_threads", lambda: 2)
-    if child is not None:
+    if callable(child):
         monkeypatch.setattr(T, "_sweep_in_child", child)
-    here = []                                  # the sweeps run in this process
+    here, parent = [], os.getpid()             # the sweeps run in this process
     sweep = T._Tracker.sweep
-    monkeypatch.setattr(T._Tracker, "sweep",
-                        lambda self, *a, **k: here.append(1) or sweep(self, *a, **k))
+
+    def counted(self, *a, **k):
+        if os.getpid() != parent and child == "sweep fails":
+            raise RuntimeError("a sweep that fails in the child")
+        here.append(1)
+        return sweep(self, *a, **k)
+    monkeypatch.setattr(T._Tracker, "sweep", counted)
     tr2 = tracker()
     back2 = tr2.fork()
     two = T.both_sweeps(tr2, back2, n, patience=2.0)
@@ -443,8 +449,11 @@ def test_the_sweeps_in_two_processes_give_what_they_give_one_after_the_other(
         for f in a[0]:
             np.testing.assert_array_equal(a[0][f], b[0][f])
             np.testing.assert_array_equal(a[1][f], b[1][f])
-    for key, whole in back._whole.items():
-        for x, y in zip(whole, back2._whole[key]):
+    assert set(back._whole) == set(back2._whole)
+    for key in back._whole:
+        for x, y in zip(back._whole[key] + back._key_templates[key],
+                        back2._whole[key] + back2._key_templates[key]):
+            assert (x is None) == (y is None)
             if x is not None:
                 np.testing.assert_array_equal(x.values, y.values)
                 np.testing.assert_array_equal(x.weights, y.weights)
