@@ -27,6 +27,7 @@ import numpy as np
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 from real_shot import CLIP, KEYS, MARKS, score, track_graph  # noqa: E402
+from tests.io.clips import write_clip  # noqa: E402
 
 
 def read_clip(path):
@@ -35,18 +36,11 @@ def read_clip(path):
         return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
 
 
-def write_clip(path, frames, fps=30):
-    import av
-    with av.open(path, "w") as out:
-        s = out.add_stream("libx264", rate=fps)
-        s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
-        s.options = {"crf": "12"}
-        for im in frames:
-            for p in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(im),
-                                                         format="rgb24")):
-                out.mux(p)
-        for p in s.encode():
-            out.mux(p)
+def write_variant(path, frames):
+    """``frames`` as H.264 (CRF 12, x264's own GOP and preset: no x264-params) at the
+    shot's 30 fps, with the tests' clip writer."""
+    write_clip(path, [np.ascontiguousarray(im) for im in frames], rate=30,
+               options={"crf": "12", "preset": "medium", "x264-params": ""})
 
 
 def reversed_in_time(tracks: dict) -> dict:
@@ -94,7 +88,7 @@ def main():
     results["as it is"] = (score(path)[0], dt)
     # backwards: tracked on the reversed clip, scored in time order
     clip = os.path.join(out, "backwards.mp4")
-    write_clip(clip, frames[::-1])
+    write_variant(clip, frames[::-1])
     k = os.path.join(out, "backwards.keys.tracks.json")
     json.dump(reversed_in_time(keys), open(k, "w"))
     path = os.path.join(out, "backwards.tracks.json")
@@ -104,7 +98,7 @@ def main():
     results["backwards"] = (score(back)[0], dt)
     # mirrored: keys and landmarks mirrored too
     clip = os.path.join(out, "mirrored.mp4")
-    write_clip(clip, [im[:, ::-1] for im in frames])
+    write_variant(clip, [im[:, ::-1] for im in frames])
     k = os.path.join(out, "mirrored.keys.tracks.json")
     json.dump(mirrored(keys, W), open(k, "w"))
     lm = os.path.join(out, "mirrored.landmarks.json")
