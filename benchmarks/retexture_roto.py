@@ -16,6 +16,9 @@ Measured 2026-12-16, Retexture version 5 (recovered texture grown across the ban
 nearer part's occlusion mask takes off every frame, texel alpha from the matte):
 polygons 19.7/41.9/28.8 dB, matte 39.0/41.7/36.9 dB (worst frames 37.2/39.9/35.0).
 Version 6 (2026-12-16): the same at defaults; with stretch_joints 38.8/41.5/36.7 dB.
+Version 10 (2026-12-16, the difference key on display-referred values, 0.02/0.09):
+matte 38.8/41.7/36.8 dB (worst frames 37.1/40.0/34.9), against 39.0/41.7/36.9 with
+the linear key in the same session; edge error 0.018 (closed form), 0.206 (guided).
 A short plate is harder: ``--length 10`` (3 frames scored, the clean plate from 10)
 gives matte 30.2/40.9/35.3 dB: the -3 px case misses its goal, as more of the
 background behind the subject is never seen.  Also the

@@ -339,11 +339,29 @@ def polygon_perimeter(polygon) -> float:
 MATTE_REFINEMENTS = ("projection", "guided")
 
 
-def difference_matte(plate, clean, low: float = 0.02, high: float = 0.08) -> np.ndarray:
+def display_referred(x) -> np.ndarray:
+    """Linear light through the sRGB curve (float32), negatives at 0 and values over 1
+    continued along it (an HDR highlight still differs from a brighter one)."""
+    x = np.maximum(np.asarray(x, np.float32), 0.0)
+    return np.where(x <= 0.0031308, 12.92 * x,
+                    1.055 * np.power(x, np.float32(1 / 2.4)) - 0.055).astype(np.float32)
+
+
+def difference_matte(plate, clean, low: float = 0.02, high: float = 0.09) -> np.ndarray:
     """Coarse subject alpha (h, w) float32 from the plate against the clean plate
-    (difference keying): the largest channel difference ``|P - B|``, 0 at ``low`` or
-    less (grain, compression), 1 at ``high`` or more, linear between."""
-    diff = np.abs(np.asarray(plate, np.float32) - np.asarray(clean, np.float32)).max(axis=-1)
+    (difference keying): the largest channel difference ``|P - B|`` of the
+    display-referred values (:func:`display_referred`), 0 at ``low`` or less (grain,
+    compression), 1 at ``high`` or more, linear between.
+
+    Display-referred, not linear: a camera's noise and compression error are roughly
+    uniform in encoded values, while linear light squeezes the darks into a few
+    hundredths, so one linear threshold is both too strict there and too loose in the
+    highlights.  The real shot's black shorts against the dark tree behind them (linear
+    0.01 against 0.03) differ by 0.02 in linear light, under the key's old linear
+    threshold (0.05, between 0.02 and 0.08) and were keyed as background; encoded they differ
+    by 0.1.  Mid-tones keep about the threshold they had (the sRGB curve's slope is
+    1.1 at linear 0.2): the defaults' midpoint 0.055 is 0.05 linear there."""
+    diff = np.abs(display_referred(plate) - display_referred(clean)).max(axis=-1)
     return np.clip((diff - low) / max(high - low, 1e-6), 0.0, 1.0).astype(np.float32)
 
 
@@ -452,7 +470,7 @@ def attached_to_subject(alpha, distance, reach: float, attached: float,
     return near | (grown & (beyond <= 1.5))
 
 
-def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.08,
+def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.09,
                   radius: int = 2, eps: float = 1e-3, reach: float = 8.0,
                   core: float = 4.0, given=None, floor: float = 0.02,
                   refine: str = "projection", attached: float = 0.0,

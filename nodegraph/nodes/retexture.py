@@ -551,7 +551,7 @@ class Retexturer:
                  transform: str = "similarity", background_samples: int = 15,
                  hole_extend: int = 1, edge_coverage: float = 0.2, texture_cache: int = 64,
                  mode: str = "matte", matte: str = "", matte_low: float = 0.02,
-                 matte_high: float = 0.08, matte_radius: int = 1, matte_eps: float = 1e-3,
+                 matte_high: float = 0.09, matte_radius: int = 1, matte_eps: float = 1e-3,
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
                  grow: float = 0.0, attached: float = 24.0, attached_share: float = 0.75,
@@ -1626,7 +1626,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 9
+    version = 10
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1666,10 +1666,11 @@ class Retexture(Node):
               choices=RENDER_MODES),
         Param("matte", "str", "", "channel holding the subject's matte (of the matte "
               "input, else of the plate); empty: keyed against the clean plate"),
-        Param("matte_low", "float", 0.02, "colour difference from the clean plate at "
-              "and under which a pixel is background", min=0.0),
-        Param("matte_high", "float", 0.08, "colour difference at and over which a pixel "
-              "is subject", min=0.0),
+        Param("matte_low", "float", 0.02, "colour difference from the clean plate "
+              "(display-referred: the sRGB curve over the linear values) at and under "
+              "which a pixel is background", min=0.0),
+        Param("matte_high", "float", 0.09, "colour difference (display-referred) at and "
+              "over which a pixel is subject", min=0.0),
         Param("matte_refine", "str", "projection", "edge refinement of the keyed matte: "
               "closed-form alpha against the clean plate, or a guided filter",
               choices=MATTE_REFINEMENTS),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nodegraph.nodes.matte import (blended_source_points, corner_coefficient,
-                                   inverse_skinning, joint_skinning_weights, offset_for_area,
+                                   difference_matte, display_referred, inverse_skinning, joint_skinning_weights, offset_for_area,
                                    offset_polygon, polygon_distance, projection_matte,
                                    rim_widths, skinning_weights)
 from nodegraph.nodes.raster import BBox, coverage_in_box
@@ -87,6 +87,23 @@ def test_projection_matte_recovers_anti_aliased_coverage():
     edge = (cov > 0) & (cov < 1)
     assert np.abs(a - cov)[edge].mean() < 0.01
     assert np.abs(a - cov).max() < 0.05
+
+
+def test_the_difference_key_works_on_display_referred_values():
+    """Black shorts against a dark tree (linear 0.01 against 0.03, as on the real shot)
+    differ by 0.1 encoded: subject (the key on linear values took them for
+    background), as mid-tones 0.06 apart in linear light are.  Grain of 1.5 8-bit steps over any tone stays background, and an HDR
+    highlight still differs from a brighter one."""
+    dark = difference_matte(np.full((1, 1, 3), 0.01), np.full((1, 1, 3), 0.03))
+    mid = difference_matte(np.full((1, 1, 3), 0.20), np.full((1, 1, 3), 0.26))
+    assert dark[0, 0] > 0.99 and mid[0, 0] >= 0.5
+    rng = np.random.default_rng(1)
+    for tone in (0.003, 0.02, 0.2, 0.8):
+        clean = np.full((32, 32, 3), tone, np.float32)
+        enc = display_referred(clean) + rng.normal(0, 1.5 / 255, clean.shape)
+        plate = np.where(enc <= 0.04045, enc / 12.92, ((enc + 0.055) / 1.055) ** 2.4)
+        assert (difference_matte(plate, clean) == 0).mean() > 0.99, tone
+    assert difference_matte(np.full((1, 1, 3), 4.0), np.full((1, 1, 3), 2.0))[0, 0] == 1.0
 
 
 @pytest.mark.parametrize("error", [2.0, -2.0])
