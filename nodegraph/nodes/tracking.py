@@ -852,8 +852,10 @@ class _Tracker:
                 n_first = 2 if (len(starts) > 1 and np.linalg.norm(
                     apply_warp(starts[0], P) - apply_warp(starts[1], P), axis=1).mean() > 1.0) \
                     else 1
+                # (a part lost is looked for at any turn: it may have swung on)
+                turn = None if st["lost"] else MAX_TURN_PER_FRAME
                 for i_start, H0 in enumerate(starts):
-                    if not _plausible(H0, P, st["good"]):
+                    if not _plausible(H0, P, st["good"], turn):
                         continue
                     at0 = align_template(ktpl, self.pyr[t], H0, self.model, occ,
                                          iterations=0, coarsest=self.key_coarsest)
@@ -869,7 +871,7 @@ class _Tracker:
                     d = np.linalg.norm(apply_warp(a.warp, P) - apply_warp(H0, P), axis=1).mean()
                     if not ((st["lost"] or d <= self.drift_tolerance * max(1.0, _radius(P))) and
                             self.rank(a) >= self.rank(at0) - 0.02 and
-                            _plausible(a.warp, P, st["good"])):
+                            _plausible(a.warp, P, st["good"], turn)):
                         a = at0
                     if best is None or self.rank(a) > self.rank(best):
                         best = a
@@ -1405,9 +1407,31 @@ def _crop(a, x0, y0, x1, y1, dtype=np.float32):
     return out
 
 
-def _plausible(H, polygon, H_last=None) -> bool:
+#: the most a part followed at the previous frame may turn by the next (degrees)
+MAX_TURN_PER_FRAME = 90.0
+
+
+def polygon_turn(p, q) -> float:
+    """The least-squares rotation (degrees, -180..180) taking polygon ``p`` onto ``q``
+    (both (V, 2), about their centroids: the rotation of the Procrustes fit)."""
+    a, b = p - p.mean(0), q - q.mean(0)
+    return float(np.degrees(np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(),
+                                       (a * b).sum())))
+
+
+def _plausible(H, polygon, H_last=None, max_turn=None) -> bool:
     """A warp keeps the polygon a polygon: finite, not flipped, its area within 1/2..2
-    of the key's and (given the last good warp) within 0.7..1.4 of the last frame's."""
+    of the key's and (given the last good warp) within 0.7..1.4 of the last frame's,
+    and (given ``max_turn`` too) turned by at most that many degrees from it.
+
+    The turn's bound is for a part followed at the frame before: a texture that
+    matches itself turned half round (stripes, checks, a plain limb) scores as well
+    flipped, and the synthetic walker's near shin, at its fastest swing, was taken
+    turned 163 degrees in one frame (confidence 0.98) and followed so for the next
+    26 frames, 60 px off at its ends, on one machine and not on another (the choice
+    between near-equal candidates flips on the last bits).  No limb turns a quarter
+    turn between two frames and still looks like its key; the hinge search tries
+    +-40 degrees."""
     if not np.isfinite(H).all():
         return False
     q = apply_warp(H, polygon)
@@ -1415,8 +1439,12 @@ def _plausible(H, polygon, H_last=None) -> bool:
     if not (np.isfinite(q).all() and a0 != 0 and 0.5 < a1 / a0 < 2.0):
         return False
     if H_last is not None:
-        al = _area(apply_warp(H_last, polygon))
-        return bool(al != 0 and 0.7 < a1 / al < 1.4)
+        last = apply_warp(H_last, polygon)
+        al = _area(last)
+        if not (al != 0 and 0.7 < a1 / al < 1.4):
+            return False
+        if max_turn is not None and abs(polygon_turn(last, q)) > max_turn:
+            return False
     return True
 
 

@@ -659,6 +659,32 @@ def test_trunk_scale_holds_the_body_at_its_key_s_size_and_only_the_body():
         assert abs(scale_at_end(held, limb) - scale_at_end(free, limb)) < 0.01, limb
 
 
+def test_a_part_followed_at_the_last_frame_may_not_turn_half_round_by_the_next():
+    """A striped or plain part matches itself turned half round: a candidate turned
+    163 degrees from the last frame's pose (the synthetic walker's near shin, taken
+    so on one machine at its fastest swing and followed 26 frames, 60 px off) is not
+    plausible for a part followed at the frame before; 40 degrees (the hinge search's
+    widest) is, and a lost part may be found at any turn."""
+    bar = np.array([[0.0, -4.0], [40.0, -4.0], [40.0, 4.0], [0.0, 4.0]]) + [100.0, 80.0]
+
+    def turned(deg):
+        a = np.radians(deg)
+        c = bar.mean(0)
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        H = np.eye(3)
+        H[:2, :2], H[:2, 2] = R, c - R @ c
+        return H
+
+    last = turned(10.0)
+    for deg in (-163.0, 40.0, 95.0, 179.0):
+        got = T.polygon_turn(T.apply_warp(last, bar), T.apply_warp(turned(10.0 + deg), bar))
+        assert got == pytest.approx(deg, abs=1e-9)
+    assert T._plausible(turned(10.0 + 40.0), bar, last, T.MAX_TURN_PER_FRAME)
+    assert not T._plausible(turned(10.0 + 163.0), bar, last, T.MAX_TURN_PER_FRAME)
+    assert not T._plausible(turned(10.0 - 95.0), bar, last, T.MAX_TURN_PER_FRAME)
+    assert T._plausible(turned(10.0 + 163.0), bar, last)      # lost: any turn
+
+
 def test_blend_sweeps_weights_go_to_one_at_each_key():
     n, V = 11, 4
     fw = np.zeros((n, V, 2))
