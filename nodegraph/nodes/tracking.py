@@ -1705,7 +1705,11 @@ def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> Tra
     its texture's score there against the nearer key (the sweeps' score, without
     iterating).  It keeps the polygon even where that score is under min_confidence:
     the part was followed (its own alignment, confidently), only to the wrong place,
-    and its joints now say where it is; frames the sweeps lost stay lost."""
+    and its joints now say where it is; but where its sweep's match was marginal
+    (under the bar a frame must pass to grow the key template, (1 + min_confidence)
+    / 2) and it scores under a fifth of min_confidence at its joints' place (next to
+    nothing of it matches there), it was picked up on something else while hidden,
+    and is reported lost.  Frames the sweeps lost stay lost."""
     # imported here: track_articulate builds on this module's warps
     from .track_articulate import JOINT_WEIGHT, articulate_tracks
     keys = tracker.keys
@@ -1725,9 +1729,17 @@ def articulated_result(tracker, result: TrackResult, moved: float = 0.05) -> Tra
             k = min(sorted(keys[f]), key=lambda k: abs(k - t))
             Hm = fit_warp(keys[f][k], P[t], tracker.model)
             occ = tracker.occluder(tracker.nearer_mask(polys_t, f))
-            conf[f][t] = tracker.score(align_template(
-                tracker._key_template(f, k), tracker.pyr[t], Hm, tracker.model, occ,
-                iterations=0))
+            a = align_template(tracker._key_template(f, k), tracker.pyr[t], Hm,
+                               tracker.model, occ, iterations=0)
+            conf[f][t] = tracker.score(a)
+            if (conf[f][t] < 0.2 * tracker.min_confidence
+                    and result.confidence[f][t] < tracker.grow_confidence):
+                # its sweep's match was a marginal one, and at its joints' place the
+                # part is not seen at all: it was picked up on something else while
+                # hidden (the walker's foot behind a post, found 42 px off at 0.64,
+                # moved back by its joints to where the post covers 94% of it,
+                # re-scored 0.00), and a hidden part is lost, not reported
+                P[t] = np.nan
     return TrackResult(polys, conf)
 
 
@@ -1839,7 +1851,7 @@ class TrackFeatures(Node):
     measurements: docs/tracking.md.
     """
 
-    version = 14
+    version = 15
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

@@ -852,6 +852,47 @@ def _behind_a_post(frames, numbers, x0, width, seed=3):
     return out
 
 
+def test_a_part_picked_up_marginally_on_something_else_while_hidden_is_lost():
+    """The consensus moves a part-frame its joints say is elsewhere and re-scores it
+    there.  The metronome's beater, hidden at frame 6 under a post in no key, reported
+    there by its sweep 30 px off at a marginal 0.6 (picked up on something else: the
+    walker's foot behind a post did so on one machine), is put back under the post by
+    its pivot, where it is not seen at all: lost, not reported.  The same frame
+    reported with 0.9 (followed confidently, to the wrong place) keeps its polygon,
+    moved by its pivot; the frames around it stay where they are."""
+    from nodegraph.nodes.synthetic import synthetic_scene
+    w, h = 480, 270
+    out = synthetic_scene("metronome", 10, 1, w, h, 0.0, 0, 6, None)
+    numbers = list(out["tracks"].frames)
+    truth = out["tracks"].polygons
+    t = 6
+    box = T.fill_polygons([truth["beater"][t]], (h, w)).astype(bool)
+    ys, xs = np.nonzero(box)
+    frames = []
+    for i, n in enumerate(numbers):
+        im = out["frames"].frame(n)
+        a = np.stack([np.asarray(im.pixels[c], np.float32) for c in "RGB"], -1).copy()
+        if i == t:          # a plain post over the whole beater, grown by 4 px
+            a[max(ys.min() - 4, 0):ys.max() + 5, max(xs.min() - 4, 0):xs.max() + 5] = 0.35
+        frames.append(T.frame_display_rgb(Image({c: a[..., k] for k, c in enumerate("RGB")})))
+    keys, layers = T.key_shapes(out["keys"], numbers, (w, h))
+    pyr = [T.luma_pyramid(f, 4) for f in frames]
+    tracker = T._Tracker(pyr, keys, layers, "similarity", 4, None, 0.5, 2000, 2)
+    polys = {f: np.array(P, np.float64) for f, P in truth.items()}
+    polys["beater"][t] = polys["beater"][t] + [30.0, 0.0]
+    for c, kept in ((0.6, False), (0.9, True)):
+        conf = {f: np.ones(len(numbers)) for f in truth}
+        conf["beater"][t] = c
+        got = T.articulated_result(tracker, T.TrackResult(
+            {f: P.copy() for f, P in polys.items()}, conf))
+        beater = got.polygons["beater"]
+        assert np.isfinite(beater[t]).all() == kept, c
+        if kept:            # moved by its pivot
+            assert np.linalg.norm(beater[t] - polys["beater"][t], axis=1).mean() > 5.0
+        others = [i for i in range(len(numbers)) if i != t]     # (barely moved)
+        assert vertex_error(beater[others], truth["beater"][others]).max() < 0.3
+
+
 @pytest.mark.slow
 def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place():
     """An occluder in no key (a striped post, 18 px wide) that the walker crosses
