@@ -341,7 +341,8 @@ MATTE_REFINEMENTS = ("projection", "guided")
 
 def display_referred(x) -> np.ndarray:
     """Linear light through the sRGB curve (float32), negatives at 0 and values over 1
-    continued along it (an HDR highlight still differs from a brighter one)."""
+    continued along it (an HDR highlight still differs from a brighter one); the one
+    place the curve is written (synthetic.linear_to_srgb clips to [0, 1] first)."""
     x = np.maximum(np.asarray(x, np.float32), 0.0)
     return np.where(x <= 0.0031308, 12.92 * x,
                     1.055 * np.power(x, np.float32(1 / 2.4)) - 0.055).astype(np.float32)

@@ -57,6 +57,7 @@ from ..graph.types import (Camera, FeatureRef, Frames, Image, Joint, Poses, Skel
 from .pose import _rot as _rot_many   # (..., 2, 2) rotation matrices
 from .pose import (forward_kinematics, pose_labels, reference_centroid, tree_transforms,
                    unwrap_finite)
+from .matte import display_referred
 from .raster import coverage_in_box, over, polygon_bbox
 
 SCENES = ("metronome", "contraption", "walker", "random_tree")
@@ -167,9 +168,9 @@ def srgb_to_linear(c):
 
 
 def linear_to_srgb(x):
-    """Linear light to sRGB display values (for PNG contact sheets), clipped to [0, 1]."""
-    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    """Linear light to sRGB display values (for PNG contact sheets), clipped to [0, 1]
+    (:func:`.matte.display_referred` of the clipped values)."""
+    return display_referred(np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0))
 
 
 # ============================================================================ textures
