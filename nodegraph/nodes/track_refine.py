@@ -645,7 +645,7 @@ class RefineTracks(Node):
     docstring of nodegraph/nodes/track_refine.py.
     """
 
-    version = 4
+    version = 5
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "first-pass tracks (TrackFeatures), with confidence"),
               Input("skeleton", Skeleton, "the doll recovered from the first pass "

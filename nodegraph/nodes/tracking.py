@@ -32,7 +32,7 @@ from ..graph.node import Input, Node, Output, Param
 from ..graph.threads import thread_map
 from ..graph.types import Frames, Image, Tracks
 from .raster import fill_polygons
-from .retexture import colour_channels, inpaint_holes, masked_temporal_median, spaced_indices
+from .retexture import colour_channels, masked_temporal_median, spaced_indices
 from .synthetic import linear_to_srgb
 
 MODELS = ("similarity", "affine", "perspective")
@@ -100,17 +100,23 @@ def downsample_mask(mask: np.ndarray, level: int) -> np.ndarray:
     return m
 
 
-def level_weight_map(level: int, bg_weight=None, nearer=None):
+def level_weight_map(level: int, bg_weight=None, nearer=None, memo: dict | None = None):
     """The ``weight_map(x0, y0, w, h)`` of :func:`build_template` at pyramid ``level``:
     ``bg_weight(X0, Y0, X1, Y1)`` (a full-resolution crop's weights, or None) times one
     minus the ``nearer`` :class:`NearerMask` (or None), each box-downsampled to the
-    level."""
+    level.  Maps given one ``memo`` dict share their downsampled background crops (a
+    template asks for three maps of one box, which differ only in the nearer mask)."""
     def fn(x0, y0, w, h):
         out = np.ones((h, w), np.float32)
         sl = 2 ** level
         box = (x0 * sl, y0 * sl, (x0 + w) * sl, (y0 + h) * sl)
         if bg_weight is not None:
-            out *= downsample_mask(bg_weight(*box), level)[:h, :w]
+            bg = None if memo is None else memo.get((level, box))
+            if bg is None:
+                bg = downsample_mask(bg_weight(*box), level)[:h, :w]
+                if memo is not None:
+                    memo[(level, box)] = bg
+            out *= bg
         if nearer is not None:
             out *= 1 - downsample_mask(nearer.crop(*box), level)[:h, :w]
         return out
@@ -631,25 +637,24 @@ def background_tolerance(frames_rgb, background, clear_masks) -> float:
 
 def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: int = 25):
     """A clean plate (H, W, 3) display-referred: the temporal median over frames where
-    no (dilated) tracked polygon covers the pixel, inpainted where none is clear (the
-    method of retexture.background_plate, on the tracker's own first-pass polygons;
-    without its ``still`` test, which took the real shot from 8.0 / 15.8 px to
-    8.6 / 28.4 px with 8% lost, one run, docs/tracking.md).
+    no (dilated) tracked polygon covers the pixel (the method of
+    retexture.background_plate, on the tracker's own first-pass polygons; without its
+    ``still`` test, which took the real shot from 8.0 / 15.8 px to 8.6 / 28.4 px with
+    8% lost, one run, docs/tracking.md).  Where no sampled frame is clear it is 0, not
+    inpainted: :func:`plate_background` never trusts the plate there (it was clear in
+    under ``MIN_CLEAR_SHARE`` of the samples), so an inpainted value would never be
+    read, and at 1920x1080 the inpainting was a quarter of this function's time.
     Also returns the clear masks of the sampled frames and their indices."""
     pick = spaced_indices(len(frames_rgb), samples)
     Hh, Ww = frames_rgb[0].shape[:2]
-    stack = np.empty((len(pick), Hh, Ww, 3), np.float16)
     clear = np.empty((len(pick), Hh, Ww), bool)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate + 1, 2 * dilate + 1))
     def sample(s):
-        stack[s] = frames_rgb[pick[s]]
         m = fill_polygons(polygons_per_frame(pick[s]), (Hh, Ww))
         clear[s] = cv2.dilate(m, kernel) == 0
-    # (the float16 cast is most of the time, and numpy lets go of the GIL for it)
     thread_map(sample, range(len(pick)))
-    med, seen = masked_temporal_median(stack, clear)
-    bg = inpaint_holes(med, ~seen, 5)
-    return bg, clear, pick
+    med, _ = masked_temporal_median([frames_rgb[i] for i in pick], clear)
+    return med, clear, pick
 
 
 @dataclass
@@ -755,12 +760,14 @@ class _Tracker:
     def templates(self, t, polygon, nearer, keep_hidden=False):
         bg_t = self._bg_at(t)
         out = []
+        memo = {}
         for level in range(min(self.levels, len(self.pyr[t]))):
             out.append(build_template(self.pyr[t][level], polygon, level, self.model,
-                                      level_weight_map(level, bg_t, nearer),
+                                      level_weight_map(level, bg_t, nearer, memo),
                                       self.max_points,
-                                      level_weight_map(level, bg_t, _exact(nearer)),
-                                      level_weight_map(level, bg_t), keep_hidden))
+                                      level_weight_map(level, bg_t, _exact(nearer), memo),
+                                      level_weight_map(level, bg_t, None, memo),
+                                      keep_hidden))
         # a level whose template is tiny gives no reliable step: keep the finest ones
         return out
 
@@ -1179,8 +1186,10 @@ class _Tracker:
             box = (X0, Y0, X1 - X0, Y1 - Y0)
             rows, cols = xy[:, 1] - Y0, xy[:, 0] - X0
             w_t, c_t = np.zeros(tp.size), np.zeros(tp.size)
-            w_t[ok] = level_weight_map(level, self._bg_at(t), nearer)(*box)[rows, cols]
-            c_t[ok] = level_weight_map(level, self._bg_at(t), _exact(nearer))(*box)[rows, cols]
+            memo = {}
+            w_t[ok] = level_weight_map(level, self._bg_at(t), nearer, memo)(*box)[rows, cols]
+            c_t[ok] = level_weight_map(level, self._bg_at(t), _exact(nearer),
+                                       memo)(*box)[rows, cols]
             # photometry: frame t = gain * template + bias, from the points seen in both
             both = (~new) & (w_t > 0.5)
             if both.sum() < 12:
@@ -1321,41 +1330,77 @@ def clear_share(cover, bg, unhidden) -> float:
     return float(np.sum(unhidden * bg) / total) if total > 1e-12 else 1.0
 
 
+#: the side of the tiles a NearerMask is drawn in, where a crop or lookup first asks
+NEARER_TILE = 64
+
+
 class NearerMask:
     """The union of nearer features' polygons, grown by ``dilate`` pixels (full-resolution
-    pixels), rasterised once over its own extent when first asked: :func:`fill_polygons`
-    draws a polygon the same in any crop, so every crop and lookup is a window of it."""
+    pixels), drawn in tiles of ``NEARER_TILE`` over its own extent where a crop or
+    lookup first asks: :func:`fill_polygons` draws a polygon the same in any crop, and
+    a tile is drawn with a margin of ``dilate`` before it is grown, so every crop and
+    lookup is a window of the one mask.  (Drawn whole, the mask of nine nearer parts
+    spread over a 1920x1080 frame, asked for near one part, was a sixth of the
+    tracker's time.)"""
 
     def __init__(self, polygons, dilate: int):
         self.polygons, self.dilate = polygons, int(dilate)
         ok = [np.asarray(q, np.float64) for q in polygons]
         ok = [q for q in ok if q.ndim == 2 and len(q) >= 3 and np.isfinite(q).all()]
+        self._ok = ok
+        # each polygon's pixel box, grown by the dilation (which tiles it can reach)
+        self._boxes = [(np.floor(q.min(0)) - self.dilate - 2, np.floor(q.max(0)) + self.dilate + 3)
+                       for q in ok]
         # the mask's extent: a point beyond it is outside, however far (a diverged
         # warp's points must not ask for a raster of their whole spread)
         self._extent = None if not ok else (
             np.floor(np.vstack(ok).min(0)).astype(np.int64) - self.dilate - 3,
             np.floor(np.vstack(ok).max(0)).astype(np.int64) + self.dilate + 4)
-        self._raster = None
+        self._tiles = {}
 
-    def _full(self) -> np.ndarray:
-        """The mask over its extent (uint8 0/1), drawn on first use."""
-        if self._raster is None:
-            (x0, y0), (x1, y1) = self._extent
-            d = self.dilate
-            m = fill_polygons(self.polygons, (int(y1 - y0) + 2 * d, int(x1 - x0) + 2 * d),
-                              1.0, (x0 - d, y0 - d))
-            if d > 0:
-                m = cv2.dilate(m, np.ones((2 * d + 1, 2 * d + 1), np.uint8))
-                m = m[d:m.shape[0] - d, d:m.shape[1] - d]
-            self._raster = m
-        return self._raster
+    def _tile(self, r: int, c: int) -> np.ndarray:
+        """Tile ``(r, c)`` of the extent (uint8 0/1, NEARER_TILE square), drawn on first
+        use."""
+        t = self._tiles.get((r, c))
+        if t is None:
+            n, d = NEARER_TILE, self.dilate
+            X0 = int(self._extent[0][0]) + c * n
+            Y0 = int(self._extent[0][1]) + r * n
+            near = [q for q, (lo, hi) in zip(self._ok, self._boxes)
+                    if lo[0] < X0 + n and hi[0] > X0 and lo[1] < Y0 + n and hi[1] > Y0]
+            if not near:
+                t = np.zeros((n, n), np.uint8)
+            else:
+                t = fill_polygons(near, (n + 2 * d, n + 2 * d), 1.0, (X0 - d, Y0 - d))
+                if d > 0:
+                    t = cv2.dilate(t, np.ones((2 * d + 1, 2 * d + 1), np.uint8))[d:d + n,
+                                                                                d:d + n]
+            self._tiles[(r, c)] = t
+        return t
+
+    def _window(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """The mask over extent-local box ``[x0, x1) x [y0, y1)`` (inside the extent)."""
+        n = NEARER_TILE
+        out = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        for r in range(y0 // n, (y1 - 1) // n + 1):
+            for c in range(x0 // n, (x1 - 1) // n + 1):
+                tx0, ty0 = max(x0, c * n), max(y0, r * n)
+                tx1, ty1 = min(x1, (c + 1) * n), min(y1, (r + 1) * n)
+                out[ty0 - y0:ty1 - y0, tx0 - x0:tx1 - x0] = \
+                    self._tile(r, c)[ty0 - r * n:ty1 - r * n, tx0 - c * n:tx1 - c * n]
+        return out
 
     def crop(self, x0, y0, x1, y1) -> np.ndarray:
+        x0, y0, x1, y1 = int(x0), int(y0), int(x1), int(y1)
+        out = np.zeros((y1 - y0, x1 - x0), np.uint8)
         if self._extent is None:
-            return np.zeros((int(y1 - y0), int(x1 - x0)), np.uint8)
-        ex, ey = (int(v) for v in self._extent[0])
-        return _crop(self._full(), int(x0) - ex, int(y0) - ey, int(x1) - ex, int(y1) - ey,
-                     np.uint8)
+            return out
+        (ex, ey), (ex1, ey1) = ((int(v) for v in e) for e in self._extent)
+        cx0, cy0, cx1, cy1 = max(x0, ex), max(y0, ey), min(x1, ex1), min(y1, ey1)
+        if cx1 > cx0 and cy1 > cy0:
+            out[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0] = self._window(
+                cx0 - ex, cy0 - ey, cx1 - ex, cy1 - ey)
+        return out
 
     def at(self, points) -> np.ndarray:
         """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
@@ -1368,7 +1413,9 @@ class NearerMask:
         if not inside.any():
             return out
         xy = xy[inside] - lo
-        out[inside] = self._full()[xy[:, 1], xy[:, 0]]
+        (bx0, by0), (bx1, by1) = xy.min(0), xy.max(0) + 1
+        win = self._window(int(bx0), int(by0), int(bx1), int(by1))
+        out[inside] = win[xy[:, 1] - by0, xy[:, 0] - bx0]
         return out
 
 
@@ -1851,7 +1898,7 @@ class TrackFeatures(Node):
     measurements: docs/tracking.md.
     """
 
-    version = 15
+    version = 16
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),

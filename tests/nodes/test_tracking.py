@@ -164,6 +164,34 @@ def test_warp_inverse_and_level_change_match_the_matrix_algebra():
                                    T.apply_warp(Hm, pts) * 0.5 ** level)
 
 
+def test_a_nearer_mask_drawn_in_tiles_is_the_mask_drawn_whole():
+    """NearerMask draws its tiles where asked; every crop and lookup must be a window
+    of the union of the polygons drawn whole over the extent and grown once."""
+    import cv2
+    rng = np.random.default_rng(11)
+    for _ in range(60):
+        polys = [rng.uniform(-50, 300, 2) + rng.uniform(-60, 60, (rng.integers(3, 7), 2))
+                 for _ in range(rng.integers(1, 5))]
+        d = int(rng.integers(0, 4))
+        mask = T.NearerMask(polys, d)
+        (x0, y0), (x1, y1) = mask._extent
+        whole = T.fill_polygons(polys, (int(y1 - y0) + 2 * d, int(x1 - x0) + 2 * d), 1.0,
+                                (x0 - d, y0 - d))
+        if d:
+            whole = cv2.dilate(whole, np.ones((2 * d + 1, 2 * d + 1), np.uint8))[d:-d, d:-d]
+        a = rng.integers(-100, 350, 2)
+        b = a + rng.integers(1, 200, 2)
+        assert np.array_equal(mask.crop(a[0], a[1], b[0], b[1]),
+                              T._crop(whole, a[0] - x0, a[1] - y0, b[0] - x0, b[1] - y0,
+                                      np.uint8))
+        pts = rng.uniform(-100, 400, (80, 2))
+        xy = np.floor(pts).astype(int) - (x0, y0)
+        inside = (xy >= 0).all(1) & (xy < (x1 - x0, y1 - y0)).all(1)
+        ref = np.zeros(len(pts))
+        ref[inside] = whole[xy[inside, 1], xy[inside, 0]]
+        assert np.array_equal(mask.at(pts), ref)
+
+
 def test_masks_are_bounded_unions_the_same_in_any_crop():
     # an affine alignment that diverges puts its points millions of pixels apart (the
     # real shot with model="affine" asked for a 36 TiB raster); the lookups must answer
