@@ -246,6 +246,28 @@ def choose_source_frame(distances, source_frames, time, alpha: float = 1.0,
     return k if np.isfinite(cost[k]) else -1
 
 
+def textured_rows(usable, confidence, least: float) -> dict:
+    """Per feature, the tracks rows its texture may be taken from: the ``usable`` ones
+    (tracked, in the plate) whose track ``confidence`` (a Tracks' per-frame confidence,
+    where it has one) is at least ``least``.  A track followed to the wrong place keeps
+    a polygon with a middling confidence (the real shot's left forearm at frame 57,
+    0.67, with the hands together overhead after the last key, where the tracks are
+    off the arms: eq. 7.32 took the raised forearm's texture at frame 21 from there);
+    the default, 0.75, is the bar TrackFeatures asks of a frame before it takes the
+    frame's pixels into a part's texture, (1 + min_confidence) / 2.  A feature with no
+    row that good keeps all its usable rows, and a feature without a confidence all
+    of them."""
+    out = {}
+    for f, ok in usable.items():
+        c = None if confidence is None else confidence.get(f)
+        if c is None or least <= 0:
+            out[f] = ok
+            continue
+        good = ok & (np.nan_to_num(np.asarray(c, np.float64), nan=0.0) >= least)
+        out[f] = good if good.any() else ok
+    return out
+
+
 def search_order(start: int, n_rows: int, hole_search: int) -> list[int]:
     """Rows to take texture from, in the thesis's order: t, t-1, t+1, t-2, t+2, ...
     up to ``hole_search`` frames away (docs/thesis.md item 23), clipped to ``[0, n_rows)``."""
@@ -557,7 +579,7 @@ class Retexturer:
                  reach: float = 8.0, core: float = 4.0, claim: float = 0.0,
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
                  grow: float = 0.0, attached: float = 24.0, attached_share: float = 0.75,
-                 stretch_joints: bool = False,
+                 stretch_joints: bool = False, source_confidence: float = 0.75,
                  matte_frames=None,
                  unseen=None):
         if rebuild not in REBUILD_MODES:
@@ -632,6 +654,7 @@ class Retexturer:
         in_plate = np.isin(self.source_frames, self.plate_frames)
         self.usable = {f: ok & in_plate for f, (_, _, ok) in self.src.items()}
         self.placed = {f: placed[f] & in_plate for f in self.src}
+        self.textured = textured_rows(self.usable, tracks.confidence, source_confidence)
         self._background = None
         # pixels the clean plate never saw (inpainted), if known: given with the
         # background (the third result of background_plate), or found building it
@@ -740,7 +763,7 @@ class Retexturer:
         A_s, b_s, _ = self.src[f]
         A_e, b_e = self.edit[f]
         d = pose_distances(self.refs[f], A_s, b_s, A_e[k], b_e[k])
-        d = np.where(self.usable[f], d, np.nan)
+        d = np.where(self.textured[f], d, np.nan)
         return choose_source_frame(d, self.source_frames, float(self.poses.times[k]),
                                    self.alpha, self.beta)
 
@@ -862,7 +885,7 @@ class Retexturer:
 
         deep = interior
         for row in search_order(start, len(self.source_frames), self.hole_search):
-            if not self.usable[f][row]:
+            if not self.textured[f][row]:
                 continue
             sbox, a, good, edge = self.source_geometry(f, row)
             if sbox is None:
@@ -1628,7 +1651,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 10
+    version = 11
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1704,6 +1727,10 @@ class Retexture(Node):
         Param("stretch_joints", "bool", False, "where a joint's gap opens far, invert "
               "forward skinning so the skin there stretches between the parts (the neck "
               "under a head turned away); about twice mode=matte's time"),
+        Param("source_confidence", "float", 0.75, "least track confidence of a frame a "
+              "part's texture is taken from (eq. 7.32 and the hole search; TrackFeatures' "
+              "bar for growing a part's texture); 0, or tracks without confidences: any "
+              "tracked frame", min=0.0, max=1.0),
     )
 
     def compute(self, ctx, plate, tracks, poses, background=None, matte=None):

@@ -47,6 +47,25 @@ def test_retexture_picks_the_eq_7_32_frame(alpha, beta, expect):
     assert info["features"]["box"]["start"] == expect
 
 
+def test_texture_is_not_taken_from_a_frame_tracked_with_a_middling_confidence():
+    """A track followed to the wrong place keeps a polygon with a middling confidence;
+    eq. 7.32 chooses only among the frames tracked at least ``source_confidence``."""
+    s = one_box_scene()
+    vals = s.values.copy()
+    vals[0] = s.values[8]                 # output frame 1001 shows the pose of 1009
+    n = len(s.tracks.frames)
+    conf = np.ones(n)
+    conf[8] = 0.6                         # ... where the box was tracked doubtfully
+    tracks = s.tracks.replace(confidence={"box": conf})
+    poses = s.poses.replace(values=vals)
+    assert Retexturer(s.plate, tracks, poses).source_row("box", 0) in (7, 9)
+    assert Retexturer(s.plate, tracks, poses, source_confidence=0.5).source_row("box", 0) == 8
+    assert Retexturer(s.plate, s.tracks, poses).source_row("box", 0) == 8    # no confidences
+    # no frame good enough: every tracked frame is a source, as without the bar
+    low = s.tracks.replace(confidence={"box": np.full(n, 0.6)})
+    assert Retexturer(s.plate, low, poses).source_row("box", 0) == 8
+
+
 # ----------------------------------------------------------------------------- identity
 
 @pytest.mark.parametrize("mode, area_tolerance", [("polygons", 1e-4), ("matte", 0.02)])
