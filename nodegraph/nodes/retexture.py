@@ -293,12 +293,13 @@ def colour_channels(channel_names) -> list[str]:
     return names
 
 
-def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64):
+def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64, rounding=None):
     """Per-pixel median of ``stack`` ``(S, H, W, C)`` over the samples where ``clear``
     ``(S, H, W)`` is True (docs/thesis.md item 24).
 
     ``stack`` is an array or a sequence of ``S`` ``(H, W, C)`` frames (then no copy of
-    them all is made).  Returns ``(median (H, W, C) float32, seen (H, W) bool)``; pixels
+    them all is made); with ``rounding`` (a dtype, e.g. float16) the samples are first
+    rounded to it, as a stack stored in it would be.  Returns ``(median (H, W, C) float32, seen (H, W) bool)``; pixels
     never clear are 0 and ``seen`` False.  Works in bands of ``rows`` rows so the float32
     temporaries stay small; unclear samples sort to the end (+inf), so the median of
     the ``n`` clear ones is the mean of sorted entries ``(n-1)//2`` and ``n//2``.
@@ -310,7 +311,8 @@ def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64):
 
     def band_median(y0):
         y1 = min(H, y0 + rows)
-        x = np.stack([np.asarray(f[y0:y1], np.float32) for f in stack])
+        x = np.stack([np.asarray(f[y0:y1] if rounding is None else
+                                 np.asarray(f[y0:y1], rounding), np.float32) for f in stack])
         x[~clear[:, y0:y1]] = np.inf
         x.sort(axis=0)
         n = count[y0:y1][None, ..., None]

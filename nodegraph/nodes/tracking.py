@@ -653,7 +653,12 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
         m = fill_polygons(polygons_per_frame(pick[s]), (Hh, Ww))
         clear[s] = cv2.dilate(m, kernel) == 0
     thread_map(sample, range(len(pick)))
-    med, _ = masked_temporal_median([frames_rgb[i] for i in pick], clear)
+    # the samples rounded to float16, as the float16 stack of them all this replaced
+    # held them: in float32 the synthetic walker behind a post tracked to 0.503-0.519 px
+    # over four runs against 0.484-0.488 (one part-frame's choice flipped, no better
+    # plate), and the real shot's p90 to 14.2-15.7 px against 13.9-14.5
+    med, _ = masked_temporal_median([frames_rgb[i] for i in pick], clear,
+                                    rounding=np.float16)
     return med, clear, pick
 
 
