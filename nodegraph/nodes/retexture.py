@@ -259,11 +259,8 @@ def textured_rows(usable, confidence, least: float) -> dict:
     of them."""
     out = {}
     for f, ok in usable.items():
-        c = None if confidence is None else confidence.get(f)
-        if c is None or least <= 0:
-            out[f] = ok
-            continue
-        good = ok & (np.nan_to_num(np.asarray(c, np.float64), nan=0.0) >= least)
+        c = confidence.get(f)
+        good = ok if c is None else ok & (np.nan_to_num(np.asarray(c, np.float64)) >= least)
         out[f] = good if good.any() else ok
     return out
 
@@ -299,8 +296,8 @@ def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64, rounding=No
 
     ``stack`` is an array or a sequence of ``S`` ``(H, W, C)`` frames (then no copy of
     them all is made); with ``rounding`` (a dtype, e.g. float16) the samples are first
-    rounded to it, as a stack stored in it would be.  Returns ``(median (H, W, C) float32, seen (H, W) bool)``; pixels
-    never clear are 0 and ``seen`` False.  Works in bands of ``rows`` rows so the float32
+    rounded to it, as a stack stored in it would be.  Returns ``(median (H, W, C)
+    float32, seen (H, W) bool)``; pixels never clear are 0 and ``seen`` False.  Works in bands of ``rows`` rows so the float32
     temporaries stay small; unclear samples sort to the end (+inf), so the median of
     the ``n`` clear ones is the mean of sorted entries ``(n-1)//2`` and ``n//2``.
     """
@@ -311,8 +308,8 @@ def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64, rounding=No
 
     def band_median(y0):
         y1 = min(H, y0 + rows)
-        x = np.stack([np.asarray(f[y0:y1] if rounding is None else
-                                 np.asarray(f[y0:y1], rounding), np.float32) for f in stack])
+        bands = [f[y0:y1] if rounding is None else f[y0:y1].astype(rounding) for f in stack]
+        x = np.stack(bands).astype(np.float32, copy=False)
         x[~clear[:, y0:y1]] = np.inf
         x.sort(axis=0)
         n = count[y0:y1][None, ..., None]

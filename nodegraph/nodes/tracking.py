@@ -1464,11 +1464,10 @@ MAX_TURN_PER_FRAME = 90.0
 
 
 def polygon_turn(p, q) -> float:
-    """The least-squares rotation (degrees, -180..180) taking polygon ``p`` onto ``q``
-    (both (V, 2), about their centroids: the rotation of the Procrustes fit)."""
-    a, b = p - p.mean(0), q - q.mean(0)
-    return float(np.degrees(np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(),
-                                       (a * b).sum())))
+    """The rotation (degrees, -180..180) of the least-squares similarity taking polygon
+    ``p`` onto ``q`` (:func:`fit_warp`)."""
+    H = fit_warp(p, q, "similarity")
+    return float(np.degrees(np.arctan2(H[1, 0], H[0, 0])))
 
 
 def _plausible(H, polygon, H_last=None, max_turn=None) -> bool:

@@ -194,6 +194,16 @@ def test_masked_temporal_median():
     med, seen = masked_temporal_median(stack.astype(np.float16), clear)
     assert med[0, 0, 0] == 2.5 and med[1, 0, 0] == 2.5 and med[0, 1, 0] == 3.0
     assert not seen[1, 1] and seen.sum() == 3
+    # frames given one by one (no stack of them all) and rounded as a float16 stack
+    # holds them give that stack's median exactly
+    frames = [np.array([0.1234567, 0.5, 0.7654321], np.float32)[i] + np.zeros((2, 2, 1),
+                                                                                 np.float32)
+              for i in (0, 1, 2, 0, 1)]
+    as_stack = masked_temporal_median(np.stack(frames).astype(np.float16), clear)
+    one_by_one = masked_temporal_median(frames, clear, rounding=np.float16)
+    assert np.array_equal(as_stack[0], one_by_one[0])
+    assert np.array_equal(as_stack[1], one_by_one[1])
+    assert not np.array_equal(masked_temporal_median(frames, clear)[0], one_by_one[0])
 
 
 def test_background_plate_recovers_the_scene_background():

@@ -928,8 +928,8 @@ def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place
     short): a part more than 3/4 behind it is never reported (40 such part-frames),
     and the parts are found again after it; reported parts 0.45 px from the truth on
     average here (0.484-0.488 over four runs on an AMD EPYC machine, nominal and the
-    keys moved by 1e-6 px, 2026-12-17: the bound has little room).  Over the whole walk (key at 1) the same post gave 0.31 px (0.22
-    without it), one part-frame picked up wrongly just after it (the right forearm at
+    keys moved by 1e-6 px, 2026-12-17: the bound has little room).  Over the whole walk
+    (key at 1) the same post gave 0.31 px (0.22 without it), one part-frame picked up wrongly just after it (the right forearm at
     52, 37 px off at 0.56, its upper arm lost too: docs/tracking.md), so the worst is
     not bounded here."""
     from nodegraph.nodes.synthetic import synthetic_scene
