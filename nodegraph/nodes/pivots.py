@@ -71,7 +71,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -1612,6 +1612,46 @@ def rejection_note(feature: str, about: str, test: ArticulationTest) -> str:
             "better (BIC)")
 
 
+def disagreeing_directions(estimates: dict, sizes: dict) -> dict:
+    """``estimates`` (``{(A, B): PivotEstimate}``) with each pair whose two directions
+    put the joint in different places marked unreliable.
+
+    A joint is one point fixed in both parts, so A's pivot about B and B's about A are
+    the same point of frame 1 (exactly so for exact motion, under either motion
+    model).  Where the relative motion is not a turn about one point the two fits
+    answer different questions and can land anywhere: on the jumping-jacks shot the
+    head barely turns on the torso, whose polygon follows a shirt that stretches as the
+    arms go up, and the similarity model's fixed points were at the hips and 16 px
+    above the frame, 288 px apart; their midpoint beside the ear was the neck, and
+    exaggerating the head's turn about it tore the collar.  Where one direction turns
+    too little to be reliable, its fit can land thousands of px away, and the joint a
+    doll is then held together by (RecoverStructure's ``attach``) was their midpoint.
+    Two directions farther apart than the smaller part's size (:func:`feature_size`;
+    a joint lies near both parts), reliable or not, do not locate the joint: both
+    become the placeholder where the parts meet (:func:`_placeholder_pivot`) with
+    ``reliable=False`` and a note giving the distance, as for a pair that does not
+    turn.  The other pairs are returned as they are."""
+    out = dict(estimates)
+    for (fa, fb), est in estimates.items():
+        rev = estimates.get((fb, fa))
+        if rev is None or fa > fb:
+            continue
+        apart = float(np.linalg.norm(np.asarray(est.pivot) - np.asarray(rev.pivot)))
+        size = min(sizes.get(fa, 0.0), sizes.get(fb, 0.0))
+        if not (size > 0 and apart > size):
+            continue
+        for (a, b), e in (((fa, fb), est), ((fb, fa), rev)):
+            a_ref = frame1_polygon(e.a_prime, e.valid, e.transforms.reference_index)
+            note = (f"{a!r} about {b!r} and {b!r} about {a!r} put the pivot {apart:.0f} px "
+                    f"apart, more than the smaller part's size ({size:.0f} px): the "
+                    "motion does not locate the joint; the pivot is where the parts meet"
+                    + (f" ({e.note})" if e.note else ""))
+            out[(a, b)] = replace(
+                e, pivot=_placeholder_pivot(a_ref, e.transforms.reference),
+                reliable=False, note=note)
+    return out
+
+
 def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: int = 25,
                         stride: int = 1, weighting: str = "half_angle",
                         min_overlap: float = 0.5, k: float = 0.1,
@@ -1665,6 +1705,7 @@ def estimate_all_pivots(tracks: Tracks, method: str = DEFAULT_METHOD, interval: 
             feature=fa, about=fb, b_transforms=transforms[fb], usable_a=usable[fa],
             refine_frame1=refine_frame1, loss=loss, motion=motion)
 
+    estimates = disagreeing_directions(estimates, sizes)
     pairs = []
     for (fa, fb), est in estimates.items():
         rev = estimates.get((fb, fa))
@@ -1706,10 +1747,13 @@ class EstimatePivots(Node):
     and Q = exp(-k (r1 + r2 + Φ)), and the scale-free articulation test ``score``
     (<= 1: a joint; a failing pair's ``note`` says why).  ``k`` is per pixel: it depends on the
     plate's resolution (0.1 suits PAL-sized plates; halve it at double resolution).
-    Pairs without rotation are marked unreliable with quality 0.
+    Pairs without rotation, and pairs whose two directions put the pivot farther
+    apart than the smaller part's size (:func:`disagreeing_directions`: the motion does
+    not locate the joint; their pivot is the placeholder where the parts meet), are
+    marked unreliable with quality 0.
     """
 
-    version = 2
+    version = 3
     inputs = (Input("tracks", Tracks, "tracked polygons of the subject's parts"),)
     outputs = (Output("pivots", Pivots, "pivot and quality terms per ordered pair"),)
     params = (

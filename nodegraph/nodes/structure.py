@@ -199,9 +199,10 @@ def attach_to_dolls(g: nx.Graph, decisions: list[PairDecision], attach: str = "d
     are taken best first (reliable ones by how little their joint wanders for the
     parts' size, then the unreliable ones) and each
     pair that joins two different subjects becomes a joint, as Kruskal builds a
-    spanning tree: through its pivot estimates when the pair is reliable, else rigidly
-    at the middle of the two parts' overlap (the placeholder pivot of a pair that does
-    not turn; its swing stays near zero).  Each attachment is a warning naming the
+    spanning tree: through its pivot estimates when the pair is reliable, else at the
+    middle of the two parts' overlap (the placeholder pivot of a pair that does not
+    turn, whose swing stays near zero, or whose two directions disagree on where the
+    joint is: EstimatePivots' ``disagreeing_directions``).  Each attachment is a warning naming the
     part, its score, Q and the threshold.  ``attach="none"`` keeps the subjects apart
     and warns, for each pair of subjects left unjoined, with their best pair (issue 18
     item 4: never fail silently).
@@ -228,8 +229,8 @@ def attach_to_dolls(g: nx.Graph, decisions: list[PairDecision], attach: str = "d
             continue
         out.add_edge(d.a, d.b, **_edge_attributes(d))
         how = ("through their best pair" if d.reliable else
-               "rigidly (they do not turn relative to each other: a joint with near-zero "
-               "swing)")
+               "at the placeholder pivot where they meet (their relative motion locates "
+               "no joint)")
         say(f"joined {d.a} and {d.b} {how} although the joint is rejected: they stay near "
             f"each other, so they are one doll (Q = {d.quality:.3f}, {d.reason})")
         merged = comp[d.b]

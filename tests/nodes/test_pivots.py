@@ -363,6 +363,68 @@ def test_rigidly_joined_features_are_unreliable_with_quality_zero():
     assert len(warned) == 2 and "'limb'" in warned[0]
 
 
+def jittery_head_on_a_torso(frames=80, seed=0):
+    """A head above a torso it barely turns on, tracked as a real tracker follows
+    them: it rides 15 px up and down with the shirt's hem, its polygon's scale jitters
+    by 10 % and its turn by 1.5 degrees a frame (no static pivot anywhere), 0.2 px of
+    vertex noise on both."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)
+    ride = -15.0 * np.sin(2 * np.pi * t / 30)
+    torso = np.broadcast_to(np.array([[460, 165], [535, 165], [525, 270], [470, 270]],
+                                     float), (frames, 4, 2))
+    ang = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    head0 = np.stack([495 + 18 * np.cos(ang), 110 + 18 * np.sin(ang)], -1)
+    centre = head0.mean(axis=0)
+    head = (head0 - centre) * (1 + 0.1 * rng.normal(size=frames))[:, None, None] + centre
+    head = _rotate(head, np.radians(1.5) * rng.normal(size=frames)[:, None], centre)
+    head = head + np.stack([np.zeros(frames), ride], -1)[:, None]
+    return Tracks(frames=np.arange(1, frames + 1), image_size=(960, 540),
+                  polygons={"torso": torso + rng.normal(0, 0.2, torso.shape),
+                            "head": head + rng.normal(0, 0.2, head.shape)}, layers={})
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_two_directions_that_disagree_on_the_joint_do_not_locate_it(seed):
+    tracks = jittery_head_on_a_torso(seed=seed)
+    # what the two fits say on their own: hundreds of px apart, neither between the
+    # parts (the torso about the head is even called reliable)
+    fits = {(a, b): P.estimate_pivot(tracks.polygons[a], tracks.polygons[b])
+            for a, b in (("head", "torso"), ("torso", "head"))}
+    apart = np.linalg.norm(fits["head", "torso"].pivot - fits["torso", "head"].pivot)
+    assert apart > 300 and fits["torso", "head"].reliable
+    warned = []
+    piv = P.estimate_all_pivots(tracks, warn=warned.append)
+    meet = (tracks.polygons["head"][0].mean(axis=0)
+            + tracks.polygons["torso"][0].mean(axis=0)) / 2
+    for a, b in (("head", "torso"), ("torso", "head")):
+        pair = piv.get(a, b)
+        assert not pair.reliable and pair.quality == 0.0
+        assert "does not locate the joint" in pair.note and f"{apart:.0f} px" in pair.note
+        # the placeholder where the parts meet: half way between their centres, on the
+        # torso's top edge (the base of the neck), the same from either side
+        np.testing.assert_allclose(pair.pivot, meet, atol=1.0)
+    assert len(warned) == 2
+    # the doll is held together there, not at the fits' midpoint
+    from nodegraph.nodes.structure import recover_structure
+    skeleton = recover_structure(tracks, piv, warn=lambda msg: None)
+    (joint,) = [j for tree in skeleton.trees for j in tree.joints]
+    np.testing.assert_allclose(joint.pivot, meet, atol=1.0)
+
+
+def test_a_true_joint_keeps_its_two_directions_on_its_pivot():
+    # the same check leaves a real hinge alone, under a moving, scaling body and noise
+    a, b = hinged_pair()
+    rng = np.random.default_rng(3)
+    tracks = Tracks(frames=np.arange(80), image_size=(400, 300),
+                    polygons={"body": b + rng.normal(0, 0.5, b.shape),
+                              "limb": a + rng.normal(0, 0.5, a.shape)}, layers={})
+    piv = P.estimate_all_pivots(tracks)
+    for a_, b_ in (("limb", "body"), ("body", "limb")):
+        pair = piv.get(a_, b_)
+        assert pair.reliable and np.linalg.norm(pair.pivot - PIVOT) < 2.0
+
+
 def test_estimate_all_pivots_names_a_degenerate_feature():
     tracks = chain_tracks()
     polys = dict(tracks.polygons)
