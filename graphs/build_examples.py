@@ -304,6 +304,11 @@ def jumping_jacks():
     g.connect(v, "frames", bg, "plate")
     g.connect(t, "tracks", bg, "tracks")
     retexture(g, name, v, ex, bg, tracks=t)
+    # the roto leaves the neck and the top of the chest out, where the clean plate is a
+    # ghost of the shirt: as the exaggerated parts move apart, a gap there showed that
+    # ghost (a pale band under the chin at 66, torn collars at 21 and 45); stretched,
+    # it is the subject's own skin and shirt.  About twice Retexture's time, so only here.
+    g.set("retexture", stretch_joints=True)
     return g
 
 
