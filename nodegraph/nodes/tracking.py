@@ -1607,11 +1607,13 @@ def blend_sweeps(forward, backward, key_indices, T, apart=None, ranks=None):
 def track_features(frames_rgb, keys, layers, model: str = "similarity", background=None,
                    levels: int = 4, min_confidence: float = 0.5, max_points: int = 2000,
                    occlusion_dilate: int = 2, progress=None, articulate: bool = True,
-                   trunk_scale: float = 0.0, silhouette: float = 1.0) -> TrackResult:
+                   trunk_scale: float = 0.0, silhouette: float = 1.0,
+                   pyramids=None) -> TrackResult:
     """Track every feature over a sequence from its key polygons (issue 19).
 
-    ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 frames (index
-    0..T-1), ``keys[f]`` a dict ``frame index -> (V, 2) polygon``, ``layers[f]`` the
+    ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 (or float16)
+    frames (index 0..T-1), ``pyramids`` their :func:`luma_pyramid` of ``levels`` if
+    made already (:func:`read_tracking_frames`), ``keys[f]`` a dict ``frame index -> (V, 2) polygon``, ``layers[f]`` the
     feature's paint order (larger is nearer), ``background`` a display-referred clean
     plate or None (then estimated from a first pass: each pass tracks every feature
     forward and backward from its keys, :func:`blend_sweeps` joins them; the second pass
@@ -1631,7 +1633,8 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
         raise ValueError(f"unknown model {model!r}")
     T = len(frames_rgb)
     wrap = progress or (lambda it: it)
-    pyramids = [luma_pyramid(f, levels) for f in frames_rgb]
+    if pyramids is None:
+        pyramids = [luma_pyramid(f, levels) for f in frames_rgb]
     key_idx = {f: set(k) for f, k in keys.items()}
 
     def one_pass(bg_weight):
@@ -1831,6 +1834,30 @@ def plate_background(frames_rgb, polygons_at, background=None):
     return background, background_tolerance(sampled, background, clear), untrusted
 
 
+def read_tracking_frames(ctx, plate: Frames, background: Image | None, levels: int):
+    """:func:`read_display_frames` for :func:`track_features`: ``(frames, pyramids,
+    background or None)``, each frame's luma pyramid (:func:`luma_pyramid`) made from
+    it in float32 as it is read, the frame then kept in float16.
+
+    The display-referred frames are held all shot long (the clean plate's median and
+    the background test read them), and in float32 they were more than half the
+    tracker's memory: 25 MB a 1920x1080 frame, so a 500-frame HD shot did not fit in
+    24 GB.  float16's step is under 1/2000 over the display range, finer than an 8- or
+    10-bit source's; the median already rounds its samples to it, and the pyramids,
+    which the alignments read, are the float32 frames' own."""
+    frames, pyramids = [], []
+    for n in ctx.progress(plate.frame_numbers, desc=f"{ctx.node_id} read"):
+        rgb = frame_display_rgb(plate.frame(n))
+        pyramids.append(luma_pyramid(rgb, levels))
+        frames.append(rgb.astype(np.float16))
+    if background is None:
+        return frames, pyramids, None
+    if background.shape != frames[0].shape[:2]:
+        raise ctx.error(f"the background is {background.shape[1]}x{background.shape[0]}, "
+                        f"the plate {plate.width}x{plate.height}")
+    return frames, pyramids, frame_display_rgb(background)
+
+
 def read_display_frames(ctx, plate: Frames, background: Image | None):
     """Every plate frame and the clean plate (if given), display-referred, for a
     tracking node: ``(frames, background or None)``; a clean plate of another size is
@@ -1902,7 +1929,7 @@ class TrackFeatures(Node):
     measurements: docs/tracking.md.
     """
 
-    version = 16
+    version = 17
     inputs = (Input("plate", Frames, "the source plate"),
               Input("keys", Tracks, "key shapes: each feature's polygon at one or more "
                     "key frames, NaN (null) elsewhere"),
@@ -1942,14 +1969,14 @@ class TrackFeatures(Node):
             shapes, layers = key_shapes(keys, plate.frame_numbers, size)
         except ValueError as e:
             raise ctx.error(str(e)) from None
-        frames, bg = read_display_frames(ctx, plate, background)
+        frames, pyramids, bg = read_tracking_frames(ctx, plate, background, p["levels"])
         result = track_features(frames, shapes, layers, p["model"], bg, p["levels"],
                                 p["min_confidence"], p["max_points"],
                                 p["occlusion_dilate"],
                                 progress=lambda it: ctx.progress(it, desc=ctx.node_id),
                                 articulate=p["articulate"],
                                 trunk_scale=p["trunk_scale"],
-                                silhouette=p["silhouette"])
+                                silhouette=p["silhouette"], pyramids=pyramids)
         T = len(frames)
         for name, poly in result.polygons.items():
             lost = ~np.isfinite(poly).all(axis=(1, 2))
