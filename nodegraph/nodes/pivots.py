@@ -1634,7 +1634,7 @@ def disagreeing_directions(estimates: dict, sizes: dict) -> dict:
     out = dict(estimates)
     for (fa, fb), est in estimates.items():
         rev = estimates.get((fb, fa))
-        if rev is None or fa > fb:
+        if rev is None or fa > fb:          # (each unordered pair once)
             continue
         apart = float(np.linalg.norm(np.asarray(est.pivot) - np.asarray(rev.pivot)))
         size = min(sizes.get(fa, 0.0), sizes.get(fb, 0.0))

@@ -1613,8 +1613,8 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
 
     ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 (or float16)
     frames (index 0..T-1), ``pyramids`` their :func:`luma_pyramid` of ``levels`` if
-    made already (:func:`read_tracking_frames`), ``keys[f]`` a dict ``frame index -> (V, 2) polygon``, ``layers[f]`` the
-    feature's paint order (larger is nearer), ``background`` a display-referred clean
+    made already (:func:`read_tracking_frames`), ``keys[f]`` a dict ``frame index ->
+    (V, 2) polygon``, ``layers[f]`` the feature's paint order (larger is nearer), ``background`` a display-referred clean
     plate or None (then estimated from a first pass: each pass tracks every feature
     forward and backward from its keys, :func:`blend_sweeps` joins them; the second pass
     drops the pixels that match the clean plate the first pass's polygons give).
@@ -1850,12 +1850,7 @@ def read_tracking_frames(ctx, plate: Frames, background: Image | None, levels: i
         rgb = frame_display_rgb(plate.frame(n))
         pyramids.append(luma_pyramid(rgb, levels))
         frames.append(rgb.astype(np.float16))
-    if background is None:
-        return frames, pyramids, None
-    if background.shape != frames[0].shape[:2]:
-        raise ctx.error(f"the background is {background.shape[1]}x{background.shape[0]}, "
-                        f"the plate {plate.width}x{plate.height}")
-    return frames, pyramids, frame_display_rgb(background)
+    return frames, pyramids, _display_background(ctx, plate, background)
 
 
 def read_display_frames(ctx, plate: Frames, background: Image | None):
@@ -1864,12 +1859,18 @@ def read_display_frames(ctx, plate: Frames, background: Image | None):
     the node's error."""
     frames = [frame_display_rgb(plate.frame(n))
               for n in ctx.progress(plate.frame_numbers, desc=f"{ctx.node_id} read")]
+    return frames, _display_background(ctx, plate, background)
+
+
+def _display_background(ctx, plate: Frames, background: Image | None):
+    """A given clean plate display-referred (None: none), the node's error if it is
+    not the plate's size."""
     if background is None:
-        return frames, None
-    if background.shape != frames[0].shape[:2]:
+        return None
+    if background.shape != (plate.height, plate.width):
         raise ctx.error(f"the background is {background.shape[1]}x{background.shape[0]}, "
                         f"the plate {plate.width}x{plate.height}")
-    return frames, frame_display_rgb(background)
+    return frame_display_rgb(background)
 
 
 # ----------------------------------------------------------------------------- node

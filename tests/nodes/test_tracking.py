@@ -173,6 +173,14 @@ def test_the_node_keeps_its_frames_in_float16_and_aligns_on_the_float32_frames_p
     assert np.abs(P - P32).max() < 1e-3
     assert vertex_error(P, truth).max() < 0.1
 
+
+def test_a_clean_plate_of_another_size_is_the_node_s_error():
+    frames, truth, bg = moving_box_scene(n=4)
+    keys = keys_of({"box": truth}, [0], len(frames), {"box": 1.0})
+    small = Image({c: np.zeros((50, 60), np.float32) for c in "RGB"})
+    with pytest.raises(NodegraphError, match=r"'track'.*background is 60x50, the plate"):
+        run_node(plate_of(frames), keys, background=small)
+
 def test_warp_inverse_and_level_change_match_the_matrix_algebra():
     rng = np.random.default_rng(3)
     for _ in range(50):
