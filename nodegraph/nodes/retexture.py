@@ -297,8 +297,8 @@ def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64, rounding=No
     ``stack`` is an array or a sequence of ``S`` ``(H, W, C)`` frames (then no copy of
     them all is made); with ``rounding`` (a dtype, e.g. float16) the samples are first
     rounded to it, as a stack stored in it would be.  Returns ``(median (H, W, C)
-    float32, seen (H, W) bool)``; pixels never clear are 0 and ``seen`` False.  Works in bands of ``rows`` rows so the float32
-    temporaries stay small; unclear samples sort to the end (+inf), so the median of
+    float32, seen (H, W) bool)``; pixels never clear are 0 and ``seen`` False.  Works
+    in bands of ``rows`` rows so the float32 temporaries stay small; unclear samples sort to the end (+inf), so the median of
     the ``n`` clear ones is the mean of sorted entries ``(n-1)//2`` and ``n//2``.
     """
     S = len(stack)
@@ -308,7 +308,8 @@ def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64, rounding=No
 
     def band_median(y0):
         y1 = min(H, y0 + rows)
-        bands = [f[y0:y1] if rounding is None else f[y0:y1].astype(rounding) for f in stack]
+        bands = [f[y0:y1] if rounding is None else f[y0:y1].astype(rounding, copy=False)
+                 for f in stack]
         x = np.stack(bands).astype(np.float32, copy=False)
         x[~clear[:, y0:y1]] = np.inf
         x.sort(axis=0)

@@ -203,8 +203,8 @@ def attach_to_dolls(g: nx.Graph, decisions: list[PairDecision], attach: str = "d
     middle of the two parts' overlap (the placeholder pivot of a pair that does not
     turn, whose swing stays near zero, or whose two directions disagree on where the
     joint is: EstimatePivots' ``disagreeing_directions``).  Each attachment is a
-    warning naming the part, its score, Q and the threshold.  ``attach="none"`` keeps the subjects apart
-    and warns, for each pair of subjects left unjoined, with their best pair (issue 18
+    warning naming the part, its score, Q and the threshold.  ``attach="none"`` keeps
+    the subjects apart and warns, for each pair of subjects left unjoined, with their best pair (issue 18
     item 4: never fail silently).
     """
     if attach not in ATTACH:

@@ -1614,8 +1614,8 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     ``frames_rgb`` is a list of ``(H, W, 3)`` display-referred float32 (or float16)
     frames (index 0..T-1), ``pyramids`` their :func:`luma_pyramid` of ``levels`` if
     made already (:func:`read_tracking_frames`), ``keys[f]`` a dict ``frame index ->
-    (V, 2) polygon``, ``layers[f]`` the feature's paint order (larger is nearer), ``background`` a display-referred clean
-    plate or None (then estimated from a first pass: each pass tracks every feature
+    (V, 2) polygon``, ``layers[f]`` the feature's paint order (larger is nearer),
+    ``background`` a display-referred clean plate or None (then estimated from a first pass: each pass tracks every feature
     forward and backward from its keys, :func:`blend_sweeps` joins them; the second pass
     drops the pixels that match the clean plate the first pass's polygons give).
     ``progress(iterable)`` wraps the frame loops.  With ``articulate`` the parts'

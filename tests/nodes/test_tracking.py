@@ -147,20 +147,19 @@ def test_keys_pass_through_exactly_and_no_jump_beside_them():
     assert (step - true_step).max() < 0.6
 
 
-
 def test_the_node_keeps_its_frames_in_float16_and_aligns_on_the_float32_frames_pyramids():
     frames, truth, bg = moving_box_scene(n=6)
     plate = plate_of(frames)
     cls = ng.registry()["TrackFeatures"]
     held, pyramids, clean = T.read_tracking_frames(_Ctx(cls, {}), plate, None, levels=4)
     assert clean is None and len(held) == len(pyramids) == 6
-    for n, f16, pyr in zip(plate.frame_numbers, held, pyramids):
-        full = T.frame_display_rgb(plate.frame(n))
-        assert f16.dtype == np.float16 and f16.nbytes * 2 == full.nbytes
+    full = [T.frame_display_rgb(plate.frame(n)) for n in plate.frame_numbers]
+    for f16, f32, pyr in zip(held, full, pyramids):
+        assert f16.dtype == np.float16 and f16.shape == f32.shape
         # float16's step over the display range is under 1/2000, finer than 8 or 10 bits
-        assert np.abs(f16.astype(np.float32) - full).max() <= 1 / 2048
+        assert np.abs(f16.astype(np.float32) - f32).max() <= 1 / 2048
         # what the alignments read is the float32 frame's own pyramid, bit for bit
-        for a, b in zip(pyr, T.luma_pyramid(full, 4)):
+        for a, b in zip(pyr, T.luma_pyramid(f32, 4)):
             assert np.array_equal(a, b)
     # the node's tracks from them are the float32 frames' tracks to a thousandth of a
     # pixel here (background estimated, so the plate's median and background test read
@@ -168,7 +167,6 @@ def test_the_node_keeps_its_frames_in_float16_and_aligns_on_the_float32_frames_p
     keys = keys_of({"box": truth}, [0], len(frames), {"box": 1.0})
     P = run_node(plate, keys).polygons["box"]
     shapes, layers = T.key_shapes(keys, plate.frame_numbers, (plate.width, plate.height))
-    full = [T.frame_display_rgb(plate.frame(n)) for n in plate.frame_numbers]
     P32 = T.track_features(full, shapes, layers).polygons["box"]
     assert np.abs(P - P32).max() < 1e-3
     assert vertex_error(P, truth).max() < 0.1
@@ -180,6 +178,7 @@ def test_a_clean_plate_of_another_size_is_the_node_s_error():
     small = Image({c: np.zeros((50, 60), np.float32) for c in "RGB"})
     with pytest.raises(NodegraphError, match=r"'track'.*background is 60x50, the plate"):
         run_node(plate_of(frames), keys, background=small)
+
 
 def test_warp_inverse_and_level_change_match_the_matrix_algebra():
     rng = np.random.default_rng(3)
