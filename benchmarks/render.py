@@ -28,6 +28,12 @@ Measured 2026-12-15 (load 8.6, --frames 8 --repeats 3), Retexture version 2: pol
 1.01 s/frame wall (0.39 CPU), matte 1.61 wall (0.63 CPU); matte / polygons 1.60 wall,
 1.63 CPU (goal <= 2, issue 15).
 
+Measured 2026-12-17 (load 1.1, defaults), Retexture version 12 against version 11 in
+the same session: matte 1.014 against 1.016 s/frame wall (1.299 against 1.310 CPU),
+unchanged; matte / polygons 2.00 and 2.11 wall (1.69, 1.79 CPU) against 1.91 (1.58):
+mode="polygons" itself moved by 10% between the runs, so the wall ratio sits at the
+goal within the machine's noise.
+
 Measured 2026-12-16 (load 5.7, --frames 6 --repeats 2), Retexture version 5 (texel
 alpha, attached matte, the key for every texture row): polygons 0.47 s/frame wall (0.42
 CPU), matte 0.83 wall (0.78 CPU); matte / polygons 1.76 wall, 1.84 CPU.

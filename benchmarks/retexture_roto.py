@@ -19,6 +19,10 @@ Version 6 (2026-12-16): the same at defaults; with stretch_joints 38.8/41.5/36.7
 Version 10 (2026-12-16, the difference key on display-referred values, 0.02/0.09):
 matte 38.8/41.7/36.8 dB (worst frames 37.1/40.0/34.9), against 39.0/41.7/36.9 with
 the linear key in the same session; edge error 0.018 (closed form), 0.206 (guided).
+Version 12 (2026-12-17, the rim continued a pixel inside the polygons' edges where
+one part's map carries a pixel and where forward skinning is inverted): matte
+38.9/41.7/36.8 dB (worst frames 37.1/40.0/34.9); with ``--stretch-joints``
+38.6/41.4/36.6 against 38.7/41.5/36.6 for version 11 in the same session.
 A short plate is harder: ``--length 10`` (3 frames scored, the clean plate from 10)
 gives matte 30.2/40.9/35.3 dB: the -3 px case misses its goal, as more of the
 background behind the subject is never seen.  Also the
@@ -27,7 +31,7 @@ matte's accuracy on one frame: mean alpha error over the edge pixels for the
 closed-form refinement and the guided filter.
 
     python benchmarks/retexture_roto.py [--width 960 --height 540] [--length 40]
-        [--every 4] [--errors -3,0,3]
+        [--every 4] [--errors -3,0,3] [--stretch-joints]
 """
 
 from __future__ import annotations
@@ -86,6 +90,8 @@ def main(argv=None) -> None:
     ap.add_argument("--length", type=int, default=40)
     ap.add_argument("--every", type=int, default=4, help="render every n-th frame")
     ap.add_argument("--errors", default="-3,0,3", help="roto errors, px")
+    ap.add_argument("--stretch-joints", action="store_true",
+                    help="mode=matte with stretch_joints (the real shot's graph sets it)")
     args = ap.parse_args(argv)
     rows = list(range(1, args.length, args.every))
     print(f"walker {args.width}x{args.height}, {args.length} frames, Exaggerate 1.5; "
@@ -94,7 +100,8 @@ def main(argv=None) -> None:
         scene = RoughRotoWalker(args.length, args.width, args.height, err)
         for mode in ("polygons", "matte"):
             t0 = time.perf_counter()
-            r = Retexturer(scene.plate, scene.tracks, scene.poses, mode=mode)
+            extra = {"stretch_joints": True} if mode == "matte" and args.stretch_joints else {}
+            r = Retexturer(scene.plate, scene.tracks, scene.poses, mode=mode, **extra)
             sq, per = [], []
             for k in rows:
                 out = r.render(k).stack("RGB").astype(np.float64)

@@ -306,6 +306,42 @@ def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     return area, outline
 
 
+def rim_beyond_polygons(alpha, cover, floor: float = 0.15) -> np.ndarray:
+    """The subject's alpha over the share of each pixel its polygons leave: ``r`` in
+    ``a = c + (1 - c) r`` (the rim a rough roto misses: hair, clothing, a hand), with
+    ``a`` the subject matte and ``c`` the polygons' union coverage, so
+    ``r = (a - c) / (1 - c)``; 0 inside the polygons, and where ``a - c`` is under
+    ``floor`` (the matte's own edge error, not a rim).  Returns float32 (h, w).
+    """
+    a = np.asarray(alpha, np.float32)
+    c = np.asarray(cover, np.float32)
+    return np.where((c < 1.0) & (a - c >= floor),
+                    np.clip((a - c) / np.maximum(1.0 - c, 1e-6), 0.0, 1.0),
+                    0.0).astype(np.float32)
+
+
+def rim_continued_inside(alpha, cover, floor: float = 0.15) -> np.ndarray:
+    """:func:`rim_beyond_polygons` made continuous across the polygons' edges, for a
+    bilinear sample taken by a part's own rigid map.
+
+    Where more than half of a pixel is covered (inside the polygons too, within 1 px
+    of their edge) and the rim there is 0 (undefined inside; under ``floor`` on a
+    pixel nearly covered, since there ``a - c`` is small even where the subject
+    goes on), it is the least rim of the 3x3 neighbours at most half covered: the
+    subject goes on past the edge only where every neighbour beyond says so.  A
+    bilinear sample between an edge pixel and the one inside then reads the rim, not
+    a blend of it with 0: where the subject goes on past a polygon drawn inside it (a
+    rough roto's torso side), that blend left a dotted seam of the background along
+    the polygon's edge once it moved.  Deeper inside, 0.  Returns float32 (h, w).
+    """
+    rim = rim_beyond_polygons(alpha, cover, floor)
+    held = np.asarray(cover, np.float32) <= 0.5
+    beyond = cv2.erode(np.where(held, rim, 2.0).astype(np.float32),
+                       np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    fill = np.where(~held & (beyond <= 1.0), beyond, 0.0)
+    return np.maximum(rim, fill).astype(np.float32)
+
+
 def corner_coefficient(polygon) -> float:
     """``k`` of the area of a mitred offset: offsetting a polygon by ``e`` px changes its
     area by ``perimeter e + k e^2``, ``k = sum tan(turn_i / 2)`` over its corners (turns

@@ -19,7 +19,8 @@ from .affine import affine_points
 from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
                     grow_colour, offset_for_area, offset_polygon, polygon_distance,
                     inverse_skinning, joint_skinning_weights, polygon_perimeter,
-                    rim_widths, skinning_weights, subject_matte)
+                    rim_beyond_polygons, rim_continued_inside, rim_widths, skinning_weights,
+                    subject_matte)
 from .pose import _rot
 from .raster import (BBox, coverage_in_box, dilate_mask, disk, over, polygon_bbox,
                      polygons_mask)
@@ -1247,16 +1248,15 @@ class Retexturer:
         clean = self.background[box.slices]
         premult = np.where(alpha[..., None] > 0, got["plate"] - (1.0 - alpha[..., None]) * clean,
                            0.0)
-        # the matte beyond the polygons: over their coverage c what the matte has more,
-        # (a - c) / (1 - c), is the rim the polygons miss (rough roto, hair, clothing)
-        cover = got["cover"]
-        # (less than RIM_FLOOR beyond is the matte's own edge error, not a rim: it would
-        # paint a faint copy of the old edge; the keyed edge is off by 0.02 on average
-        # on the walker, with a tail to ~0.1; a rim the roto missed is ~1)
-        rim = np.where((cover < 1.0) & (alpha - cover >= RIM_FLOOR),
-                       np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6), 0.0, 1.0),
-                       0.0).astype(np.float32)
+        # the matte beyond the polygons (rough roto, hair, clothing; less than RIM_FLOOR
+        # is the matte's own edge error, not a rim: it would paint a faint copy of the
+        # old edge; the keyed edge is off by 0.02 on average on the walker, with a tail
+        # to ~0.1; a rim the roto missed is ~1), and the same continued across the
+        # polygons' edges for a part's own rigid map (:func:`.matte.rim_continued_inside`)
+        rim = rim_beyond_polygons(alpha, got["cover"], RIM_FLOOR)
+        rim_rigid = rim_continued_inside(alpha, got["cover"], RIM_FLOOR)
         scale = np.where(alpha > 0, rim / np.maximum(alpha, 1e-6), 0.0)[..., None]
+        scale_rigid = np.where(alpha > 0, rim_rigid / np.maximum(alpha, 1e-6), 0.0)[..., None]
         # ownership is read only where a rim is (bilinear: and a pixel round it)
         where = dilate_mask(rim > 0, 1) > 0
         weights = np.zeros(got["distances"].shape, np.float32)
@@ -1290,6 +1290,8 @@ class Retexturer:
                                                   max(self.blend, 1e-3)).T
         return {"box": box, "alpha": alpha, "premult": premult.astype(np.float32),
                 "rim": rim, "rim_premult": (premult * scale).astype(np.float32),
+                "rim_rigid": rim_rigid,
+                "rim_rigid_premult": (premult * scale_rigid).astype(np.float32),
                 "order": order, "weights": weights, "skin": skin,
                 "attach": got["attach"]}
 
@@ -1422,8 +1424,18 @@ class Retexturer:
                                            [m for _, m in maps], xs + box.x0 + 0.5,
                                            ys + box.y0 + 0.5)
             mx, my = mx - 0.5 - sbox.x0, my - 0.5 - sbox.y0
-            alpha = remap_points(src["rim"], mx, my) * support
+            alpha = remap_points(src["rim"], mx, my)
             fore_w = remap_points(src["rim_premult"], mx, my).reshape(len(ys), -1)
+            # (where one part's rigid map carries the pixel, the rim continued inside
+            # its polygon's edge: a polygon edge within the subject leaves no seam; a
+            # blend of maps (a joint's gap opening) samples points that moved apart,
+            # and there the polygons' own edge is what the gap opened from)
+            rigid = np.nonzero(weights.max(axis=0) >= 0.98)[0]
+            if len(rigid):
+                alpha[rigid] = remap_points(src["rim_rigid"], mx[rigid], my[rigid])
+                fore_w[rigid] = remap_points(src["rim_rigid_premult"], mx[rigid],
+                                             my[rigid]).reshape(len(rigid), -1)
+            alpha = alpha * support
             # share of each pixel whose source point the same parts own in the base
             # frame: another part's (hidden there, or that part's rim) is not this
             # pixel's texture, that share of the warp is dropped
@@ -1466,8 +1478,8 @@ class Retexturer:
             share = np.clip(w_src[moving].sum(axis=0), 0.0, 1.0)
             # (the rim: a source point inside a polygon moves rigidly with its part,
             # into that part's edited polygon, whose layer shows it)
-            inv_alpha = remap_points(src["rim"], ix, iy) * share
-            inv_fore = remap_points(src["rim_premult"], ix, iy) * share[:, None]
+            inv_alpha = remap_points(src["rim_rigid"], ix, iy) * share
+            inv_fore = remap_points(src["rim_rigid_premult"], ix, iy) * share[:, None]
             # (only where the backward blend tore: it found no subject there)
             # (and where the weights there blend a jointed pair, or one part: a blend of
             # parts not jointed is bilinear sampling across the cut between their
@@ -1637,7 +1649,11 @@ class Retexture(Node):
     shin and does not tear), the source point the weighted blend of the parts' maps
     output -> source of the base frame.  Weights in the output frame make the mapping
     backward in one pass, so every output pixel gets a value: no holes; a warped
-    sample whose source point another part owns in the base frame is dropped.  With
+    sample whose source point another part owns in the base frame is dropped.  Where
+    one part's map alone carries a pixel, and where forward skinning is inverted
+    (below), the rim is read continued a pixel inside the polygons' edges
+    (:func:`.matte.rim_continued_inside`), so a polygon edge within the subject (a
+    rough roto's torso side) leaves no dotted seam of the clean plate.  With
     ``stretch_joints`` (off by default: it about doubles mode="matte"'s time at
     1920x1080), where a joint's gap opens far, that tears (a neck under a head turned
     away: its pixels, nearer the arms' polygons, went partly with the arms), so from
@@ -1651,7 +1667,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 11
+    version = 12
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),

@@ -6,7 +6,8 @@ import pytest
 from nodegraph.nodes.matte import (blended_source_points, corner_coefficient,
                                    difference_matte, display_referred, inverse_skinning, joint_skinning_weights, offset_for_area,
                                    offset_polygon, polygon_distance, projection_matte,
-                                   rim_widths, skinning_weights)
+                                   rim_beyond_polygons, rim_continued_inside, rim_widths,
+                                   skinning_weights)
 from nodegraph.nodes.raster import BBox, coverage_in_box
 from nodegraph.nodes.retexture import remap_points
 
@@ -168,3 +169,36 @@ def test_inverse_skinning_stretches_a_gap_far_without_a_tear():
     assert np.allclose(sy[oy >= 60.5], oy[oy >= 60.5], atol=0.05)
     gap = (oy > 30.0) & (oy < 54.0)                       # the stretched ramp
     assert np.all((sy[gap] > 54.0) & (sy[gap] < 60.0))
+
+
+def test_the_rim_continued_inside_leaves_no_seam_where_a_polygon_edge_moves_in_the_subject():
+    """A subject drawn 3 px beyond its polygon on every side, the polygon moved rigidly
+    by a fraction of a pixel: the output's layer coverage c' plus what the rim gives
+    the rest, sampled bilinearly where the move takes each pixel from, must be the
+    whole subject along the polygon's edge.  The rim beyond the polygons alone (0
+    inside, and 0 where a pixel is so nearly covered that a - c is under the floor)
+    leaves a dotted seam there: background through up to an eighth of a pixel."""
+    h, w = 40, 64
+    full = BBox(0, 0, w, h)
+    subject = coverage_in_box(rect(10, 8, 40, 24), full)
+    poly = rect(13.3, 11.3, 34, 18)
+    cover = coverage_in_box(poly, full)
+    ys, xs = np.mgrid[0:h, 0:w]
+    worst = {}
+    for name, rim in (("beyond", rim_beyond_polygons(subject, cover)),
+                      ("continued", rim_continued_inside(subject, cover))):
+        least = 1.0
+        for dx, dy in ((0.25, 0.0), (0.5, 0.3), (-0.4, 0.15), (0.1, -0.45)):
+            moved = coverage_in_box(poly + [dx, dy], full)
+            r = remap_points(rim, (xs - dx).ravel(), (ys - dy).ravel()).reshape(h, w)
+            total = moved + (1.0 - moved) * r
+            # the polygon's edge and a pixel either side of it, all inside the subject
+            edge = (coverage_in_box(rect(12.3 + dx, 10.3 + dy, 36, 20), full) >= 1.0) & \
+                (coverage_in_box(rect(14.3 + dx, 12.3 + dy, 32, 16), full) <= 0.0)
+            least = min(least, float(total[edge].min()))
+        worst[name] = least
+    assert worst["beyond"] < 0.9
+    assert worst["continued"] > 0.999
+    # and a polygon drawn on the subject's outline has no rim to continue
+    exact = coverage_in_box(rect(10, 8, 40, 24), full)
+    assert rim_continued_inside(subject, exact).max() == 0.0
