@@ -291,6 +291,29 @@ def colour_channels(channel_names) -> list[str]:
     return names
 
 
+def masked_median_box(stack, clear: np.ndarray, y0: int, y1: int, x0: int = 0,
+                      x1: int | None = None, step: int = 1, rounding=None) -> np.ndarray:
+    """:func:`masked_temporal_median` over rows ``y0:y1:step`` and columns
+    ``x0:x1:step`` only ((h, w, C) float32; 0 where no sample is clear).  A pixel's
+    median depends on its own samples alone, so the boxes of a tiling give, bit for
+    bit, the median of the whole frame."""
+    S = len(stack)
+    C = stack[0].shape[2]
+    sl = (slice(y0, y1, step), slice(x0, x1, step))
+    bands = [f[sl] if rounding is None else f[sl].astype(rounding, copy=False)
+             for f in stack]
+    x = np.stack(bands).astype(np.float32, copy=False)
+    mask = clear[(slice(None),) + sl]
+    x[~mask] = np.inf
+    x.sort(axis=0)
+    n = mask.sum(axis=0)[None, ..., None]
+    lo = np.take_along_axis(x, np.maximum((n - 1) // 2, 0).repeat(C, -1), 0)[0]
+    hi = np.take_along_axis(x, np.maximum(n // 2, 0).clip(max=S - 1).repeat(C, -1), 0)[0]
+    band = 0.5 * (lo + hi)
+    band[~np.isfinite(band)] = 0.0
+    return band
+
+
 def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64, rounding=None):
     """Per-pixel median of ``stack`` ``(S, H, W, C)`` over the samples where ``clear``
     ``(S, H, W)`` is True (docs/thesis.md item 24).
@@ -299,31 +322,20 @@ def masked_temporal_median(stack, clear: np.ndarray, rows: int = 64, rounding=No
     them all is made); with ``rounding`` (a dtype, e.g. float16) the samples are first
     rounded to it, as a stack stored in it would be.  Returns ``(median (H, W, C)
     float32, seen (H, W) bool)``; pixels never clear are 0 and ``seen`` False.  Works
-    in bands of ``rows`` rows so the float32 temporaries stay small; unclear samples sort to the end (+inf), so the median of
-    the ``n`` clear ones is the mean of sorted entries ``(n-1)//2`` and ``n//2``.
+    in bands of ``rows`` rows so the float32 temporaries stay small
+    (:func:`masked_median_box`); unclear samples sort to the end (+inf), so the median
+    of the ``n`` clear ones is the mean of sorted entries ``(n-1)//2`` and ``n//2``.
     """
-    S = len(stack)
     H, W, C = stack[0].shape
     med = np.zeros((H, W, C), np.float32)
-    count = clear.sum(axis=0)
 
     def band_median(y0):
         y1 = min(H, y0 + rows)
-        bands = [f[y0:y1] if rounding is None else f[y0:y1].astype(rounding, copy=False)
-                 for f in stack]
-        x = np.stack(bands).astype(np.float32, copy=False)
-        x[~clear[:, y0:y1]] = np.inf
-        x.sort(axis=0)
-        n = count[y0:y1][None, ..., None]
-        lo = np.take_along_axis(x, np.maximum((n - 1) // 2, 0).repeat(C, -1), 0)[0]
-        hi = np.take_along_axis(x, np.maximum(n // 2, 0).clip(max=S - 1).repeat(C, -1), 0)[0]
-        band = 0.5 * (lo + hi)
-        band[~np.isfinite(band)] = 0.0
-        med[y0:y1] = band
+        med[y0:y1] = masked_median_box(stack, clear, y0, y1, rounding=rounding)
 
     # (bands are independent, and numpy's sort lets go of the GIL)
     thread_map(band_median, range(0, H, rows))
-    return med, count > 0
+    return med, clear.any(axis=0)
 
 
 def inpaint_holes(image: np.ndarray, holes: np.ndarray, radius: int = 5) -> np.ndarray:

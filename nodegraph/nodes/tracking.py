@@ -23,6 +23,7 @@ Plain numpy/cv2 functions first, the ``TrackFeatures`` node last.
 from __future__ import annotations
 
 import copy
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -32,7 +33,8 @@ from ..graph.node import Input, Node, Output, Param
 from ..graph.threads import thread_map
 from ..graph.types import Frames, Image, Tracks
 from .raster import fill_polygons
-from .retexture import colour_channels, masked_temporal_median, spaced_indices
+from .retexture import (colour_channels, masked_median_box, masked_temporal_median,
+                        spaced_indices)
 from .synthetic import linear_to_srgb
 
 MODELS = ("similarity", "affine", "perspective")
@@ -616,9 +618,14 @@ def background_weight_of(frames_rgb, background, tolerance: float, untrusted=Non
     full-resolution crop (zero outside the frame), what the trackers' ``bg_weight``
     takes; ``background``, ``tolerance`` and ``untrusted`` as
     :func:`plate_background` returns them."""
+    def plate(x0, y0, x1, y1):
+        if isinstance(background, MedianPlate):
+            return background.crop(x0, y0, x1, y1)
+        return _crop(background, x0, y0, x1, y1)
+
     def fn(t, x0, y0, x1, y1):
         return background_weight(
-            _crop(frames_rgb[t], x0, y0, x1, y1), _crop(background, x0, y0, x1, y1),
+            _crop(frames_rgb[t], x0, y0, x1, y1), plate(x0, y0, x1, y1),
             tolerance, None if untrusted is None else _crop(untrusted, x0, y0, x1, y1))
     return fn
 
@@ -627,15 +634,18 @@ def background_tolerance(frames_rgb, background, clear_masks) -> float:
     """Median colour distance of the frames' clear (background) pixels from the clean
     plate: the noise floor the background test scales with (at least 1/255)."""
     ds = []
+    # every 4th pixel both ways is plenty for a median
+    plate = background.subsampled(4) if isinstance(background, MedianPlate) \
+        else background[::4, ::4]
     for rgb, clear in zip(frames_rgb, clear_masks):
-        # every 4th pixel both ways is plenty for a median
-        d = np.sqrt(((rgb[::4, ::4].astype(np.float32) - background[::4, ::4]) ** 2).sum(-1))
+        d = np.sqrt(((rgb[::4, ::4].astype(np.float32) - plate) ** 2).sum(-1))
         ds.append(d[clear[::4, ::4]])
     d = np.concatenate(ds) if ds else np.zeros(1)
     return max(float(np.median(d)) if len(d) else 0.0, 1.0 / 255)
 
 
-def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: int = 25):
+def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: int = 25,
+                        lazy: bool = False):
     """A clean plate (H, W, 3) display-referred: the temporal median over frames where
     no (dilated) tracked polygon covers the pixel (the method of
     retexture.background_plate, on the tracker's own first-pass polygons; without its
@@ -644,7 +654,8 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
     inpainted: :func:`plate_background` never trusts the plate there (it was clear in
     under ``MIN_CLEAR_SHARE`` of the samples), so an inpainted value would never be
     read, and at 1920x1080 the inpainting was a quarter of this function's time.
-    Also returns the clear masks of the sampled frames and their indices."""
+    Also returns the clear masks of the sampled frames and their indices.  With
+    ``lazy`` the plate is a :class:`MedianPlate`, computed where it is read."""
     pick = spaced_indices(len(frames_rgb), samples)
     Hh, Ww = frames_rgb[0].shape[:2]
     clear = np.empty((len(pick), Hh, Ww), bool)
@@ -657,9 +668,94 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
     # held them: in float32 the synthetic walker behind a post tracked to 0.503-0.519 px
     # over four runs against 0.484-0.488 (one part-frame's choice flipped, no better
     # plate), and the real shot's p90 to 14.2-15.7 px against 13.9-14.5
-    med, _ = masked_temporal_median([frames_rgb[i] for i in pick], clear,
-                                    rounding=np.float16)
+    sampled = [frames_rgb[i] for i in pick]
+    if lazy:
+        return MedianPlate(sampled, clear, rounding=np.float16), clear, pick
+    med, _ = masked_temporal_median(sampled, clear, rounding=np.float16)
     return med, clear, pick
+
+
+class MedianPlate:
+    """The clean plate :func:`estimate_background` estimates (the masked temporal
+    median of the sampled frames), computed tile by tile (``BG_TILE``) where it is
+    first read, bit for bit the whole frame's (:func:`.retexture.masked_median_box`).
+
+    The tracker reads the plate only round the parts (:func:`background_weight_of`)
+    and at every 4th pixel for its noise floor (:meth:`subsampled`); at 1920x1080,
+    with the parts on a fifth of the frame, the whole median was a third of the
+    two-pass tracker's time.  :meth:`prepare` computes the tiles round given boxes on
+    :func:`.threads.thread_map`'s threads; ``np.asarray`` gives the whole plate.
+    """
+
+    def __init__(self, samples, clear: np.ndarray, rounding=None, tile: int | None = None):
+        self.samples, self.clear, self.rounding = samples, clear, rounding
+        self.tile = int(tile or BG_TILE)
+        H, W, C = samples[0].shape
+        self.shape = (H, W, C)
+        self._full = np.zeros(self.shape, np.float32)
+        self._done = np.zeros((-(-H // self.tile), -(-W // self.tile)), bool)
+        self._sub: dict[int, np.ndarray] = {}
+        self._lock = threading.Lock()
+
+    def _runs(self, x0, y0, x1, y1) -> list[tuple[int, int, int]]:
+        """The runs ``(tile row, first tile, end tile)`` not yet computed under a box."""
+        H, W, _ = self.shape
+        n = self.tile
+        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+        if cx1 <= cx0 or cy1 <= cy0:
+            return []
+        runs = []
+        c0, c1 = cx0 // n, (cx1 - 1) // n + 1
+        for r in range(cy0 // n, (cy1 - 1) // n + 1):
+            todo = np.nonzero(~self._done[r, c0:c1])[0]
+            if len(todo):
+                runs.append((r, c0 + int(todo[0]), c0 + int(todo[-1]) + 1))
+        return runs
+
+    def _compute(self, run) -> None:
+        r, a, b = run
+        H, W, _ = self.shape
+        n = self.tile
+        Y0, Y1, X0, X1 = r * n, min(H, (r + 1) * n), a * n, min(W, b * n)
+        self._full[Y0:Y1, X0:X1] = masked_median_box(self.samples, self.clear, Y0, Y1, X0,
+                                                     X1, rounding=self.rounding)
+        self._done[r, a:b] = True
+
+    def prepare(self, boxes) -> None:
+        """Compute, on threads, the tiles under ``boxes`` ``(x0, y0, x1, y1)``."""
+        tiles = np.zeros_like(self._done)
+        for x0, y0, x1, y1 in boxes:
+            for r, a, b in self._runs(int(x0), int(y0), int(x1), int(y1)):
+                tiles[r, a:b] = True
+        runs = []
+        for r in range(tiles.shape[0]):
+            cols = np.nonzero(tiles[r])[0]
+            if len(cols):
+                # (contiguous runs: one median call each)
+                for run in np.split(cols, np.nonzero(np.diff(cols) > 1)[0] + 1):
+                    runs.append((r, int(run[0]), int(run[-1]) + 1))
+        with self._lock:
+            thread_map(self._compute, runs)
+
+    def crop(self, x0, y0, x1, y1) -> np.ndarray:
+        """The plate over a full-resolution box (zero outside the frame), as ``_crop``."""
+        with self._lock:
+            for run in self._runs(x0, y0, x1, y1):
+                self._compute(run)
+        return _crop(self._full, x0, y0, x1, y1)
+
+    def subsampled(self, step: int) -> np.ndarray:
+        """The plate at every ``step``-th pixel both ways (``plate[::step, ::step]``)."""
+        if step not in self._sub:
+            H = self.shape[0]
+            self._sub[step] = masked_median_box(self.samples, self.clear, 0, H, 0, None,
+                                                step=step, rounding=self.rounding)
+        return self._sub[step]
+
+    def __array__(self, dtype=None, copy=None):
+        H, W, _ = self.shape
+        self.prepare([(0, 0, W, H)])
+        return self._full if dtype is None else self._full.astype(dtype)
 
 
 @dataclass
@@ -1661,7 +1757,10 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     if background is None:
         first = one_pass(None)
         background, tol, untrusted = plate_background(
-            frames_rgb, lambda i: [p[i] for p in first.polygons.values()])
+            frames_rgb, lambda i: [p[i] for p in first.polygons.values()], lazy=True)
+        # (the tiles the second pass will read, round the first pass's parts, on the
+        # threads before its sweeps fork: what else it reads is computed as read)
+        background.prepare(_part_boxes(first.polygons, PLATE_MARGIN))
     else:
         background, tol, untrusted = plate_background(
             frames_rgb, lambda i: [k[i] for k in keys.values() if i in k], background)
@@ -1669,6 +1768,24 @@ def track_features(frames_rgb, keys, layers, model: str = "similarity", backgrou
     if articulate and len(keys) > 1:
         result = articulated_result(one_pass.tracker, result)
     return result
+
+
+#: px round the first pass's parts within which the second pass's clean plate is
+#: computed before its sweeps (farther, a tile is computed where it is read)
+PLATE_MARGIN = 32
+
+
+def _part_boxes(polygons: dict, margin: float) -> list:
+    """``(x0, y0, x1, y1)`` round every tracked polygon of every frame, grown by
+    ``margin`` px."""
+    boxes = []
+    for P in polygons.values():
+        P = np.asarray(P, np.float64)
+        ok = np.isfinite(P).all(axis=(1, 2))
+        if ok.any():
+            lo, hi = np.floor(P[ok].min(axis=1)) - margin, np.ceil(P[ok].max(axis=1)) + margin
+            boxes += [tuple(int(v) for v in (*a, *b)) for a, b in zip(lo, hi)]
+    return boxes
 
 
 def _sweep_in_child(tracker, order, conn) -> None:
@@ -1805,7 +1922,7 @@ BG_TILE = 64
 MIN_CLEAR_SHARE = 0.2
 
 
-def plate_background(frames_rgb, polygons_at, background=None):
+def plate_background(frames_rgb, polygons_at, background=None, lazy: bool = False):
     """The clean plate, the colour distance under which a pixel matches it, and where
     the plate can be trusted.
 
@@ -1817,14 +1934,16 @@ def plate_background(frames_rgb, polygons_at, background=None):
     by the sides), the few frames the polygons leave clear are mostly the subject's own
     rim the rough polygons missed, so their median is a ghost of the subject, and a
     background test against it would throw the subject's own pixels away.  A given
-    plate is trusted everywhere.  Returns ``(background (H, W, 3) float32, tolerance,
-    untrusted (H, W) float32, 1 where it is not trusted, or None)``."""
+    plate is trusted everywhere.  Returns ``(background (H, W, 3) float32 (with
+    ``lazy``, an estimated one as a :class:`MedianPlate`), tolerance, untrusted (H, W)
+    float32, 1 where it is not trusted, or None)``."""
     T = len(frames_rgb)
     H, W = frames_rgb[0].shape[:2]
     untrusted = None
     if background is None:
         dilate = max(3, int(round(0.008 * max(H, W))))
-        background, clear, pick = estimate_background(frames_rgb, polygons_at, dilate)
+        background, clear, pick = estimate_background(frames_rgb, polygons_at, dilate,
+                                                      lazy=lazy)
         untrusted = (clear.sum(axis=0) < MIN_CLEAR_SHARE * len(pick)).astype(np.float32)
     else:
         background = np.asarray(background, np.float32)

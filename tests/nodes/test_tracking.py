@@ -994,3 +994,30 @@ def test_the_walker_passing_behind_a_post_is_lost_there_and_found_again_in_place
           f"max {e.max():.2f} px")
     assert behind >= 20
     assert e.mean() <= 0.5
+
+
+def test_the_clean_plate_computed_where_it_is_read_is_the_whole_median_bit_for_bit():
+    """MedianPlate, the tracker's estimated clean plate computed tile by tile where it
+    is read: any crop (inside the frame or over its edge), any prepared boxes and the
+    every-4th-pixel plate equal the whole masked median, and only the tiles read are
+    computed."""
+    from nodegraph.nodes.retexture import masked_temporal_median
+    from nodegraph.nodes.tracking import MedianPlate
+    rng = np.random.default_rng(3)
+    H, W, S = 150, 230, 7
+    frames = [rng.random((H, W, 3)).astype(np.float16) for _ in range(S)]
+    clear = rng.random((S, H, W)) > 0.4
+    clear[:, 10:30, 40:90] = False                    # never clear: 0
+    whole, _ = masked_temporal_median(frames, clear, rounding=np.float16)
+    plate = MedianPlate(frames, clear, rounding=np.float16, tile=32)
+    got = plate.crop(-5, 20, 50, 61)
+    assert plate._done.sum() == 2 * 2                 # two tile rows, two tile columns
+    want = np.zeros((41, 55, 3), np.float32)
+    want[:, 5:] = whole[20:61, 0:50]
+    assert np.array_equal(got, want)
+    plate.prepare([(100, 100, 229, 149), (-20, -20, 5, 5)])
+    assert np.array_equal(plate.crop(200, 120, 260, 170)[:30, :30], whole[120:150, 200:230])
+    assert np.array_equal(plate.subsampled(4), whole[::4, ::4])
+    assert not plate._done.all()
+    assert np.array_equal(np.asarray(plate), whole) and plate._done.all()
+    assert not whole[10:30, 40:90].any()
