@@ -12,11 +12,18 @@ Public API::
     ng.run("my.json", frames="1001-1010")
 """
 
+import logging as _logging
+
 from .errors import NodegraphError
 from .graph.types import (Frames, Image, Joint, FeatureRef, PivotPair, Pivots, Poses,
                           Skeleton, TimeMap, Tracks, Tree)
 
 __version__ = "0.1.0"
+
+# A library's logger: its records reach the handlers a program configures (the CLI's,
+# a farm's), and without any are dropped, not printed by logging's last resort beside
+# the UserWarning each node warning also is (every warning was printed twice).
+_logging.getLogger("nodegraph").addHandler(_logging.NullHandler())
 
 __all__ = ["NodegraphError", "Frames", "Image", "Joint", "FeatureRef", "PivotPair",
            "Pivots", "Poses", "Skeleton", "TimeMap", "Tracks", "Tree", "Graph", "load",
