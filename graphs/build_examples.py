@@ -272,7 +272,8 @@ def metronome():
 
 def jumping_jacks():
     """The real shot: video and a rough roto at two key frames -> tracks -> doll ->
-    exaggerated x1.5 -> re-textured plate, with overlays of the tracks and the edit."""
+    the lost part-frames filled by the doll's fit -> exaggerated x1.5 -> re-textured
+    plate, with overlays of the tracks and the edit."""
     g = ng.Graph()
     name = "jumping_jacks"
     v = g.add("ReadVideo", id="plate", path="../data/jumping_jacks/jumping_jacks.mp4")
@@ -282,13 +283,34 @@ def jumping_jacks():
     g.connect(k, "tracks", t, "keys")
     wt = g.add("WriteTracks", id="write_tracks", path=f"out/{name}/{name}.tracks.json")
     g.connect(t, "tracks", wt, "tracks")
-    fit = add_doll_analysis(g, t)["fit"]
+    pv = g.add("EstimatePivots", id="pivots")
+    st = g.add("RecoverStructure", id="structure")
+    g.connect(t, "tracks", pv, "tracks")
+    g.connect(t, "tracks", st, "tracks")
+    g.connect(pv, "pivots", st, "pivots")
     ws = g.add("WriteSkeleton", id="write_skeleton", path=f"out/{name}/{name}.skeleton.json")
-    g.connect("structure", "skeleton", ws, "skeleton")
-    # the tracked polygons and the recovered doll over the plate
+    g.connect(st, "skeleton", ws, "skeleton")
+    # the part-frames the tracker lost (a forearm overhead, far from both keys' poses;
+    # the right shin after the last key) placed by the doll's fit, the rest as
+    # tracked: with them lost, Retexture held them on their parents by interpolation,
+    # and a guess off the limb left the limb behind beside its moved copy (legs doubled
+    # at 75 and 80, arms at 64)
+    fl = g.add("RefineTracks", id="fill_lost", replace="lost")
+    g.connect(v, "frames", fl, "plate")
+    g.connect(t, "tracks", fl, "tracks")
+    g.connect(st, "skeleton", fl, "skeleton")
+    g.connect(k, "tracks", fl, "keys")
+    wf = g.add("WriteTracks", id="write_filled_tracks",
+               path=f"out/{name}/{name}.filled.tracks.json")
+    g.connect(fl, "tracks", wf, "tracks")
+    fit = g.add("FitPose", id="fit")
+    g.connect(fl, "tracks", fit, "tracks")
+    g.connect(st, "skeleton", fit, "skeleton")
+    # the polygons the edit moves (tracked, and filled where lost) and the recovered
+    # doll over the plate
     ot = g.add("OverlayTracks", id="overlay_tracks", labels=False, thickness=1)
     g.connect(v, "frames", ot, "frames")
-    g.connect(t, "tracks", ot, "tracks")
+    g.connect(fl, "tracks", ot, "tracks")
     g.connect("structure", "skeleton", ot, "skeleton")
     wo = g.add("WriteImages", id="write_overlay_tracks",
                path=f"out/{name}/tracks/{name}_tracks.####.png")
@@ -302,8 +324,8 @@ def jumping_jacks():
     bg = g.add("BackgroundPlate", id="background",
                dilate=background_dilate(rd["mode"], rd["dilate"], rd["reach"]))
     g.connect(v, "frames", bg, "plate")
-    g.connect(t, "tracks", bg, "tracks")
-    retexture(g, name, v, ex, bg, tracks=t)
+    g.connect(fl, "tracks", bg, "tracks")
+    retexture(g, name, v, ex, bg, tracks=fl)
     # the roto leaves the neck and the top of the chest out, where the clean plate is a
     # ghost of the shirt: as the exaggerated parts move apart, a gap there showed that
     # ghost (a pale band under the chin at 66, torn collars at 21 and 45); stretched,

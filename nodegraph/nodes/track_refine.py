@@ -643,9 +643,15 @@ class RefineTracks(Node):
     pass's pose and the neighbouring frame's; forward and backward sweeps from the keys
     are blended so the result passes exactly through every key.  Method: module
     docstring of nodegraph/nodes/track_refine.py.
+
+    ``replace="lost"`` keeps the first pass wherever it reports a part and takes the
+    doll's fit only for the part-frames it lost (:func:`fill_lost`): on the real shot
+    the fit places the lost parts about as well as the tracked ones (a lost shin
+    hangs from its knee), where refining every frame pulls the well-tracked arms off
+    (docs/tracking.md, "A second pass with the doll").
     """
 
-    version = 5
+    version = 6
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "first-pass tracks (TrackFeatures), with confidence"),
               Input("skeleton", Skeleton, "the doll recovered from the first pass "
@@ -675,6 +681,9 @@ class RefineTracks(Node):
               "reported", min=0.0, max=1.0),
         Param("occlusion_dilate", "int", 2, "pixels a nearer part's polygon grows by "
               "before its pixels are masked out", min=0, max=64),
+        Param("replace", "str", "all", "all: every frame refined; lost: the first pass "
+              "kept where it reports a part, the fit only where it lost one",
+              choices=("all", "lost")),
     )
 
     def compute(self, ctx, plate, tracks, skeleton, background=None, keys=None):
@@ -711,6 +720,24 @@ class RefineTracks(Node):
                                 progress=lambda it: ctx.progress(it, desc=ctx.node_id))
         except InputDataError as e:
             raise ctx.error(str(e)) from None
-        return {"tracks": Tracks(np.array(tracks.frames), tracks.image_size, res.polygons,
-                                 {f: np.asarray(tracks.layers[f]) for f in res.polygons},
-                                 res.confidence)}
+        polygons, confidence = res.polygons, res.confidence
+        if p["replace"] == "lost":
+            polygons, confidence = fill_lost(tracks, polygons, confidence)
+        return {"tracks": Tracks(np.array(tracks.frames), tracks.image_size, polygons,
+                                 {f: np.asarray(tracks.layers[f]) for f in polygons},
+                                 confidence)}
+
+
+def fill_lost(first: Tracks, polygons: dict, confidence: dict) -> tuple[dict, dict]:
+    """The first pass where it reports a part (a finite polygon), with its confidence
+    (1 where it has none); ``polygons`` / ``confidence`` (the doll's fit) only at the
+    part-frames it lost.  Returns new ``(polygons, confidence)`` dicts."""
+    out_p, out_c = {}, {}
+    for f, P in polygons.items():
+        mine = np.asarray(first.polygons[f], np.float64)
+        seen = np.isfinite(mine).all(axis=(1, 2))
+        out_p[f] = np.where(seen[:, None, None], mine, np.asarray(P, np.float64))
+        c = first.confidence.get(f) if first.confidence else None
+        c = np.ones(len(mine)) if c is None else np.asarray(c, np.float64)
+        out_c[f] = np.where(seen, c, np.asarray(confidence[f], np.float64))
+    return out_p, out_c

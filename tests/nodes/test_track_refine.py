@@ -143,3 +143,29 @@ def test_a_skeleton_feature_missing_from_the_tracks_is_one_error_line(scene):
         run_node(scene["frames"], partial, scene["truth_skeleton"], scene["keys"])
     msg = str(e.value)
     assert "\n" not in msg and "refine" in msg and "pink" in msg
+
+
+def test_replace_lost_fills_only_what_the_first_pass_lost(scene):
+    """replace="lost": the first pass lost pink at three frames and has yellow turned
+    25 degrees (confidently wrong) in the middle.  Pink's lost frames come from the
+    doll's fit, within 0.5 px of the truth; every frame the first pass reports, yellow's
+    wrong ones too, is passed through unchanged with its confidence."""
+    first = turned_first_pass(scene, "yellow")
+    truth = scene["tracks"]
+    lost = [2, 5, 6]
+    polys = {f: first.polygons[f].copy() for f in first.features}
+    conf = {f: first.confidence[f].copy() for f in first.features}
+    polys["pink"][lost] = np.nan
+    conf["pink"][lost] = 0.0
+    first = Tracks(first.frames, first.image_size, polys, first.layers, conf)
+    out = run_node(scene["frames"], first, scene["truth_skeleton"], scene["keys"],
+                   replace="lost")
+    err = vertex_error(out.polygons["pink"], truth.polygons["pink"])[lost]
+    assert err.max() < 0.5, err
+    assert (out.confidence["pink"][lost] > 0.5).all()
+    for f in first.features:
+        seen = np.isfinite(first.polygons[f]).all(axis=(1, 2))
+        assert np.array_equal(out.polygons[f][seen], first.polygons[f][seen]), f
+        assert np.array_equal(out.confidence[f][seen], first.confidence[f][seen]), f
+    # yellow stays as the first pass had it: turned off the truth
+    assert vertex_error(out.polygons["yellow"], truth.polygons["yellow"])[list(TURNED)].min() > 5
