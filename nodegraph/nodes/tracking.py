@@ -681,10 +681,13 @@ class MedianPlate:
     first read, bit for bit the whole frame's (:func:`.retexture.masked_median_box`).
 
     The tracker reads the plate only round the parts (:func:`background_weight_of`)
-    and at every 4th pixel for its noise floor (:meth:`subsampled`); at 1920x1080,
-    with the parts on a fifth of the frame, the whole median was a third of the
-    two-pass tracker's time.  :meth:`prepare` computes the tiles round given boxes on
-    :func:`.threads.thread_map`'s threads; ``np.asarray`` gives the whole plate.
+    and at every 4th pixel for its noise floor (:meth:`subsampled`); on
+    benchmarks/track_speed.py (1920x1080, ten parts over 42% of the tiles) the whole
+    median was a quarter of the two-pass tracker's CPU time.  :meth:`prepare` computes
+    the tiles round given boxes on :func:`.threads.thread_map`'s threads;
+    ``np.asarray`` gives the whole plate.  It holds the sampled frames (the tracker
+    keeps them anyway) and their clear masks (25 bytes a pixel for 25 samples) until
+    the second pass is done.
     """
 
     def __init__(self, samples, clear: np.ndarray, rounding=None, tile: int | None = None):
