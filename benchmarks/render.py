@@ -10,8 +10,8 @@ and stays cached.  Then two graphs' sinks are run over the same frames, interlea
     matte      ReadImages -> Retexture(mode=matte) -> WriteImages      (zip), same plate
 
 Printed: seconds per frame of each (median over the repeats, wall clock and this
-process's CPU time), their ratios (goals: retexture at most 3x plain; mode="matte" at
-most 2x mode="polygons", issue 15), and what
+process's CPU time), their ratios (goals: mode="polygons" at most 3x plain;
+mode="matte" at most 2x mode="polygons", issue 15), and what
 Retexture reads: the source rows it takes texture from per output frame, and the plate
 frames it actually reads (each row's feature textures are cut once and cached).  Each
 pass builds its Retexture afresh, so its caches start cold: longer passes (--frames)
@@ -173,10 +173,12 @@ def main(argv=None) -> None:
           f"load average {os.getloadavg()[0]:.1f}; setup and analysis {setup:.0f} s")
     for clock, idx in (("wall", 0), ("cpu", 1)):
         med = print_medians(times, clock, idx)
-        for mode in ("polygons", "matte"):
-            ratio = med[mode] / med["plain"]
-            print(f"  {clock:4s} retexture {mode} / plain = {ratio:.2f}  (goal <= 3: "
-                  f"{'met' if ratio <= 3 else 'NOT met'})")
+        # (the 3x goal is the polygon-exact renderer's, from before mode="matte"; the
+        # matte's own is issue 15's 2x of mode="polygons", the line after)
+        ratio = med["polygons"] / med["plain"]
+        print(f"  {clock:4s} retexture polygons / plain = {ratio:.2f}  (goal <= 3: "
+              f"{'met' if ratio <= 3 else 'NOT met'})")
+        print(f"  {clock:4s} retexture matte / plain = {med['matte'] / med['plain']:.2f}")
         ratio = med["matte"] / med["polygons"]
         print(f"  {clock:4s} matte / polygons = {ratio:.2f}  (goal <= 2, issue 15: "
               f"{'met' if ratio <= 2 else 'NOT met'})")
