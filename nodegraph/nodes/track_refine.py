@@ -651,7 +651,7 @@ class RefineTracks(Node):
     (docs/tracking.md, "A second pass with the doll").
     """
 
-    version = 6
+    version = 7
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "first-pass tracks (TrackFeatures), with confidence"),
               Input("skeleton", Skeleton, "the doll recovered from the first pass "
@@ -709,6 +709,11 @@ class RefineTracks(Node):
         if nokey:
             raise ctx.error(f"features {', '.join(nokey)} have no key frame (give the "
                             f"keys input, or tracks from TrackFeatures)")
+        if p["replace"] == "lost" and all(
+                np.isfinite(np.asarray(tracks.polygons[f], np.float64)).all()
+                for f in skeleton.features):
+            # nothing lost, nothing to fill: the first pass as it is, without the fit
+            return {"tracks": tracks}
         frames, bg = read_display_frames(ctx, plate, background)
         try:
             res = refine_tracks(frames, tracks, skeleton, k, bg, levels=p["levels"],

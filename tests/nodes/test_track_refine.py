@@ -169,3 +169,19 @@ def test_replace_lost_fills_only_what_the_first_pass_lost(scene):
         assert np.array_equal(out.confidence[f][seen], first.confidence[f][seen]), f
     # yellow stays as the first pass had it: turned off the truth
     assert vertex_error(out.polygons["yellow"], truth.polygons["yellow"])[list(TURNED)].min() > 5
+
+
+def test_replace_lost_with_nothing_lost_passes_the_first_pass_through_unfitted(scene,
+                                                                               monkeypatch):
+    """replace="lost" on a first pass that reports every part at every frame: the
+    tracks come back as they are, and the doll is not fitted (minutes on a real shot)."""
+    first = turned_first_pass(scene, "yellow")
+
+    def no_fit(*a, **k):
+        raise AssertionError("fitted with nothing to fill")
+    monkeypatch.setattr(R, "refine_tracks", no_fit)
+    out = run_node(scene["frames"], first, scene["truth_skeleton"], scene["keys"],
+                   replace="lost")
+    for f in first.features:
+        assert np.array_equal(out.polygons[f], first.polygons[f])
+        assert np.array_equal(out.confidence[f], first.confidence[f])
