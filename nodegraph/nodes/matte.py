@@ -282,8 +282,7 @@ def rim_widths(alpha, cover, distances, perimeters, reach: float = 8.0):
     d = np.asarray(distances, np.float32)
     dmin = d.min(axis=0)
     nearest = np.argmin(d, axis=0)
-    rim = np.where(cover < 1.0, np.clip((alpha - cover) / np.maximum(1.0 - cover, 1e-6),
-                                        0.0, 1.0), 0.0)
+    rim = rim_beyond_polygons(alpha, cover, floor=-np.inf)
     # the rim's area: the uncovered share of each pixel the matte holds beyond the polygons
     rim *= 1.0 - cover
     # and what the polygons cover that the matte does not (roto drawn outside the part)
@@ -320,12 +319,13 @@ def rim_beyond_polygons(alpha, cover, floor: float = 0.15) -> np.ndarray:
                     0.0).astype(np.float32)
 
 
-def rim_continued_inside(alpha, cover, floor: float = 0.15) -> np.ndarray:
-    """:func:`rim_beyond_polygons` made continuous across the polygons' edges, for a
-    bilinear sample taken by a part's own rigid map.
+def rim_continued_inside(rim, cover) -> np.ndarray:
+    """A :func:`rim_beyond_polygons` ``rim`` made continuous across the polygons'
+    edges (``cover`` their union coverage), for a bilinear sample taken by a part's
+    own rigid map.
 
     Where more than half of a pixel is covered (inside the polygons too, within 1 px
-    of their edge) and the rim there is 0 (undefined inside; under ``floor`` on a
+    of their edge) and the rim there is 0 (undefined inside; under the floor on a
     pixel nearly covered, since there ``a - c`` is small even where the subject
     goes on), it is the least rim of the 3x3 neighbours at most half covered: the
     subject goes on past the edge only where every neighbour beyond says so.  A
@@ -334,7 +334,7 @@ def rim_continued_inside(alpha, cover, floor: float = 0.15) -> np.ndarray:
     rough roto's torso side), that blend left a dotted seam of the background along
     the polygon's edge once it moved.  Deeper inside, 0.  Returns float32 (h, w).
     """
-    rim = rim_beyond_polygons(alpha, cover, floor)
+    rim = np.asarray(rim, np.float32)
     held = np.asarray(cover, np.float32) <= 0.5
     beyond = cv2.erode(np.where(held, rim, 2.0).astype(np.float32),
                        np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)

@@ -1266,7 +1266,7 @@ class Retexturer:
         # to ~0.1; a rim the roto missed is ~1), and the same continued across the
         # polygons' edges for a part's own rigid map (:func:`.matte.rim_continued_inside`)
         rim = rim_beyond_polygons(alpha, got["cover"], RIM_FLOOR)
-        rim_rigid = rim_continued_inside(alpha, got["cover"], RIM_FLOOR)
+        rim_rigid = rim_continued_inside(rim, got["cover"])
         scale = np.where(alpha > 0, rim / np.maximum(alpha, 1e-6), 0.0)[..., None]
         scale_rigid = np.where(alpha > 0, rim_rigid / np.maximum(alpha, 1e-6), 0.0)[..., None]
         # ownership is read only where a rim is (bilinear: and a pixel round it)
@@ -1436,17 +1436,18 @@ class Retexturer:
                                            [m for _, m in maps], xs + box.x0 + 0.5,
                                            ys + box.y0 + 0.5)
             mx, my = mx - 0.5 - sbox.x0, my - 0.5 - sbox.y0
-            alpha = remap_points(src["rim"], mx, my)
-            fore_w = remap_points(src["rim_premult"], mx, my).reshape(len(ys), -1)
             # (where one part's rigid map carries the pixel, the rim continued inside
             # its polygon's edge: a polygon edge within the subject leaves no seam; a
             # blend of maps (a joint's gap opening) samples points that moved apart,
             # and there the polygons' own edge is what the gap opened from)
-            rigid = np.nonzero(weights.max(axis=0) >= 0.98)[0]
-            if len(rigid):
-                alpha[rigid] = remap_points(src["rim_rigid"], mx[rigid], my[rigid])
-                fore_w[rigid] = remap_points(src["rim_rigid_premult"], mx[rigid],
-                                             my[rigid]).reshape(len(rigid), -1)
+            alpha = np.empty(len(ys), np.float32)
+            fore_w = np.empty((len(ys), len(self.names)), np.float32)
+            rigid = weights.max(axis=0) >= 0.98
+            for sel, name in ((rigid, "rim_rigid"), (~rigid, "rim")):
+                if sel.any():
+                    alpha[sel] = remap_points(src[name], mx[sel], my[sel])
+                    fore_w[sel] = remap_points(src[name + "_premult"], mx[sel],
+                                               my[sel]).reshape(int(sel.sum()), -1)
             alpha = alpha * support
             # share of each pixel whose source point the same parts own in the base
             # frame: another part's (hidden there, or that part's rim) is not this

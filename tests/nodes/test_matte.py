@@ -185,8 +185,8 @@ def test_the_rim_continued_inside_leaves_no_seam_where_a_polygon_edge_moves_in_t
     cover = coverage_in_box(poly, full)
     ys, xs = np.mgrid[0:h, 0:w]
     worst = {}
-    for name, rim in (("beyond", rim_beyond_polygons(subject, cover)),
-                      ("continued", rim_continued_inside(subject, cover))):
+    beyond = rim_beyond_polygons(subject, cover)
+    for name, rim in (("beyond", beyond), ("continued", rim_continued_inside(beyond, cover))):
         least = 1.0
         for dx, dy in ((0.25, 0.0), (0.5, 0.3), (-0.4, 0.15), (0.1, -0.45)):
             moved = coverage_in_box(poly + [dx, dy], full)
@@ -201,4 +201,4 @@ def test_the_rim_continued_inside_leaves_no_seam_where_a_polygon_edge_moves_in_t
     assert worst["continued"] > 0.999
     # and a polygon drawn on the subject's outline has no rim to continue
     exact = coverage_in_box(rect(10, 8, 40, 24), full)
-    assert rim_continued_inside(subject, exact).max() == 0.0
+    assert rim_continued_inside(rim_beyond_polygons(subject, exact), exact).max() == 0.0
