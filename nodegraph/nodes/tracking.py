@@ -675,34 +675,23 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
     return med, clear, pick
 
 
-class MedianPlate:
-    """The clean plate :func:`estimate_background` estimates (the masked temporal
-    median of the sampled frames), computed tile by tile (``BG_TILE``) where it is
-    first read, bit for bit the whole frame's (:func:`.retexture.masked_median_box`).
+class LazyTiles:
+    """An ``(H, W)`` or ``(H, W, C)`` float32 map computed tile by tile (``tile`` px,
+    default ``BG_TILE``) where a crop first asks: ``compute(x0, y0, x1, y1)`` gives it
+    over a box, and a run of missing tiles along a tile row is one call.  For maps
+    whose pixels depend on nothing beside them (a background weight, a per-pixel
+    median), so any tiling gives the whole map's values."""
 
-    The tracker reads the plate only round the parts (:func:`background_weight_of`)
-    and at every 4th pixel for its noise floor (:meth:`subsampled`); on
-    benchmarks/track_speed.py (1920x1080, ten parts over 42% of the tiles) the whole
-    median was a quarter of the two-pass tracker's CPU time.  :meth:`prepare` computes
-    the tiles round given boxes on :func:`.threads.thread_map`'s threads;
-    ``np.asarray`` gives the whole plate.  It holds the sampled frames (the tracker
-    keeps them anyway) and their clear masks (25 bytes a pixel for 25 samples) until
-    the second pass is done.
-    """
-
-    def __init__(self, samples, clear: np.ndarray, rounding=None, tile: int | None = None):
-        self.samples, self.clear, self.rounding = samples, clear, rounding
-        self.tile = int(tile or BG_TILE)
-        H, W, C = samples[0].shape
-        self.shape = (H, W, C)
-        self._full = np.zeros(self.shape, np.float32)
-        self._done = np.zeros((-(-H // self.tile), -(-W // self.tile)), bool)
-        self._sub: dict[int, np.ndarray] = {}
+    def __init__(self, shape, compute, tile: int | None = None):
+        self.compute, self.tile, self.shape = compute, int(tile or BG_TILE), tuple(shape)
+        H, W = self.shape[:2]
+        self.full = np.zeros(self.shape, np.float32)
+        self.done = np.zeros((-(-H // self.tile), -(-W // self.tile)), bool)
         self._lock = threading.Lock()
 
     def _runs(self, x0, y0, x1, y1) -> list[tuple[int, int, int]]:
         """The runs ``(tile row, first tile, end tile)`` not yet computed under a box."""
-        H, W, _ = self.shape
+        H, W = self.shape[:2]
         n = self.tile
         cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
         if cx1 <= cx0 or cy1 <= cy0:
@@ -710,23 +699,23 @@ class MedianPlate:
         runs = []
         c0, c1 = cx0 // n, (cx1 - 1) // n + 1
         for r in range(cy0 // n, (cy1 - 1) // n + 1):
-            todo = np.nonzero(~self._done[r, c0:c1])[0]
+            todo = np.nonzero(~self.done[r, c0:c1])[0]
             if len(todo):
                 runs.append((r, c0 + int(todo[0]), c0 + int(todo[-1]) + 1))
         return runs
 
-    def _compute(self, run) -> None:
+    def _fill(self, run) -> None:
         r, a, b = run
-        H, W, _ = self.shape
+        H, W = self.shape[:2]
         n = self.tile
-        Y0, Y1, X0, X1 = r * n, min(H, (r + 1) * n), a * n, min(W, b * n)
-        self._full[Y0:Y1, X0:X1] = masked_median_box(self.samples, self.clear, Y0, Y1, X0,
-                                                     X1, rounding=self.rounding)
-        self._done[r, a:b] = True
+        X0, Y0, X1, Y1 = a * n, r * n, min(W, b * n), min(H, (r + 1) * n)
+        self.full[Y0:Y1, X0:X1] = self.compute(X0, Y0, X1, Y1)
+        self.done[r, a:b] = True
 
     def prepare(self, boxes) -> None:
-        """Compute, on threads, the tiles under ``boxes`` ``(x0, y0, x1, y1)``."""
-        tiles = np.zeros_like(self._done)
+        """Compute, on :func:`.threads.thread_map`'s threads, the tiles under ``boxes``
+        ``(x0, y0, x1, y1)``."""
+        tiles = np.zeros_like(self.done)
         for x0, y0, x1, y1 in boxes:
             for r, a, b in self._runs(int(x0), int(y0), int(x1), int(y1)):
                 tiles[r, a:b] = True
@@ -734,18 +723,46 @@ class MedianPlate:
         for r in range(tiles.shape[0]):
             cols = np.nonzero(tiles[r])[0]
             if len(cols):
-                # (contiguous runs: one median call each)
+                # (contiguous runs: one call each)
                 for run in np.split(cols, np.nonzero(np.diff(cols) > 1)[0] + 1):
                     runs.append((r, int(run[0]), int(run[-1]) + 1))
         with self._lock:
-            thread_map(self._compute, runs)
+            thread_map(self._fill, runs)
 
     def crop(self, x0, y0, x1, y1) -> np.ndarray:
-        """The plate over a full-resolution box (zero outside the frame), as ``_crop``."""
+        """The map over a full-resolution box (zero outside the frame), as ``_crop``."""
         with self._lock:
             for run in self._runs(x0, y0, x1, y1):
-                self._compute(run)
-        return _crop(self._full, x0, y0, x1, y1)
+                self._fill(run)
+        return _crop(self.full, x0, y0, x1, y1)
+
+    def __array__(self, dtype=None, copy=None):
+        H, W = self.shape[:2]
+        self.prepare([(0, 0, W, H)])
+        return self.full if dtype is None else self.full.astype(dtype)
+
+
+class MedianPlate(LazyTiles):
+    """The clean plate :func:`estimate_background` estimates (the masked temporal
+    median of the sampled frames) as :class:`LazyTiles`, bit for bit the whole frame's
+    (:func:`.retexture.masked_median_box`).
+
+    The tracker reads the plate only round the parts (:func:`background_weight_of`)
+    and at every 4th pixel for its noise floor (:meth:`subsampled`); on
+    benchmarks/track_speed.py (1920x1080, ten parts over 42% of the tiles) the whole
+    median was a quarter of the two-pass tracker's CPU time.  ``np.asarray`` gives the
+    whole plate.  It holds the sampled frames (the tracker keeps them anyway) and their
+    clear masks (25 bytes a pixel for 25 samples) until the second pass is done.
+    """
+
+    def __init__(self, samples, clear: np.ndarray, rounding=None, tile: int | None = None):
+        self.samples, self.clear, self.rounding = samples, clear, rounding
+        self._sub: dict[int, np.ndarray] = {}
+        super().__init__(samples[0].shape, self._median, tile)
+
+    def _median(self, x0, y0, x1, y1) -> np.ndarray:
+        return masked_median_box(self.samples, self.clear, y0, y1, x0, x1,
+                                 rounding=self.rounding)
 
     def subsampled(self, step: int) -> np.ndarray:
         """The plate at every ``step``-th pixel both ways (``plate[::step, ::step]``)."""
@@ -754,11 +771,6 @@ class MedianPlate:
             self._sub[step] = masked_median_box(self.samples, self.clear, 0, H, 0, None,
                                                 step=step, rounding=self.rounding)
         return self._sub[step]
-
-    def __array__(self, dtype=None, copy=None):
-        H, W, _ = self.shape
-        self.prepare([(0, 0, W, H)])
-        return self._full if dtype is None else self._full.astype(dtype)
 
 
 @dataclass
@@ -838,28 +850,12 @@ class _Tracker:
         tenth of the tracker's time at 1920x1080."""
         if self.bg_weight is None:
             return None
-        H, W = self.pyr[t][0].shape
-        n = BG_TILE
         if t not in self._bg_maps:
             if len(self._bg_maps) >= 3:
                 self._bg_maps.pop(next(iter(self._bg_maps)))
-            self._bg_maps[t] = (np.zeros((H, W), np.float32),
-                                np.zeros((-(-H // n), -(-W // n)), bool))
-        full, done = self._bg_maps[t]
-
-        def crop(x0, y0, x1, y1):
-            cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
-            if cx1 > cx0 and cy1 > cy0:
-                tx0, ty0, tx1, ty1 = cx0 // n, cy0 // n, (cx1 - 1) // n + 1, (cy1 - 1) // n + 1
-                for r in range(ty0, ty1):
-                    todo = np.nonzero(~done[r, tx0:tx1])[0]
-                    if len(todo):
-                        a, b = tx0 + todo[0], tx0 + todo[-1] + 1
-                        X0, Y0, X1, Y1 = a * n, r * n, min(W, b * n), min(H, (r + 1) * n)
-                        full[Y0:Y1, X0:X1] = self.bg_weight(t, X0, Y0, X1, Y1)
-                        done[r, a:b] = True
-            return _crop(full, x0, y0, x1, y1)
-        return crop
+            self._bg_maps[t] = LazyTiles(
+                self.pyr[t][0].shape, lambda x0, y0, x1, y1: self.bg_weight(t, x0, y0, x1, y1))
+        return self._bg_maps[t].crop
 
     def templates(self, t, polygon, nearer, keep_hidden=False):
         bg_t = self._bg_at(t)

@@ -1011,13 +1011,13 @@ def test_the_clean_plate_computed_where_it_is_read_is_the_whole_median_bit_for_b
     whole, _ = masked_temporal_median(frames, clear, rounding=np.float16)
     plate = MedianPlate(frames, clear, rounding=np.float16, tile=32)
     got = plate.crop(-5, 20, 50, 61)
-    assert plate._done.sum() == 2 * 2                 # two tile rows, two tile columns
+    assert plate.done.sum() == 2 * 2                 # two tile rows, two tile columns
     want = np.zeros((41, 55, 3), np.float32)
     want[:, 5:] = whole[20:61, 0:50]
     assert np.array_equal(got, want)
     plate.prepare([(100, 100, 229, 149), (-20, -20, 5, 5)])
     assert np.array_equal(plate.crop(200, 120, 260, 170)[:30, :30], whole[120:150, 200:230])
     assert np.array_equal(plate.subsampled(4), whole[::4, ::4])
-    assert not plate._done.all()
-    assert np.array_equal(np.asarray(plate), whole) and plate._done.all()
+    assert not plate.done.all()
+    assert np.array_equal(np.asarray(plate), whole) and plate.done.all()
     assert not whole[10:30, 40:90].any()
