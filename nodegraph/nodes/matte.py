@@ -44,7 +44,8 @@ def offset_polygon(polygon, distance: float, miter_limit: float = 5.0) -> np.nda
     # miter: along the bisector, far enough that both edges move by d
     shift = bis / (2.0 * cos_half2)
     n = np.linalg.norm(shift, axis=1, keepdims=True)
-    shift = np.where(n > miter_limit, shift / n * miter_limit, shift)
+    # (n is 0 where a vertex repeats: np.where evaluates both sides, and 0/0 warned)
+    shift = np.where(n > miter_limit, shift / np.maximum(n, 1e-12) * miter_limit, shift)
     return p + d * shift
 
 
