@@ -23,6 +23,14 @@ Version 12 (2026-12-17, the rim continued a pixel inside the polygons' edges whe
 one part's map carries a pixel and where forward skinning is inverted): matte
 38.9/41.7/36.8 dB (worst frames 37.1/40.0/34.9); with ``--stretch-joints``
 38.6/41.4/36.6 against 38.7/41.5/36.6 for version 11 in the same session.
+Version 13 (2026-12-17, ``motion_blur``): a motion-blurred plate, ``--motion-blur
+0.5`` (SyntheticScene's shutter half the frame interval, the truth rendered with it
+too; the edit's blur then differs from the source's, so no goal applies): with
+Retexture's ``motion_blur`` 0.5 matte 31.0/31.2/(+3 below) dB, edge error against the
+time-averaged coverage 0.103/0.080; without it (``--retexture-blur 0``) 31.3/31.1/31.2
+dB, edge error 0.306/0.307/0.307.  The matte follows the blur; the re-rendered pixels
+score the same, as the exaggerated motion's own blur is not the source's.  Sharp plates
+(the default) are unchanged: 38.9/41.7/36.8 dB.
 A short plate is harder: ``--length 10`` (3 frames scored, the clean plate from 10)
 gives matte 30.2/40.9/35.3 dB: the -3 px case misses its goal, as more of the
 background behind the subject is never seen.  Also the
@@ -31,7 +39,8 @@ matte's accuracy on one frame: mean alpha error over the edge pixels for the
 closed-form refinement and the guided filter.
 
     python benchmarks/retexture_roto.py [--width 960 --height 540] [--length 40]
-        [--every 4] [--errors -3,0,3] [--stretch-joints]
+        [--every 4] [--errors -3,0,3] [--stretch-joints] [--matte-radius N]
+        [--motion-blur S [--retexture-blur S]]
 """
 
 from __future__ import annotations
@@ -47,7 +56,6 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 from nodegraph.nodes.matte import subject_matte  # noqa: E402
-from nodegraph.nodes.raster import BBox, coverage_in_box  # noqa: E402
 from nodegraph.nodes.retexture import Retexturer  # noqa: E402
 from tests.nodes.render_scenes import RoughRotoWalker  # noqa: E402
 
@@ -64,21 +72,19 @@ def matte_accuracy(scene: RoughRotoWalker, r: Retexturer, k: int) -> dict:
     n = int(scene.tracks.frames[k])
     image = scene.plate.frame(n)
     h, w = scene.shape
-    full = BBox(0, 0, w, h)
-    true = np.zeros((h, w), np.float32)
-    for p in scene._before.values():
-        c = coverage_in_box(p[k], full)
-        true += c * (1.0 - true)
+    true = scene.coverage(k)              # time-averaged over the shutter, if blurred
     edge = (true > 0.01) & (true < 0.99)
     got = r.row_matte(k, image)
     box = got["box"]
+    velocity, widest = r.blur_field(k, got["order"], got["distances"], box)
     out = {}
     for refine in ("projection", "guided"):
         a = np.zeros((h, w), np.float32)
         a[box.slices] = subject_matte(got["plate"], r.background[box.slices],
                                       got["distances"].min(axis=0), r.matte_low,
-                                      r.matte_high, r.matte_radius, r.matte_eps, r.reach,
-                                      r.core, refine=refine)
+                                      r.matte_high, r.matte_radius, r.matte_eps,
+                                      r.reach, r.core, refine=refine, velocity=velocity,
+                                      shutter=r.motion_blur, widest=widest)
         out[refine] = float(np.abs(a - true)[edge].mean())
     return out
 
@@ -92,15 +98,29 @@ def main(argv=None) -> None:
     ap.add_argument("--errors", default="-3,0,3", help="roto errors, px")
     ap.add_argument("--stretch-joints", action="store_true",
                     help="mode=matte with stretch_joints (the real shot's graph sets it)")
+    ap.add_argument("--matte-radius", type=int, default=None,
+                    help="mode=matte's matte_radius (default: Retexture's)")
+    ap.add_argument("--motion-blur", type=float, default=0.0,
+                    help="the plate's shutter (SyntheticScene motion_blur; the truth is "
+                    "rendered with it too)")
+    ap.add_argument("--retexture-blur", type=float, default=None,
+                    help="Retexture's motion_blur (default: the plate's)")
     args = ap.parse_args(argv)
     rows = list(range(1, args.length, args.every))
-    print(f"walker {args.width}x{args.height}, {args.length} frames, Exaggerate 1.5; "
+    print(f"walker {args.width}x{args.height}, {args.length} frames, Exaggerate 1.5, "
+          f"motion blur {args.motion_blur}; "
           f"rows {rows[0]}..{rows[-1]} every {args.every} ({len(rows)} frames)")
     for err in (float(e) for e in args.errors.split(",")):
-        scene = RoughRotoWalker(args.length, args.width, args.height, err)
+        scene = RoughRotoWalker(args.length, args.width, args.height, err,
+                                motion_blur=args.motion_blur)
         for mode in ("polygons", "matte"):
             t0 = time.perf_counter()
             extra = {"stretch_joints": True} if mode == "matte" and args.stretch_joints else {}
+            if mode == "matte" and args.matte_radius is not None:
+                extra["matte_radius"] = args.matte_radius
+            blur = args.motion_blur if args.retexture_blur is None else args.retexture_blur
+            if mode == "matte" and blur > 0:
+                extra["motion_blur"] = blur
             r = Retexturer(scene.plate, scene.tracks, scene.poses, mode=mode, **extra)
             sq, per = [], []
             for k in rows:

@@ -331,6 +331,11 @@ def jumping_jacks():
     # ghost (a pale band under the chin at 66, torn collars at 21 and 45); stretched,
     # it is the subject's own skin and shirt.  About twice Retexture's time, so only here.
     g.set("retexture", stretch_joints=True)
+    # the plate is motion-blurred (a forearm's swing smears it over 10-15 px): solved
+    # over one pixel, its blur keyed as solid arm, and the arms moved across the chest
+    # carried pale rims of the sky they were blurred over (frames 60 and 80).  The
+    # camera's shutter is not known: half the frame interval, the usual 180 degrees
+    g.set("retexture", motion_blur=0.5)
     return g
 
 

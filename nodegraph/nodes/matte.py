@@ -451,7 +451,7 @@ def grow_colour(colour, have, iterations: int):
     return c.reshape(*c.shape[:2], C), w > 0
 
 
-def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
+def projection_matte(plate, clean, hard, radius=2) -> np.ndarray:
     """Alpha of the edge band of a hard subject mask, in closed form from the
     compositing equation ``P = a F + (1 - a) B`` with the background ``B`` known (the
     clean plate) and the foreground ``F`` taken from the nearest sure-subject pixels:
@@ -461,19 +461,75 @@ def projection_matte(plate, clean, hard, radius: int = 2) -> np.ndarray:
     ``radius`` outside 0, the band between is solved (where ``|F - B|`` is too small
     to tell, the hard mask stays).  This is the difference matte of a blue-screen
     keyer with a known backing, per pixel.
+
+    ``radius`` is one int, or an (h, w) array of px per pixel: a moving part's edge is
+    blurred over the distance it moved while the shutter was open, and every pixel of
+    that blur is a blend of it and the background.  The difference key saturates a
+    few hundredths from the background, so a blend of mostly sky with a little skin
+    keys as solid subject; a band one pixel wide takes that blend for the subject's
+    own colour, and the limb carries a pale rim of sky wherever it is moved to.  (A
+    band wider than the blur costs accuracy on a sharp edge: ``F`` comes from farther
+    inside, across the part's own texture; on the synthetic walker, sharp, the mean
+    edge error is 0.018 at 1 px and 0.049 at 3 px.)
     """
-    hard = np.asarray(hard, bool).astype(np.uint8)
-    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    sure = cv2.erode(hard, disk) > 0
-    out = cv2.dilate(hard, disk) == 0
+    hard = np.asarray(hard, bool)
+    if np.ndim(radius) == 0:
+        radius = int(radius)
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        h8 = hard.astype(np.uint8)
+        sure = cv2.erode(h8, disk) > 0
+        out = cv2.dilate(h8, disk) == 0
+        reach = radius
+    else:
+        r = np.asarray(radius, np.float32)
+        # (the erosion and dilation by a disk of each pixel's own radius: the distance
+        # to the nearest pixel across the hard edge beyond it)
+        inside = cv2.distanceTransform(hard.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
+        outside = cv2.distanceTransform((~hard).astype(np.uint8), cv2.DIST_L2,
+                                        cv2.DIST_MASK_5)
+        sure = hard & (inside > r)
+        out = ~hard & (outside > r)
+        reach = int(np.ceil(float(r.max()))) if r.size else 0
     P = np.asarray(plate, np.float32)
     B = np.asarray(clean, np.float32)
-    F, _ = grow_colour(P, sure, 2 * radius + 1)
+    F, _ = grow_colour(P, sure, 2 * reach + 1)
     d = F - B
     den = (d * d).sum(-1)
     num = ((P - B) * d).sum(-1)
     a = np.where(den > 1e-4, np.clip(num / np.maximum(den, 1e-12), 0.0, 1.0), hard)
     return np.where(sure, 1.0, np.where(out, 0.0, a)).astype(np.float32)
+
+
+#: px: the widest edge band a moving part's blur is solved over (a limb's blur wider
+#: than this is mostly background, and its colour would come from too far inside)
+MAX_BLUR_BAND = 16
+
+
+def motion_blur_band_map(hard, velocity, shutter: float, least, most=MAX_BLUR_BAND):
+    """Per pixel (h, w) float32 the px of the edge band :func:`projection_matte`
+    solves: ``shutter`` (the fraction of the frame interval it is open, as
+    SyntheticScene's ``motion_blur``) times the speed across the edge, ``|v . n|``, ``v``
+    (h, w, 2) the subject's motion there (px per frame) and ``n`` the normal of the
+    ``hard`` mask's edge (the gradient of its signed distance, smoothed over a pixel),
+    rounded up, within ``least..most`` (scalars or (h, w)).
+
+    A moving edge is blurred across itself by the distance it moved with the shutter
+    open, and not at all along itself: a limb swung sideways has both long sides
+    blurred and its ends sharp; a band as wide at an end would take the colour from
+    far inside it, across the part's own texture.  The band is the whole blur, not
+    half: the hard key's edge lies on the blur's background side (the key saturates a
+    few hundredths from the background), so the band must reach across it from there.
+    """
+    h8 = np.asarray(hard, bool).astype(np.uint8)
+    signed = (cv2.distanceTransform(h8, cv2.DIST_L2, cv2.DIST_MASK_5)
+              - cv2.distanceTransform(1 - h8, cv2.DIST_L2, cv2.DIST_MASK_5))
+    signed = cv2.GaussianBlur(signed, (0, 0), 1.0)
+    gy, gx = np.gradient(signed)
+    norm = np.maximum(np.hypot(gx, gy), 1e-6)
+    v = np.asarray(velocity, np.float32)
+    across = np.abs(v[..., 0] * gx + v[..., 1] * gy) / norm
+    band = np.ceil(float(shutter) * across)
+    return np.clip(band, least, np.maximum(most, least)).astype(np.float32)
 
 
 def attached_to_subject(alpha, distance, reach: float, attached: float,
@@ -512,7 +568,8 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.09,
                   radius: int = 2, eps: float = 1e-3, reach: float = 8.0,
                   core: float = 4.0, given=None, floor: float = 0.02,
                   refine: str = "projection", attached: float = 0.0,
-                  valid=None, beyond=None) -> np.ndarray:
+                  valid=None, beyond=None, velocity=None, shutter: float = 0.0,
+                  widest=MAX_BLUR_BAND) -> np.ndarray:
     """The subject's alpha over a crop (h, w) float32.
 
     ``plate``, ``clean`` (h, w, C) the crop of the frame and of the clean plate,
@@ -528,7 +585,10 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.09,
     plate is kept exactly).  ``valid`` (h, w), if given, is the share of each pixel the
     plate has a picture of (its alpha: 0 beyond a stabilised plate's edge), which
     bounds the matte.  ``beyond`` (h, w), if given, is the per-part allowance in place
-    of ``attached`` (:func:`attached_to_subject`).
+    of ``attached`` (:func:`attached_to_subject`).  With ``velocity`` (h, w, 2, px per
+    frame) and ``shutter`` > 0 the closed-form refinement's band is, per pixel, the
+    edge's motion blur (:func:`motion_blur_band_map`, from ``radius`` up to
+    ``widest``, a scalar or (h, w)).
     """
     if given is None:
         a = difference_matte(plate, clean, low, high)
@@ -537,7 +597,11 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.09,
                                           cv2.DIST_MASK_5)
             a = np.maximum(a, (inner > core).astype(np.float32))
         if refine == "projection":
-            a = projection_matte(plate, clean, a >= 0.5, max(int(radius), 1))
+            hard = a >= 0.5
+            band = max(int(radius), 1)
+            if velocity is not None and shutter > 0:
+                band = motion_blur_band_map(hard, velocity, shutter, band, widest)
+            a = projection_matte(plate, clean, hard, band)
         else:
             a = refine_matte(a, plate, radius, eps)
     else:

@@ -17,10 +17,10 @@ from ..graph.threads import thread_map
 from ..graph.types import PIXEL_TYPES, Frames, Image, Poses, Tracks, hash_values
 from .affine import affine_points
 from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient,
-                    grow_colour, offset_for_area, offset_polygon, polygon_distance,
-                    inverse_skinning, joint_skinning_weights, polygon_perimeter,
-                    rim_beyond_polygons, rim_continued_inside, rim_widths, skinning_weights,
-                    subject_matte)
+                    grow_colour, inverse_skinning, joint_skinning_weights,
+                    offset_for_area, offset_polygon, polygon_distance,
+                    polygon_perimeter, rim_beyond_polygons, rim_continued_inside, rim_widths,
+                    skinning_weights, subject_matte)
 from .pose import _rot
 from .raster import (BBox, coverage_in_box, dilate_mask, disk, over, polygon_bbox,
                      polygons_mask)
@@ -140,6 +140,43 @@ def part_length(polygons: np.ndarray) -> float:
     q = p[ok]
     d = np.linalg.norm(q[:, :, None] - q[:, None, :], axis=3).max(axis=(1, 2))
     return float(np.median(d))
+
+
+def part_width(polygons: np.ndarray) -> float:
+    """A part's width in px: the median over the frames where it is placed of its
+    polygon's area over its diameter (a strip's width); ``polygons`` (T, V, 2), NaN
+    where not placed.  0 if it is never placed."""
+    p = np.asarray(polygons, np.float64)
+    ok = np.isfinite(p).all(axis=(1, 2))
+    if not ok.any():
+        return 0.0
+    q = p[ok]
+    x, y = q[..., 0], q[..., 1]
+    area = 0.5 * np.abs((x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(1))
+    d = np.linalg.norm(q[:, :, None] - q[:, None, :], axis=3).max(axis=(1, 2))
+    return float(np.median(area / np.maximum(d, 1e-9)))
+
+
+def part_velocity(A, b, row: int, frames):
+    """A part's image motion at tracks row ``row`` as an affine field ``v(x) = M x + m``
+    (px per frame): the central difference of its transforms ``A`` (T, 2, 2), ``b``
+    (T, 2) between the rows beside (one-sided at an end or beside an unplaced row,
+    zero where neither is placed), over ``frames`` (the rows' frame numbers).  A
+    point ``x`` of the part at ``row`` is ``x_r = A_r A_row^-1 (x - b_row) + b_r`` at
+    row ``r``."""
+    T = len(A)
+    ok = lambda r: 0 <= r < T and np.isfinite(A[r]).all() and np.isfinite(b[r]).all()
+    if not ok(row):
+        return np.zeros((2, 2)), np.zeros(2)
+    lo = row - 1 if ok(row - 1) else row
+    hi = row + 1 if ok(row + 1) else row
+    if lo == hi:
+        return np.zeros((2, 2)), np.zeros(2)
+    dt = float(frames[hi]) - float(frames[lo])
+    inv = np.linalg.inv(A[row])
+    M = (A[hi] - A[lo]) @ inv / dt
+    m = ((b[hi] - b[lo]) - M @ b[row] * dt) / dt
+    return M, m
 
 
 def attach_allowances(src_polys: dict, joints, attached: float, share: float) -> dict:
@@ -593,7 +630,7 @@ class Retexturer:
                  blend: float = 3.0, matte_refine: str = "projection", fit_roto: bool = True,
                  grow: float = 0.0, attached: float = 24.0, attached_share: float = 0.75,
                  stretch_joints: bool = False, source_confidence: float = 0.75,
-                 matte_frames=None,
+                 motion_blur: float = 0.0, matte_frames=None,
                  unseen=None):
         if rebuild not in REBUILD_MODES:
             raise ValueError(f"unknown rebuild mode {rebuild!r}")
@@ -602,6 +639,7 @@ class Retexturer:
         self.mode, self.matte_channel, self.matte_frames = mode, str(matte), matte_frames
         self.matte_low, self.matte_high = float(matte_low), float(matte_high)
         self.matte_radius, self.matte_eps = int(matte_radius), float(matte_eps)
+        self.motion_blur = float(motion_blur)
         self.reach, self.core = float(reach), float(core)
         # how far beyond its polygons the subject may reach: ``reach``, and farther
         # where its matte attaches more (hands, feet, hair outside every polygon);
@@ -659,6 +697,16 @@ class Retexturer:
                           for f, (A, b, _) in self.src.items()}
         self.attach = attach_allowances(self.src_polys, self.joints, self.attached,
                                         self.attached_share)
+        # each part's edge band per row, where the plate is motion-blurred (None: the
+        # one matte_radius everywhere)
+        # the widest band a part's blur is solved over: half its width (a forearm
+        # blurred over more than that has no solid pixel left to take its colour
+        # from; solved over its whole blur, the colour unpremultiplied against the
+        # sky came out orange, the skin's difference from the sky amplified)
+        least = max(self.matte_radius, 1)
+        self.blur_widest = None if self.motion_blur <= 0 else {
+            f: max(least, int(np.ceil(0.5 * part_width(P))))
+            for f, P in self.src_polys.items()}
         self.edit = edited_transforms(poses)
         self.source_frames = np.asarray(tracks.frames, np.int64)
         self.plate_frames = np.asarray(sorted(plate.frame_numbers), np.int64)
@@ -1194,10 +1242,32 @@ class Retexturer:
                 got = self._row_matte_with(row, image, polys, order, attach)
         return got
 
+    def blur_field(self, row: int, order: list, distances, box: BBox):
+        """With ``motion_blur``: ``(velocity (h, w, 2), widest (h, w))`` over ``box`` at
+        tracks row ``row``, each pixel's nearest part's motion there (px per frame, its
+        transform's central difference between the rows beside, :func:`part_velocity`)
+        and that part's widest blur band; ``order`` the parts of ``distances`` (P, h,
+        w).  ``(None, None)`` without motion blur."""
+        if self.blur_widest is None:
+            return None, None
+        owner = np.argmin(distances, axis=0)
+        y, x = np.mgrid[box.y0:box.y1, box.x0:box.x1].astype(np.float32) + 0.5
+        velocity = np.zeros((*box.shape, 2), np.float32)
+        for j, f in enumerate(order):
+            mine = owner == j
+            if mine.any():
+                A, b, _ = self.src[f]
+                M, m = part_velocity(A, b, row, self.source_frames)
+                velocity[mine, 0] = M[0, 0] * x[mine] + M[0, 1] * y[mine] + m[0]
+                velocity[mine, 1] = M[1, 0] * x[mine] + M[1, 1] * y[mine] + m[1]
+        widest = np.array([self.blur_widest[f] for f in order], np.float32)[owner]
+        return velocity, widest
+
     def _row_matte_with(self, row, image, polys, order, attach):
         """:meth:`row_matte` with each part's matte cut at ``reach`` + ``attach[f]``
         (None: ``attached`` for all)."""
-        pad = self.matte_radius + 3
+        pad = (self.matte_radius if self.blur_widest is None else
+               max(self.blur_widest[f] for f in order)) + 3
         box = _union_box([polygon_bbox(polys[f], self.shape,
                                        pad=pad + int(np.ceil(self.reach
                                                              + self._allowance(attach, f))))
@@ -1219,12 +1289,14 @@ class Retexturer:
         if given is None and "A" in image.pixels:
             valid = np.asarray(image.pixels["A"][ys, xs], np.float32)
         nearest = dist.min(axis=0)
+        velocity, widest = self.blur_field(row, order, dist, box)
         alpha = subject_matte(plate, clean, nearest,
                               self.matte_low, self.matte_high, self.matte_radius,
                               self.matte_eps, self.reach, self.core, given,
                               refine=self.matte_refine, attached=self.attached,
                               valid=valid,
-                              beyond=self._beyond_allowance(dist, order, attach))
+                              beyond=self._beyond_allowance(dist, order, attach),
+                              velocity=velocity, shutter=self.motion_blur, widest=widest)
         if given is None and self._unseen is not None and self._unseen[ys, xs].any():
             # the clean plate is inpainted there: a key against it means little, and
             # the roto is all there is, but for the gap of a joint: within reach of
@@ -1654,7 +1726,11 @@ class Retexture(Node):
     part shrinks by as much, so it takes in no background).  Every texel carries the
     source matte's share of its polygon as alpha (and is unpremultiplied against the
     clean plate where the matte is partial), so roto uneven round a part takes no
-    background along and its edge inside a limb leaves no dark seam.  What the matte still
+    background along and its edge inside a limb leaves no dark seam.  On a
+    motion-blurred plate (``motion_blur``: its shutter) each pixel's band of the
+    closed-form matte is the distance its part's edge moved across itself with the
+    shutter open (:func:`.matte.motion_blur_band_map`, at most half the part's width),
+    so a blur, partly background, is not taken along as solid subject.  What the matte still
     holds beyond the polygons (hair, clothing, uneven roto) is warped by backward
     linear blend skinning: per output pixel, weights from its distance to each edited
     polygon (nearer layer wins inside polygons, a softmax of distances over ``blend``
@@ -1680,7 +1756,7 @@ class Retexture(Node):
     ``mode="polygons"`` is the polygon-exact renderer (version 1).
     """
 
-    version = 12
+    version = 13
     inputs = (Input("plate", Frames, "the source plate"),
               Input("tracks", Tracks, "the tracked polygons the poses came from"),
               Input("poses", Poses, "edited poses (their times are the source times)"),
@@ -1760,6 +1836,10 @@ class Retexture(Node):
               "part's texture is taken from (eq. 7.32 and the hole search; TrackFeatures' "
               "bar for growing a part's texture); 0, or tracks without confidences: any "
               "tracked frame", min=0.0, max=1.0),
+        Param("motion_blur", "float", 0.0, "the plate's shutter as a fraction of the frame "
+              "interval (0.5: a 180-degree shutter; 0: sharp): a moving part's matte edge "
+              "is solved in closed form over the distance it moved with the shutter open, "
+              "since every pixel of its blur is partly background", min=0.0, max=1.0),
     )
 
     def compute(self, ctx, plate, tracks, poses, background=None, matte=None):

@@ -115,13 +115,14 @@ class RoughRotoWalker:
     pixels the edit touches.
     """
 
-    def __init__(self, length, width, height, roto_error, factor=1.5, seed=0):
+    def __init__(self, length, width, height, roto_error, factor=1.5, seed=0,
+                 motion_blur=0.0):
         from dataclasses import replace
 
         from nodegraph.nodes.exaggerate import exaggerate_poses
         from nodegraph.nodes.synthetic import synthetic_scene
         sc = synthetic_scene("walker", length=length, width=width, height=height, seed=seed,
-                             roto_error=roto_error)
+                             roto_error=roto_error, motion_blur=motion_blur)
         true_sk = sc["truth_skeleton"]
         self.tracks = sc["tracks"]
         rough_sk = replace(true_sk, features={
@@ -134,10 +135,36 @@ class RoughRotoWalker:
         truth_poses = Poses(self.poses.values, p.labels, true_sk, self.poses.frames,
                             layers=self.poses.layers)
         self.truth = synthetic_scene("walker", length=length, width=width, height=height,
-                                     seed=seed, poses=truth_poses)["frames"]
+                                     seed=seed, poses=truth_poses,
+                                     motion_blur=motion_blur)["frames"]
+        self._true_sk, self._true_poses, self.motion_blur = true_sk, p, float(motion_blur)
         self._before = forward_kinematics(true_sk, p.values, p.labels)
         self._after = forward_kinematics(true_sk, self.poses.values, p.labels)
         self.shape = (height, width)
+
+    def coverage(self, k, samples=24):
+        """The subject's true alpha (h, w) at row ``k`` of the plate: its parts' union
+        coverage, averaged over ``samples`` instants of the shutter (the plate's
+        ``motion_blur``) on the poses' spline, as SyntheticScene integrates it."""
+        from nodegraph.nodes.raster import BBox
+        from nodegraph.nodes.synthetic import PoseCurve, shutter_times
+        h, w = self.shape
+        full = BBox(0, 0, w, h)
+        p, sk = self._true_poses, self._true_sk
+        n = float(p.frames[k])
+        if self.motion_blur > 0:
+            curve = PoseCurve(p.frames, p.values, p.labels, [t.root for t in sk.trees])
+            rows = curve(shutter_times(n, self.motion_blur, samples))
+        else:
+            rows = p.values[k][None]
+        polys = forward_kinematics(sk, rows, p.labels)
+        alpha = np.zeros((h, w), np.float64)
+        for i in range(len(rows)):
+            one = np.zeros((h, w), np.float64)
+            for q in polys.values():
+                one += coverage_in_box(q[i], full) * (1.0 - one)
+            alpha += one
+        return (alpha / len(rows)).astype(np.float32)
 
     def touched(self, k, grow=2):
         """Pixels the edit touches at row ``k``: covered by the subject's true outline

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from nodegraph.nodes.matte import (blended_source_points, corner_coefficient,
-                                   difference_matte, display_referred, inverse_skinning, joint_skinning_weights, offset_for_area,
+from nodegraph.nodes.matte import (MAX_BLUR_BAND, blended_source_points, corner_coefficient,
+                                   difference_matte, display_referred, inverse_skinning,
+                                   joint_skinning_weights, motion_blur_band_map, offset_for_area,
                                    offset_polygon, polygon_distance, projection_matte,
                                    rim_beyond_polygons, rim_continued_inside, rim_widths,
                                    skinning_weights)
@@ -88,6 +89,45 @@ def test_projection_matte_recovers_anti_aliased_coverage():
     edge = (cov > 0) & (cov < 1)
     assert np.abs(a - cov)[edge].mean() < 0.01
     assert np.abs(a - cov).max() < 0.05
+
+
+def test_a_motion_blurred_edge_is_solved_over_a_band_as_wide_as_the_blur():
+    # a skin-coloured part moved 8 px to the right with the shutter open, over a
+    # textured sky: its right edge is a ramp of coverage 8 px wide (the time average),
+    # and the difference key saturates a few hundredths from the sky, so most of the
+    # ramp keys as solid subject
+    h, w, blur = 24, 64, 8.0
+    x = np.arange(w) + 0.5
+    cov = np.clip((40.0 - x) / blur + 0.5, 0.0, 1.0)[None, :].repeat(h, 0).astype(np.float32)
+    rng = np.random.default_rng(3)
+    B = (np.array([0.75, 0.8, 0.9]) + rng.uniform(-0.02, 0.02, (h, w, 3))).astype(np.float32)
+    F = np.array([0.55, 0.35, 0.25], np.float32)
+    P = cov[..., None] * F + (1 - cov[..., None]) * B
+    hard = difference_matte(P, B) >= 0.5
+    ramp = (cov > 0) & (cov < 1)
+    assert (hard & ramp & (cov < 0.5)).sum() >= ramp.sum() / 4   # the key's rim of sky
+    one = projection_matte(P, B, hard, 1)
+    wide = projection_matte(P, B, hard, np.full((h, w), int(blur), np.float32))
+    err_one, err_wide = np.abs(one - cov)[ramp].mean(), np.abs(wide - cov)[ramp].mean()
+    assert err_wide < 0.02 < 0.1 < err_one
+    # a band of the same width everywhere as the scalar gives the scalar's matte
+    # (to the disk's discretisation), where the band is 1 px
+    same = projection_matte(P, B, hard, np.ones((h, w), np.float32))
+    assert np.abs(same - one).max() < 1e-6
+
+
+def test_the_blur_band_is_the_shutter_times_the_speed_across_the_edge():
+    # a 20 x 12 px box moving 10 px per frame along x: blurred across its left and
+    # right sides (the band 0.5 * 10 = 5 px there), sharp along its top and bottom
+    hard = np.zeros((40, 60), bool)
+    hard[14:26, 20:40] = True
+    v = np.zeros((40, 60, 2), np.float32)
+    v[..., 0] = 10.0
+    band = motion_blur_band_map(hard, v, 0.5, least=1, most=MAX_BLUR_BAND)
+    assert (band[18:22, 18:22] == 5).all() and (band[18:22, 38:42] == 5).all()
+    assert (band[12:16, 26:34] == 1).all() and (band[24:28, 26:34] == 1).all()
+    assert motion_blur_band_map(hard, v * 10, 1.0, 1, most=7).max() == 7
+    assert (motion_blur_band_map(hard, v, 0.0, 2) == 2).all()
 
 
 def test_the_difference_key_works_on_display_referred_values():

@@ -444,6 +444,54 @@ def test_rough_roto_at_the_issues_size():
     assert exact >= polygons - 0.5
 
 
+def test_a_part_s_velocity_field_is_its_points_central_difference():
+    from nodegraph.nodes.retexture import part_velocity
+    ang = np.radians([0.0, 3.0, 7.0, 12.0])
+    A = np.stack([1.1 * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+                  for a in ang])
+    b = np.array([[10.0, 5.0], [14.0, 4.0], [19.0, 2.0], [25.0, -1.0]])
+    frames = np.array([1, 2, 3, 5])                 # a missing frame: 2 frames apart
+    ref = np.array([3.0, -2.0])
+    at = lambda r: A[r] @ ref + b[r]
+    M, m = part_velocity(A, b, 1, frames)
+    assert np.allclose(M @ at(1) + m, (at(2) - at(0)) / 2)
+    M, m = part_velocity(A, b, 3, frames)          # one-sided at the end
+    assert np.allclose(M @ at(3) + m, (at(3) - at(2)) / 2)
+    A2, b2 = A.copy(), b.copy()
+    A2[0] = np.nan                                  # beside an unplaced row
+    M, m = part_velocity(A2, b2, 1, frames)
+    assert np.allclose(M @ at(1) + m, at(2) - at(1))
+    M, m = part_velocity(A2, b2, 0, frames)        # unplaced: no motion known
+    assert not M.any() and not m.any()
+
+
+def test_a_motion_blurred_plate_s_matte_follows_the_blur_with_motion_blur_set():
+    """The walker filmed with a half-frame shutter (SyntheticScene motion_blur 0.5):
+    every moving edge is a ramp of coverage as wide as it moved with the shutter open.
+    The difference key saturates a few hundredths from the background, so most of a
+    ramp keys as solid subject, and a limb moved elsewhere carries a rim of the
+    background it was blurred over (the real shot's forearms: pale rims of sky across
+    the chest).  With Retexture's ``motion_blur`` the closed-form band spans each
+    edge's blur (the shutter times its speed across the edge): the matte's mean error
+    over the blurred edge pixels, against the true time-averaged coverage, falls from
+    0.235 to 0.087 (480x270, frame row 6; 960x540, three rows: 0.282 -> 0.068)."""
+    from .render_scenes import RoughRotoWalker
+    scene = RoughRotoWalker(12, 480, 270, 0.0, motion_blur=0.5)
+    k = 6
+    true = scene.coverage(k)
+    edge = (true > 0.01) & (true < 0.99)
+    assert edge.sum() > 2000                  # the blur: wide ramps round the limbs
+    err = {}
+    for shutter in (0.0, 0.5):
+        r = Retexturer(scene.plate, scene.tracks, scene.poses, motion_blur=shutter)
+        got = r.row_matte(k, scene.plate.frame(int(scene.tracks.frames[k])))
+        a = np.zeros(true.shape, np.float32)
+        a[got["box"].slices] = got["alpha"]
+        err[shutter] = float(np.abs(a - true)[edge].mean())
+    print(err)
+    assert err[0.5] < 0.12 and err[0.0] > 2 * err[0.5]
+
+
 def test_a_given_matte_is_used_as_it_is():
     """``matte`` names a channel of the plate, or of a separate matte input: the key
     against the clean plate is then not made.  A matte 3 px wider than the box all
