@@ -1251,23 +1251,18 @@ class Retexturer:
         if self.blur_widest is None:
             return None, None
         owner = np.argmin(distances, axis=0)
+        fields = [part_velocity(*self.src[f][:2], row, self.source_frames) for f in order]
+        M = np.array([M for M, _ in fields], np.float32)[owner]          # (h, w, 2, 2)
+        m = np.array([m for _, m in fields], np.float32)[owner]          # (h, w, 2)
         y, x = np.mgrid[box.y0:box.y1, box.x0:box.x1].astype(np.float32) + 0.5
-        velocity = np.zeros((*box.shape, 2), np.float32)
-        for j, f in enumerate(order):
-            mine = owner == j
-            if mine.any():
-                A, b, _ = self.src[f]
-                M, m = part_velocity(A, b, row, self.source_frames)
-                velocity[mine, 0] = M[0, 0] * x[mine] + M[0, 1] * y[mine] + m[0]
-                velocity[mine, 1] = M[1, 0] * x[mine] + M[1, 1] * y[mine] + m[1]
+        velocity = M[..., 0] * x[..., None] + M[..., 1] * y[..., None] + m
         widest = np.array([self.blur_widest[f] for f in order], np.float32)[owner]
         return velocity, widest
 
     def _row_matte_with(self, row, image, polys, order, attach):
         """:meth:`row_matte` with each part's matte cut at ``reach`` + ``attach[f]``
         (None: ``attached`` for all)."""
-        pad = (self.matte_radius if self.blur_widest is None else
-               max(self.blur_widest[f] for f in order)) + 3
+        pad = self.matte_radius + 3
         box = _union_box([polygon_bbox(polys[f], self.shape,
                                        pad=pad + int(np.ceil(self.reach
                                                              + self._allowance(attach, f))))
