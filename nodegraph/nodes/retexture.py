@@ -165,8 +165,11 @@ def part_velocity(A, b, row: int, frames):
     point ``x`` of the part at ``row`` is ``x_r = A_r A_row^-1 (x - b_row) + b_r`` at
     row ``r``."""
     T = len(A)
-    ok = lambda r: 0 <= r < T and np.isfinite(A[r]).all() and np.isfinite(b[r]).all()
-    if not ok(row):
+
+    def ok(r):
+        return 0 <= r < T and bool(np.isfinite(A[r]).all() and np.isfinite(b[r]).all())
+
+    if not ok(row) or abs(np.linalg.det(A[row])) < 1e-12:
         return np.zeros((2, 2)), np.zeros(2)
     lo = row - 1 if ok(row - 1) else row
     hi = row + 1 if ok(row + 1) else row
@@ -697,9 +700,7 @@ class Retexturer:
                           for f, (A, b, _) in self.src.items()}
         self.attach = attach_allowances(self.src_polys, self.joints, self.attached,
                                         self.attached_share)
-        # each part's edge band per row, where the plate is motion-blurred (None: the
-        # one matte_radius everywhere)
-        # the widest band a part's blur is solved over: half its width (a forearm
+        # with motion_blur, the widest band a part's blur is solved over: half its width (a forearm
         # blurred over more than that has no solid pixel left to take its colour
         # from; solved over its whole blur, the colour unpremultiplied against the
         # sky came out orange, the skin's difference from the sky amplified)
@@ -1247,8 +1248,8 @@ class Retexturer:
         tracks row ``row``, each pixel's nearest part's motion there (px per frame, its
         transform's central difference between the rows beside, :func:`part_velocity`)
         and that part's widest blur band; ``order`` the parts of ``distances`` (P, h,
-        w).  ``(None, None)`` without motion blur."""
-        if self.blur_widest is None:
+        w).  ``(None, None)`` without motion blur, or with a matte given (not keyed)."""
+        if self.blur_widest is None or self.matte_channel:
             return None, None
         owner = np.argmin(distances, axis=0)
         fields = [part_velocity(*self.src[f][:2], row, self.source_frames) for f in order]
