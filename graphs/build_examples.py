@@ -283,11 +283,8 @@ def jumping_jacks():
     g.connect(k, "tracks", t, "keys")
     wt = g.add("WriteTracks", id="write_tracks", path=f"out/{name}/{name}.tracks.json")
     g.connect(t, "tracks", wt, "tracks")
-    pv = g.add("EstimatePivots", id="pivots")
-    st = g.add("RecoverStructure", id="structure")
-    g.connect(t, "tracks", pv, "tracks")
-    g.connect(t, "tracks", st, "tracks")
-    g.connect(pv, "pivots", st, "pivots")
+    doll = add_doll_analysis(g, t)
+    st, fit = doll["structure"], doll["fit"]
     ws = g.add("WriteSkeleton", id="write_skeleton", path=f"out/{name}/{name}.skeleton.json")
     g.connect(st, "skeleton", ws, "skeleton")
     # the part-frames the tracker lost (a forearm overhead, far from both keys' poses;
@@ -303,9 +300,9 @@ def jumping_jacks():
     wf = g.add("WriteTracks", id="write_filled_tracks",
                path=f"out/{name}/{name}.filled.tracks.json")
     g.connect(fl, "tracks", wf, "tracks")
-    fit = g.add("FitPose", id="fit")
+    # (the doll from the tracker's own tracks; the poses from the filled ones)
+    g.disconnect(fit, "tracks")
     g.connect(fl, "tracks", fit, "tracks")
-    g.connect(st, "skeleton", fit, "skeleton")
     # the polygons the edit moves (tracked, and filled where lost) and the recovered
     # doll over the plate
     ot = g.add("OverlayTracks", id="overlay_tracks", labels=False, thickness=1)
