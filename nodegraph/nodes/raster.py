@@ -63,6 +63,13 @@ def _valid_polygon(polygon) -> np.ndarray | None:
     return poly
 
 
+def polygon_areas(polygons) -> np.ndarray:
+    """The unsigned (shoelace) areas ``(...)`` of polygons ``(..., V, 2)``."""
+    p = np.asarray(polygons, np.float64)
+    x, y = p[..., 0], p[..., 1]
+    return 0.5 * np.abs(np.sum(x * np.roll(y, -1, -1) - np.roll(x, -1, -1) * y, axis=-1))
+
+
 def polygon_bbox(polygon, shape: tuple[int, int], pad: int = 1) -> BBox | None:
     """Pixel bounding box of ``polygon`` grown by ``pad`` pixels, clipped to ``shape``.
 

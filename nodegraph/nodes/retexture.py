@@ -22,8 +22,8 @@ from .matte import (MATTE_REFINEMENTS, blended_source_points, corner_coefficient
                     polygon_perimeter, rim_beyond_polygons, rim_continued_inside, rim_widths,
                     skinning_weights, subject_matte)
 from .pose import _rot
-from .raster import (BBox, coverage_in_box, dilate_mask, disk, over, polygon_bbox,
-                     polygons_mask)
+from .raster import (BBox, coverage_in_box, dilate_mask, disk, over, polygon_areas,
+                     polygon_bbox, polygons_mask)
 from .synthetic import linear_to_srgb
 
 TRANSFORM_KINDS = ("similarity", "affine")
@@ -129,32 +129,34 @@ def _interp_rows(want, rows, values):
     return out.reshape((len(want),) + values.shape[1:])
 
 
+def _placed_diameters(polygons):
+    """``(polygons, diameters)`` of the frames where a part is placed (``polygons``
+    (T, V, 2), NaN where not), its diameter the largest distance between two vertices;
+    ``(None, None)`` if it is never placed."""
+    p = np.asarray(polygons, np.float64)
+    ok = np.isfinite(p).all(axis=(1, 2))
+    if not ok.any():
+        return None, None
+    q = p[ok]
+    return q, np.linalg.norm(q[:, :, None] - q[:, None, :], axis=3).max(axis=(1, 2))
+
+
 def part_length(polygons: np.ndarray) -> float:
     """A part's length in px: the median over the frames where it is placed of its
     polygon's diameter (largest distance between two vertices); ``polygons`` (T, V, 2),
     NaN where not placed.  0 if it is never placed."""
-    p = np.asarray(polygons, np.float64)
-    ok = np.isfinite(p).all(axis=(1, 2))
-    if not ok.any():
-        return 0.0
-    q = p[ok]
-    d = np.linalg.norm(q[:, :, None] - q[:, None, :], axis=3).max(axis=(1, 2))
-    return float(np.median(d))
+    _, d = _placed_diameters(polygons)
+    return 0.0 if d is None else float(np.median(d))
 
 
 def part_width(polygons: np.ndarray) -> float:
     """A part's width in px: the median over the frames where it is placed of its
     polygon's area over its diameter (a strip's width); ``polygons`` (T, V, 2), NaN
     where not placed.  0 if it is never placed."""
-    p = np.asarray(polygons, np.float64)
-    ok = np.isfinite(p).all(axis=(1, 2))
-    if not ok.any():
+    q, d = _placed_diameters(polygons)
+    if q is None:
         return 0.0
-    q = p[ok]
-    x, y = q[..., 0], q[..., 1]
-    area = 0.5 * np.abs((x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(1))
-    d = np.linalg.norm(q[:, :, None] - q[:, None, :], axis=3).max(axis=(1, 2))
-    return float(np.median(area / np.maximum(d, 1e-9)))
+    return float(np.median(polygon_areas(q) / np.maximum(d, 1e-9)))
 
 
 def part_velocity(A, b, row: int, frames):

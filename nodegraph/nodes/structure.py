@@ -25,6 +25,7 @@ from ..errors import CycleError, InputDataError, ParamError
 from ..graph.types import FeatureRef, Joint, Pivots, Skeleton, Tracks, Tree
 from .pose import (TreeModel, _gauss_newton_frames, _lcat_sequence, apply_similarity,
                    refined_fit_residual, similarity_fit)
+from .raster import polygon_areas
 
 ON_CYCLE = ("spanning_tree", "max_quality", "error")
 PLACEMENTS = ("fit", "frame1")
@@ -452,10 +453,7 @@ def feature_size(polygons: np.ndarray) -> float:
     ok = np.isfinite(polygons).all(axis=(1, 2))
     if not ok.any():
         return 0.0
-    p = polygons[ok]
-    area = 0.5 * np.abs(np.sum(p[:, :, 0] * np.roll(p[:, :, 1], -1, 1)
-                               - np.roll(p[:, :, 0], -1, 1) * p[:, :, 1], axis=1))
-    return float(np.median(np.sqrt(area)))
+    return float(np.median(np.sqrt(polygon_areas(polygons[ok]))))
 
 
 # ----------------------------------------------------------------------------- roots
