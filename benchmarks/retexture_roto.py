@@ -70,22 +70,17 @@ def pooled_psnr(squared_errors: list[np.ndarray]) -> float:
 def matte_accuracy(scene: RoughRotoWalker, r: Retexturer, k: int) -> dict:
     """Mean |alpha - true coverage| over the true edge pixels of frame row ``k``."""
     n = int(scene.tracks.frames[k])
-    image = scene.plate.frame(n)
-    h, w = scene.shape
-    true = scene.coverage(k)              # time-averaged over the shutter, if blurred
-    edge = (true > 0.01) & (true < 0.99)
-    got = r.row_matte(k, image)
+    got = r.row_matte(k, scene.plate.frame(n))
     box = got["box"]
     velocity, widest = r.blur_field(k, got["order"], got["distances"], box)
     out = {}
     for refine in ("projection", "guided"):
-        a = np.zeros((h, w), np.float32)
-        a[box.slices] = subject_matte(got["plate"], r.background[box.slices],
-                                      got["distances"].min(axis=0), r.matte_low,
-                                      r.matte_high, r.matte_radius, r.matte_eps,
-                                      r.reach, r.core, refine=refine, velocity=velocity,
-                                      shutter=r.motion_blur, widest=widest)
-        out[refine] = float(np.abs(a - true)[edge].mean())
+        a = subject_matte(got["plate"], r.background[box.slices],
+                          got["distances"].min(axis=0), r.matte_low, r.matte_high,
+                          r.matte_radius, r.matte_eps, r.reach, r.core, refine=refine,
+                          velocity=velocity, shutter=r.motion_blur, widest=widest)
+        # (against the true alpha, time-averaged over the shutter if blurred)
+        out[refine] = scene.matte_edge_error(k, box, a)
     return out
 
 

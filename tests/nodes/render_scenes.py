@@ -138,6 +138,7 @@ class RoughRotoWalker:
                                      seed=seed, poses=truth_poses,
                                      motion_blur=motion_blur)["frames"]
         self._true_sk, self._true_poses, self.motion_blur = true_sk, p, float(motion_blur)
+        self._coverage = {}
         self._before = forward_kinematics(true_sk, p.values, p.labels)
         self._after = forward_kinematics(true_sk, self.poses.values, p.labels)
         self.shape = (height, width)
@@ -146,6 +147,24 @@ class RoughRotoWalker:
         """The subject's true alpha (h, w) at row ``k`` of the plate: its parts' union
         coverage, averaged over ``samples`` instants of the shutter (the plate's
         ``motion_blur``) on the poses' spline, as SyntheticScene integrates it."""
+        if (k, samples) not in self._coverage:
+            self._coverage[k, samples] = self._shutter_coverage(k, samples)
+        return self._coverage[k, samples]
+
+    def edge_pixels(self, k) -> np.ndarray:
+        """The subject's edge at row ``k`` (h, w) bool: its true alpha (:meth:`coverage`)
+        strictly between 0.01 and 0.99."""
+        true = self.coverage(k)
+        return (true > 0.01) & (true < 0.99)
+
+    def matte_edge_error(self, k, box, alpha) -> float:
+        """Mean ``|alpha - true alpha|`` over the subject's edge pixels at row ``k``;
+        ``alpha`` (h, w) over ``box`` (a raster BBox), 0 beyond it."""
+        a = np.zeros(self.shape, np.float32)
+        a[box.slices] = alpha
+        return float(np.abs(a - self.coverage(k))[self.edge_pixels(k)].mean())
+
+    def _shutter_coverage(self, k, samples):
         from nodegraph.nodes.raster import BBox
         from nodegraph.nodes.synthetic import PoseCurve, shutter_times
         h, w = self.shape

@@ -478,16 +478,12 @@ def test_a_motion_blurred_plate_s_matte_follows_the_blur_with_motion_blur_set():
     from .render_scenes import RoughRotoWalker
     scene = RoughRotoWalker(12, 480, 270, 0.0, motion_blur=0.5)
     k = 6
-    true = scene.coverage(k)
-    edge = (true > 0.01) & (true < 0.99)
-    assert edge.sum() > 2000                  # the blur: wide ramps round the limbs
+    assert scene.edge_pixels(k).sum() > 2000  # the blur: wide ramps round the limbs
     err = {}
     for shutter in (0.0, 0.5):
         r = Retexturer(scene.plate, scene.tracks, scene.poses, motion_blur=shutter)
         got = r.row_matte(k, scene.plate.frame(int(scene.tracks.frames[k])))
-        a = np.zeros(true.shape, np.float32)
-        a[got["box"].slices] = got["alpha"]
-        err[shutter] = float(np.abs(a - true)[edge].mean())
+        err[shutter] = scene.matte_edge_error(k, got["box"], got["alpha"])
     print(err)
     assert err[0.5] < 0.12 and err[0.0] > 2 * err[0.5]
 
