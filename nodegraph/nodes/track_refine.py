@@ -709,9 +709,8 @@ class RefineTracks(Node):
         if nokey:
             raise ctx.error(f"features {', '.join(nokey)} have no key frame (give the "
                             f"keys input, or tracks from TrackFeatures)")
-        if p["replace"] == "lost" and all(
-                np.isfinite(np.asarray(tracks.polygons[f], np.float64)).all()
-                for f in skeleton.features):
+        if p["replace"] == "lost" and all(reported(tracks, f).all()
+                                          for f in skeleton.features):
             # nothing lost, nothing to fill: the first pass as it is, without the fit
             return {"tracks": tracks}
         frames, bg = read_display_frames(ctx, plate, background)
@@ -733,6 +732,11 @@ class RefineTracks(Node):
                                  confidence)}
 
 
+def reported(tracks: Tracks, f: str) -> np.ndarray:
+    """The frames (T,) bool where ``tracks`` reports feature ``f`` (a finite polygon)."""
+    return np.isfinite(np.asarray(tracks.polygons[f], np.float64)).all(axis=(1, 2))
+
+
 def fill_lost(first: Tracks, polygons: dict, confidence: dict) -> tuple[dict, dict]:
     """The first pass where it reports a part (a finite polygon), with its confidence
     (1 where it has none); ``polygons`` / ``confidence`` (the doll's fit) only at the
@@ -740,7 +744,7 @@ def fill_lost(first: Tracks, polygons: dict, confidence: dict) -> tuple[dict, di
     out_p, out_c = {}, {}
     for f, P in polygons.items():
         mine = np.asarray(first.polygons[f], np.float64)
-        seen = np.isfinite(mine).all(axis=(1, 2))
+        seen = reported(first, f)
         out_p[f] = np.where(seen[:, None, None], mine, np.asarray(P, np.float64))
         c = first.confidence.get(f) if first.confidence else None
         c = np.ones(len(mine)) if c is None else np.asarray(c, np.float64)
