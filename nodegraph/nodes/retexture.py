@@ -702,10 +702,10 @@ class Retexturer:
                           for f, (A, b, _) in self.src.items()}
         self.attach = attach_allowances(self.src_polys, self.joints, self.attached,
                                         self.attached_share)
-        # with motion_blur, the widest band a part's blur is solved over: half its width (a forearm
-        # blurred over more than that has no solid pixel left to take its colour
-        # from; solved over its whole blur, the colour unpremultiplied against the
-        # sky came out orange, the skin's difference from the sky amplified)
+        # with motion_blur, the widest band a part's blur is solved over: half its
+        # width (a forearm blurred over more than that has no solid pixel left to take
+        # its colour from; solved over its whole blur, the colour unpremultiplied
+        # against the sky came out orange, the skin's difference from the sky amplified)
         least = max(self.matte_radius, 1)
         self.blur_widest = None if self.motion_blur <= 0 else {
             f: max(least, int(np.ceil(0.5 * part_width(P))))

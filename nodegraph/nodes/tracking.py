@@ -618,14 +618,11 @@ def background_weight_of(frames_rgb, background, tolerance: float, untrusted=Non
     full-resolution crop (zero outside the frame), what the trackers' ``bg_weight``
     takes; ``background``, ``tolerance`` and ``untrusted`` as
     :func:`plate_background` returns them."""
-    def plate(x0, y0, x1, y1):
-        if isinstance(background, MedianPlate):
-            return background.crop(x0, y0, x1, y1)
-        return _crop(background, x0, y0, x1, y1)
+    plate = LazyTiles.of(background)
 
     def fn(t, x0, y0, x1, y1):
         return background_weight(
-            _crop(frames_rgb[t], x0, y0, x1, y1), plate(x0, y0, x1, y1),
+            _crop(frames_rgb[t], x0, y0, x1, y1), plate.crop(x0, y0, x1, y1),
             tolerance, None if untrusted is None else _crop(untrusted, x0, y0, x1, y1))
     return fn
 
@@ -635,8 +632,7 @@ def background_tolerance(frames_rgb, background, clear_masks) -> float:
     plate: the noise floor the background test scales with (at least 1/255)."""
     ds = []
     # every 4th pixel both ways is plenty for a median
-    plate = background.subsampled(4) if isinstance(background, MedianPlate) \
-        else background[::4, ::4]
+    plate = LazyTiles.of(background).subsampled(4)
     for rgb, clear in zip(frames_rgb, clear_masks):
         d = np.sqrt(((rgb[::4, ::4].astype(np.float32) - plate) ** 2).sum(-1))
         ds.append(d[clear[::4, ::4]])
@@ -682,12 +678,26 @@ class LazyTiles:
     whose pixels depend on nothing beside them (a background weight, a per-pixel
     median), so any tiling gives the whole map's values."""
 
-    def __init__(self, shape, compute, tile: int | None = None):
+    def __init__(self, shape, compute, tile: int | None = None, whole=None):
         self.compute, self.tile, self.shape = compute, int(tile or BG_TILE), tuple(shape)
         H, W = self.shape[:2]
-        self.full = np.zeros(self.shape, np.float32)
-        self.done = np.zeros((-(-H // self.tile), -(-W // self.tile)), bool)
+        # (``whole``: the map already computed, every tile done)
+        self.full = np.zeros(self.shape, np.float32) if whole is None else whole
+        self.done = np.full((-(-H // self.tile), -(-W // self.tile)), whole is not None)
         self._lock = threading.Lock()
+
+    @classmethod
+    def of(cls, image) -> "LazyTiles":
+        """``image`` as :class:`LazyTiles`: itself if it is one, else the whole array
+        (float32), so a plate given and one estimated lazily are read alike."""
+        if isinstance(image, LazyTiles):
+            return image
+        whole = np.asarray(image, np.float32)
+        return LazyTiles(whole.shape, None, whole=whole)
+
+    def subsampled(self, step: int) -> np.ndarray:
+        """The map at every ``step``-th pixel both ways (``map[::step, ::step]``)."""
+        return np.asarray(self)[::step, ::step]
 
     def _runs(self, x0, y0, x1, y1) -> list[tuple[int, int, int]]:
         """The runs ``(tile row, first tile, end tile)`` not yet computed under a box."""
@@ -765,7 +775,8 @@ class MedianPlate(LazyTiles):
                                  rounding=self.rounding)
 
     def subsampled(self, step: int) -> np.ndarray:
-        """The plate at every ``step``-th pixel both ways (``plate[::step, ::step]``)."""
+        """The plate at every ``step``-th pixel both ways (``plate[::step, ::step]``),
+        without computing the rest of it."""
         if step not in self._sub:
             H = self.shape[0]
             self._sub[step] = masked_median_box(self.samples, self.clear, 0, H, 0, None,
