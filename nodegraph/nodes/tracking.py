@@ -360,7 +360,7 @@ def _homography_jacobian(H, u) -> np.ndarray:
 def _thickness(p) -> float:
     """A polygon's typical width: twice its area over its perimeter (w for a long
     w-wide strip)."""
-    per = float(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1).sum())
+    per = float(np.linalg.norm(_next_vertices(p) - p, axis=1).sum())
     return 2 * abs(_area(p)) / per if per > 0 else 0.0
 
 
@@ -1379,7 +1379,7 @@ def feature_neighbours(keys, reach: float = 0.5) -> dict:
 def _exact(nearer, margin: int = 1):
     """A :class:`NearerMask`'s polygons with at most ``margin`` pixels' margin (1: the
     rim the anti-aliasing and smoothing blend; None stays None)."""
-    return None if nearer is None else NearerMask(nearer.polygons, min(nearer.dilate, margin))
+    return None if nearer is None else nearer.with_margin(margin)
 
 
 class _Occluder:
@@ -1429,7 +1429,8 @@ class _Occluder:
                 bg = np.where(off, 0.0, bg)
         if self._masks is None:
             return bg, 1.0, 1.0
-        return (bg,) + tuple(1.0 - m.at(p) for m in self._masks)
+        cells = np.floor(p).astype(np.int64)
+        return (bg,) + tuple(1.0 - m.at_cells(cells) for m in self._masks)
 
 
 def clear_share(cover, bg, unhidden) -> float:
@@ -1468,6 +1469,16 @@ class NearerMask:
             np.floor(np.vstack(ok).min(0)).astype(np.int64) - self.dilate - 3,
             np.floor(np.vstack(ok).max(0)).astype(np.int64) + self.dilate + 4)
         self._tiles = {}
+        self._margins = {}
+
+    def with_margin(self, margin: int) -> "NearerMask":
+        """The same polygons grown by at most ``margin`` px, made once per mask (a
+        template asks for it at every pyramid level, an occluder for two margins; each
+        new mask would draw its tiles again)."""
+        d = min(self.dilate, int(margin))
+        if d not in self._margins:
+            self._margins[d] = NearerMask(self.polygons, d)
+        return self._margins[d]
 
     def _tile(self, r: int, c: int) -> np.ndarray:
         """Tile ``(r, c)`` of the extent (uint8 0/1, NEARER_TILE square), drawn on first
@@ -1515,12 +1526,19 @@ class NearerMask:
 
     def at(self, points) -> np.ndarray:
         """1.0 where full-resolution ``points`` (N, 2) fall in the mask, else 0.0."""
-        out = np.zeros(len(points))
-        if self._extent is None or not len(points):
+        return self.at_cells(np.floor(points).astype(np.int64))
+
+    def at_cells(self, xy) -> np.ndarray:
+        """:meth:`at` of the pixels ``xy`` (N, 2) int64 the points fall in (the floors
+        of their coordinates: one rounding serves several masks)."""
+        out = np.zeros(len(xy))
+        if self._extent is None or not len(xy):
             return out
-        xy = np.floor(points).astype(np.int64)
         lo, hi = self._extent
-        inside = (xy >= lo).all(1) & (xy < hi).all(1)
+        x, y = xy[:, 0], xy[:, 1]
+        # (four comparisons, not two reductions over axis 1: this runs a few times per
+        # alignment, on a few thousand points)
+        inside = (x >= lo[0]) & (x < hi[0]) & (y >= lo[1]) & (y < hi[1])
         if not inside.any():
             return out
         xy = xy[inside] - lo
@@ -1612,7 +1630,13 @@ def _radius(p) -> float:
 
 def _area(p):
     x, y = p[:, 0], p[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return 0.5 * float(np.dot(x, _next_vertices(y)) - np.dot(y, _next_vertices(x)))
+
+
+def _next_vertices(p):
+    """``np.roll(p, -1, axis=0)``, the vertex after each: the same array without
+    np.roll's generic overhead (the tracker asks it for every candidate warp)."""
+    return np.concatenate((p[1:], p[:1]))
 
 
 def both_keys_scores(tracker, f, pf, pb, cf, cb, disagree: float = 0.2):
