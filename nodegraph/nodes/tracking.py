@@ -1476,6 +1476,8 @@ class NearerMask:
         template asks for it at every pyramid level, an occluder for two margins; each
         new mask would draw its tiles again)."""
         d = min(self.dilate, int(margin))
+        if d == self.dilate:
+            return self
         if d not in self._margins:
             self._margins[d] = NearerMask(self.polygons, d)
         return self._margins[d]

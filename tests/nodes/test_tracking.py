@@ -223,6 +223,14 @@ def test_a_nearer_mask_drawn_in_tiles_is_the_mask_drawn_whole():
         ref = np.zeros(len(pts))
         ref[inside] = whole[xy[inside, 1], xy[inside, 0]]
         assert np.array_equal(mask.at(pts), ref)
+        # a narrower margin, made once per mask, is the mask made with that margin
+        for k in range(4):
+            narrow = mask.with_margin(k)
+            assert narrow is mask.with_margin(k) and narrow.dilate == min(d, k)
+            fresh = T.NearerMask(polys, min(d, k))
+            assert np.array_equal(narrow.crop(a[0], a[1], b[0], b[1]),
+                                  fresh.crop(a[0], a[1], b[0], b[1]))
+            assert np.array_equal(narrow.at(pts), fresh.at(pts))
 
 
 def test_masks_are_bounded_unions_the_same_in_any_crop():
