@@ -1411,10 +1411,11 @@ class _Occluder:
         weight (0 where the frame matches the clean plate; 1 without one) and one minus
         the nearer features' masks, without any margin and clear of their one-pixel
         blended outline (1 with nothing nearer)."""
-        p = q * 2 ** level
+        # (the pixels the points fall in, once for the background and both masks)
+        cells = np.floor(q * 2 ** level).astype(np.int64)
         bg = 1.0
         if self.bg_at is not None:
-            xy = np.floor(p).astype(np.int64)
+            xy = cells
             off = None
             if self.shape is not None:
                 # (a point off the frame has weight 0, as the crops pad; a diverged
@@ -1429,7 +1430,6 @@ class _Occluder:
                 bg = np.where(off, 0.0, bg)
         if self._masks is None:
             return bg, 1.0, 1.0
-        cells = np.floor(p).astype(np.int64)
         return (bg,) + tuple(1.0 - m.at_cells(cells) for m in self._masks)
 
 
