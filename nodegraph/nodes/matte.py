@@ -451,7 +451,15 @@ def grow_colour(colour, have, iterations: int):
     return c.reshape(*c.shape[:2], C), w > 0
 
 
-def projection_matte(plate, clean, hard, radius=2) -> np.ndarray:
+def edge_distances(hard) -> tuple[np.ndarray, np.ndarray]:
+    """``(inside, outside)`` (h, w) float32: each pixel's distance to the nearest pixel
+    off the ``hard`` mask (0 off it), and to the nearest pixel on it (0 on it)."""
+    h8 = np.asarray(hard, bool).astype(np.uint8)
+    return (cv2.distanceTransform(h8, cv2.DIST_L2, cv2.DIST_MASK_5),
+            cv2.distanceTransform(1 - h8, cv2.DIST_L2, cv2.DIST_MASK_5))
+
+
+def projection_matte(plate, clean, hard, radius=2, distances=None) -> np.ndarray:
     """Alpha of the edge band of a hard subject mask, in closed form from the
     compositing equation ``P = a F + (1 - a) B`` with the background ``B`` known (the
     clean plate) and the foreground ``F`` taken from the nearest sure-subject pixels:
@@ -470,7 +478,8 @@ def projection_matte(plate, clean, hard, radius=2) -> np.ndarray:
     own colour, and the limb carries a pale rim of sky wherever it is moved to.  (A
     band wider than the blur costs accuracy on a sharp edge: ``F`` comes from farther
     inside, across the part's own texture; on the synthetic walker, sharp, the mean
-    edge error is 0.018 at 1 px and 0.049 at 3 px.)
+    edge error is 0.018 at 1 px and 0.049 at 3 px.)  ``distances``: the hard mask's
+    :func:`edge_distances`, if the caller has them already (with a per-pixel radius).
     """
     hard = np.asarray(hard, bool)
     if np.ndim(radius) == 0:
@@ -484,9 +493,7 @@ def projection_matte(plate, clean, hard, radius=2) -> np.ndarray:
         r = np.asarray(radius, np.float32)
         # (the erosion and dilation by a disk of each pixel's own radius: the distance
         # to the nearest pixel across the hard edge beyond it)
-        inside = cv2.distanceTransform(hard.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
-        outside = cv2.distanceTransform((~hard).astype(np.uint8), cv2.DIST_L2,
-                                        cv2.DIST_MASK_5)
+        inside, outside = edge_distances(hard) if distances is None else distances
         sure = hard & (inside > r)
         out = ~hard & (outside > r)
         reach = int(np.ceil(float(r.max()))) if r.size else 0
@@ -505,7 +512,8 @@ def projection_matte(plate, clean, hard, radius=2) -> np.ndarray:
 MAX_BLUR_BAND = 16
 
 
-def motion_blur_band_map(hard, velocity, shutter: float, least, most=MAX_BLUR_BAND):
+def motion_blur_band_map(hard, velocity, shutter: float, least, most=MAX_BLUR_BAND,
+                         distances=None):
     """Per pixel (h, w) float32 the px of the edge band :func:`projection_matte`
     solves: ``shutter`` (the fraction of the frame interval it is open, as
     SyntheticScene's ``motion_blur``) times the speed across the edge, ``|v . n|``, ``v``
@@ -519,11 +527,10 @@ def motion_blur_band_map(hard, velocity, shutter: float, least, most=MAX_BLUR_BA
     far inside it, across the part's own texture.  The band is the whole blur, not
     half: the hard key's edge lies on the blur's background side (the key saturates a
     few hundredths from the background), so the band must reach across it from there.
+    ``distances``: the mask's :func:`edge_distances`, if the caller has them already.
     """
-    h8 = np.asarray(hard, bool).astype(np.uint8)
-    signed = (cv2.distanceTransform(h8, cv2.DIST_L2, cv2.DIST_MASK_5)
-              - cv2.distanceTransform(1 - h8, cv2.DIST_L2, cv2.DIST_MASK_5))
-    signed = cv2.GaussianBlur(signed, (0, 0), 1.0)
+    inside, outside = edge_distances(hard) if distances is None else distances
+    signed = cv2.GaussianBlur(inside - outside, (0, 0), 1.0)
     gy, gx = np.gradient(signed)
     norm = np.maximum(np.hypot(gx, gy), 1e-6)
     v = np.asarray(velocity, np.float32)
@@ -598,10 +605,13 @@ def subject_matte(plate, clean, distance, low: float = 0.02, high: float = 0.09,
             a = np.maximum(a, (inner > core).astype(np.float32))
         if refine == "projection":
             hard = a >= 0.5
-            band = max(int(radius), 1)
+            band, distances = max(int(radius), 1), None
             if velocity is not None and shutter > 0:
-                band = motion_blur_band_map(hard, velocity, shutter, band, widest)
-            a = projection_matte(plate, clean, hard, band)
+                # (one pair of distance transforms for the band and the matte)
+                distances = edge_distances(hard)
+                band = motion_blur_band_map(hard, velocity, shutter, band, widest,
+                                            distances)
+            a = projection_matte(plate, clean, hard, band, distances)
         else:
             a = refine_matte(a, plate, radius, eps)
     else:
