@@ -484,7 +484,6 @@ def test_a_motion_blurred_plate_s_matte_follows_the_blur_with_motion_blur_set():
         r = Retexturer(scene.plate, scene.tracks, scene.poses, motion_blur=shutter)
         got = r.row_matte(k, scene.plate.frame(int(scene.tracks.frames[k])))
         err[shutter] = scene.matte_edge_error(k, got["box"], got["alpha"])
-    print(err)
     assert err[0.5] < 0.12 and err[0.0] > 2 * err[0.5]
 
 
