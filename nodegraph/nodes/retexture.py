@@ -342,16 +342,24 @@ def masked_median_box(stack, clear: np.ndarray, y0: int, y1: int, x0: int = 0,
     S = len(stack)
     C = stack[0].shape[2]
     sl = (slice(y0, y1, step), slice(x0, x1, step))
-    bands = [f[sl] if rounding is None else f[sl].astype(rounding, copy=False)
-             for f in stack]
-    x = np.stack(bands).astype(np.float32, copy=False)
     mask = clear[(slice(None),) + sl]
-    x[~mask] = np.inf
-    x.sort(axis=0)
-    n = mask.sum(axis=0)[None, ..., None]
-    lo = np.take_along_axis(x, np.maximum((n - 1) // 2, 0).repeat(C, -1), 0)[0]
-    hi = np.take_along_axis(x, np.maximum(n // 2, 0).clip(max=S - 1).repeat(C, -1), 0)[0]
-    band = 0.5 * (lo + hi)
+    h, w = mask.shape[1:]
+    # an unclear sample plus infinity sorts past every clear one (a NaN one too, to
+    # the same effect: past the median's ranks); a clear one plus 0 is itself
+    unclear = np.where(mask, np.float32(0.0), np.float32(np.inf))[..., None]
+    x = np.empty((S, h, w, C), np.float32)
+    for s, f in enumerate(stack):
+        np.add(f[sl] if rounding is None else f[sl].astype(rounding, copy=False),
+               unclear[s], out=x[s])
+    # (each pixel's samples side by side before the sort: sorting S contiguous values
+    # a pixel was twice as fast as sorting along the first axis, same values)
+    x = np.ascontiguousarray(x.transpose(1, 2, 3, 0)).reshape(-1, S)
+    x.sort(axis=1)
+    n = np.repeat(mask.sum(axis=0).reshape(-1), C)
+    rows = np.arange(len(x))
+    lo = x[rows, np.maximum((n - 1) // 2, 0)]
+    hi = x[rows, np.minimum(n // 2, S - 1)]
+    band = (0.5 * (lo + hi)).reshape(h, w, C)
     band[~np.isfinite(band)] = 0.0
     return band
 

@@ -4,6 +4,8 @@ The scenes (tests/nodes/render_scenes.py) paint textured rigid features over a t
 background with the renderer's own exact coverage, so any pose has an analytic truth.
 """
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -205,6 +207,25 @@ def test_masked_temporal_median():
     assert np.array_equal(as_stack[1], one_by_one[1])
     assert not np.array_equal(masked_temporal_median(frames, clear)[0], one_by_one[0])
 
+
+
+@pytest.mark.parametrize("samples", [1, 2, 7, 25])
+def test_masked_temporal_median_is_the_median_of_each_pixel_s_clear_samples(samples):
+    # against numpy's own median of the clear samples (NaN for the others), pixel by
+    # pixel and channel by channel; 0 where none is clear
+    rng = np.random.default_rng(samples)
+    H, W = 23, 31
+    stack = rng.random((samples, H, W, 3)).astype(np.float32)
+    stack[:, :, :5] = np.round(stack[:, :, :5] * 4) / 4         # ties
+    clear = rng.random((samples, H, W)) < 0.6
+    clear[:, 0] = False
+    med, seen = masked_temporal_median(stack, clear, rows=8)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)          # all-NaN pixels
+        want = np.nanmedian(np.where(clear[..., None], stack, np.nan), axis=0)
+    want[~clear.any(0)] = 0.0
+    np.testing.assert_allclose(med, want, rtol=1e-7, atol=0)
+    assert np.array_equal(seen, clear.any(0)) and not med[0].any()
 
 def test_background_plate_recovers_the_scene_background():
     s = _two_layer_scene()
