@@ -657,8 +657,22 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
     clear = np.empty((len(pick), Hh, Ww), bool)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate + 1, 2 * dilate + 1))
     def sample(s):
-        m = fill_polygons(polygons_per_frame(pick[s]), (Hh, Ww))
-        clear[s] = cv2.dilate(m, kernel) == 0
+        # (drawn and grown in the polygons' box only, with room for the growth: the
+        # same mask as the whole frame's, where a full-frame dilation by the ellipse
+        # was a tenth of the two-pass tracker's time at 1920x1080)
+        polys = [q for q in (np.asarray(p, np.float64) for p in polygons_per_frame(pick[s]))
+                 if q.ndim == 2 and len(q) >= 3 and np.isfinite(q).all()]
+        clear[s] = True
+        if not polys:
+            return
+        pts = np.vstack(polys)
+        x0, y0 = (max(int(v), 0) for v in np.floor(pts.min(0)) - dilate - 3)
+        x1, y1 = np.ceil(pts.max(0)) + dilate + 4
+        x1, y1 = min(int(x1), Ww), min(int(y1), Hh)
+        if x1 <= x0 or y1 <= y0:
+            return
+        m = fill_polygons(polys, (y1 - y0, x1 - x0), 1.0, (x0, y0))
+        clear[s, y0:y1, x0:x1] = cv2.dilate(m, kernel) == 0
     thread_map(sample, range(len(pick)))
     # the samples rounded to float16, as the float16 stack of them all this replaced
     # held them: in float32 the synthetic walker behind a post tracked to 0.503-0.519 px

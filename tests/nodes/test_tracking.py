@@ -1029,3 +1029,34 @@ def test_the_clean_plate_computed_where_it_is_read_is_the_whole_median_bit_for_b
     assert not plate.done.all()
     assert np.array_equal(np.asarray(plate), whole) and plate.done.all()
     assert not whole[10:30, 40:90].any()
+
+
+def test_the_clean_plate_s_clear_masks_are_the_whole_frame_s_grown_polygons():
+    """estimate_background draws and grows each sample's polygons in their own box: the
+    clear masks are the whole frame's raster grown by the ellipse, for polygons across
+    the frame's edges, far off it, with a NaN vertex, and for a frame with none."""
+    import cv2
+    rng = np.random.default_rng(8)
+    H, W, dilate = 90, 130, 6
+    frames = [rng.random((H, W, 3)).astype(np.float32) for _ in range(9)]
+    square = np.array([[0, 0], [9, 0], [9, 9], [0, 9.0]])
+
+    def polygons(i):
+        if i == 4:
+            return [np.full((4, 2), np.nan)]
+        inside = [square + rng.uniform(20, 100, 2) - (0, 10) for _ in range(2)]
+        if i % 2:
+            return inside
+        return inside + [square + rng.uniform(-15, 140, 2), square * 30 - 1000,
+                         square + (W - 4, H - 4), np.full((3, 2), np.nan)]
+    drawn = {}
+
+    def remembered(i):
+        drawn.setdefault(i, polygons(i))
+        return drawn[i]
+    _, clear, pick = T.estimate_background(frames, remembered, dilate, samples=9)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate + 1,) * 2)
+    for s, i in enumerate(pick):
+        want = cv2.dilate(T.fill_polygons(drawn[i], (H, W)), kernel) == 0
+        assert np.array_equal(clear[s], want)
+    assert clear[list(pick).index(4)].all() and not clear.all()
