@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.linalg.lapack import dgesv as _gesv
 
 from ..graph.node import Input, Node, Output, Param
 from ..graph.threads import thread_map
@@ -364,10 +365,33 @@ def _thickness(p) -> float:
     return 2 * abs(_area(p)) / per if per > 0 else 0.0
 
 
+def _solve(A: np.ndarray, b: np.ndarray):
+    """``(x, singular)``: the solution of ``A x = b`` by LAPACK's ``gesv`` (LU with
+    partial pivoting, what np.linalg.solve calls), and whether ``A`` was singular
+    (np.linalg.solve would raise)."""
+    _, _, x, info = _gesv(A, b)
+    return x, info > 0
+
+
 def _sample(image: np.ndarray, pts: np.ndarray, interp=cv2.INTER_LINEAR) -> np.ndarray:
-    m = (pts - 0.5).astype(np.float32).reshape(-1, 1, 2)
+    """``image`` at continuous points ``pts`` (N, 2) (pixel centres at +0.5), NaN
+    outside: (N,)."""
+    m = (pts - 0.5).astype(np.float32)
+    n = len(m)
+    if n == 0:
+        return np.empty(0, np.float32)
+    # (in rows of up to SAMPLE_ROW points, not N rows of one: the same interpolation
+    # at twice the speed, remap splitting its work by rows; and a map must be under
+    # 32767 on a side)
+    if n > SAMPLE_ROW:
+        m = np.concatenate([m, np.full((-n % SAMPLE_ROW, 2), -10.0, np.float32)])
+    m = m.reshape(max(1, -(-n // SAMPLE_ROW)), -1, 2)
     return cv2.remap(image, m, None, interp, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=np.nan).reshape(-1)
+                     borderValue=np.nan).reshape(-1)[:n]
+
+
+#: the most points :func:`_sample` reads in one row of its map
+SAMPLE_ROW = 8192
 
 
 def weighted_zncc(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> float:
@@ -455,37 +479,44 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         # (what does not change with the iterations, once per level: the loop runs a
         # few hundred thousand times a shot, and its arrays are small)
         least = max(0.2 * tpl.weights.sum(), 8)     # weight under which it stops
-        ridge = np.eye(tpl.steepest.shape[1])
+        diagonal = np.diag_indices(tpl.steepest.shape[1])
         held = []
         for point, goal in anchors:
             ua = np.asarray(point, np.float64) * 0.5 ** level
             ya = np.asarray(goal, np.float64) * 0.5 ** level
             Jw = tpl.radius * _warp_jacobian(((ua - tpl.centre) / tpl.radius)[None], model)[0]
             held.append((ua, ya, Jw))
+        # (np.add.reduce, not .sum(): the same pairwise sum without the method's
+        # Python wrapper, which was a tenth of the loop's time)
+        total = np.add.reduce
         for it in range(iterations):
             q = apply_warp(Hl, tpl.points)
             vals = _sample(img, q)
             finite = np.isfinite(vals)
-            w = tpl.weights * finite
+            # (a warp inside the frame, the usual case, samples every point: the
+            # masking is skipped, the values are the same)
+            every = finite.all()
+            w = tpl.weights if every else tpl.weights * finite
             if occluder is not None and (it == 0 or it % 5 == 0):
                 occ_w = 1.0 - occluder(level, q)
             if occ_w is not None:
                 w = w * occ_w
-            sw = w.sum()
+            sw = total(w)
             if sw < least:
                 break
-            vals = np.where(finite, vals, 0.0)
-            tm, im = (w * tpl.values).sum() / sw, (w * vals).sum() / sw
+            if not every:
+                vals = np.where(finite, vals, 0.0)
+            tm, im = total(w * tpl.values) / sw, total(w * vals) / sw
             dv = tpl.values - tm
-            vt = (w * dv ** 2).sum()
-            gain = float((w * dv * (vals - im)).sum() / vt) if vt > 1e-12 else 1.0
+            vt = total(w * (dv * dv))
+            gain = float(total(w * dv * (vals - im)) / vt) if vt > 1e-12 else 1.0
             gain = min(max(gain, 0.3), 3.0)
             r = vals - (gain * dv + im)
-            sel = w > 0
             # scale of the inliers' residuals: the mean absolute residual (1.25 sigma for
             # Gaussian noise) is as good a start for Tukey's weights as the MAD, and
             # needs no sort
-            sigma = 1.2533 * np.abs(r[sel]).mean() + 1e-4
+            inl = np.abs(r[w > 0])
+            sigma = 1.2533 * (total(inl) / len(inl)) + 1e-4
             u = r / (4.685 * sigma)
             rw = w * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
             Sd = tpl.steepest * gain
@@ -501,9 +532,11 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                 b = b + lam * Ja.T @ (wa - ya)
             if tpl.scale_hold > 0:
                 A, b = _hold_scale(A, b, Hl, model, tpl.scale_hold)
-            try:
-                dp = np.linalg.solve(A + 1e-9 * np.trace(A) * ridge, b)
-            except np.linalg.LinAlgError:
+            # (LAPACK's gesv itself: np.linalg.solve's checks cost four times the
+            # solve of a 4x4 system; the same LU with partial pivoting)
+            A[diagonal] += 1e-9 * np.trace(A)
+            dp, singular = _solve(A, b)
+            if singular:
                 break
             D = Ninv @ _delta_matrix(dp, model) @ N
             Hl = Hl @ invert_warp(D)

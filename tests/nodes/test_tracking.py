@@ -197,6 +197,29 @@ def test_warp_inverse_and_level_change_match_the_matrix_algebra():
                                    T.apply_warp(Hm, pts) * 0.5 ** level)
 
 
+
+def test_sampling_is_bilinear_at_pixel_centres_for_any_number_of_points():
+    """_sample reads an image bilinearly at continuous points (pixel centres at +0.5),
+    NaN off the image, however many points (a remap map must be under 32767 on a side,
+    so the points go in rows) and for none."""
+    rng = np.random.default_rng(4)
+    img = rng.random((40, 60)).astype(np.float32)
+    for n in (1, 37, T.SAMPLE_ROW, T.SAMPLE_ROW + 1, 40000):
+        pts = np.stack([rng.uniform(0.5, 59.5, n), rng.uniform(0.5, 39.5, n)], -1)
+        got = T._sample(img, pts)
+        x, y = pts[:, 0] - 0.5, pts[:, 1] - 0.5
+        i, j = np.floor(x).astype(int), np.floor(y).astype(int)
+        i1, j1 = np.minimum(i + 1, 59), np.minimum(j + 1, 39)
+        fx, fy = x - i, y - j
+        want = ((1 - fy) * ((1 - fx) * img[j, i] + fx * img[j, i1])
+                + fy * ((1 - fx) * img[j1, i] + fx * img[j1, i1]))
+        assert got.shape == (n,)
+        # (remap interpolates at 1/32 px)
+        np.testing.assert_allclose(got, want, atol=2e-2 * np.abs(np.diff(img)).max())
+    off = T._sample(img, np.array([[-5.0, 10.0], [10.0, 45.0], [30.0, 20.0]]))
+    assert np.isnan(off[:2]).all() and np.isfinite(off[2])
+    assert T._sample(img, np.zeros((0, 2))).shape == (0,)
+
 def test_a_nearer_mask_drawn_in_tiles_is_the_mask_drawn_whole():
     """NearerMask draws its tiles where asked; every crop and lookup must be a window
     of the union of the polygons drawn whole over the extent and grown once."""
