@@ -217,6 +217,23 @@ def _warp_jacobian(v: np.ndarray, model: str) -> np.ndarray:
     return np.stack(rows, 1)
 
 
+def steepest_descent(grad: np.ndarray, v: np.ndarray, model: str) -> np.ndarray:
+    """The steepest-descent images ``grad . dW/dp`` (N, P) of image gradients ``grad``
+    (N, 2) at normalised points ``v`` (N, 2) (Baker & Matthews 2004, section 3.2): the two
+    products summed as einsum sums them, without building the (N, 2, P) Jacobian for
+    a similarity (a template is built per part and frame)."""
+    gx, gy = grad[:, 0], grad[:, 1]
+    if model == "similarity":
+        x, y = v[:, 0], v[:, 1]
+        out = np.empty((len(v), 4))
+        out[:, 0], out[:, 1] = gx, gy
+        out[:, 2] = gx * x + gy * y
+        out[:, 3] = gx * -y + gy * x
+        return out
+    J = _warp_jacobian(v, model)
+    return gx[:, None] * J[:, 0] + gy[:, None] * J[:, 1]
+
+
 # ----------------------------------------------------------------------------- templates
 
 
@@ -329,7 +346,7 @@ def build_template(image: np.ndarray, polygon: np.ndarray, level: int, model: st
     radius = float(np.sqrt((wn * ((pts - centre) ** 2).sum(1)).sum() / wn.sum())) + 1e-6
     v = (pts - centre) / radius
     grad = np.stack([gx[ys, xs], gy[ys, xs]], -1).astype(np.float64) * radius
-    steepest = np.einsum("nk,nkp->np", grad, _warp_jacobian(v, model))
+    steepest = steepest_descent(grad, v, model)
     full = (wn * is_core).sum() if keep_hidden else c.sum() / max(seen_share, 1e-12)
     return Template(pts, image[ys + y0, xs + x0].astype(np.float64), w, steepest,
                     centre, radius, c, float(full), is_core)
@@ -1372,7 +1389,7 @@ class _Tracker:
             A = np.array([_homography_jacobian(Hl, u) for u in tp.points[add]])
             grad = np.einsum("nki,nk->ni", A, np.nan_to_num(gxy)) / gain * tp.radius
             v = (tp.points[add] - tp.centre) / tp.radius
-            tp.steepest[add] = np.einsum("nk,nkp->np", grad, _warp_jacobian(v, self.model))
+            tp.steepest[add] = steepest_descent(grad, v, self.model)
             tp.values[add] = (vals[add] - bias) / gain
             tp.weights[add] = w_t[add]
             tp.cover[add] = np.maximum(tp.cover[add], c_t[add]) * tp.core[add]
