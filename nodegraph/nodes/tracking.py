@@ -810,6 +810,18 @@ class LazyTiles:
                 self._fill(run)
         return _crop(self.full, x0, y0, x1, y1)
 
+    __call__ = crop
+
+    def at(self, xy: np.ndarray) -> np.ndarray:
+        """The map at the pixels ``xy`` (N, 2) int, all inside it: what a crop round
+        them holds there, without the crop (the occluders look a part's points up a
+        few times in each alignment)."""
+        (X0, Y0), (X1, Y1) = xy.min(0), xy.max(0) + 1
+        with self._lock:
+            for run in self._runs(int(X0), int(Y0), int(X1), int(Y1)):
+                self._fill(run)
+        return self.full[xy[:, 1], xy[:, 0]]
+
     def __array__(self, dtype=None, copy=None):
         H, W = self.shape[:2]
         self.prepare([(0, 0, W, H)])
@@ -919,10 +931,10 @@ class _Tracker:
         return NearerMask(near, self.occlusion_dilate) if near else None
 
     def _bg_at(self, t):
-        """Frame ``t``'s background weight as ``fn(x0, y0, x1, y1)`` (a crop), from the
-        frame's map, computed tile by tile where a crop first asks (the last few frames
-        kept): the parts cover a few percent of a frame, and the whole map cost a
-        tenth of the tracker's time at 1920x1080."""
+        """Frame ``t``'s background weight map, computed tile by tile where a crop
+        first asks (the last few frames kept): the parts cover a few percent of a
+        frame, and the whole map cost a tenth of the tracker's time at 1920x1080.  A
+        :class:`LazyTiles`: called as ``fn(x0, y0, x1, y1)`` it gives a crop."""
         if self.bg_weight is None:
             return None
         if t not in self._bg_maps:
@@ -930,7 +942,7 @@ class _Tracker:
                 self._bg_maps.pop(next(iter(self._bg_maps)))
             self._bg_maps[t] = LazyTiles(
                 self.pyr[t][0].shape, lambda x0, y0, x1, y1: self.bg_weight(t, x0, y0, x1, y1))
-        return self._bg_maps[t].crop
+        return self._bg_maps[t]
 
     def templates(self, t, polygon, nearer, keep_hidden=False):
         bg_t = self._bg_at(t)
@@ -1453,7 +1465,8 @@ class _Occluder:
     :meth:`visibility` is what the score counts as the part's own: off the nearer
     features (first without any margin: the visible share; then clear of their
     one-pixel blended outline: the points correlated) and, with a clean plate
-    (``bg_at(x0, y0, x1, y1)``: 0 where the frame's crop matches it), off the pixels
+    (``bg_at(x0, y0, x1, y1)``: 0 where the frame's crop matches it; a
+    :class:`LazyTiles` is looked up point by point), off the pixels
     that show the static background.  A part aligned onto bare background is not
     there, however well its texture correlates with the background's (stripes,
     grain): the frame shows the background at those pixels, not the part.
@@ -1487,9 +1500,12 @@ class _Occluder:
                 size = np.array(self.shape[::-1])
                 off = ((xy < 0) | (xy >= size)).any(1)
                 xy = np.clip(xy, 0, size - 1)
-            X0, Y0 = xy.min(0)
-            X1, Y1 = xy.max(0) + 1
-            bg = self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
+            if self.shape is not None and isinstance(self.bg_at, LazyTiles):
+                bg = self.bg_at.at(xy)
+            else:
+                X0, Y0 = xy.min(0)
+                X1, Y1 = xy.max(0) + 1
+                bg = self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
             if off is not None and off.any():
                 bg = np.where(off, 0.0, bg)
         if self._masks is None:

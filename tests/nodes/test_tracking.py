@@ -312,6 +312,16 @@ def test_background_weights_computed_tile_by_tile_equal_the_whole_frame_s():
                                (60, 40, 170, 90), (0, 0, w, h), (63, 63, 65, 65)]:
             np.testing.assert_array_equal(crop(x0, y0, x1, y1),
                                           T._crop(whole, x0, y0, x1, y1))
+        # and looked up pixel by pixel (what the occluders do), tiles not yet computed
+        # among them
+        fresh = T._Tracker([T.luma_pyramid(f, 2) for f in frames], {"a": {0: box}},
+                           {"a": 0.0}, "similarity", 2, bg_weight, 0.5, 500, 2)._bg_at(t)
+        corner = np.stack([rng.integers(0, 20, 30), rng.integers(0, 20, 30)], -1)
+        np.testing.assert_array_equal(fresh.at(corner), whole[corner[:, 1], corner[:, 0]])
+        assert fresh.done.sum() == 1                  # only the tile the points are in
+        for tiles in (fresh, crop):
+            xy = np.stack([rng.integers(0, w, 300), rng.integers(0, h, 300)], -1)
+            np.testing.assert_array_equal(tiles.at(xy), whole[xy[:, 1], xy[:, 0]])
     assert T.BG_TILE < min(h, w)
 
 
