@@ -643,6 +643,18 @@ def smoothstep(x):
     return x * x * (3 - 2 * x)
 
 
+def colour_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The Euclidean distance of colours ``a`` and ``b`` (..., C) per pixel.  With three
+    channels the squares are added channel by channel, in the order ``sum(-1)`` adds
+    them (the same values): numpy's reduction over a last axis of three was ten times
+    the cost of the two additions, on every frame's background test."""
+    q = a - b
+    q *= q
+    if q.shape[-1] != 3:
+        return np.sqrt(q.sum(-1))
+    return np.sqrt(q[..., 0] + q[..., 1] + q[..., 2])
+
+
 def background_weight(display_rgb: np.ndarray, background: np.ndarray, tolerance: float,
                       untrusted: np.ndarray | None = None):
     """Per-pixel weight (H, W) float32: 0 where the frame matches the static background
@@ -656,7 +668,7 @@ def background_weight(display_rgb: np.ndarray, background: np.ndarray, tolerance
     not to be believed (:func:`plate_background`): there no pixel is taken for
     background.
     """
-    d = np.sqrt(((np.asarray(display_rgb, np.float32) - background) ** 2).sum(-1))
+    d = colour_distance(np.asarray(display_rgb, np.float32), background)
     w = smoothstep((d - 2 * tolerance) / (2 * tolerance)).astype(np.float32)
     if untrusted is not None:
         w = w + untrusted * (1.0 - w)
@@ -684,7 +696,7 @@ def background_tolerance(frames_rgb, background, clear_masks) -> float:
     # every 4th pixel both ways is plenty for a median
     plate = LazyTiles.of(background).subsampled(4)
     for rgb, clear in zip(frames_rgb, clear_masks):
-        d = np.sqrt(((rgb[::4, ::4].astype(np.float32) - plate) ** 2).sum(-1))
+        d = colour_distance(rgb[::4, ::4].astype(np.float32), plate)
         ds.append(d[clear[::4, ::4]])
     d = np.concatenate(ds) if ds else np.zeros(1)
     return max(float(np.median(d)) if len(d) else 0.0, 1.0 / 255)
@@ -1497,16 +1509,20 @@ class _Occluder:
             if self.shape is not None:
                 # (a point off the frame has weight 0, as the crops pad; a diverged
                 # warp's points would otherwise ask for a crop of terapixels)
-                size = np.array(self.shape[::-1])
-                off = ((xy < 0) | (xy >= size)).any(1)
-                xy = np.clip(xy, 0, size - 1)
+                H, W = self.shape[:2]
+                x, y = xy[:, 0], xy[:, 1]
+                off = (x < 0) | (x >= W) | (y < 0) | (y >= H)
+                if off.any():
+                    xy = np.clip(xy, 0, np.array([W - 1, H - 1]))
+                else:
+                    off = None
             if self.shape is not None and isinstance(self.bg_at, LazyTiles):
                 bg = self.bg_at.at(xy)
             else:
                 X0, Y0 = xy.min(0)
                 X1, Y1 = xy.max(0) + 1
                 bg = self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
-            if off is not None and off.any():
+            if off is not None:
                 bg = np.where(off, 0.0, bg)
         if self._masks is None:
             return bg, 1.0, 1.0
@@ -2060,7 +2076,10 @@ def plate_background(frames_rgb, polygons_at, background=None, lazy: bool = Fals
         dilate = max(3, int(round(0.008 * max(H, W))))
         background, clear, pick = estimate_background(frames_rgb, polygons_at, dilate,
                                                       lazy=lazy)
-        untrusted = (clear.sum(axis=0) < MIN_CLEAR_SHARE * len(pick)).astype(np.float32)
+        # (counted in uint16, not numpy's default int64 for a sum of booleans: four
+        # times faster over a stack of full frames)
+        untrusted = (clear.sum(axis=0, dtype=np.uint16)
+                     < MIN_CLEAR_SHARE * len(pick)).astype(np.float32)
     else:
         background = np.asarray(background, np.float32)
         pick = spaced_indices(T, 10)
