@@ -504,7 +504,7 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             Jw = tpl.radius * _warp_jacobian(((ua - tpl.centre) / tpl.radius)[None], model)[0]
             held.append((ua, ya, Jw))
         # (np.add.reduce, not .sum(): the same pairwise sum without the method's
-        # Python wrapper, which was a tenth of the loop's time)
+        # Python wrapper, on arrays small enough for it to show)
         total = np.add.reduce
         for it in range(iterations):
             q = apply_warp(Hl, tpl.points)
@@ -720,8 +720,8 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate + 1, 2 * dilate + 1))
     def sample(s):
         # (drawn and grown in the polygons' box only, with room for the growth: the
-        # same mask as the whole frame's, where a full-frame dilation by the ellipse
-        # was a tenth of the two-pass tracker's time at 1920x1080)
+        # same mask as the whole frame's, where the full frame's raster and dilation
+        # by the ellipse were 6% of the two-pass tracker's time at 1920x1080)
         polys = [q for q in (np.asarray(p, np.float64) for p in polygons_per_frame(pick[s]))
                  if q.ndim == 2 and len(q) >= 3 and np.isfinite(q).all()]
         clear[s] = True
