@@ -1566,6 +1566,7 @@ class NearerMask:
             np.floor(np.vstack(ok).max(0)).astype(np.int64) + self.dilate + 4)
         self._tiles = {}
         self._margins = {}
+        self._last = None          # (x0, y0, x1, y1, window) at_cells read last
 
     def with_margin(self, margin: int) -> "NearerMask":
         """The same polygons grown by at most ``margin`` px, made once per mask (a
@@ -1641,8 +1642,18 @@ class NearerMask:
             return out
         xy = xy[inside] - lo
         (bx0, by0), (bx1, by1) = xy.min(0), xy.max(0) + 1
-        win = self._window(int(bx0), int(by0), int(bx1), int(by1))
-        out[inside] = win[xy[:, 1] - by0, xy[:, 0] - bx0]
+        # the window last read, over whole tiles, serves while the points stay in it:
+        # an alignment looks the same part's points up a few times as they move by
+        # fractions of a pixel, and each window was copied from its tiles anew
+        if self._last is None or not (self._last[0] <= bx0 and self._last[1] <= by0 and
+                                      bx1 <= self._last[2] and by1 <= self._last[3]):
+            n = NEARER_TILE
+            ew, eh = (int(v) for v in self._extent[1] - self._extent[0])
+            x0, y0 = int(bx0) // n * n, int(by0) // n * n
+            x1, y1 = min(-(-int(bx1) // n) * n, ew), min(-(-int(by1) // n) * n, eh)
+            self._last = (x0, y0, x1, y1, self._window(x0, y0, x1, y1))
+        x0, y0, _, _, win = self._last
+        out[inside] = win[xy[:, 1] - y0, xy[:, 0] - x0]
         return out
 
 

@@ -246,6 +246,16 @@ def test_a_nearer_mask_drawn_in_tiles_is_the_mask_drawn_whole():
         ref = np.zeros(len(pts))
         ref[inside] = whole[xy[inside, 1], xy[inside, 0]]
         assert np.array_equal(mask.at(pts), ref)
+        # a part's points looked up again as they move (within the window last read,
+        # then out of it, then back)
+        part = rng.uniform(0, 40, (60, 2)) + rng.uniform(-20, 250, 2)
+        for shift in (0.0, 0.4, 3.0, 70.0, -150.0, 0.2):
+            q = part + shift
+            xy = np.floor(q).astype(int) - (x0, y0)
+            inside = (xy >= 0).all(1) & (xy < (x1 - x0, y1 - y0)).all(1)
+            ref = np.zeros(len(q))
+            ref[inside] = whole[xy[inside, 1], xy[inside, 0]]
+            assert np.array_equal(mask.at(q), ref)
         # a narrower margin, made once per mask, is the mask made with that margin
         for k in range(4):
             narrow = mask.with_margin(k)
