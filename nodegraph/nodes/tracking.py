@@ -496,7 +496,6 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
         # (what does not change with the iterations, once per level: the loop runs a
         # few hundred thousand times a shot, and its arrays are small)
         least = max(0.2 * tpl.weights.sum(), 8)     # weight under which it stops
-        diagonal = np.diag_indices(tpl.steepest.shape[1])
         held = []
         for point, goal in anchors:
             ua = np.asarray(point, np.float64) * 0.5 ** level
@@ -535,7 +534,11 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
             inl = np.abs(r[w > 0])
             sigma = 1.2533 * (total(inl) / len(inl)) + 1e-4
             u = r / (4.685 * sigma)
-            rw = w * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+            # Tukey's weight (1 - u^2)^2 inside |u| < 1, 0 outside (u is finite here)
+            tukey = 1.0 - u * u
+            np.maximum(tukey, 0.0, out=tukey)
+            tukey *= tukey
+            rw = w * tukey
             Sd = tpl.steepest * gain
             A = Sd.T @ (Sd * rw[:, None])
             b = Sd.T @ (rw * r)
@@ -544,14 +547,16 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                 # d W(u_new)/d dp at the anchor: W o Ninv o D^-1 o N, D^-1 ~ 1 - J dp
                 Ja = _homography_jacobian(Hl, ua) @ Jw
                 JJ = Ja.T @ Ja
-                lam = stiffness * np.trace(A) / max(np.trace(JJ), 1e-12)
+                lam = stiffness * A.trace() / max(JJ.trace(), 1e-12)
                 A = A + lam * JJ
                 b = b + lam * Ja.T @ (wa - ya)
             if tpl.scale_hold > 0:
                 A, b = _hold_scale(A, b, Hl, model, tpl.scale_hold)
             # (LAPACK's gesv itself: np.linalg.solve's checks cost four times the
             # solve of a 4x4 system; the same LU with partial pivoting)
-            A[diagonal] += 1e-9 * np.trace(A)
+            ridge = 1e-9 * A.trace()
+            for i in range(len(b)):
+                A[i, i] += ridge
             dp, singular = _solve(A, b)
             if singular:
                 break
