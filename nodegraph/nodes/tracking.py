@@ -385,7 +385,8 @@ def _thickness(p) -> float:
 def _solve(A: np.ndarray, b: np.ndarray):
     """``(x, singular)``: the solution of ``A x = b`` by LAPACK's ``gesv`` (LU with
     partial pivoting, what np.linalg.solve calls), and whether ``A`` was singular
-    (np.linalg.solve would raise)."""
+    (np.linalg.solve would raise).  Called directly because np.linalg.solve's checks
+    cost four times the solve of the alignment's 4x4 system."""
     _, _, x, info = _gesv(A, b)
     return x, info > 0
 
@@ -552,8 +553,6 @@ def align_template(templates: list, target: list, H0: np.ndarray, model: str,
                 b = b + lam * Ja.T @ (wa - ya)
             if tpl.scale_hold > 0:
                 A, b = _hold_scale(A, b, Hl, model, tpl.scale_hold)
-            # (LAPACK's gesv itself: np.linalg.solve's checks cost four times the
-            # solve of a 4x4 system; the same LU with partial pivoting)
             ridge = 1e-9 * A.trace()
             for i in range(len(b)):
                 A[i, i] += ridge
@@ -820,23 +819,23 @@ class LazyTiles:
         with self._lock:
             thread_map(self._fill, runs)
 
-    def crop(self, x0, y0, x1, y1) -> np.ndarray:
-        """The map over a full-resolution box (zero outside the frame), as ``_crop``."""
+    def _compute(self, x0, y0, x1, y1) -> None:
+        """The tiles under a box computed, if they were not."""
         with self._lock:
             for run in self._runs(x0, y0, x1, y1):
                 self._fill(run)
-        return _crop(self.full, x0, y0, x1, y1)
 
-    __call__ = crop
+    def crop(self, x0, y0, x1, y1) -> np.ndarray:
+        """The map over a full-resolution box (zero outside the frame), as ``_crop``."""
+        self._compute(x0, y0, x1, y1)
+        return _crop(self.full, x0, y0, x1, y1)
 
     def at(self, xy: np.ndarray) -> np.ndarray:
         """The map at the pixels ``xy`` (N, 2) int, all inside it: what a crop round
         them holds there, without the crop (the occluders look a part's points up a
         few times in each alignment)."""
         (X0, Y0), (X1, Y1) = xy.min(0), xy.max(0) + 1
-        with self._lock:
-            for run in self._runs(int(X0), int(Y0), int(X1), int(Y1)):
-                self._fill(run)
+        self._compute(int(X0), int(Y0), int(X1), int(Y1))
         return self.full[xy[:, 1], xy[:, 0]]
 
     def __array__(self, dtype=None, copy=None):
@@ -948,10 +947,10 @@ class _Tracker:
         return NearerMask(near, self.occlusion_dilate) if near else None
 
     def _bg_at(self, t):
-        """Frame ``t``'s background weight map, computed tile by tile where a crop
-        first asks (the last few frames kept): the parts cover a few percent of a
-        frame, and the whole map cost a tenth of the tracker's time at 1920x1080.  A
-        :class:`LazyTiles`: called as ``fn(x0, y0, x1, y1)`` it gives a crop."""
+        """Frame ``t``'s background weight map (:class:`LazyTiles`), computed tile by
+        tile where a crop or lookup first asks (the last few frames kept): the parts
+        cover a few percent of a frame, and the whole map cost a tenth of the
+        tracker's time at 1920x1080."""
         if self.bg_weight is None:
             return None
         if t not in self._bg_maps:
@@ -961,8 +960,14 @@ class _Tracker:
                 self.pyr[t][0].shape, lambda x0, y0, x1, y1: self.bg_weight(t, x0, y0, x1, y1))
         return self._bg_maps[t]
 
+    def _bg_crop(self, t):
+        """Frame ``t``'s background weight as ``fn(x0, y0, x1, y1)`` (a crop), what
+        :func:`level_weight_map` takes, or None."""
+        tiles = self._bg_at(t)
+        return None if tiles is None else tiles.crop
+
     def templates(self, t, polygon, nearer, keep_hidden=False):
-        bg_t = self._bg_at(t)
+        bg_t = self._bg_crop(t)
         out = []
         memo = {}
         for level in range(min(self.levels, len(self.pyr[t]))):
@@ -978,7 +983,7 @@ class _Tracker:
     def occluder(self, nearer, t=None):
         bg_t = None if t is None else self._bg_at(t)
         return None if nearer is None and bg_t is None else \
-            _Occluder(nearer, bg_t, self.pyr[0][0].shape, self.silhouette)
+            _Occluder(nearer, bg_t, self.silhouette)
 
     def score(self, a: Alignment) -> float:
         """The confidence reported, and what the loss threshold applies to."""
@@ -1391,8 +1396,8 @@ class _Tracker:
             rows, cols = xy[:, 1] - Y0, xy[:, 0] - X0
             w_t, c_t = np.zeros(tp.size), np.zeros(tp.size)
             memo = {}
-            w_t[ok] = level_weight_map(level, self._bg_at(t), nearer, memo)(*box)[rows, cols]
-            c_t[ok] = level_weight_map(level, self._bg_at(t), _exact(nearer),
+            w_t[ok] = level_weight_map(level, self._bg_crop(t), nearer, memo)(*box)[rows, cols]
+            c_t[ok] = level_weight_map(level, self._bg_crop(t), _exact(nearer),
                                        memo)(*box)[rows, cols]
             # photometry: frame t = gain * template + bias, from the points seen in both
             both = (~new) & (w_t > 0.5)
@@ -1482,16 +1487,16 @@ class _Occluder:
     :meth:`visibility` is what the score counts as the part's own: off the nearer
     features (first without any margin: the visible share; then clear of their
     one-pixel blended outline: the points correlated) and, with a clean plate
-    (``bg_at(x0, y0, x1, y1)``: 0 where the frame's crop matches it; a
-    :class:`LazyTiles` is looked up point by point), off the pixels
+    (``bg_at``, the frame's background weight as :class:`LazyTiles`: 0 where the frame
+    matches it), off the pixels
     that show the static background.  A part aligned onto bare background is not
     there, however well its texture correlates with the background's (stripes,
     grain): the frame shows the background at those pixels, not the part.
     ``silhouette`` is the power of :func:`clear_share` in the score
     :func:`align_template` guards its start with (:meth:`Alignment.score`)."""
 
-    def __init__(self, nearer, bg_at=None, shape=None, silhouette: float = 0.0):
-        self.nearer, self.bg_at, self.shape = nearer, bg_at, shape
+    def __init__(self, nearer, bg_at: "LazyTiles | None" = None, silhouette: float = 0.0):
+        self.nearer, self.bg_at = nearer, bg_at
         self.silhouette = silhouette
         self._masks = None if nearer is None else (_exact(nearer, 0), _exact(nearer, 1))
 
@@ -1509,26 +1514,15 @@ class _Occluder:
         cells = np.floor(q * 2 ** level).astype(np.int64)
         bg = 1.0
         if self.bg_at is not None:
-            xy = cells
-            off = None
-            if self.shape is not None:
-                # (a point off the frame has weight 0, as the crops pad; a diverged
-                # warp's points would otherwise ask for a crop of terapixels)
-                H, W = self.shape[:2]
-                x, y = xy[:, 0], xy[:, 1]
-                off = (x < 0) | (x >= W) | (y < 0) | (y >= H)
-                if off.any():
-                    xy = np.clip(xy, 0, np.array([W - 1, H - 1]))
-                else:
-                    off = None
-            if self.shape is not None and isinstance(self.bg_at, LazyTiles):
-                bg = self.bg_at.at(xy)
+            # (a point off the frame has weight 0, as the crops pad; it is looked up
+            # at the frame's edge and its weight then set)
+            H, W = self.bg_at.shape[:2]
+            x, y = cells[:, 0], cells[:, 1]
+            off = (x < 0) | (x >= W) | (y < 0) | (y >= H)
+            if off.any():
+                bg = np.where(off, 0.0, self.bg_at.at(np.clip(cells, 0, [W - 1, H - 1])))
             else:
-                X0, Y0 = xy.min(0)
-                X1, Y1 = xy.max(0) + 1
-                bg = self.bg_at(X0, Y0, X1, Y1)[xy[:, 1] - Y0, xy[:, 0] - X0]
-            if off is not None:
-                bg = np.where(off, 0.0, bg)
+                bg = self.bg_at.at(cells)
         if self._masks is None:
             return bg, 1.0, 1.0
         return (bg,) + tuple(1.0 - m.at_cells(cells) for m in self._masks)

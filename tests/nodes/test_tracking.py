@@ -296,7 +296,7 @@ def test_masks_are_bounded_unions_the_same_in_any_crop():
     assert both[8, 8] == 1 and np.array_equal(both, alone)
     frame = np.zeros((H, W, 3), np.float32)
     bg_at = T.background_weight_of([frame], frame + 0.5, 0.01)
-    occ = T._Occluder(mask, lambda *box: bg_at(0, *box), (H, W))
+    occ = T._Occluder(mask, T.LazyTiles((H, W), lambda *box: bg_at(0, *box)))
     bg_w, _, _ = occ.visibility(0, far)         # the background weight
     assert bg_w.shape == (len(far),) and np.isfinite(bg_w).all()
     assert (bg_w[-2:] == 0).all()                  # off the frame: weight 0, as crops pad
@@ -317,10 +317,10 @@ def test_background_weights_computed_tile_by_tile_equal_the_whole_frame_s():
                          {"a": 0.0}, "similarity", 2, bg_weight, 0.5, 500, 2)
     for t in (1, 0):
         whole = T.background_weight(frames[t], clean, 0.02)
-        crop = tracker._bg_at(t)
+        tiled = tracker._bg_at(t)
         for x0, y0, x1, y1 in [(100, 30, 180, 95), (-20, -7, 70, 64), (190, 140, 260, 170),
                                (60, 40, 170, 90), (0, 0, w, h), (63, 63, 65, 65)]:
-            np.testing.assert_array_equal(crop(x0, y0, x1, y1),
+            np.testing.assert_array_equal(tiled.crop(x0, y0, x1, y1),
                                           T._crop(whole, x0, y0, x1, y1))
         # and looked up pixel by pixel (what the occluders do), tiles not yet computed
         # among them
@@ -329,7 +329,7 @@ def test_background_weights_computed_tile_by_tile_equal_the_whole_frame_s():
         corner = np.stack([rng.integers(0, 20, 30), rng.integers(0, 20, 30)], -1)
         np.testing.assert_array_equal(fresh.at(corner), whole[corner[:, 1], corner[:, 0]])
         assert fresh.done.sum() == 1                  # only the tile the points are in
-        for tiles in (fresh, crop):
+        for tiles in (fresh, tiled):
             xy = np.stack([rng.integers(0, w, 300), rng.integers(0, h, 300)], -1)
             np.testing.assert_array_equal(tiles.at(xy), whole[xy[:, 1], xy[:, 0]])
     assert T.BG_TILE < min(h, w)
@@ -402,7 +402,7 @@ def test_a_candidate_half_on_the_background_ranks_below_the_part_s_true_place():
     # hidden by a nearer part is not on the background: those points are not counted
     # (a part wholly hidden has nothing on the background: 1)
     near = T.NearerMask([np.array([[0, 0], [82, 0], [82, 120], [0, 120.0]])], 0)
-    occ = T._Occluder(near, tracker._bg_at(1), frame.shape, 1.0)
+    occ = T._Occluder(near, tracker._bg_at(1), 1.0)
     tpl = tpls[0]
 
     def clear(points):
