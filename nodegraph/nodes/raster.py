@@ -200,6 +200,13 @@ def over(dst_rgb: np.ndarray, src_rgb: np.ndarray, alpha: np.ndarray,
 # by cv2.fillPoly at 1/16 pixel, about 100x faster, and grown.
 
 
+def drawable_polygons(polygons) -> list[np.ndarray]:
+    """The polygons that can be drawn, as float64 (V, 2) arrays: at least three
+    vertices, all finite (a lost part's NaN polygon, a None, are left out)."""
+    out = [np.asarray(p, np.float64) for p in polygons]
+    return [p for p in out if p.ndim == 2 and len(p) >= 3 and np.isfinite(p).all()]
+
+
 def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndarray:
     """Union of polygons (continuous coordinates, times ``scale``, minus ``origin``) as a
     uint8 0/1 mask of ``shape`` (rows, cols); a pixel is in if its centre is inside or
@@ -214,10 +221,7 @@ def fill_polygons(polygons, shape, scale: float = 1.0, origin=(0, 0)) -> np.ndar
     whatever else is drawn with it."""
     m = np.zeros(shape, np.uint8)
     ox, oy = (int(round(float(v))) for v in origin)
-    for p in polygons:
-        p = np.asarray(p, np.float64)
-        if p.ndim != 2 or len(p) < 3 or not np.isfinite(p).all():
-            continue
+    for p in drawable_polygons(polygons):
         q = np.round((p * scale - 0.5) * 16.0)                # 1/16 px, pixel centres
         gx0, gy0 = (int(v) for v in np.floor(q.min(0) / 16.0) - 1)
         gx1, gy1 = (int(v) for v in np.floor(q.max(0) / 16.0) + 2)

@@ -33,7 +33,7 @@ from scipy.linalg.lapack import dgesv as _gesv
 from ..graph.node import Input, Node, Output, Param
 from ..graph.threads import thread_map
 from ..graph.types import Frames, Image, Tracks
-from .raster import fill_polygons
+from .raster import drawable_polygons, fill_polygons
 from .retexture import (colour_channels, masked_median_box, masked_temporal_median,
                         spaced_indices)
 from .synthetic import linear_to_srgb
@@ -726,8 +726,7 @@ def estimate_background(frames_rgb, polygons_per_frame, dilate: int, samples: in
         # (drawn and grown in the polygons' box only, with room for the growth: the
         # same mask as the whole frame's, where the full frame's raster and dilation
         # by the ellipse were 6% of the two-pass tracker's time at 1920x1080)
-        polys = [q for q in (np.asarray(p, np.float64) for p in polygons_per_frame(pick[s]))
-                 if q.ndim == 2 and len(q) >= 3 and np.isfinite(q).all()]
+        polys = drawable_polygons(polygons_per_frame(pick[s]))
         clear[s] = True
         if not polys:
             return
@@ -1552,9 +1551,7 @@ class NearerMask:
 
     def __init__(self, polygons, dilate: int):
         self.polygons, self.dilate = polygons, int(dilate)
-        ok = [np.asarray(q, np.float64) for q in polygons]
-        ok = [q for q in ok if q.ndim == 2 and len(q) >= 3 and np.isfinite(q).all()]
-        self._ok = ok
+        ok = self._ok = drawable_polygons(polygons)
         # each polygon's pixel box, grown by the dilation (which tiles it can reach)
         self._boxes = [(np.floor(q.min(0)) - self.dilate - 2, np.floor(q.max(0)) + self.dilate + 3)
                        for q in ok]
