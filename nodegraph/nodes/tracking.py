@@ -648,14 +648,14 @@ def smoothstep(x):
 
 
 def colour_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The Euclidean distance of colours ``a`` and ``b`` (..., C) per pixel.  With three
-    channels the squares are added channel by channel, in the order ``sum(-1)`` adds
-    them (the same values): numpy's reduction over a last axis of three was ten times
-    the cost of the two additions, on every frame's background test."""
+    """The Euclidean distance of RGB colours ``a`` and ``b`` (..., 3) per pixel (the
+    tracker's display-referred frames and plate, :func:`frame_display_rgb`, are always
+    three channels).  The squares are added channel by channel, in the order
+    ``sum(-1)`` adds them (the same values): numpy's reduction over a last axis of
+    three was ten times the cost of the two additions, on every frame's background
+    test."""
     q = a - b
     q *= q
-    if q.shape[-1] != 3:
-        return np.sqrt(q.sum(-1))
     return np.sqrt(q[..., 0] + q[..., 1] + q[..., 2])
 
 
