@@ -208,7 +208,6 @@ def test_masked_temporal_median():
     assert not np.array_equal(masked_temporal_median(frames, clear)[0], one_by_one[0])
 
 
-
 @pytest.mark.parametrize("samples", [1, 2, 7, 25])
 def test_masked_temporal_median_is_the_median_of_each_pixel_s_clear_samples(samples):
     # against numpy's own median of the clear samples (NaN for the others), pixel by
@@ -224,8 +223,9 @@ def test_masked_temporal_median_is_the_median_of_each_pixel_s_clear_samples(samp
         warnings.simplefilter("ignore", RuntimeWarning)          # all-NaN pixels
         want = np.nanmedian(np.where(clear[..., None], stack, np.nan), axis=0)
     want[~clear.any(0)] = 0.0
-    np.testing.assert_allclose(med, want, rtol=1e-7, atol=0)
+    np.testing.assert_array_equal(med, want)
     assert np.array_equal(seen, clear.any(0)) and not med[0].any()
+
 
 def test_background_plate_recovers_the_scene_background():
     s = _two_layer_scene()

@@ -197,7 +197,6 @@ def test_warp_inverse_and_level_change_match_the_matrix_algebra():
                                    T.apply_warp(Hm, pts) * 0.5 ** level)
 
 
-
 def test_sampling_is_bilinear_at_pixel_centres_for_any_number_of_points():
     """_sample reads an image bilinearly at continuous points (pixel centres at +0.5),
     NaN off the image, however many points (a remap map must be under 32767 on a side,
@@ -219,6 +218,7 @@ def test_sampling_is_bilinear_at_pixel_centres_for_any_number_of_points():
     off = T._sample(img, np.array([[-5.0, 10.0], [10.0, 45.0], [30.0, 20.0]]))
     assert np.isnan(off[:2]).all() and np.isfinite(off[2])
     assert T._sample(img, np.zeros((0, 2))).shape == (0,)
+
 
 def test_a_nearer_mask_drawn_in_tiles_is_the_mask_drawn_whole():
     """NearerMask draws its tiles where asked; every crop and lookup must be a window
